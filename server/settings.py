@@ -1,0 +1,75 @@
+"""Server settings and the layout of the data directory.
+
+Settings come from the CLI and from ``STEERLAB_*`` environment variables; there is no
+module-level settings object: :func:`server.app.create_app` takes one.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from robot_agent.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings
+
+
+@dataclass
+class DataDir:
+    """Paths inside one steerlab data directory (default ``./steerlab-data``)."""
+
+    root: Path
+
+    @property
+    def catalog(self) -> Path:
+        return self.root / "catalog.db"
+
+    @property
+    def recordings(self) -> Path:
+        return self.root / "recordings"
+
+    @property
+    def trash(self) -> Path:
+        return self.root / "trash"
+
+    @property
+    def datasets(self) -> Path:
+        return self.root / "datasets"
+
+    @property
+    def runs(self) -> Path:
+        return self.root / "runs"
+
+    @property
+    def exports(self) -> Path:
+        return self.root / "exports"
+
+    @property
+    def tmp(self) -> Path:
+        """Scratch space on the same filesystem, so that finished work can be renamed into place."""
+        return self.root / "tmp"
+
+    def ensure(self) -> "DataDir":
+        for p in (self.root, self.recordings, self.trash, self.datasets, self.runs, self.exports, self.tmp):
+            p.mkdir(parents=True, exist_ok=True)
+        return self
+
+
+def _env(name: str, default: str) -> str:
+    return os.environ.get(f"STEERLAB_{name}", default)
+
+
+@dataclass
+class Settings:
+    """Everything the server process is configured with."""
+
+    data_dir: Path = field(default_factory=lambda: Path(_env("DATA_DIR", "./steerlab-data")))
+    host: str = field(default_factory=lambda: _env("HOST", "127.0.0.1"))
+    port: int = field(default_factory=lambda: int(_env("PORT", "8000")))
+    zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings(listen=[_env("ZENOH_LISTEN", DEFAULT_ENDPOINT)]))
+    operator_timeout_s: float = 0.5
+    command_rate_hz: float = 20.0
+    recorder_queue: int = 512
+
+    @property
+    def paths(self) -> DataDir:
+        return DataDir(Path(self.data_dir))
