@@ -1,0 +1,72 @@
+"""Choosing where and how to compute: CUDA if present, else CPU with bf16 autocast where it pays.
+
+On CPU, bf16 autocast only helps where the hardware has native bf16 dot products (AVX-512 BF16
+or AMX); elsewhere oneDNN emulates it and it is slower than fp32. We read the CPU flags from
+``/proc/cpuinfo`` (Linux) because torch reports only the vector ISA ("AVX512"), not BF16.
+"""
+
+from __future__ import annotations
+
+import platform
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+
+@dataclass
+class DeviceChoice:
+    """The device, the autocast dtype (None = fp32) and the memory format to train/infer with."""
+
+    device: torch.device
+    amp_dtype: torch.dtype | None
+    channels_last: bool
+    name: str
+
+    def autocast(self) -> torch.autocast:
+        """An autocast context (disabled when amp_dtype is None)."""
+        return torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None)
+
+    def describe(self) -> dict[str, object]:
+        return {"device": str(self.device), "amp": str(self.amp_dtype).replace("torch.", "") if self.amp_dtype else "fp32",
+                "channels_last": self.channels_last, "name": self.name}
+
+
+def cpu_flags() -> set[str]:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def cpu_has_native_bf16() -> bool:
+    flags = cpu_flags()
+    return bool(torch.backends.mkldnn.is_available() and ({"avx512_bf16", "amx_bf16"} & flags))
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "cpu"
+
+
+def choose_device(requested: str = "auto", amp: str = "auto") -> DeviceChoice:
+    """requested: "auto" | "cpu" | "cuda" | "cuda:N"; amp: "auto" | "bf16" | "fp16" | "off"."""
+    if requested == "auto":
+        requested = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(requested)
+    if device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+        auto_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+    else:
+        name = cpu_name()
+        auto_dtype = torch.bfloat16 if cpu_has_native_bf16() else None
+    dtype = {"auto": auto_dtype, "bf16": torch.bfloat16, "fp16": torch.float16, "off": None}[amp]
+    return DeviceChoice(device=device, amp_dtype=dtype, channels_last=True, name=name)

@@ -1,0 +1,73 @@
+"""A tiny synthetic dataset in exactly the layout ``steerlab dataset build`` writes, for tests.
+
+The label is a learnable function of the images: a bright vertical bar in the colour image
+(and a near obstacle in depth) sits left or right of the centre, and the expert steers away
+from it. So a net can overfit it and a metric can tell a trained net from an untrained one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+LEVELS = np.round(np.arange(-0.3, 0.31, 0.1), 1).astype(np.float32)
+
+
+def make_synthetic_dataset(path: str | Path, n: int = 40, seed: int = 0, size: int = 240, dataset_id: str | None = None) -> Path:
+    """Write a dataset of ``n`` frames to ``path`` (the dataset's own folder) and return it.
+
+    Files: color.npy uint8 (n,size,size,3), depth.npy uint16 (n,size,size) mm with 0 = invalid,
+    labels.npy float32 (n,), splits.npz (train/val/test int64, 60/20/20), stats.json over the
+    train split in raw units, card.json with id and a content hash.
+    """
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    level_idx = rng.integers(0, len(LEVELS), size=n)
+    labels = LEVELS[level_idx]
+    color = rng.integers(0, 60, size=(n, size, size, 3), dtype=np.uint8)
+    depth = rng.integers(2500, 4000, size=(n, size, size)).astype(np.uint16)
+    cols = np.arange(size)
+    for i in range(n):
+        # bar position: label -0.3 (steer right) <- obstacle on the left, and vice versa
+        centre = int(size / 2 + (labels[i] / 0.3) * size * 0.35)
+        bar = np.abs(cols - centre) < size // 16
+        color[i][:, bar] = (220, 180, 40)
+        depth[i][:, bar] = 600
+    depth[:, :4, :4] = 0  # a patch of invalid pixels, as real cameras have
+    perm = rng.permutation(n)
+    n_train, n_val = int(round(0.6 * n)), int(round(0.2 * n))
+    splits = {
+        "train": np.sort(perm[:n_train]).astype(np.int64),
+        "val": np.sort(perm[n_train : n_train + n_val]).astype(np.int64),
+        "test": np.sort(perm[n_train + n_val :]).astype(np.int64),
+    }
+    np.save(path / "color.npy", color)
+    np.save(path / "depth.npy", depth)
+    np.save(path / "labels.npy", labels)
+    np.savez(path / "splits.npz", **splits)
+    tr = splits["train"]
+    c = color[tr].reshape(-1, 3).astype(np.float64)
+    d = depth[tr].astype(np.float64)
+    stats = {
+        "rgb_mean": c.mean(0).tolist(),
+        "rgb_std": c.std(0).tolist(),
+        "depth_mean": float(d.mean()),
+        "depth_std": float(d.std()),
+    }
+    (path / "stats.json").write_text(json.dumps(stats))
+    h = hashlib.sha256()
+    for name in ("color.npy", "depth.npy", "labels.npy", "splits.npz"):
+        h.update((path / name).read_bytes())
+    card = {
+        "id": dataset_id or path.name,
+        "hash": h.hexdigest(),
+        "counts": {k: int(len(v)) for k, v in splits.items()},
+        "synthetic": True,
+        "seed": seed,
+    }
+    (path / "card.json").write_text(json.dumps(card))
+    return path

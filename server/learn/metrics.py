@@ -1,0 +1,112 @@
+"""Regression metrics of the paper's Table 2 and the per-level analyses, in plain numpy.
+
+No torch here: reports and the web process may import this module.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# The expert's steering levels, rad/s (the paper's -0.3..0.3 in steps of 0.1).
+LEVELS: tuple[float, ...] = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
+
+
+def _pair(y_true: np.ndarray, y_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(y_true, dtype=np.float64).ravel()
+    p = np.asarray(y_pred, dtype=np.float64).ravel()
+    if t.shape != p.shape or t.size == 0:
+        raise ValueError(f"need two non-empty arrays of equal length, got {t.shape} and {p.shape}")
+    return t, p
+
+
+def mae(y_true: np.ndarray, y_pred: np.ndarray) -> float:
+    """Mean absolute error."""
+    t, p = _pair(y_true, y_pred)
+    return float(np.mean(np.abs(t - p)))
+
+
+def rmse(y_true: np.ndarray, y_pred: np.ndarray) -> float:
+    """Root mean squared error."""
+    t, p = _pair(y_true, y_pred)
+    return float(np.sqrt(np.mean((t - p) ** 2)))
+
+
+def medae(y_true: np.ndarray, y_pred: np.ndarray) -> float:
+    """Median absolute error."""
+    t, p = _pair(y_true, y_pred)
+    return float(np.median(np.abs(t - p)))
+
+
+def explained_variance(y_true: np.ndarray, y_pred: np.ndarray) -> float:
+    """Variance score: 1 - Var(y - y_hat) / Var(y) (sklearn's explained_variance_score).
+
+    A constant target has no variance to explain: 1.0 if the residuals are constant too, else 0.0
+    (sklearn's convention).
+    """
+    t, p = _pair(y_true, y_pred)
+    var_t = float(np.var(t))
+    var_r = float(np.var(t - p))
+    if var_t == 0.0:
+        return 1.0 if var_r == 0.0 else 0.0
+    return 1.0 - var_r / var_t
+
+
+def regression_metrics(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, float]:
+    """MAE, RMSE, MedAE (rad/s) and variance score, plus n."""
+    t, p = _pair(y_true, y_pred)
+    return {"mae": mae(t, p), "rmse": rmse(t, p), "medae": medae(t, p), "variance_score": explained_variance(t, p), "n": int(t.size)}
+
+
+def quantize(values: np.ndarray, levels: tuple[float, ...] = LEVELS) -> np.ndarray:
+    """Index of the nearest level for each value (ties go to the lower level)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    lv = np.asarray(levels, dtype=np.float64)
+    return np.argmin(np.abs(v[:, None] - lv[None, :]), axis=1)
+
+
+def confusion_matrix(y_true: np.ndarray, y_pred: np.ndarray, levels: tuple[float, ...] = LEVELS) -> list[list[int]]:
+    """Counts[i][j] = frames whose true level is i and whose prediction rounds to level j."""
+    t, p = _pair(y_true, y_pred)
+    ti, pi = quantize(t, levels), quantize(p, levels)
+    k = len(levels)
+    m = np.zeros((k, k), dtype=np.int64)
+    np.add.at(m, (ti, pi), 1)
+    return m.tolist()
+
+
+def per_level(y_true: np.ndarray, y_pred: np.ndarray, levels: tuple[float, ...] = LEVELS) -> list[dict[str, float | int | None]]:
+    """For each true steering level: count, MAE, RMSE, mean error (bias) and quantized accuracy."""
+    t, p = _pair(y_true, y_pred)
+    ti, pi = quantize(t, levels), quantize(p, levels)
+    rows: list[dict[str, float | int | None]] = []
+    for i, level in enumerate(levels):
+        sel = ti == i
+        n = int(sel.sum())
+        if n == 0:
+            rows.append({"level": level, "n": 0, "mae": None, "rmse": None, "bias": None, "accuracy": None})
+            continue
+        err = p[sel] - t[sel]
+        rows.append(
+            {
+                "level": level,
+                "n": n,
+                "mae": float(np.mean(np.abs(err))),
+                "rmse": float(np.sqrt(np.mean(err**2))),
+                "bias": float(np.mean(err)),
+                "accuracy": float(np.mean(pi[sel] == i)),
+            }
+        )
+    return rows
+
+
+def quantized_accuracy(y_true: np.ndarray, y_pred: np.ndarray, levels: tuple[float, ...] = LEVELS) -> float:
+    """Share of frames whose prediction rounds to the true level."""
+    t, p = _pair(y_true, y_pred)
+    return float(np.mean(quantize(t, levels) == quantize(p, levels)))
+
+
+def huber(y_true: np.ndarray, y_pred: np.ndarray, delta: float = 1.0) -> float:
+    """Mean Huber loss: 0.5 a^2 for |a| <= delta, else delta (|a| - 0.5 delta)."""
+    t, p = _pair(y_true, y_pred)
+    a = np.abs(t - p)
+    return float(np.mean(np.where(a <= delta, 0.5 * a**2, delta * (a - 0.5 * delta))))
