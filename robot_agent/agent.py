@@ -1,0 +1,333 @@
+"""The robot agent: a fixed-rate loop that streams framesets and applies safe commands.
+
+Each tick captures an RGB-D frame and publishes it as one :class:`~robot_agent.protocol.Frameset`
+labelled with the command being applied at capture, then takes the newest valid command through
+the :class:`~robot_agent.safety.CommandGate` and drives. Commands that arrive between ticks are
+applied at once from the Zenoh callback, so command latency does not wait for the next frame.
+State is published at ``state_hz``. A local command source (the sim expert, later an autopilot)
+drives only while no operator command is live, so a person can always take over.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+from robot_agent import codec
+from robot_agent.hardware.base import Camera, CameraFrame, Drive
+from robot_agent.protocol import (
+    AppliedCommand,
+    Command,
+    Frameset,
+    Keys,
+    Mode,
+    ProtocolError,
+    State,
+)
+from robot_agent.safety import CommandGate, Decision
+from robot_agent.zenoh_config import ZenohSettings
+
+log = logging.getLogger("steerlab.agent")
+
+MAX_RATE_HZ = 90.0
+
+
+class CommandSource(Protocol):
+    """Something on the robot that proposes commands: the sim expert, an autopilot."""
+
+    name: str
+
+    def propose(self, frame: CameraFrame, now_ns: int) -> tuple[float, float, Mode] | None:
+        """(linear, angular, mode) to drive now, or None to leave the robot to the operator."""
+
+
+@dataclass
+class AgentConfig:
+    """How the agent runs. ``speed`` only matters when ``realtime`` is False: 0 runs as fast as
+    the machine allows, any other value paces the loop at that multiple of real time."""
+
+    robot_id: str = "robot1"
+    rate_hz: float = 30.0
+    cmd_timeout: float = 0.3
+    state_hz: float = 10.0
+    jpeg_quality: int = codec.DEFAULT_JPEG_QUALITY
+    realtime: bool = True
+    speed: float = 0.0
+    max_cmd_age: float | None = 1.0
+    autodrive: bool = False
+    expert: dict[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        Keys(self.robot_id)
+        if not 0 < self.rate_hz <= MAX_RATE_HZ:
+            raise ValueError(f"rate_hz must be in (0, {MAX_RATE_HZ}], got {self.rate_hz}")
+        if self.state_hz < 10:
+            raise ValueError("state_hz must be at least 10")
+        if self.cmd_timeout <= 0:
+            raise ValueError("cmd_timeout must be positive")
+        if self.speed < 0:
+            raise ValueError("speed must be >= 0")
+
+
+class _Counters:
+    """Health counters reported in State."""
+
+    def __init__(self) -> None:
+        self.frames_sent = 0
+        self.frames_dropped = 0
+        self.decode_errors = 0
+        self.last_cmd_latency_ms: float | None = None
+        self.fps = 0.0
+
+
+class Agent:
+    """Runs the loop on its own thread between :meth:`start` and :meth:`stop`."""
+
+    def __init__(
+        self,
+        config: AgentConfig,
+        camera: Camera,
+        drive: Drive,
+        zenoh: ZenohSettings,
+        world: Any = None,
+        source: CommandSource | None = None,
+        on_applied: Callable[[Command, int], None] | None = None,
+    ) -> None:
+        config.validate()
+        self.config = config
+        self.keys = Keys(config.robot_id)
+        self.camera = camera
+        self.drive = drive
+        self.world = world
+        self.zenoh_settings = zenoh
+        self.source = source
+        self.on_applied = on_applied
+        max_age = config.max_cmd_age if config.realtime else None
+        self.gate = CommandGate(config.cmd_timeout, max_age)
+        self.counters = _Counters()
+        self._lock = threading.Lock()
+        self._applied = AppliedCommand(0, 0.0, 0.0, Mode.STOP)
+        self._stop_reason: str | None = "no_command"
+        self._operator_rx_ns = 0
+        self._local_seq = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._session: Any = None
+        self._decl: list[Any] = []
+        self._sim_ns = 0
+        self._wall0_ns = 0
+        self.started = threading.Event()
+
+    # -- clock -------------------------------------------------------------------------------
+
+    def now_ns(self) -> int:
+        """The loop's clock: wall time in real time, else sim time mapped to wall time."""
+        if self.config.realtime:
+            return time.time_ns()
+        return self._wall0_ns + self._sim_ns
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Open devices and the Zenoh session, declare liveliness, and start the loop."""
+        import zenoh
+
+        self._wall0_ns = time.time_ns()
+        self.camera.start()
+        self.drive.start()
+        self.drive.stop()
+        self._session = self.zenoh_settings.open()
+        s = self._session
+        self._frames_pub = s.declare_publisher(
+            self.keys.frames, priority=zenoh.Priority.DATA, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._state_pub = s.declare_publisher(
+            self.keys.state, priority=zenoh.Priority.DATA_HIGH, congestion_control=zenoh.CongestionControl.DROP
+        )
+        self._decl = [
+            self._frames_pub,
+            self._state_pub,
+            s.declare_subscriber(self.keys.cmd, self._on_cmd_sample),
+            s.liveliness().declare_token(self.keys.alive),
+        ]
+        self._thread = threading.Thread(target=self._run, name=f"agent-{self.config.robot_id}", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the robot, end the loop, and close every device and the Zenoh session."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=10)
+        with self._lock:
+            self._stop_reason = "shutdown"
+            self._applied = AppliedCommand(self._applied.seq, 0.0, 0.0, Mode.STOP)
+            try:
+                self.drive.stop()
+            except Exception:  # noqa: BLE001 - shutting down must go on
+                log.exception("drive.stop failed during shutdown")
+        if self._session is not None:
+            try:
+                self._state_pub.put(self._state().encode())
+            except Exception:  # noqa: BLE001
+                log.debug("final state not sent", exc_info=True)
+            for d in reversed(self._decl):
+                try:
+                    d.undeclare()
+                except Exception:  # noqa: BLE001
+                    pass
+            self._session.close()
+            self._session = None
+        self.camera.close()
+        self.drive.close()
+
+    def run_forever(self, stop_event: threading.Event) -> None:
+        """Start, block until ``stop_event`` is set (e.g. by a signal handler), then stop."""
+        self.start()
+        try:
+            while not stop_event.wait(0.5):
+                if self._thread is not None and not self._thread.is_alive():
+                    raise RuntimeError("agent loop died; see the log")
+        finally:
+            self.stop()
+
+    # -- commands ----------------------------------------------------------------------------
+
+    def _on_cmd_sample(self, sample: Any) -> None:
+        now = self.now_ns()
+        try:
+            cmd = Command.decode(sample.payload.to_bytes())
+        except ProtocolError as exc:
+            self.counters.decode_errors += 1
+            if self.counters.decode_errors <= 10 or self.counters.decode_errors % 1000 == 0:
+                log.warning("rejected command #%d on %s: %s", self.counters.decode_errors, self.keys.cmd, exc)
+            return
+        self._offer(cmd, now, operator=True)
+
+    def _offer(self, cmd: Command, now_ns: int, *, operator: bool) -> None:
+        with self._lock:
+            if not self.gate.offer(cmd, now_ns):
+                return
+            if operator:
+                self._operator_rx_ns = now_ns
+                self.counters.last_cmd_latency_ms = max(0.0, (time.time_ns() - cmd.stamp_ns) / 1e6)
+            self._apply(self.gate.decide(now_ns))
+        if self.on_applied is not None:
+            self.on_applied(cmd, time.time_ns())
+
+    def _apply(self, decision: Decision) -> None:
+        """Drive with ``decision``; the caller holds the lock."""
+        self._applied = decision.applied
+        self._stop_reason = decision.stop_reason
+        if decision.stop_reason is None:
+            self.drive.apply(decision.applied.linear, decision.applied.angular)
+        else:
+            self.drive.stop()
+
+    def _operator_live(self, now_ns: int) -> bool:
+        return self._operator_rx_ns > 0 and now_ns - self._operator_rx_ns <= self.gate.cmd_timeout_ns
+
+    # -- loop --------------------------------------------------------------------------------
+
+    def _run(self) -> None:
+        period = 1.0 / self.config.rate_hz
+        period_ns = int(period * 1e9)
+        state_every_ns = int(1e9 / self.config.state_hz)
+        next_wall = time.perf_counter()
+        last_state_ns = -state_every_ns
+        fps_t0, fps_n = time.perf_counter(), 0
+        self.started.set()
+        try:
+            while not self._stop.is_set():
+                self._tick()
+                now = self.now_ns()
+                if now - last_state_ns >= state_every_ns:
+                    last_state_ns = now
+                    self._state_pub.put(self._state().encode())
+                with self._lock:
+                    self.drive.advance(period)
+                self._sim_ns += period_ns
+                fps_n += 1
+                elapsed = time.perf_counter() - fps_t0
+                if elapsed >= 1.0:
+                    self.counters.fps, fps_t0, fps_n = fps_n / elapsed, time.perf_counter(), 0
+                next_wall = self._pace(next_wall, period)
+        except Exception:
+            log.exception("agent loop failed; stopping the robot")
+            with self._lock:
+                self._stop_reason = "shutdown"
+                self.drive.stop()
+            raise
+
+    def _pace(self, next_wall: float, period: float) -> float:
+        """Sleep until the next tick; count the ticks a slow tick made us miss as dropped frames."""
+        if not self.config.realtime:
+            if self.config.speed <= 0:
+                return time.perf_counter()
+            period /= self.config.speed
+        next_wall += period
+        now = time.perf_counter()
+        if now > next_wall:
+            missed = int((now - next_wall) / period)
+            if missed and self.config.realtime:
+                self.counters.frames_dropped += missed
+            next_wall += missed * period
+        self._stop.wait(max(0.0, next_wall - time.perf_counter()))
+        return next_wall
+
+    def _tick(self) -> None:
+        with self._lock:
+            applied = self._applied
+        frame = self.camera.capture()
+        self._publish_frame(frame, applied)
+        now = self.now_ns()
+        if self.source is not None and not self._operator_live(now):
+            proposal = self.source.propose(frame, now)
+            if proposal is not None:
+                linear, angular, mode = proposal
+                self._local_seq += 1
+                cmd = Command(self._local_seq, now, linear, angular, mode, self.source.name)
+                self._offer(cmd, now, operator=False)
+        with self._lock:
+            self._apply(self.gate.decide(now))
+
+    def _publish_frame(self, frame: CameraFrame, applied: AppliedCommand) -> None:
+        seq = self.counters.frames_sent + self.counters.frames_dropped + 1
+        fs = Frameset(
+            seq=seq,
+            capture_ns=frame.capture_ns if self.config.realtime else self.now_ns(),
+            intrinsics=frame.intrinsics,
+            applied=applied,
+            color_jpeg=codec.encode_color(frame.color, self.config.jpeg_quality),
+            depth_png=codec.encode_depth(frame.depth_mm),
+        )
+        self._frames_pub.put(fs.encode())
+        self.counters.frames_sent += 1
+
+    def _state(self) -> State:
+        with self._lock:
+            applied, reason = self._applied, self._stop_reason
+        status = self.drive.status()
+        c = self.counters
+        world = self.world.info() if self.world is not None and hasattr(self.world, "info") else None
+        return State(
+            robot_id=self.config.robot_id,
+            stamp_ns=self.now_ns(),
+            mode=applied.mode.name.lower(),
+            applied=applied.to_dict(),
+            pose=list(status.pose) if status.pose is not None else None,
+            collisions=status.collisions,
+            in_collision=status.in_collision,
+            watchdog_ok=reason is None,
+            stop_reason=reason,
+            fps=round(c.fps, 2),
+            frames_sent=c.frames_sent,
+            frames_dropped=c.frames_dropped,
+            decode_errors=c.decode_errors,
+            commands_rejected=self.gate.rejected,
+            last_cmd_latency_ms=c.last_cmd_latency_ms,
+            world=world,
+            extra={"source": self.source.name if self.source else None, **status.extra},
+        )
