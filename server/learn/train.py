@@ -1,0 +1,295 @@
+"""Training one run: Huber loss, Adam, best-validation checkpoint, resume, cancel, early stop, DDP.
+
+A run lives in ``<data>/runs/<run_id>/``:
+
+- ``config.json``     the :class:`TrainConfig` (written once, by whoever creates the run);
+- ``progress.jsonl``  one JSON object per line: ``start``, ``step``, ``epoch``, ``end`` events;
+- ``last.pt``         model + optimizer + position, rewritten each epoch and on cancel (resume);
+- ``best.pt``         model of the best validation loss so far (what eval and export use);
+- ``train_summary.json`` at the end.
+
+Under ``torchrun`` (WORLD_SIZE > 1) the same function runs DistributedDataParallel: each rank
+takes a strided share of every epoch's permutation, gradients are averaged by DDP, validation
+sums are all-reduced, and only rank 0 writes files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+
+from server.learn import data as D
+from server.learn.device import DeviceChoice, choose_device
+from server.learn.models import build_model, config_dict, count_params, forward, make_config
+
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run is trained with; stored as the run's config.json."""
+
+    dataset: str  # path of the dataset folder
+    model: str = "netconemb"
+    preset: str = "paper"  # "paper" (full size) or "tiny"
+    model_overrides: dict[str, Any] = field(default_factory=dict)
+    epochs: int = 200
+    lr: float = 1e-4
+    seed: int = 0
+    batch_train: int = 10
+    batch_val: int = 5
+    batch_test: int = 5
+    huber_delta: float = 1.0
+    patience: int = 0  # early stopping after this many epochs without val improvement; 0 = off
+    device: str = "auto"
+    amp: str = "auto"  # auto | bf16 | fp16 | off
+    num_workers: int = 0  # DataLoader worker processes for prefetch; 0 = in the training loop
+    log_every: int = 1  # steps between step events
+    max_steps: int = 0  # stop (resumably) after this many global steps; 0 = no limit. For tests.
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        known = {f for f in cls.__dataclass_fields__}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class ProgressLog:
+    """Appends events to progress.jsonl (rank 0 only) and forwards them to a callback."""
+
+    def __init__(self, path: Path | None, callback: Callable[[dict[str, Any]], None] | None = None) -> None:
+        self.path, self.callback = path, callback
+        self._f = open(path, "a", encoding="utf-8") if path is not None else None
+
+    def emit(self, event: dict[str, Any]) -> None:
+        event = {"t": round(time.time(), 3), **event}
+        if self._f is not None:
+            self._f.write(json.dumps(event) + "\n")
+            self._f.flush()
+        if self.callback is not None:
+            self.callback(event)
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def model_checkpoint(model: torch.nn.Module, cfg: TrainConfig, ds: D.DatasetFiles, extra: dict[str, Any]) -> dict[str, Any]:
+    """What eval/export need to rebuild the model and its input normalization."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "arch": cfg.model,
+        "config": config_dict(model),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "stats": ds.stats,
+        "dataset": {"id": ds.id, "hash": ds.hash, "path": str(ds.path)},
+        "train_config": cfg.to_dict(),
+        **extra,
+    }
+
+
+def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """Rebuild the model of a checkpoint (eval mode, CPU) and return it with the checkpoint dict."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    model = build_model(ckpt["arch"], ckpt["config"])
+    model.load_state_dict(ckpt["state_dict"])
+    model.eval()
+    return model, ckpt
+
+
+def _dist_info() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    return rank, world
+
+
+def _prepare(dev: DeviceChoice, norm: D.Normalizer, batch: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    rgb, depth, y = (t.to(dev.device, non_blocking=True) for t in batch)
+    rgb, depth = norm(rgb, depth)
+    if dev.channels_last:
+        rgb = rgb.contiguous(memory_format=torch.channels_last)
+        depth = depth.contiguous(memory_format=torch.channels_last)
+    return rgb, depth, y
+
+
+@torch.no_grad()
+def validate(model: torch.nn.Module, ds: D.DatasetFiles, norm: D.Normalizer, dev: DeviceChoice, cfg: TrainConfig,
+             rank: int = 0, world: int = 1) -> tuple[float, list[float] | None]:
+    """Mean Huber loss over the val split and, for NetGated, the mean gate weights (w_rgb, w_depth)."""
+    model.eval()
+    idx = ds.splits["val"][rank::world]
+    sums = torch.zeros(4, dtype=torch.float64)  # loss sum, count, gate rgb sum, gate depth sum
+    for b in D.epoch_batches(idx, cfg.batch_val, cfg.seed, 0, shuffle=False):
+        rgb, depth, y = _prepare(dev, norm, D.gather(ds, b))
+        with dev.autocast():
+            pred, gates = forward(model, rgb, depth)
+        loss = F.huber_loss(pred.float(), y, delta=cfg.huber_delta, reduction="sum")
+        sums[0] += loss.item()
+        sums[1] += len(b)
+        if gates is not None:
+            sums[2:] += gates.float().sum(0).double().cpu()
+    if world > 1:
+        dist.all_reduce(sums)
+    model.train()
+    n = max(sums[1].item(), 1.0)
+    is_gated = cfg.model == "netgated"
+    return sums[0].item() / n, ([sums[2].item() / n, sums[3].item() / n] if is_gated else None)
+
+
+def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_event: Callable[[dict[str, Any]], None] | None = None,
+          should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+    """Train (or continue) the run in ``run_dir``; return the summary (also train_summary.json).
+
+    ``should_stop`` is polled after every step (the worker's SIGTERM flag); stopping saves
+    ``last.pt`` at the exact step so that a later call with ``resume=True`` carries on.
+    """
+    run_dir = Path(run_dir)
+    rank, world = _dist_info()
+    distributed = world > 1
+    dev = choose_device(cfg.device, cfg.amp)
+    if distributed:
+        if dev.device.type == "cuda":
+            dev.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+            torch.cuda.set_device(dev.device)
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if dev.device.type == "cuda" else "gloo")
+    is_main = rank == 0
+    if is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if not (run_dir / "config.json").exists():
+            (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
+    log = ProgressLog(run_dir / "progress.jsonl" if is_main else None, on_event if is_main else None)
+
+    ds = D.open_dataset(cfg.dataset)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    mcfg = make_config(cfg.model, cfg.preset, image_size=ds.image_size, **cfg.model_overrides)
+    model = build_model(cfg.model, mcfg).to(dev.device)
+    if dev.channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    norm = D.Normalizer(ds.stats).to(dev.device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+
+    state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": []}
+    last = run_dir / "last.pt"
+    if resume and last.exists():
+        ckpt = torch.load(last, map_location="cpu", weights_only=False)
+        model.load_state_dict(ckpt["state_dict"])
+        opt.load_state_dict(ckpt["optimizer"])
+        state.update(ckpt["state"])
+    net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
+
+    steps_per_epoch = len(D.epoch_batches(ds.splits["train"], cfg.batch_train, cfg.seed, 0, True, rank, world))
+    total_steps = cfg.epochs * steps_per_epoch
+    log.emit({"type": "start", "run_dir": str(run_dir), "resumed_at": state["global_step"], "epochs": cfg.epochs,
+              "steps_per_epoch": steps_per_epoch, "params": count_params(model), "world_size": world, **dev.describe(),
+              "dataset": {"id": ds.id, "hash": ds.hash, "counts": {k: len(v) for k, v in ds.splits.items()}}})
+
+    def save_last() -> None:
+        if is_main:
+            ck = model_checkpoint(model, cfg, ds, {"state": state})
+            ck["optimizer"] = opt.state_dict()
+            _atomic_save(ck, last)
+
+    status = "done"
+    ema_step = None  # seconds per step (data + compute), smoothed
+    t_run = time.perf_counter()
+    stopping = False
+    epochs_here = 0
+    net.train()
+    while state["epoch"] < cfg.epochs and not stopping:
+        epoch = state["epoch"]
+        batches = D.epoch_batches(ds.splits["train"], cfg.batch_train, cfg.seed, epoch, True, rank, world)
+        loss_sum, n_seen, data_s, comp_s = 0.0, 0, 0.0, 0.0
+        t0 = time.perf_counter()
+        for batch in D.iterate(ds, batches[state["step_in_epoch"]:], cfg.num_workers):
+            t1 = time.perf_counter()
+            rgb, depth, y = _prepare(dev, norm, batch)
+            with dev.autocast():
+                pred, _ = forward(net, rgb, depth)
+            loss = F.huber_loss(pred.float(), y, delta=cfg.huber_delta)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            lv = loss.item()  # synchronizes, so the timing below is real
+            t2 = time.perf_counter()
+            data_s += t1 - t0
+            comp_s += t2 - t1
+            step_time = t2 - t0
+            ema_step = step_time if ema_step is None else 0.9 * ema_step + 0.1 * step_time
+            loss_sum += lv * len(y)
+            n_seen += len(y)
+            state["step_in_epoch"] += 1
+            state["global_step"] += 1
+            if is_main and state["global_step"] % max(cfg.log_every, 1) == 0:
+                remaining = total_steps - (epoch * steps_per_epoch + state["step_in_epoch"])
+                log.emit({"type": "step", "epoch": epoch, "step": state["global_step"], "loss": lv,
+                          "samples_per_s": len(y) * world / max(ema_step, 1e-9), "data_ms": 1000 * (t1 - t0),
+                          "step_ms": 1000 * (t2 - t1), "eta_s": remaining * ema_step})
+            stop_now = bool(should_stop and should_stop()) or (cfg.max_steps and state["global_step"] >= cfg.max_steps)
+            if distributed:
+                flag = torch.tensor([1.0 if stop_now else 0.0])
+                dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                stop_now = flag.item() > 0
+            if stop_now:
+                stopping = True
+                status = "cancelled" if (should_stop and should_stop()) else "stopped"
+                break
+            t0 = time.perf_counter()
+        if stopping:
+            save_last()
+            break
+        val_loss, gates = validate(model, ds, norm, dev, cfg, rank, world)
+        train_loss = loss_sum / max(n_seen, 1)
+        if world > 1:
+            tl = torch.tensor([loss_sum, float(n_seen)], dtype=torch.float64)
+            dist.all_reduce(tl)
+            train_loss = tl[0].item() / max(tl[1].item(), 1.0)
+        improved = val_loss < state["best_val"]
+        if improved:
+            state["best_val"], state["best_epoch"], state["bad_epochs"] = val_loss, epoch, 0
+        else:
+            state["bad_epochs"] += 1
+        rec = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "gates": gates, "best": improved,
+               "data_s": data_s, "compute_s": comp_s, "data_fraction": data_s / max(data_s + comp_s, 1e-9)}
+        state["history"].append(rec)
+        state["epoch"], state["step_in_epoch"] = epoch + 1, 0
+        if is_main and improved:
+            _atomic_save(model_checkpoint(model, cfg, ds, {"epoch": epoch, "val_loss": val_loss}), run_dir / "best.pt")
+        save_last()
+        epochs_here += 1
+        log.emit({"type": "epoch", **rec, "elapsed_s": time.perf_counter() - t_run,
+                  "eta_s": (cfg.epochs - epoch - 1) * (time.perf_counter() - t_run) / epochs_here})
+        if cfg.patience and state["bad_epochs"] >= cfg.patience:
+            status = "early_stopped"
+            break
+
+    summary = {"status": status, "epochs_done": state["epoch"], "global_step": state["global_step"],
+               "best_val_loss": state["best_val"] if math.isfinite(state["best_val"]) else None,
+               "best_epoch": state["best_epoch"], "params": count_params(model), "device": dev.describe(),
+               "world_size": world, "dataset": {"id": ds.id, "hash": ds.hash}}
+    if is_main:
+        (run_dir / "train_summary.json").write_text(json.dumps(summary, indent=2))
+    log.emit({"type": "end", **summary})
+    log.close()
+    if distributed:
+        dist.barrier()
+    return summary

@@ -1,0 +1,90 @@
+"""Training: overfitting a tiny batch, stop-and-resume equals an uninterrupted run, cancel, early stop."""
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from server.learn import data as D
+from server.learn.fixtures import make_synthetic_dataset
+from server.learn.models import build_model, forward, make_config
+from server.learn.train import TrainConfig, load_checkpoint, train
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_synthetic_dataset(tmp_path_factory.mktemp("ds") / "tiny", n=20, seed=1)
+
+
+def events(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "progress.jsonl").read_text().splitlines()]
+
+
+@pytest.mark.parametrize("arch", ["netconemb", "netgated"])
+def test_overfits_a_tiny_batch(dataset: Path, arch: str) -> None:
+    torch.manual_seed(0)
+    ds = D.open_dataset(dataset)
+    norm = D.Normalizer(ds.stats)
+    rgb, depth, y = D.gather(ds, ds.splits["train"][:8])
+    rgb, depth = norm(rgb, depth)
+    model = build_model(arch, make_config(arch, "tiny"))
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(80):
+        pred, _ = forward(model, rgb, depth)
+        loss = F.huber_loss(pred, y)
+        first = loss.item() if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert y.std() > 0.05
+    assert loss.item() < 0.05 * first and loss.item() < 1e-3
+
+
+def cfg(dataset: Path, **kw) -> TrainConfig:
+    base = dict(dataset=str(dataset), model="netgated", preset="tiny", epochs=2, lr=1e-3, seed=3, amp="off")
+    return TrainConfig(**{**base, **kw})
+
+
+def test_stop_after_two_steps_then_resume_equals_uninterrupted(dataset: Path, tmp_path: Path) -> None:
+    straight = train(cfg(dataset), tmp_path / "straight")
+    assert straight["status"] == "done" and straight["epochs_done"] == 2
+
+    first = train(cfg(dataset, max_steps=2), tmp_path / "resumed")
+    assert first["status"] == "stopped" and first["global_step"] == 2 and first["epochs_done"] == 0
+    second = train(cfg(dataset), tmp_path / "resumed", resume=True)
+    assert second["status"] == "done" and second["global_step"] == straight["global_step"]
+
+    a, _ = load_checkpoint(tmp_path / "straight" / "last.pt")
+    b, _ = load_checkpoint(tmp_path / "resumed" / "last.pt")
+    for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(va, vb), k
+    ev = events(tmp_path / "resumed")
+    assert [e["resumed_at"] for e in ev if e["type"] == "start"] == [0, 2]
+    epochs = [e for e in ev if e["type"] == "epoch"]
+    assert len(epochs) == 2 and all(len(e["gates"]) == 2 and all(0 < g < 1 for g in e["gates"]) for e in epochs)
+    steps = [e for e in ev if e["type"] == "step"]
+    assert all(e["samples_per_s"] > 0 and e["data_ms"] >= 0 and e["eta_s"] >= 0 for e in steps)
+    assert 0 <= epochs[0]["data_fraction"] < 1
+
+
+def test_best_checkpoint_and_cancel(dataset: Path, tmp_path: Path) -> None:
+    calls = {"n": 0}
+
+    def stop() -> bool:
+        calls["n"] += 1
+        return calls["n"] > 3
+
+    s = train(cfg(dataset, model="netconemb", epochs=5), tmp_path / "run", should_stop=stop)
+    assert s["status"] == "cancelled" and s["epochs_done"] == 1
+    model, ckpt = load_checkpoint(tmp_path / "run" / "best.pt")
+    assert ckpt["arch"] == "netconemb" and ckpt["epoch"] == 0 and ckpt["dataset"]["hash"]
+    assert events(tmp_path / "run")[-1]["status"] == "cancelled"
+
+
+def test_early_stopping(dataset: Path, tmp_path: Path) -> None:
+    s = train(cfg(dataset, model="netconemb", epochs=50, lr=0.0, patience=2), tmp_path / "run")
+    # lr 0: val loss never improves after epoch 0, so it stops after 1 + patience epochs
+    assert s["status"] == "early_stopped" and s["epochs_done"] == 3 and s["best_epoch"] == 0
