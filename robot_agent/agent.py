@@ -27,12 +27,13 @@ from robot_agent.protocol import (
     ProtocolError,
     State,
 )
-from robot_agent.safety import CommandGate, Decision
+from robot_agent.safety import ANGULAR_LIMIT, LINEAR_SPEED, CommandGate, Decision, quantize_angular
 from robot_agent.zenoh_config import ZenohSettings
 
 log = logging.getLogger("steerlab.agent")
 
 MAX_RATE_HZ = 90.0
+WATCHDOG_PERIOD_S = 0.01
 
 
 class CommandSource(Protocol):
@@ -58,6 +59,7 @@ class AgentConfig:
     speed: float = 0.0
     max_cmd_age: float | None = 1.0
     autodrive: bool = False
+    autopilot_quantize: bool = True
     expert: dict[str, Any] = field(default_factory=dict)
 
     def validate(self) -> None:
@@ -94,6 +96,7 @@ class Agent:
         zenoh: ZenohSettings,
         world: Any = None,
         source: CommandSource | None = None,
+        autopilot: CommandSource | None = None,
         on_applied: Callable[[Command, int], None] | None = None,
     ) -> None:
         config.validate()
@@ -104,6 +107,8 @@ class Agent:
         self.world = world
         self.zenoh_settings = zenoh
         self.source = source
+        self.autopilot = autopilot
+        self._autopilot_angular: float | None = None
         self.on_applied = on_applied
         max_age = config.max_cmd_age if config.realtime else None
         self.gate = CommandGate(config.cmd_timeout, max_age)
@@ -155,12 +160,15 @@ class Agent:
         ]
         self._thread = threading.Thread(target=self._run, name=f"agent-{self.config.robot_id}", daemon=True)
         self._thread.start()
+        self._watchdog_thread = threading.Thread(target=self._watchdog, name="agent-watchdog", daemon=True)
+        self._watchdog_thread.start()
 
     def stop(self) -> None:
         """Stop the robot, end the loop, and close every device and the Zenoh session."""
         self._stop.set()
-        if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=10)
+        for t in (self._thread, getattr(self, "_watchdog_thread", None)):
+            if t is not None and t is not threading.current_thread():
+                t.join(timeout=10)
         with self._lock:
             self._stop_reason = "shutdown"
             self._applied = AppliedCommand(self._applied.seq, 0.0, 0.0, Mode.STOP)
@@ -218,13 +226,51 @@ class Agent:
             self.on_applied(cmd, time.time_ns())
 
     def _apply(self, decision: Decision) -> None:
-        """Drive with ``decision``; the caller holds the lock."""
+        """Drive with ``decision``; the caller holds the lock.
+
+        An operator command in autopilot mode asks the agent to steer itself: the steering
+        then comes from the autopilot's newest output, and the operator's command stream is
+        only the heartbeat (so autopilot stops too when the server goes quiet).
+        """
+        if decision.stop_reason is None and decision.applied.mode == Mode.AUTOPILOT:
+            decision = self._autopilot_decision(decision)
         self._applied = decision.applied
         self._stop_reason = decision.stop_reason
         if decision.stop_reason is None:
             self.drive.apply(decision.applied.linear, decision.applied.angular)
         else:
             self.drive.stop()
+
+    def _autopilot_decision(self, decision: Decision) -> Decision:
+        a = decision.applied
+        angular = self._autopilot_angular
+        if self.autopilot is None or angular is None:
+            return Decision(AppliedCommand(a.seq, 0.0, 0.0, Mode.AUTOPILOT), "no_model")
+        if self.config.autopilot_quantize:
+            angular = quantize_angular(angular)
+        else:
+            angular = max(-ANGULAR_LIMIT, min(ANGULAR_LIMIT, angular))
+        return Decision(AppliedCommand(a.seq, LINEAR_SPEED, angular, Mode.AUTOPILOT), None)
+
+    def set_autopilot(self, source: "CommandSource | None") -> None:
+        """Install (or remove, with None) the autopilot that steers in autopilot mode."""
+        with self._lock:
+            old, self.autopilot, self._autopilot_angular = self.autopilot, source, None
+        if old is not None and hasattr(old, "close"):
+            old.close()
+
+    def _watchdog(self) -> None:
+        """Stop the robot when commands stop coming, independently of the capture loop.
+
+        A camera that hangs must not keep the robot driving, so the command timeout is
+        checked here every 10 ms rather than once per tick.
+        """
+        while not self._stop.wait(WATCHDOG_PERIOD_S):
+            with self._lock:
+                if self._stop_reason is None:
+                    decision = self.gate.decide(self.now_ns())
+                    if decision.stop_reason is not None:
+                        self._apply(decision)
 
     def _operator_live(self, now_ns: int) -> bool:
         return self._operator_rx_ns > 0 and now_ns - self._operator_rx_ns <= self.gate.cmd_timeout_ns
@@ -283,6 +329,11 @@ class Agent:
         frame = self.camera.capture()
         self._publish_frame(frame, applied)
         now = self.now_ns()
+        if self.autopilot is not None:
+            proposal = self.autopilot.propose(frame, now)
+            if proposal is not None:
+                with self._lock:
+                    self._autopilot_angular = proposal[1]
         if self.source is not None and not self._operator_live(now):
             proposal = self.source.propose(frame, now)
             if proposal is not None:
@@ -305,6 +356,13 @@ class Agent:
         )
         self._frames_pub.put(fs.encode())
         self.counters.frames_sent += 1
+
+    def _autopilot_status(self) -> dict[str, Any] | None:
+        ap = self.autopilot
+        if ap is None:
+            return None
+        info = ap.status() if hasattr(ap, "status") else {}
+        return {"name": ap.name, "raw": self._autopilot_angular, **info}
 
     def _state(self) -> State:
         with self._lock:
@@ -329,5 +387,9 @@ class Agent:
             commands_rejected=self.gate.rejected,
             last_cmd_latency_ms=c.last_cmd_latency_ms,
             world=world,
-            extra={"source": self.source.name if self.source else None, **status.extra},
+            extra={
+                "source": self.source.name if self.source else None,
+                "autopilot": self._autopilot_status(),
+                **status.extra,
+            },
         )

@@ -366,7 +366,8 @@ class State:
     """The agent's health and situation, published at 10 Hz or more as UTF-8 JSON.
 
     ``stop_reason`` is None while the robot may move, else why it is stopped:
-    ``"no_command"``, ``"cmd_timeout"``, ``"stop_command"``, ``"shutdown"``.
+    ``"no_command"``, ``"cmd_timeout"``, ``"stop_command"``, ``"no_model"`` (autopilot mode
+    asked for with no model loaded), ``"shutdown"``.
     """
 
     robot_id: str

@@ -37,7 +37,7 @@ def level_of(angular: float) -> int:
     return int(round(quantize_angular(angular) / ANGULAR_STEP))
 
 
-STOP_REASONS = ("no_command", "cmd_timeout", "stop_command", "shutdown")
+STOP_REASONS = ("no_command", "cmd_timeout", "stop_command", "no_model", "shutdown")
 
 
 @dataclass
