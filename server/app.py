@@ -1,0 +1,76 @@
+"""The FastAPI application factory.
+
+``create_app(settings)`` builds the app and nothing else: no Zenoh session, no database and no
+thread exists until the lifespan starts, and the lifespan closes all of them (robots stopped
+first). Routers come from :data:`server.routes.ROUTER_MODULES`; the web UI is served from
+``web/`` as static files, with no build step.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import AsyncIterator
+
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from server.routes import ROUTER_MODULES
+from server.services import close_services, open_services
+from server.settings import Settings
+
+log = logging.getLogger(__name__)
+
+
+def web_root() -> Path | None:
+    """The ``web/`` folder: next to the package in a checkout, or under ``share/`` when installed."""
+    for candidate in (Path(__file__).resolve().parent.parent / "web", Path(sys.prefix) / "share" / "steerlab" / "web"):
+        if (candidate / "index.html").is_file():
+            return candidate
+    return None
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the steerlab server app for ``settings`` (defaults from the environment)."""
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        services = await open_services(settings)
+        app.state.services = services
+        try:
+            yield
+        finally:
+            await close_services(services)
+
+    app = FastAPI(
+        title="steerlab",
+        summary="Collect, curate, learn and deploy end-to-end obstacle avoidance.",
+        version=_version(),
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    for name in ROUTER_MODULES:
+        module = importlib.import_module(f"server.routes.{name}")
+        app.include_router(module.router)
+        ws_router = getattr(module, "ws_router", None)
+        if ws_router is not None:
+            app.include_router(ws_router)
+    root = web_root()
+    if root is not None:
+        app.mount("/", StaticFiles(directory=root, html=True), name="web")
+    else:
+        log.warning("web/ not found: serving the API only")
+    return app
+
+
+def _version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("steerlab")
+    except Exception:  # noqa: BLE001 - running from a checkout without install
+        return "0.0.0+checkout"

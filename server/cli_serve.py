@@ -1,0 +1,127 @@
+"""``steerlab serve``: run the server (API, web UI, Zenoh listener) until Ctrl-C.
+
+Also :class:`BackgroundServer`, the same server on a thread, for the demo, tests and
+benchmarks. uvicorn turns SIGINT/SIGTERM into a clean lifespan shutdown: robots are stopped,
+recordings closed, the Zenoh session closed.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+from pathlib import Path
+from typing import Any
+
+import click
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on ``host`` right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def _uvicorn_server(app: Any, host: str, port: int, log_level: str = "info") -> Any:
+    import uvicorn
+
+    class _Server(uvicorn.Server):
+        """uvicorn.Server that signals when it is serving (startup done, socket bound)."""
+
+        def __init__(self, config: uvicorn.Config) -> None:
+            super().__init__(config)
+            self.ready = threading.Event()
+
+        async def startup(self, sockets: Any = None) -> None:
+            await super().startup(sockets)
+            self.ready.set()
+
+    # ws_ping keeps dead sockets from lingering; our own 0.5 s heartbeat does the safety part.
+    return _Server(uvicorn.Config(app, host=host, port=port, log_level=log_level, lifespan="on",
+                                  ws_ping_interval=5.0, ws_ping_timeout=5.0))
+
+
+class BackgroundServer:
+    """Run ``create_app(settings)`` with uvicorn on a thread; ``with`` starts and stops it."""
+
+    def __init__(self, settings: Any, log_level: str = "warning") -> None:
+        from server.app import create_app
+
+        self.settings = settings
+        self.app = create_app(settings)
+        self.server = _uvicorn_server(self.app, settings.host, settings.port, log_level)
+        self._thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.settings.host}:{self.settings.port}"
+
+    @property
+    def services(self) -> Any:
+        return self.app.state.services
+
+    def start(self, timeout: float = 20.0) -> "BackgroundServer":
+        import time
+
+        self._thread.start()
+        deadline = time.monotonic() + timeout
+        while not self.server.ready.wait(0.05):
+            if not self._thread.is_alive() or time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError("server failed to start; see the log")
+        return self
+
+    def stop(self, timeout: float = 20.0) -> None:
+        self.server.should_exit = True
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
+    def __enter__(self) -> "BackgroundServer":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+
+def build_settings(data_dir: Path | None, host: str | None, port: int | None, listen: tuple[str, ...],
+                   connect: tuple[str, ...], zenoh_config: Path | None) -> Any:
+    """Settings from the environment, overridden by whatever the command line gave."""
+    from server.settings import Settings
+
+    s = Settings()
+    if data_dir is not None:
+        s.data_dir = data_dir
+    if host is not None:
+        s.host = host
+    if port is not None:
+        s.port = port
+    if listen:
+        s.zenoh.listen = list(listen)
+    if connect:
+        s.zenoh.connect = list(connect)
+        if not listen:
+            s.zenoh.listen = []
+    if zenoh_config is not None:
+        s.zenoh.config_file = zenoh_config
+    return s
+
+
+@click.command()
+@click.option("--data-dir", type=click.Path(path_type=Path), help="Data directory [env STEERLAB_DATA_DIR, ./steerlab-data].")
+@click.option("--host", help="HTTP host [env STEERLAB_HOST, 127.0.0.1].")
+@click.option("--port", type=int, help="HTTP port [env STEERLAB_PORT, 8000].")
+@click.option("--listen", multiple=True, help="Zenoh endpoint to listen on [env STEERLAB_ZENOH_LISTEN, tcp/127.0.0.1:7447].")
+@click.option("--connect", multiple=True, help="Zenoh endpoint to connect to (a router), instead of listening.")
+@click.option("--zenoh-config", type=click.Path(exists=True, path_type=Path), help="A Zenoh JSON5 config file.")
+@click.option("--log-level", default="info", type=click.Choice(["debug", "info", "warning", "error"]))
+def serve(data_dir: Path | None, host: str | None, port: int | None, listen: tuple[str, ...],
+          connect: tuple[str, ...], zenoh_config: Path | None, log_level: str) -> None:
+    """Run the steerlab server: web UI, JSON API (/docs) and the Zenoh side."""
+    from server.app import create_app
+
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings = build_settings(data_dir, host, port, listen, connect, zenoh_config)
+    server = _uvicorn_server(create_app(settings), settings.host, settings.port, log_level)
+    click.echo(f"steerlab server on http://{settings.host}:{settings.port}  (data: {settings.data_dir})")
+    server.run()

@@ -1,0 +1,32 @@
+"""The server's routers, one module per resource.
+
+Each module named in :data:`ROUTER_MODULES` exposes ``router`` (prefix ``/api/<resource>``)
+and may expose ``ws_router`` for WebSocket endpoints under ``/ws/``. Add a module here to
+mount it; :func:`server.app.create_app` includes them in this order.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import HTTPException, Request, WebSocket
+
+ROUTER_MODULES: list[str] = ["health", "robots", "control", "live", "recording", "system"]
+
+
+def services_of(conn: Request | WebSocket) -> Any:
+    """The app's :class:`~server.services.Services`, or 503 while the server starts."""
+    services = getattr(conn.app.state, "services", None)
+    if services is None:
+        raise HTTPException(503, "server is starting")
+    return services
+
+
+def check_robot_id(robot_id: str) -> str:
+    """Validate a robot id from a path, as a 422 instead of a 500."""
+    from robot_agent.protocol import validate_robot_id
+
+    try:
+        return validate_robot_id(robot_id)
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None

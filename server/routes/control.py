@@ -1,0 +1,87 @@
+"""Teleoperation endpoints: the control WebSocket, lease status and a REST emergency stop.
+
+``/ws/control/{robot_id}?name=<operator>`` speaks JSON messages both ways; see
+``docs/server.md`` for the message list. Outgoing messages go through a bounded queue
+drained by a writer task, so a slow browser never stalls the control loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+from typing import Any
+
+from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
+
+from server.routes import check_robot_id, services_of
+
+log = logging.getLogger(__name__)
+
+router = APIRouter(prefix="/api/control", tags=["control"])
+ws_router = APIRouter(tags=["control"])
+
+OUTBOX = 256
+
+
+@router.get("/{robot_id}")
+def control_status(robot_id: str, request: Request) -> dict[str, Any]:
+    """Steering level, going/stopped, the last command seq and who holds the lease."""
+    return services_of(request).control.status(check_robot_id(robot_id))
+
+
+@router.post("/{robot_id}/estop")
+def estop(robot_id: str, request: Request) -> dict[str, Any]:
+    """Emergency stop: works whoever holds the lease, and without one."""
+    return services_of(request).control.estop(check_robot_id(robot_id))
+
+
+async def _writer(ws: WebSocket, outbox: asyncio.Queue[dict[str, Any]]) -> None:
+    while True:
+        msg = await outbox.get()
+        await ws.send_text(json.dumps(msg, separators=(",", ":")))
+
+
+@ws_router.websocket("/ws/control/{robot_id}")
+async def control_socket(ws: WebSocket, robot_id: str, name: str = "operator") -> None:
+    """One browser's control channel to ``robot_id`` (operator or viewer)."""
+    services = getattr(ws.app.state, "services", None)
+    try:
+        from robot_agent.protocol import validate_robot_id
+
+        validate_robot_id(robot_id)
+    except ValueError:
+        await ws.close(code=1008)
+        return
+    if services is None:
+        await ws.close(code=1013)
+        return
+    await ws.accept()
+    hub = services.control
+    outbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=OUTBOX)
+
+    def post(msg: dict[str, Any]) -> None:
+        try:
+            outbox.put_nowait(msg)
+        except asyncio.QueueFull:
+            log.debug("control outbox of %s full: dropping a %s message", robot_id, msg.get("type"))
+
+    client = hub.join(robot_id, name, post)
+    writer = asyncio.create_task(_writer(ws, outbox))
+    try:
+        while True:
+            text = await ws.receive_text()
+            try:
+                msg = json.loads(text)
+            except json.JSONDecodeError:
+                post({"type": "error", "message": "not JSON"})
+                continue
+            if not isinstance(msg, dict):
+                post({"type": "error", "message": "expected a JSON object"})
+                continue
+            hub.handle(robot_id, client, msg)
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        hub.leave(robot_id, client)
+        writer.cancel()

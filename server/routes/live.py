@@ -1,0 +1,60 @@
+"""Live frames: ``/ws/live/{robot_id}`` (one per viewer) and the newest frame over REST.
+
+The socket sends only the newest frame each time (see :mod:`server.live` for the binary
+format); query ``depth=0`` to receive color only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
+
+from server.live import stream_latest
+from server.routes import check_robot_id, services_of
+
+router = APIRouter(prefix="/api/live", tags=["live"])
+ws_router = APIRouter(tags=["live"])
+
+
+@router.get("/{robot_id}/color.jpg", response_class=Response)
+def latest_color(robot_id: str, request: Request) -> Response:
+    """The newest color frame as received (JPEG), with its seq and capture time in headers."""
+    s = services_of(request)
+    robot = s.bridge.robot(check_robot_id(robot_id), create=False)
+    fs = None if robot is None else robot.latest.get()[1]
+    if fs is None:
+        raise HTTPException(404, f"no frame from {robot_id!r} yet")
+    return Response(fs.color_jpeg, media_type="image/jpeg",
+                    headers={"X-Frame-Seq": str(fs.seq), "X-Capture-Ns": str(fs.capture_ns), "Cache-Control": "no-store"})
+
+
+@ws_router.websocket("/ws/live/{robot_id}")
+async def live_socket(ws: WebSocket, robot_id: str, depth: int = 1) -> None:
+    """Stream the robot's newest frames to one viewer until it disconnects."""
+    services: Any = getattr(ws.app.state, "services", None)
+    try:
+        check_robot_id(robot_id)
+    except HTTPException:
+        await ws.close(code=1008)
+        return
+    if services is None:
+        await ws.close(code=1013)
+        return
+    await ws.accept()
+    robot = services.bridge.robot(robot_id)
+    services.live_viewers[robot_id] = services.live_viewers.get(robot_id, 0) + 1
+    sender = asyncio.create_task(stream_latest(robot.latest, robot_id, services.depth, ws.send_bytes, bool(depth)))
+    try:
+        # The browser sends nothing we need; receiving is how we notice it left.
+        while True:
+            msg = await ws.receive()
+            if msg.get("type") == "websocket.disconnect":
+                break
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        sender.cancel()
+        await asyncio.gather(sender, return_exceptions=True)
+        services.live_viewers[robot_id] = max(0, services.live_viewers.get(robot_id, 1) - 1)

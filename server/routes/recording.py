@@ -1,0 +1,76 @@
+"""``/api/recording``: start, stop and watch the recording of a robot's stream (MCAP)."""
+
+from __future__ import annotations
+
+import asyncio
+import platform
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request
+from pydantic import BaseModel, Field
+
+from server.routes import check_robot_id, services_of
+
+router = APIRouter(prefix="/api/recording", tags=["recording"])
+
+
+class StartRequest(BaseModel):
+    """Who records, and notes to keep in the session's metadata."""
+
+    operator: str = Field(default="operator", max_length=64)
+    notes: str = Field(default="", max_length=2000)
+
+
+def _recorder(request: Request) -> Any:
+    s = services_of(request)
+    if s.recorder is None:
+        raise HTTPException(503, "recording is not available on this server")
+    return s
+
+
+@router.get("")
+def all_status(request: Request) -> dict[str, Any]:
+    """Recording status of every known robot (``null`` when not recording)."""
+    s = _recorder(request)
+    return {r.robot_id: s.recorder.status(r.robot_id) for r in s.bridge.list_robots()}
+
+
+@router.get("/{robot_id}")
+def status(robot_id: str, request: Request) -> dict[str, Any] | None:
+    """Elapsed time, frames, bytes and frames lost of the running recording, or null."""
+    s = _recorder(request)
+    return s.recorder.status(check_robot_id(robot_id))
+
+
+@router.post("/{robot_id}/start")
+async def start(robot_id: str, body: StartRequest, request: Request) -> dict[str, Any]:
+    """Start recording ``robot_id``; 409 if it already records."""
+    s = _recorder(request)
+    robot_id = check_robot_id(robot_id)
+    if s.recorder.status(robot_id) is not None:
+        raise HTTPException(409, f"{robot_id} is already recording")
+    robot = s.bridge.robot(robot_id, create=False)
+    world = (robot.state.world if robot is not None and robot.state is not None else None) or {}
+    metadata = {
+        "operator": body.operator,
+        "notes": body.notes,
+        "world": str(world.get("name", world.get("preset", ""))) if isinstance(world, dict) else "",
+        "seed": str(world.get("seed", "")) if isinstance(world, dict) else "",
+        "software_version": request.app.version,
+        "host": platform.node(),
+    }
+    try:
+        sid = await asyncio.to_thread(s.recorder.start, robot_id, metadata)
+    except (ValueError, RuntimeError) as exc:
+        raise HTTPException(409, str(exc)) from None
+    return {"session_id": sid, "status": s.recorder.status(robot_id)}
+
+
+@router.post("/{robot_id}/stop")
+async def stop(robot_id: str, request: Request) -> dict[str, Any]:
+    """Stop recording ``robot_id`` and return the final summary; 404 if it was not recording."""
+    s = _recorder(request)
+    robot_id = check_robot_id(robot_id)
+    if s.recorder.status(robot_id) is None:
+        raise HTTPException(404, f"{robot_id} is not recording")
+    return await asyncio.to_thread(s.recorder.stop, robot_id)

@@ -1,0 +1,44 @@
+"""``/api/robots``: the agents discovered by liveliness, with status, last seen and State."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request
+
+from server.routes import check_robot_id, services_of
+
+router = APIRouter(prefix="/api/robots", tags=["robots"])
+
+
+def robot_summary(s: Any, robot: Any) -> dict[str, Any]:
+    """A robot's entry: what the bridge knows plus who drives it and whether it records."""
+    out = robot.to_dict()
+    ch = s.control.channels.get(robot.robot_id)
+    out["control"] = None if ch is None else ch.snapshot()
+    out["recording"] = _rec_status(s, robot.robot_id)
+    out["viewers"] = s.live_viewers.get(robot.robot_id, 0)
+    return out
+
+
+def _rec_status(s: Any, robot_id: str) -> dict[str, Any] | None:
+    if s.recorder is None:
+        return None
+    return s.recorder.status(robot_id)
+
+
+@router.get("")
+def list_robots(request: Request) -> list[dict[str, Any]]:
+    """Every agent seen since the server started; ``alive`` says whether it is there now."""
+    s = services_of(request)
+    return [robot_summary(s, r) for r in s.bridge.list_robots()]
+
+
+@router.get("/{robot_id}")
+def get_robot(robot_id: str, request: Request) -> dict[str, Any]:
+    """One agent's status."""
+    s = services_of(request)
+    robot = s.bridge.robot(check_robot_id(robot_id), create=False)
+    if robot is None:
+        raise HTTPException(404, f"no robot {robot_id!r} seen")
+    return robot_summary(s, robot)

@@ -1,0 +1,149 @@
+"""Shared test fixtures: a data directory, a free loopback Zenoh endpoint, a running server,
+a simulated agent, and a headless Chromium driven through Playwright.
+
+Everything runs on 127.0.0.1 with multicast scouting off. Fixtures close what they open.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import pytest
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+@pytest.fixture
+def data_dir(tmp_path: Path) -> Path:
+    """An empty steerlab data directory."""
+    d = tmp_path / "steerlab-data"
+    d.mkdir()
+    return d
+
+
+@pytest.fixture
+def zenoh_endpoint() -> str:
+    """A loopback TCP endpoint free right now, for one listener and its connectors."""
+    from robot_agent.zenoh_config import free_tcp_endpoint
+
+    return free_tcp_endpoint()
+
+
+@pytest.fixture
+def server_settings(data_dir: Path, zenoh_endpoint: str) -> Any:
+    """Server settings on a free HTTP port, listening for Zenoh on ``zenoh_endpoint``."""
+    from robot_agent.zenoh_config import listener
+    from server.cli_serve import free_port
+    from server.settings import Settings
+
+    return Settings(data_dir=data_dir, host="127.0.0.1", port=free_port(), zenoh=listener(zenoh_endpoint))
+
+
+@pytest.fixture
+def live_server(server_settings: Any) -> Iterator[Any]:
+    """The real app under uvicorn on a thread (``.url``, ``.app``, ``.services``)."""
+    from server.cli_serve import BackgroundServer
+
+    with BackgroundServer(server_settings) as srv:
+        yield srv
+
+
+@pytest.fixture
+def start_agent(zenoh_endpoint: str) -> Iterator[Callable[..., Any]]:
+    """Factory: ``start_agent(robot_id="sim1", world="empty_room", **config)`` starts the real
+    agent on the simulator, connected to ``zenoh_endpoint``; all are stopped at teardown."""
+    from robot_agent.agent import Agent, AgentConfig
+    from robot_agent.zenoh_config import connector
+
+    agents: list[Any] = []
+
+    def start(robot_id: str = "sim1", world: str = "empty_room", seed: int = 0, **config: Any) -> Any:
+        cam, drive, w = build_test_sim(world, seed)
+        cfg = dict(rate_hz=30, cmd_timeout=0.3, autodrive=False, realtime=True)
+        cfg.update(config)
+        agent = Agent(AgentConfig(robot_id=robot_id, **cfg), camera=cam, drive=drive, zenoh=connector(zenoh_endpoint), world=w)
+        agent.start()
+        agents.append(agent)
+        return agent
+
+    yield start
+    for a in agents:
+        a.stop()
+
+
+def build_test_sim(world: str, seed: int) -> tuple[Any, Any, Any]:
+    """The MuJoCo sim (``robot_agent.sim.build_sim``); a kinematic stand-in until it lands."""
+    try:
+        from robot_agent.sim import build_sim
+    except ImportError:
+        return _kinematic_sim()
+    return build_sim(world, seed=seed)
+
+
+def _kinematic_sim() -> tuple[Any, Any, Any]:
+    """A unicycle robot in front of a pattern that shifts with yaw (temporary, see above)."""
+    import time
+
+    import numpy as np
+
+    from robot_agent.hardware.base import Camera, CameraFrame, Drive, DriveStatus
+    from robot_agent.protocol import Intrinsics
+
+    class KDrive(Drive):
+        def __init__(self) -> None:
+            self.pose = [0.0, 0.0, 0.0]
+            self.v = self.w = 0.0
+
+        def apply(self, linear: float, angular: float) -> None:
+            self.v, self.w = linear, angular
+
+        def advance(self, dt: float) -> None:
+            x, y, yaw = self.pose
+            self.pose = [x + self.v * dt * np.cos(yaw), y + self.v * dt * np.sin(yaw), yaw + self.w * dt]
+
+        def status(self) -> DriveStatus:
+            return DriveStatus(pose=tuple(self.pose))
+
+    class KCamera(Camera):
+        def __init__(self, drive: KDrive) -> None:
+            self.drive = drive
+            self._x = np.arange(240, dtype=np.float32)
+
+        @property
+        def intrinsics(self) -> Intrinsics:
+            return Intrinsics(240, 240, 200.0, 200.0, 120.0, 120.0)
+
+        def capture(self) -> CameraFrame:
+            phase = self.drive.pose[2] * 200.0
+            row = (127 + 120 * np.sin((self._x + phase) / 20.0)).astype(np.uint8)
+            color = np.repeat(np.repeat(row[None, :, None], 240, 0), 3, 2)
+            depth = np.full((240, 240), 1500, np.uint16) + row.astype(np.uint16)
+            return CameraFrame(color, depth, time.time_ns(), self.intrinsics)
+
+    drive = KDrive()
+    return KCamera(drive), drive, None
+
+
+@pytest.fixture(scope="session")
+def chromium() -> Iterator[Any]:
+    """A headless Debian Chromium (Playwright ``Browser``); tests open their own pages."""
+    if not Path(CHROMIUM).exists() or shutil.which(CHROMIUM) is None:
+        pytest.skip(f"{CHROMIUM} not installed")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        try:
+            yield browser
+        finally:
+            browser.close()
