@@ -1,0 +1,156 @@
+"""Recovery of an MCAP file that a crash left without its summary and footer.
+
+The writer's chunks each hold whole framesets and are handed to the kernel as they close,
+so after a ``kill -9`` the file is a valid MCAP prefix followed by, at most, a partial chunk.
+:func:`recover_file` streams the records with mcap's :class:`StreamReader` (chunk CRCs on)
+until the first record that is cut off or fails its CRC, copies every complete schema,
+channel, message and metadata record into a new file, adds a ``recovered`` event and a
+``steerlab.recovery`` metadata record, and swaps it in atomically. The original bytes are
+kept, hard-linked as ``<id>.mcap.crashed`` next to it: recovery never loses data.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from server.recording import ros2msgs as m
+
+CRASHED_SUFFIX = ".crashed"
+
+
+class FileBusy(RuntimeError):
+    """Another writer holds the file's lock: the session is live, not crashed."""
+
+
+@dataclass
+class Recovery:
+    """What :func:`recover_file` did."""
+
+    path: Path
+    crashed_path: Path | None  # None when the file was already complete (nothing rewritten)
+    messages: int
+    original_bytes: int
+    good_bytes: int  # bytes of the original up to the end of the last complete record
+    stop_reason: str
+
+
+def _lock_or_busy(f: "os.PathLike[str] | object") -> None:
+    try:
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # type: ignore[attr-defined]
+    except BlockingIOError:
+        raise FileBusy("file is locked by a live recorder") from None
+
+
+def is_complete(path: Path) -> bool:
+    """True if the file ends with a footer and the closing magic (a cleanly finished MCAP)."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            f.seek(-8, os.SEEK_END)
+            if f.read(8) != b"\x89MCAP0\r\n":
+                return False
+            f.seek(0)
+            return make_reader(f).get_summary() is not None
+    except Exception:
+        return False
+
+
+def _unique(path: Path) -> Path:
+    if not path.exists():
+        return path
+    n = 1
+    while path.with_name(f"{path.name}.{n}").exists():
+        n += 1
+    return path.with_name(f"{path.name}.{n}")
+
+
+def recover_file(path: Path) -> Recovery:
+    """Rewrite the complete part of a crashed recording at ``path``; see the module docstring."""
+    from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader, breakup_chunk
+    from mcap.writer import CompressionType, Writer
+
+    path = Path(path)
+    original_bytes = path.stat().st_size
+    with open(path, "rb") as src:
+        _lock_or_busy(src)
+        if is_complete(path):
+            return Recovery(path, None, -1, original_bytes, original_bytes, "complete")
+        tmp = path.with_name(path.name + ".recovering")
+        with open(tmp, "wb") as out:
+            writer = Writer(out, compression=CompressionType.ZSTD)
+            schema_ids: dict[int, int] = {}
+            channel_ids: dict[int, int] = {}
+            topics: dict[str, int] = {}
+            started = False
+            messages, last_ns, good = 0, 0, 8
+            stop_reason = "end of file"
+            reader = StreamReader(src, emit_chunks=True, validate_crcs=True)
+            it = reader.records
+            while True:
+                try:
+                    record = next(it)
+                    # Unpack a chunk fully (CRC-checked) before copying any of it: all or nothing.
+                    inner = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
+                except StopIteration:
+                    break
+                except Exception as exc:  # truncated (EndOfFile, struct.error) or corrupt (CRC, zstd): stop here
+                    stop_reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+                    break
+                good = src.tell()
+                for rec in inner:
+                    if isinstance(rec, Header):
+                        writer.start(profile=rec.profile, library=f"{rec.library} + steerlab-recover")
+                        started = True
+                    elif isinstance(rec, Schema) and rec.id not in schema_ids:
+                        schema_ids[rec.id] = writer.register_schema(rec.name, rec.encoding, rec.data)
+                    elif isinstance(rec, Channel) and rec.id not in channel_ids:
+                        cid = writer.register_channel(
+                            rec.topic, rec.message_encoding, schema_ids.get(rec.schema_id, 0), rec.metadata
+                        )
+                        channel_ids[rec.id] = cid
+                        topics[rec.topic] = cid
+                    elif isinstance(rec, Message) and rec.channel_id in channel_ids:
+                        writer.add_message(channel_ids[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                        messages += 1
+                        last_ns = max(last_ns, rec.log_time)
+                    elif isinstance(rec, Metadata):
+                        writer.add_metadata(rec.name, dict(rec.metadata))
+            if not started:
+                out.close()
+                tmp.unlink(missing_ok=True)
+                raise ValueError(f"{path} has no readable MCAP header ({stop_reason})")
+            info = {
+                "type": "recovered",
+                "messages": messages,
+                "original_bytes": original_bytes,
+                "kept_bytes": good,
+                "stop_reason": stop_reason,
+            }
+            events = topics.get(m.TOPIC_EVENTS)
+            if events is None:
+                sid = writer.register_schema("std_msgs/msg/String", "ros2msg", m.MSGDEFS["std_msgs/msg/String"].encode())
+                events = writer.register_channel(m.TOPIC_EVENTS, "cdr", sid)
+            writer.add_message(events, last_ns, m.encode_string_cdr(json.dumps(info)), last_ns)
+            writer.add_metadata(m.METADATA_RECOVERY, {k: str(v) for k, v in info.items()})
+            writer.finish()
+            out.flush()
+            os.fsync(out.fileno())
+        crashed = _unique(path.with_name(path.name + CRASHED_SUFFIX))
+        os.link(path, crashed)  # keep the original bytes under a second name before the swap
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    return Recovery(path, crashed, messages, original_bytes, good, stop_reason)
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

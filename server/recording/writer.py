@@ -1,0 +1,210 @@
+"""The MCAP writer of one session: ROS 2 messages, frame-atomic zstd chunks, fsync.
+
+A :class:`SessionWriter` is used by exactly one thread (the session's writer thread). It
+writes through an unbuffered file descriptor, so a finished chunk is in the kernel as soon as
+it is written and survives a ``kill -9`` of the process; :meth:`sync` adds an ``fsync`` for
+power loss. Chunks are closed between framesets, never inside one, so that the chunks a
+crash leaves behind hold whole frames only (see :mod:`server.recording.recover`).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from robot_agent.codec import decode_depth
+from robot_agent.protocol import Command, Frameset, State
+from server.recording import ros2msgs as m
+
+CHUNK_BYTES = 1024 * 1024
+# The underlying writer must never close a chunk on its own (it would split a frameset).
+_NEVER = 1 << 62
+_MSG_OVERHEAD = 64  # record header, times, CDR header: enough for chunk-size accounting
+
+LEVELS = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
+
+
+def level_key(angular: float) -> str:
+    """Histogram bin of an applied angular velocity: the nearest steering level, as "-0.3".."0.3"."""
+    nearest = min(LEVELS, key=lambda lv: abs(lv - angular))
+    return f"{nearest + 0.0:.1f}"
+
+
+def empty_histogram() -> dict[str, int]:
+    return {level_key(lv): 0 for lv in LEVELS}
+
+
+class FileSink:
+    """A write-only, unbuffered, exclusively locked file that mcap's Writer can write to.
+
+    The ``flock`` tells :meth:`RecordingManager.recover_unfinished` (in this process or
+    another) that the file is live; the kernel drops it when the process dies, even by SIGKILL.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o644)
+        try:
+            fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self.fd)
+            raise
+        self.pos = 0
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data)
+        while view:
+            n = os.write(self.fd, view)
+            view = view[n:]
+            self.pos += n
+        return len(data)
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        """Nothing is buffered here."""
+
+    def fsync(self) -> None:
+        os.fsync(self.fd)
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+class SessionWriter:
+    """Writes one session's MCAP file in the steerlab ROS 2 layout.
+
+    Keeps the counts that end up in the catalog: frames, first/last capture time, label
+    histogram, and how many frames sit in chunks that are already on disk (``durable_frames``).
+    """
+
+    def __init__(self, path: Path, session_meta: dict[str, str], chunk_bytes: int = CHUNK_BYTES) -> None:
+        from mcap.writer import CompressionType
+        from mcap_ros2.writer import Writer
+
+        self.path = Path(path)
+        self.sink = FileSink(self.path)
+        self.chunk_bytes = chunk_bytes
+        self._w = Writer(self.sink, chunk_size=_NEVER, compression=CompressionType.ZSTD)
+        # mcap_ros2's Writer exposes no flush(); closing a chunk at a frame boundary needs the
+        # mcap Writer it wraps. Fail loudly here, not mid-session, if a release renames it.
+        self._mcap = getattr(self._w, "_writer", None)
+        if self._mcap is None or not hasattr(self._mcap, "flush"):
+            self.sink.close()
+            raise RuntimeError("this mcap-ros2-support version does not expose its mcap Writer")
+        self._schemas = {name: self._w.register_msgdef(name, text) for name, text in m.MSGDEFS.items()}
+        self._w.add_metadata(m.METADATA_SESSION, session_meta)
+        self._pending = 0
+        self._camera_written = False
+        self.frames = 0
+        self.durable_frames = 0
+        self.messages = 0
+        self.first_capture_ns: int | None = None
+        self.last_capture_ns: int | None = None
+        self.histogram = empty_histogram()
+        self.closed = False
+
+    @property
+    def bytes(self) -> int:
+        return self.sink.tell()
+
+    def _put(self, topic: str, msg: dict[str, Any], ns: int, size_hint: int) -> None:
+        self._w.write_message(topic, self._schemas[m.TOPICS[topic]], msg, log_time=ns, publish_time=ns)
+        self._pending += size_hint + _MSG_OVERHEAD
+        self.messages += 1
+
+    def _maybe_close_chunk(self) -> None:
+        if self._pending >= self.chunk_bytes:
+            self.flush()
+
+    def write_frameset(self, fs: Frameset) -> None:
+        """All messages of one capture, stamped with its capture time, in one chunk."""
+        k = fs.intrinsics
+        depth = decode_depth(fs.depth_png)
+        if depth.shape != (k.height, k.width):
+            raise ValueError(f"depth is {depth.shape}, intrinsics say {k.height}x{k.width}")
+        raw = depth.astype("<u2", copy=False).tobytes()
+        if not self._camera_written:
+            self._w.add_metadata(m.METADATA_CAMERA, {key: str(v) for key, v in k.to_dict().items()})
+            self._camera_written = True
+        ns = fs.capture_ns
+        self._put(m.TOPIC_COLOR, m.compressed_image(fs), ns, len(fs.color_jpeg))
+        self._put(m.TOPIC_DEPTH, m.depth_image(ns, raw, k.width, k.height), ns, len(raw))
+        self._put(m.TOPIC_INFO, m.camera_info(ns, k), ns, 300)
+        self._put(m.TOPIC_FRAME, m.frame_info(fs), ns, 48)
+        self._put(m.TOPIC_APPLIED, m.applied_twist(fs), ns, 80)
+        self.frames += 1
+        if self.first_capture_ns is None:
+            self.first_capture_ns = ns
+        self.last_capture_ns = ns
+        self.histogram[level_key(fs.applied.angular)] += 1
+        self._maybe_close_chunk()
+
+    def write_command(self, cmd: Command) -> None:
+        self._put(m.TOPIC_SENT, m.sent_twist(cmd), cmd.stamp_ns, 80)
+        self._maybe_close_chunk()
+
+    def write_state(self, st: State) -> None:
+        msg = m.json_string(_state_dict(st))
+        self._put(m.TOPIC_STATE, msg, st.stamp_ns, len(msg["data"]))
+        self._maybe_close_chunk()
+
+    def write_event(self, event: dict[str, Any], ns: int) -> None:
+        msg = m.json_string(event)
+        self._put(m.TOPIC_EVENTS, msg, ns, len(msg["data"]))
+        self._maybe_close_chunk()
+
+    def flush(self) -> None:
+        """Close the open chunk (if any) and hand it to the kernel."""
+        if self._pending:
+            self._mcap.flush()
+            self._pending = 0
+        self.durable_frames = self.frames
+
+    def sync(self) -> None:
+        """:meth:`flush`, then fsync: what is written survives a power cut."""
+        self.flush()
+        self.sink.fsync()
+
+    def close(self, summary: dict[str, Any] | None = None) -> None:
+        """Write the summary metadata, the MCAP summary section and footer; fsync; close."""
+        if self.closed:
+            return
+        try:
+            self.flush()
+            if summary is not None:
+                self._w.add_metadata(m.METADATA_SUMMARY, {k: _meta_str(v) for k, v in summary.items()})
+            self._w.finish()
+            self.sink.fsync()
+        finally:
+            self.sink.close()
+            self.closed = True
+
+    def abort(self) -> None:
+        """Close the file descriptor without finishing (the file stays recoverable)."""
+        self.sink.close()
+        self.closed = True
+
+
+def _meta_str(value: Any) -> str:
+    return value if isinstance(value, str) else json.dumps(value, separators=(",", ":"), default=str)
+
+
+def meta_strings(meta: dict[str, Any]) -> dict[str, str]:
+    """MCAP metadata values must be strings: JSON-encode everything that is not."""
+    return {str(k): _meta_str(v) for k, v in meta.items()}
+
+
+def _state_dict(st: State) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    return asdict(st)
+
+
+__all__ = ["SessionWriter", "FileSink", "level_key", "empty_histogram", "meta_strings", "LEVELS"]
