@@ -19,7 +19,6 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -29,41 +28,11 @@ import torch.distributed as dist
 import torch.nn.functional as F
 
 from server.learn import data as D
+from server.learn.config import TrainConfig
 from server.learn.device import DeviceChoice, choose_device
 from server.learn.models import build_model, config_dict, count_params, forward, make_config
 
 CHECKPOINT_FORMAT = 1
-
-
-@dataclass
-class TrainConfig:
-    """Everything a run is trained with; stored as the run's config.json."""
-
-    dataset: str  # path of the dataset folder
-    model: str = "netconemb"
-    preset: str = "paper"  # "paper" (full size) or "tiny"
-    model_overrides: dict[str, Any] = field(default_factory=dict)
-    epochs: int = 200
-    lr: float = 1e-4
-    seed: int = 0
-    batch_train: int = 10
-    batch_val: int = 5
-    batch_test: int = 5
-    huber_delta: float = 1.0
-    patience: int = 0  # early stopping after this many epochs without val improvement; 0 = off
-    device: str = "auto"
-    amp: str = "auto"  # auto | bf16 | fp16 | off
-    num_workers: int = 0  # DataLoader worker processes for prefetch; 0 = in the training loop
-    log_every: int = 1  # steps between step events
-    max_steps: int = 0  # stop (resumably) after this many global steps; 0 = no limit. For tests.
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        known = {f for f in cls.__dataclass_fields__}
-        return cls(**{k: v for k, v in d.items() if k in known})
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
 
 
 class ProgressLog:

@@ -1,0 +1,60 @@
+"""SQL for training runs: one row per run, its files live in ``<data>/runs/<id>/``.
+
+Statuses: created -> queued -> training -> trained | stopped | early_stopped | cancelled | failed;
+``evaluated`` once test metrics are stored. ``metrics`` holds a JSON summary of the test metrics.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from server.catalog.db import Catalog
+
+_NOW = "strftime('%Y-%m-%dT%H:%M:%fZ','now')"
+_UPDATABLE = {"status", "epochs_done", "best_val_loss", "best_epoch", "metrics", "note", "dataset_hash"}
+
+
+def _row(row: Any) -> dict[str, Any] | None:
+    if row is None:
+        return None
+    d = dict(row)
+    d["config"] = json.loads(d["config"]) if d.get("config") else {}
+    d["metrics"] = json.loads(d["metrics"]) if d.get("metrics") else None
+    return d
+
+
+def create_run(catalog: Catalog, run_id: str, dataset_id: str, dataset_hash: str | None, model: str,
+               config: dict[str, Any], status: str = "created") -> dict[str, Any]:
+    catalog.conn.execute(
+        "INSERT INTO runs (id, dataset_id, dataset_hash, model, config, status) VALUES (?, ?, ?, ?, ?, ?)",
+        (run_id, dataset_id, dataset_hash, model, json.dumps(config), status),
+    )
+    run = get_run(catalog, run_id)
+    assert run is not None
+    return run
+
+
+def get_run(catalog: Catalog, run_id: str) -> dict[str, Any] | None:
+    return _row(catalog.conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone())
+
+
+def list_runs(catalog: Catalog, limit: int = 200) -> list[dict[str, Any]]:
+    rows = catalog.conn.execute("SELECT * FROM runs ORDER BY created_at DESC, id DESC LIMIT ?", (limit,)).fetchall()
+    return [r for r in map(_row, rows) if r is not None]
+
+
+def update_run(catalog: Catalog, run_id: str, **fields: Any) -> None:
+    """Set the given columns (status, epochs_done, best_val_loss, best_epoch, metrics, note, dataset_hash)."""
+    bad = set(fields) - _UPDATABLE
+    if bad:
+        raise ValueError(f"cannot update run columns {sorted(bad)}")
+    if not fields:
+        return
+    values = [json.dumps(v) if k == "metrics" and v is not None else v for k, v in fields.items()]
+    sets = ", ".join(f"{k} = ?" for k in fields)
+    catalog.conn.execute(f"UPDATE runs SET {sets}, updated_at = {_NOW} WHERE id = ?", (*values, run_id))
+
+
+def delete_run(catalog: Catalog, run_id: str) -> bool:
+    return catalog.conn.execute("DELETE FROM runs WHERE id = ?", (run_id,)).rowcount > 0

@@ -1,0 +1,48 @@
+"""The training configuration of a run, torch-free so the web process can create runs."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+MODELS = ("netconemb", "netgated")
+PRESETS = ("paper", "tiny")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run is trained with; stored as the run's config.json."""
+
+    dataset: str  # path of the dataset folder
+    model: str = "netconemb"
+    preset: str = "paper"  # "paper" (full size) or "tiny" (narrow layers, for tests and smoke runs)
+    model_overrides: dict[str, Any] = field(default_factory=dict)
+    epochs: int = 200
+    lr: float = 1e-4
+    seed: int = 0
+    batch_train: int = 10
+    batch_val: int = 5
+    batch_test: int = 5
+    huber_delta: float = 1.0
+    patience: int = 0  # early stopping after this many epochs without val improvement; 0 = off
+    device: str = "auto"
+    amp: str = "auto"  # auto | bf16 | fp16 | off
+    num_workers: int = 0  # DataLoader worker processes for prefetch; 0 = in the training loop
+    log_every: int = 1  # steps between step events
+    max_steps: int = 0  # stop (resumably) after this many global steps; 0 = no limit
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, not {self.model!r}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {PRESETS}, not {self.preset!r}")
+        if self.epochs < 1 or self.lr < 0 or min(self.batch_train, self.batch_val, self.batch_test) < 1:
+            raise ValueError("epochs and batch sizes must be >= 1 and lr >= 0")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        known = set(cls.__dataclass_fields__)
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

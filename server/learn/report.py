@@ -1,0 +1,188 @@
+"""Run reports: one self-contained HTML file per run, and a side-by-side comparison of runs.
+
+Torch-free (numpy only): it reads what training and evaluation wrote into the run folder
+(config.json, progress.jsonl, train_summary.json, metrics.json, predictions.npz, export card).
+Outputs: ``report.html`` and ``plots/*.svg`` in the run folder; compare writes
+``compare.html``, ``compare.json`` and ``compare.csv`` where it is told.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from html import escape
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.learn import plots
+
+CSS = """body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}
+td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}th{background:#f4f4f4}td:first-child,th:first-child{text-align:left}
+.fig{margin:1em 0}code{background:#f4f4f4;padding:1px 4px}.muted{color:#777}"""
+
+
+def _json(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def collect(run_dir: str | Path) -> dict[str, Any]:
+    """Everything a report shows, from the run folder's files."""
+    run_dir = Path(run_dir)
+    epochs: dict[int, dict[str, Any]] = {}
+    steps: list[dict[str, Any]] = []
+    start: dict[str, Any] | None = None
+    path = run_dir / "progress.jsonl"
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                ev = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if ev.get("type") == "epoch":
+                epochs[ev["epoch"]] = ev
+            elif ev.get("type") == "step":
+                steps.append(ev)
+            elif ev.get("type") == "start" and start is None:
+                start = ev
+    preds = None
+    if (run_dir / "predictions.npz").exists():
+        with np.load(run_dir / "predictions.npz") as z:
+            preds = {k: z[k] for k in z.files}
+    return {"run": run_dir.name, "config": _json(run_dir / "config.json") or {}, "summary": _json(run_dir / "train_summary.json"),
+            "metrics": _json(run_dir / "metrics.json"), "card": _json(run_dir / "export" / "model_card.json"),
+            "epochs": [epochs[k] for k in sorted(epochs)], "steps": steps, "start": start, "predictions": preds}
+
+
+def figures(d: dict[str, Any]) -> dict[str, str]:
+    """name -> SVG: loss (paper Fig. 7), gates (Fig. 6), scatter (Fig. 8), residuals (Fig. 9), confusion."""
+    out: dict[str, str] = {}
+    ep = d["epochs"]
+    if ep:
+        x = [e["epoch"] + 1 for e in ep]
+        out["loss"] = plots.line_chart([{"name": "train", "x": x, "y": [e["train_loss"] for e in ep]},
+                                        {"name": "validation", "x": x, "y": [e["val_loss"] for e in ep], "dash": True}],
+                                       "Huber loss per epoch", "epoch", "loss")
+        if any(e.get("gates") for e in ep):
+            g = [e.get("gates") or [None, None] for e in ep]
+            out["gates"] = plots.line_chart([{"name": "w_rgb", "x": x, "y": [v[0] for v in g]},
+                                             {"name": "w_depth", "x": x, "y": [v[1] for v in g]}],
+                                            "NetGated gate weights (mean over val set)", "epoch", "weight")
+    elif d["steps"]:
+        s = d["steps"][:: max(1, len(d["steps"]) // 500)]
+        out["loss"] = plots.line_chart([{"name": "train (step)", "x": [e["step"] for e in s], "y": [e["loss"] for e in s]}],
+                                       "Huber loss per step", "step", "loss")
+    p = d["predictions"]
+    if p is not None:
+        y, yhat = p["y_true"].tolist(), p["pred_both"].tolist()
+        out["scatter"] = plots.scatter(y, yhat, "True vs predicted angular velocity (test)", "true (rad/s)", "predicted (rad/s)", identity=True)
+        out["residuals"] = plots.scatter(y, [a - b for a, b in zip(y, yhat)], "Residuals vs true (test)", "true (rad/s)",
+                                         "true - predicted (rad/s)", zero_line=True, color=plots.PALETTE[1])
+    m = d["metrics"]
+    if m and m.get("confusion"):
+        out["confusion"] = plots.heatmap(m["confusion"]["counts"], m["confusion"]["levels"], "Quantized predictions (test)")
+    return out
+
+
+def _table(headers: list[str], rows: list[list[Any]]) -> str:
+    def cell(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return escape("" if v is None else str(v))
+
+    head = "".join(f"<th>{escape(h)}</th>" for h in headers)
+    body = "".join("<tr>" + "".join(f"<td>{cell(v)}</td>" for v in r) + "</tr>" for r in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def table2_rows(m: dict[str, Any], label: str) -> list[list[Any]]:
+    b, inf = m["modes"]["both"], m["inference"]
+    return [[label, 1e3 * b["mae"], 1e3 * b["rmse"], 1e3 * b["medae"], b["variance_score"], inf["median_ms"], f"{inf['name']} ({inf['amp']})"]]
+
+
+def table3_rows(m: dict[str, Any], label: str) -> list[list[Any]]:
+    names = {"color": "Color images", "depth": "Depth images"}
+    return [[label, names[k], 1e3 * m["modes"][k]["mae"], 1e3 * m["modes"][k]["rmse"], 1e3 * m["modes"][k]["medae"],
+             m["modes"][k]["variance_score"]] for k in ("color", "depth")]
+
+
+T2 = ["Net", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS", "Inference ms (batch 5)", "device"]
+T3 = ["Net", "Test type", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS"]
+
+
+def render(d: dict[str, Any], figs: dict[str, str]) -> str:
+    cfg, m, s = d["config"], d["metrics"], d["summary"]
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab run {escape(d['run'])}</title><style>{CSS}</style></head><body>",
+             f"<h1>Run <code>{escape(d['run'])}</code>: {escape(str(cfg.get('model', '?')))}</h1>"]
+    parts.append(_table(["setting", "value"], [[k, json.dumps(v) if isinstance(v, (dict, list)) else v] for k, v in cfg.items()]))
+    if s:
+        parts.append(_table(["training", "value"], [[k, json.dumps(v) if isinstance(v, dict) else v] for k, v in s.items()]))
+    if m:
+        parts.append("<h2>Test metrics (paper Table 2)</h2>" + _table(T2, table2_rows(m, m["arch"])))
+        parts.append("<h2>Ablation (paper Table 3)</h2><p class='muted'>" + escape(m.get("ablation_note", "")) + "</p>"
+                     + _table(T3, table3_rows(m, m["arch"])))
+        rows = [[f"{r['level']:+.1f}", r["n"], r["mae"], r["rmse"], r["bias"], r["accuracy"]] for r in m.get("per_level", [])]
+        parts.append("<h2>Error per steering level</h2>" + _table(["level", "n", "MAE", "RMSE", "bias", "quantized acc."], rows))
+        if m.get("test_gates"):
+            parts.append(f"<p>Mean gates on the test set: w_rgb {m['test_gates']['w_rgb']:.3f}, w_depth {m['test_gates']['w_depth']:.3f}</p>")
+    else:
+        parts.append("<p class='muted'>Not evaluated yet: run <code>steerlab eval RUN</code>.</p>")
+    titles = {"loss": "Loss curves (Fig. 7)", "gates": "Gate weights (Fig. 6)", "scatter": "True vs predicted (Fig. 8)",
+              "residuals": "Residuals (Fig. 9)", "confusion": "Confusion matrix of quantized predictions"}
+    for name, svg in figs.items():
+        parts.append(f"<div class='fig'><h2>{titles.get(name, name)}</h2>{svg}</div>")
+    if d["card"]:
+        c = d["card"]
+        parts.append("<h2>Export</h2>" + _table(["file", "value"], [["onnx", "export/model.onnx"], ["torchscript", "export/model.ts"],
+                                                                    ["parity (ONNX max |diff|)", c["parity"]["onnx_max_abs_diff"]]]))
+    parts.append("</body></html>")
+    return "".join(parts)
+
+
+def write_report(run_dir: str | Path) -> Path:
+    """Write ``report.html`` (self-contained) and ``plots/*.svg``; return the HTML path."""
+    run_dir = Path(run_dir)
+    d = collect(run_dir)
+    figs = figures(d)
+    (run_dir / "plots").mkdir(exist_ok=True)
+    for name, svg in figs.items():
+        (run_dir / "plots" / f"{name}.svg").write_text(svg)
+    out = run_dir / "report.html"
+    out.write_text(render(d, figs), encoding="utf-8")
+    return out
+
+
+def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[str, Any]:
+    """Tables 2 and 3 for several runs side by side, plus overlaid loss curves; writes html/json/csv."""
+    data = [collect(r) for r in run_dirs]
+    t2, t3, series = [], [], []
+    for i, d in enumerate(data):
+        label = f"{d['config'].get('model', '?')} ({d['run']})"
+        if d["metrics"]:
+            t2 += table2_rows(d["metrics"], label)
+            t3 += table3_rows(d["metrics"], label)
+        if d["epochs"]:
+            x = [e["epoch"] + 1 for e in d["epochs"]]
+            color = plots.PALETTE[i % len(plots.PALETTE)]
+            series += [{"name": f"{d['run']} train", "x": x, "y": [e["train_loss"] for e in d["epochs"]], "color": color},
+                       {"name": f"{d['run']} val", "x": x, "y": [e["val_loss"] for e in d["epochs"]], "color": color, "dash": True}]
+    result = {"runs": [d["run"] for d in data], "table2": {"headers": T2, "rows": t2}, "table3": {"headers": T3, "rows": t3}}
+    html = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab comparison</title><style>{CSS}</style></head><body>",
+            "<h1>Run comparison</h1><h2>Test metrics (Table 2)</h2>", _table(T2, t2), "<h2>Ablation (Table 3)</h2>", _table(T3, t3)]
+    if series:
+        html.append("<div class='fig'>" + plots.line_chart(series, "Loss per epoch", "epoch", "Huber loss") + "</div>")
+    html.append("</body></html>")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / f"{name}.html").write_text("".join(html), encoding="utf-8")
+    (out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
+    with open(out_dir / f"{name}.csv", "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(["table", *T2])
+        for r in t2:
+            w.writerow(["2", *r])
+        w.writerow(["table", *T3])
+        for r in t3:
+            w.writerow(["3", *r])
+    result["html"] = str(out_dir / f"{name}.html")
+    return result

@@ -1,0 +1,117 @@
+"""The job process for the Learn stage: ``python -m server.learn.worker KIND --data-dir D --job-id N --args JSON``.
+
+Kinds: ``train`` (then optionally eval / report / export, from ``args["after"]``), ``eval``,
+``report`` and ``export``; each takes ``args["run_id"]``. Progress goes to stdout as
+``@progress`` lines (see server.jobs.progress) and, for training, to ``runs/<id>/progress.jsonl``.
+SIGTERM stops training at the next step with a resumable checkpoint and exit status 3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from server.catalog import Catalog
+from server.catalog import runs as R
+from server.jobs import progress as P
+from server.learn import service
+from server.settings import DataDir
+
+STATUS_OF = {"done": "trained", "stopped": "stopped", "early_stopped": "trained", "cancelled": "cancelled"}
+
+
+def do_train(catalog: Catalog, paths: DataDir, run_id: str, stop: threading.Event) -> str:
+    from server.learn.config import TrainConfig
+    from server.learn.train import train
+
+    folder = service.run_dir(paths, run_id)
+    cfg = TrainConfig.from_dict(json.loads((folder / "config.json").read_text()))
+    R.update_run(catalog, run_id, status="training")
+    last_emit = [0.0]
+
+    def on_event(ev: dict[str, Any]) -> None:
+        now = time.monotonic()
+        if ev["type"] != "step" or now - last_emit[0] > 0.25:
+            P.emit(ev)
+            last_emit[0] = now
+        if ev["type"] == "epoch" and ev["best"]:
+            R.update_run(catalog, run_id, epochs_done=ev["epoch"] + 1, best_val_loss=ev["val_loss"], best_epoch=ev["epoch"])
+        elif ev["type"] == "epoch":
+            R.update_run(catalog, run_id, epochs_done=ev["epoch"] + 1)
+
+    summary = train(cfg, folder, resume=True, on_event=on_event, should_stop=stop.is_set)
+    note = "early stopped" if summary["status"] == "early_stopped" else None
+    R.update_run(catalog, run_id, status=STATUS_OF[summary["status"]], epochs_done=summary["epochs_done"], note=note)
+    return summary["status"]
+
+
+def do_eval(catalog: Catalog, paths: DataDir, run_id: str, args: dict[str, Any]) -> None:
+    from server.learn.evaluate import evaluate
+
+    P.emit({"type": "phase", "phase": "eval"})
+    metrics = evaluate(service.run_dir(paths, run_id), timing_runs=int(args.get("timing_runs", 50)))
+    R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(metrics))
+
+
+def do_report(paths: DataDir, run_id: str) -> None:
+    from server.learn.report import write_report
+
+    P.emit({"type": "phase", "phase": "report"})
+    write_report(service.run_dir(paths, run_id))
+
+
+def do_export(paths: DataDir, run_id: str) -> None:
+    from server.learn.export import export_run
+
+    P.emit({"type": "phase", "phase": "export"})
+    export_run(service.run_dir(paths, run_id))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m server.learn.worker")
+    ap.add_argument("kind", choices=["train", "eval", "report", "export"])
+    ap.add_argument("--data-dir", required=True)
+    ap.add_argument("--job-id", type=int, default=0)
+    ap.add_argument("--args", default="{}")
+    ns = ap.parse_args(argv)
+    args = json.loads(ns.args)
+    paths = DataDir(Path(ns.data_dir))
+    catalog = Catalog(paths.catalog)
+    run_id = args["run_id"]
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        steps = [ns.kind] if ns.kind != "train" else ["train", *args.get("after", [])]
+        for step in steps:
+            if stop.is_set():
+                return P.EXIT_CANCELLED
+            if step == "train":
+                if do_train(catalog, paths, run_id, stop) == "cancelled":
+                    return P.EXIT_CANCELLED
+            elif step == "eval":
+                do_eval(catalog, paths, run_id, args)
+            elif step == "report":
+                do_report(paths, run_id)
+            elif step == "export":
+                do_export(paths, run_id)
+            else:
+                raise ValueError(f"unknown step {step!r}")
+        P.emit({"type": "done", "steps": steps})
+        return P.EXIT_DONE
+    except Exception as exc:  # the queue records the log tail; mark the run too
+        if ns.kind == "train":
+            R.update_run(catalog, run_id, status="failed", note=f"{type(exc).__name__}: {exc}")
+        raise
+    finally:
+        catalog.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
