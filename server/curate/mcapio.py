@@ -1,0 +1,218 @@
+"""Low-level MCAP reading with file offsets: the records of a file, the records inside a chunk.
+
+mcap's own readers hand out decoded messages but not where they live in the file, and random
+access by frame needs exactly that: (chunk offset, message offset inside the uncompressed
+chunk). This module walks the record framing of the MCAP spec (opcode u8, length u64,
+content) and uses mcap's record classes to parse schema, channel and metadata records. It also
+works on a file without a summary or footer (a recording still being written, or cut short).
+
+It also holds the two CDR layouts on the hot path, ``sensor_msgs/Image`` and
+``sensor_msgs/CompressedImage``, parsed with :mod:`struct` into a view of the pixel bytes, so
+that a frame fetch never builds Python objects for 100 KB of pixels.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+from dataclasses import dataclass
+from typing import Iterator
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import Channel, Metadata, Schema
+
+MAGIC = b"\x89MCAP0\r\n"
+_HEAD = struct.Struct("<BQ")
+_CHUNK_HEAD = struct.Struct("<QQQI")
+_MSG_HEAD = struct.Struct("<HIQQ")
+
+
+class McapFormatError(ValueError):
+    """The bytes are not a readable MCAP file (bad magic, impossible lengths, bad chunk)."""
+
+
+@dataclass(frozen=True)
+class ChunkLoc:
+    """Where one chunk's compressed records are in the file."""
+
+    data_offset: int
+    data_length: int
+    compression: str
+    uncompressed_size: int
+    start_ns: int
+    end_ns: int
+
+
+@dataclass(frozen=True)
+class TopRecord:
+    """A record outside chunks: a chunk, a schema, a channel or a metadata record."""
+
+    opcode: int
+    offset: int
+    chunk: ChunkLoc | None = None
+    schema: Schema | None = None
+    channel: Channel | None = None
+    metadata: Metadata | None = None
+
+
+def _parse(cls: type, content: bytes) -> object:
+    return cls.read(ReadDataStream(io.BytesIO(content)))  # type: ignore[attr-defined]
+
+
+def walk(fd: int, file_size: int) -> Iterator[TopRecord]:
+    """Yield the records of the data section up to DataEnd/Footer or the end of a truncated file.
+
+    A record cut off by the end of the file ends the walk silently (it is the unfinished tail of
+    a recording); anything else malformed raises McapFormatError.
+    """
+    if os.pread(fd, 8, 0) != MAGIC:
+        raise McapFormatError("not an MCAP file (bad magic)")
+    pos = 8
+    while pos + _HEAD.size <= file_size:
+        opcode, length = _HEAD.unpack(os.pread(fd, _HEAD.size, pos))
+        body = pos + _HEAD.size
+        if body + length > file_size:
+            return  # truncated tail
+        if opcode in (Opcode.DATA_END, Opcode.FOOTER):
+            return
+        if opcode == Opcode.CHUNK:
+            head = os.pread(fd, _CHUNK_HEAD.size + 4, body)
+            start, end, usize, _crc = _CHUNK_HEAD.unpack_from(head)
+            (clen,) = struct.unpack_from("<I", head, _CHUNK_HEAD.size)
+            if clen > 64:
+                raise McapFormatError(f"chunk at offset {pos}: compression name of {clen} bytes")
+            p = body + _CHUNK_HEAD.size + 4
+            compression = os.pread(fd, clen, p).decode("ascii", "replace")
+            p += clen
+            (dlen,) = struct.unpack("<Q", os.pread(fd, 8, p))
+            p += 8
+            if p + dlen > body + length:
+                raise McapFormatError(f"chunk at offset {pos}: data overruns its record")
+            yield TopRecord(opcode, pos, chunk=ChunkLoc(p, dlen, compression, usize, start, end))
+        elif opcode == Opcode.SCHEMA:
+            yield TopRecord(opcode, pos, schema=_parse(Schema, os.pread(fd, length, body)))  # type: ignore[arg-type]
+        elif opcode == Opcode.CHANNEL:
+            yield TopRecord(opcode, pos, channel=_parse(Channel, os.pread(fd, length, body)))  # type: ignore[arg-type]
+        elif opcode == Opcode.METADATA:
+            yield TopRecord(opcode, pos, metadata=_parse(Metadata, os.pread(fd, length, body)))  # type: ignore[arg-type]
+        pos = body + length
+
+
+def read_chunk(fd: int, loc: ChunkLoc) -> bytes:
+    """The uncompressed records of a chunk (zstd, lz4 or none)."""
+    data = os.pread(fd, loc.data_length, loc.data_offset)
+    if len(data) != loc.data_length:
+        raise McapFormatError(f"chunk at {loc.data_offset} is cut short")
+    try:
+        if loc.compression == "zstd":
+            import zstandard
+
+            return zstandard.ZstdDecompressor().decompress(data, max_output_size=loc.uncompressed_size)
+        if loc.compression == "lz4":
+            import lz4.frame
+
+            return lz4.frame.decompress(data)
+    except Exception as exc:  # zstandard.ZstdError, RuntimeError from lz4
+        raise McapFormatError(f"chunk at {loc.data_offset} cannot be decompressed: {exc}") from None
+    if loc.compression == "":
+        return data
+    raise McapFormatError(f"unsupported chunk compression {loc.compression!r}")
+
+
+@dataclass(frozen=True)
+class ChunkMessage:
+    channel_id: int
+    log_time: int
+    publish_time: int
+    data_offset: int  # in the uncompressed chunk
+    data_length: int
+
+
+def chunk_records(buf: bytes) -> Iterator[tuple[int, object]]:
+    """Yield (opcode, Schema | Channel | ChunkMessage) for the records inside an uncompressed chunk."""
+    pos, n = 0, len(buf)
+    while pos + _HEAD.size <= n:
+        opcode, length = _HEAD.unpack_from(buf, pos)
+        body = pos + _HEAD.size
+        if body + length > n:
+            raise McapFormatError(f"record at {pos} overruns its chunk")
+        if opcode == Opcode.MESSAGE:
+            if length < _MSG_HEAD.size:
+                raise McapFormatError(f"message record at {pos} is too short")
+            ch, _seq, log_time, pub = _MSG_HEAD.unpack_from(buf, body)
+            yield opcode, ChunkMessage(ch, log_time, pub, body + _MSG_HEAD.size, length - _MSG_HEAD.size)
+        elif opcode == Opcode.SCHEMA:
+            yield opcode, _parse(Schema, buf[body : body + length])
+        elif opcode == Opcode.CHANNEL:
+            yield opcode, _parse(Channel, buf[body : body + length])
+        pos = body + length
+
+
+# -- CDR of images ---------------------------------------------------------------------------
+
+
+class _Cdr:
+    """Little-endian CDR cursor; offsets are aligned relative to the end of the 4-byte header."""
+
+    def __init__(self, buf: memoryview) -> None:
+        if len(buf) < 4 or buf[1] != 1:
+            raise McapFormatError("not little-endian CDR")
+        self.buf, self.pos = buf, 4
+
+    def _align(self, n: int) -> None:
+        self.pos += (-(self.pos - 4)) % n
+
+    def u32(self) -> int:
+        self._align(4)
+        (v,) = struct.unpack_from("<I", self.buf, self.pos)
+        self.pos += 4
+        return v
+
+    def u8(self) -> int:
+        v = self.buf[self.pos]
+        self.pos += 1
+        return v
+
+    def string(self) -> str:
+        n = self.u32()
+        s = bytes(self.buf[self.pos : self.pos + n]).rstrip(b"\x00").decode("utf-8", "replace")
+        self.pos += n
+        return s
+
+    def blob(self) -> memoryview:
+        n = self.u32()
+        if self.pos + n > len(self.buf):
+            raise McapFormatError("CDR byte sequence overruns the message")
+        out = self.buf[self.pos : self.pos + n]
+        self.pos += n
+        return out
+
+    def header(self) -> int:
+        """A std_msgs/Header: returns its stamp in ns (the frame_id is skipped)."""
+        self._align(4)
+        (sec,) = struct.unpack_from("<i", self.buf, self.pos)
+        self.pos += 4
+        nanosec = self.u32()
+        self.string()
+        return sec * 1_000_000_000 + nanosec
+
+
+def compressed_image(data: memoryview) -> tuple[int, str, memoryview]:
+    """(stamp ns, format, image bytes) of a CDR ``sensor_msgs/msg/CompressedImage``."""
+    c = _Cdr(data)
+    stamp = c.header()
+    fmt = c.string()
+    return stamp, fmt, c.blob()
+
+
+def raw_image(data: memoryview) -> tuple[int, int, int, str, int, int, memoryview]:
+    """(stamp ns, height, width, encoding, is_bigendian, step, pixels) of a CDR ``sensor_msgs/msg/Image``."""
+    c = _Cdr(data)
+    stamp = c.header()
+    height, width = c.u32(), c.u32()
+    encoding = c.string()
+    big = c.u8()
+    step = c.u32()
+    return stamp, height, width, encoding, big, step, c.blob()
