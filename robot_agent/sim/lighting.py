@@ -56,18 +56,18 @@ def plan_lighting(kind: str, n_lights: int, rng: np.random.Generator, *, steady:
     flicker = None
     hue_rate = 0.0
     if kind == "bright":
-        base = np.clip(rng.uniform(0.45, 0.6, (n, 1)) + warm, 0, 1) * np.ones((1, 3))
-        ambient, head, depth = rng.uniform(0.3, 0.4), 0.25, 0.08
+        base = np.clip(rng.uniform(0.55, 0.75, (n, 1)) + warm, 0, 1) * np.ones((1, 3))
+        ambient, head, depth = rng.uniform(0.4, 0.5), 0.3, 0.08
     elif kind == "dim":
-        base = np.clip(rng.uniform(0.18, 0.28, (n, 1)) + warm, 0, 1) * np.ones((1, 3))
-        ambient, head, depth = rng.uniform(0.1, 0.16), 0.1, 0.25
+        base = np.clip(rng.uniform(0.3, 0.4, (n, 1)) + warm, 0, 1) * np.ones((1, 3))
+        ambient, head, depth = rng.uniform(0.18, 0.25), 0.15, 0.25
     elif kind == "dark":
-        base = np.array([_hsv(rng.uniform(), 0.6, rng.uniform(0.15, 0.3)) for _ in range(n)])
-        ambient, head, depth = rng.uniform(0.02, 0.05), 0.04, 0.35
+        base = np.array([_hsv(rng.uniform(), 0.6, rng.uniform(0.25, 0.4)) for _ in range(n)])
+        ambient, head, depth = rng.uniform(0.05, 0.08), 0.06, 0.35
         flicker = np.where(rng.uniform(size=(_FLICKER_STEPS, n)) < 0.03, rng.uniform(0.1, 0.5), 1.0)
     else:  # colored
-        base = np.array([_hsv(rng.uniform(), rng.uniform(0.4, 0.8), rng.uniform(0.35, 0.55)) for _ in range(n)])
-        ambient, head, depth = rng.uniform(0.15, 0.25), 0.15, 0.15
+        base = np.array([_hsv(rng.uniform(), rng.uniform(0.4, 0.8), rng.uniform(0.5, 0.7)) for _ in range(n)])
+        ambient, head, depth = rng.uniform(0.25, 0.35), 0.2, 0.15
         hue_rate = float(rng.uniform(0.003, 0.01))
     if steady:
         depth, flicker, hue_rate = 0.0, None, 0.0

@@ -98,7 +98,7 @@ def layout_to_mjcf(layout: Layout, width: int = 240, height: int = 240) -> str:
     {_asset(layout)}
   </asset>
   <worldbody>
-    <geom name="floor" type="plane" size="{_f(hx, hy, 0.1)}" pos="{_f(cx, cy, 0)}" material="floor"
+    <geom name="floor" type="plane" size="{_f(hx, hy, 1.0)}" pos="{_f(cx, cy, 0)}" material="floor"
           contype="{FLOOR_BITS}" conaffinity="{FLOOR_BITS}" friction="1 0.005 0.0001"/>
     <geom name="ceiling" type="box" size="{_f(hx, hy, 0.05)}" pos="{_f(cx, cy, layout.ceiling + 0.05)}"
           material="wall" group="2" contype="0" conaffinity="0"/>

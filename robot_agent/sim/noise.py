@@ -1,0 +1,97 @@
+"""A RealSense D415-like sensor model applied to the ideal rendered RGB-D images.
+
+Depth, per pixel, in this order:
+
+1. Stereo occlusion: points the second imager (baseline 55 mm to the right) cannot see
+   read 0. That is the band of invalid pixels a real D415 shows left of near objects.
+2. Range noise with the standard deviation of Intel's stereo formula,
+   ``sigma_z = z**2 * subpixel / (focal_px * baseline)``: it grows with the square of the
+   distance (about 1.5 mm at 1 m, 6 mm at 2 m, 36 mm at 5 m with subpixel 0.08 and the
+   native 1280-px focal length).
+3. Random dropouts, more often far away (weak texture, low signal).
+4. Anything outside 0.16 .. 10 m reads 0, as does anything the renderer saw as "nothing".
+
+Color gets a little Gaussian sensor noise. All randomness is drawn from banks made once
+from the seed and sampled at a random offset each frame: seeded, reproducible, and about
+ten times cheaper than drawing fresh normals per pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MIN_DEPTH_M = 0.16
+MAX_DEPTH_M = 10.0
+
+
+@dataclass(frozen=True)
+class NoiseParams:
+    """Knobs of the D415 model. ``enabled=False`` gives ideal images (ranges still apply)."""
+
+    enabled: bool = True
+    baseline_m: float = 0.055
+    native_focal_px: float = 1005.0  # 1280 px across 65 deg
+    subpixel: float = 0.08
+    dropout: float = 0.003
+    far_dropout: float = 0.03  # extra dropout probability at 10 m, growing with z^2
+    occlusion: bool = True
+    color_sigma: float = 2.0
+
+
+class SensorNoise:
+    """Turns ideal z-depth (m, float32) and RGB into D415-like uint16 mm and uint8 RGB."""
+
+    def __init__(self, width: int, height: int, focal_px: float, params: NoiseParams, seed: int) -> None:
+        self.params = params
+        self.w, self.h = width, height
+        # Disparity in output pixels per 1/m: the occlusion test runs at output resolution.
+        self._fb_px = focal_px * params.baseline_m
+        self._k = params.subpixel / (params.native_focal_px * params.baseline_m)
+        self.rng = np.random.default_rng([seed, 0xD415])
+        if params.enabled:
+            self._normal = self.rng.standard_normal((2 * height, 2 * width), dtype=np.float32)
+            self._uniform = self.rng.random((2 * height, 2 * width), dtype=np.float32)
+            self._color = np.round(self.rng.standard_normal((2 * height, 2 * width, 3)) * params.color_sigma
+                                   ).astype(np.int16)
+        self._cols = np.arange(width, dtype=np.float32)[None, :]
+
+    def _window(self, bank: np.ndarray) -> np.ndarray:
+        oy, ox = self.rng.integers(0, self.h), self.rng.integers(0, self.w)
+        return bank[oy:oy + self.h, ox:ox + self.w]
+
+    def depth_mm(self, z: np.ndarray) -> np.ndarray:
+        """uint16 millimetres from ideal z-depth in metres (0 or inf = no return)."""
+        valid = (z >= MIN_DEPTH_M) & (z <= MAX_DEPTH_M)
+        if self.params.enabled:
+            if self.params.occlusion:
+                valid &= ~self._occluded(z)
+            z = z + (self._k * z * z) * self._window(self._normal)
+            p = self.params.dropout + self.params.far_dropout * (z * (1.0 / MAX_DEPTH_M)) ** 2
+            valid &= self._window(self._uniform) >= p
+            valid &= (z >= MIN_DEPTH_M) & (z <= MAX_DEPTH_M)
+        mm = np.rint(z * 1000.0)
+        mm[~valid] = 0
+        return mm.astype(np.uint16)
+
+    def _occluded(self, z: np.ndarray) -> np.ndarray:
+        """Pixels hidden from the right-hand imager by something nearer to their right.
+
+        Pixel u with disparity d(u) lands at u - d(u) in the other image; it is hidden if
+        some pixel further right lands further left, i.e. if the running minimum of
+        (u' - d(u')) over u' > u is below u - d(u).
+        """
+        zz = np.where(z > MIN_DEPTH_M / 2, z, np.inf)
+        x_other = self._cols - self._fb_px / zz
+        right_min = np.minimum.accumulate(x_other[:, ::-1], axis=1)[:, ::-1]
+        hidden = np.zeros_like(z, dtype=bool)
+        hidden[:, :-1] = right_min[:, 1:] < x_other[:, :-1] - 0.5
+        return hidden
+
+    def color(self, rgb: np.ndarray) -> np.ndarray:
+        """uint8 RGB with sensor noise (or unchanged when noise is off)."""
+        if not self.params.enabled or self.params.color_sigma <= 0:
+            return rgb
+        noisy = rgb.astype(np.int16) + self._window(self._color)
+        return np.clip(noisy, 0, 255).astype(np.uint8)
