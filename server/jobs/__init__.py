@@ -157,6 +157,9 @@ class JobQueue:
         cmd = [sys.executable, "-u", "-m", module, job["kind"], "--data-dir", str(self.paths.root), "--job-id", str(job["id"]),
                "--args", json.dumps(job["args"])]
         env = {**os.environ, **(self.env or {})}
+        # The job imports the same steerlab as this process, installed or from a checkout.
+        root = str(Path(__file__).resolve().parent.parent.parent)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, env=env,
                                 start_new_session=True)
         J.set_started(self.catalog, job["id"], proc.pid, str(log_path))

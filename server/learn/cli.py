@@ -1,0 +1,219 @@
+"""``steerlab train``, ``steerlab eval``, ``steerlab report`` and ``steerlab export``.
+
+``train`` runs in the foreground with a progress bar (or, with ``--queue``, adds a job for the
+server's queue). It also runs under ``torchrun`` for DistributedDataParallel, e.g.
+``torchrun --standalone --nproc_per_node=2 -m server.cli train --dataset D --run-id R``;
+then only rank 0 writes files, the catalog and the bar.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import click
+
+from server.settings import DataDir
+
+data_dir_option = click.option("--data-dir", type=click.Path(file_okay=False, path_type=Path),
+                               default=lambda: os.environ.get("STEERLAB_DATA_DIR", "./steerlab-data"), show_default="./steerlab-data",
+                               help="steerlab data directory (env STEERLAB_DATA_DIR).")
+
+
+def _fmt_eta(s: float) -> str:
+    s = int(max(s, 0))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+class Bar:
+    """One status line: epoch, step, a bar over all steps, loss, samples/s and ETA."""
+
+    def __init__(self, stream: Any = None) -> None:
+        self.stream = stream or sys.stderr
+        self.tty = self.stream.isatty()
+        self.total = 1
+        self.last = 0.0
+
+    def __call__(self, ev: dict[str, Any]) -> None:
+        t = ev["type"]
+        if t == "start":
+            self.total = max(ev["epochs"] * ev["steps_per_epoch"], 1)
+            self.epochs = ev["epochs"]
+            click.echo(f"training {ev['params']:,} params on {ev['name']} ({ev['amp']}, world {ev['world_size']}); "
+                       f"{ev['steps_per_epoch']} steps/epoch", err=True)
+        elif t == "step" and self.tty and time.monotonic() - self.last > 0.2:
+            self.last = time.monotonic()
+            frac = min(ev["step"] / self.total, 1.0)
+            bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+            self.stream.write(f"\repoch {ev['epoch'] + 1}/{self.epochs} [{bar}] {100 * frac:5.1f}% loss {ev['loss']:.4f} "
+                              f"{ev['samples_per_s']:6.1f} samples/s ETA {_fmt_eta(ev['eta_s'])} ")
+            self.stream.flush()
+        elif t == "epoch":
+            gates = f" gates rgb {ev['gates'][0]:.3f} depth {ev['gates'][1]:.3f}" if ev.get("gates") else ""
+            star = " *" if ev["best"] else ""
+            click.echo(("\r" if self.tty else "") + f"epoch {ev['epoch'] + 1}: train {ev['train_loss']:.5f} val {ev['val_loss']:.5f}"
+                       f"{gates} data {100 * ev['data_fraction']:.1f}% of step time ETA {_fmt_eta(ev['eta_s'])}{star}" + " " * 10, err=True)
+        elif t == "end":
+            click.echo(("\n" if self.tty else "") + f"{ev['status']}: best val {ev['best_val_loss']} at epoch {ev['best_epoch'] + 1}", err=True)
+
+
+@click.command()
+@click.option("--dataset", "dataset_id", help="dataset id (folder under <data-dir>/datasets).")
+@click.option("--model", type=click.Choice(["netconemb", "netgated"]), default="netconemb", show_default=True)
+@click.option("--preset", type=click.Choice(["paper", "tiny"]), default="paper", show_default=True,
+              help="paper = full size; tiny = narrow layers for smoke tests.")
+@click.option("--epochs", type=int, default=200, show_default=True)
+@click.option("--lr", type=float, default=1e-4, show_default=True, help="Adam learning rate.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--patience", type=int, default=0, show_default=True, help="early stopping patience in epochs (0 = off).")
+@click.option("--device", default="auto", show_default=True, help="auto | cpu | cuda | cuda:N")
+@click.option("--amp", type=click.Choice(["auto", "bf16", "fp16", "off"]), default="auto", show_default=True)
+@click.option("--num-workers", type=int, default=0, show_default=True, help="DataLoader prefetch processes.")
+@click.option("--run-id", help="name of the run (default: <model>-<time>-<hex>); required under torchrun.")
+@click.option("--resume", "resume_id", help="continue an existing run from its last checkpoint.")
+@click.option("--then", "then", default="", help="comma list of steps after training: eval,report,export")
+@click.option("--queue", "queue", is_flag=True, help="add a job for the server's queue instead of training here.")
+@data_dir_option
+def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: float, seed: int, patience: int, device: str, amp: str,
+          num_workers: int, run_id: str | None, resume_id: str | None, then: str, queue: bool, data_dir: Path) -> None:
+    """Train NetConEmb or NetGated on a built dataset (Huber loss, Adam, batches 10/5/5)."""
+    from server.catalog import Catalog
+    from server.catalog import jobs as J
+    from server.catalog import runs as R
+    from server.learn import service
+
+    paths = DataDir(data_dir)
+    after = [s for s in then.split(",") if s]
+    if any(s not in ("eval", "report", "export") for s in after):
+        raise click.BadParameter("steps are eval, report, export", param_hint="--then")
+    rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    catalog = Catalog(paths.ensure().catalog) if rank == 0 else None
+    if resume_id:
+        run_id = resume_id
+        if not (service.run_dir(paths, run_id) / "config.json").exists():
+            raise click.ClickException(f"no run {run_id!r} in {paths.runs}")
+    else:
+        if not dataset_id:
+            raise click.UsageError("--dataset is required (or --resume RUN)")
+        if world > 1 and not run_id:
+            raise click.UsageError("under torchrun, name the run with --run-id so that all ranks agree")
+        run_id = run_id or service.new_run_id(model)
+        cfg = dict(model=model, preset=preset, epochs=epochs, lr=lr, seed=seed, patience=patience, device=device, amp=amp,
+                   num_workers=num_workers)
+        if rank == 0:
+            try:
+                service.create_run(catalog, paths, dataset_id, run_id, **cfg)
+            except (FileNotFoundError, ValueError, FileExistsError) as exc:
+                raise click.ClickException(str(exc)) from None
+    if queue:
+        job = J.enqueue(catalog, "train", {"run_id": run_id, "after": after}, run_id)
+        R.update_run(catalog, run_id, status="queued")
+        click.echo(json.dumps({"run_id": run_id, "job_id": job["id"]}))
+        return
+    if world > 1:
+        _wait_for_config(service.run_dir(paths, run_id) / "config.json")
+    from server.learn import worker
+
+    # The worker does the same as a queued job, here in the foreground with a bar on stderr.
+    from server.learn.config import TrainConfig
+    from server.learn.train import train as run_training
+
+    folder = service.run_dir(paths, run_id)
+    tcfg = TrainConfig.from_dict(json.loads((folder / "config.json").read_text()))
+    if catalog is not None:
+        R.update_run(catalog, run_id, status="training")
+    summary = run_training(tcfg, folder, resume=True, on_event=Bar() if rank == 0 else None)
+    if catalog is None:
+        return
+    R.update_run(catalog, run_id, status=worker.STATUS_OF[summary["status"]], epochs_done=summary["epochs_done"],
+                 best_val_loss=summary["best_val_loss"], best_epoch=summary["best_epoch"])
+    for step in after:
+        if step == "eval":
+            worker.do_eval(catalog, paths, run_id, {})
+        elif step == "report":
+            worker.do_report(paths, run_id)
+        else:
+            worker.do_export(paths, run_id)
+    click.echo(run_id)
+
+
+def _wait_for_config(path: Path, timeout: float = 60.0) -> None:
+    """Ranks > 0 under torchrun wait (bounded) for rank 0 to have created the run folder."""
+    deadline = time.monotonic() + timeout
+    while not path.exists():
+        if time.monotonic() > deadline:
+            raise click.ClickException(f"{path} did not appear")
+        time.sleep(0.05)
+
+
+@click.command("eval")
+@click.argument("run_id")
+@click.option("--device", default="auto", show_default=True)
+@click.option("--amp", type=click.Choice(["auto", "bf16", "fp16", "off"]), default="auto", show_default=True)
+@click.option("--timing-runs", type=int, default=50, show_default=True, help="timed forward passes (batch 5) after warm-up.")
+@click.option("--json", "as_json", is_flag=True, help="print metrics.json instead of tables.")
+@data_dir_option
+def eval_(run_id: str, device: str, amp: str, timing_runs: int, as_json: bool, data_dir: Path) -> None:
+    """Evaluate a run's best checkpoint on the test split (paper Tables 2 and 3)."""
+    from server.catalog import Catalog
+    from server.catalog import runs as R
+    from server.learn import service
+    from server.learn.evaluate import evaluate
+    from server.learn.report import T2, T3, table2_rows, table3_rows
+
+    paths = DataDir(data_dir)
+    folder = service.run_dir(paths, run_id)
+    if not folder.exists():
+        raise click.ClickException(f"no run {run_id!r} in {paths.runs}")
+    m = evaluate(folder, device=device, amp=amp, timing_runs=timing_runs)
+    catalog = Catalog(paths.catalog)
+    if R.get_run(catalog, run_id):
+        R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(m))
+    if as_json:
+        click.echo(json.dumps(m, indent=2))
+        return
+    for headers, rows in ((T2, table2_rows(m, m["arch"])), (T3, table3_rows(m, m["arch"]))):
+        click.echo(" | ".join(headers))
+        for r in rows:
+            click.echo(" | ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in r))
+        click.echo("")
+    click.echo(f"wrote {folder / 'metrics.json'} and metrics.csv")
+
+
+@click.command()
+@click.argument("run_ids", nargs=-1, required=True)
+@click.option("--compare", is_flag=True, help="one report with the runs side by side (Tables 2 and 3).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="folder for the comparison (default <data>/runs/).")
+@data_dir_option
+def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, data_dir: Path) -> None:
+    """Write a self-contained HTML report per run (or one comparison with --compare)."""
+    from server.learn import report as rep
+    from server.learn import service
+
+    paths = DataDir(data_dir)
+    folders = [service.run_dir(paths, r) for r in run_ids]
+    for f in folders:
+        if not f.exists():
+            raise click.ClickException(f"no run {f.name!r} in {paths.runs}")
+    if compare:
+        res = rep.compare(folders, out or paths.runs, name="compare-" + "-vs-".join(run_ids) if len(run_ids) <= 3 else "compare")
+        click.echo(res["html"])
+        return
+    for f in folders:
+        click.echo(rep.write_report(f))
+
+
+@click.command()
+@click.argument("run_id")
+@data_dir_option
+def export(run_id: str, data_dir: Path) -> None:
+    """Export a run's best checkpoint to TorchScript and ONNX (normalization inside) with a model card."""
+    from server.learn import service
+    from server.learn.export import export_run
+
+    card = export_run(service.run_dir(DataDir(data_dir), run_id))
+    click.echo(json.dumps({"files": card["interface"]["files"], "parity": card["parity"]}, indent=2))

@@ -1,0 +1,195 @@
+"""Training runs: create (queues a training job), list, inspect, stream progress, evaluate, report,
+export, cancel, compare. Never imports torch: the work happens in job processes.
+
+Progress streams two ways: polling ``GET /api/runs/{id}/progress?offset=N`` (returns the new
+JSON lines of progress.jsonl and the next byte offset) and ``WS /ws/runs/{id}/progress``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import FileResponse, HTMLResponse
+from pydantic import BaseModel, Field
+
+from server.catalog import jobs as J
+from server.catalog import runs as R
+from server.learn import service
+from server.routes import services_of
+
+router = APIRouter(prefix="/api/runs", tags=["runs"])
+ws_router = APIRouter(tags=["runs"])
+
+ACTIVE = ("queued", "running")
+FILES = {"report.html", "metrics.json", "metrics.csv", "config.json", "train_summary.json", "progress.jsonl", "best.pt",
+         "export/model.onnx", "export/model.ts", "export/model_card.json", "export/model_card.md"}
+
+
+class NewRun(BaseModel):
+    dataset_id: str = Field(min_length=1)
+    model: Literal["netconemb", "netgated"] = "netconemb"
+    preset: Literal["paper", "tiny"] = "paper"
+    epochs: int = Field(200, ge=1, le=100_000)
+    lr: float = Field(1e-4, ge=0)
+    seed: int = 0
+    patience: int = Field(0, ge=0)
+    device: str = "auto"
+    amp: Literal["auto", "bf16", "fp16", "off"] = "auto"
+    after: list[Literal["eval", "report", "export"]] = ["eval", "report"]
+
+
+def _submit(request: Request, kind: str, args: dict[str, Any], run_id: str) -> dict[str, Any]:
+    s = services_of(request)
+    if getattr(s, "jobs", None) is not None:
+        return s.jobs.submit(kind, args, run_id)
+    return J.enqueue(s.catalog, kind, args, run_id)
+
+
+def _run_or_404(request: Request, run_id: str) -> tuple[dict[str, Any], Path]:
+    s = services_of(request)
+    try:
+        folder = service.run_dir(s.paths, run_id)
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
+    run = R.get_run(s.catalog, run_id)
+    if run is None:
+        raise HTTPException(404, f"no run {run_id!r}")
+    return run, folder
+
+
+@router.get("")
+def list_runs(request: Request) -> list[dict[str, Any]]:
+    return R.list_runs(services_of(request).catalog)
+
+
+@router.post("", status_code=201)
+def create_run(request: Request, body: NewRun) -> dict[str, Any]:
+    s = services_of(request)
+    cfg = body.model_dump(exclude={"dataset_id", "after"})
+    try:
+        run = service.create_run(s.catalog, s.paths, body.dataset_id, **cfg)
+    except FileNotFoundError as exc:
+        raise HTTPException(404, str(exc)) from None
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
+    job = _submit(request, "train", {"run_id": run["id"], "after": list(body.after)}, run["id"])
+    R.update_run(s.catalog, run["id"], status="queued")
+    return {"run": R.get_run(s.catalog, run["id"]), "job": job}
+
+
+def _compare(request: Request, ids: str) -> dict[str, Any]:
+    from server.learn import report
+
+    s = services_of(request)
+    names = [i for i in ids.split(",") if i]
+    if not names:
+        raise HTTPException(422, "give ids=RUN1,RUN2,...")
+    folders = [_run_or_404(request, n)[1] for n in names]
+    return report.compare(folders, s.paths.tmp / "compare", name="compare")
+
+
+@router.get("/compare")
+def compare(request: Request, ids: str = Query(..., description="comma-separated run ids")) -> dict[str, Any]:
+    """Tables 2 and 3 of several runs side by side."""
+    return _compare(request, ids)
+
+
+@router.get("/compare.html", response_class=HTMLResponse)
+def compare_html(request: Request, ids: str = Query(...)) -> HTMLResponse:
+    res = _compare(request, ids)
+    return HTMLResponse(Path(res["html"]).read_text(encoding="utf-8"))
+
+
+@router.get("/{run_id}")
+def get_run(request: Request, run_id: str) -> dict[str, Any]:
+    run, folder = _run_or_404(request, run_id)
+    s = services_of(request)
+    out = dict(run)
+    for key, rel in (("train_summary", "train_summary.json"), ("metrics_full", "metrics.json"), ("model_card", "export/model_card.json")):
+        p = folder / rel
+        out[key] = json.loads(p.read_text()) if p.exists() else None
+    out["files"] = sorted(f for f in FILES if (folder / f).exists()) + sorted(f"plots/{p.name}" for p in (folder / "plots").glob("*.svg"))
+    out["jobs"] = J.list_jobs(s.catalog, run_id=run_id, limit=20)
+    return out
+
+
+@router.get("/{run_id}/progress")
+def progress(request: Request, run_id: str, offset: int = Query(0, ge=0)) -> dict[str, Any]:
+    _, folder = _run_or_404(request, run_id)
+    events, nxt = service.read_progress(folder, offset)
+    return {"events": events, "offset": nxt}
+
+
+@router.post("/{run_id}/cancel")
+def cancel(request: Request, run_id: str) -> dict[str, Any]:
+    _run_or_404(request, run_id)
+    s = services_of(request)
+    active = [j for j in J.list_jobs(s.catalog, run_id=run_id) if j["status"] in ACTIVE]
+    for j in active:
+        s.jobs.cancel(j["id"]) if getattr(s, "jobs", None) is not None else J.request_cancel(s.catalog, j["id"])
+    return {"cancelled": [j["id"] for j in active]}
+
+
+@router.post("/{run_id}/{action}", status_code=202)
+def act(request: Request, run_id: str, action: Literal["resume", "eval", "report", "export"]) -> dict[str, Any]:
+    """Queue a job for the run: resume training, evaluate, write the report, or export."""
+    run, folder = _run_or_404(request, run_id)
+    s = services_of(request)
+    if any(j["status"] in ACTIVE for j in J.list_jobs(s.catalog, run_id=run_id)):
+        raise HTTPException(409, f"run {run_id} already has a queued or running job")
+    if action in ("eval", "export") and not ((folder / "best.pt").exists() or (folder / "last.pt").exists()):
+        raise HTTPException(409, "the run has no checkpoint yet")
+    kind = "train" if action == "resume" else action
+    job = _submit(request, kind, {"run_id": run_id, "after": ["eval", "report"] if action == "resume" else []}, run_id)
+    if action == "resume":
+        R.update_run(s.catalog, run_id, status="queued")
+    return job
+
+
+@router.get("/{run_id}/report.html", response_class=HTMLResponse)
+def report_html(request: Request, run_id: str, refresh: bool = False) -> HTMLResponse:
+    """The self-contained report (written now if missing or asked to refresh)."""
+    from server.learn.report import write_report
+
+    _, folder = _run_or_404(request, run_id)
+    path = folder / "report.html"
+    if refresh or not path.exists():
+        write_report(folder)
+    return HTMLResponse(path.read_text(encoding="utf-8"), headers={"Content-Disposition": f'inline; filename="{run_id}-report.html"'})
+
+
+@router.get("/{run_id}/files/{name:path}")
+def run_file(request: Request, run_id: str, name: str) -> FileResponse:
+    _, folder = _run_or_404(request, run_id)
+    allowed = name in FILES or (name.startswith("plots/") and name.endswith(".svg") and "/" not in name[6:] and ".." not in name)
+    path = folder / name
+    if not allowed or not path.is_file():
+        raise HTTPException(404, f"no file {name!r} in run {run_id}")
+    media = {"svg": "image/svg+xml", "json": "application/json", "csv": "text/csv", "html": "text/html", "md": "text/markdown"}
+    return FileResponse(path, media_type=media.get(path.suffix.lstrip("."), "application/octet-stream"),
+                        filename=f"{run_id}-{path.name}")
+
+
+@ws_router.websocket("/ws/runs/{run_id}/progress")
+async def progress_ws(websocket: WebSocket, run_id: str) -> None:
+    """Send every progress event (from ``?offset=``), then new ones as training appends them."""
+    s = services_of(websocket)
+    try:
+        folder = service.run_dir(s.paths, run_id)
+    except ValueError:
+        await websocket.close(code=1008)
+        return
+    await websocket.accept()
+    offset = int(websocket.query_params.get("offset", "0") or 0)
+    try:
+        while True:
+            events, offset = await asyncio.to_thread(service.read_progress, folder, offset)
+            if events:
+                await websocket.send_json({"events": events, "offset": offset})
+            await asyncio.sleep(0.5)
+    except WebSocketDisconnect:
+        return

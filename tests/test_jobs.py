@@ -1,0 +1,122 @@
+"""The job queue with real subprocesses and a real SQLite catalog: run, progress, cancel, requeue."""
+
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from server.catalog import Catalog
+from server.catalog import jobs as J
+from server.catalog import runs as R
+from server.jobs import JobQueue
+from server.jobs import progress as P
+from server.learn import service
+from server.learn.fixtures import make_synthetic_dataset
+from server.settings import DataDir
+
+
+def test_web_side_modules_do_not_import_torch() -> None:
+    code = ("import sys; import server.routes.runs, server.routes.jobs, server.jobs, server.catalog.runs, server.catalog.jobs, "
+            "server.learn.service, server.learn.report, server.learn.worker, server.learn.cli; "
+            "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx', 'onnxruntime'))))")
+    out = subprocess.run([sys.executable, "-c", "import json; " + code], capture_output=True, text=True, check=True, cwd=Path(__file__).parent.parent)
+    assert json.loads(out.stdout) == []
+
+
+def test_progress_lines() -> None:
+    assert P.parse('@progress {"a": 1}\n') == {"a": 1}
+    assert P.parse("hello") is None and P.parse("@progress [1]") is None and P.parse("@progress {bad") is None
+
+
+@pytest.fixture()
+def env(tmp_path: Path):
+    paths = DataDir(tmp_path / "data").ensure()
+    make_synthetic_dataset(paths.datasets / "tiny", n=20, seed=2)
+    catalog = Catalog(paths.catalog)
+    yield paths, catalog
+    catalog.close()
+
+
+def new_run(catalog: Catalog, paths: DataDir, **kw) -> str:
+    cfg = {**dict(model="netgated", preset="tiny", epochs=1, lr=1e-3, amp="off"), **kw}
+    return service.create_run(catalog, paths, "tiny", **cfg)["id"]
+
+
+def test_job_runs_train_then_eval_in_its_own_process(env) -> None:
+    paths, catalog = env
+    run_id = new_run(catalog, paths)
+    q = JobQueue(catalog, paths, poll_s=0.2)
+    q.start()
+    try:
+        job = q.submit("train", {"run_id": run_id, "after": ["eval"], "timing_runs": 3}, run_id)
+        done = q.wait(job["id"], timeout=60)
+    finally:
+        q.stop()
+    assert done["status"] == "done", done["error"]
+    assert done["returncode"] == 0 and done["pid"] and Path(done["log_path"]).exists()
+    assert done["progress"]["type"] == "done"
+    run = R.get_run(catalog, run_id)
+    assert run["status"] == "evaluated" and run["epochs_done"] == 1 and run["best_val_loss"] is not None
+    assert set(run["metrics"]) >= {"both", "color", "depth", "inference_ms"}
+    assert (paths.runs / run_id / "metrics.json").exists()
+
+
+def test_failing_job_records_the_error(env) -> None:
+    paths, catalog = env
+    q = JobQueue(catalog, paths, poll_s=0.2)
+    q.start()
+    try:
+        job = q.submit("eval", {"run_id": "no-such-run"})
+        done = q.wait(job["id"], timeout=30)
+    finally:
+        q.stop()
+    assert done["status"] == "failed" and done["returncode"] not in (0, P.EXIT_CANCELLED)
+    assert "FileNotFoundError" in done["error"]
+    with pytest.raises(ValueError):
+        q.submit("rm -rf", {})
+
+
+def test_one_at_a_time_cancel_and_requeue_on_shutdown(env) -> None:
+    paths, catalog = env
+    long_a = new_run(catalog, paths, epochs=10_000)
+    long_b = new_run(catalog, paths, epochs=10_000)
+    q = JobQueue(catalog, paths, poll_s=0.2, kill_after_s=20)
+    stepped: dict[int, threading.Event] = {}
+
+    def on_progress(p: dict) -> None:
+        if p.get("type") in ("step", "epoch"):
+            stepped.setdefault(p["job_id"], threading.Event()).set()
+
+    q.listeners.append(on_progress)
+    a = q.submit("train", {"run_id": long_a}, long_a)
+    b = q.submit("train", {"run_id": long_b}, long_b)
+    stepped[a["id"]] = threading.Event()
+    stepped[b["id"]] = threading.Event()
+    q.start()
+    try:
+        assert stepped[a["id"]].wait(60)
+        assert J.get_job(catalog, b["id"])["status"] == "queued"  # one at a time
+        q.cancel(a["id"])
+        ja = q.wait(a["id"], timeout=30)
+        assert ja["status"] == "cancelled" and ja["returncode"] == P.EXIT_CANCELLED
+        assert R.get_run(catalog, long_a)["status"] == "cancelled"
+        assert (paths.runs / long_a / "last.pt").exists()  # resumable
+        assert stepped[b["id"]].wait(60)
+    finally:
+        q.stop()
+    # shutdown put the running job back in the queue; its run resumes at the next start
+    jb = J.get_job(catalog, b["id"])
+    assert jb["status"] == "queued", jb
+    q2 = JobQueue(catalog, paths, poll_s=0.2)
+    resumed = threading.Event()
+    q2.listeners.append(lambda p: p.get("type") == "start" and p.get("resumed_at", 0) > 0 and resumed.set())
+    q2.start()
+    try:
+        assert resumed.wait(60)
+        q2.cancel(b["id"])
+        assert q2.wait(b["id"], timeout=30)["status"] == "cancelled"
+    finally:
+        q2.stop()
