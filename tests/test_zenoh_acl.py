@@ -1,0 +1,186 @@
+"""Zenoh security on loopback: the committed router/server/agent configs with TLS, user/password
+and the access-control list. Only the server can command, only agents can publish frames.
+
+Certificates are generated here at test time (throw-away test keys, never committed). To show
+that a forbidden message did NOT arrive, a legitimate marker is sent after it along the same
+path and waited for: once the marker is in, the forbidden message would have been too.
+"""
+
+from __future__ import annotations
+
+import datetime
+import ipaddress
+import json
+import threading
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from robot_agent.zenoh_config import free_tcp_endpoint
+
+x509 = pytest.importorskip("cryptography.x509")
+from cryptography.hazmat.primitives import hashes, serialization  # noqa: E402
+from cryptography.hazmat.primitives.asymmetric import ec  # noqa: E402
+from cryptography.x509.oid import NameOID  # noqa: E402
+
+CONF = Path(__file__).resolve().parent.parent / "docker" / "zenoh"
+CMD, FRAMES = "steerlab/r1/cmd", "steerlab/r1/frames"
+
+
+def _name(cn: str) -> "x509.Name":
+    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+
+def make_test_pki(out: Path) -> dict[str, Path]:
+    """A throw-away CA and a router certificate for localhost/127.0.0.1/zenohd (test only)."""
+    now = datetime.datetime.now(datetime.timezone.utc)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = (
+        x509.CertificateBuilder().subject_name(_name("steerlab test CA")).issuer_name(_name("steerlab test CA"))
+        .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
+    key = ec.generate_private_key(ec.SECP256R1())
+    san = x509.SubjectAlternativeName([x509.DNSName("localhost"), x509.DNSName("zenohd"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))])
+    cert = (
+        x509.CertificateBuilder().subject_name(_name("zenohd")).issuer_name(ca.subject).public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5)).not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(san, critical=False)
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([x509.oid.ExtendedKeyUsageOID.SERVER_AUTH]), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    paths = {"ca": out / "ca.pem", "cert": out / "router.pem", "key": out / "router-key.pem"}
+    paths["ca"].write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    paths["cert"].write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    paths["key"].write_bytes(
+        key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    )
+    return paths
+
+
+def _set(conf: "zenoh.Config", key: str, value: object) -> None:
+    conf.insert_json5(key, json.dumps(value))
+
+
+class Net:
+    """The committed configs, re-pointed at a loopback port and the test certificates."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.pki = make_test_pki(tmp)
+        self.endpoint = free_tcp_endpoint().replace("tcp/", "tls/")
+        self.sessions: list = []
+
+    def router(self) -> "zenoh.Session":
+        conf = zenoh.Config.from_file(str(CONF / "router.json5"))
+        _set(conf, "listen/endpoints", [self.endpoint])
+        _set(conf, "transport/link/tls/root_ca_certificate", str(self.pki["ca"]))
+        _set(conf, "transport/link/tls/listen_certificate", str(self.pki["cert"]))
+        _set(conf, "transport/link/tls/listen_private_key", str(self.pki["key"]))
+        _set(conf, "transport/auth/usrpwd/dictionary_file", str(CONF / "credentials.example.txt"))
+        _set(conf, "transport/shared_memory/enabled", False)
+        return self._open(conf)
+
+    def client(self, role: str, user: str | None = "same", password: str | None = "same") -> "zenoh.Session":
+        conf = zenoh.Config.from_file(str(CONF / f"{role}.json5"))
+        _set(conf, "connect/endpoints", [self.endpoint])
+        _set(conf, "transport/link/tls/root_ca_certificate", str(self.pki["ca"]))
+        _set(conf, "transport/shared_memory/enabled", False)
+        if user != "same":
+            _set(conf, "transport/auth/usrpwd/user", user)
+        if password != "same":
+            _set(conf, "transport/auth/usrpwd/password", password)
+        return self._open(conf)
+
+    def _open(self, conf: "zenoh.Config") -> "zenoh.Session":
+        s = zenoh.open(conf)
+        self.sessions.append(s)
+        return s
+
+    def close(self) -> None:
+        for s in reversed(self.sessions):
+            s.close()
+
+
+class Inbox:
+    """Collects payloads from a subscriber; ``wait`` blocks until one equals ``marker``."""
+
+    def __init__(self, session: "zenoh.Session", key: str) -> None:
+        self.items: list[bytes] = []
+        self.cond = threading.Condition()
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample) -> None:
+        with self.cond:
+            self.items.append(sample.payload.to_bytes())
+            self.cond.notify_all()
+
+    def wait(self, marker: bytes, timeout: float = 3.0) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: marker in self.items, timeout)
+
+
+def _deliver(session: "zenoh.Session", key: str, inbox: Inbox, payload: bytes) -> None:
+    """Put until it arrives (subscriptions take a moment to propagate to a new publisher)."""
+    for _ in range(100):
+        session.put(key, payload)
+        if inbox.wait(payload, 0.05):
+            return
+    raise AssertionError(f"{payload!r} never arrived on {key}")
+
+
+@pytest.fixture
+def net(tmp_path: Path):
+    n = Net(tmp_path)
+    n.router()
+    yield n
+    n.close()
+
+
+def test_only_the_server_commands_and_only_agents_send_frames(net: Net) -> None:
+    server, agent = net.client("server"), net.client("agent")
+    agent_cmds, server_frames = Inbox(agent, CMD), Inbox(server, FRAMES)
+    _deliver(server, CMD, agent_cmds, b"legit-cmd")
+    _deliver(agent, FRAMES, server_frames, b"legit-frame")
+
+    # A compromised robot (valid agent credentials) tries to drive robot r1.
+    rogue_agent = net.client("agent")
+    rogue_agent.put(CMD, b"rogue-cmd")
+    _deliver(rogue_agent, FRAMES, server_frames, b"rogue-agent-marker")  # same link, after the rogue put
+    _deliver(server, CMD, agent_cmds, b"cmd-marker-1")  # router queue to the agent, after the rogue put
+    assert b"rogue-cmd" not in agent_cmds.items
+
+    # Someone with the server's credentials tries to inject frames.
+    rogue_server = net.client("server")
+    rogue_server.put(FRAMES, b"forged-frame")
+    _deliver(rogue_server, CMD, agent_cmds, b"rogue-server-marker")
+    _deliver(agent, FRAMES, server_frames, b"frame-marker-1")
+    assert b"forged-frame" not in server_frames.items
+
+
+@pytest.mark.parametrize("user,password", [(None, None), ("steerlab-server", "guess"), ("mallory", "CHANGE-ME-server")])
+def test_clients_without_valid_credentials_are_refused(net: Net, user, password) -> None:
+    server, agent = net.client("server"), net.client("agent")
+    agent_cmds = Inbox(agent, CMD)
+    _deliver(server, CMD, agent_cmds, b"legit-cmd")
+    try:
+        rogue = net.client("server", user=user, password=password)
+    except zenoh.ZError:
+        return  # refused at open: it cannot send anything
+    # If the session opened at all, it has no router and its puts go nowhere.
+    assert list(rogue.info.routers_zid()) == []
+    rogue.put(CMD, b"rogue-cmd")
+    _deliver(server, CMD, agent_cmds, b"cmd-marker")
+    assert b"rogue-cmd" not in agent_cmds.items
+
+
+def test_plain_tcp_is_not_accepted(net: Net) -> None:
+    conf = zenoh.Config.from_file(str(CONF / "server.json5"))
+    _set(conf, "connect/endpoints", [net.endpoint.replace("tls/", "tcp/")])
+    with pytest.raises(zenoh.ZError):
+        net._open(conf)
