@@ -53,14 +53,15 @@ def _make_recorder(paths: DataDir, catalog: Catalog, settings: Settings) -> Any:
 
 
 def _make_jobs(services: Services) -> Any:
-    """The learn engineer's JobQueue where it exists; None otherwise."""
+    """The job queue (training, evaluation...: each job its own process), started; or None,
+    logged, if it fails: driving and recording must come up regardless."""
     try:
-        from server.learn.jobs import JobQueue  # type: ignore[import-not-found]
-    except ImportError:
-        return None
-    try:
-        return JobQueue(services.paths, services.catalog)
-    except Exception:  # noqa: BLE001 - the drive/record path must come up regardless
+        from server.jobs import JobQueue
+
+        jobs = JobQueue(services.catalog, services.paths)
+        jobs.start()
+        return jobs
+    except Exception:  # noqa: BLE001
         log.exception("job queue failed to start")
         return None
 
@@ -104,9 +105,9 @@ async def close_services(services: Services) -> None:
             if services.recorder is not None:
                 await asyncio.to_thread(services.recorder.close)
         finally:
-            if services.jobs is not None and hasattr(services.jobs, "close"):
+            if services.jobs is not None:
                 try:
-                    services.jobs.close()
+                    await asyncio.to_thread(services.jobs.stop)
                 except Exception:  # noqa: BLE001
                     log.exception("closing the job queue failed")
             # Zenoh's close blocks while it flushes; keep it off the loop.

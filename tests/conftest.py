@@ -82,56 +82,12 @@ def start_agent(zenoh_endpoint: str) -> Iterator[Callable[..., Any]]:
 
 
 def build_test_sim(world: str, seed: int) -> tuple[Any, Any, Any]:
-    """The MuJoCo sim (``robot_agent.sim.build_sim``); a kinematic stand-in until it lands."""
-    try:
-        from robot_agent.sim import build_sim
-    except ImportError:
-        return _kinematic_sim()
-    return build_sim(world, seed=seed)
+    """The MuJoCo sim (``robot_agent.sim.build_sim``), as the agent runs it."""
+    from robot_agent.sim import build_sim
+    from server.cli_demo import tolerate_close_errors
 
-
-def _kinematic_sim() -> tuple[Any, Any, Any]:
-    """A unicycle robot in front of a pattern that shifts with yaw (temporary, see above)."""
-    import time
-
-    import numpy as np
-
-    from robot_agent.hardware.base import Camera, CameraFrame, Drive, DriveStatus
-    from robot_agent.protocol import Intrinsics
-
-    class KDrive(Drive):
-        def __init__(self) -> None:
-            self.pose = [0.0, 0.0, 0.0]
-            self.v = self.w = 0.0
-
-        def apply(self, linear: float, angular: float) -> None:
-            self.v, self.w = linear, angular
-
-        def advance(self, dt: float) -> None:
-            x, y, yaw = self.pose
-            self.pose = [x + self.v * dt * np.cos(yaw), y + self.v * dt * np.sin(yaw), yaw + self.w * dt]
-
-        def status(self) -> DriveStatus:
-            return DriveStatus(pose=tuple(self.pose))
-
-    class KCamera(Camera):
-        def __init__(self, drive: KDrive) -> None:
-            self.drive = drive
-            self._x = np.arange(240, dtype=np.float32)
-
-        @property
-        def intrinsics(self) -> Intrinsics:
-            return Intrinsics(240, 240, 200.0, 200.0, 120.0, 120.0)
-
-        def capture(self) -> CameraFrame:
-            phase = self.drive.pose[2] * 200.0
-            row = (127 + 120 * np.sin((self._x + phase) / 20.0)).astype(np.uint8)
-            color = np.repeat(np.repeat(row[None, :, None], 240, 0), 3, 2)
-            depth = np.full((240, 240), 1500, np.uint16) + row.astype(np.uint16)
-            return CameraFrame(color, depth, time.time_ns(), self.intrinsics)
-
-    drive = KDrive()
-    return KCamera(drive), drive, None
+    cam, drive, w = build_sim(world, seed=seed)
+    return tolerate_close_errors(cam), drive, w
 
 
 @pytest.fixture(scope="session")

@@ -42,6 +42,16 @@ def status(robot_id: str, request: Request) -> dict[str, Any] | None:
     return s.recorder.status(check_robot_id(robot_id))
 
 
+@router.get("/{robot_id}/sessions")
+def recent_sessions(robot_id: str, request: Request, limit: int = 10) -> list[dict[str, Any]]:
+    """The robot's latest sessions from the catalog, newest first (the Drive page's list)."""
+    from server.catalog import sessions as catalog_sessions
+
+    s = services_of(request)
+    rows = catalog_sessions.list_sessions(s.catalog, robot_id=check_robot_id(robot_id), limit=max(1, min(limit, 100)))
+    return [r.to_dict() for r in rows]
+
+
 @router.post("/{robot_id}/start")
 async def start(robot_id: str, body: StartRequest, request: Request) -> dict[str, Any]:
     """Start recording ``robot_id``; 409 if it already records."""
@@ -54,14 +64,14 @@ async def start(robot_id: str, body: StartRequest, request: Request) -> dict[str
     metadata = {
         "operator": body.operator,
         "notes": body.notes,
-        "world": str(world.get("name", world.get("preset", ""))) if isinstance(world, dict) else "",
+        "world": str(world.get("preset", "")) if isinstance(world, dict) else "",
         "seed": str(world.get("seed", "")) if isinstance(world, dict) else "",
         "software_version": request.app.version,
         "host": platform.node(),
     }
     try:
         sid = await asyncio.to_thread(s.recorder.start, robot_id, metadata)
-    except (ValueError, RuntimeError) as exc:
+    except RuntimeError as exc:  # AlreadyRecording and other RecordingErrors
         raise HTTPException(409, str(exc)) from None
     return {"session_id": sid, "status": s.recorder.status(robot_id)}
 
@@ -71,6 +81,9 @@ async def stop(robot_id: str, request: Request) -> dict[str, Any]:
     """Stop recording ``robot_id`` and return the final summary; 404 if it was not recording."""
     s = _recorder(request)
     robot_id = check_robot_id(robot_id)
-    if s.recorder.status(robot_id) is None:
-        raise HTTPException(404, f"{robot_id} is not recording")
-    return await asyncio.to_thread(s.recorder.stop, robot_id)
+    from server.recording import NotRecording
+
+    try:
+        return await asyncio.to_thread(s.recorder.stop, robot_id)
+    except NotRecording as exc:
+        raise HTTPException(404, str(exc)) from None
