@@ -184,3 +184,32 @@ def test_plain_tcp_is_not_accepted(net: Net) -> None:
     _set(conf, "connect/endpoints", [net.endpoint.replace("tls/", "tcp/")])
     with pytest.raises(zenoh.ZError):
         net._open(conf)
+
+
+def _load_healthcheck():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("healthcheck_agent", CONF.parent / "healthcheck_agent.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_presence_reaches_server_and_agent_health_check(net: Net) -> None:
+    server, agent = net.client("server"), net.client("agent")
+    seen = threading.Event()
+    sub = server.liveliness().declare_subscriber("steerlab/*/alive", lambda s: seen.set(), history=True)
+    token = agent.liveliness().declare_token("steerlab/r1/alive")
+    assert seen.wait(3.0), "the server never saw the agent's liveliness token"
+    hc = _load_healthcheck()
+
+    def agent_conf() -> "zenoh.Config":
+        conf = zenoh.Config.from_file(str(CONF / "agent.json5"))
+        _set(conf, "connect/endpoints", [net.endpoint])
+        _set(conf, "transport/link/tls/root_ca_certificate", str(net.pki["ca"]))
+        return conf
+
+    assert hc.agent_alive("r1", agent_conf(), 2.0)
+    assert not hc.agent_alive("r2", agent_conf(), 0.5)
+    token.undeclare()
+    sub.undeclare()
