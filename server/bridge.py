@@ -221,6 +221,7 @@ class ZenohBridge:
         if now - self._last_error_log > 5.0:
             self._last_error_log = now
             log.warning("dropped undecodable %s on %s: %s (%d so far)", kind, key, exc, self.decode_errors)
+        self._notify()
 
     def _on_frames(self, sample: Any) -> None:
         key = str(sample.key_expr)
@@ -292,8 +293,9 @@ class ZenohBridge:
             self._changed.notify_all()
 
     def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
-        """Block (any thread but the event loop's) until ``predicate()`` holds after a robot
-        joins, leaves or reports state; return whether it did within ``timeout`` seconds."""
+        """Block (any thread but the event loop's) until ``predicate()`` holds, re-checked when
+        a robot joins, leaves or reports state and on decode errors; return whether it did
+        within ``timeout`` seconds."""
         with self._changed:
             return self._changed.wait_for(predicate, timeout)
 

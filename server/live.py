@@ -13,7 +13,9 @@ Wire format of one binary WebSocket message::
     u32 little-endian header length | header JSON (UTF-8) | color JPEG | depth JPEG
 
 The header holds ``seq``, ``capture_ns``, ``received_ns``, ``sent_ns``, ``applied`` and the
-byte lengths ``color_len`` and ``depth_len``.
+byte lengths ``color_len`` and ``depth_len``. The viewer answers each frame it has shown with
+a text message ``{"ack": seq}``; the server keeps at most :data:`IN_FLIGHT` frames unanswered,
+because TCP and browser buffers would otherwise hold a queue of old frames.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from robot_agent.protocol import Frameset
 
 _U32 = struct.Struct("<I")
 DEPTH_JPEG_QUALITY = 80
+IN_FLIGHT = 2
 
 
 def colorized_depth_jpeg(depth_png: bytes, quality: int = DEPTH_JPEG_QUALITY) -> bytes:
@@ -90,22 +93,29 @@ def unpack_frame(msg: bytes) -> tuple[dict[str, Any], bytes, bytes]:
 
 
 async def stream_latest(slot: Any, robot_id: str, depth: DepthCache, send: Any, want_depth: bool = True,
-                        stats: dict[str, int] | None = None) -> None:
+                        stats: dict[str, int] | None = None, credits: asyncio.Semaphore | None = None) -> None:
     """Send the newest frame of ``slot`` each time it changes, until ``send`` fails.
 
-    ``send`` is an async callable taking bytes. ``stats`` (optional) counts frames sent and
+    ``send`` is an async callable taking bytes. ``credits`` is flow control: one is taken
+    per frame sent and the viewer gives it back when it has shown the frame, so at most that
+    many frames are ever in flight (in TCP buffers, in the browser) and a slow viewer always
+    gets the newest frame rather than a backlog. ``stats`` (optional) counts frames sent and
     frames skipped because a newer one replaced them while we were busy.
     """
     ev = slot.register()
     last_version = 0
     try:
         while True:
+            if credits is not None:
+                await credits.acquire()
             version, fs, received_ns = slot.get()
             if fs is None or version == last_version:
                 ev.clear()
                 # Re-check after clearing, so a put between get() and clear() is not lost.
                 if slot.get()[0] == last_version:
                     await ev.wait()
+                if credits is not None:
+                    credits.release()  # nothing was sent: give the credit back
                 continue
             if stats is not None:
                 skipped = version - last_version - 1 if last_version else 0

@@ -11,7 +11,7 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
-from server.live import stream_latest
+from server.live import IN_FLIGHT, stream_latest
 from server.routes import check_robot_id, services_of
 
 router = APIRouter(prefix="/api/live", tags=["live"])
@@ -31,8 +31,12 @@ def latest_color(robot_id: str, request: Request) -> Response:
 
 
 @ws_router.websocket("/ws/live/{robot_id}")
-async def live_socket(ws: WebSocket, robot_id: str, depth: int = 1) -> None:
-    """Stream the robot's newest frames to one viewer until it disconnects."""
+async def live_socket(ws: WebSocket, robot_id: str, depth: int = 1, flow: int = 1) -> None:
+    """Stream the robot's newest frames to one viewer until it disconnects.
+
+    The viewer acknowledges each frame it has shown (``{"ack": seq}``); with ``flow=0`` the
+    server sends without waiting for acks (for simple scripts that read continuously).
+    """
     services: Any = getattr(ws.app.state, "services", None)
     try:
         check_robot_id(robot_id)
@@ -45,13 +49,20 @@ async def live_socket(ws: WebSocket, robot_id: str, depth: int = 1) -> None:
     await ws.accept()
     robot = services.bridge.robot(robot_id)
     services.live_viewers[robot_id] = services.live_viewers.get(robot_id, 0) + 1
-    sender = asyncio.create_task(stream_latest(robot.latest, robot_id, services.depth, ws.send_bytes, bool(depth)))
+    credits = asyncio.BoundedSemaphore(IN_FLIGHT) if flow else None
+    sender = asyncio.create_task(
+        stream_latest(robot.latest, robot_id, services.depth, ws.send_bytes, bool(depth), credits=credits))
     try:
-        # The browser sends nothing we need; receiving is how we notice it left.
         while True:
             msg = await ws.receive()
             if msg.get("type") == "websocket.disconnect":
                 break
+            # Any text message is an ack of one shown frame; extra acks grant nothing.
+            if credits is not None and msg.get("text") is not None:
+                try:
+                    credits.release()
+                except ValueError:
+                    pass
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:

@@ -1,6 +1,7 @@
 // Live frames from /ws/live/<robot>: decode color and depth off the main thread
 // (createImageBitmap) and draw them on canvases. Like the server, the browser keeps only the
-// newest frame: while one is decoding, later arrivals replace each other in a one-slot mailbox.
+// newest frame: while one is decoding, later arrivals replace each other in a one-slot mailbox,
+// and each frame is acknowledged once shown (or replaced) so the server never runs ahead.
 import { wsURL, nowMs } from './api.js';
 
 const G2G_KEEP = 2000;
@@ -26,7 +27,7 @@ export class LiveView {
     const ws = new WebSocket(wsURL(`/ws/live/${encodeURIComponent(this.robotId)}`));
     ws.binaryType = 'arraybuffer';
     ws.onmessage = (ev) => {
-      if (this.pending) this.stats.skipped += 1;
+      if (this.pending) { this.stats.skipped += 1; this.ack(null); }
       this.pending = ev.data;
       this.pump();
     };
@@ -84,7 +85,14 @@ export class LiveView {
     this.times.push(shown);
     while (this.times.length && shown - this.times[0] > 2000) this.times.shift();
     s.fps = this.times.length > 1 ? (this.times.length - 1) / ((shown - this.times[0]) / 1000) : 0;
+    this.ack(header.seq);
     this.onFrame(header, s);
+  }
+
+  // Flow control: tell the server a frame was shown (or replaced unseen), so that it sends
+  // the next one. It keeps at most two frames in flight, never a backlog.
+  ack(seq) {
+    if (this.ws && this.ws.readyState === WebSocket.OPEN) this.ws.send(JSON.stringify({ ack: seq }));
   }
 
   close() {

@@ -1,0 +1,136 @@
+"""The REST API, live frames and the system graph, against the real agent on the sim."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any, Callable
+
+import httpx
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from robot_agent.codec import decode_color
+from server.live import unpack_frame
+
+
+@pytest.fixture
+def rig(live_server: Any, start_agent: Callable[..., Any]) -> Any:
+    start_agent("sim1")
+    bridge = live_server.services.bridge
+    assert bridge.wait_for(lambda: (r := bridge.robot("sim1", create=False)) is not None and r.state is not None, 15)
+    return live_server
+
+
+def test_health_robots_and_openapi(rig: Any) -> None:
+    with httpx.Client(base_url=rig.url, timeout=5) as http:
+        h = http.get("/api/health").json()
+        assert h["ok"] and h["zenoh"]["open"] and h["robots"] == 1 and h["recording"]
+        robots = http.get("/api/robots").json()
+        assert [r["robot_id"] for r in robots] == ["sim1"]
+        r = robots[0]
+        assert r["alive"] and r["state"]["robot_id"] == "sim1" and r["state"]["pose"] is not None
+        assert http.get("/api/robots/sim1").json()["robot_id"] == "sim1"
+        assert http.get("/api/robots/nobody").status_code == 404
+        assert http.get("/api/robots/bad%20id").status_code == 422
+        paths = http.get("/openapi.json").json()["paths"]
+        for p in ("/api/robots", "/api/system", "/api/recording/{robot_id}/start", "/api/control/{robot_id}/estop"):
+            assert p in paths
+        assert http.get("/docs").status_code == 200
+        page = http.get("/")
+        assert page.status_code == 200 and "/js/app.js" in page.text
+
+
+def test_live_socket_sends_newest_frames(rig: Any) -> None:
+    url = rig.url.replace("http://", "ws://") + "/ws/live/sim1?flow=0"
+    with connect(url, open_timeout=5, max_size=None) as ws:
+        frames = [unpack_frame(ws.recv(timeout=5)) for _ in range(4)]
+    seqs = [h["seq"] for h, _, _ in frames]
+    assert seqs == sorted(seqs) and len(set(seqs)) == 4
+    header, color, depth = frames[-1]
+    assert header["capture_ns"] <= header["received_ns"] <= header["sent_ns"]
+    assert color[:2] == b"\xff\xd8" and depth[:2] == b"\xff\xd8"
+    img = decode_color(color)
+    assert img.shape == (240, 240, 3) and img.std() > 1  # a rendered scene, not a blank
+    assert decode_color(depth).shape == (240, 240, 3)
+    assert rig.services.live_viewers["sim1"] in (0, 1)
+
+
+def test_slow_viewer_gets_latest_not_a_backlog(rig: Any) -> None:
+    """A viewer that stops reading for a while then resumes sees a fresh frame, not old ones."""
+    url = rig.url.replace("http://", "ws://") + "/ws/live/sim1?depth=0"
+    with connect(url, open_timeout=5, max_size=None) as ws:
+        first = unpack_frame(ws.recv(timeout=5))[0]
+        ws.send('{"ack": %d}' % first["seq"])
+        # Stand still for ~20 frame periods, measured by the robot's own frame counter.
+        robot = rig.services.bridge.robot("sim1")
+        start = robot.frames
+        done = threading.Event()
+        rig.services.bridge.add_frame_listener(lambda *_: done.set() if robot.frames >= start + 20 else None)
+        assert done.wait(10)
+        newest = robot.latest.get()[1].seq
+        # At most IN_FLIGHT (2) frames were in flight; the one after them is current.
+        seqs = []
+        for _ in range(3):
+            seqs.append(unpack_frame(ws.recv(timeout=5))[0]["seq"])
+            ws.send('{"ack": %d}' % seqs[-1])
+    assert seqs[-1] >= newest
+    assert seqs[-1] - first["seq"] >= 20
+    assert len(seqs) == 3
+
+
+def test_system_graph_counts_rates_and_decode_errors(rig: Any, zenoh_endpoint: str) -> None:
+    from robot_agent.zenoh_config import connector
+
+    bridge = rig.services.bridge
+    rogue = connector(zenoh_endpoint).open()
+    try:
+        topo = rig.services.topology
+        rogue.put("steerlab/sim1/frames", b"not a frameset")
+        rogue.put("steerlab/sim1/state", b"STL\x01\x03{bad json")
+        # Both garbage messages are counted; the bridge logs and carries on.
+        assert bridge.wait_for(lambda: bridge.decode_errors >= 2, 5)
+        assert bridge.decode_errors == 2
+    finally:
+        rogue.close()
+    with httpx.Client(base_url=rig.url, timeout=5) as http:
+        data = http.get("/api/system").json()
+    assert {n["id"] for n in data["nodes"]} == {"server", "sim1"}
+    edges = {e["key"]: e for e in data["edges"]}
+    frames = edges["steerlab/sim1/frames"]
+    assert frames["source"] == "sim1" and frames["target"] == "server"
+    assert frames["rate_hz"] > 5 and frames["bandwidth_bps"] > 1e5 and frames["decode_errors"] == 1
+    assert edges["steerlab/sim1/state"]["decode_errors"] == 1
+    assert frames["drops"] == topo.drops("steerlab/sim1/frames", "sim1")
+    # The robot still streams after the garbage.
+    n = bridge.robot("sim1").frames
+    assert bridge.wait_for(lambda: bridge.robot("sim1").frames > n + 2, 5)
+
+
+def test_record_start_status_stop_listed(rig: Any) -> None:
+    with httpx.Client(base_url=rig.url, timeout=10) as http:
+        assert http.get("/api/recording/sim1").json() is None
+        started = http.post("/api/recording/sim1/start", json={"operator": "alice"}).json()
+        sid = started["session_id"]
+        assert http.post("/api/recording/sim1/start", json={}).status_code == 409
+        bridge = rig.services.bridge
+        n = bridge.robot("sim1").frames
+        assert bridge.wait_for(lambda: bridge.robot("sim1").frames >= n + 10, 10)
+        st = http.get("/api/recording/sim1").json()
+        assert st["session_id"] == sid and st["elapsed_s"] > 0
+        summary = http.post("/api/recording/sim1/stop").json()
+        assert http.post("/api/recording/sim1/stop").status_code == 404
+        listed = http.get("/api/recording/sim1/sessions").json()
+    assert listed[0]["id"] == sid and listed[0]["status"] != "recording"
+    assert listed[0]["frames"] >= 5 and listed[0]["operator"] == "alice"
+    assert (rig.services.paths.root / listed[0]["path"]).stat().st_size > 1000
+    assert summary is not None
+
+
+def test_estop_over_rest_without_a_lease(rig: Any) -> None:
+    with httpx.Client(base_url=rig.url, timeout=5) as http:
+        ctl = http.post("/api/control/sim1/estop").json()
+    assert ctl["going"] is False and ctl["stop_reason"] == "estop"
+    bridge = rig.services.bridge
+    assert bridge.wait_for(lambda: bridge.robot("sim1").state.stop_reason == "stop_command", 3)
+    assert np.isfinite(bridge.robot("sim1").state.pose[2])
