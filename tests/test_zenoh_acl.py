@@ -213,3 +213,112 @@ def test_presence_reaches_server_and_agent_health_check(net: Net) -> None:
     assert not hc.agent_alive("r2", agent_conf(), 0.5)
     token.undeclare()
     sub.undeclare()
+
+
+@pytest.mark.skipif(__import__("shutil").which("openssl") is None, reason="openssl CLI not installed")
+def test_make_certs_script_output_works_with_the_committed_configs(tmp_path: Path) -> None:
+    import subprocess
+
+    out = tmp_path / "secrets"
+    subprocess.run(["sh", str(CONF.parent / "make-certs.sh")], check=True, capture_output=True,
+                   env={"PATH": "/usr/bin:/bin:/usr/local/bin", "STEERLAB_SECRETS_DIR": str(out)})
+    assert "CHANGE-ME" not in (out / "server.json5").read_text()
+    net = Net(tmp_path)
+    net.pki = {"ca": out / "tls/ca.pem", "cert": out / "tls/router.pem", "key": out / "tls/router-key.pem"}
+    try:
+        router = zenoh.Config.from_file(str(CONF / "router.json5"))
+        for key, value in (("listen/endpoints", [net.endpoint]), ("transport/link/tls/root_ca_certificate", str(net.pki["ca"])),
+                           ("transport/link/tls/listen_certificate", str(net.pki["cert"])),
+                           ("transport/link/tls/listen_private_key", str(net.pki["key"])),
+                           ("transport/auth/usrpwd/dictionary_file", str(out / "credentials.txt"))):
+            _set(router, key, value)
+        net._open(router)
+        clients = []
+        for role in ("server", "agent"):
+            conf = zenoh.Config.from_file(str(out / f"{role}.json5"))
+            _set(conf, "connect/endpoints", [net.endpoint])
+            _set(conf, "transport/link/tls/root_ca_certificate", str(net.pki["ca"]))
+            clients.append(net._open(conf))
+        inbox = Inbox(clients[1], CMD)
+        _deliver(clients[0], CMD, inbox, b"hello")
+        with pytest.raises(zenoh.ZError):  # the example passwords no longer open the door
+            net.client("server")
+    finally:
+        net.close()
+
+
+# ------------------------------------------------------------------------------ deployment files
+# No Docker engine runs here: docker-compose.yml is checked as data (structure, health checks,
+# profiles, mounts) and its commands against the real CLI's options. Images are not built.
+
+ROOT = CONF.parent.parent
+
+
+def _compose() -> dict:
+    yaml = pytest.importorskip("yaml")
+    return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+
+
+def _flags(cmd) -> set[str]:
+    return {o for p in cmd.params for o in (*p.opts, *p.secondary_opts)}
+
+
+def test_compose_services_healthchecks_and_profiles() -> None:
+    doc = _compose()
+    services = doc["services"]
+    assert set(services) == {"zenohd", "server", "agent-sim", "agent-robot"}
+    assert services["zenohd"]["image"].startswith("eclipse/zenoh:")
+    for name, svc in services.items():
+        hc = svc["healthcheck"]
+        assert hc["test"][0] == "CMD" and len(hc["test"]) > 1, name
+        assert {"interval", "timeout", "retries"} <= set(hc), name
+    assert [n for n, s in services.items() if "profiles" in s] == ["agent-robot"]
+    assert services["agent-robot"]["profiles"] == ["robot"]
+    assert any(d.endswith(":/dev/arduino") for d in services["agent-robot"]["devices"])
+    assert list(doc["volumes"]) == ["steerlab-data"]
+    assert "steerlab-data:/data" in services["server"]["volumes"]
+    for name in ("server", "agent-sim"):
+        assert services[name]["depends_on"]["zenohd"]["condition"] == "service_healthy"
+    # The UI is not published beyond loopback; the router speaks TLS only.
+    assert services["server"]["ports"] == ["127.0.0.1:8000:8000"]
+    router = zenoh.Config.from_file(str(CONF / "router.json5"))
+    assert json.loads(router.get_json("transport/link/protocols")) == ["tls"]
+
+
+def test_compose_mounts_and_dockerfiles_exist() -> None:
+    services = _compose()["services"]
+    generated = {"docker/secrets"}  # written by docker/make-certs.sh
+    for name, svc in services.items():
+        for vol in svc.get("volumes", []):
+            src = vol.split(":")[0]
+            if src.startswith("./"):
+                rel = src[2:]
+                assert (ROOT / rel).exists() or any(rel.startswith(g) for g in generated), (name, src)
+        build = svc.get("build")
+        if build:
+            text = (ROOT / build["dockerfile"]).read_text()
+            assert "python:3.11-slim" in text.replace("${PYTHON_VERSION}", "3.11")
+    agent_df = (ROOT / "docker/agent.Dockerfile").read_text()
+    # A FROM line can only use an ARG declared before the first FROM.
+    assert agent_df.index("ARG TARGETARCH") < agent_df.index("FROM ")
+    assert "FROM realsense-${TARGETARCH}" in agent_df
+
+
+def test_compose_commands_use_real_cli_options() -> None:
+    from robot_agent.cli import agent
+    from robot_agent.hardware.base import CAMERAS, DRIVES
+
+    pytest.importorskip("uvicorn")
+    from server.cli_serve import serve
+
+    import robot_agent.backends.realsense  # noqa: F401  (registers "realsense")
+    import robot_agent.backends.serial_drive  # noqa: F401  (registers "serial")
+
+    services = _compose()["services"]
+    for name, cmd in (("server", serve), ("agent-sim", agent), ("agent-robot", agent)):
+        argv = services[name]["command"]
+        assert argv[:2] == ["steerlab", cmd.name or argv[1]]
+        unknown = {a for a in argv[2:] if a.startswith("--")} - _flags(cmd)
+        assert not unknown, (name, unknown)
+    robot = services["agent-robot"]["command"]
+    assert robot[robot.index("--camera") + 1] in CAMERAS and robot[robot.index("--drive") + 1] in DRIVES
