@@ -166,7 +166,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         state.update(ckpt["state"])
     net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
 
-    steps_per_epoch = len(D.epoch_batches(ds.splits["train"], cfg.batch_train, cfg.seed, 0, True, rank, world))
+    # batch_train is the global batch: each of the world ranks takes batch_train / world of it, so
+    # N processes step through the same samples per step as one process does.
+    per_rank = max(1, cfg.batch_train // world)
+    steps_per_epoch = len(D.epoch_batches(ds.splits["train"], per_rank, cfg.seed, 0, True, rank, world))
     total_steps = cfg.epochs * steps_per_epoch
     log.emit({"type": "start", "run_dir": str(run_dir), "resumed_at": state["global_step"], "epochs": cfg.epochs,
               "steps_per_epoch": steps_per_epoch, "params": count_params(model), "world_size": world, **dev.describe(),
@@ -186,7 +189,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
     net.train()
     while state["epoch"] < cfg.epochs and not stopping:
         epoch = state["epoch"]
-        batches = D.epoch_batches(ds.splits["train"], cfg.batch_train, cfg.seed, epoch, True, rank, world)
+        batches = D.epoch_batches(ds.splits["train"], per_rank, cfg.seed, epoch, True, rank, world)
         loss_sum, n_seen, data_s, comp_s = 0.0, 0, 0.0, 0.0
         t0 = time.perf_counter()
         for batch in D.iterate(ds, batches[state["step_in_epoch"]:], cfg.num_workers):

@@ -40,6 +40,7 @@ class NewRun(BaseModel):
     device: str = "auto"
     amp: Literal["auto", "bf16", "fp16", "off"] = "auto"
     after: list[Literal["eval", "report", "export"]] = ["eval", "report"]
+    timing_runs: int = Field(50, ge=1, le=10_000)  # timed inference passes during eval
 
 
 def _submit(request: Request, kind: str, args: dict[str, Any], run_id: str) -> dict[str, Any]:
@@ -69,14 +70,14 @@ def list_runs(request: Request) -> list[dict[str, Any]]:
 @router.post("", status_code=201)
 def create_run(request: Request, body: NewRun) -> dict[str, Any]:
     s = services_of(request)
-    cfg = body.model_dump(exclude={"dataset_id", "after"})
+    cfg = body.model_dump(exclude={"dataset_id", "after", "timing_runs"})
     try:
         run = service.create_run(s.catalog, s.paths, body.dataset_id, **cfg)
     except FileNotFoundError as exc:
         raise HTTPException(404, str(exc)) from None
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
-    job = _submit(request, "train", {"run_id": run["id"], "after": list(body.after)}, run["id"])
+    job = _submit(request, "train", {"run_id": run["id"], "after": list(body.after), "timing_runs": body.timing_runs}, run["id"])
     R.update_run(s.catalog, run["id"], status="queued")
     return {"run": R.get_run(s.catalog, run["id"]), "job": job}
 

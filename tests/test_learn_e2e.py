@@ -1,0 +1,149 @@
+"""End to end on a tiny dataset: CLI train/eval/report/export, export parity, and the HTTP API
+(runs queued as real job processes, progress over polling and WebSocket, reports, compare)."""
+
+import json
+import re
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+
+from server.catalog import Catalog
+from server.catalog import runs as R
+from server.jobs import JobQueue
+from server.learn import cli
+from server.learn.fixtures import make_synthetic_dataset
+from server.settings import DataDir, Settings
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> DataDir:
+    paths = DataDir(tmp_path_factory.mktemp("e2e") / "data").ensure()
+    make_synthetic_dataset(paths.datasets / "tiny", n=20, seed=4)
+    return paths
+
+
+@pytest.mark.parametrize("command", [cli.train, cli.eval_, cli.report, cli.export])
+def test_help(command) -> None:
+    res = CliRunner().invoke(command, ["--help"])
+    assert res.exit_code == 0 and "Usage" in res.output
+
+
+def test_cli_train_eval_report_export_and_parity(data: DataDir) -> None:
+    runner = CliRunner()
+    args = ["--data-dir", str(data.root)]
+    runs = []
+    for model in ("netconemb", "netgated"):
+        res = runner.invoke(cli.train, ["--dataset", "tiny", "--model", model, "--preset", "tiny", "--epochs", "2", "--lr", "1e-3",
+                                        "--amp", "off", *args])
+        assert res.exit_code == 0, res.output
+        runs.append(res.output.strip().splitlines()[-1])
+        assert "epoch 2: train" in res.output and "data" in res.output
+    res = runner.invoke(cli.eval_, [runs[1], "--timing-runs", "3", *args])
+    assert res.exit_code == 0, res.output
+    assert "Color images" in res.output and "Depth images" in res.output
+    m = json.loads((data.runs / runs[1] / "metrics.json").read_text())
+    assert m["inference"]["runs"] == 3 and m["inference"]["median_ms"] > 0 and m["test_gates"]
+    assert sum(map(sum, m["confusion"]["counts"])) == m["dataset"]["test_n"]
+    catalog = Catalog(data.catalog)
+    assert R.get_run(catalog, runs[1])["status"] == "evaluated"
+    assert R.get_run(catalog, runs[0])["status"] == "trained"
+    assert runner.invoke(cli.eval_, [runs[0], "--timing-runs", "3", *args]).exit_code == 0
+
+    res = runner.invoke(cli.report, [runs[1], *args])
+    assert res.exit_code == 0, res.output
+    html = (data.runs / runs[1] / "report.html").read_text()
+    assert html.count("<svg") >= 5  # loss, gates, scatter, residuals, confusion
+    assert not re.search(r'(src|href)\s*=\s*["\']?(https?:|//)', html)  # self-contained
+    res = runner.invoke(cli.report, [*runs, "--compare", *args])
+    assert res.exit_code == 0, res.output
+    cmp = json.loads(Path(res.output.strip().replace(".html", ".json")).read_text())
+    assert len(cmp["table2"]["rows"]) == 2 and len(cmp["table3"]["rows"]) == 4
+
+    res = runner.invoke(cli.export, [runs[1], *args])
+    assert res.exit_code == 0, res.output
+    check_parity(data, runs[1])
+
+
+def check_parity(data: DataDir, run_id: str) -> None:
+    """ONNX and TorchScript on raw dataset frames == checkpoint + Normalizer (independent of export's own check)."""
+    import onnxruntime as ort
+    import torch
+
+    from server.learn import data as D
+    from server.learn.device import choose_device
+    from server.learn.evaluate import predict
+    from server.learn.train import load_checkpoint
+
+    folder = data.runs / run_id
+    model, ckpt = load_checkpoint(folder / "best.pt")
+    ds = D.open_dataset(ckpt["dataset"]["path"])
+    idx = ds.splits["test"]
+    ref, ref_gates = predict(model, ds, idx, choose_device("cpu", "off"))
+    rgb = np.ascontiguousarray(ds.color[idx])
+    depth = ds.depth[idx].astype(np.float32)
+    sess = ort.InferenceSession(str(folder / "export" / "model.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == ["rgb", "depth"]
+    omega, gates = sess.run(None, {"rgb": rgb, "depth": depth})
+    np.testing.assert_allclose(omega, ref, atol=1e-5)
+    np.testing.assert_allclose(gates, ref_gates, atol=1e-5)
+    ts = torch.jit.load(str(folder / "export" / "model.ts"))
+    t_omega, _ = ts(torch.from_numpy(rgb), torch.from_numpy(depth))
+    np.testing.assert_allclose(t_omega.detach().numpy(), ref, atol=1e-5)
+    card = json.loads((folder / "export" / "model_card.json").read_text())
+    assert card["dataset"]["hash"] == ds.hash and card["metrics"]["both"]["mae"] > 0 and card["parity"]["ok"]
+    assert "## Interface" in (folder / "export" / "model_card.md").read_text()
+
+
+def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
+    from server.routes import jobs as jobs_routes
+    from server.routes import runs as runs_routes
+
+    catalog = Catalog(data.catalog)
+    queue = JobQueue(catalog, data, poll_s=0.2)
+    app = FastAPI()
+    for mod in (runs_routes, jobs_routes):
+        app.include_router(mod.router)
+    app.include_router(runs_routes.ws_router)
+    app.state.services = SimpleNamespace(settings=Settings(data_dir=data.root), paths=data, catalog=catalog, jobs=queue)
+    queue.start()
+    try:
+        with TestClient(app) as client:
+            assert client.post("/api/runs", json={"dataset_id": "nope"}).status_code == 404
+            assert client.post("/api/runs", json={"dataset_id": "tiny", "model": "resnet"}).status_code == 422
+            r = client.post("/api/runs", json={"dataset_id": "tiny", "model": "netgated", "preset": "tiny", "epochs": 2, "lr": 1e-3,
+                                               "amp": "off", "after": ["eval", "report"], "timing_runs": 3})
+            assert r.status_code == 201, r.text
+            run_id, job_id = r.json()["run"]["id"], r.json()["job"]["id"]
+            assert client.post(f"/api/runs/{run_id}/eval").status_code == 409  # busy
+            with client.websocket_connect(f"/ws/runs/{run_id}/progress") as ws:
+                first = ws.receive_json()
+                assert first["events"][0]["type"] == "start"
+            job = queue.wait(job_id, timeout=60)
+            assert job["status"] == "done", job["error"]
+            p = client.get(f"/api/runs/{run_id}/progress").json()
+            kinds = [e["type"] for e in p["events"]]
+            assert kinds[0] == "start" and kinds.count("epoch") == 2 and kinds[-1] == "end"
+            assert client.get(f"/api/runs/{run_id}/progress", params={"offset": p["offset"]}).json()["events"] == []
+            run = client.get(f"/api/runs/{run_id}").json()
+            assert run["status"] == "evaluated" and run["metrics_full"]["modes"]["both"]["n"] == 4
+            assert "plots/scatter.svg" in run["files"] and run["jobs"][0]["id"] == job_id
+            svg = client.get(f"/api/runs/{run_id}/files/plots/scatter.svg")
+            assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
+            assert client.get(f"/api/runs/{run_id}/files/../../catalog.db").status_code == 404
+            assert "<svg" in client.get(f"/api/runs/{run_id}/report.html").text
+            assert client.get("/api/runs").json()[0]["id"] == run_id
+            cmp = client.get("/api/runs/compare", params={"ids": run_id}).json()
+            assert cmp["table2"]["rows"][0][0].startswith("netgated")
+            assert "Table 3" in client.get("/api/runs/compare.html", params={"ids": run_id}).text
+            assert client.get(f"/api/jobs/{job_id}").json()["status"] == "done"
+            assert isinstance(client.get(f"/api/jobs/{job_id}/log").text, str)
+            assert client.get("/api/runs/nope").status_code == 404
+            assert client.post(f"/api/runs/{run_id}/cancel").json() == {"cancelled": []}
+    finally:
+        queue.stop()
+        catalog.close()
