@@ -35,6 +35,7 @@ class FakeArduino(threading.Thread):
         self.got = threading.Condition()
         self.drop_acks = False
         self.steps_per_m = 0
+        self.max_steps_s = 0
         self.watchdog_ms = 300
         self.speed = [0, 0]
         self.pos = [0, 0]
@@ -78,13 +79,13 @@ class FakeArduino(threading.Thread):
         if f[0] == "P":
             reply = f"A {seq} steerlab 1"
         elif f[0] == "C":
-            self.steps_per_m, _, _, self.watchdog_ms = map(int, f[1:5])
+            self.steps_per_m, self.max_steps_s, _, self.watchdog_ms = map(int, f[1:5])
             reply = f"A {seq}"
         elif f[0] == "V":
             if not self.steps_per_m:
                 self.send(f"E {seq} UNCONFIGURED")
                 return
-            if abs(int(f[1])) > 2000:
+            if max(abs(int(v)) for v in f[1:3]) * self.steps_per_m / 1000 > self.max_steps_s:
                 self.send(f"E {seq} RANGE")
                 return
             self.last_feed, self.tripped = time.monotonic(), False
