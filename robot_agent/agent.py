@@ -141,7 +141,6 @@ class Agent:
         import zenoh
 
         self._wall0_ns = time.time_ns()
-        self.camera.start()
         self.drive.start()
         self.drive.stop()
         self._session = self.zenoh_settings.open()
@@ -188,7 +187,8 @@ class Agent:
                     pass
             self._session.close()
             self._session = None
-        self.camera.close()
+        if self._thread is None or not self._thread.is_alive():
+            self.camera.close()  # the loop thread closes it; this covers a loop that never ran
         self.drive.close()
 
     def run_forever(self, stop_event: threading.Event) -> None:
@@ -284,6 +284,8 @@ class Agent:
         next_wall = time.perf_counter()
         last_state_ns = -state_every_ns
         fps_t0, fps_n = time.perf_counter(), 0
+        # The camera lives on this thread: GL contexts (the sim) and many SDKs are thread-bound.
+        self.camera.start()
         self.started.set()
         try:
             while not self._stop.is_set():
@@ -306,6 +308,8 @@ class Agent:
                 self._stop_reason = "shutdown"
                 self.drive.stop()
             raise
+        finally:
+            self.camera.close()
 
     def _pace(self, next_wall: float, period: float) -> float:
         """Sleep until the next tick; count the ticks a slow tick made us miss as dropped frames."""

@@ -38,8 +38,9 @@ class Client:
             self.session.declare_subscriber(self.keys.frames, self._on_frame),
             self.session.declare_subscriber(self.keys.state, self._on_state),
         ]
+        # BLOCK, not the server's DROP: these tests are about the agent, not about a busy link.
         self.pub = self.session.declare_publisher(
-            self.keys.cmd, priority=zenoh.Priority.REAL_TIME, express=True, congestion_control=zenoh.CongestionControl.DROP
+            self.keys.cmd, priority=zenoh.Priority.REAL_TIME, express=True, congestion_control=zenoh.CongestionControl.BLOCK
         )
         self.seq = 0
 
