@@ -187,8 +187,11 @@ class ZenohBridge:
             return r
 
     def list_robots(self) -> list[Robot]:
+        """Robots that have shown themselves (token, state or frames), by id; a viewer
+        waiting on a robot id that never appeared does not make it a robot."""
         with self._lock:
-            return sorted(self.robots.values(), key=lambda r: r.robot_id)
+            seen = [r for r in self.robots.values() if r.alive or r.alive_since or r.state is not None or r.frames]
+            return sorted(seen, key=lambda r: r.robot_id)
 
     # -- outgoing ----------------------------------------------------------------------------
 
@@ -284,7 +287,8 @@ class ZenohBridge:
         alive = sample.kind == self._zenoh.SampleKind.PUT
         robot.alive = alive
         robot.last_seen = time.time()
-        robot.alive_since = robot.last_seen if alive else None
+        if alive:
+            robot.alive_since = robot.last_seen
         log.info("agent %s %s", robot_id, "joined" if alive else "left")
         self._notify()
 

@@ -24,10 +24,15 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def _uvicorn_server(app: Any, host: str, port: int, log_level: str = "info") -> Any:
+    import contextlib
+    import signal
+
     import uvicorn
 
     class _Server(uvicorn.Server):
-        """uvicorn.Server that signals when it is serving (startup done, socket bound)."""
+        """uvicorn.Server that signals when it is serving (startup done, socket bound), and
+        treats SIGINT/SIGTERM as "shut down cleanly" without re-raising them afterwards (uvicorn
+        re-raises, which turns a clean shutdown into a traceback or a kill by SIGTERM)."""
 
         def __init__(self, config: uvicorn.Config) -> None:
             super().__init__(config)
@@ -36,6 +41,24 @@ def _uvicorn_server(app: Any, host: str, port: int, log_level: str = "info") -> 
         async def startup(self, sockets: Any = None) -> None:
             await super().startup(sockets)
             self.ready.set()
+
+        @contextlib.contextmanager
+        def capture_signals(self) -> Any:
+            if threading.current_thread() is not threading.main_thread():
+                yield
+                return
+
+            def on_signal(sig: int, frame: Any) -> None:
+                # A second Ctrl-C skips waiting for open connections.
+                self.force_exit = self.should_exit
+                self.should_exit = True
+
+            previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                yield
+            finally:
+                for sig, handler in previous.items():
+                    signal.signal(sig, handler)
 
     # ws_ping keeps dead sockets from lingering; our own 0.5 s heartbeat does the safety part.
     return _Server(uvicorn.Config(app, host=host, port=port, log_level=log_level, lifespan="on",

@@ -15,6 +15,7 @@ export class ControlSocket {
     this.sentAt = new Map();
     this.closed = false;
     this.open = false;
+    window.__steerlabIntents = window.__steerlabIntents || [];
     this.connect();
   }
 
@@ -40,7 +41,11 @@ export class ControlSocket {
       case 'control': this.h.onControl?.(m); break;
       case 'state': this.h.onState?.(m.state, m); break;
       case 'pong': this.wsRttMs = nowMs() - m.t; break;
-      case 'sent': break;
+      case 'sent': {
+        const rec = window.__steerlabIntents.find((r) => r.cid === m.cid && r.robot === this.robotId);
+        if (rec) rec.seq = m.seq;
+        break;
+      }
       case 'ack': {
         const t0 = this.sentAt.get(m.cid);
         this.sentAt.delete(m.cid);
@@ -62,6 +67,11 @@ export class ControlSocket {
   intent(intent, extra = {}, t0 = nowMs()) {
     const cid = ++this.cid;
     this.sentAt.set(cid, t0);
+    // Intent log (client id, time of the input event, command seq once the server says):
+    // benchmarks join it with the agent's apply times.
+    const log = window.__steerlabIntents;
+    log.push({ cid, t0, intent, robot: this.robotId, seq: null });
+    if (log.length > 1000) log.splice(0, log.length - 1000);
     if (this.sentAt.size > 64) this.sentAt.delete(this.sentAt.keys().next().value);
     this.raw({ type: 'intent', intent, cid, ...extra });
     return cid;

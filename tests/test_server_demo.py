@@ -1,0 +1,51 @@
+"""``steerlab demo`` as a user runs it: one process, the URL printed, SIGTERM/SIGINT shut down cleanly."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import pytest
+
+from server.cli_serve import free_port
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_demo_starts_records_and_stops_cleanly(tmp_path: Path, zenoh_endpoint: str, sig: int) -> None:
+    port = free_port()
+    data = tmp_path / "data"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "server.cli", "demo", "--world", "empty_room", "--data-dir", str(data),
+         "--port", str(port), "--listen", zenoh_endpoint, "--log-level", "warning"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=Path(__file__).resolve().parents[1])
+    lines: list[str] = []
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:  # blocks until the demo prints; the pytest timeout guards it
+            lines.append(line)
+            if "open http" in line:
+                break
+        assert f"http://127.0.0.1:{port}/#/drive?robot=sim1" in "".join(lines), lines
+        base = f"http://127.0.0.1:{port}"
+        robots = httpx.get(f"{base}/api/robots", timeout=5).json()
+        assert robots and robots[0]["robot_id"] == "sim1" and robots[0]["alive"]
+        sid = httpx.post(f"{base}/api/recording/sim1/start", json={"operator": "t"}, timeout=10).json()["session_id"]
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=30)
+        lines.append(out)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    text = "".join(lines)
+    assert proc.returncode == 0, text
+    assert "stopped cleanly" in text and "Traceback" not in text, text
+    # The recording was closed by the shutdown, not left for crash recovery.
+    from server.catalog import Catalog
+    from server.catalog import sessions
+
+    row = sessions.get(Catalog(data / "catalog.db"), sid)
+    assert row is not None and row.status not in ("recording",), row
