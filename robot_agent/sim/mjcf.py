@@ -13,7 +13,7 @@ from robot_agent.sim.robot import BODY_BITS, FLOOR_BITS, robot_actuators_mjcf, r
 TIMESTEP = 1.0 / 300.0
 """Physics step (s): 10 substeps per 30 Hz frame; stable with the implicitfast integrator."""
 EXTENT = 10.0
-ZNEAR_M = 0.02
+ZNEAR_M = 0.01
 ZFAR_M = 40.0
 PERSON_RADIUS = 0.2
 PERSON_HEIGHT = 1.7

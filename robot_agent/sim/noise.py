@@ -62,18 +62,21 @@ class SensorNoise:
         return bank[oy:oy + self.h, ox:ox + self.w]
 
     def depth_mm(self, z: np.ndarray) -> np.ndarray:
-        """uint16 millimetres from ideal z-depth in metres (0 or inf = no return)."""
-        valid = (z >= MIN_DEPTH_M) & (z <= MAX_DEPTH_M)
+        """uint16 millimetres from ideal z-depth in metres (beyond 10 m = no return)."""
         if self.params.enabled:
+            z2 = z * z
+            noisy = z + (z2 * np.float32(self._k)) * self._window(self._normal)
+            p = z2 * np.float32(self.params.far_dropout / MAX_DEPTH_M**2) + np.float32(self.params.dropout)
+            valid = self._window(self._uniform) >= p
             if self.params.occlusion:
                 valid &= ~self._occluded(z)
-            z = z + (self._k * z * z) * self._window(self._normal)
-            p = self.params.dropout + self.params.far_dropout * (z * (1.0 / MAX_DEPTH_M)) ** 2
-            valid &= self._window(self._uniform) >= p
-            valid &= (z >= MIN_DEPTH_M) & (z <= MAX_DEPTH_M)
-        mm = np.rint(z * 1000.0)
-        mm[~valid] = 0
-        return mm.astype(np.uint16)
+            z = noisy
+        else:
+            valid = np.ones(z.shape, bool)
+        valid &= (z >= MIN_DEPTH_M) & (z <= MAX_DEPTH_M)
+        mm = (z * np.float32(1000.0) + np.float32(0.5)).astype(np.uint16)
+        mm *= valid
+        return mm
 
     def _occluded(self, z: np.ndarray) -> np.ndarray:
         """Pixels hidden from the right-hand imager by something nearer to their right.
@@ -82,8 +85,7 @@ class SensorNoise:
         some pixel further right lands further left, i.e. if the running minimum of
         (u' - d(u')) over u' > u is below u - d(u).
         """
-        zz = np.where(z > MIN_DEPTH_M / 2, z, np.inf)
-        x_other = self._cols - self._fb_px / zz
+        x_other = self._cols - np.float32(self._fb_px) / z
         right_min = np.minimum.accumulate(x_other[:, ::-1], axis=1)[:, ::-1]
         hidden = np.zeros_like(z, dtype=bool)
         hidden[:, :-1] = right_min[:, 1:] < x_other[:, :-1] - 0.5

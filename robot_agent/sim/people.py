@@ -45,6 +45,8 @@ class Crowd:
 
     def plan(self, robot_xy: np.ndarray, dt: float) -> None:
         """Choose every person's velocity for the next ``dt`` seconds."""
+        self._rel = self.pos[None, :, :] - self.pos[:, None, :]
+        self._dist = np.hypot(self._rel[..., 0], self._rel[..., 1])
         for i, spec in enumerate(self.specs):
             self.vel[i] = 0.0
             if self.wait[i] > 0:
@@ -83,14 +85,12 @@ class Crowd:
 
     def _person_ahead(self, i: int, heading: np.ndarray) -> bool:
         """Yield to someone close ahead; the lower index has right of way to avoid deadlock."""
-        for j in range(len(self.specs)):
-            if j == i:
-                continue
-            rel = self.pos[j] - self.pos[i]
-            d = float(np.hypot(*rel))
-            if d < 2 * PERSON_RADIUS + 0.3 and rel @ heading > 0.0 and (j < i or d < 2 * PERSON_RADIUS + 0.05):
-                return True
-        return False
+        d = self._dist[i]
+        ahead = (self._rel[i] @ heading) > 0.0
+        close = d < 2 * PERSON_RADIUS + 0.3
+        first = (np.arange(len(d)) < i) | (d < 2 * PERSON_RADIUS + 0.05)
+        close[i] = False
+        return bool((close & ahead & first).any())
 
     def _arrive(self, i: int, pause: tuple[float, float]) -> None:
         self.chasing[i] = False

@@ -30,15 +30,33 @@ def load_mujoco() -> ModuleType:
     return mujoco
 
 
+def _gl_context_class(mj: ModuleType) -> Any:
+    """The GL context class to render with.
+
+    Normally MuJoCo's own choice. If mujoco was imported elsewhere before
+    :func:`load_mujoco` ran and picked GLFW on a machine without a display, fall back
+    to EGL, then OSMesa, rather than fail.
+    """
+    cls = mj.GLContext
+    if cls is not None and not (cls.__module__.startswith("mujoco.glfw") and not os.environ.get("DISPLAY")):
+        return cls
+    try:
+        from mujoco.egl import GLContext as egl_context
+
+        return egl_context
+    except ImportError:
+        from mujoco.osmesa import GLContext as osmesa_context
+
+        return osmesa_context
+
+
 class RGBDRenderer:
     """Renders one named camera of a model into uint8 RGB and float32 z-depth (m)."""
 
     def __init__(self, model: Any, camera: str, width: int, height: int) -> None:
         mj = load_mujoco()
-        if mj.GLContext is None:
-            raise RuntimeError("MuJoCo has no GL backend; set MUJOCO_GL=egl (or osmesa) before importing mujoco")
         self._mj, self.model, self.width, self.height = mj, model, width, height
-        self._ctx = mj.GLContext(width, height)
+        self._ctx = _gl_context_class(mj)(width, height)
         self._ctx.make_current()
         self._con = mj.MjrContext(model, mj.mjtFontScale.mjFONTSCALE_100.value)
         mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN.value, self._con)

@@ -22,6 +22,8 @@ from robot_agent.sim.robot import CAMERA_NAME, CHASSIS_GEOMS, ROBOT_BODY, wheel_
 
 STUCK_AFTER_S = 1.0
 """Commanded forward but barely moving for this long counts as stuck."""
+COLLISION_GAP_S = 0.1
+"""A contact counts as a new collision only after this long without any contact."""
 
 
 class SimWorld:
@@ -39,6 +41,8 @@ class SimWorld:
         self.start_wall_ns = time.time_ns() if start_wall_ns is None else int(start_wall_ns)
         self.crowd = Crowd(self.layout, seed)
         self._chassis = np.array([mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_GEOM, g) for g in CHASSIS_GEOMS])
+        self._is_chassis = np.zeros(self.model.ngeom, bool)
+        self._is_chassis[self._chassis] = True
         self.robot_body = mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_BODY, ROBOT_BODY)
         self._person_mocap = np.array([self.model.body_mocapid[mj.mj_name2id(self.model, mj.mjtObj.mjOBJ_BODY,
                                                                           f"person{i}")]
@@ -49,12 +53,14 @@ class SimWorld:
         self._next_plan = 0.0
         self.command = (0.0, 0.0)
         self.collisions = 0
-        self.in_collision = False
+        self._last_contact_t = -math.inf
         self.collision_time_s = 0.0
         self.last_hit: str | None = None
         self.odometer_m = 0.0
         self._slow_s = 0.0
         mj.mj_forward(self.model, self.data)
+        self._last_xy = self.data.xpos[self.robot_body][:2].copy()
+        self._last_check = 0.0
 
     # --- clock and physics -----------------------------------------------------------
     @property
@@ -77,32 +83,37 @@ class SimWorld:
             return
         mj, m, d = self._mj, self.model, self.data
         self._target_time += dt
-        touched = False
-        x0, y0 = d.xpos[self.robot_body][:2]
         while d.time < self._target_time - TIMESTEP / 2:
             if d.time >= self._next_plan - 1e-9:
-                self._plan_people()
+                self._every_period()
             if len(self.crowd):
                 self.crowd.move(TIMESTEP)
                 d.mocap_pos[self._person_mocap, :2] = self.crowd.pos
             mj.mj_step(m, d)
-            if d.ncon and np.isin(d.contact.geom[: d.ncon], self._chassis).any():
-                touched = True
+            if d.ncon and self._is_chassis[d.contact.geom].any():
+                if d.time - self._last_contact_t > COLLISION_GAP_S:
+                    self.collisions += 1
+                self._last_contact_t = d.time
                 self.collision_time_s += TIMESTEP
                 self.last_hit = self._hit_name()
-        if touched and not self.in_collision:
-            self.collisions += 1
-        self.in_collision = touched
-        x1, y1 = d.xpos[self.robot_body][:2]
-        moved = math.hypot(x1 - x0, y1 - y0)
-        self.odometer_m += moved
-        slow = self.command[0] > 0.02 and moved < 0.2 * self.command[0] * dt
-        self._slow_s = self._slow_s + dt if slow else 0.0
 
-    def _plan_people(self) -> None:
+    @property
+    def in_collision(self) -> bool:
+        """True while the chassis touches something (held for COLLISION_GAP_S)."""
+        return self.data.time - self._last_contact_t <= COLLISION_GAP_S
+
+    def _every_period(self) -> None:
+        """Bookkeeping every PLAN_PERIOD_S of sim time: people's plans, odometer, stuck."""
         xy = self.data.xpos[self.robot_body][:2].copy()
-        self.crowd.replan_goals(xy)
-        self.crowd.plan(xy, PLAN_PERIOD_S)
+        moved = float(np.hypot(*(xy - self._last_xy)))
+        elapsed = self.data.time - self._last_check
+        self.odometer_m += moved
+        slow = self.command[0] > 0.02 and moved < 0.2 * self.command[0] * elapsed
+        self._slow_s = self._slow_s + elapsed if slow else 0.0
+        self._last_xy, self._last_check = xy, self.data.time
+        if len(self.crowd):
+            self.crowd.replan_goals(xy)
+            self.crowd.plan(xy, PLAN_PERIOD_S)
         self._next_plan = self.data.time + PLAN_PERIOD_S
 
     def _hit_name(self) -> str:
@@ -128,7 +139,9 @@ class SimWorld:
         d.qpos[3:7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
         d.qvel[:] = 0.0
         self._mj.mj_forward(self.model, d)
-        self.in_collision = False
+        self._last_contact_t = -math.inf
+        self._slow_s = 0.0
+        self._last_xy = d.xpos[self.robot_body][:2].copy()
 
     def velocity(self) -> tuple[float, float]:
         """Measured forward speed (m/s) and yaw rate (rad/s) of the chassis."""
