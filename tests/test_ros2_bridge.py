@@ -152,7 +152,8 @@ def test_camera_pairs_and_resizes(peers, compressed: bool) -> None:
     frame = None
     for i in range(200):  # until the subscriptions have propagated
         robot.put("cam/color/camera_info", info.encode())
-        _publish_rgbd(robot, 1_700_000_000_000_000_000 + i * 33_000_000, 1.25, compressed)
+        last_stamp = 1_700_000_000_000_000_000 + i * 33_000_000
+        _publish_rgbd(robot, last_stamp, 1.25, compressed)
         try:
             frame = cam.capture()
         except CameraTimeout:
@@ -167,7 +168,11 @@ def test_camera_pairs_and_resizes(peers, compressed: bool) -> None:
     # 640x480 -> centre 480x480 -> 240x240: f halves, cx follows the crop.
     assert frame.intrinsics.fx == pytest.approx(300.0)
     assert frame.intrinsics.cx == pytest.approx((320.0 - 80 + 0.5) * 0.5 - 0.5)
-    # Never a stale repeat: with nothing new published, capture times out.
+    # Never a stale repeat: once the last published pair is read, capture times out.
+    cam.timeout_s = 2.0
+    while frame.capture_ns != last_stamp:
+        frame = cam.capture()
+    cam.timeout_s = 0.05
     with pytest.raises(CameraTimeout):
         cam.capture()
     cam.close()

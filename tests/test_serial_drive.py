@@ -80,6 +80,7 @@ class FakeArduino(threading.Thread):
             reply = f"A {seq} steerlab 1"
         elif f[0] == "C":
             self.steps_per_m, self.max_steps_s, _, self.watchdog_ms = map(int, f[1:5])
+            self.last_feed, self.tripped = time.monotonic(), False
             reply = f"A {seq}"
         elif f[0] == "V":
             if not self.steps_per_m:
@@ -183,9 +184,11 @@ def test_error_reply_and_watchdog_trip(arduino: FakeArduino) -> None:
     drive.apply(5.0, 0.0)  # 5000 mm/s: the controller refuses it
     assert drive.wait_for(lambda s: s["errors"] == 1, 2.0)
     assert drive.status().extra["last_error"].endswith("RANGE")
+    trips = drive.status().extra["watchdog_trips"]
     drive.apply(0.1, 0.0)
+    assert drive.wait_for(lambda s: s["wheel_steps_s"][0] > 0, 2.0)  # moving
     # Then the agent goes quiet: the controller's watchdog stops the motors and says so.
-    assert drive.wait_for(lambda s: s["watchdog_trips"] == 1, 2.0)
+    assert drive.wait_for(lambda s: s["watchdog_trips"] == trips + 1, 2.0)
     assert arduino.speed == [0, 0]
     drive.close()
 

@@ -144,14 +144,15 @@ def image_to_array(msg: cdr.Image) -> np.ndarray:
 class Ros2Camera(Camera):
     """Subscribes to a ROS 2 RGB-D camera through the bridge and pairs color with depth by stamp.
 
-    Depth must be registered to color (realsense2_camera's ``aligned_depth_to_color``).
+    The defaults fit realsense2_camera 4.x (``/camera/camera/...``, launched with
+    ``align_depth.enable:=true``). Depth must be registered to color.
     ``capture_ns`` is the color header stamp, which is wall time unless the robot runs on
     simulated time.
     """
 
     def __init__(
         self,
-        namespace: str = "camera",
+        namespace: str = "camera/camera",
         color_topic: str = "color/image_raw",
         depth_topic: str = "aligned_depth_to_color/image_raw",
         info_topic: str = "color/camera_info",
