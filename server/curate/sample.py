@@ -51,7 +51,7 @@ def record_session(
         if i % 3 == 0:
             hit = i == n_frames // 2
             collisions += int(hit)
-            stop = "cmd_timeout" if i == (2 * n_frames) // 3 else None
+            stop = "cmd_timeout" if i == (2 * n_frames) // 9 * 3 else None
             rec.on_state(robot_id, State(robot_id=robot_id, stamp_ns=t, mode="teleop", applied=fs.applied.to_dict(),
                                          collisions=collisions, in_collision=hit, watchdog_ok=stop is None,
                                          stop_reason=stop))

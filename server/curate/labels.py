@@ -1,0 +1,84 @@
+"""Labels of frames: the command applied at capture, optionally shifted by a latency.
+
+A frame's label is the angular velocity the agent was applying when it captured the frame
+(recorded with the frame, so synchronization is exact). Operators react late, so a latency
+shift of ``N`` ms uses instead the command in effect ``N`` ms after the capture: the label of
+the last recorded frame captured at or before ``capture + N``. A frame whose shifted time lies
+past the end of the recording has no known label and is dropped (and counted).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.curate.edits import LEVELS
+
+MAX_SHIFT_MS = 2000.0
+
+
+def level_key(angular: float) -> str:
+    """Histogram bin of an angular velocity: the nearest steering level, as "-0.3".."0.3"."""
+    nearest = min(LEVELS, key=lambda lv: abs(lv - angular))
+    return f"{nearest + 0.0:.1f}"
+
+
+def histogram(labels: np.ndarray) -> dict[str, int]:
+    """Counts per steering level (every level present, in order)."""
+    levels = np.asarray(LEVELS)
+    idx = np.abs(np.asarray(labels, np.float64)[:, None] - levels[None, :]).argmin(axis=1) if len(labels) else []
+    counts = np.bincount(np.asarray(idx, np.int64), minlength=len(LEVELS))
+    return {f"{lv + 0.0:.1f}": int(c) for lv, c in zip(LEVELS, counts)}
+
+
+@dataclass
+class Shifted:
+    """Labels after a latency shift, for every frame of a recording."""
+
+    labels: np.ndarray  # float64 (n,)
+    valid: np.ndarray  # bool (n,): False where capture + shift is past the last frame
+    shift_ms: float
+
+
+def check_shift(shift_ms: float) -> float:
+    shift_ms = float(shift_ms)
+    if not np.isfinite(shift_ms) or not 0.0 <= shift_ms <= MAX_SHIFT_MS:
+        raise ValueError(f"latency shift {shift_ms} ms must be between 0 and {MAX_SHIFT_MS:g} ms")
+    return shift_ms
+
+
+def shift_labels(capture_ns: np.ndarray, labels: np.ndarray, shift_ms: float) -> Shifted:
+    """Labels of the frames when each uses the command ``shift_ms`` after its capture.
+
+    ``capture_ns`` (ascending) and ``labels`` cover every frame of the recording, excluded ones
+    included: what the robot applied during an excluded range is still known.
+    """
+    shift_ms = check_shift(shift_ms)
+    t = np.asarray(capture_ns, np.int64)
+    lab = np.asarray(labels, np.float64)
+    if shift_ms == 0 or len(t) == 0:
+        return Shifted(lab.copy(), np.ones(len(t), bool), shift_ms)
+    target = t + int(round(shift_ms * 1e6))
+    j = np.searchsorted(t, target, side="right") - 1
+    valid = target <= t[-1]
+    return Shifted(lab[np.clip(j, 0, len(t) - 1)], valid, shift_ms)
+
+
+def shift_effect(capture_ns: np.ndarray, labels: np.ndarray, keep: np.ndarray, shift_ms: float) -> dict[str, object]:
+    """The label distribution of the kept frames before and after a shift (for the API and UI)."""
+    keep = np.asarray(keep, bool)
+    s = shift_labels(capture_ns, labels, shift_ms)
+    used = keep & s.valid
+    before = np.asarray(labels, np.float64)[keep]
+    after = s.labels[used]
+    changed = int((np.abs(s.labels - np.asarray(labels, np.float64)) > 1e-9)[used].sum())
+    return {
+        "shift_ms": s.shift_ms,
+        "before": histogram(before),
+        "after": histogram(after),
+        "frames_before": int(keep.sum()),
+        "frames_after": int(used.sum()),
+        "dropped": int((keep & ~s.valid).sum()),
+        "changed": changed,
+    }

@@ -1,0 +1,342 @@
+"""Build a dataset from sessions: apply their edits, decode every frame into memory-mapped arrays.
+
+The build is a pure function of its :class:`BuildConfig` and the recordings: the config names
+the sessions and pins the edits applied (taken from the catalog at build time, or from a card
+when rebuilding), so the same config gives the same content hash. Work happens in
+``<data>/tmp/<id>.building/``, renamed to ``<data>/datasets/<id>/`` only when every file is
+complete and synced; the catalog row is written after the rename. Nothing is half-written.
+
+Speed: rows are decoded in blocks of :data:`BLOCK_ROWS` by a thread pool. One block reads and
+decompresses the chunks it needs once, decodes JPEG with OpenCV straight to RGB (cv2 and zstd
+release the GIL), copies raw 16UC1 depth, computes the block's hash and (for training rows)
+exact integer statistics while the data is in cache, and writes the rows into the ``.npy``
+files made by ``np.lib.format.open_memmap``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import secrets
+import shutil
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from server.catalog import datasets as D
+from server.catalog import edits as E
+from server.curate import edits as ed
+from server.curate.labels import check_shift, shift_labels
+from server.curate.library import Library
+from server.datasets import card as C
+from server.datasets.split import StatsAccumulator, make_split
+
+BLOCK_ROWS = 128
+HASH_NAME = "sha256"
+Progress = Callable[[int, int], None]
+
+
+def _imread_rgb() -> int | None:
+    import cv2
+
+    return getattr(cv2, "IMREAD_COLOR_RGB", None)  # OpenCV >= 4.10 decodes JPEG straight to RGB
+
+
+_IMREAD_RGB = None
+
+
+class BuildError(RuntimeError):
+    """The dataset cannot be built; the message says why."""
+
+
+@dataclass
+class BuildConfig:
+    """Everything that determines a dataset's content."""
+
+    sessions: list[str]
+    name: str = ""
+    split: str = "block"
+    seed: int = 0
+    block_s: float = 3.0
+    latency_shift_ms: float = 0.0
+    image_size: int = 240
+    # session id -> edits to apply; None: each session's active edits at build time
+    edits: dict[str, list[dict[str, Any]]] | None = None
+    workers: int = 2
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "BuildConfig":
+        known = set(cls.__dataclass_fields__)
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+@dataclass
+class _Plan:
+    """Which frames of which session go to which row, and with which label."""
+
+    session_ids: list[str]
+    readers: list[Any]
+    sessions_card: list[dict[str, Any]]
+    sess: np.ndarray  # int32 (N,) session position
+    frame: np.ndarray  # int64 (N,) index in the recording
+    seq: np.ndarray
+    capture_ns: np.ndarray
+    labels: np.ndarray  # float32
+    edits: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+
+
+def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
+    if not cfg.sessions:
+        raise BuildError("a dataset needs at least one session")
+    if len(set(cfg.sessions)) != len(cfg.sessions):
+        raise BuildError("a session is listed twice")
+    shift = check_shift(cfg.latency_shift_ms)
+    ids, readers, cards, parts, pinned = [], [], [], [], {}
+    for pos, sid in enumerate(cfg.sessions):
+        row = lib.session(sid)
+        if row.status == "recording":
+            raise BuildError(f"session {row.id} is still recording")
+        idx = lib.index(row)
+        if cfg.edits is not None:
+            if row.id not in cfg.edits:
+                raise BuildError(f"the config pins no edits for session {row.id}")
+            edits = [ed.Edit.from_dict(e) for e in cfg.edits[row.id]]
+        else:
+            edits = E.active_edits(lib.catalog, row.id)
+        try:
+            eff = ed.apply(idx.n, edits, idx.angular)
+        except ed.EditError as exc:
+            raise BuildError(f"session {row.id}: {exc}") from None
+        sh = shift_labels(idx.capture_ns, eff.labels, shift)
+        use = np.flatnonzero(eff.keep & sh.valid)
+        pinned[row.id] = [{k: v for k, v in e.to_dict().items() if k != "id"} for e in edits]
+        ids.append(row.id)
+        readers.append(lib.reader(row))
+        cards.append({
+            "id": row.id, "robot_id": row.robot_id, "world": row.world, "recording": row.path,
+            "recording_bytes": lib.recording_path(row).stat().st_size, "recorded_frames": idx.n,
+            "effective_frames": eff.kept, "dropped_by_shift": int((eff.keep & ~sh.valid).sum()),
+            "frames": int(len(use)), "edits": pinned[row.id],
+            "first_seq": int(idx.seq[0]), "last_seq": int(idx.seq[-1]),
+        })  # fmt: skip
+        parts.append((pos, use, idx, sh.labels))
+    sess = np.concatenate([np.full(len(u), p, np.int32) for p, u, _, _ in parts])
+    frame = np.concatenate([u for _, u, _, _ in parts]).astype(np.int64)
+    seq = np.concatenate([i.seq[u] for _, u, i, _ in parts]).astype(np.int64)
+    cap = np.concatenate([i.capture_ns[u] for _, u, i, _ in parts]).astype(np.int64)
+    labels = np.concatenate([lab[u] for _, u, _, lab in parts]).astype(np.float32)
+    if len(frame) == 0:
+        raise BuildError("the sessions have no frames left after their edits")
+    return _Plan(ids, readers, cards, sess, frame, seq, cap, labels, pinned)
+
+
+class _Out:
+    """Where decoded rows go: the two ``.npy`` files, written with ``pwrite`` past their headers.
+
+    The files are created (header and size) by ``np.lib.format.open_memmap``; rows are then
+    written with ``os.pwrite`` from a per-thread buffer instead of through the mapping, because
+    first-touch page faults on a fresh mapping cost more than decoding the JPEG on a VM.
+    """
+
+    def __init__(self, folder: Path, n: int, size: int) -> None:
+        self.size = size
+        self.fds: list[int] = []
+        self.offsets: list[int] = []
+        for name, dtype, shape in (("color.npy", np.uint8, (n, size, size, 3)), ("depth.npy", np.uint16, (n, size, size))):
+            mm = np.lib.format.open_memmap(folder / name, mode="w+", dtype=dtype, shape=shape)
+            self.offsets.append(int(mm.offset))
+            del mm
+            self.fds.append(os.open(folder / name, os.O_WRONLY))
+        self.row_bytes = (size * size * 3, size * size * 2)
+        self._local = threading.local()
+
+    def buffers(self) -> tuple[np.ndarray, np.ndarray]:
+        b = getattr(self._local, "b", None)
+        if b is None:
+            s = self.size
+            b = self._local.b = (np.zeros((BLOCK_ROWS, s, s, 3), np.uint8), np.zeros((BLOCK_ROWS, s, s), np.uint16))
+        return b
+
+    def write(self, lo: int, color: np.ndarray, depth: np.ndarray) -> None:
+        for k, arr in enumerate((color, depth)):
+            data = memoryview(np.ascontiguousarray(arr)).cast("B")
+            off = self.offsets[k] + lo * self.row_bytes[k]
+            while data:
+                n = os.pwrite(self.fds[k], data, off)
+                data, off = data[n:], off + n
+
+    def close(self, sync: bool = True) -> None:
+        for fd in self.fds:
+            if sync:
+                os.fsync(fd)
+            os.close(fd)
+        self.fds = []
+
+
+def _decode_block(plan: _Plan, rows: np.ndarray, out: _Out, train: np.ndarray) -> tuple[bytes, StatsAccumulator]:
+    import cv2
+
+    global _IMREAD_RGB
+    if _IMREAD_RGB is None:
+        _IMREAD_RGB = _imread_rgb()
+    size = out.size
+    chunks: dict[tuple[int, int], bytes] = {}
+    cbuf, dbuf = out.buffers()
+
+    def chunk(s: int, ci: int) -> bytes:
+        key = (s, ci)
+        if key not in chunks:
+            chunks[key] = plan.readers[s].chunk(ci, keep=False)
+        return chunks[key]
+
+    for k, r in enumerate(rows.tolist()):
+        s, f = int(plan.sess[r]), int(plan.frame[r])
+        reader = plan.readers[s]
+        a = reader.index.arrays
+        jpeg = reader.color_jpeg(f, chunk(s, int(a["color_chunk"][f])))
+        rgb = cv2.imdecode(np.frombuffer(jpeg, np.uint8), _IMREAD_RGB) if _IMREAD_RGB is not None else None
+        if rgb is None:
+            bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise BuildError(f"session {plan.session_ids[s]} frame {f}: color is not a decodable JPEG")
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        d = reader.depth_mm(f, chunk(s, int(a["depth_chunk"][f])))
+        if rgb.shape[:2] != (size, size):
+            rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+        if d.shape != (size, size):
+            d = cv2.resize(np.ascontiguousarray(d), (size, size), interpolation=cv2.INTER_NEAREST)
+        cbuf[k] = rgb
+        dbuf[k] = d
+    m = len(rows)
+    color, depth = cbuf[:m], dbuf[:m]
+    lo = int(rows[0])
+    h = hashlib.new(HASH_NAME)
+    h.update(memoryview(color).cast("B"))
+    h.update(memoryview(depth).cast("B"))
+    acc = StatsAccumulator()
+    tr = train[lo : lo + m]
+    if tr.all():
+        acc.add(color, depth)
+    elif tr.any():
+        acc.add(color[tr], depth[tr])
+    out.write(lo, color, depth)
+    return h.digest(), acc
+
+
+def content_hash(block_digests: list[bytes], labels: np.ndarray, splits: dict[str, np.ndarray], n: int, size: int) -> str:
+    """The dataset's hash: over the color+depth of every row block, the labels and the splits."""
+    h = hashlib.new(HASH_NAME)
+    h.update(f"steerlab-dataset-v1 n={n} size={size} block={BLOCK_ROWS}\n".encode())
+    for d in block_digests:
+        h.update(d)
+    h.update(np.ascontiguousarray(labels, "<f4").tobytes())
+    for k in ("train", "val", "test"):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(splits[k], "<i8").tobytes())
+    return h.hexdigest()
+
+
+def new_dataset_id() -> str:
+    return f"ds-{datetime.now(timezone.utc):%Y%m%d-%H%M%S}-{secrets.token_hex(2)}"
+
+
+def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = None,
+                  dataset_id: str | None = None, software_version: str = "") -> D.DatasetRow:  # fmt: skip
+    """Build, register and return a dataset (see the module docstring)."""
+    t_start = time.perf_counter()
+    size = int(cfg.image_size)
+    if not 16 <= size <= 1024:
+        raise BuildError(f"image size {size} outside 16..1024")
+    plan = _plan(lib, cfg)
+    n = len(plan.frame)
+    try:
+        splits = make_split(cfg.split, plan.sess, plan.capture_ns, cfg.seed, cfg.block_s)
+    except ValueError as exc:
+        raise BuildError(str(exc)) from None
+    train = np.zeros(n, bool)
+    train[splits["train"]] = True
+    ds_id = dataset_id or new_dataset_id()
+    paths = lib.paths
+    tmp = paths.tmp / f"{ds_id}.building"
+    final = paths.datasets / ds_id
+    if final.exists():
+        raise BuildError(f"dataset folder {final} already exists")
+    tmp.mkdir(parents=True, exist_ok=False)
+    try:
+        out = _Out(tmp, n, size)
+        blocks = [np.arange(i, min(i + BLOCK_ROWS, n)) for i in range(0, n, BLOCK_ROWS)]
+        digests: list[bytes] = [b""] * len(blocks)
+        stats = StatsAccumulator()
+        done = 0
+        try:
+            with ThreadPoolExecutor(max_workers=max(1, int(cfg.workers)), thread_name_prefix="ds-build") as pool:
+                futures = [pool.submit(_decode_block, plan, b, out, train) for b in blocks]
+                for k, fut in enumerate(futures):
+                    digests[k], acc = fut.result()
+                    stats.merge(acc)
+                    done += len(blocks[k])
+                    if progress:
+                        progress(done, n)
+        finally:
+            out.close(sync=True)
+        digest = content_hash(digests, plan.labels, splits, n, size)
+        elapsed = time.perf_counter() - t_start
+        np.save(tmp / "labels.npy", plan.labels)
+        np.savez(tmp / "splits.npz", **splits)
+        np.savez(tmp / "frames.npz", session=plan.sess, frame_seq=plan.seq, capture_ns=plan.capture_ns, frame=plan.frame,
+                 session_ids=np.asarray(plan.session_ids))
+        st = stats.result()
+        (tmp / "stats.json").write_text(json.dumps(st, indent=1))
+        card = C.make_card(ds_id, digest, cfg, plan.sessions_card, plan.edits, plan.labels, splits, st,
+                           {"elapsed_s": round(elapsed, 3), "frames_per_s": round(n / elapsed, 1) if elapsed else None},
+                           software_version)
+        C.write_card(tmp / "card.json", card)
+        _fsync_dir(tmp)
+        os.replace(tmp, final)
+        _fsync_dir(paths.datasets, files=False)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    row = D.DatasetRow(id=ds_id, hash=digest, frames=n, path=os.path.relpath(final, paths.root), name=cfg.name, card=card,
+                       sessions=plan.session_ids)
+    D.insert(lib.catalog, row, [(c["id"], c["frames"]) for c in plan.sessions_card])
+    return D.get(lib.catalog, ds_id) or row
+
+
+def _fsync_dir(path: Path, files: bool = True) -> None:
+    """fsync the files directly in ``path`` (if ``files``), then the directory entry itself."""
+    for p in path.iterdir() if files else []:
+        if p.is_file():
+            with open(p, "rb") as f:
+                os.fsync(f.fileno())
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def config_from_card(card: dict[str, Any], workers: int = 2) -> BuildConfig:
+    """The config that rebuilds a dataset from its card (same sessions, edits, split, shift)."""
+    b = card.get("build_config") or {}
+    return BuildConfig(
+        sessions=[s["id"] for s in card["sessions"]],
+        name=str(card.get("name") or ""),
+        split=card["split"]["mode"],
+        seed=int(card["split"]["seed"]),
+        block_s=float(card["split"].get("block_s", 3.0)),
+        latency_shift_ms=float(card.get("latency_shift_ms", 0.0)),
+        image_size=int(b.get("image_size", 240)),
+        edits={s["id"]: list(s["edits"]) for s in card["sessions"]},
+        workers=workers,
+    )

@@ -1,0 +1,274 @@
+"""``/api/sessions``: list, view, edit, export, import, trash and restore recorded sessions.
+
+Frames are served straight from the MCAP by index (``/frames/{i}/color.jpg`` is the JPEG as
+recorded; ``/frames/{i}/depth.jpg`` a false-color view, ``depth.png`` the raw 16-bit mm).
+Edits are non-destructive rows in the catalog with undo/redo; invalid or overlapping edits
+answer 422 with the reason.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any, Callable, TypeVar
+
+from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi.responses import FileResponse, Response
+from pydantic import BaseModel, Field
+
+from server.routes import services_of
+
+router = APIRouter(prefix="/api/sessions", tags=["sessions"])
+T = TypeVar("T")
+_IMMUTABLE = {"Cache-Control": "public, max-age=86400, immutable"}
+
+
+def library(request: Request) -> Any:
+    """The app's curation :class:`~server.curate.library.Library` (made on first use)."""
+    from server.curate.library import Library
+
+    s = services_of(request)
+    lib = getattr(request.app.state, "curate_library", None)
+    if lib is None or lib.catalog is not s.catalog:
+        lib = request.app.state.curate_library = Library(s.paths, s.catalog)
+    return lib
+
+
+def http_errors(fn: Callable[[], T]) -> T:
+    """Run ``fn`` and turn curation errors into HTTP errors with their message."""
+    from server.curate.edits import EditError
+    from server.curate.export import ExportError
+    from server.curate.frames import MissingTopics, RecordingCorrupt, RecordingMissing
+    from server.curate.importer import ImportError_
+    from server.curate.library import SessionNotFound, SessionStateError
+
+    try:
+        return fn()
+    except SessionNotFound as exc:
+        raise HTTPException(404, str(exc)) from None
+    except RecordingMissing as exc:
+        raise HTTPException(404, f"recording file missing: {exc}") from None
+    except (RecordingCorrupt, MissingTopics, EditError, ImportError_) as exc:
+        raise HTTPException(422, str(exc)) from None
+    except (SessionStateError, ExportError) as exc:
+        raise HTTPException(409, str(exc)) from None
+    except IndexError as exc:
+        raise HTTPException(404, str(exc)) from None
+    except ValueError as exc:
+        raise HTTPException(400, str(exc)) from None
+
+
+@router.get("")
+def list_sessions(request: Request, q: str = "", sort: str = "started_at", desc: bool = True,
+                  deleted: bool = False) -> list[dict[str, Any]]:  # fmt: skip
+    """Sessions (or the trash, ``deleted=true``), searched by words in id/robot/world/operator/notes."""
+    return http_errors(lambda: library(request).list_view(q, sort, desc, deleted))
+
+
+@router.get("/{sid}")
+def get_session(sid: str, request: Request) -> dict[str, Any]:
+    """The catalog row, plus the effective frames and edits when the recording is readable."""
+    lib = library(request)
+
+    def go() -> dict[str, Any]:
+        row = lib.session(sid)
+        out = row.to_dict()
+        out["file_exists"] = lib.recording_path(row).exists()
+        if out["file_exists"]:
+            out.update(lib.edits_view(row))
+        return out
+
+    return http_errors(go)
+
+
+@router.get("/{sid}/timeline")
+def timeline(sid: str, request: Request) -> dict[str, Any]:
+    """Per-frame times, labels and keep flags; sent commands; collision/watchdog/gap markers; edits."""
+    lib = library(request)
+    return http_errors(lambda: lib.timeline(lib.session(sid)))
+
+
+@router.get("/{sid}/frames/{i}/color.jpg")
+def color_frame(sid: str, i: int, request: Request) -> Response:
+    lib = library(request)
+    data = http_errors(lambda: lib.reader(lib.session(sid)).color_jpeg(i))
+    return Response(data, media_type="image/jpeg", headers=_IMMUTABLE)
+
+
+@router.get("/{sid}/frames/{i}/depth.jpg")
+def depth_view(sid: str, i: int, request: Request, max_mm: int = Query(5000, ge=100, le=65535)) -> Response:
+    """Depth as a false-color JPEG for display (invalid pixels black)."""
+    import cv2
+
+    from robot_agent.codec import colorize_depth
+
+    lib = library(request)
+    depth = http_errors(lambda: lib.reader(lib.session(sid)).depth_mm(i))
+    rgb = colorize_depth(depth, max_mm=max_mm)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+    return Response(buf.tobytes(), media_type="image/jpeg", headers=_IMMUTABLE)
+
+
+@router.get("/{sid}/frames/{i}/depth.png")
+def depth_raw(sid: str, i: int, request: Request) -> Response:
+    """Depth exactly as recorded, as a 16-bit PNG of millimetres."""
+    from robot_agent.codec import encode_depth
+
+    lib = library(request)
+    depth = http_errors(lambda: lib.reader(lib.session(sid)).depth_mm(i))
+    return Response(encode_depth(depth.copy()), media_type="image/png", headers=_IMMUTABLE)
+
+
+@router.get("/{sid}/thumbnail.jpg")
+def thumbnail(sid: str, request: Request) -> Response:
+    """The recorder's thumbnail, or the middle frame's color when there is none."""
+    lib = library(request)
+
+    def go() -> Response:
+        row = lib.session(sid)
+        if row.thumbnail and (lib.paths.root / row.thumbnail).exists():
+            return FileResponse(lib.paths.root / row.thumbnail, media_type="image/jpeg")
+        r = lib.reader(row)
+        return Response(r.color_jpeg(r.index.n // 2), media_type="image/jpeg")
+
+    return http_errors(go)
+
+
+class EditBody(BaseModel):
+    """A new edit: frames ``[start, end)`` by index in the recording."""
+
+    kind: str = Field(description="trim | exclude | relabel")
+    start: int
+    end: int
+    angular: float | None = Field(default=None, description="relabel: the steering level, rad/s")
+    note: str = Field(default="", max_length=500)
+
+
+@router.get("/{sid}/edits")
+def get_edits(sid: str, request: Request) -> dict[str, Any]:
+    """Active edits with the frames each removes or changes, and what can be undone/redone."""
+    lib = library(request)
+    return http_errors(lambda: lib.edits_view(lib.session(sid)))
+
+
+@router.post("/{sid}/edits")
+def add_edit(sid: str, body: EditBody, request: Request) -> dict[str, Any]:
+    """Add an edit; 422 with the reason if its range is invalid or it overlaps another."""
+    from server.curate.edits import Edit
+
+    lib = library(request)
+
+    def go() -> dict[str, Any]:
+        row = lib.add_edit(sid, Edit(body.kind, body.start, body.end, body.angular, None, body.note))
+        return {"added": row.to_dict(), **lib.edits_view(lib.session(sid))}
+
+    return http_errors(go)
+
+
+@router.post("/{sid}/edits/undo")
+def undo(sid: str, request: Request) -> dict[str, Any]:
+    lib = library(request)
+
+    def go() -> dict[str, Any]:
+        row = lib.undo(sid)
+        return {"undone": row.to_dict() if row else None, **lib.edits_view(lib.session(sid))}
+
+    return http_errors(go)
+
+
+@router.post("/{sid}/edits/redo")
+def redo(sid: str, request: Request) -> dict[str, Any]:
+    lib = library(request)
+
+    def go() -> dict[str, Any]:
+        row = lib.redo(sid)
+        return {"redone": row.to_dict() if row else None, **lib.edits_view(lib.session(sid))}
+
+    return http_errors(go)
+
+
+@router.get("/{sid}/labels")
+def labels(sid: str, request: Request, shift_ms: float = 0.0) -> dict[str, Any]:
+    """The label histogram of the effective frames before and after a latency shift."""
+    lib = library(request)
+    return http_errors(lambda: lib.label_shift(lib.session(sid), shift_ms))
+
+
+class ExportBody(BaseModel):
+    overwrite: bool = True
+
+
+def _export(lib: Any, sid: str, overwrite: bool, version: str) -> dict[str, Any]:
+    from server.catalog import edits as E
+    from server.curate.export import export_session
+
+    row = lib.session(sid)
+    idx, eff = lib.effective(row)
+    dest = lib.paths.exports / f"{row.id}.edited.mcap"
+    res = export_session(lib.recording_path(row), idx, eff, E.active_edits(lib.catalog, row.id), dest, row.id,
+                         version, overwrite=overwrite)  # fmt: skip
+    return {**res.to_dict(), "url": f"/api/sessions/{row.id}/export.mcap"}
+
+
+@router.post("/{sid}/export")
+async def export(sid: str, request: Request, body: ExportBody | None = None) -> dict[str, Any]:
+    """Write ``<data>/exports/<id>.edited.mcap`` with the edits applied (the original is untouched)."""
+    lib = library(request)
+    overwrite = True if body is None else body.overwrite
+    return await asyncio.to_thread(http_errors, lambda: _export(lib, sid, overwrite, request.app.version))
+
+
+@router.get("/{sid}/export.mcap")
+def download_export(sid: str, request: Request) -> FileResponse:
+    """The last export of the session (POST /export first)."""
+    lib = library(request)
+    row = http_errors(lambda: lib.session(sid))
+    path = lib.paths.exports / f"{row.id}.edited.mcap"
+    if not path.exists():
+        raise HTTPException(404, f"session {row.id} has not been exported; POST /api/sessions/{row.id}/export first")
+    return FileResponse(path, media_type="application/octet-stream", filename=path.name)
+
+
+@router.delete("/{sid}")
+def delete(sid: str, request: Request) -> dict[str, Any]:
+    """Move the session to the trash (``<data>/trash/``); restorable."""
+    lib = library(request)
+    return http_errors(lambda: lib.trash(sid).to_dict())
+
+
+@router.post("/{sid}/restore")
+def restore(sid: str, request: Request) -> dict[str, Any]:
+    lib = library(request)
+    return http_errors(lambda: lib.restore(sid).to_dict())
+
+
+class ImportBody(BaseModel):
+    """Import an MCAP on the server's disk: ours, or a ROS 2 bag with a topic mapping."""
+
+    path: str
+    color_topic: str | None = None
+    depth_topic: str | None = None
+    cmd_topic: str | None = None
+    camera_info_topic: str | None = None
+    robot_id: str = Field(default="imported", max_length=64)
+    max_skew_ms: float = Field(default=20.0, gt=0, le=1000)
+    jpeg_quality: int = Field(default=90, ge=1, le=100)
+
+
+@router.post("/import")
+async def import_session(body: ImportBody, request: Request) -> dict[str, Any]:
+    """Import a file into a new session; 422 with the reason if its topics don't fit."""
+    from server.curate.importer import TopicMap, import_mcap
+
+    lib = library(request)
+    mapping = TopicMap(body.color_topic, body.depth_topic, body.cmd_topic, body.camera_info_topic)
+
+    def go() -> dict[str, Any]:
+        path = Path(body.path)
+        if not path.is_file():
+            raise HTTPException(404, f"no file {path} on the server")
+        res = import_mcap(lib.paths, lib.catalog, path, mapping, robot_id=body.robot_id, max_skew_ms=body.max_skew_ms,
+                          jpeg_quality=body.jpeg_quality)  # fmt: skip
+        return res.to_dict()
+
+    return await asyncio.to_thread(http_errors, go)
