@@ -85,7 +85,7 @@ def layout_to_mjcf(layout: Layout, width: int = 240, height: int = 240) -> str:
     sx, sy, syaw = layout.spawn
     return f"""<mujoco model="steerlab-{layout.preset}-{layout.seed}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{TIMESTEP:.8f}" integrator="implicitfast"/>
+  <option timestep="{TIMESTEP!r}" integrator="implicitfast"/>
   <statistic extent="{EXTENT}" center="{_f(cx, cy, 1.0)}"/>
   <visual>
     <global offwidth="{width}" offheight="{height}"/>

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from robot_agent.sim.layout import Layout
-from robot_agent.sim.mjcf import TIMESTEP, layout_to_mjcf
+from robot_agent.sim.mjcf import layout_to_mjcf
 from robot_agent.sim.people import PLAN_PERIOD_S, Crowd
 from robot_agent.sim.presets import make_layout
 from robot_agent.sim.render import RGBDRenderer, load_mujoco
@@ -83,18 +83,19 @@ class SimWorld:
             return
         mj, m, d = self._mj, self.model, self.data
         self._target_time += dt
-        while d.time < self._target_time - TIMESTEP / 2:
+        ts = m.opt.timestep
+        while d.time < self._target_time - ts / 2:
             if d.time >= self._next_plan - 1e-9:
                 self._every_period()
             if len(self.crowd):
-                self.crowd.move(TIMESTEP)
+                self.crowd.move(ts)
                 d.mocap_pos[self._person_mocap, :2] = self.crowd.pos
             mj.mj_step(m, d)
             if d.ncon and self._is_chassis[d.contact.geom].any():
                 if d.time - self._last_contact_t > COLLISION_GAP_S:
                     self.collisions += 1
                 self._last_contact_t = d.time
-                self.collision_time_s += TIMESTEP
+                self.collision_time_s += ts
                 self.last_hit = self._hit_name()
 
     @property
