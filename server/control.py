@@ -73,6 +73,7 @@ class Channel:
     released_at: float | None = None
     pending: dict[int, tuple[int | None, int, Client]] = field(default_factory=dict)
     last_applied_seq: int = -1
+    holder_cid: int = 0  # the operator's last intent applied here: lets its UI drop stale echoes
 
     def snapshot(self) -> dict[str, Any]:
         lin, ang, mode = level_to_twist(self.level, self.going)
@@ -87,6 +88,7 @@ class Channel:
             "stop_reason": self.stop_reason,
             "seq": None if self.last_sent is None else self.last_sent.seq,
             "operator": None if self.holder is None else self.holder.name,
+            "operator_cid": self.holder_cid,
             "viewers": len(self.clients),
         }
 
@@ -140,7 +142,7 @@ class ControlHub:
         client = Client(next(self._ids), name[:32] or "operator", send)
         ch.clients[client.id] = client
         if ch.holder is None:
-            ch.holder, ch.released_at = client, None
+            ch.holder, ch.released_at, ch.holder_cid = client, None, 0
         self._tell_roles(ch)
         self._post(client, ch.snapshot())
         return client
@@ -168,7 +170,7 @@ class ControlHub:
         elif kind == "takeover":
             if ch.holder is not client:
                 previous = ch.holder
-                ch.holder, ch.released_at = client, None
+                ch.holder, ch.released_at, ch.holder_cid = client, None, 0
                 self._stop(ch, "takeover")
                 log.info("%s took over %s from %s", client.name, robot_id, previous.name if previous else None)
                 self._tell_roles(ch)
@@ -188,8 +190,10 @@ class ControlHub:
                 self._post(client, {"type": "error", "cid": msg.get("cid"),
                                                "message": f"unknown intent {msg.get('intent')!r}"})
                 return
-            cmd = self._send(ch)
             cid = msg.get("cid")
+            if isinstance(cid, int):
+                ch.holder_cid = cid
+            cmd = self._send(ch)
             self._track(ch, cmd, cid, client)
             self._post(client, {"type": "sent", "cid": cid, "seq": cmd.seq})
             self._broadcast(ch, ch.snapshot())

@@ -86,10 +86,10 @@ export async function mount(root, ctx) {
       el('span', { id: 'gamepad' }))));
 
   const $ = (id) => root.querySelector(`#${id}`);
-  const set = (id, text, cls) => { const e = $(id); e.textContent = text; if (cls !== undefined) e.dataset.state = cls; };
+  const set = (id, text, cls = '') => { const e = $(id); e.textContent = text; e.dataset.state = cls; };
 
   // ---- state ----------------------------------------------------------------------------
-  const ui = { level: 0, going: false, role: null, lastState: null, stateAt: 0, rtt: null, recording: null };
+  const ui = { level: 0, going: false, unconfirmed: 0, role: null, lastState: null, stateAt: 0, rtt: null, recording: null };
 
   function renderControl() {
     for (const b of scale.querySelectorAll('.lvl')) b.classList.toggle('active', Number(b.dataset.level) === ui.level);
@@ -118,7 +118,7 @@ export async function mount(root, ctx) {
     else if (intent === 'go') ui.going = true;
     else if (intent === 'stop') ui.going = false;
     renderControl();
-    control.intent(intent, extra, t0);
+    ui.unconfirmed = control.intent(intent, extra, t0);
   }
 
   let flashTimer = 0;
@@ -145,21 +145,26 @@ export async function mount(root, ctx) {
   // ---- sockets --------------------------------------------------------------------------
   const control = new ControlSocket(robotId, operatorName(), {
     onRole: (m) => {
+      if (m.role === 'operator' && ui.role !== 'operator') ui.unconfirmed = 0;
       ui.role = m.role;
       set('role', m.role, m.role);
       set('operator', m.role === 'viewer' && m.operator ? `driven by ${m.operator}` : '');
       renderControl();
     },
     onControl: (m) => {
-      ui.level = m.level;
-      ui.going = m.going;
+      // While our own intents are still on their way, this echo is older than what we show.
+      const stale = ui.role === 'operator' && m.operator_cid < ui.unconfirmed;
+      if (!stale) { ui.level = m.level; ui.going = m.going; }
       if (m.stop_reason && m.stop_reason !== 'operator' && m.stop_reason !== 'idle') flash(`stopped: ${m.stop_reason}`);
       renderControl();
     },
     onState: (st) => { ui.lastState = st; ui.stateAt = performance.now(); renderState(); },
     onAck: (rtt) => { ui.rtt = rtt; set('st-rtt', ms(rtt)); },
     onError: (msg) => flash(msg),
-    onStatus: () => renderState(),
+    onStatus: (open) => {
+      if (!open) { ui.role = null; set('role', 'disconnected', 'bad'); renderControl(); }
+      renderState();
+    },
   });
   const live = new LiveView(robotId, colorCv, depthCv, (_h, s) => {
     set('st-fps', s.fps.toFixed(1));
