@@ -65,7 +65,9 @@ class FakeArduino(threading.Thread):
             while b"\n" in buf:
                 raw, buf = buf.split(b"\n", 1)
                 self.handle(raw.decode().strip())
-            if self.steps_per_m and not self.tripped and time.monotonic() - self.last_feed > self.watchdog_ms / 1000:
+            if self.speed == [0, 0]:
+                self.last_feed = time.monotonic()  # at rest: nothing to stop
+            elif self.steps_per_m and not self.tripped and time.monotonic() - self.last_feed > self.watchdog_ms / 1000:
                 self.speed = [0, 0]
                 self.tripped = True
                 self.send("W TIMEOUT")

@@ -23,7 +23,8 @@ Errors: ``E <seq> <code>``, code one of PARSE, UNKNOWN, RANGE, UNCONFIGURED, OVE
 
 The watchdog lives on the controller, so it also stops the robot when the Jetson hangs,
 the USB cable falls out or the agent crashes: motors stop when no V or H arrived for
-``watchdog_ms`` (default 300), and V is refused with UNCONFIGURED until C arrived.
+``watchdog_ms`` (default 300) while they turn, and V is refused with UNCONFIGURED until
+C arrived.
 """
 
 from __future__ import annotations

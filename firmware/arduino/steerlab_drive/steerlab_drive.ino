@@ -12,8 +12,8 @@
 //   errors: E <seq> PARSE|UNKNOWN|RANGE|UNCONFIGURED|OVERFLOW
 //   unsolicited: "R steerlab 1" at boot, "W TIMEOUT" when the watchdog stops the motors.
 //
-// Safety: the watchdog runs here, not on the computer. If no V or H arrives for watchdog_ms
-// (300 ms until configured otherwise), the target speeds drop to zero and the motors ramp
+// Safety: the watchdog runs here, not on the computer. If, while moving, no V or H arrives for
+// watchdog_ms (300 ms until configured otherwise), the target speeds drop to zero and the motors ramp
 // down. Speeds are refused until the host has sent C. The drivers are disabled after one
 // second at rest.
 //
@@ -249,6 +249,10 @@ void ramp(uint32_t now) {
 
 void watchdog(uint32_t now) {
   if (steps_per_m == 0 || watchdog_tripped) return;
+  if (target_sps[0] == 0 && target_sps[1] == 0) {
+    last_feed_ms = now;  // nothing to stop: a robot at rest never trips
+    return;
+  }
   if (now - last_feed_ms > watchdog_ms) {
     target_sps[0] = target_sps[1] = 0;
     watchdog_tripped = true;
