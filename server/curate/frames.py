@@ -27,7 +27,7 @@ import numpy as np
 
 from server.curate import mcapio
 
-INDEX_VERSION = 2
+INDEX_VERSION = 3
 TOPIC_COLOR = "/camera/color/image_raw/compressed"
 TOPIC_DEPTH = "/camera/depth/image_rect_raw"
 TOPIC_INFO = "/camera/color/camera_info"
@@ -59,7 +59,7 @@ class MissingTopics(RecordingError):
 _ARRAYS = (
     "seq", "capture_ns", "cmd_seq", "linear", "angular", "mode",
     "color_chunk", "color_off", "color_len", "depth_chunk", "depth_off", "depth_len",
-    "chunk_offset", "chunk_length", "chunk_usize", "chunk_comp",
+    "chunk_offset", "chunk_length", "chunk_usize", "chunk_comp", "chunk_crc",
     "sent_ns", "sent_linear", "sent_angular",
     "state_ns", "state_collisions", "state_in_collision", "state_watchdog_ok",
 )  # fmt: skip
@@ -243,6 +243,7 @@ def _build(fd: int, size: int, key: str, path: Path) -> FrameIndex:
     arrays["chunk_offset"] = np.asarray([c.data_offset for c in chunks], "i8")
     arrays["chunk_length"] = np.asarray([c.data_length for c in chunks], "i8")
     arrays["chunk_usize"] = np.asarray([c.uncompressed_size for c in chunks], "i8")
+    arrays["chunk_crc"] = np.asarray([c.crc for c in chunks], "u4")
     arrays["chunk_comp"] = np.asarray([{"": 0, "zstd": 1, "lz4": 2}.get(c.compression, 9) for c in chunks], "i1")
     s = sorted(sent)
     arrays["sent_ns"] = np.asarray([x[0] for x in s], "i8")
@@ -305,7 +306,7 @@ class FrameReader:
         a = self.index.arrays
         comp = {0: "", 1: "zstd", 2: "lz4"}.get(int(a["chunk_comp"][ci]), "?")
         return mcapio.ChunkLoc(int(a["chunk_offset"][ci]), int(a["chunk_length"][ci]), comp,
-                               int(a["chunk_usize"][ci]), 0, 0)
+                               int(a["chunk_usize"][ci]), 0, 0, int(a["chunk_crc"][ci]))
 
     def chunk(self, ci: int, keep: bool = True) -> bytes:
         """Uncompressed chunk ``ci``; ``keep=False`` bypasses the cache (bulk reads)."""

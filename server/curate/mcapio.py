@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import os
 import struct
+import zlib
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -43,6 +44,7 @@ class ChunkLoc:
     uncompressed_size: int
     start_ns: int
     end_ns: int
+    crc: int = 0  # CRC-32 of the uncompressed records; 0 = not recorded
 
 
 @dataclass(frozen=True)
@@ -90,7 +92,7 @@ def walk(fd: int, file_size: int) -> Iterator[TopRecord]:
             p += 8
             if p + dlen > body + length:
                 raise McapFormatError(f"chunk at offset {pos}: data overruns its record")
-            yield TopRecord(opcode, pos, chunk=ChunkLoc(p, dlen, compression, usize, start, end))
+            yield TopRecord(opcode, pos, chunk=ChunkLoc(p, dlen, compression, usize, start, end, _crc))
         elif opcode == Opcode.SCHEMA:
             yield TopRecord(opcode, pos, schema=_parse(Schema, os.pread(fd, length, body)))  # type: ignore[arg-type]
         elif opcode == Opcode.CHANNEL:
@@ -100,8 +102,7 @@ def walk(fd: int, file_size: int) -> Iterator[TopRecord]:
         pos = body + length
 
 
-def read_chunk(fd: int, loc: ChunkLoc) -> bytes:
-    """The uncompressed records of a chunk (zstd, lz4 or none)."""
+def _decompress(fd: int, loc: ChunkLoc) -> bytes:
     data = os.pread(fd, loc.data_length, loc.data_offset)
     if len(data) != loc.data_length:
         raise McapFormatError(f"chunk at {loc.data_offset} is cut short")
@@ -116,9 +117,23 @@ def read_chunk(fd: int, loc: ChunkLoc) -> bytes:
             return lz4.frame.decompress(data)
     except Exception as exc:  # zstandard.ZstdError, RuntimeError from lz4
         raise McapFormatError(f"chunk at {loc.data_offset} cannot be decompressed: {exc}") from None
-    if loc.compression == "":
-        return data
-    raise McapFormatError(f"unsupported chunk compression {loc.compression!r}")
+    if loc.compression != "":
+        raise McapFormatError(f"unsupported chunk compression {loc.compression!r}")
+    return data
+
+
+def read_chunk(fd: int, loc: ChunkLoc) -> bytes:
+    """The uncompressed records of a chunk (zstd, lz4 or none), checked against its CRC-32.
+
+    zstd frames written without a checksum decompress garbage without complaint, so the CRC
+    is the only way to notice a damaged chunk.
+    """
+    out = _decompress(fd, loc)
+    if len(out) != loc.uncompressed_size:
+        raise McapFormatError(f"chunk at {loc.data_offset}: {len(out)} bytes, header says {loc.uncompressed_size}")
+    if loc.crc and zlib.crc32(out) != loc.crc:
+        raise McapFormatError(f"chunk at {loc.data_offset} fails its CRC check (damaged)")
+    return out
 
 
 @dataclass(frozen=True)
