@@ -33,16 +33,23 @@ def test_help(command) -> None:
     assert res.exit_code == 0 and "Usage" in res.output
 
 
-def test_cli_train_eval_report_export_and_parity(data: DataDir) -> None:
-    runner = CliRunner()
-    args = ["--data-dir", str(data.root)]
+@pytest.fixture(scope="module")
+def cli_runs(data: DataDir) -> list[str]:
+    """Two tiny runs trained through `steerlab train` (NetConEmb, NetGated)."""
     runs = []
     for model in ("netconemb", "netgated"):
-        res = runner.invoke(cli.train, ["--dataset", "tiny", "--model", model, "--preset", "tiny", "--epochs", "2", "--lr", "1e-3",
-                                        "--amp", "off", *args])
+        res = CliRunner().invoke(cli.train, ["--dataset", "tiny", "--model", model, "--preset", "tiny", "--epochs", "2", "--lr", "1e-3",
+                                             "--amp", "off", "--data-dir", str(data.root)])
         assert res.exit_code == 0, res.output
-        runs.append(res.output.strip().splitlines()[-1])
         assert "epoch 2: train" in res.output and "data" in res.output
+        runs.append(res.output.strip().splitlines()[-1])
+    return runs
+
+
+def test_cli_train_eval_report_export_and_parity(data: DataDir, cli_runs: list[str]) -> None:
+    runner = CliRunner()
+    args = ["--data-dir", str(data.root)]
+    runs = cli_runs
     res = runner.invoke(cli.eval_, [runs[1], "--timing-runs", "3", *args])
     assert res.exit_code == 0, res.output
     assert "Color images" in res.output and "Depth images" in res.output
@@ -147,3 +154,68 @@ def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
     finally:
         queue.stop()
         catalog.close()
+
+
+@pytest.mark.browser
+def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str]) -> None:
+    """The Runs and Run pages against the real API: charts drawn, Tables 2/3 shown, compare works."""
+    import socket
+    import threading
+
+    import uvicorn
+    from fastapi.responses import HTMLResponse
+    from fastapi.staticfiles import StaticFiles
+    from playwright.sync_api import sync_playwright
+
+    from server.learn.evaluate import evaluate
+    from server.routes import jobs as jobs_routes
+    from server.routes import runs as runs_routes
+
+    for r in cli_runs:
+        if not (data.runs / r / "metrics.json").exists():
+            evaluate(data.runs / r, timing_runs=2, warmup=1)
+    catalog = Catalog(data.catalog)
+    app = FastAPI()
+    for mod in (runs_routes, jobs_routes):
+        app.include_router(mod.router)
+    app.include_router(runs_routes.ws_router)
+    app.state.services = SimpleNamespace(settings=Settings(data_dir=data.root), paths=data, catalog=catalog, jobs=None)
+
+    @app.get("/harness.html", response_class=HTMLResponse)
+    def harness() -> str:  # mounts one page module the way web/js/app.js does
+        return ("<!doctype html><html><body><main id=root></main><script type=module>"
+                "const q = new URLSearchParams(location.search); const page = await import(`/js/pages/${q.get('page')}.js`);"
+                "await page.mount(document.getElementById('root'), {params: q, navigate: (n, p) => { window.nav = [n, p]; }});"
+                "</script></body></html>")
+
+    app.mount("/", StaticFiles(directory=Path(__file__).resolve().parent.parent / "web"), name="web")
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    errors: list[str] = []
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=["--no-sandbox"])
+            page = browser.new_page()
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(f"http://127.0.0.1:{port}/harness.html?page=run&id={cli_runs[1]}")
+            page.wait_for_selector("text=Test metrics (Table 2)", timeout=20000)
+            page.wait_for_function("document.querySelectorAll('svg.chart polyline').length >= 5", timeout=20000)  # step, 2 epoch, 2 gates
+            assert page.locator(".plots img").count() >= 4
+            page.goto(f"http://127.0.0.1:{port}/harness.html?page=runs")
+            page.wait_for_selector(f"text={cli_runs[0]}", timeout=20000)
+            for box in page.locator("table input[type=checkbox]").all():
+                box.check()
+            page.click("text=Compare selected")
+            page.wait_for_selector("text=Ablation (Table 3)", timeout=20000)
+            assert page.locator("text=Depth images").count() == 2
+            browser.close()
+    finally:
+        server.should_exit = True
+        thread.join(10)
+        catalog.close()
+    assert errors == []

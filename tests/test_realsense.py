@@ -73,14 +73,19 @@ def test_clock_hardware_domain_takes_least_delayed_frame_and_resets() -> None:
 
 # ------------------------------------------------------------------------------ SDK path
 
-rs = pytest.importorskip("pyrealsense2", reason="pyrealsense2 has no wheel for this platform")
-from robot_agent.backends.realsense import RealSenseCamera  # noqa: E402
+try:
+    import pyrealsense2 as rs
+except ImportError:  # no wheel for this platform (PyPI has x86_64 and macOS ones only)
+    rs = None
+from robot_agent.backends.realsense import RealSenseCamera  # noqa: E402  (imports pyrealsense2 lazily)
+
+needs_sdk = pytest.mark.skipif(rs is None, reason="pyrealsense2 is not installed (pip install pyrealsense2)")
 
 W, H, FPS = 640, 480, 30
 GAP_MS = 1000 / FPS
 
 
-def _intrinsics(fx: float) -> "rs.intrinsics":
+def _intrinsics(fx: float):
     i = rs.intrinsics()
     i.width, i.height, i.fx, i.fy, i.ppx, i.ppy = W, H, fx, fx, 320.0, 240.0
     i.model, i.coeffs = rs.distortion.none, [0.0] * 5
@@ -170,6 +175,7 @@ def _camera(domain: str, plugged: threading.Event, opened: list) -> RealSenseCam
     )
 
 
+@needs_sdk
 @pytest.mark.parametrize("domain", ["global_time", "hardware_clock"])
 def test_software_device_frames_are_aligned_cropped_and_stamped(domain: str) -> None:
     plugged, opened = threading.Event(), []
@@ -197,6 +203,7 @@ def test_software_device_frames_are_aligned_cropped_and_stamped(domain: str) -> 
         assert stamps[-1] in {int(round(t * MS)) for t in opened[0].stamps}
 
 
+@needs_sdk
 def test_unplug_then_replug_reconnects() -> None:
     plugged, opened = threading.Event(), []
     plugged.set()

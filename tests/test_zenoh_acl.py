@@ -19,21 +19,22 @@ import zenoh
 
 from robot_agent.zenoh_config import free_tcp_endpoint
 
-x509 = pytest.importorskip("cryptography.x509")
-from cryptography.hazmat.primitives import hashes, serialization  # noqa: E402
-from cryptography.hazmat.primitives.asymmetric import ec  # noqa: E402
-from cryptography.x509.oid import NameOID  # noqa: E402
 
 CONF = Path(__file__).resolve().parent.parent / "docker" / "zenoh"
 CMD, FRAMES = "steerlab/r1/cmd", "steerlab/r1/frames"
 
 
-def _name(cn: str) -> "x509.Name":
-    return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
-
-
 def make_test_pki(out: Path) -> dict[str, Path]:
     """A throw-away CA and a router certificate for localhost/127.0.0.1/zenohd (test only)."""
+    pytest.importorskip("cryptography")
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    def _name(cn: str) -> "x509.Name":
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
     now = datetime.datetime.now(datetime.timezone.utc)
     ca_key = ec.generate_private_key(ec.SECP256R1())
     ca = (
