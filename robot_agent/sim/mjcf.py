@@ -26,7 +26,7 @@ def _f(*v: float) -> str:
 def _asset(layout: Layout) -> str:
     out = []
     for m in layout.materials:
-        kind = "2d" if m.name == "floor" else "cube"
+        kind = "2d"
         out.append(f'<texture name="tex_{m.name}" type="{kind}" builtin="{m.builtin}" rgb1="{_f(*m.rgb1)}" '
                    f'rgb2="{_f(*m.rgb2)}" width="64" height="64"/>')
         uniform = ' texuniform="true"' if m.name == "floor" else ""
