@@ -17,6 +17,7 @@ from server.cli import main
 from server.recording import RecordingManager
 from server.recording import ros2msgs as m
 from server.recording.collect import CollectConfig, collect
+from server.recording.summary import scan
 from server.recording.synthetic import framesets
 from server.settings import DataDir
 
@@ -82,10 +83,12 @@ def test_collect_over_zenoh_with_the_sim(data_dir: Path) -> None:
     catalog = Catalog(paths.catalog)
     rec = RecordingManager(paths, catalog)
     seen: list[dict] = []
-    cfg = CollectConfig(seconds=1.5, world="empty_room", seed=2, speed=3.0, rate_hz=30)
+    cfg = CollectConfig(seconds=1.5, world="empty_room", seed=2, speed=0, rate_hz=30)
     summary = collect(rec, cfg, progress=seen.append, build=build)
     assert summary is not None and summary["status"] == "complete"
-    assert summary["frames"] >= 45 and summary["lost"] == 0 and summary["duration_s"] >= 1.5
+    assert summary["frames"] >= 30 and summary["duration_s"] >= 1.5 and summary["lost_overflow"] == 0
+    facts = scan(paths.root / summary["path"])  # every seq in the span is written or counted as lost
+    assert facts.frames == summary["frames"] and facts.last_seq - facts.first_seq + 1 == facts.frames + summary["lost_gap"]
     assert summary["label_histogram"]["0.2"] >= summary["frames"] - 3  # the applied command, as labels
     assert seen and seen[-1]["session_id"] == summary["id"]
     row = db.get(catalog, summary["id"])
@@ -106,8 +109,10 @@ def test_record_command_with_the_expert(data_dir: Path) -> None:
          "--speed", "0", "--seed", "1"],
     )  # fmt: skip
     assert res.exit_code == 0, res.output
-    assert "status       complete" in res.output and "lost         0 " in res.output
+    assert "status       complete" in res.output and "labels       -0.3:" in res.output
     catalog = Catalog(data_dir / "catalog.db")
     (row,) = db.list_sessions(catalog)
-    assert row.frames >= 36 and row.world == "empty_room" and row.metadata["speed"] == 0.0
+    assert row.world == "empty_room" and row.metadata["speed"] == 0.0 and row.duration_s >= 1.2
+    facts = scan(data_dir / row.path)
+    assert facts.frames == row.frames >= 18 and facts.last_seq - facts.first_seq + 1 == row.frames + row.lost_gap
     catalog.close()

@@ -213,6 +213,7 @@ class ActiveSession:
             "received": c.received,
             "queued": self.queue.qsize(),
             "bytes": w.bytes,
+            "duration_s": (w.last_capture_ns - w.first_capture_ns) / 1e9 if w.first_capture_ns is not None else 0.0,
             "lost_gap": c.lost_gap,
             "lost_overflow": c.lost_overflow,
             "dropped_other": c.dropped_other,
