@@ -59,6 +59,7 @@ class SerialDrive(Drive):
         self._reader: threading.Thread | None = None
         self._stop = threading.Event()
         self._configured = False
+        self._acked_last = -1
         self._next_reconnect = 0.0
         self.odometry = Odometry(self.steps_per_m, wheel_base_m)
         self.stats: dict[str, Any] = {
@@ -81,7 +82,8 @@ class SerialDrive(Drive):
     def _open(self) -> None:
         import serial  # pyserial, optional: pip install steerlab[serial]
 
-        self._ser = serial.Serial(self.port, self.baudrate, timeout=0.02, write_timeout=0.2)
+        # serial_for_url also takes URLs such as socket://host:port (ser2net, an ESP32 bridge).
+        self._ser = serial.serial_for_url(self.port, baudrate=self.baudrate, timeout=0.02, write_timeout=0.2)
         self._ser.reset_input_buffer()
         self._stop.clear()
         self._set("connected", True)
@@ -148,8 +150,6 @@ class SerialDrive(Drive):
         seq = self._send(cmd, *args)
         with self._cond:
             return self._cond.wait_for(lambda: seq not in self._pending, timeout) and self._acked_last == seq
-
-    _acked_last = -1
 
     def apply(self, linear: float, angular: float) -> None:
         """Send the wheel speeds for (linear m/s, angular rad/s); returns without waiting for the ack."""
