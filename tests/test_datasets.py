@@ -1,0 +1,180 @@
+"""Dataset builds: layout, edits and latency applied, splits, statistics, determinism, exports."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.catalog import datasets as D
+from server.catalog.db import Catalog
+from server.curate.edits import Edit
+from server.curate.frames import FrameReader, RecordingCorrupt
+from server.curate.library import Library
+from server.curate.sample import record_session
+from server.datasets.build import BuildConfig, BuildError, build_dataset, config_from_card
+from server.datasets.split import block_split, blocks, random_split
+from server.settings import DataDir
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[Library, list[str], D.DatasetRow]:
+    paths = DataDir(tmp_path_factory.mktemp("ds") / "data").ensure()
+    cat = Catalog(paths.catalog)
+    lib = Library(paths, cat)
+    a = record_session(paths, cat, 150, seed=1, labels=[(-0.1, 0.2)[(i // 10) % 2] for i in range(150)])
+    b = record_session(paths, cat, 90, seed=2, robot_id="sim2")
+    lib.add_edit(a, Edit("trim", 10, 140))
+    lib.add_edit(a, Edit("exclude", 50, 60))
+    lib.add_edit(a, Edit("relabel", 100, 110, 0.3))
+    row = build_dataset(lib, BuildConfig(sessions=[a, b], split="block", seed=7, block_s=1.0, latency_shift_ms=70))
+    return lib, [a, b], row
+
+
+def test_layout_matches_the_contract(built: tuple[Library, list[str], D.DatasetRow]) -> None:
+    lib, (a, b), row = built
+    folder = lib.paths.root / row.path
+    assert folder == lib.paths.datasets / row.id
+    assert not any(lib.paths.tmp.iterdir())  # nothing left half-written
+    color = np.load(folder / "color.npy", mmap_mode="r")
+    depth = np.load(folder / "depth.npy", mmap_mode="r")
+    labels = np.load(folder / "labels.npy")
+    n = row.frames
+    assert color.dtype == np.uint8 and color.shape == (n, 240, 240, 3)
+    assert depth.dtype == np.uint16 and depth.shape == (n, 240, 240)
+    assert labels.dtype == np.float32 and labels.shape == (n,)
+    with np.load(folder / "splits.npz") as z:
+        splits = {k: z[k] for k in z.files}
+    assert set(splits) == {"train", "val", "test"} and all(v.dtype == np.int64 for v in splits.values())
+    assert np.array_equal(np.sort(np.concatenate(list(splits.values()))), np.arange(n))
+    stats = json.loads((folder / "stats.json").read_text())
+    tr = splits["train"]
+    c = np.asarray(color[tr], np.float64)
+    assert np.allclose(stats["rgb_mean"], c.mean(axis=(0, 1, 2)))
+    assert np.allclose(stats["rgb_std"], c.std(axis=(0, 1, 2)))
+    d = np.asarray(depth[tr], np.float64)
+    assert stats["depth_mean"] == pytest.approx(d.mean()) and stats["depth_std"] == pytest.approx(d.std())
+    card = json.loads((folder / "card.json").read_text())
+    for key in ("id", "hash", "counts", "label_distribution", "sessions", "split", "latency_shift_ms", "build_config",
+                "created_at", "software_version"):
+        assert key in card, key
+    assert card["counts"]["total"] == n and card["split"] == {"mode": "block", "seed": 7, "block_s": 1.0,
+                                                              "fractions": [0.6, 0.2, 0.2]}
+    assert [s["edits"] for s in card["sessions"]][0][0] == {"kind": "trim", "start": 10, "end": 140}
+    assert D.get(lib.catalog, row.id).sessions == [a, b]
+
+
+def test_rows_are_the_edited_frames_with_shifted_labels(built: tuple[Library, list[str], D.DatasetRow]) -> None:
+    lib, (a, b), row = built
+    folder = lib.paths.root / row.path
+    with np.load(folder / "frames.npz") as z:
+        sess, frame, cap = z["session"], z["frame"], z["capture_ns"]
+    labels = np.load(folder / "labels.npy")
+    color = np.load(folder / "color.npy", mmap_mode="r")
+    depth = np.load(folder / "depth.npy", mmap_mode="r")
+    fa = frame[sess == 0]
+    shift_frames = int(np.ceil(70 / (1000 / 30)))  # 70 ms at 30 fps: 3 frames later
+    assert fa.tolist() == [i for i in range(10, 140) if not 50 <= i < 60]  # the labels of later frames are known
+    idx = lib.index(lib.session(a))
+    for k in np.flatnonzero(sess == 0)[::17]:
+        i = int(frame[k])
+        target = int(idx.capture_ns[i]) + 70_000_000
+        j = int(np.searchsorted(idx.capture_ns, target, side="right")) - 1
+        assert j == i + shift_frames - 1 or j == i + shift_frames
+        expect = 0.3 if 100 <= j < 110 else float(idx.angular[j])
+        assert labels[k] == pytest.approx(expect)
+    nb = int((sess == 1).sum())
+    assert nb == 90 - 3  # session b: the last frames have no command 70 ms later
+    from robot_agent.codec import decode_color
+
+    k = int(np.flatnonzero(sess == 1)[5])
+    with FrameReader(lib.recording_path(lib.session(b)), lib.index(lib.session(b))) as r:
+        assert np.array_equal(color[k], decode_color(r.color_jpeg(int(frame[k]))))
+        assert np.array_equal(depth[k], r.depth_mm(int(frame[k])))
+    assert cap[k] == lib.index(lib.session(b)).capture_ns[int(frame[k])]
+
+
+def test_rebuild_from_card_gives_the_same_hash(built: tuple[Library, list[str], D.DatasetRow]) -> None:
+    lib, (a, _b), row = built
+    lib.add_edit(a, Edit("exclude", 120, 130))  # later edits do not change a rebuild from the card
+    again = build_dataset(lib, config_from_card(row.card, workers=1))
+    assert again.id != row.id and again.hash == row.hash
+    assert json.loads((lib.paths.root / again.path / "card.json").read_text())["counts"] == row.card["counts"]
+    other = build_dataset(lib, BuildConfig(sessions=row.sessions, split="block", seed=8, block_s=1.0, latency_shift_ms=70))
+    assert other.hash != row.hash  # another seed, another split, another hash
+    assert {r.id for r in D.by_hash(lib.catalog, row.hash)} == {row.id, again.id}
+
+
+def test_block_split_keeps_blocks_together() -> None:
+    sess = np.repeat([0, 1], [300, 200])
+    t = np.concatenate([np.arange(300), np.arange(200)]) * 33_333_333
+    sp = block_split(sess, t, seed=3, block_s=2.0)
+    where = np.empty(500, object)
+    for k, v in sp.items():
+        where[v] = k
+    for bl in blocks(sess, t, 2.0):
+        assert len(set(where[bl])) == 1 and t[bl[-1]] - t[bl[0]] < 2_000_000_000 and len(set(sess[bl])) == 1
+    n_train = len(sp["train"])
+    assert 0.5 * 500 <= n_train <= 0.7 * 500
+    r = random_split(500, 3)
+    assert [len(r[k]) for k in ("train", "val", "test")] == [300, 100, 100]
+    assert np.array_equal(random_split(500, 3)["val"], r["val"]) and not np.array_equal(random_split(500, 4)["val"], r["val"])
+
+
+def test_bad_builds_fail_cleanly(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path) -> None:
+    lib, (a, b), _ = built
+    before = len(D.list_datasets(lib.catalog))
+    with pytest.raises(BuildError, match="at least one session"):
+        build_dataset(lib, BuildConfig(sessions=[]))
+    with pytest.raises(BuildError, match="unknown split mode"):
+        build_dataset(lib, BuildConfig(sessions=[b], split="diagonal"))
+    with pytest.raises(ValueError, match="between 0 and"):
+        build_dataset(lib, BuildConfig(sessions=[b], latency_shift_ms=-3))
+    path = lib.recording_path(lib.session(b))
+    data = bytearray(path.read_bytes())
+    idx = lib.index(lib.session(b))
+    off = int(idx.chunk_offset[2])
+    data[off + 50 : off + 90] = b"\xff" * 40
+    path.write_bytes(bytes(data))  # a corrupt recording (same size: only the CRC can tell)
+    try:
+        with pytest.raises(RecordingCorrupt):
+            build_dataset(lib, BuildConfig(sessions=[b]))
+    finally:
+        pass
+    assert len(D.list_datasets(lib.catalog)) == before
+    assert not any(lib.paths.tmp.iterdir()) and len(list(lib.paths.datasets.iterdir())) == before
+
+
+def test_exports(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path) -> None:
+    lib, _, row = built
+    from server.datasets.export_numpy import export_numpy
+
+    folder = lib.paths.root / row.path
+    res = export_numpy(folder, tmp_path / "np")
+    assert res["frames"] == row.frames
+    import cv2
+
+    d = cv2.imread(str(tmp_path / "np/depth/000003.png"), cv2.IMREAD_UNCHANGED)
+    assert d.dtype == np.uint16 and np.array_equal(d, np.load(folder / "depth.npy", mmap_mode="r")[3])
+    lines = (tmp_path / "np/frames.csv").read_text().splitlines()
+    assert lines[0].startswith("row,split,session") and len(lines) == row.frames + 1
+
+    pytest.importorskip("pyarrow", reason="LeRobot export needs pyarrow (pip install pyarrow)")
+    import pyarrow.parquet as pq
+
+    from server.datasets.export_lerobot import export_lerobot
+
+    out = tmp_path / "lerobot"
+    res = export_lerobot(folder, out)
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["total_frames"] == row.frames and info["total_episodes"] == 2
+    t = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    assert t.num_rows == row.frames and "observation.images.color" in t.column_names
+    ep = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pydict()
+    assert ep["dataset_to_index"][-1] == row.frames
+    assert pq.read_table(out / "meta/tasks.parquet").num_rows == 1
+    png = t.column("observation.images.color")[0].as_py()["bytes"]
+    rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert np.array_equal(rgb, np.load(folder / "color.npy", mmap_mode="r")[0])
