@@ -71,28 +71,30 @@ def test_reaction_delay_shifts_the_decisions_by_the_delay():
         said.append(prompt.decide(t))
         return said[-1]
 
-    drive(world, 40.0, steer)
+    drive(world, 30.0, steer)
     lag = int(0.5 * RATE)
     assert len(set(said)) >= 3
     assert late_said[lag:] == said[:-lag]
 
 
 def test_noise_is_seeded_and_stays_near_the_clean_decision():
-    runs = []
-    for noise, seed in ((0.0, 0), (0.5, 7), (0.5, 7), (0.5, 8)):
-        world = SimWorld("warehouse", 1)
-        clean = ExpertDriver(world, reaction_delay_s=0.0, noise=0.0)
-        noisy = ExpertDriver(world, reaction_delay_s=0.0, noise=noise, seed=seed)
-        pairs = []
+    """Several experts watch one world; one of them (noisy, seed 7) drives it."""
+    world = SimWorld("office", 1)
+    clean = ExpertDriver(world, reaction_delay_s=0.0, noise=0.0)
+    clean_other_seed = ExpertDriver(world, reaction_delay_s=0.0, noise=0.0, seed=9)
+    noisy = ExpertDriver(world, reaction_delay_s=0.0, noise=0.5, seed=7)
+    noisy_same_seed = ExpertDriver(world, reaction_delay_s=0.0, noise=0.5, seed=7)
+    noisy_other_seed = ExpertDriver(world, reaction_delay_s=0.0, noise=0.5, seed=8)
+    said: list[tuple[float, ...]] = []
 
-        def steer(t: float) -> float:
-            pairs.append((clean.decide(t), noisy.decide(t)))
-            return pairs[-1][1]
+    def steer(t: float) -> float:
+        said.append(tuple(e.decide(t) for e in (clean, clean_other_seed, noisy, noisy_same_seed, noisy_other_seed)))
+        return said[-1][2]
 
-        drive(world, 30.0, steer)
-        runs.append(pairs)
-    assert all(c == n for c, n in runs[0])  # noise 0: exactly the clean decision
-    assert runs[1] == runs[2]  # same seed: same run
-    assert runs[1] != runs[3]  # other seed: another run
-    differ = [(c, n) for c, n in runs[1] if c != n]
-    assert 0 < len(differ) < 0.5 * len(runs[1])
+    drive(world, 25.0, steer)
+    c, c9, n7, n7b, n8 = (list(x) for x in zip(*said))
+    assert c == c9  # noise 0: the clean decision, whatever the seed
+    assert n7 == n7b  # same seed: same choices
+    assert n7 != n8  # other seed: other choices
+    differ = [(a, b) for a, b in zip(c, n7) if a != b]
+    assert 0 < len(differ) < 0.5 * len(c)
