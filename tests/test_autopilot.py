@@ -66,19 +66,21 @@ class Slow:
 def test_a_slow_model_lowers_the_autopilot_rate_not_the_loop(export_dir: Path) -> None:
     src = AutopilotSource(Slow(load_model(export_dir)), warmup=False)
     try:
-        worst, first, t_end = 0.0, None, time.perf_counter() + 0.8
+        tick = threading.Event()  # never set: paces the loop like the agent's 30 Hz
+        took, first, t_end = [], None, time.perf_counter() + 0.8
+        f = frame()
         while time.perf_counter() < t_end:
             t0 = time.perf_counter()
-            out = src.propose(frame(), time.time_ns())
-            worst = max(worst, time.perf_counter() - t0)
+            out = src.propose(f, time.time_ns())
+            took.append(time.perf_counter() - t0)
             if out is not None and first is None:
                 first = out
-            src.ready.wait(1 / 30)  # pace like a 30 Hz loop (ready is set: returns at once after warm-up)
-            time.sleep(0) if src.ready.is_set() else None
+            tick.wait(1 / 30)
         st = src.status()
     finally:
         src.close()
-    assert worst < 0.02, f"propose blocked for {worst * 1e3:.1f} ms"
+    # Never waits for the 100 ms inference (the worst case allows for a busy 2-core machine).
+    assert np.median(took) < 0.002 and max(took) < 0.05, f"propose took up to {max(took) * 1e3:.1f} ms"
     assert first is not None and first[2] == Mode.AUTOPILOT and abs(first[1] - 0.2) < 1e-5
     assert 3 <= st["predictions"] <= 10 and st["skipped_frames"] > 0
     assert st["raw"] == pytest.approx(0.2) and len(st["gates"]) == 2 and len(st["sha256"]) == 64
