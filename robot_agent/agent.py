@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
 from robot_agent import codec
+from robot_agent.backends.errors import CameraTimeout, DeviceUnavailable
 from robot_agent.hardware.base import Camera, CameraFrame, Drive
 from robot_agent.protocol import (
     AppliedCommand,
@@ -83,6 +84,7 @@ class _Counters:
         self.decode_errors = 0
         self.last_cmd_latency_ms: float | None = None
         self.fps = 0.0
+        self.camera_error: str | None = None
 
 
 class Agent:
@@ -330,7 +332,16 @@ class Agent:
     def _tick(self) -> None:
         with self._lock:
             applied = self._applied
-        frame = self.camera.capture()
+        try:
+            frame = self.camera.capture()
+        except (CameraTimeout, DeviceUnavailable) as exc:
+            # No frame this tick (late, or the camera is reconnecting): safety still runs.
+            self.counters.frames_dropped += 1
+            self.counters.camera_error = str(exc)
+            with self._lock:
+                self._apply(self.gate.decide(self.now_ns()))
+            return
+        self.counters.camera_error = None
         self._publish_frame(frame, applied)
         now = self.now_ns()
         if self.autopilot is not None:
@@ -394,6 +405,8 @@ class Agent:
             extra={
                 "source": self.source.name if self.source else None,
                 "autopilot": self._autopilot_status(),
+                "camera_error": c.camera_error,
+                "camera": getattr(self.camera, "stats", None),
                 **status.extra,
             },
         )

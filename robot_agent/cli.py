@@ -88,6 +88,8 @@ def agent(**o: Any) -> None:
             drive = make_drive(o["drive_type"], **_options(o["drive_opt"]))
         except UnknownBackend as exc:
             raise click.UsageError(str(exc)) from None
+        except ImportError as exc:
+            raise click.ClickException(f"backend needs a package that is not installed: {exc}") from None
     config = AgentConfig(
         robot_id=o["robot_id"],
         rate_hz=o["rate"],

@@ -143,7 +143,12 @@ def make_drive(kind: str, **options: Any) -> Drive:
     return factory(**options)
 
 
-BUILTIN_BACKEND_MODULES: tuple[str, ...] = ()
+BUILTIN_BACKEND_MODULES: tuple[str, ...] = (
+    "robot_agent.sim.backend",
+    "robot_agent.backends.realsense",
+    "robot_agent.backends.serial_drive",
+    "robot_agent.backends.ros2",
+)
 
 
 def _load_builtin_backends() -> None:
