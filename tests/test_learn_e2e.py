@@ -171,9 +171,12 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str]) -> None:
     from server.routes import jobs as jobs_routes
     from server.routes import runs as runs_routes
 
+    from server.learn.report import write_report
+
     for r in cli_runs:
         if not (data.runs / r / "metrics.json").exists():
             evaluate(data.runs / r, timing_runs=2, warmup=1)
+        write_report(data.runs / r)
     catalog = Catalog(data.catalog)
     app = FastAPI()
     for mod in (runs_routes, jobs_routes):

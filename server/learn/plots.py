@@ -25,10 +25,10 @@ def nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
     mag = 10 ** math.floor(math.log10(raw))
     step = min((s * mag for s in (1, 2, 2.5, 5, 10) if s * mag >= raw), default=10 * mag)
     start = math.floor(lo / step) * step
-    ticks, t = [], start
-    while t <= hi + step * 1e-9:
-        ticks.append(round(t, 12))
+    ticks, t = [start], start
+    while t < hi - step * 1e-9:  # the last tick is the first one at or above hi
         t += step
+        ticks.append(round(t, 12))
     return ticks
 
 
@@ -119,7 +119,7 @@ def scatter(x: Sequence[float], y: Sequence[float], title: str, xlabel: str, yla
         body.append(f'<line x1="{ax.px(lo):.1f}" y1="{ax.py(lo):.1f}" x2="{ax.px(hi):.1f}" y2="{ax.py(hi):.1f}" stroke="#444" stroke-dasharray="4 3"/>')
     if zero_line and ax.y0 <= 0 <= ax.y1:
         body.append(f'<line x1="{M_L}" y1="{ax.py(0):.1f}" x2="{W - M_R}" y2="{ax.py(0):.1f}" stroke="#444" stroke-dasharray="4 3"/>')
-    body += [f'<circle cx="{ax.px(a):.1f}" cy="{ax.py(b):.1f}" r="2.5" fill="{color}" fill-opacity="0.45"/>'
+    body += [f'<circle cx="{ax.px(a):.1f}" cy="{ax.py(b):.1f}" r="3" fill="{color}" fill-opacity="0.6"/>'
              for a, b in zip(x, y) if math.isfinite(a) and math.isfinite(b)]
     return _svg(body)
 

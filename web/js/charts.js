@@ -19,8 +19,9 @@ export function niceTicks(lo, hi, n = 5) {
   const raw = (hi - lo) / n;
   const mag = 10 ** Math.floor(Math.log10(raw));
   const step = [1, 2, 2.5, 5, 10].map((s) => s * mag).find((s) => s >= raw) || 10 * mag;
-  const ticks = [];
-  for (let t = Math.floor(lo / step) * step; t <= hi + step * 1e-9; t += step) ticks.push(+t.toPrecision(12));
+  let t = Math.floor(lo / step) * step;
+  const ticks = [+t.toPrecision(12)];
+  while (t < hi - step * 1e-9) { t += step; ticks.push(+t.toPrecision(12)); } // last tick >= hi
   return ticks;
 }
 
