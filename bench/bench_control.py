@@ -82,7 +82,7 @@ def _agent_child(endpoint: str, world: str, conn: Any, stop: Any) -> None:
 
     def on_applied(cmd: Any, t_ns: int) -> None:
         with lock:
-            conn.send((cmd.seq, t_ns))
+            conn.send((cmd.seq, (t_ns, cmd.stamp_ns)))
 
     agent = Agent(AgentConfig(robot_id="sim1", rate_hz=30.0), WallClockCamera(tolerate_close_errors(cam)), drive,
                   connector(endpoint), world=w, on_applied=on_applied)
@@ -122,6 +122,7 @@ class Rig:
     def __init__(self, viewers: int = 3, record: bool = True, world: str = "empty_room") -> None:
         self.n_viewers, self.record, self.world = viewers, record, world
         self.applied: dict[int, int] = {}
+        self.stamped: dict[int, int] = {}  # seq -> the server's send stamp (Command.stamp_ns)
         self.applied_cv = threading.Condition()
         self.agent_fps: float | None = None
 
@@ -135,7 +136,7 @@ class Rig:
                 self.agent_fps = t
                 return
             with self.applied_cv:
-                self.applied[seq] = t
+                self.applied[seq], self.stamped[seq] = t
                 self.applied_cv.notify_all()
 
     def __enter__(self) -> "Rig":
@@ -214,7 +215,7 @@ def bench_ws(rig: Rig, n: int) -> tuple[dict[str, Any], dict[str, Any]]:
     from websockets.sync.client import connect
 
     url = rig.url.replace("http://", "ws://") + "/ws/control/sim1?name=bench"
-    lat, acks = [], []
+    lat, acks, to_server, zenoh = [], [], [], []
     sent_at: dict[int, int] = {}
     sent_seq: dict[int, int] = {}
     ack_cv = threading.Condition()
@@ -243,8 +244,12 @@ def bench_ws(rig: Rig, n: int) -> tuple[dict[str, Any], dict[str, Any]]:
                 ack_cv.wait_for(lambda: cid in sent_seq, 2)
             seq = sent_seq.get(cid)
             t_applied = rig.wait_applied(seq) if seq is not None else None
-            if t_applied is not None:
+            if t_applied is None:
+                print(f"intent {cid} (seq {seq}) was not applied", file=sys.stderr)
+            else:
                 lat.append((t_applied - sent_at[cid]) / 1e6)
+                to_server.append((rig.stamped[seq] - sent_at[cid]) / 1e6)
+                zenoh.append((t_applied - rig.stamped[seq]) / 1e6)
             ws.send(json.dumps({"type": "ping"}))
             with ack_cv:
                 ack_cv.wait_for(lambda: cid in ack_rtt, 0.05)
@@ -252,7 +257,9 @@ def bench_ws(rig: Rig, n: int) -> tuple[dict[str, Any], dict[str, Any]]:
             ack_cv.wait_for(lambda: len(ack_rtt) >= n, 2)
         acks = [ack_rtt[c] for c in sorted(ack_rtt)]
         ws.send(json.dumps({"type": "intent", "intent": "stop"}))
-    return summary(lat, n), summary(acks, n)
+    out = summary(lat, n)
+    out["split"] = {"ws_to_server_publish": summary(to_server, n), "publish_to_applied": summary(zenoh, n)}
+    return out, summary(acks, n)
 
 
 def bench_keys(rig: Rig, n: int) -> dict[str, Any]:
@@ -282,7 +289,7 @@ def bench_keys(rig: Rig, n: int) -> dict[str, Any]:
     for it in intents[1:]:
         if it.get("seq") is None:
             continue
-        t = rig.wait_applied(it["seq"], 0.5)
+        t = rig.wait_applied(it["seq"], 0.5)  # noqa: SIM108
         if t is not None:
             lat.append(t / 1e6 - it["t0"])
     return summary(lat, n)
@@ -293,8 +300,9 @@ def main() -> None:
     ap.add_argument("--intents", type=int, default=300)
     ap.add_argument("--keys", type=int, default=100)
     ap.add_argument("--viewers", type=int, default=3)
+    ap.add_argument("--no-record", action="store_true")
     a = ap.parse_args()
-    with Rig(viewers=a.viewers, record=True) as rig:
+    with Rig(viewers=a.viewers, record=not a.no_record) as rig:
         t0 = time.monotonic()
         ws, ack = bench_ws(rig, a.intents)
         keys = bench_keys(rig, a.keys) if a.keys else None

@@ -99,3 +99,30 @@ def test_system_page_draws_the_graph(rig: Any, chromium: Any) -> None:
         assert float(row.text_content()) > 5
     finally:
         page.close()
+
+
+FAKE_GAMEPAD = """
+window.__pad = { id: 'test pad', index: 0, connected: true, timestamp: 0, mapping: 'standard',
+  axes: [0, 0, 0, 0], buttons: Array.from({ length: 16 }, () => ({ pressed: false, touched: false, value: 0 })) };
+Object.defineProperty(navigator, 'getGamepads', { value: () => [window.__pad] });
+"""
+
+
+def test_gamepad_stick_steers_and_buttons_go_stop(rig: Any, chromium: Any) -> None:
+    bridge = rig.services.bridge
+    page = chromium.new_page()
+    try:
+        page.add_init_script(FAKE_GAMEPAD)
+        page.goto(f"{rig.url}/#/drive?robot=sim1")
+        page.wait_for_selector('#role[data-state="operator"]', timeout=10000)
+        page.wait_for_function("document.querySelector('#gamepad').textContent.includes('test pad')", timeout=5000)
+        page.evaluate("window.__pad.axes[0] = -0.95")  # stick hard left
+        page.wait_for_function("document.querySelector('.lvl.active').dataset.level === '3'", timeout=5000)
+        page.evaluate("window.__pad.buttons[0].pressed = true")  # A: go
+        assert bridge.wait_for(lambda: _state(rig).stop_reason is None and _state(rig).applied["angular"] == 0.3, 5)
+        page.evaluate("window.__pad.buttons[0].pressed = false; window.__pad.axes[0] = 0.4")  # a little right
+        assert bridge.wait_for(lambda: _state(rig).applied["angular"] == -0.1, 5)
+        page.evaluate("window.__pad.buttons[1].pressed = true")  # B: stop
+        assert bridge.wait_for(lambda: _state(rig).stop_reason == "stop_command", 5)
+    finally:
+        page.close()

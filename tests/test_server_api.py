@@ -134,3 +134,32 @@ def test_estop_over_rest_without_a_lease(rig: Any) -> None:
     bridge = rig.services.bridge
     assert bridge.wait_for(lambda: bridge.robot("sim1").state.stop_reason == "stop_command", 3)
     assert np.isfinite(bridge.robot("sim1").state.pose[2])
+
+
+def test_several_robots_listed_and_driven_apart(live_server: Any, start_agent: Callable[..., Any]) -> None:
+    """Two agents: both discovered; driving one leaves the other alone; one leaving shows offline."""
+    from tests.test_server_control import ControlClient
+
+    bridge = live_server.services.bridge
+    start_agent("sim1", rate_hz=15)
+    other = start_agent("sim2", rate_hz=15)
+
+    def both_reporting() -> bool:
+        rs = {r.robot_id: r for r in bridge.list_robots()}
+        return all(k in rs and rs[k].alive and rs[k].state is not None for k in ("sim1", "sim2"))
+
+    assert bridge.wait_for(both_reporting, 20)
+    op = ControlClient(live_server.url, "sim2", "carol")
+    try:
+        op.expect(lambda m: m["type"] == "role" and m["role"] == "operator")
+        op.send(type="intent", intent="go")
+        assert bridge.wait_for(lambda: bridge.robot("sim2").state.stop_reason is None, 5)
+        assert bridge.robot("sim1").state.stop_reason == "no_command"
+        with httpx.Client(base_url=live_server.url, timeout=5) as http:
+            robots = {r["robot_id"]: r for r in http.get("/api/robots").json()}
+        assert robots["sim2"]["control"]["operator"] == "carol" and robots["sim1"]["control"] is None
+    finally:
+        op.close()
+    other.stop()  # its liveliness token goes with its session
+    assert bridge.wait_for(lambda: not bridge.robot("sim2").alive, 10)
+    assert bridge.robot("sim1").alive
