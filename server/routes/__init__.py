@@ -11,7 +11,11 @@ from typing import Any
 
 from fastapi import HTTPException, Request, WebSocket
 
-ROUTER_MODULES: list[str] = ["health", "robots", "control", "live", "recording", "system"]
+ROUTER_MODULES: list[str] = [
+    "health", "robots", "control", "live", "recording", "system",  # server engineer
+    "sessions",  # curate engineer
+    "runs", "jobs",  # learn engineer
+]
 
 
 def services_of(conn: Request | WebSocket) -> Any:

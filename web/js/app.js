@@ -20,7 +20,7 @@ export function navigate(name, params = {}) {
 }
 
 function renderNav(active) {
-  nav.replaceChildren(...PAGES.map((p) => {
+  nav.replaceChildren(...PAGES.filter((p) => p.nav !== false || p.name === active).map((p) => {
     const a = document.createElement('a');
     a.href = `#/${p.name}`;
     a.textContent = p.title;

@@ -1,7 +1,10 @@
 // The page registry: hash route name -> title and module. Each module exports
-// `async function mount(root, ctx)` and may return a cleanup function.
+// `async function mount(root, ctx)` and may return a cleanup function. `nav: false` keeps a
+// detail page (reached by ctx.navigate) out of the top bar.
 export const PAGES = [
   { name: 'drive', title: 'Drive', load: () => import('./pages/drive.js') },
+  { name: 'runs', title: 'Runs', load: () => import('./pages/runs.js') },
+  { name: 'run', title: 'Run', nav: false, load: () => import('./pages/run.js') },
   { name: 'system', title: 'System', load: () => import('./pages/system.js') },
 ];
 
