@@ -49,7 +49,7 @@ def insert(catalog: Catalog, row: DatasetRow, session_frames: list[tuple[str, in
     with catalog.transaction() as tx:
         tx.execute(
             "INSERT INTO datasets (id, name, hash, frames, path, card) VALUES (?, ?, ?, ?, ?, ?)",
-            (row.id, row.name, row.hash, row.frames, row.path, json.dumps(row.card, sort_keys=True)),
+            (row.id, row.name, row.hash, row.frames, row.path, json.dumps(row.card)),
         )
         tx.executemany(
             "INSERT INTO dataset_sessions (dataset_id, session_id, position, frames) VALUES (?, ?, ?, ?)",

@@ -5,9 +5,10 @@ Two modes:
 - ``random``: the paper's split, a seeded permutation of all frames. Neighbouring frames of a
   30 fps recording are nearly identical, so this leaks between splits.
 - ``block``: every session is cut into contiguous blocks of about ``block_s`` seconds; the
-  blocks (of all sessions) are shuffled with the seed and dealt out in order so that the
-  first 60% of frames go to train, the next 20% to val, the rest to test. Neighbouring frames
-  then share a split, except at the block boundaries.
+  blocks (of all sessions) are shuffled with the seed and dealt out one by one, each to the
+  split furthest below its 60/20/20 share of the frames. Neighbouring frames then share a
+  split, except at the block boundaries. (With only a few blocks the shares can only be
+  approximate: use shorter blocks for short recordings.)
 
 Both return sorted int64 row indices, each row in exactly one split.
 """
@@ -67,14 +68,14 @@ def block_split(session_of_row: np.ndarray, capture_ns: np.ndarray, seed: int, b
     bl = blocks(session_of_row, capture_ns, block_s)
     n = sum(len(b) for b in bl)
     order = np.random.default_rng(seed).permutation(len(bl))
-    a, b, _ = _counts(n)
+    targets = dict(zip(NAMES, _counts(n)))
+    have = {k: 0 for k in NAMES}
     parts: dict[str, list[np.ndarray]] = {k: [] for k in NAMES}
-    done = 0
     for k in order:
-        # a block goes where its first row falls in the 60/20/20 cut of the dealt-out rows
-        name = "train" if done < a else "val" if done < a + b else "test"
+        # each block goes to the split furthest below its share (ties: train, val, test)
+        name = max(NAMES, key=lambda s: (targets[s] - have[s], -NAMES.index(s)))
         parts[name].append(bl[k])
-        done += len(bl[k])
+        have[name] += len(bl[k])
     return {k: np.sort(np.concatenate(v)).astype(np.int64) if v else np.zeros(0, np.int64) for k, v in parts.items()}
 
 

@@ -1,0 +1,163 @@
+"""``steerlab dataset``: build, list, show and export datasets.
+
+``build`` runs in this process with a progress bar (the web UI runs the same build as a job).
+``build --from-card`` rebuilds a dataset from its card and says whether the content hash
+matches: datasets are reproducible.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import click
+
+from server.cli_sessions import data_dir_option, open_data_dir
+
+
+def _resolve(catalog: Any, ident: str) -> Any:
+    from server.catalog import datasets as D
+
+    row = D.get(catalog, ident)
+    if row is not None:
+        return row
+    found = D.find(catalog, ident)
+    if len(found) != 1:
+        raise click.ClickException(f"no dataset {ident!r}" if not found else f"{ident!r} matches {len(found)} datasets")
+    return found[0]
+
+
+@click.group()
+def dataset() -> None:
+    """Build datasets from curated sessions; list, show and export them."""
+
+
+@dataset.command("build")
+@data_dir_option
+@click.argument("sessions", nargs=-1)
+@click.option("--name", default="", help="A name to remember it by.")
+@click.option("--split", "split_mode", type=click.Choice(["block", "random"]), default="block", show_default=True,
+              help="block: contiguous blocks per session (no leakage); random: the paper's per-frame split.")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--block-s", default=3.0, show_default=True, type=click.FloatRange(0, 600, min_open=True),
+              help="Block length in seconds (block split).")
+@click.option("--latency-ms", "latency", default=0.0, show_default=True, type=click.FloatRange(0, 2000),
+              help="Label each frame with the command applied this long after its capture.")
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(1, 64), help="Decoding threads.")
+@click.option("--from-card", "from_card", default=None,
+              help="Rebuild from a card: a dataset id, its folder or a card.json (ignores the other options).")
+@click.option("--all-sessions", is_flag=True, help="Use every complete or recovered session not in the trash.")
+def build_cmd(data_dir: Path | None, sessions: tuple[str, ...], name: str, split_mode: str, seed: int, block_s: float,
+              latency: float, workers: int, from_card: str | None, all_sessions: bool) -> None:  # fmt: skip
+    """Build a dataset from SESSIONS (ids or unique prefixes), with their edits applied."""
+    from server.catalog import sessions as S
+    from server.curate.frames import RecordingError
+    from server.curate.library import Library, SessionNotFound
+    from server.datasets.build import BuildConfig, BuildError, build_dataset, config_from_card
+    from server.datasets.card import read_card
+
+    paths, catalog = open_data_dir(data_dir)
+    lib = Library(paths, catalog)
+    try:
+        expect = None
+        if from_card:
+            p = Path(from_card)
+            card = read_card(p) if p.exists() else _resolve(catalog, from_card).card
+            cfg, expect = config_from_card(card, workers), card.get("hash")
+        else:
+            ids = list(sessions)
+            if all_sessions:
+                ids += [r.id for r in S.list_sessions(catalog, status=("complete", "recovered"), newest_first=False)]
+            if not ids:
+                raise click.UsageError("name at least one session (or --all-sessions)")
+            cfg = BuildConfig(sessions=list(dict.fromkeys(ids)), name=name, split=split_mode, seed=seed, block_s=block_s,
+                              latency_shift_ms=latency, workers=workers)  # fmt: skip
+        with click.progressbar(length=1, label="decoding", show_pos=True, width=30) as bar:
+            def progress(done: int, total: int) -> None:
+                bar.length = total
+                bar.update(done - bar.pos)
+
+            row = build_dataset(lib, cfg, progress)
+        b = row.card.get("build", {})
+        c = row.card["counts"]
+        click.echo(f"{row.id}: {row.frames} frames (train {c['train']}, val {c['val']}, test {c['test']}) in "
+                   f"{b.get('elapsed_s')} s, {b.get('frames_per_s')} frames/s")  # fmt: skip
+        click.echo(f"hash {row.hash}")
+        if expect is not None:
+            click.echo("reproduces the card's hash" if expect == row.hash else f"DIFFERS from the card's hash {expect}")
+            if expect != row.hash:
+                raise SystemExit(1)
+    except (BuildError, RecordingError, SessionNotFound, ValueError, FileNotFoundError) as exc:
+        raise click.ClickException(str(exc)) from None
+    finally:
+        lib.close()
+        catalog.close()
+
+
+@dataset.command("list")
+@data_dir_option
+@click.option("--json", "as_json", is_flag=True)
+def list_cmd(data_dir: Path | None, as_json: bool) -> None:
+    """Datasets, newest first."""
+    from server.catalog import datasets as D
+
+    _, catalog = open_data_dir(data_dir)
+    rows = D.list_datasets(catalog)
+    if as_json:
+        click.echo(json.dumps([r.to_dict(with_card=False) for r in rows], indent=1))
+        return
+    click.echo(f"{'id':<26} {'frames':>7} {'split':<7} {'shift':>6}  {'hash':<12}  sessions  name")
+    for r in rows:
+        sp = r.card.get("split", {})
+        click.echo(f"{r.id:<26} {r.frames:>7} {sp.get('mode', ''):<7} {r.card.get('latency_shift_ms', 0):>4g}ms  "
+                   f"{r.hash[:12]}  {len(r.sessions):>8}  {r.name}")  # fmt: skip
+    catalog.close()
+
+
+@dataset.command("show")
+@data_dir_option
+@click.argument("dataset_id")
+@click.option("--json", "as_json", is_flag=True, help="Print the whole card.")
+def show_cmd(data_dir: Path | None, dataset_id: str, as_json: bool) -> None:
+    """A dataset's card: counts, label distribution, sessions and edits, split, stats."""
+    paths, catalog = open_data_dir(data_dir)
+    row = _resolve(catalog, dataset_id)
+    catalog.close()
+    card = row.card
+    if as_json:
+        click.echo(json.dumps(card, indent=1))
+        return
+    c, sp = card["counts"], card["split"]
+    click.echo(f"{row.id}  {row.name}\n  path   {paths.root / row.path}\n  hash   {row.hash}\n  frames {c['total']} "
+               f"(train {c['train']}, val {c['val']}, test {c['test']})\n  split  {sp['mode']} seed {sp['seed']}"
+               f"{' blocks of %gs' % sp['block_s'] if sp['mode'] == 'block' else ''}; latency shift "
+               f"{card['latency_shift_ms']:g} ms\n  built  {card['created_at']} by steerlab {card['software_version']}")  # fmt: skip
+    click.echo("  labels " + "  ".join(f"{k}:{v}" for k, v in card["label_distribution"]["all"].items()))
+    st = card["stats"]
+    click.echo(f"  stats  rgb mean {[round(x, 1) for x in st['rgb_mean']]} std {[round(x, 1) for x in st['rgb_std']]}, "
+               f"depth {st['depth_mean']:.0f} ± {st['depth_std']:.0f} mm")  # fmt: skip
+    for s in card["sessions"]:
+        click.echo(f"  - {s['id']}: {s['frames']} of {s['recorded_frames']} frames, {len(s['edits'])} edits")
+
+
+@dataset.command("export")
+@data_dir_option
+@click.argument("dataset_id")
+@click.option("--format", "fmt", type=click.Choice(["lerobot", "numpy"]), default="lerobot", show_default=True)
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="Output folder [default: <data>/exports/<id>-<format>].")
+def export_cmd(data_dir: Path | None, dataset_id: str, fmt: str, output: Path | None) -> None:
+    """Export as a LeRobot v3.0 dataset (needs pyarrow) or plain NumPy + PNG files."""
+    from server.datasets.export_lerobot import ExportUnavailable, export_lerobot
+    from server.datasets.export_numpy import export_numpy
+
+    paths, catalog = open_data_dir(data_dir)
+    row = _resolve(catalog, dataset_id)
+    catalog.close()
+    out = output or paths.exports / f"{row.id}-{fmt}"
+    try:
+        res = (export_lerobot if fmt == "lerobot" else export_numpy)(paths.root / row.path, out)
+    except (ExportUnavailable, FileExistsError, FileNotFoundError) as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(f"{res['path']}: {res['frames']} frames ({fmt})")

@@ -1,0 +1,159 @@
+"""Curation commands of ``steerlab sessions``: export, import, delete, restore, edit, undo, redo.
+
+The group itself (with ``list`` and ``show``) is :mod:`server.cli_sessions`; these commands
+are added to it with ``sessions.add_command(...)`` (see :data:`COMMANDS`). Every failure is a
+one-line ``click.ClickException`` naming the session and the reason.
+"""
+
+from __future__ import annotations
+
+import json
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+import click
+
+from server.cli_sessions import data_dir_option, open_data_dir
+
+
+@contextmanager
+def _library(data_dir: Path | None) -> Iterator[Any]:
+    """A curation Library on the data directory; curation errors become ClickExceptions."""
+    from server.curate.edits import EditError
+    from server.curate.export import ExportError
+    from server.curate.frames import RecordingError
+    from server.curate.importer import ImportError_
+    from server.curate.library import Library, SessionNotFound, SessionStateError
+
+    paths, catalog = open_data_dir(data_dir)
+    lib = Library(paths, catalog)
+    try:
+        yield lib
+    except (EditError, ExportError, RecordingError, ImportError_, SessionNotFound, SessionStateError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    finally:
+        lib.close()
+        catalog.close()
+
+
+def _print_edits(view: dict[str, Any]) -> None:
+    click.echo(f"{view['recorded']} frames recorded, {view['effective']} effective "
+               f"({view['removed']} removed, {view['relabeled']} relabeled); "
+               f"undo {view['can_undo']}, redo {view['can_redo']}")  # fmt: skip
+    for e in view["edits"]:
+        what = f"removes {e['removes']}" if e["kind"] != "relabel" else f"changes {e['changes']} of {e['frames']}"
+        extra = f" -> {e['angular']:+.1f} rad/s" if e["kind"] == "relabel" else ""
+        sup = " (superseded)" if e["superseded"] else ""
+        click.echo(f"  #{e['id']:<4} {e['kind']:<8} [{e['start']}, {e['end']}){extra}: {what}{sup}")
+
+
+@click.command("export")
+@data_dir_option
+@click.argument("session_id")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Output file [default: <data>/exports/<id>.edited.mcap].")
+@click.option("--force", is_flag=True, help="Overwrite the output if it exists.")
+def export_cmd(data_dir: Path | None, session_id: str, output: Path | None, force: bool) -> None:
+    """Write a new MCAP with the session's edits applied (the recording is never changed)."""
+    from server.catalog import edits as E
+    from server.curate.export import export_session
+
+    with _library(data_dir) as lib:
+        row = lib.session(session_id)
+        idx, eff = lib.effective(row)
+        dest = output or lib.paths.exports / f"{row.id}.edited.mcap"
+        res = export_session(lib.recording_path(row), idx, eff, E.active_edits(lib.catalog, row.id), dest, row.id,
+                             overwrite=force)  # fmt: skip
+        click.echo(f"{res.path}: {res.frames} of {idx.n} frames, {res.messages} messages, {res.bytes / 1e6:.1f} MB")
+
+
+@click.command("import")
+@data_dir_option
+@click.argument("path", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--color-topic", default=None, help="Color topic (CompressedImage, or Image rgb8/bgr8).")
+@click.option("--depth-topic", default=None, help="Depth topic (Image 16UC1 mm or 32FC1 m).")
+@click.option("--cmd-topic", default=None, help="Command topic (Twist or TwistStamped).")
+@click.option("--camera-info-topic", default=None, help="CameraInfo topic for the intrinsics (optional).")
+@click.option("--robot-id", default="imported", show_default=True)
+@click.option("--max-skew-ms", default=20.0, show_default=True, type=click.FloatRange(0, 1000, min_open=True),
+              help="Largest color/depth time difference that still pairs them.")
+def import_cmd(data_dir: Path | None, path: Path, color_topic: str | None, depth_topic: str | None, cmd_topic: str | None,
+               camera_info_topic: str | None, robot_id: str, max_skew_ms: float) -> None:  # fmt: skip
+    """Import an MCAP (ours, or a ROS 2 bag with a topic mapping) as a new session."""
+    from server.curate.importer import TopicMap, import_mcap
+
+    with _library(data_dir) as lib:
+        res = import_mcap(lib.paths, lib.catalog, path, TopicMap(color_topic, depth_topic, cmd_topic, camera_info_topic),
+                          robot_id=robot_id, max_skew_ms=max_skew_ms)  # fmt: skip
+        skipped = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in res.skipped.items() if v)
+        click.echo(f"imported {res.frames} frames as {res.session_id} ({res.kind})" + (f"; skipped {skipped}" if skipped else ""))
+
+
+@click.command("delete")
+@data_dir_option
+@click.argument("session_id")
+def delete_cmd(data_dir: Path | None, session_id: str) -> None:
+    """Move a session to the trash (<data>/trash/); `restore` brings it back."""
+    with _library(data_dir) as lib:
+        row = lib.trash(session_id)
+        click.echo(f"{row.id} moved to the trash ({row.path})")
+
+
+@click.command("restore")
+@data_dir_option
+@click.argument("session_id")
+def restore_cmd(data_dir: Path | None, session_id: str) -> None:
+    """Bring a session back from the trash."""
+    with _library(data_dir) as lib:
+        row = lib.restore(session_id)
+        click.echo(f"{row.id} restored ({row.path})")
+
+
+@click.command("edit")
+@data_dir_option
+@click.argument("session_id")
+@click.argument("kind", type=click.Choice(["trim", "exclude", "relabel", "list"]))
+@click.argument("start", type=int, required=False)
+@click.argument("end", type=int, required=False)
+@click.option("--angular", type=float, default=None, help="relabel: the steering level (rad/s).")
+@click.option("--note", default="", help="Why (kept with the edit).")
+@click.option("--json", "as_json", is_flag=True)
+def edit_cmd(data_dir: Path | None, session_id: str, kind: str, start: int | None, end: int | None, angular: float | None,
+             note: str, as_json: bool) -> None:  # fmt: skip
+    """Add an edit on frames [START, END) (indices in the recording), or `list` them."""
+    from server.curate.edits import Edit
+
+    with _library(data_dir) as lib:
+        if kind != "list":
+            if start is None or end is None:
+                raise click.UsageError(f"{kind} needs START and END")
+            lib.add_edit(session_id, Edit(kind, start, end, angular, None, note))
+        view = lib.edits_view(lib.session(session_id))
+        click.echo(json.dumps(view, indent=1)) if as_json else _print_edits(view)
+
+
+@click.command("undo")
+@data_dir_option
+@click.argument("session_id")
+def undo_cmd(data_dir: Path | None, session_id: str) -> None:
+    """Undo the session's latest edit."""
+    with _library(data_dir) as lib:
+        row = lib.undo(session_id)
+        click.echo(f"undid #{row.id} {row.kind} [{row.start}, {row.end})" if row else "nothing to undo")
+        _print_edits(lib.edits_view(lib.session(session_id)))
+
+
+@click.command("redo")
+@data_dir_option
+@click.argument("session_id")
+def redo_cmd(data_dir: Path | None, session_id: str) -> None:
+    """Redo the edit undone last."""
+    with _library(data_dir) as lib:
+        row = lib.redo(session_id)
+        click.echo(f"redid #{row.id} {row.kind} [{row.start}, {row.end})" if row else "nothing to redo")
+        _print_edits(lib.edits_view(lib.session(session_id)))
+
+
+# For server/cli_sessions.py: ``for cmd in COMMANDS: sessions.add_command(cmd)``.
+COMMANDS = [export_cmd, import_cmd, delete_cmd, restore_cmd, edit_cmd, undo_cmd, redo_cmd]

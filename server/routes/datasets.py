@@ -1,0 +1,202 @@
+"""``/api/datasets``: build (as a background job), list, show, preview and export datasets.
+
+A build runs as a ``dataset_build`` job of the server's JobQueue (its own process, progress in
+the job row); without a queue it runs on a thread of the server. Either way ``POST`` answers at
+once with a job id to poll at ``/api/datasets/jobs/{id}``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import threading
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request
+from pydantic import BaseModel, Field
+
+from server.routes import services_of
+from server.routes.sessions import http_errors, library
+
+router = APIRouter(prefix="/api/datasets", tags=["datasets"])
+_thread_ids = itertools.count(1)
+
+
+class BuildBody(BaseModel):
+    sessions: list[str] = Field(min_length=1)
+    name: str = Field(default="", max_length=200)
+    split: str = Field(default="block", description="block | random")
+    seed: int = 0
+    block_s: float = Field(default=3.0, gt=0, le=600)
+    latency_shift_ms: float = Field(default=0.0, ge=0, le=2000)
+    image_size: int = Field(default=240, ge=16, le=1024)
+
+
+def _check(lib: Any, body: BuildBody) -> list[str]:
+    """Resolve and check the sessions now, so that mistakes are a 4xx, not a failed job."""
+    from server.datasets.split import MODES
+
+    if body.split not in MODES:
+        raise HTTPException(422, f"unknown split mode {body.split!r}; use one of {list(MODES)}")
+    ids = []
+    for sid in body.sessions:
+        row = http_errors(lambda: lib.session(sid))
+        if row.status == "recording":
+            raise HTTPException(409, f"session {row.id} is still recording")
+        http_errors(lambda: lib.index(row))  # missing/corrupt file -> 404/422 now
+        ids.append(row.id)
+    if len(set(ids)) != len(ids):
+        raise HTTPException(422, "a session is listed twice")
+    return ids
+
+
+def _threads(request: Request) -> dict[str, dict[str, Any]]:
+    reg = getattr(request.app.state, "curate_builds", None)
+    if reg is None:
+        reg = request.app.state.curate_builds = {}
+    return reg
+
+
+def _thread_build(request: Request, lib: Any, cfg: Any) -> dict[str, Any]:
+    from server.datasets.build import build_dataset
+
+    job_id = f"t{next(_thread_ids)}"
+    state: dict[str, Any] = {"id": job_id, "kind": "dataset_build", "status": "running", "progress": None, "error": None}
+    _threads(request)[job_id] = state
+
+    def run() -> None:
+        try:
+            row = build_dataset(lib, cfg, lambda d, t: state.update(progress={"type": "build", "done": d, "total": t}))
+            state.update(status="done", progress={"type": "end", "dataset_id": row.id, "hash": row.hash,
+                                                  "frames": row.frames})  # fmt: skip
+        except Exception as exc:  # reported through the job, like a failed job process
+            state.update(status="failed", error=f"{type(exc).__name__}: {exc}")
+
+    threading.Thread(target=run, name=f"dataset-build-{job_id}", daemon=True).start()
+    return state
+
+
+def _job_view(job: dict[str, Any]) -> dict[str, Any]:
+    p = job.get("progress") or {}
+    return {
+        "id": job["id"], "status": job["status"], "error": job.get("error"),
+        "done": p.get("done", p.get("frames") if p.get("type") == "end" else 0), "total": p.get("total", p.get("frames")),
+        "dataset_id": p.get("dataset_id"), "hash": p.get("hash"), "created_at": job.get("created_at"),
+    }  # fmt: skip
+
+
+@router.get("")
+def list_datasets(request: Request) -> list[dict[str, Any]]:
+    from server.catalog import datasets as D
+
+    return [r.to_dict(with_card=False) for r in D.list_datasets(services_of(request).catalog)]
+
+
+@router.post("")
+def build(body: BuildBody, request: Request) -> dict[str, Any]:
+    """Start a build; returns the job to poll."""
+    from server.datasets.build import BuildConfig
+    from server.datasets.worker import KIND
+
+    s = services_of(request)
+    lib = library(request)
+    ids = _check(lib, body)
+    cfg = BuildConfig(sessions=ids, name=body.name, split=body.split, seed=body.seed, block_s=body.block_s,
+                      latency_shift_ms=body.latency_shift_ms, image_size=body.image_size)  # fmt: skip
+    jobs = getattr(s, "jobs", None)
+    if jobs is not None and hasattr(jobs, "submit"):
+        kinds = getattr(jobs, "kinds", None)
+        if isinstance(kinds, dict):
+            kinds.setdefault(KIND, "server.datasets.worker")
+        return _job_view(jobs.submit(KIND, cfg.to_dict()))
+    return _job_view(_thread_build(request, lib, cfg))
+
+
+@router.get("/jobs")
+def build_jobs(request: Request) -> list[dict[str, Any]]:
+    """Recent dataset builds (queued, running, finished)."""
+    from server.catalog import jobs as J
+    from server.datasets.worker import KIND
+
+    s = services_of(request)
+    out = [_job_view(j) for j in J.list_jobs(s.catalog, limit=50) if j["kind"] == KIND] if s.jobs is not None else []
+    return out + [_job_view(j) for j in _threads(request).values()]
+
+
+@router.get("/jobs/{job_id}")
+def build_job(job_id: str, request: Request) -> dict[str, Any]:
+    s = services_of(request)
+    if job_id in _threads(request):
+        return _job_view(_threads(request)[job_id])
+    from server.catalog import jobs as J
+
+    job = J.get_job(s.catalog, int(job_id)) if job_id.isdigit() else None
+    if job is None:
+        raise HTTPException(404, f"no build job {job_id}")
+    return _job_view(job)
+
+
+class PreviewBody(BaseModel):
+    sessions: list[str] = Field(min_length=1)
+    latency_shift_ms: float = Field(default=0.0, ge=0, le=2000)
+
+
+@router.post("/preview")
+def preview(body: PreviewBody, request: Request) -> dict[str, Any]:
+    """Frames and label distribution a build would have, before and after the latency shift."""
+    lib = library(request)
+    from server.curate.labels import histogram
+
+    total: dict[str, Any] = {"frames_before": 0, "frames_after": 0, "dropped": 0, "changed": 0, "sessions": []}
+    before: dict[str, int] = histogram([])  # type: ignore[arg-type]
+    after = dict(before)
+    for sid in body.sessions:
+        eff = http_errors(lambda: lib.label_shift(lib.session(sid), body.latency_shift_ms))
+        for k in ("frames_before", "frames_after", "dropped", "changed"):
+            total[k] += eff[k]
+        for k in before:
+            before[k] += eff["before"][k]
+            after[k] += eff["after"][k]
+        total["sessions"].append({"id": lib.session(sid).id, **{k: eff[k] for k in ("frames_before", "frames_after")}})
+    return {**total, "before": before, "after": after, "shift_ms": body.latency_shift_ms}
+
+
+@router.get("/{dataset_id}")
+def show(dataset_id: str, request: Request) -> dict[str, Any]:
+    from server.catalog import datasets as D
+
+    s = services_of(request)
+    row = D.get(s.catalog, dataset_id)
+    if row is None:
+        found = D.find(s.catalog, dataset_id)
+        if len(found) != 1:
+            raise HTTPException(404, f"no dataset {dataset_id!r}")
+        row = found[0]
+    return row.to_dict()
+
+
+class ExportBody(BaseModel):
+    format: str = Field(default="lerobot", description="lerobot | numpy")
+
+
+@router.post("/{dataset_id}/export")
+async def export(dataset_id: str, body: ExportBody, request: Request) -> dict[str, Any]:
+    """Write ``<data>/exports/<id>-<format>/`` (LeRobot v3.0 or NumPy/PNG)."""
+    from server.datasets.export_lerobot import ExportUnavailable, export_lerobot
+    from server.datasets.export_numpy import export_numpy
+
+    s = services_of(request)
+    row = show(dataset_id, request)
+    if body.format not in ("lerobot", "numpy"):
+        raise HTTPException(422, f"unknown export format {body.format!r}; use lerobot or numpy")
+    src = s.paths.root / row["path"]
+    out = s.paths.exports / f"{row['id']}-{body.format}"
+    if out.exists():
+        return {"format": body.format, "path": str(out), "frames": row["frames"], "existing": True}
+    fn = export_lerobot if body.format == "lerobot" else export_numpy
+    try:
+        return await asyncio.to_thread(fn, src, out)
+    except ExportUnavailable as exc:
+        raise HTTPException(501, str(exc)) from None
+    except FileNotFoundError as exc:
+        raise HTTPException(404, str(exc)) from None
