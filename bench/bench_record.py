@@ -75,7 +75,7 @@ def run_rate(rate: float, seconds: float, queue_size: int, distinct: int, root: 
         if i % 16 == 0:
             max_queue = max(max_queue, session.queue.qsize())
     feed_wall = time.perf_counter() - wall0
-    writer_cpu = thread_cpu_s(session._thread.native_id)
+    writer_cpu = thread_cpu_s(session.thread.native_id)
     t_stop = time.perf_counter()
     summary = rec.stop("bench")
     stop_s = time.perf_counter() - t_stop
@@ -107,12 +107,33 @@ def run_rate(rate: float, seconds: float, queue_size: int, distinct: int, root: 
     }
 
 
+def writer_capacity(frames: int, distinct: int, root: Path) -> dict:
+    """Frames per second the writer sustains flat out: queue everything at once, time the drain."""
+    paths = DataDir(root / "capacity").ensure()
+    catalog = Catalog(paths.catalog)
+    rec = RecordingManager(paths, catalog, queue_size=frames + 1)
+    base = framesets(distinct, seed=99, distinct=distinct)
+    batch = [renumber(base[i % distinct], i + 1, 1_700_000_000_000_000_000 + i * 33_333_333) for i in range(frames)]
+    rec.start("cap", {})
+    session = rec._active["cap"]
+    t0 = time.perf_counter()
+    for fs in batch:
+        rec.on_frameset("cap", fs, 0)
+    enqueue_s = time.perf_counter() - t0
+    summary = rec.stop("cap")
+    wall = time.perf_counter() - t0
+    catalog.close()
+    assert summary["frames"] == frames and session.error is None
+    return {"frames": frames, "writer_fps": round(frames / wall, 1), "on_frameset_us": round(1e6 * enqueue_s / frames, 1)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=300.0, help="duration per rate (default 300)")
     ap.add_argument("--rates", default="30,90", help="comma-separated frame rates")
     ap.add_argument("--queue", type=int, default=512, help="recorder queue size (the server's default)")
     ap.add_argument("--distinct", type=int, default=60, help="distinct synthetic images cycled through")
+    ap.add_argument("--capacity-frames", type=int, default=900, help="frames for the flat-out writer test (0: skip)")
     ap.add_argument("--data-dir", type=Path, default=None, help="where to write (default: a temp dir, removed)")
     args = ap.parse_args()
     results = []
@@ -120,10 +141,12 @@ def main() -> None:
         root = args.data_dir or Path(tmp)
         for rate in (float(r) for r in args.rates.split(",")):
             results.append(run_rate(rate, args.seconds, args.queue, args.distinct, root))
+        capacity = writer_capacity(args.capacity_frames, args.distinct, root) if args.capacity_frames else None
     print(json.dumps({
         "bench": "record",
         "machine": f"{platform.machine()} {os.cpu_count()} cpus, python {platform.python_version()}",
         "results": results,
+        "writer_capacity": capacity,
     }, indent=2))  # fmt: skip
 
 

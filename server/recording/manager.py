@@ -103,21 +103,30 @@ class RecordingManager:
             record["started_at"] = _iso(now)
             path = self.paths.recordings / f"{sid}.mcap"
             writer = self.writer_factory(path, meta_strings(record), self.chunk_bytes)
-            seed = meta.get("seed")
-            db.insert(
-                self.catalog,
-                db.SessionRow(
-                    id=sid, robot_id=robot_id, started_at=_iso(now), path=self._rel(path), status="recording",
-                    operator=meta.get("operator"), world=meta.get("world"),
-                    seed=int(seed) if isinstance(seed, (int, str)) and str(seed).lstrip("-").isdigit() else None,
-                    metadata=meta,
-                ),
-            )  # fmt: skip
+            try:
+                self._insert(sid, robot_id, now, path, meta)
+            except Exception:
+                writer.abort()
+                path.unlink(missing_ok=True)
+                raise
             session = ActiveSession(sid, robot_id, writer, self.queue_size, self.sync_interval_s, self._progress)
             session.start()
             self._active[robot_id] = session
         log.info("recording %s to %s", sid, path)
         return sid
+
+    def _insert(self, sid: str, robot_id: str, now: datetime, path: Path, meta: dict[str, Any]) -> None:
+        """The catalog row of a new session, status ``recording``."""
+        seed = meta.get("seed")
+        db.insert(
+            self.catalog,
+            db.SessionRow(
+                id=sid, robot_id=robot_id, started_at=_iso(now), path=self._rel(path), status="recording",
+                operator=meta.get("operator"), world=meta.get("world"),
+                seed=int(seed) if isinstance(seed, (int, str)) and str(seed).lstrip("-").isdigit() else None,
+                metadata=meta,
+            ),
+        )  # fmt: skip
 
     def stop(self, robot_id: str) -> dict[str, Any]:
         """Finish the robot's session: drain, close the file, update the catalog; return its row."""
@@ -141,7 +150,7 @@ class RecordingManager:
         session.finish()
         w, c = session.writer, session.counters
         sid, path = session.session_id, w.path
-        if session._thread.is_alive():
+        if session.thread.is_alive():
             # The writer is stuck: leave the row "recording" so a later start recovers the file.
             db.update(self.catalog, sid, error=session.error)
             raise RecordingError(f"session {sid}: {session.error}")

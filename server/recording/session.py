@@ -64,11 +64,11 @@ class ActiveSession:
         self.started_mono = time.monotonic()
         self.error: str | None = None
         self.accepting = True
-        self._thread = threading.Thread(target=self._run, name=f"recorder-{session_id}", daemon=True)
+        self.thread = threading.Thread(target=self._run, name=f"recorder-{session_id}", daemon=True)
 
     def start(self) -> None:
         self.writer.write_event({"type": "start", "session_id": self.session_id, "robot_id": self.robot_id}, time.time_ns())
-        self._thread.start()
+        self.thread.start()
 
     # -- producers (any thread, never block) ------------------------------------------------
 
@@ -184,17 +184,17 @@ class ActiveSession:
         """Stop accepting, let the writer drain the queue, and join it."""
         with self.lock:
             self.accepting = False
-        if self._thread.is_alive():
+        if self.thread.is_alive():
             deadline = time.monotonic() + timeout_s
-            while self._thread.is_alive():
+            while self.thread.is_alive():
                 try:
                     self.queue.put(_STOP, timeout=0.1)
                     break
                 except queue.Full:
                     if time.monotonic() > deadline:
                         break
-            self._thread.join(max(0.0, deadline - time.monotonic()))
-        if self._thread.is_alive():
+            self.thread.join(max(0.0, deadline - time.monotonic()))
+        if self.thread.is_alive():
             self.error = self.error or "writer thread did not finish in time"
         elif self.error is None:
             self._drain_events()
