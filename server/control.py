@@ -242,7 +242,8 @@ class ControlHub:
     def _send(self, ch: Channel) -> Command:
         lin, ang, mode = level_to_twist(ch.level, ch.going)
         sender = self.sender if ch.holder is None else f"{self.sender}/{ch.holder.name}"
-        cmd = Command(next(self._seq), time.time_ns(), lin, ang, mode, sender[:64])
+        sender = sender.encode("utf-8")[:64].decode("utf-8", "ignore")  # the wire allows 64 bytes
+        cmd = Command(next(self._seq), time.time_ns(), lin, ang, mode, sender)
         ch.last_sent = cmd
         try:
             self._publish(ch.robot_id, cmd)
@@ -280,22 +281,27 @@ class ControlHub:
         next_t = time.monotonic()
         while True:
             next_t += self.period
-            now = time.monotonic()
-            for ch in list(self.channels.values()):
-                holder = ch.holder
-                if holder is not None and ch.going and now - holder.last_heard > self.operator_timeout_s:
-                    log.warning("operator %s of %s went quiet: stopping", holder.name, ch.robot_id)
-                    self._stop(ch, "operator_quiet")
-                    self._broadcast(ch, ch.snapshot())
-                    continue
-                tail = ch.released_at is not None and now - ch.released_at < STOP_TAIL_S
-                if holder is not None or tail:
-                    self._send(ch)
-                elif ch.released_at is not None:
-                    ch.released_at = None
+            try:
+                self._tick(time.monotonic())
+            except Exception:  # noqa: BLE001 - the loop is the heartbeat: it must keep beating
+                log.exception("control tick failed")
             await asyncio.sleep(max(0.0, next_t - time.monotonic()))
             if time.monotonic() - next_t > 1.0:
                 next_t = time.monotonic()  # we fell far behind (suspended?): do not burst
+
+    def _tick(self, now: float) -> None:
+        for ch in list(self.channels.values()):
+            holder = ch.holder
+            if holder is not None and ch.going and now - holder.last_heard > self.operator_timeout_s:
+                log.warning("operator %s of %s went quiet: stopping", holder.name, ch.robot_id)
+                self._stop(ch, "operator_quiet")
+                self._broadcast(ch, ch.snapshot())
+                continue
+            tail = ch.released_at is not None and now - ch.released_at < STOP_TAIL_S
+            if holder is not None or tail:
+                self._send(ch)
+            elif ch.released_at is not None:
+                ch.released_at = None
 
     # -- messaging ---------------------------------------------------------------------------
 
