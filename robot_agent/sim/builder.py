@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import colorsys
 import math
+from typing import Callable
 
 import numpy as np
 
@@ -40,6 +41,7 @@ class WorldBuilder:
     # --- structure -----------------------------------------------------------------
     def add(self, kind: str, x: float, y: float, size: tuple[float, ...], material: str,
             yaw: float = 0.0, wall: bool = False) -> Shape:
+        """Add a shape exactly where asked (no clearance check)."""
         shape = Shape(kind, float(x), float(y), tuple(float(s) for s in size), material, float(yaw), wall)
         self.shapes.append(shape)
         return shape
@@ -89,9 +91,11 @@ class WorldBuilder:
 
     # --- furniture -----------------------------------------------------------------
     def object_material(self) -> str:
+        """One of the six object materials, at random."""
         return f"obj{int(self.rng.integers(0, 6))}"
 
     def _fits(self, shape: Shape, gap: float, ignore_outer: bool) -> bool:
+        """Inside the bounds and at least ``gap`` from every shape (bar outer walls if asked)."""
         others = [s for s in self.shapes if not (ignore_outer and s in self.outer)]
         x0, x1, y0, y1 = self.bounds
         mine = _outline(shape)
@@ -104,7 +108,8 @@ class WorldBuilder:
         theirs = np.concatenate([_outline(s) for s in others])
         return bool((_temp_layout([shape]).sdf(theirs) >= gap).all())
 
-    def _try_add(self, make: callable, gap: float, ignore_outer: bool) -> None:
+    def _try_add(self, make: Callable[[], Shape], gap: float, ignore_outer: bool) -> None:
+        """Draw candidates from ``make`` until one fits; give up after a fixed number of tries."""
         for _ in range(_TRIES):
             shape = make()
             if self._fits(shape, gap, ignore_outer):
@@ -163,13 +168,16 @@ class WorldBuilder:
 
     # --- people and light ----------------------------------------------------------
     def people(self, n: int, mode: str, speed: tuple[float, float]) -> None:
+        """``n`` people of ``mode`` (wander / approach); placed in :meth:`finish`."""
         for _ in range(n):
             self._people.append((mode, speed, ()))
 
     def patrol(self, route: list[tuple[float, float]], speed: tuple[float, float]) -> None:
+        """A person walking ``route`` in a loop."""
         self._people.append(("patrol", speed, tuple(route)))
 
     def lighting(self, kind: str, steady: bool = False) -> None:
+        """The lighting plan kind; ``steady`` freezes it in time (for tests)."""
         self._lighting = (str(kind), steady)
 
     def finish(self, spawn: tuple[float, float, float] | None = None) -> Layout:

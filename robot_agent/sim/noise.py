@@ -86,8 +86,9 @@ class SensorNoise:
         (u' - d(u')) over u' > u is below u - d(u).
         """
         x_other = self._cols - np.float32(self._fb_px) / z
-        right_min = np.minimum.accumulate(x_other[:, ::-1], axis=1)[:, ::-1]
-        hidden = np.zeros_like(z, dtype=bool)
+        # Running minimum from the right, computed down the rows of the transpose (faster).
+        right_min = np.minimum.accumulate(x_other.T[::-1], axis=0)[::-1].T
+        hidden = np.zeros(z.shape, dtype=bool)
         hidden[:, :-1] = right_min[:, 1:] < x_other[:, :-1] - 0.5
         return hidden
 
