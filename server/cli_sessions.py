@@ -97,7 +97,8 @@ def format_detail(row: db.SessionRow, paths: DataDir) -> str:
         f"ended        {row.ended_at or '-'}",
         f"duration     {_duration(row.duration_s)} ({row.duration_s or 0:.2f} s of capture time)",
         f"frames       {row.frames}",
-        f"lost         {row.lost} (gap {row.lost_gap}, queue overflow {row.lost_overflow}, crash {row.lost_crash})"
+        f"lost         {row.lost} (gap {row.lost_gap}, queue overflow {row.lost_overflow}, crash {row.lost_crash}, "
+        f"undecodable {row.lost_bad})"
         + (f"; {row.dropped_other} state/command messages dropped" if row.dropped_other else ""),
         f"file         {paths.root / row.path} ({_size(row.bytes)})",
     ]

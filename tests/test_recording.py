@@ -227,3 +227,50 @@ def test_start_stop_errors_and_status(paths: DataDir, catalog: Catalog) -> None:
     rec.close()
     assert rec.recording() == {}
     assert {r.status for r in db.list_sessions(catalog)} == {"complete"}
+
+
+def test_a_failing_writer_fails_loudly_and_its_file_is_recovered(paths: DataDir, catalog: Catalog) -> None:
+    from server.recording.writer import SessionWriter
+
+    class DiskFull(SessionWriter):
+        def write_frameset(self, fs):  # type: ignore[override]
+            if fs.seq == 8:
+                raise OSError(28, "No space left on device")
+            super().write_frameset(fs)
+
+    rec = RecordingManager(paths, catalog, chunk_bytes=300_000, writer_factory=DiskFull)  # 3 frames a chunk
+    sid = rec.start("sim1", {})
+    sent = framesets(12, distinct=4)
+    for fs in sent[:8]:
+        rec.on_frameset("sim1", fs, 0)
+    # Wait for the writer to hit frame 8 (its thread ends), then keep sending: counted, not dropped.
+    session = rec._active["sim1"]
+    session.thread.join(10)
+    assert "No space left" in rec.status("sim1")["error"]
+    for fs in sent[8:]:
+        rec.on_frameset("sim1", fs, 0)
+    summary = rec.stop("sim1")
+    # Frames 1-6 were in closed chunks; 7 was in the open chunk; 8 failed; 9-12 came after.
+    assert (summary["status"], summary["frames"], summary["lost_crash"], summary["lost_overflow"]) == ("recovered", 6, 1, 5)
+    assert "No space left" in summary["error"] and summary["lost"] == 6
+    assert (paths.recordings / f"{sid}.mcap.crashed").exists()
+
+
+def test_undecodable_frames_are_skipped_and_counted(paths: DataDir, catalog: Catalog) -> None:
+    from dataclasses import replace
+
+    from robot_agent.protocol import Intrinsics
+
+    good = framesets(4)
+    bad = [replace(good[1], depth_png=b"not a png"), replace(good[2], intrinsics=Intrinsics(320, 240, 1, 1, 1, 1))]
+    rec = RecordingManager(paths, catalog)
+    rec.start("sim1", {})
+    for fs in [good[0], *bad, good[3]]:
+        rec.on_frameset("sim1", fs, 0)
+    summary = rec.stop("sim1")
+    assert (summary["status"], summary["frames"], summary["lost_bad"], summary["lost"]) == ("complete", 2, 2, 2)
+    topics, *_ = read_all(paths.root / summary["path"])
+    assert [ros.frame_seq for _, ros in topics[m.TOPIC_FRAME]] == [1, 4]
+    assert len(topics[m.TOPIC_COLOR]) == len(topics[m.TOPIC_DEPTH]) == 2  # nothing half-written
+    events = [json.loads(r.data) for _, r in topics[m.TOPIC_EVENTS]]
+    assert [e["seq"] for e in events if e["type"] == "bad_frame"] == [2, 3]

@@ -18,7 +18,7 @@ STATUSES = ("recording", "complete", "recovered", "failed")
 
 _COLUMNS = (
     "id", "robot_id", "operator", "world", "seed", "started_at", "ended_at", "duration_s", "first_capture_ns",
-    "last_capture_ns", "frames", "bytes", "lost_gap", "lost_overflow", "lost_crash", "dropped_other", "status",
+    "last_capture_ns", "frames", "bytes", "lost_gap", "lost_overflow", "lost_crash", "lost_bad", "dropped_other", "status",
     "recovered", "path", "crashed_path", "thumbnail", "metadata", "label_histogram", "error", "deleted_at",
     "updated_at",
 )  # fmt: skip
@@ -53,6 +53,7 @@ class SessionRow:
     lost_gap: int = 0
     lost_overflow: int = 0
     lost_crash: int = 0
+    lost_bad: int = 0
     dropped_other: int = 0
     recovered: bool = False
     crashed_path: str | None = None
@@ -66,7 +67,7 @@ class SessionRow:
     @property
     def lost(self) -> int:
         """Every frame that the agent sent and the file does not hold, whatever the cause."""
-        return self.lost_gap + self.lost_overflow + self.lost_crash
+        return self.lost_gap + self.lost_overflow + self.lost_crash + self.lost_bad
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -167,11 +167,12 @@ class RecordingManager:
             row = db.get(self.catalog, sid)
             try:  # a writer that failed mid-chunk leaves the same kind of file as a crash
                 assert row is not None
+                row.frames = max(row.frames, w.frames)  # what was written, for lost_crash
                 self._recover_row(row)
             except Exception as exc:
                 log.exception("recovering failed session %s", sid)
                 fields.update(status="failed", error=f"{session.error}; recovery: {exc}")
-            fields.update(lost_gap=c.lost_gap, lost_overflow=c.lost_overflow, dropped_other=c.dropped_other)
+            fields.update(lost_gap=c.lost_gap, lost_overflow=c.lost_overflow, lost_bad=c.lost_bad, dropped_other=c.dropped_other)
             db.update(self.catalog, sid, ended_at=db.utc_now_iso(), **fields)
             return self._row_dict(sid)
         thumb = self.paths.recordings / f"{sid}.thumb.jpg"
@@ -252,6 +253,7 @@ class RecordingManager:
             frames=facts.frames, bytes=path.stat().st_size, duration_s=facts.duration_s,
             first_capture_ns=facts.first_capture_ns, last_capture_ns=facts.last_capture_ns,
             lost_gap=max(facts.lost_gap, row.lost_gap), lost_overflow=max(facts.lost_overflow, row.lost_overflow),
+            lost_bad=max(facts.lost_bad, row.lost_bad),
             lost_crash=max(0, row.frames - facts.frames), label_histogram=facts.histogram,
             crashed_path=self._rel(rec.crashed_path) if rec.crashed_path else None,
             thumbnail=self._rel(thumb) if has_thumb else None,
@@ -269,7 +271,7 @@ class RecordingManager:
         duration = (w.last_capture_ns - w.first_capture_ns) / 1e9 if w.first_capture_ns is not None else 0.0
         return {
             "frames": w.frames, "bytes": w.bytes, "lost_gap": c.lost_gap, "lost_overflow": c.lost_overflow,
-            "dropped_other": c.dropped_other, "duration_s": duration, "first_capture_ns": w.first_capture_ns,
+            "lost_bad": c.lost_bad, "dropped_other": c.dropped_other, "duration_s": duration, "first_capture_ns": w.first_capture_ns,
             "last_capture_ns": w.last_capture_ns, "label_histogram": dict(w.histogram),
         }  # fmt: skip
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from robot_agent.protocol import Command, Frameset, State
-from server.recording.writer import SessionWriter
+from server.recording.writer import BadFrame, SessionWriter
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +31,7 @@ class Counters:
     received: int = 0
     lost_gap: int = 0
     lost_overflow: int = 0
+    lost_bad: int = 0
     dropped_other: int = 0
     seq_resets: int = 0
     duplicates: int = 0
@@ -134,7 +135,13 @@ class ActiveSession:
     def _handle(self, item: tuple[str, Any, int]) -> None:
         kind, obj, _ = item
         if kind == "frame":
-            self.writer.write_frameset(obj)
+            try:
+                self.writer.write_frameset(obj)
+            except BadFrame as exc:
+                with self.lock:
+                    self.counters.lost_bad += 1
+                log.warning("session %s: frame %d not stored: %s", self.session_id, obj.seq, exc)
+                self.writer.write_event({"type": "bad_frame", "seq": obj.seq, "error": str(exc)}, obj.capture_ns)
         elif kind == "cmd":
             self.writer.write_command(obj)
         elif kind == "state":
@@ -142,8 +149,10 @@ class ActiveSession:
 
     def _run(self) -> None:
         next_sync = time.monotonic() + self.sync_interval_s
+        item = None
         try:
             while True:
+                item = None
                 try:
                     item = self.queue.get(timeout=max(0.0, next_sync - time.monotonic()))
                 except queue.Empty:
@@ -163,6 +172,8 @@ class ActiveSession:
             self.error = f"{type(exc).__name__}: {exc}"
             with self.lock:
                 self.accepting = False
+                if isinstance(item, tuple) and item[0] == "frame":
+                    self.counters.lost_overflow += 1  # the frame it failed on
             self._discard_queue()
 
     def _discard_queue(self) -> None:
@@ -216,6 +227,7 @@ class ActiveSession:
             "duration_s": (w.last_capture_ns - w.first_capture_ns) / 1e9 if w.first_capture_ns is not None else 0.0,
             "lost_gap": c.lost_gap,
             "lost_overflow": c.lost_overflow,
+            "lost_bad": c.lost_bad,
             "dropped_other": c.dropped_other,
             "seq_resets": c.seq_resets,
             "path": str(w.path),

@@ -29,6 +29,7 @@ class FileFacts:
     last_seq: int | None = None
     lost_gap: int = 0
     lost_overflow: int = 0
+    lost_bad: int = 0
     histogram: dict[str, int] = field(default_factory=empty_histogram)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
 
@@ -50,6 +51,8 @@ class FileFacts:
             self.lost_gap += int(event.get("lost", 0))
         elif event.get("type") == "overflow":
             self.lost_overflow += int(event.get("lost", 0))
+        elif event.get("type") == "bad_frame":
+            self.lost_bad += 1
 
     @property
     def duration_s(self) -> float:

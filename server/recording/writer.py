@@ -37,6 +37,10 @@ def empty_histogram() -> dict[str, int]:
     return {level_key(lv): 0 for lv in LEVELS}
 
 
+class BadFrame(ValueError):
+    """A frameset whose images cannot be stored (undecodable depth, wrong size): skipped, counted."""
+
+
 class FileSink:
     """A write-only, unbuffered, exclusively locked file that mcap's Writer can write to.
 
@@ -126,9 +130,12 @@ class SessionWriter:
     def write_frameset(self, fs: Frameset) -> None:
         """All messages of one capture, stamped with its capture time, in one chunk."""
         k = fs.intrinsics
-        depth = decode_depth(fs.depth_png)
+        try:  # everything that can reject the frame happens before its first message is written
+            depth = decode_depth(fs.depth_png)
+        except ValueError as exc:  # MalformedField
+            raise BadFrame(str(exc)) from None
         if depth.shape != (k.height, k.width):
-            raise ValueError(f"depth is {depth.shape}, intrinsics say {k.height}x{k.width}")
+            raise BadFrame(f"depth is {depth.shape[1]}x{depth.shape[0]}, intrinsics say {k.width}x{k.height}")
         raw = depth.astype("<u2", copy=False).tobytes()
         if not self._camera_written:
             self._w.add_metadata(m.METADATA_CAMERA, {key: str(v) for key, v in k.to_dict().items()})
@@ -207,4 +214,4 @@ def _state_dict(st: State) -> dict[str, Any]:
     return asdict(st)
 
 
-__all__ = ["SessionWriter", "FileSink", "level_key", "empty_histogram", "meta_strings", "LEVELS"]
+__all__ = ["SessionWriter", "FileSink", "BadFrame", "level_key", "empty_histogram", "meta_strings", "LEVELS"]

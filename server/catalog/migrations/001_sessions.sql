@@ -17,6 +17,7 @@ CREATE TABLE sessions (
     lost_gap         INTEGER NOT NULL DEFAULT 0,  -- frameset seq numbers never received
     lost_overflow    INTEGER NOT NULL DEFAULT 0,  -- received but dropped: recorder queue full
     lost_crash       INTEGER NOT NULL DEFAULT 0,  -- written but in the chunk a crash cut off (lower bound)
+    lost_bad         INTEGER NOT NULL DEFAULT 0,  -- received but undecodable (corrupt depth PNG...)
     dropped_other    INTEGER NOT NULL DEFAULT 0,  -- states/sent commands dropped: queue full
     status           TEXT NOT NULL DEFAULT 'recording'
                      CHECK (status IN ('recording', 'complete', 'recovered', 'failed')),
