@@ -141,7 +141,7 @@ class Library:
         """Every active edit with what it removes or changes, and the undo/redo state."""
         _, eff = self.effective(row)
         return {**eff.summary(), **E.history(self.catalog, row.id),
-                "undone": [r.to_dict() for r in E.list_edits(self.catalog, row.id, True) if r.state == "undone"]}
+                "redo_stack": [r.to_dict() for r in E.list_edits(self.catalog, row.id, True) if r.state == "undone"]}
 
     def label_shift(self, row: S.SessionRow, shift_ms: float) -> dict[str, Any]:
         idx, eff = self.effective(row)

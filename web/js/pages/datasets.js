@@ -1,0 +1,139 @@
+// The Datasets page (#/datasets?sessions=a,b): build a dataset from sessions (split mode, seed,
+// block length, latency shift with its effect on the label distribution), follow the build
+// job's progress, and list, inspect and export the datasets built.
+import { getJSON, postJSON } from '../api.js';
+import { el } from '../format.js';
+import { labelBars } from '../labelbars.js';
+import { useCurateStyle } from '../curate_style.js';
+
+export async function mount(root, ctx) {
+  useCurateStyle();
+  const preselected = new Set((ctx.params.get('sessions') || '').split(',').filter(Boolean));
+  const error = el('p', { class: 'cur-error', role: 'alert', id: 'dataset-error' });
+  const pick = el('div', { class: 'sessions-pick', id: 'dataset-sessions' });
+  const name = el('input', { id: 'ds-name', placeholder: 'name (optional)' });
+  const split = el('select', { id: 'ds-split' }, el('option', { value: 'block' }, 'block split (no leakage)'),
+    el('option', { value: 'random' }, 'random split (the paper)'));
+  const seed = el('input', { id: 'ds-seed', type: 'number', value: 0, style: 'width:5rem' });
+  const blockS = el('input', { id: 'ds-block', type: 'number', value: 3, min: 0.5, step: 0.5, style: 'width:5rem' });
+  const shift = el('input', { id: 'ds-shift', type: 'number', value: 0, min: 0, max: 2000, step: 10, style: 'width:6rem' });
+  const preview = el('div', { id: 'ds-preview' });
+  const buildBtn = el('button', { id: 'ds-build' }, 'Build');
+  const progress = el('div', { id: 'ds-progress' });
+  const list = el('tbody');
+  const detail = el('div', { id: 'ds-detail' });
+  let pollTimer = 0;
+  let alive = true;
+
+  const chosen = () => [...pick.querySelectorAll('input:checked')].map((c) => c.value);
+
+  async function showPreview() {
+    const ids = chosen();
+    preview.replaceChildren();
+    if (!ids.length) { preview.append(el('p', { class: 'muted' }, 'Pick sessions to see the labels.')); return; }
+    try {
+      const r = await postJSON('/api/datasets/preview', { sessions: ids, latency_shift_ms: Number(shift.value) || 0 });
+      preview.append(labelBars(r.before, { after: r.after, width: 280, height: 60, labels: true }),
+        el('p', { class: 'muted', id: 'ds-preview-text' }, `${r.frames_after} frames after edits`
+          + `${r.shift_ms ? ` and a ${r.shift_ms} ms shift (${r.changed} labels change, ${r.dropped} dropped at the ends)` : ''}`
+          + ' · blue: at capture, green: shifted'));
+    } catch (e) { preview.append(el('p', { class: 'error' }, e.message)); }
+  }
+
+  async function loadSessions() {
+    const sessions = await getJSON('/api/sessions?sort=started_at&desc=true');
+    pick.replaceChildren(...sessions.filter((s) => s.status !== 'recording').map((s) => {
+      const box = el('input', { type: 'checkbox', value: s.id, checked: preselected.has(s.id) });
+      box.addEventListener('change', showPreview);
+      return el('label', {}, box, el('code', {}, s.id), el('span', { class: 'muted' }, `${s.frames} frames${s.edits ? `, ${s.edits} edits` : ''}`));
+    }));
+    if (!sessions.length) pick.append(el('p', { class: 'muted' }, 'No sessions yet.'));
+  }
+
+  function showDetail(d) {
+    const c = d.card;
+    const dist = c.label_distribution;
+    detail.replaceChildren(el('div', { class: 'cur-panel', 'data-dataset': d.id },
+      el('h2', {}, `${d.id} ${d.name ? `· ${d.name}` : ''}`),
+      el('p', { class: 'muted' }, `hash ${d.hash.slice(0, 16)}… · ${c.counts.total} frames (train ${c.counts.train}, val ${c.counts.val},`
+        + ` test ${c.counts.test}) · ${c.split.mode} split, seed ${c.split.seed}${c.split.mode === 'block' ? `, ${c.split.block_s} s blocks` : ''}`
+        + ` · latency shift ${c.latency_shift_ms} ms · built ${new Date(c.created_at).toLocaleString()}`
+        + (c.build && c.build.frames_per_s ? ` at ${c.build.frames_per_s} frames/s` : '')),
+      el('div', { style: 'display:flex;gap:1rem;flex-wrap:wrap' },
+        ...['train', 'val', 'test'].map((k) => el('div', {}, el('div', { class: 'muted' }, k),
+          labelBars(dist[k], { width: 160, height: 40, labels: true })))),
+      el('p', { class: 'muted' }, `rgb mean ${c.stats.rgb_mean.map((x) => x.toFixed(1)).join(', ')} · std `
+        + `${c.stats.rgb_std.map((x) => x.toFixed(1)).join(', ')} · depth ${c.stats.depth_mean.toFixed(0)} ± ${c.stats.depth_std.toFixed(0)} mm`),
+      el('ul', {}, ...c.sessions.map((s) => el('li', {}, el('a', { href: `#/session?id=${s.id}` }, s.id),
+        ` ${s.frames} of ${s.recorded_frames} frames, ${s.edits.length} edits`))),
+      el('div', { class: 'cur-toolbar' },
+        ...['lerobot', 'numpy'].map((fmt) => el('button', { class: `export-${fmt}`, onclick: async (ev) => {
+          const out = ev.target.parentElement.querySelector('.export-out');
+          out.textContent = 'exporting…';
+          try {
+            const r = await postJSON(`/api/datasets/${d.id}/export`, { format: fmt });
+            out.textContent = `${fmt}: ${r.path}`;
+          } catch (e) { out.textContent = e.message; }
+        } }, fmt === 'lerobot' ? 'Export LeRobot v3' : 'Export NumPy/PNG')),
+        el('span', { class: 'export-out muted' }))));
+  }
+
+  async function loadList() {
+    const rows = await getJSON('/api/datasets');
+    list.replaceChildren(...rows.map((d) => {
+      const tr = el('tr', { class: 'row', 'data-dataset': d.id },
+        el('td', {}, el('code', {}, d.id)), el('td', {}, d.name || ''), el('td', { class: 'num' }, String(d.frames)),
+        el('td', {}, `${d.split.mode || ''}`), el('td', { class: 'num' }, `${d.latency_shift_ms} ms`),
+        el('td', {}, el('code', {}, d.hash.slice(0, 12))), el('td', { class: 'num' }, String(d.sessions.length)));
+      tr.addEventListener('click', async () => showDetail(await getJSON(`/api/datasets/${d.id}`)));
+      return tr;
+    }));
+    if (!rows.length) list.append(el('tr', {}, el('td', { colspan: 7, class: 'muted' }, 'No datasets yet.')));
+  }
+
+  async function poll(jobId) {
+    if (!alive) return;
+    try {
+      const j = await getJSON(`/api/datasets/jobs/${jobId}`);
+      const bar = el('progress', { max: j.total || 1, value: j.done || 0 });
+      progress.replaceChildren(bar, el('span', { class: 'muted', id: 'ds-job-status', 'data-status': j.status },
+        `${j.status}${j.total ? ` · ${j.done}/${j.total} frames` : ''}${j.error ? ` · ${j.error}` : ''}`));
+      if (j.status === 'done') {
+        buildBtn.disabled = false;
+        await loadList();
+        if (j.dataset_id) showDetail(await getJSON(`/api/datasets/${j.dataset_id}`));
+        return;
+      }
+      if (j.status === 'failed' || j.status === 'cancelled') { buildBtn.disabled = false; return; }
+    } catch (e) { error.textContent = e.message; }
+    pollTimer = setTimeout(() => poll(jobId), 300);
+  }
+
+  buildBtn.addEventListener('click', async () => {
+    error.textContent = '';
+    try {
+      const job = await postJSON('/api/datasets', { sessions: chosen(), name: name.value, split: split.value,
+        seed: Number(seed.value) || 0, block_s: Number(blockS.value) || 3, latency_shift_ms: Number(shift.value) || 0 });
+      buildBtn.disabled = true;
+      poll(job.id);
+    } catch (e) { error.textContent = e.message; }
+  });
+  shift.addEventListener('change', showPreview);
+
+  root.append(el('section', { class: 'page datasets-page' },
+    el('h1', {}, 'Datasets'),
+    el('div', { class: 'cur-grid' },
+      el('div', { class: 'cur-panel cur-form' }, el('h2', {}, 'Build a dataset'), pick,
+        el('label', {}, 'name ', name), el('label', {}, 'split ', split, ' seed ', seed),
+        el('label', {}, 'block length ', blockS, ' s'), el('label', {}, 'latency shift ', shift, ' ms'),
+        buildBtn, progress, error),
+      el('div', { class: 'cur-panel' }, el('h2', {}, 'Labels'), preview)),
+    el('table', { class: 'cur', id: 'datasets-table', style: 'margin-top:1rem' },
+      el('thead', {}, el('tr', {}, ...['id', 'name', 'frames', 'split', 'shift', 'hash', 'sessions'].map((h) => el('th', {}, h)))), list),
+    detail));
+  try {
+    await Promise.all([loadSessions(), loadList()]);
+    await showPreview();
+  } catch (e) { error.textContent = e.message; }
+  return () => { alive = false; clearTimeout(pollTimer); };
+}
