@@ -16,6 +16,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 from server.recording import ros2msgs as m
 
@@ -38,9 +39,9 @@ class Recovery:
     stop_reason: str
 
 
-def _lock_or_busy(f: "os.PathLike[str] | object") -> None:
+def _lock_or_busy(f: IO[bytes]) -> None:
     try:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # type: ignore[attr-defined]
+        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         raise FileBusy("file is locked by a live recorder") from None
 
