@@ -198,3 +198,22 @@ def test_a_live_session_is_not_recovered_by_another_manager(paths: DataDir) -> N
     assert db.get(catalog, sid).status == "recording"
     assert live.stop("sim1")["frames"] == 1 and is_complete(paths.recordings / f"{sid}.mcap")
     catalog.close()
+
+
+def test_a_crash_between_recovery_and_catalog_update_is_still_marked_recovered(paths: DataDir) -> None:
+    from server.recording.recover import recover_file
+
+    catalog = Catalog(paths.catalog)
+    rec = RecordingManager(paths, catalog, chunk_bytes=300_000)
+    sid = rec.start("sim1", {})
+    for fs in framesets(10, distinct=4):
+        rec.on_frameset("sim1", fs, 0)
+    path = paths.root / rec.stop("sim1")["path"]
+    path.write_bytes(path.read_bytes()[:-100])  # as a crash would have left it
+    db.update(catalog, sid, status="recording")
+    recover_file(path)  # ...and the recovery finished, but the process died before the catalog update
+    assert rec.recover_unfinished() == [sid]
+    row = db.get(catalog, sid)
+    assert row.status == "recovered" and row.recovered and row.crashed_path == f"recordings/{sid}.mcap.crashed"
+    assert row.frames == 10
+    catalog.close()

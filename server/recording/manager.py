@@ -18,7 +18,8 @@ from typing import Any, Callable
 from robot_agent.protocol import Command, Frameset, State, validate_robot_id
 from server.catalog import Catalog
 from server.catalog import sessions as db
-from server.recording.recover import FileBusy, recover_file
+from server.recording import ros2msgs as m
+from server.recording.recover import CRASHED_SUFFIX, FileBusy, recover_file
 from server.recording.session import ActiveSession
 from server.recording.summary import scan, write_thumbnail
 from server.recording.writer import CHUNK_BYTES, SessionWriter, meta_strings
@@ -245,17 +246,22 @@ class RecordingManager:
         mtime = datetime.fromtimestamp(path.stat().st_mtime, timezone.utc)
         rec = recover_file(path)
         facts = scan(path)
-        status = "recovered" if rec.crashed_path is not None else "complete"
+        crashed = rec.crashed_path
+        if crashed is None and m.METADATA_RECOVERY in facts.metadata:
+            # Recovered before, but the process died before the catalog heard of it.
+            candidate = path.with_name(path.name + CRASHED_SUFFIX)
+            crashed = candidate if candidate.exists() else path
+        status = "recovered" if crashed is not None else "complete"
         thumb = self.paths.recordings / f"{row.id}.thumb.jpg"
         has_thumb = write_thumbnail(path, thumb, facts.first_capture_ns, facts.last_capture_ns)
         db.update(
-            self.catalog, row.id, status=status, recovered=rec.crashed_path is not None, ended_at=_iso(mtime),
+            self.catalog, row.id, status=status, recovered=crashed is not None, ended_at=_iso(mtime),
             frames=facts.frames, bytes=path.stat().st_size, duration_s=facts.duration_s,
             first_capture_ns=facts.first_capture_ns, last_capture_ns=facts.last_capture_ns,
             lost_gap=max(facts.lost_gap, row.lost_gap), lost_overflow=max(facts.lost_overflow, row.lost_overflow),
             lost_bad=max(facts.lost_bad, row.lost_bad),
             lost_crash=max(0, row.frames - facts.frames), label_histogram=facts.histogram,
-            crashed_path=self._rel(rec.crashed_path) if rec.crashed_path else None,
+            crashed_path=self._rel(crashed) if crashed is not None and crashed != path else None,
             thumbnail=self._rel(thumb) if has_thumb else None,
         )  # fmt: skip
         log.warning("session %s %s: %d frames kept (%s)", row.id, status, facts.frames, rec.stop_reason)
