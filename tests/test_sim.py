@@ -143,6 +143,28 @@ def test_depth_matches_mujoco_renderer(room):
     np.testing.assert_allclose(z[near], ref[near], rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("size", [(240, 240), (320, 240)])
+def test_depth_back_projects_onto_the_walls_with_the_reported_intrinsics(size):
+    """Pixels + depth + intrinsics give 3D points that lie on the room's walls."""
+    camera, _, world = build_sim("empty_room", seed=0, noise=False, width=size[0], height=size[1])
+    try:
+        yaw = 0.5
+        world.set_pose(0.4, -0.8, yaw)
+        depth = camera.capture().depth_mm.astype(float) / 1000
+        k = camera.intrinsics
+        v, u = np.mgrid[0:k.height, 0:k.width]
+        rows = slice(k.height // 2 - 20, k.height // 2)  # above the floor, below the ceiling
+        z, right = depth[rows], (u[rows] - k.cx) / k.fx * depth[rows]
+        cx, cy, _ = world.data.cam_xpos[0]
+        wx = cx + z * math.cos(yaw) + right * math.sin(yaw)
+        wy = cy + z * math.sin(yaw) - right * math.cos(yaw)
+        on_wall = np.minimum.reduce([abs(wx - 3), abs(wx + 3), abs(wy - 3), abs(wy + 3)])
+        assert (z > 0).all() and on_wall.max() < 0.01
+        assert (abs(wy - 3) < 0.01).any() and (abs(wx - 3) < 0.01).any()  # the corner is in view
+    finally:
+        camera.close()
+
+
 def test_depth_is_zero_closer_than_16cm(room):
     camera, _, world = room
     face_wall(world, 0.1)  # overlapping the wall is fine for a render-only check

@@ -105,7 +105,7 @@ def layout_to_mjcf(layout: Layout, width: int = 240, height: int = 240) -> str:
     {shapes}
     {people}
     {lights}
-    {robot_mjcf(sx, sy, syaw)}
+    {robot_mjcf(sx, sy, syaw, width, height)}
   </worldbody>
   <actuator>{robot_actuators_mjcf()}
   </actuator>

@@ -57,8 +57,15 @@ def wheel_speeds(linear: float, angular: float) -> tuple[float, float]:
     return left, right
 
 
-def robot_mjcf(x: float, y: float, yaw: float) -> str:
-    """MJCF body of the robot at a spawn pose; goes inside ``<worldbody>``."""
+def camera_fovy_deg(width: int, height: int) -> float:
+    """MuJoCo's vertical FOV for a horizontal FOV of CAMERA_FOV_DEG and square pixels."""
+    half = math.radians(CAMERA_FOV_DEG) / 2
+    return math.degrees(2 * math.atan(math.tan(half) * height / width))
+
+
+def robot_mjcf(x: float, y: float, yaw: float, width: int = 240, height: int = 240) -> str:
+    """MJCF body of the robot at a spawn pose, camera set for the image size; goes inside
+    ``<worldbody>``."""
     qw, qz = math.cos(yaw / 2.0), math.sin(yaw / 2.0)
     r, cr = WHEEL_RADIUS, CASTER_RADIUS
     cx, cy, cz = CAMERA_POS
@@ -76,7 +83,7 @@ def robot_mjcf(x: float, y: float, yaw: float) -> str:
             condim="1" priority="1" friction="0 0 0" contype="{FLOOR_BITS}" conaffinity="{FLOOR_BITS}"/>
       <geom name="caster_back" type="sphere" size="{cr}" pos="-0.13 0 {cr}" mass="0.05"
             condim="1" priority="1" friction="0 0 0" contype="{FLOOR_BITS}" conaffinity="{FLOOR_BITS}"/>
-      <camera name="{CAMERA_NAME}" pos="{cx} {cy} {cz}" xyaxes="0 -1 0 0 0 1" fovy="{CAMERA_FOV_DEG}"/>
+      <camera name="{CAMERA_NAME}" pos="{cx} {cy} {cz}" xyaxes="0 -1 0 0 0 1" fovy="{camera_fovy_deg(width, height):.6f}"/>
       <body name="wheel_l" pos="0 {half_base} {r}">
         <joint name="wheel_l" type="hinge" axis="0 1 0" damping="0.001"/>
         <geom name="wheel_l" type="sphere" size="{r}" mass="0.15"
