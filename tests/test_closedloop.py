@@ -1,0 +1,67 @@
+"""Closed-loop evaluation: models and the expert drive the same held-out sim episodes; metrics and report."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from server.closedloop.cli import episode_plan, run_closed_loop
+from server.closedloop.episodes import EpisodeResult, Tick
+from server.closedloop.metrics import aggregate, episode_metrics
+
+
+def test_metrics_on_a_hand_made_trace() -> None:
+    ep = EpisodeResult("model", "empty_room", 0, 4.0)
+    # 1 m straight in 10 s at 0.1 m/s; a collision at t=5 (seen one tick after), then a take-over.
+    for i in range(11):
+        driver = "safety" if 6 <= i <= 7 else "model"
+        ep.ticks.append(Tick(float(i), 0.1 * i, 0.0, 0.0, 0.1 if i < 3 else 0.0, driver, 1 if i >= 6 else 0, i == 6, i == 9))
+    ep.interventions.append({"t": 6.0, "x": 0.6, "y": 0.0, "cause": "collision"})
+    m = episode_metrics(ep)
+    assert m["distance_m"] == pytest.approx(1.0) and m["driving_distance_m"] == pytest.approx(0.8)
+    assert m["driving_collisions"] == 1 and m["interventions"] == 1 and m["time_stuck_s"] == pytest.approx(1.0)
+    assert m["takeover_s"] == pytest.approx(2.0) and m["driving_s"] == pytest.approx(8.0)
+    assert m["level_share"]["+0.1"] == pytest.approx(3 / 8) and m["level_share"]["+0.0"] == pytest.approx(5 / 8)
+    a = aggregate([m, m])
+    assert a["collisions_per_100m"] == pytest.approx(125.0)
+    assert a["mean_distance_between_collisions_m"] == {"value": pytest.approx(0.8), "lower_bound": False}
+    clean = aggregate([{**m, "driving_collisions": 0, "interventions": 0}])
+    assert clean["collisions_per_100m"] == 0 and clean["mean_distance_between_interventions_m"]["lower_bound"]
+
+
+def test_plan_skips_training_pairs() -> None:
+    plan = episode_plan(["office", "corridor"], 4, 1000, {("corridor", 1001)})
+    assert plan == [("office", 1000), ("corridor", 1002), ("office", 1003), ("corridor", 1004)]
+
+
+def test_straight_model_and_expert_on_two_episodes(tmp_path: Path) -> None:
+    from server.closedloop.fixtures import make_run
+
+    make_run(tmp_path / "runs" / "straight", "netgated", "tiny", omega=0.0)  # never steers: it must hit something
+    # office seed 1018 spawns the robot 1.55 m in front of an obstacle: a collision at about 14 s.
+    s = run_closed_loop(["straight"], episodes=2, seconds=16.0, data_dir=tmp_path, worlds=["office"], seed0=1018,
+                        out=tmp_path / "cl", noise=False, rate_hz=10)
+    assert s["settings"]["plan"] == [("office", 1018), ("office", 1019)]
+    model, expert = s["drivers"]["straight"], s["drivers"]["expert"]
+    assert [e["seed"] for e in model["episodes"]] == [e["seed"] for e in expert["episodes"]] == [1018, 1019]
+    first = model["episodes"][0]
+    assert first["driving_collisions"] >= 1 and first["interventions"] >= 1 and first["takeover_s"] > 0
+    assert first["level_share"]["+0.0"] == pytest.approx(1.0)
+    a = model["aggregate"]
+    assert a["collisions_per_100m"] > 0 and not a["mean_distance_between_collisions_m"]["lower_bound"]
+    assert 1.5 < first["driving_distance_m"] < 1.7  # drove straight into it: 1.55 m minus chassis radius, plus a bit
+    e = expert["aggregate"]  # the expert on the same episodes avoids it
+    assert e["collisions"] == 0 and e["interventions"] == 0 and e["driving_distance_m"] > 3.0
+    assert e["level_share"]["+0.0"] < 1.0
+    assert all(ep["speedup"] > 1.0 for ep in model["episodes"] + expert["episodes"])  # faster than real time
+    html = (tmp_path / "cl" / "report.html").read_text()
+    assert html.count("<svg") == 5 and "collision at" in html and "expert" in html  # 4 plots + the levels chart
+    saved = json.loads((tmp_path / "cl" / "summary.json").read_text())
+    assert saved["drivers"]["straight"]["aggregate"]["collisions"] == a["collisions"]
+    assert json.loads((tmp_path / "runs" / "straight" / "closedloop.json").read_text())["report"].endswith("report.html")
+    events = [json.loads(x) for x in (tmp_path / "cl" / "progress.jsonl").read_text().splitlines()]
+    assert [ev["type"] for ev in events] == ["start"] + ["episode"] * 4 + ["end"]
+    assert not math.isnan(a["speedup"])
