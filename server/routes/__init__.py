@@ -13,7 +13,7 @@ from fastapi import HTTPException, Request, WebSocket
 
 ROUTER_MODULES: list[str] = [
     "health", "robots", "control", "live", "recording", "system",  # server engineer
-    "sessions",  # curate engineer
+    "sessions", "datasets",  # curate engineer
     "runs", "jobs",  # learn engineer
 ]
 

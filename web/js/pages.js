@@ -3,6 +3,9 @@
 // detail page (reached by ctx.navigate) out of the top bar.
 export const PAGES = [
   { name: 'drive', title: 'Drive', load: () => import('./pages/drive.js') },
+  { name: 'sessions', title: 'Sessions', load: () => import('./pages/sessions.js') },
+  { name: 'session', title: 'Session', nav: false, load: () => import('./pages/session.js') },
+  { name: 'datasets', title: 'Datasets', load: () => import('./pages/datasets.js') },
   { name: 'runs', title: 'Runs', load: () => import('./pages/runs.js') },
   { name: 'run', title: 'Run', nav: false, load: () => import('./pages/run.js') },
   { name: 'system', title: 'System', load: () => import('./pages/system.js') },
