@@ -188,6 +188,8 @@ export async function mount(root, ctx) {
     if (ev.key === ' ') { ev.preventDefault(); setPlaying(!playing); }
     else if (ev.key === 'ArrowRight') { ev.preventDefault(); show(frame + (ev.shiftKey ? 10 : 1)); }
     else if (ev.key === 'ArrowLeft') { ev.preventDefault(); show(frame - (ev.shiftKey ? 10 : 1)); }
+    else if (ev.key === 'Home') { ev.preventDefault(); show(0); }
+    else if (ev.key === 'End') { ev.preventDefault(); show(data.n - 1); }
     else if (ev.key === 'i') setSel(frame, sel ? Math.max(sel[1], frame) : frame);
     else if (ev.key === 'o') setSel(sel ? Math.min(sel[0], frame) : frame, frame);
     else if ((ev.ctrlKey || ev.metaKey) && ev.key.toLowerCase() === 'z') { ev.preventDefault(); (ev.shiftKey ? redo : undo)(); }

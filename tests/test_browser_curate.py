@@ -1,0 +1,151 @@
+"""The curation pages in a real browser (Debian Chromium via Playwright): list, scrub, trim, undo."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any, Iterator
+
+import pytest
+
+from server.catalog.db import Catalog
+from server.curate.sample import record_session
+from server.settings import DataDir
+
+pytestmark = pytest.mark.browser
+PAGES = {"sessions": "Sessions", "session": "Session", "datasets": "Datasets"}
+
+
+@pytest.fixture
+def served(server_settings: Any, monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
+    import server.app as app_module
+    from server.cli_serve import BackgroundServer
+
+    mods = list(app_module.ROUTER_MODULES) + [m for m in ("sessions", "datasets") if m not in app_module.ROUTER_MODULES]
+    monkeypatch.setattr(app_module, "ROUTER_MODULES", mods)
+    paths = DataDir(Path(server_settings.data_dir)).ensure()
+    cat = Catalog(paths.catalog)
+    sid = record_session(paths, cat, 120, world="office")
+    cat.close()
+    with BackgroundServer(server_settings) as srv:
+        srv.sid = sid
+        yield srv
+
+
+def _register_pages(page: Any) -> None:
+    """Serve web/js/pages.js with the curation pages in it, if it does not list them yet."""
+
+    def handle(route: Any) -> None:
+        resp = route.fetch()
+        body = resp.text()
+        extra = "".join(f"  {{ name: '{n}', title: '{t}', load: () => import('./pages/{n}.js') }},\n"
+                        for n, t in PAGES.items() if f"pages/{n}.js" not in body)  # fmt: skip
+        body = body.replace("export const PAGES = [\n", "export const PAGES = [\n" + extra, 1)
+        route.fulfill(response=resp, body=body, headers={**resp.headers, "content-type": "text/javascript"})
+
+    page.route(re.compile(r".*/js/pages\.js$"), handle)
+
+
+def test_scrub_trim_undo(served: Any, chromium: Any) -> None:
+    ctx = chromium.new_context(viewport={"width": 1200, "height": 900})
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    _register_pages(page)
+    try:
+        page.goto(f"{served.url}/#/sessions")
+        row = page.locator(f"tr[data-session='{served.sid}']")
+        row.wait_for(timeout=15000)
+        assert "120" in row.inner_text()
+        page.fill("#session-search", "no-such-thing")
+        page.wait_for_selector(f"tr[data-session='{served.sid}']", state="detached", timeout=5000)
+        page.fill("#session-search", "office")
+        row.wait_for(timeout=5000)
+        row.click()
+
+        page.wait_for_selector("#frame-color[data-frame='0']", timeout=15000)
+        viewer = page.locator(".session-viewer")
+        # scrub: drag on the timeline from 10% to 75%; the frame follows and the image is fetched
+        box = page.locator("#timeline").bounding_box()
+        y = box["y"] + box["height"] / 2
+        page.mouse.move(box["x"] + box["width"] * 0.1, y)
+        page.mouse.down()
+        for f in (0.3, 0.5, 0.75):
+            page.mouse.move(box["x"] + box["width"] * f, y)
+        page.mouse.up()
+        frame = int(viewer.get_attribute("data-frame"))
+        assert 75 <= frame <= 105, frame
+        page.wait_for_selector(f"#frame-color[data-frame='{frame}']", timeout=5000)
+        page.wait_for_selector(f"#frame-depth[data-frame='{frame}']", timeout=5000)
+        page.keyboard.press("ArrowRight")
+        page.wait_for_selector(f"#frame-color[data-frame='{frame + 1}']", timeout=5000)
+
+        # trim: Out at frame 99, In at frame 10 -> keeps [10, 100): removes 30 of 120
+        def goto(i: int) -> None:
+            page.keyboard.press("Home")
+            for _ in range(i // 10):
+                page.keyboard.press("Shift+ArrowRight")
+            for _ in range(i % 10):
+                page.keyboard.press("ArrowRight")
+            page.wait_for_function(f"() => document.querySelector('.session-viewer').dataset.frame === '{i}'", timeout=5000)
+
+        goto(99)
+        page.click("#mark-out")
+        goto(10)
+        page.click("#mark-in")
+        assert page.inner_text("#selection") == "frames 10–99 (90)"
+        page.click("#do-trim")
+        page.wait_for_selector("#edit-list li.trim", timeout=5000)
+        assert "removes 30 frames" in page.inner_text("#edit-list")
+        assert "90 effective" in page.inner_text("#edit-summary")
+
+        # an overlapping exclude is refused with the server's reason
+        page.click("#do-exclude")
+        page.wait_for_selector("#edit-list li.exclude", timeout=5000)
+        assert "removes 90 frames" in page.inner_text("#edit-list li.exclude")
+        page.click("#do-exclude")
+        page.wait_for_function("() => document.querySelector('#edit-error').textContent.includes('overlaps')", timeout=5000)
+
+        # undo twice (button and Ctrl+Z): back to the recording as it is; redo brings the trim back
+        page.click("#undo")
+        page.wait_for_selector("#edit-list li.exclude", state="detached", timeout=5000)
+        page.keyboard.press("Control+z")
+        page.wait_for_selector("#edit-list li.trim", state="detached", timeout=5000)
+        assert "120 effective" in page.inner_text("#edit-summary")
+        page.click("#redo")
+        page.wait_for_selector("#edit-list li.trim", timeout=5000)
+
+        # play at 4x moves the playhead forward
+        page.select_option("#speed", "4")
+        start = int(viewer.get_attribute("data-frame"))
+        page.click("#play")
+        page.wait_for_function(f"() => Number(document.querySelector('.session-viewer').dataset.frame) > {start + 5}",
+                               timeout=10000)
+        page.click("#play")
+        assert errors == [], errors
+    finally:
+        ctx.close()
+
+
+def test_datasets_page_builds(served: Any, chromium: Any) -> None:
+    ctx = chromium.new_context(viewport={"width": 1200, "height": 900})
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    _register_pages(page)
+    try:
+        page.goto(f"{served.url}/#/datasets?sessions={served.sid}")
+        page.wait_for_selector("#ds-preview svg", timeout=15000)
+        assert "120 frames" in page.inner_text("#ds-preview-text")
+        page.fill("#ds-shift", "100")
+        page.dispatch_event("#ds-shift", "change")
+        page.wait_for_function("() => document.querySelector('#ds-preview-text')?.textContent.includes('100 ms')", timeout=5000)
+        page.fill("#ds-name", "browser")
+        page.click("#ds-build")
+        page.wait_for_selector("#ds-job-status[data-status='done']", timeout=60000)
+        page.wait_for_selector("#ds-detail [data-dataset]", timeout=10000)
+        assert "browser" in page.inner_text("#ds-detail")
+        assert page.locator("#datasets-table tbody tr[data-dataset]").count() == 1
+        assert errors == [], errors
+    finally:
+        ctx.close()
