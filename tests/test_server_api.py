@@ -163,3 +163,16 @@ def test_several_robots_listed_and_driven_apart(live_server: Any, start_agent: C
     other.stop()  # its liveliness token goes with its session
     assert bridge.wait_for(lambda: not bridge.robot("sim2").alive, 10)
     assert bridge.robot("sim1").alive
+
+
+def test_websockets_refuse_other_sites_pages(rig: Any) -> None:
+    """A page on another origin must not be able to drive or watch the robot."""
+    from websockets.exceptions import InvalidStatus
+
+    base = rig.url.replace("http://", "ws://")
+    for path in ("/ws/control/sim1", "/ws/live/sim1"):
+        with pytest.raises(InvalidStatus):
+            connect(base + path, origin="http://evil.example", open_timeout=5).__enter__()
+        with connect(base + path, origin=rig.url, open_timeout=5) as ws:
+            assert ws.recv(timeout=5)
+    assert rig.services.control.status("sim1")["operator"] is None

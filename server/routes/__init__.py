@@ -26,6 +26,19 @@ def services_of(conn: Request | WebSocket) -> Any:
     return services
 
 
+def same_origin(ws: WebSocket) -> bool:
+    """Whether a WebSocket may be accepted: no ``Origin`` (a script, not a browser) or the
+    page's own origin. Browsers let any web page open a WebSocket to 127.0.0.1; without this
+    check a page on another site could drive the robot (cross-site WebSocket hijacking)."""
+    from urllib.parse import urlsplit
+
+    origin = ws.headers.get("origin")
+    if not origin:
+        return True
+    host = ws.headers.get("host", "")
+    return urlsplit(origin).netloc.lower() == host.lower()
+
+
 def check_robot_id(robot_id: str) -> str:
     """Validate a robot id from a path, as a 422 instead of a 500."""
     from robot_agent.protocol import validate_robot_id

@@ -14,7 +14,7 @@ from typing import Any
 
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 
-from server.routes import check_robot_id, services_of
+from server.routes import check_robot_id, same_origin, services_of
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +52,9 @@ async def control_socket(ws: WebSocket, robot_id: str, name: str = "operator") -
         validate_robot_id(robot_id)
     except ValueError:
         await ws.close(code=1008)
+        return
+    if not same_origin(ws):
+        await ws.close(code=1008)  # policy violation: another site's page
         return
     if services is None:
         await ws.close(code=1013)

@@ -12,7 +12,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
 from server.live import IN_FLIGHT, stream_latest
-from server.routes import check_robot_id, services_of
+from server.routes import check_robot_id, same_origin, services_of
 
 router = APIRouter(prefix="/api/live", tags=["live"])
 ws_router = APIRouter(tags=["live"])
@@ -42,6 +42,9 @@ async def live_socket(ws: WebSocket, robot_id: str, depth: int = 1, flow: int = 
         check_robot_id(robot_id)
     except HTTPException:
         await ws.close(code=1008)
+        return
+    if not same_origin(ws):
+        await ws.close(code=1008)  # policy violation: another site's page
         return
     if services is None:
         await ws.close(code=1013)

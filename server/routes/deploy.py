@@ -1,0 +1,188 @@
+"""Deploy: push a run's exported model to a robot, switch its mode, see which model drives,
+and run closed-loop evaluations in the sim. See docs/deploy.md.
+
+Pushes run on threads over the server's Zenoh session (:class:`server.deploy.DeployManager`);
+closed-loop evaluations run in their own processes (:class:`server.deploy.ClosedLoopJobs`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.responses import FileResponse
+from pydantic import BaseModel, Field
+
+from server.routes import check_robot_id, services_of
+
+router = APIRouter(prefix="/api/deploy", tags=["deploy"])
+
+
+class PushRequest(BaseModel):
+    run_id: str = Field(min_length=1, max_length=200)
+    backend: Literal["onnx", "torchscript"] = "onnx"
+    activate: bool = True
+
+
+class ModeRequest(BaseModel):
+    mode: Literal["autopilot", "teleop", "stop"]
+
+
+class ClosedLoopRequest(BaseModel):
+    run_ids: list[str] = Field(min_length=1, max_length=8)
+    episodes: int = Field(5, ge=1, le=100)
+    seconds: float = Field(60.0, gt=0, le=3600)
+    worlds: list[str] | None = None
+
+
+def _parts(request: Request) -> tuple[Any, Any, Any]:
+    """(services, DeployManager, ClosedLoopJobs), made on first use and kept on app.state."""
+    from server.deploy import ClosedLoopJobs, DeployManager
+
+    s = services_of(request)
+    state = request.app.state
+    if getattr(state, "deploy_manager", None) is None:
+        state.deploy_manager = DeployManager(lambda: s.bridge.session, s.paths.runs)
+        state.closedloop_jobs = ClosedLoopJobs(s.paths.root)
+    return s, state.deploy_manager, state.closedloop_jobs
+
+
+def _read(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+@router.get("/runs")
+def deployable_runs(request: Request) -> list[dict[str, Any]]:
+    """Runs with an exported model: model card summary, file sizes, last closed-loop figures."""
+    s, _, _ = _parts(request)
+    out = []
+    root = s.paths.runs
+    for d in sorted(root.iterdir() if root.exists() else [], key=lambda p: p.stat().st_mtime, reverse=True):
+        export = d / "export"
+        if not (export / "model.onnx").exists() and not (export / "model.ts").exists():
+            continue
+        card = _read(export / "model_card.json") or {}
+        cl = _read(d / "closedloop.json")
+        out.append({
+            "run_id": d.name, "arch": card.get("arch"), "params": card.get("params"),
+            "dataset": (card.get("dataset") or {}).get("id"),
+            "test_mae": ((card.get("metrics") or {}).get("both") or {}).get("mae"),
+            "files": {n: (export / n).stat().st_size for n in ("model.onnx", "model.ts") if (export / n).exists()},
+            "closed_loop": None if cl is None else {"report": cl.get("report"), **{k: cl["aggregate"].get(k) for k in (
+                "collisions_per_100m", "interventions", "driving_distance_m")}},
+        })
+    return out
+
+
+@router.get("/robots/{robot_id}")
+async def robot_model(robot_id: str, request: Request, store: bool = True) -> dict[str, Any]:
+    """Which model drives the robot now (from its state) and, if asked, the models it has installed."""
+    from server.deploy import DeployError, agent_models
+
+    s, _, _ = _parts(request)
+    robot_id = check_robot_id(robot_id)
+    robot = s.bridge.robot(robot_id, create=False)
+    st = None if robot is None or robot.state is None else robot.state
+    out: dict[str, Any] = {
+        "robot_id": robot_id, "alive": bool(robot and robot.alive), "mode": None if st is None else st.mode,
+        "stop_reason": None if st is None else st.stop_reason,
+        "autopilot": None if st is None else (st.extra or {}).get("autopilot"),
+        "control": s.control.status(robot_id), "store": None, "store_error": None,
+    }
+    if store and s.bridge.session is not None:
+        try:
+            out["store"] = await asyncio.to_thread(agent_models, s.bridge.session, robot_id, 2.0)
+        except DeployError as exc:
+            out["store_error"] = str(exc)
+    return out
+
+
+@router.post("/robots/{robot_id}/push", status_code=202)
+def push(robot_id: str, body: PushRequest, request: Request) -> dict[str, Any]:
+    """Start pushing a run's model to the robot; poll ``GET /api/deploy/pushes`` for progress."""
+    _, mgr, _ = _parts(request)
+    try:
+        return mgr.start(check_robot_id(robot_id), body.run_id, body.backend, body.activate).to_dict()
+    except FileNotFoundError as exc:
+        raise HTTPException(404, str(exc)) from None
+    except RuntimeError as exc:
+        raise HTTPException(409, str(exc)) from None
+
+
+@router.get("/pushes")
+def pushes(request: Request, robot_id: str | None = None) -> list[dict[str, Any]]:
+    _, mgr, _ = _parts(request)
+    return mgr.list(robot_id)
+
+
+@router.post("/pushes/{push_id}/cancel")
+def cancel_push(push_id: int, request: Request) -> dict[str, Any]:
+    _, mgr, _ = _parts(request)
+    if not mgr.cancel(push_id):
+        raise HTTPException(404, f"no push {push_id}")
+    return {"cancelled": push_id}
+
+
+@router.post("/robots/{robot_id}/mode")
+def set_mode(robot_id: str, body: ModeRequest, request: Request) -> dict[str, Any]:
+    """Switch between autopilot and teleop on behalf of the robot's operator.
+
+    Autopilot needs the operator's browser as its dead-man switch (the server's 20 Hz command
+    stream runs only while an operator holds the lease), so this is refused with no operator.
+    """
+    s, _, _ = _parts(request)
+    robot_id = check_robot_id(robot_id)
+    hub = s.control
+    ch = hub.channel(robot_id)
+    if body.mode == "stop":
+        return hub.estop(robot_id, "operator")
+    if ch.holder is None:
+        raise HTTPException(409, "no operator holds this robot: open its Drive page first (autopilot needs the heartbeat)")
+    hub.handle(robot_id, ch.holder, {"type": "intent", "intent": body.mode})
+    snap = hub.status(robot_id)
+    if snap.get("mode") != ("autopilot" if body.mode == "autopilot" else "teleop"):
+        raise HTTPException(501, f"the control hub did not switch to {body.mode} (intent not supported yet)")
+    return snap
+
+
+@router.post("/closedloop", status_code=202)
+def start_closed_loop(body: ClosedLoopRequest, request: Request) -> dict[str, Any]:
+    """Evaluate models closed-loop in held-out sim worlds, in a separate process."""
+    _, _, jobs = _parts(request)
+    try:
+        return jobs.start(body.run_ids, body.episodes, body.seconds, body.worlds)
+    except FileNotFoundError as exc:
+        raise HTTPException(404, str(exc)) from None
+
+
+@router.get("/closedloop")
+def list_closed_loop(request: Request) -> list[dict[str, Any]]:
+    _, _, jobs = _parts(request)
+    return jobs.list()
+
+
+@router.get("/closedloop/{job_id}")
+def get_closed_loop(job_id: str, request: Request) -> dict[str, Any]:
+    _, _, jobs = _parts(request)
+    try:
+        return jobs.get(job_id)
+    except FileNotFoundError as exc:
+        raise HTTPException(404, str(exc)) from None
+
+
+@router.get("/closedloop/{job_id}/report")
+def closed_loop_report(job_id: str, request: Request) -> FileResponse:
+    _, _, jobs = _parts(request)
+    try:
+        path = jobs.report(job_id)
+    except FileNotFoundError as exc:
+        raise HTTPException(404, str(exc)) from None
+    if not path.exists():
+        raise HTTPException(404, "the evaluation has not finished")
+    return FileResponse(path, media_type="text/html")
