@@ -204,7 +204,7 @@ export async function mount(root, ctx) {
     set('rec-elapsed', r ? duration(r.elapsed_s) : '–');
     set('rec-frames', r ? String(r.frames ?? 0) : '–');
     set('rec-size', r ? bytes(r.bytes) : '–');
-    const lost = r ? (r.lost_gap || 0) + (r.lost_overflow || 0) : null;
+    const lost = r ? (r.lost_gap || 0) + (r.lost_overflow || 0) + (r.lost_bad || 0) : null;
     set('rec-lost', r ? String(lost) : '–', lost ? 'warn' : undefined);
   }
 
