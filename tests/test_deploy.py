@@ -209,3 +209,51 @@ def test_manager_pushes_a_run_with_progress(link: Link, run_dir: Path) -> None:
     d = mgr.list("sim1")[0]
     assert d["fraction"] == 1.0 and d["result"]["model"]["run"] == run_dir.name
     assert link.store.current().name == f"netgated:{run_dir.name}"
+
+
+def test_routes_push_a_run_to_a_live_agent_and_show_the_driving_model(
+        monkeypatch: pytest.MonkeyPatch, server_settings: Any, zenoh_endpoint: str, start_agent: Any, run_dir: Path,
+        tmp_path: Path) -> None:
+    import shutil
+    import time
+
+    import httpx
+
+    import server.app
+    from robot_agent.autopilot import activator
+    from server.cli_serve import BackgroundServer
+
+    if "deploy" not in server.app.ROUTER_MODULES:  # until the lead lists it in server/routes/__init__.py
+        monkeypatch.setattr(server.app, "ROUTER_MODULES", [*server.app.ROUTER_MODULES, "deploy"])
+    runs = Path(server_settings.data_dir) / "runs"
+    runs.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(run_dir, runs / "run-tiny")
+    sha = sha_hex(run_dir / "export" / "model.onnx")
+    with BackgroundServer(server_settings) as srv:
+        agent = start_agent("sim1")
+        service = DeployService("sim1", connector(zenoh_endpoint), ModelStore(tmp_path / "robot-store"), activator(agent))
+        service.start()
+        try:
+            bridge = srv.services.bridge
+            assert bridge.wait_for(lambda: bool((r := bridge.robot("sim1", create=False)) and r.alive and r.state), 15)
+            with httpx.Client(base_url=srv.url, timeout=15) as http:
+                listed = http.get("/api/deploy/runs").json()
+                assert [r["run_id"] for r in listed] == ["run-tiny"] and listed[0]["arch"] == "netgated"
+                deadline = time.monotonic() + 15
+                while http.get("/api/deploy/robots/sim1").json()["store"] is None:  # agent's queryable reachable
+                    assert time.monotonic() < deadline
+                assert http.post("/api/deploy/robots/sim1/push", json={"run_id": "nope"}).status_code == 404
+                p = http.post("/api/deploy/robots/sim1/push", json={"run_id": "run-tiny"})
+                assert p.status_code == 202, p.text
+                while (d := http.get("/api/deploy/pushes", params={"robot_id": "sim1"}).json()[0])["state"] == "running":
+                    assert time.monotonic() < deadline + 30
+                assert d["state"] == "done" and d["fraction"] == 1.0, d
+                # The agent now drives with it: its state names the model and the Drive page can show it.
+                assert bridge.wait_for(lambda: ((bridge.robot("sim1").state.extra or {}).get("autopilot") or {})
+                                       .get("sha256") == sha, 10)
+                info = http.get("/api/deploy/robots/sim1").json()
+                assert info["autopilot"]["run"] == "run-tiny" and info["store"]["current"]["sha256"] == sha
+                r = http.post("/api/deploy/robots/sim1/mode", json={"mode": "autopilot"})
+                assert r.status_code == 409  # nobody holds the lease: no heartbeat, no autopilot
+        finally:
+            service.close()
