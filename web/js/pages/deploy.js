@@ -1,0 +1,138 @@
+// The Deploy page: push a run's exported model to a robot (with progress), see which model
+// each robot drives and has installed, switch a robot to autopilot, and run closed-loop
+// evaluations in held-out sim worlds (each in its own process) with links to their reports.
+// Data: /api/deploy/runs, /api/robots, /api/deploy/robots/<id>, /api/deploy/pushes, /api/deploy/closedloop.
+import { getJSON, postJSON } from '../api.js';
+import { el, bytes } from '../format.js';
+
+const STYLE = `.deploy table{border-collapse:collapse;margin:.5em 0}.deploy td,.deploy th{border:1px solid #ccc;padding:3px 8px}
+.deploy th{background:#f4f4f4;color:#222}.deploy section{margin:1.5em 0}.deploy progress{width:14em}
+.deploy label{margin-right:1em}.deploy input[type=number]{width:6em}`;
+
+const num = (v, d = 3) => (v === null || v === undefined || Number.isNaN(v) ? '–' : (+v).toPrecision(d));
+const dist = (v) => (v && typeof v === 'object' ? `${v.lower_bound ? '≥ ' : ''}${num(v.value)}` : num(v));
+
+function table(headers, rows) {
+  return el('table', {}, el('tr', {}, headers.map((h) => el('th', {}, h))),
+    rows.map((r) => el('tr', {}, r.map((c) => el('td', {}, c instanceof Node ? c : String(c ?? '–'))))));
+}
+
+export async function mount(root, ctx) {
+  root.append(el('style', {}, STYLE));
+  const page = el('section', { class: 'page deploy' }, el('h1', {}, 'Deploy'));
+  const runsBox = el('div', { id: 'deploy-runs' });
+  const robotSel = el('select', { id: 'deploy-robot', 'aria-label': 'robot' });
+  const pushBox = el('div', { id: 'deploy-pushes' });
+  const robotBox = el('div', { id: 'deploy-robot-info' });
+  const clForm = el('form', { id: 'closedloop-form' });
+  const clBox = el('div', { id: 'closedloop-list' });
+  const status = el('p', { class: 'muted', id: 'deploy-status', role: 'status' });
+  page.append(
+    el('section', {}, el('h2', {}, 'Robot'), el('label', {}, 'Push to ', robotSel), robotBox),
+    el('section', {}, el('h2', {}, 'Exported models'), runsBox, status),
+    el('section', {}, el('h2', {}, 'Pushes'), pushBox),
+    el('section', {}, el('h2', {}, 'Closed-loop evaluation (sim)'), clForm, clBox));
+  root.append(page);
+
+  let runs = [];
+  const picked = new Set();
+
+  async function loadRobots() {
+    const list = await getJSON('/api/robots').catch(() => []);
+    const cur = robotSel.value || ctx.params.get('robot') || (list.find((r) => r.alive) || list[0] || {}).robot_id;
+    robotSel.replaceChildren(...list.map((r) => el('option', { value: r.robot_id, selected: r.robot_id === cur },
+      `${r.robot_id}${r.alive ? '' : ' (offline)'}`)));
+  }
+
+  async function loadRobotInfo() {
+    const id = robotSel.value;
+    if (!id) { robotBox.replaceChildren(el('p', { class: 'muted' }, 'No robot connected.')); return; }
+    const info = await getJSON(`/api/deploy/robots/${encodeURIComponent(id)}`).catch((e) => ({ error: e.message }));
+    if (info.error) { robotBox.replaceChildren(el('p', {}, info.error)); return; }
+    const ap = info.autopilot;
+    const models = (info.store && info.store.models) || [];
+    const cur = info.store && info.store.current;
+    robotBox.replaceChildren(
+      el('p', { id: 'driving-model' }, 'Mode ', el('b', {}, info.mode || '–'), ' · driving model: ',
+        el('b', {}, ap ? `${ap.model || ap.name} (${(ap.sha256 || '').slice(0, 12)}…, ${num(ap.hz, 2)} Hz)` : 'none'),
+        ' ', el('button', { onclick: () => setMode('autopilot') }, 'Autopilot'),
+        ' ', el('button', { onclick: () => setMode('teleop') }, 'Teleop'),
+        ' ', el('a', { href: `#drive?robot=${encodeURIComponent(id)}` }, 'Drive page')),
+      info.store_error ? el('p', { class: 'muted' }, `model store: ${info.store_error}`)
+        : table(['installed model', 'run', 'sha256', 'current'], models.map((m) => [m.name, m.run, `${m.sha256.slice(0, 12)}…`,
+          cur && cur.sha256 === m.sha256 ? '✓' : ''])));
+  }
+
+  async function setMode(mode) {
+    try {
+      await postJSON(`/api/deploy/robots/${encodeURIComponent(robotSel.value)}/mode`, { mode });
+      status.textContent = `mode: ${mode}`;
+    } catch (e) { status.textContent = `mode: ${e.message}`; }
+    loadRobotInfo();
+  }
+
+  async function push(runId) {
+    try {
+      await postJSON(`/api/deploy/robots/${encodeURIComponent(robotSel.value)}/push`, { run_id: runId });
+      status.textContent = `pushing ${runId} to ${robotSel.value}…`;
+    } catch (e) { status.textContent = `push: ${e.message}`; }
+    loadPushes();
+  }
+
+  async function loadRuns() {
+    runs = await getJSON('/api/deploy/runs').catch(() => []);
+    runsBox.replaceChildren(runs.length ? table(['', 'run', 'model', 'params', 'dataset', 'test MAE', 'ONNX size', 'closed-loop coll./100 m', ''],
+      runs.map((r) => [
+        el('input', { type: 'checkbox', 'data-run': r.run_id, checked: picked.has(r.run_id),
+          onchange: (ev) => { if (ev.target.checked) picked.add(r.run_id); else picked.delete(r.run_id); } }),
+        r.run_id, r.arch, r.params ? r.params.toLocaleString() : '–', r.dataset, num(r.test_mae),
+        bytes(r.files['model.onnx']), r.closed_loop ? num(r.closed_loop.collisions_per_100m) : '–',
+        el('button', { 'data-push': r.run_id, onclick: () => push(r.run_id) }, 'Push to robot')]))
+      : el('p', { class: 'muted' }, 'No exported runs yet: export a run from its page (or steerlab train --then export).'));
+  }
+
+  async function loadPushes() {
+    const list = await getJSON('/api/deploy/pushes').catch(() => []);
+    pushBox.replaceChildren(list.length ? table(['#', 'robot', 'run', 'state', 'progress', 'MB/s', 'note'], list.slice(0, 10).map((p) => [
+      p.id, p.robot_id, p.run_id, p.state,
+      el('span', {}, el('progress', { max: 1, value: p.fraction }), ` ${bytes(p.sent)} / ${bytes(p.size)}`),
+      num(p.mb_per_s), p.error || (p.result && p.result.active ? 'installed and driving' : '')]))
+      : el('p', { class: 'muted' }, 'No pushes yet.'));
+    return list.some((p) => p.state === 'running');
+  }
+
+  clForm.append(
+    el('label', {}, 'Episodes ', el('input', { name: 'episodes', type: 'number', value: 5, min: 1 })),
+    el('label', {}, 'Seconds ', el('input', { name: 'seconds', type: 'number', value: 60, min: 1 })),
+    el('label', {}, 'Worlds ', el('input', { name: 'worlds', placeholder: 'default: training worlds' })),
+    el('button', { type: 'submit' }, 'Evaluate ticked runs'));
+  clForm.addEventListener('submit', async (ev) => {
+    ev.preventDefault();
+    const f = new FormData(clForm);
+    const worlds = String(f.get('worlds') || '').split(',').map((s) => s.trim()).filter(Boolean);
+    try {
+      await postJSON('/api/deploy/closedloop', { run_ids: [...picked], episodes: +f.get('episodes'), seconds: +f.get('seconds'),
+        worlds: worlds.length ? worlds : null });
+      status.textContent = 'closed-loop evaluation started';
+    } catch (e) { status.textContent = `closed loop: ${e.message}`; }
+    loadClosedLoop();
+  });
+
+  async function loadClosedLoop() {
+    const list = await getJSON('/api/deploy/closedloop').catch(() => []);
+    clBox.replaceChildren(list.length ? table(['id', 'runs', 'state', 'episodes', 'driver: coll./100 m · MDBI (m)', ''],
+      list.slice(0, 10).map((j) => [j.id, (j.request.runs || []).join(', '), j.state, `${j.done}/${j.total ?? '?'}`,
+        j.summary ? Object.entries(j.summary).map(([n, a]) => `${n}: ${num(a.collisions_per_100m)} · ${dist(a.mean_distance_between_interventions_m)}`).join(' | ')
+          : (j.log_tail ? j.log_tail.split('\n').slice(-2).join(' ') : ''),
+        j.state === 'done' ? el('a', { href: `/api/deploy/closedloop/${j.id}/report`, target: '_blank' }, 'report') : '']))
+      : el('p', { class: 'muted' }, 'No evaluations yet. Tick runs above, then evaluate.'));
+    return list.some((j) => j.state === 'running');
+  }
+
+  robotSel.addEventListener('change', loadRobotInfo);
+  await loadRobots();
+  await Promise.all([loadRuns(), loadRobotInfo(), loadPushes(), loadClosedLoop()]);
+  const fast = setInterval(async () => { if (await loadPushes()) loadRobotInfo(); }, 500);
+  const slow = setInterval(() => { loadClosedLoop(); loadRobots(); loadRobotInfo(); }, 3000);
+  return () => { clearInterval(fast); clearInterval(slow); };
+}
