@@ -18,19 +18,30 @@ import platform
 import time
 from typing import Callable
 
+import numpy as np
+
 from robot_agent.sim import build_sim
 from robot_agent.sim.render import load_mujoco
 
 
 def _rate(fn: Callable[[], object], frames: int, warmup: int = 30) -> dict[str, float]:
-    """Calls per second of wall time, and CPU ms per call (all threads of this process)."""
+    """Calls per second of wall time, per-call wall percentiles, and CPU ms per call.
+
+    On a shared machine the mean rate moves with other jobs' load; the median per-call
+    time and the CPU time (all threads of this process) are steadier.
+    """
     for _ in range(warmup):
         fn()
+    times = np.empty(frames)
     w0, c0 = time.perf_counter(), time.process_time()
-    for _ in range(frames):
+    for i in range(frames):
+        t = time.perf_counter()
         fn()
+        times[i] = time.perf_counter() - t
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
-    return {"fps": round(frames / wall, 1), "cpu_ms_per_frame": round(1000 * cpu / frames, 3)}
+    p50, p90 = np.percentile(times, [50, 90]) * 1000
+    return {"fps": round(frames / wall, 1), "fps_at_median": round(1000 / p50, 1), "p50_ms": round(p50, 3),
+            "p90_ms": round(p90, 3), "cpu_ms_per_frame": round(1000 * cpu / frames, 3)}
 
 
 def bench_preset(preset: str, frames: int) -> dict[str, object]:
