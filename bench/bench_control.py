@@ -75,7 +75,6 @@ def _agent_child(endpoint: str, world: str, conn: Any, stop: Any) -> None:
     from robot_agent.agent import Agent, AgentConfig
     from robot_agent.sim import build_sim
     from robot_agent.zenoh_config import connector
-    from server.cli_demo import tolerate_close_errors
 
     cam, drive, w = build_sim(world, 0, realtime=True, camera_hz=30.0)
     lock = threading.Lock()
@@ -84,7 +83,7 @@ def _agent_child(endpoint: str, world: str, conn: Any, stop: Any) -> None:
         with lock:
             conn.send((cmd.seq, (t_ns, cmd.stamp_ns)))
 
-    agent = Agent(AgentConfig(robot_id="sim1", rate_hz=30.0), WallClockCamera(tolerate_close_errors(cam)), drive,
+    agent = Agent(AgentConfig(robot_id="sim1", rate_hz=30.0), WallClockCamera(cam), drive,
                   connector(endpoint), world=w, on_applied=on_applied)
     agent.start()
     stop.wait()

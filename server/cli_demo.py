@@ -21,26 +21,6 @@ from robot_agent.zenoh_config import DEFAULT_ENDPOINT
 log = logging.getLogger("steerlab.demo")
 
 
-def tolerate_close_errors(camera: Any) -> Any:
-    """Make ``camera.close()`` log instead of raise.
-
-    Workaround: the sim renderer's EGL context is current on the agent's loop thread, and
-    ``Agent.stop()`` closes the camera from the caller's thread, where ``eglMakeCurrent``
-    fails with EGL_BAD_ACCESS; the raise would skip closing the drive. Reported to the agent
-    and sim owners; remove once the camera is closed on its own thread.
-    """
-    close = camera.close
-
-    def _close() -> None:
-        try:
-            close()
-        except Exception as exc:  # noqa: BLE001 - see the docstring
-            log.warning("camera close failed (%s); its GL context is freed at exit", type(exc).__name__)
-
-    camera.close = _close
-    return camera
-
-
 def start_sim_agent(endpoint: str, robot_id: str, world: str, seed: int, autodrive: bool = False,
                     rate_hz: float = 30.0) -> Any:
     """Build the MuJoCo world and start the real agent on it, connected to ``endpoint``."""
@@ -49,7 +29,6 @@ def start_sim_agent(endpoint: str, robot_id: str, world: str, seed: int, autodri
     from robot_agent.zenoh_config import connector
 
     camera, drive, sim_world = build_sim(world, seed, realtime=True, camera_hz=rate_hz)
-    tolerate_close_errors(camera)
     source = None
     if autodrive:
         from robot_agent.sim.expert import ExpertDriver

@@ -84,10 +84,9 @@ def start_agent(zenoh_endpoint: str) -> Iterator[Callable[..., Any]]:
 def build_test_sim(world: str, seed: int) -> tuple[Any, Any, Any]:
     """The MuJoCo sim (``robot_agent.sim.build_sim``), as the agent runs it."""
     from robot_agent.sim import build_sim
-    from server.cli_demo import tolerate_close_errors
 
     cam, drive, w = build_sim(world, seed=seed)
-    return tolerate_close_errors(cam), drive, w
+    return cam, drive, w
 
 
 @pytest.fixture(scope="session")
