@@ -278,19 +278,29 @@ def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = No
         digests: list[bytes] = [b""] * len(blocks)
         stats = StatsAccumulator()
         done = 0
+        t_decode = time.perf_counter()
         try:
             with ThreadPoolExecutor(max_workers=max(1, int(cfg.workers)), thread_name_prefix="ds-build") as pool:
                 futures = [pool.submit(_decode_block, plan, b, out, train) for b in blocks]
-                for k, fut in enumerate(futures):
-                    digests[k], acc = fut.result()
-                    stats.merge(acc)
-                    done += len(blocks[k])
-                    if progress:
-                        progress(done, n)
+                try:
+                    for k, fut in enumerate(futures):
+                        digests[k], acc = fut.result()
+                        stats.merge(acc)
+                        done += len(blocks[k])
+                        if progress:
+                            progress(done, n)
+                except BaseException:
+                    for fut in futures:  # a failure or a cancel: do not decode the rest
+                        fut.cancel()
+                    raise
+            t_sync = time.perf_counter()
         finally:
             out.close(sync=True)
         digest = content_hash(digests, plan.labels, splits, n, size)
         elapsed = time.perf_counter() - t_start
+        timing = {"plan_s": round(t_decode - t_start, 3), "decode_s": round(t_sync - t_decode, 3),
+                  "sync_s": round(time.perf_counter() - t_sync, 3),
+                  "decode_frames_per_s": round(n / max(t_sync - t_decode, 1e-9), 1)}
         np.save(tmp / "labels.npy", plan.labels)
         np.savez(tmp / "splits.npz", **splits)
         np.savez(tmp / "frames.npz", session=plan.sess, frame_seq=plan.seq, capture_ns=plan.capture_ns, frame=plan.frame,
@@ -298,7 +308,8 @@ def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = No
         st = stats.result()
         (tmp / "stats.json").write_text(json.dumps(st, indent=1))
         card = C.make_card(ds_id, digest, cfg, plan.sessions_card, plan.edits, plan.labels, splits, st,
-                           {"elapsed_s": round(elapsed, 3), "frames_per_s": round(n / elapsed, 1) if elapsed else None},
+                           {"elapsed_s": round(elapsed, 3), "frames_per_s": round(n / elapsed, 1) if elapsed else None,
+                            "workers": int(cfg.workers), **timing},
                            software_version)
         C.write_card(tmp / "card.json", card)
         _fsync_dir(tmp)

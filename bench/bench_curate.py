@@ -1,0 +1,148 @@
+"""Curation benchmark: dataset build from MCAP (frames/s) and viewer frame fetch latency (p50/p99).
+
+    python bench/bench_curate.py [--frames 3000] [--sessions 3] [--fetches 300]
+
+Prints one JSON object. Sessions are recorded first with the real recorder (synthetic 240x240
+frames of realistic JPEG/PNG size). Figures:
+
+- ``index``: building the frame index of one recording (first open; later opens use the cache).
+- ``build``: dataset build with 1 and 2 decoding threads (the goal: >= 1000 frames/s on 2 cores),
+  from recordings whose index is cached; ``build_cold`` includes indexing.
+- ``fetch_reader``: one color JPEG + one depth frame by index through :class:`FrameReader`,
+  random order; ``fetch_http``: the same through the real server (``/frames/{i}/color.jpg`` +
+  ``depth.jpg``, the viewer's requests), random order and a sequential scrub.
+- ``baseline_fetch_scan``: the naive way, mcap's reader scanning to frame ``i`` (the baseline the
+  index is measured against), on fewer samples.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def pct(xs: list[float]) -> dict[str, float]:
+    a = np.asarray(xs) * 1e3
+    return {"p50_ms": round(float(np.percentile(a, 50)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2),
+            "mean_ms": round(float(a.mean()), 2), "n": len(xs)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=3000, help="frames in total, over all sessions")
+    ap.add_argument("--sessions", type=int, default=3)
+    ap.add_argument("--fetches", type=int, default=300)
+    args = ap.parse_args()
+
+    from server.catalog.db import Catalog
+    from server.curate.frames import FrameReader, build_index
+    from server.curate.library import Library
+    from server.curate.sample import record_session
+    from server.datasets.build import BuildConfig, build_dataset
+    from server.settings import DataDir
+
+    out: dict[str, object] = {"machine": f"{platform.machine()}, {os.cpu_count()} cpus", "python": platform.python_version()}
+    with tempfile.TemporaryDirectory(prefix="bench-curate-") as tmp:
+        paths = DataDir(Path(tmp) / "data").ensure()
+        cat = Catalog(paths.catalog)
+        per = args.frames // args.sessions
+        t = time.perf_counter()
+        sids = [record_session(paths, cat, per, seed=s, distinct=100, robot_id=f"sim{s}") for s in range(args.sessions)]
+        out["setup"] = {"sessions": args.sessions, "frames": per * args.sessions, "record_s": round(time.perf_counter() - t, 2),
+                        "mcap_bytes": sum((paths.recordings / f"{s}.mcap").stat().st_size for s in sids)}
+
+        lib = Library(paths, cat)
+        rec0 = lib.recording_path(lib.session(sids[0]))
+        t = time.perf_counter()
+        idx = build_index(rec0)
+        dt = time.perf_counter() - t
+        out["index"] = {"frames": idx.n, "seconds": round(dt, 3), "frames_per_s": round(idx.n / dt, 1)}
+
+        cold = build_dataset(Library(paths, cat), BuildConfig(sessions=sids, workers=2))  # indexes + caches
+        out["build_cold"] = {"workers": 2, **cold.card["build"]}
+        builds = {}
+        for workers in (1, 2, 2):
+            row = build_dataset(lib, BuildConfig(sessions=sids, workers=workers))
+            assert row.hash == cold.hash
+            key = f"workers_{workers}"
+            prev = builds.get(key)
+            if prev is None or row.card["build"]["frames_per_s"] > prev["frames_per_s"]:
+                builds[key] = {"frames": row.frames, **row.card["build"]}
+        out["build"] = builds
+        out["build_goal_frames_per_s"] = 1000
+
+        rng = np.random.default_rng(0)
+        r = FrameReader(rec0, idx)
+        times = []
+        for i in rng.integers(0, idx.n, args.fetches):
+            t = time.perf_counter()
+            r.color_jpeg(int(i))
+            r.depth_mm(int(i))
+            times.append(time.perf_counter() - t)
+        out["fetch_reader_random"] = pct(times)
+        r.close()
+
+        from mcap.reader import make_reader
+
+        def scan_to(i: int) -> None:
+            want = int(idx.capture_ns[i])
+            with open(rec0, "rb") as f:
+                for _s, _c, m in make_reader(f).iter_messages(topics=["/camera/color/image_raw/compressed"]):
+                    if m.log_time == want:
+                        return
+
+        times = []
+        for i in rng.integers(0, idx.n, 20):
+            t = time.perf_counter()
+            scan_to(int(i))
+            times.append(time.perf_counter() - t)
+        out["baseline_fetch_scan"] = pct(times)
+
+        out["fetch_http"] = http_fetches(paths, cat, sids[0], idx.n, args.fetches)
+        lib.close()
+        cat.close()
+    print(json.dumps(out, indent=1))
+
+
+def http_fetches(paths: object, cat: object, sid: str, n: int, fetches: int) -> dict[str, object]:
+    """Viewer requests against the real app under uvicorn, on loopback."""
+    import httpx
+
+    import server.app as app_module
+    from robot_agent.zenoh_config import free_tcp_endpoint, listener
+    from server.cli_serve import BackgroundServer, free_port
+    from server.settings import Settings
+
+    for m in ("sessions", "datasets"):
+        if m not in app_module.ROUTER_MODULES:
+            app_module.ROUTER_MODULES = [*app_module.ROUTER_MODULES, m]
+    settings = Settings(data_dir=paths.root, host="127.0.0.1", port=free_port(), zenoh=listener(free_tcp_endpoint()))  # type: ignore[attr-defined]
+    res: dict[str, object] = {}
+    with BackgroundServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=30) as c:
+        c.get(f"/api/sessions/{sid}/timeline").raise_for_status()
+        rng = np.random.default_rng(1)
+        for name, order in (("random", rng.integers(0, n, fetches)), ("scrub", np.arange(min(n, fetches)))):
+            times = []
+            for i in order:
+                t = time.perf_counter()
+                a = c.get(f"/api/sessions/{sid}/frames/{int(i)}/color.jpg")
+                b = c.get(f"/api/sessions/{sid}/frames/{int(i)}/depth.jpg")
+                times.append(time.perf_counter() - t)
+                assert a.status_code == b.status_code == 200
+            res[name] = pct(times)
+    res["note"] = "color.jpg + depth.jpg (false color) per frame, sequential requests on one connection"
+    return res
+
+
+if __name__ == "__main__":
+    main()
