@@ -24,6 +24,12 @@ class ExpertSource:
         self._t0_ns = t0_ns
 
     def propose(self, frame: CameraFrame, now_ns: int) -> tuple[float, float, Mode]:
-        if self._t0_ns is None:
-            self._t0_ns = now_ns
-        return LINEAR_SPEED, float(self.expert.decide((now_ns - self._t0_ns) / 1e9)), Mode.TELEOP
+        """Steer by the expert. Its reaction delay is in sim seconds, so it gets sim time."""
+        world = getattr(self.expert, "world", None)
+        if world is not None and hasattr(world, "sim_time"):
+            t = float(world.sim_time)
+        else:
+            if self._t0_ns is None:
+                self._t0_ns = now_ns
+            t = (now_ns - self._t0_ns) / 1e9
+        return LINEAR_SPEED, float(self.expert.decide(t)), Mode.TELEOP

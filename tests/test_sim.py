@@ -203,8 +203,10 @@ def test_stereo_occlusion_band_left_of_near_object():
     assert (mm[:, 160:] > 0).all()
 
 
-def test_capture_is_stamped_with_sim_time_and_rate_limited(room):
-    camera, drive, world = room
+def test_capture_is_stamped_with_sim_time_and_rate_limited():
+    from robot_agent.sim import build_sim
+
+    camera, drive, world = build_sim("empty_room", 0, realtime=False, noise=False)
     a = camera.capture()
     assert camera.capture() is a  # no time passed: same frame
     drive.advance(1 / 30)
@@ -213,6 +215,16 @@ def test_capture_is_stamped_with_sim_time_and_rate_limited(room):
     assert b.capture_ns == world.start_wall_ns + round(world.sim_time * 1e9)
     fov = 2 * math.degrees(math.atan(120 / camera.intrinsics.fx))
     assert fov == pytest.approx(65.0) and camera.intrinsics.cx == 119.5
+    camera.close()
+
+
+def test_realtime_capture_is_stamped_with_the_wall_clock(room):
+    import time
+
+    camera, drive, world = room
+    t0 = time.time_ns()
+    frame = camera.capture()
+    assert t0 <= frame.capture_ns <= time.time_ns()
 
 
 def test_robot_drives_forward_at_commanded_speed(room):

@@ -9,6 +9,7 @@ world builds its own, which is only useful alone (e.g. a camera test).
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 from robot_agent.hardware.base import Camera, CameraFrame, Drive, DriveStatus, register_camera, register_drive
@@ -54,9 +55,13 @@ class SimCamera(Camera):
         t = self.world.sim_time
         if self._last is not None and t - self._last_t < self.period_s - 1e-6:
             return self._last
+        # In real time the camera clock is the wall clock at render, as a real camera's mapped
+        # clock would be; sim time falls behind it whenever the loop misses a tick. Faster than
+        # real time, sim time (mapped to wall time at world start) is the only honest clock.
+        stamp = time.time_ns() if self.world.realtime else self.world.sim_time_ns()
         rgb, z = self.world.render()
         frame = CameraFrame(color=self.noise.color(rgb), depth_mm=self.noise.depth_mm(z),
-                            capture_ns=self.world.sim_time_ns(), intrinsics=self._intrinsics)
+                            capture_ns=stamp, intrinsics=self._intrinsics)
         self._last, self._last_t = frame, t
         self.frames_rendered += 1
         return frame
