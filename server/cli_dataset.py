@@ -54,7 +54,12 @@ def build_cmd(data_dir: Path | None, sessions: tuple[str, ...], name: str, split
     from server.catalog import sessions as S
     from server.curate.frames import RecordingError
     from server.curate.library import Library, SessionNotFound
-    from server.datasets.build import BuildConfig, BuildError, build_dataset, config_from_card
+    from server.datasets.build import (
+        BuildConfig,
+        BuildError,
+        build_dataset,
+        config_from_card,
+    )
     from server.datasets.card import read_card
 
     paths, catalog = open_data_dir(data_dir)
@@ -129,9 +134,10 @@ def show_cmd(data_dir: Path | None, dataset_id: str, as_json: bool) -> None:
         click.echo(json.dumps(card, indent=1))
         return
     c, sp = card["counts"], card["split"]
+    blocks = f" blocks of {sp['block_s']:g}s" if sp["mode"] == "block" else ""
     click.echo(f"{row.id}  {row.name}\n  path   {paths.root / row.path}\n  hash   {row.hash}\n  frames {c['total']} "
                f"(train {c['train']}, val {c['val']}, test {c['test']})\n  split  {sp['mode']} seed {sp['seed']}"
-               f"{' blocks of %gs' % sp['block_s'] if sp['mode'] == 'block' else ''}; latency shift "
+               f"{blocks}; latency shift "
                f"{card['latency_shift_ms']:g} ms\n  built  {card['created_at']} by steerlab {card['software_version']}")  # fmt: skip
     click.echo("  labels " + "  ".join(f"{k}:{v}" for k, v in card["label_distribution"]["all"].items()))
     st = card["stats"]

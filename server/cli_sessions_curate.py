@@ -8,9 +8,10 @@ one-line ``click.ClickException`` naming the session and the reason.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import click
 

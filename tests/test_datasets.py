@@ -14,7 +14,12 @@ from server.curate.edits import Edit
 from server.curate.frames import FrameReader, RecordingCorrupt
 from server.curate.library import Library
 from server.curate.sample import record_session
-from server.datasets.build import BuildConfig, BuildError, build_dataset, config_from_card
+from server.datasets.build import (
+    BuildConfig,
+    BuildError,
+    build_dataset,
+    config_from_card,
+)
 from server.datasets.split import block_split, blocks, random_split
 from server.settings import DataDir
 
@@ -62,7 +67,7 @@ def test_layout_matches_the_contract(built: tuple[Library, list[str], D.DatasetR
         assert key in card, key
     assert card["counts"]["total"] == n and card["split"] == {"mode": "block", "seed": 7, "block_s": 1.0,
                                                               "fractions": [0.6, 0.2, 0.2]}
-    assert [s["edits"] for s in card["sessions"]][0][0] == {"kind": "trim", "start": 10, "end": 140}
+    assert card["sessions"][0]["edits"][0] == {"kind": "trim", "start": 10, "end": 140}
     assert D.get(lib.catalog, row.id).sessions == [a, b]
 
 
@@ -124,7 +129,7 @@ def test_block_split_keeps_blocks_together() -> None:
 
 
 def test_bad_builds_fail_cleanly(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path) -> None:
-    lib, (a, b), _ = built
+    lib, (_a, b), _ = built
     before = len(D.list_datasets(lib.catalog))
     with pytest.raises(BuildError, match="at least one session"):
         build_dataset(lib, BuildConfig(sessions=[]))

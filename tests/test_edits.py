@@ -79,7 +79,7 @@ def test_apply_matches_brute_force_and_counts_add_up(case: tuple[int, list[ed.Ed
 @settings(max_examples=200, deadline=None)
 @given(session_and_edits(), st.randoms(use_true_random=False))
 def test_disjoint_excludes_commute(case: tuple[int, list[ed.Edit], np.ndarray], rnd) -> None:  # type: ignore[no-untyped-def]
-    n, edits, labels = case
+    n, edits, _labels = case
     excl = [e for e in edits if e.kind == "exclude"]
     shuffled = excl[:]
     rnd.shuffle(shuffled)

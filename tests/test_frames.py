@@ -12,8 +12,15 @@ import pytest
 
 from server.catalog import sessions as S
 from server.catalog.db import Catalog
-from server.curate.frames import (FrameIndex, FrameReader, MissingTopics, RecordingCorrupt, RecordingMissing,
-                                  build_index, load_index)  # fmt: skip
+from server.curate.frames import (
+    FrameIndex,
+    FrameReader,
+    MissingTopics,
+    RecordingCorrupt,
+    RecordingMissing,
+    build_index,  # fmt: skip
+    load_index,
+)
 from server.curate.sample import record_session
 from server.settings import DataDir
 

@@ -9,7 +9,7 @@ import pytest
 
 from server.catalog import sessions as S
 from server.catalog.db import Catalog
-from server.curate.frames import build_index, FrameReader
+from server.curate.frames import FrameReader, build_index
 from server.curate.importer import ImportError_, TopicMap, import_mcap
 from server.curate.sample import record_session
 from server.settings import DataDir

@@ -18,8 +18,9 @@ first, then the excludes, which are disjoint).
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -66,7 +67,7 @@ class Edit:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Edit":
+    def from_dict(cls, d: dict[str, Any]) -> Edit:
         ang = d.get("angular")
         return cls(
             kind=str(d["kind"]),

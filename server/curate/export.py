@@ -16,14 +16,21 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from server.curate import mcapio
 from server.curate.edits import Edit, Effective
-from server.curate.frames import PER_FRAME_TOPICS, TOPIC_APPLIED, TOPIC_FRAME, FrameIndex, RecordingCorrupt
+from server.curate.frames import (
+    PER_FRAME_TOPICS,
+    TOPIC_APPLIED,
+    TOPIC_FRAME,
+    FrameIndex,
+    RecordingCorrupt,
+)
 
 METADATA_EXPORT = "steerlab.export"
 _STALE_METADATA = {"steerlab.summary"}  # counts of the original file, wrong for the export
@@ -46,7 +53,9 @@ class ExportResult:
 
 def _relabeler(schema: Any, encoding: str) -> Callable[[bytes, float], bytes]:
     """A function re-encoding a FrameInfo or TwistStamped message with a new angular velocity."""
-    from mcap_ros2._dynamic import serialize_dynamic  # mcap_ros2's own encoder (its Writer uses it)
+    from mcap_ros2._dynamic import (
+        serialize_dynamic,  # mcap_ros2's own encoder (its Writer uses it)
+    )
     from mcap_ros2.decoder import DecoderFactory
 
     decode = DecoderFactory().decoder_for(encoding, schema)

@@ -89,7 +89,7 @@ class FrameIndex:
 
     @property
     def n(self) -> int:
-        return int(len(self.arrays["seq"]))
+        return len(self.arrays["seq"])
 
     def save(self, path: Path) -> None:
         """Write the index atomically (a reader never sees half a cache file)."""
@@ -102,7 +102,7 @@ class FrameIndex:
         os.replace(tmp, path)
 
     @classmethod
-    def load(cls, path: Path) -> "FrameIndex":
+    def load(cls, path: Path) -> FrameIndex:
         with np.load(path) as z:
             arrays = {k: z[k] for k in _ARRAYS}
             extra = json.loads(z["extra"].tobytes().decode())
@@ -356,7 +356,7 @@ class FrameReader:
             self.fd = -1
         self._cache.clear()
 
-    def __enter__(self) -> "FrameReader":
+    def __enter__(self) -> FrameReader:  # noqa: PYI034
         return self
 
     def __exit__(self, *exc: object) -> None:

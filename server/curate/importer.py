@@ -73,7 +73,7 @@ def _channels(path: Path) -> dict[str, str]:
             for schema, channel, _ in reader.iter_messages():
                 out.setdefault(channel.topic, schema.name if schema else "")
             return out
-    except Exception as exc:  # mcap raises many kinds on a damaged file
+    except Exception as exc:  # noqa: BLE001 - mcap raises many kinds on a damaged file
         raise ImportError_(f"{path} is not a readable MCAP file: {exc}") from None
 
 
@@ -178,7 +178,14 @@ def _import_steerlab(paths: DataDir, catalog: Catalog, src: Path, robot_id: str)
     from dataclasses import fields
 
     from robot_agent.codec import encode_depth
-    from robot_agent.protocol import AppliedCommand, Command, Frameset, Intrinsics, Mode, State
+    from robot_agent.protocol import (
+        AppliedCommand,
+        Command,
+        Frameset,
+        Intrinsics,
+        Mode,
+        State,
+    )
     from server.curate.frames import MODES, FrameReader, build_index
 
     idx = build_index(src)
@@ -251,7 +258,7 @@ def _import_ros2(paths: DataDir, catalog: Catalog, src: Path, mapping: TopicMap,
                     intrinsics.append(msg)
     except ImportError_:
         raise
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - any decoding failure is a bad input file
         raise ImportError_(f"{src}: cannot decode messages: {exc}") from None
     if not colors or not depths or not cmds:
         empty = [n for n, v in (("color", colors), ("depth", depths), ("cmd", cmds)) if not v]

@@ -59,7 +59,7 @@ def shift_labels(capture_ns: np.ndarray, labels: np.ndarray, shift_ms: float) ->
     lab = np.asarray(labels, np.float64)
     if shift_ms == 0 or len(t) == 0:
         return Shifted(lab.copy(), np.ones(len(t), bool), shift_ms)
-    target = t + int(round(shift_ms * 1e6))
+    target = t + round(shift_ms * 1e6)
     j = np.searchsorted(t, target, side="right") - 1
     valid = target <= t[-1]
     return Shifted(lab[np.clip(j, 0, len(t) - 1)], valid, shift_ms)

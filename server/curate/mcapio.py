@@ -17,8 +17,8 @@ import io
 import os
 import struct
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Iterator
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -115,7 +115,7 @@ def _decompress(fd: int, loc: ChunkLoc) -> bytes:
             import lz4.frame
 
             return lz4.frame.decompress(data)
-    except Exception as exc:  # zstandard.ZstdError, RuntimeError from lz4
+    except Exception as exc:  # noqa: BLE001 - zstandard.ZstdError, RuntimeError from lz4
         raise McapFormatError(f"chunk at {loc.data_offset} cannot be decompressed: {exc}") from None
     if loc.compression != "":
         raise McapFormatError(f"unsupported chunk compression {loc.compression!r}")

@@ -7,8 +7,8 @@ watchdog stop in the middle, so that the viewer has something to mark.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
-from typing import Sequence
 
 from robot_agent.protocol import AppliedCommand, Command, Mode, State
 from server.catalog.db import Catalog

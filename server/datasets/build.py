@@ -22,11 +22,12 @@ import secrets
 import shutil
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -75,7 +76,7 @@ class BuildConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "BuildConfig":
+    def from_dict(cls, d: dict[str, Any]) -> BuildConfig:
         known = set(cls.__dataclass_fields__)
         return cls(**{k: v for k, v in d.items() if k in known})
 
@@ -126,7 +127,7 @@ def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
             "id": row.id, "robot_id": row.robot_id, "world": row.world, "recording": row.path,
             "recording_bytes": lib.recording_path(row).stat().st_size, "recorded_frames": idx.n,
             "effective_frames": eff.kept, "dropped_by_shift": int((eff.keep & ~sh.valid).sum()),
-            "frames": int(len(use)), "edits": pinned[row.id],
+            "frames": len(use), "edits": pinned[row.id],
             "first_seq": int(idx.seq[0]), "last_seq": int(idx.seq[-1]),
         })  # fmt: skip
         parts.append((pos, use, idx, sh.labels))

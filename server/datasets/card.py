@@ -27,7 +27,7 @@ def software_version() -> str:
         from importlib.metadata import version
 
         return version("steerlab")
-    except Exception:  # not installed (running from a checkout)
+    except Exception:  # noqa: BLE001 - not installed (running from a checkout)
         return "0+unknown"
 
 
@@ -35,7 +35,7 @@ def make_card(ds_id: str, digest: str, cfg: Any, sessions: list[dict[str, Any]],
               labels: np.ndarray, splits: dict[str, np.ndarray], stats: dict[str, Any], build: dict[str, Any],
               version: str = "") -> dict[str, Any]:  # fmt: skip
     """Assemble the card of a finished build."""
-    n = int(len(labels))
+    n = len(labels)
     size = int(cfg.image_size)
     dist = label_distribution(labels, splits)
     dist["all"] = label_distribution(labels, {"all": np.arange(n)})["all"]
@@ -46,7 +46,7 @@ def make_card(ds_id: str, digest: str, cfg: Any, sessions: list[dict[str, Any]],
         "name": cfg.name,
         "hash": digest,
         "hash_algorithm": "sha256 over per-128-row sha256 digests of color+depth, then labels (f4 LE) and splits (i8 LE)",
-        "counts": {"total": n, **{k: int(len(v)) for k, v in splits.items()}},
+        "counts": {"total": n, **{k: len(v) for k, v in splits.items()}},
         "label_distribution": dist,
         "sessions": sessions,
         "split": {"mode": cfg.split, "seed": int(cfg.seed), "block_s": float(cfg.block_s), "fractions": list(FRACTIONS)},

@@ -50,7 +50,7 @@ def _img_stats(arr: np.ndarray, rows: np.ndarray, scale: float) -> dict[str, Any
     axes = tuple(range(x.ndim - 1)) if x.ndim == 4 else tuple(range(x.ndim))
     ch = (lambda v: [[[float(a)]] for a in np.atleast_1d(v)])  # LeRobot's (C, 1, 1) image stats
     return {"min": ch(x.min(axis=axes)), "max": ch(x.max(axis=axes)), "mean": ch(x.mean(axis=axes)),
-            "std": ch(x.std(axis=axes)), "count": [int(len(rows))]}
+            "std": ch(x.std(axis=axes)), "count": [len(rows)]}
 
 
 def export_lerobot(dataset_dir: Path, out: Path, fps: int = 30, robot_type: str = "steerlab-diffdrive",
@@ -116,7 +116,7 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int = 30, robot_type: str 
     pq.write_table(ep_table, tmp / "meta/episodes/chunk-000/file-000.parquet")
     pq.write_table(pa.table({"task_index": pa.array([0], type=pa.int64()), "task": pa.array([TASK])}),
                    tmp / "meta/tasks.parquet")
-    img = lambda c: {"dtype": "image", "shape": [size, size, c], "names": ["height", "width", "channels"]}  # noqa: E731
+    img = lambda c: {"dtype": "image", "shape": [size, size, c], "names": ["height", "width", "channels"]}
     features = {
         "observation.images.color": img(3),
         "observation.images.depth": {**img(1), "info": {"unit": "mm", "bit_depth": 16, "invalid": 0}},
@@ -128,7 +128,7 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int = 30, robot_type: str 
         "task_index": {"dtype": "int64", "shape": [1], "names": None},
     }
     info = {
-        "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": int(len(starts)),
+        "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(starts),
         "total_frames": n, "total_tasks": 1, "chunks_size": 1000, "data_files_size_in_mb": 100,
         "video_files_size_in_mb": 200, "fps": int(fps), "splits": {"train": f"0:{len(starts)}"},
         "data_path": DATA_PATH, "video_path": None, "features": features,
@@ -144,4 +144,4 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int = 30, robot_type: str 
     (tmp / "meta/stats.json").write_text(json.dumps(stats, indent=2))
     (tmp / "meta/steerlab.json").write_text(json.dumps({"card": card, "splits": {k: v.tolist() for k, v in splits.items()}}))
     os.replace(tmp, out)
-    return {"format": "lerobot", "path": str(out), "frames": n, "episodes": int(len(starts)), "codebase_version": CODEBASE_VERSION}
+    return {"format": "lerobot", "path": str(out), "frames": n, "episodes": len(starts), "codebase_version": CODEBASE_VERSION}

@@ -52,4 +52,4 @@ def export_numpy(dataset_dir: Path, out: Path, workers: int = 2) -> dict[str, An
         for i in range(len(labels)):
             w.writerow([i, split_of[i], ids[int(sess[i])], int(seq[i]), int(cap[i]), f"{float(labels[i]):.6g}"])
     os.replace(tmp, out)
-    return {"format": "numpy", "path": str(out), "frames": int(len(labels))}
+    return {"format": "numpy", "path": str(out), "frames": len(labels)}

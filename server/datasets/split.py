@@ -15,7 +15,7 @@ Both return sorted int64 row indices, each row in exactly one split.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -29,8 +29,8 @@ class SplitError(ValueError):
 
 
 def _counts(n: int) -> tuple[int, int, int]:
-    n_train = int(round(FRACTIONS[0] * n))
-    n_val = int(round(FRACTIONS[1] * n))
+    n_train = round(FRACTIONS[0] * n)
+    n_val = round(FRACTIONS[1] * n)
     n_val = min(n_val, n - n_train)
     return n_train, n_val, n - n_train - n_val
 
@@ -101,7 +101,7 @@ class StatsAccumulator:
         self.d_sum = 0
         self.d_sq = 0
 
-    def add(self, color: np.ndarray, depth: np.ndarray) -> "StatsAccumulator":
+    def add(self, color: np.ndarray, depth: np.ndarray) -> StatsAccumulator:
         import cv2  # calcHist is exact (counts < 2**24 per call) and releases the GIL
 
         w = color.shape[-2]
@@ -121,7 +121,7 @@ class StatsAccumulator:
         self.n_px += int(dimg.size)
         return self
 
-    def merge(self, other: "StatsAccumulator") -> None:
+    def merge(self, other: StatsAccumulator) -> None:
         self.n_px += other.n_px
         self.rgb_hist += other.rgb_hist
         self.d_sum += other.d_sum
@@ -171,4 +171,4 @@ def check_partition(n: int, splits: dict[str, np.ndarray]) -> None:
         raise SplitError("splits are not a partition of the rows")
 
 
-__all__: Sequence[str] = ("make_split", "random_split", "block_split", "blocks", "StatsAccumulator", "MODES")
+__all__: Sequence[str] = ("MODES", "StatsAccumulator", "block_split", "blocks", "make_split", "random_split")

@@ -40,10 +40,10 @@ def _check(lib: Any, body: BuildBody) -> list[str]:
         raise HTTPException(422, f"unknown split mode {body.split!r}; use one of {list(MODES)}")
     ids = []
     for sid in body.sessions:
-        row = http_errors(lambda: lib.session(sid))
+        row = http_errors(lambda sid=sid: lib.session(sid))
         if row.status == "recording":
             raise HTTPException(409, f"session {row.id} is still recording")
-        http_errors(lambda: lib.index(row))  # missing/corrupt file -> 404/422 now
+        http_errors(lambda row=row: lib.index(row))  # missing/corrupt file -> 404/422 now
         ids.append(row.id)
     if len(set(ids)) != len(ids):
         raise HTTPException(422, "a session is listed twice")
@@ -69,7 +69,7 @@ def _thread_build(request: Request, lib: Any, cfg: Any) -> dict[str, Any]:
             row = build_dataset(lib, cfg, lambda d, t: state.update(progress={"type": "build", "done": d, "total": t}))
             state.update(status="done", progress={"type": "end", "dataset_id": row.id, "hash": row.hash,
                                                   "frames": row.frames})  # fmt: skip
-        except Exception as exc:  # reported through the job, like a failed job process
+        except Exception as exc:  # noqa: BLE001 - reported through the job, like a failed job process
             state.update(status="failed", error=f"{type(exc).__name__}: {exc}")
 
     threading.Thread(target=run, name=f"dataset-build-{job_id}", daemon=True).start()
@@ -151,7 +151,7 @@ def preview(body: PreviewBody, request: Request) -> dict[str, Any]:
     before: dict[str, int] = histogram([])  # type: ignore[arg-type]
     after = dict(before)
     for sid in body.sessions:
-        eff = http_errors(lambda: lib.label_shift(lib.session(sid), body.latency_shift_ms))
+        eff = http_errors(lambda sid=sid: lib.label_shift(lib.session(sid), body.latency_shift_ms))
         for k in ("frames_before", "frames_after", "dropped", "changed"):
             total[k] += eff[k]
         for k in before:

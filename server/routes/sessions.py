@@ -9,8 +9,9 @@ answer 422 with the reason.
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, TypeVar
+from typing import Any, TypeVar
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response
@@ -105,7 +106,7 @@ def depth_view(sid: str, i: int, request: Request, max_mm: int = Query(5000, ge=
     lib = library(request)
     depth = http_errors(lambda: lib.reader(lib.session(sid)).depth_mm(i))
     rgb = colorize_depth(depth, max_mm=max_mm)
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+    _ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
     return Response(buf.tobytes(), media_type="image/jpeg", headers=_IMMUTABLE)
 
 
