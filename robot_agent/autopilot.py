@@ -185,7 +185,7 @@ class _Prediction:
     omega: float
     gates: tuple[float, float] | None
     frame_handoff_ns: int  # perf counter when the frame was handed over
-    pre_ms: float  # capture -> handoff, where the frame's clock is the wall clock
+    pre_ms: float | None  # capture -> handoff by the frame's clock; None if that clock is not the wall clock
     inference_ms: float
     served: bool = False
 
@@ -213,6 +213,7 @@ class AutopilotSource:
         self._hz = 0.0
         self._hz_t0, self._hz_n = time.perf_counter(), 0
         self._latency_ms: float | None = None
+        self._handoff_ms: float | None = None
         self._warmup = warmup
         self.ready = threading.Event()
         self._thread = threading.Thread(target=self._work, name="autopilot", daemon=True)
@@ -223,10 +224,12 @@ class AutopilotSource:
     def propose(self, frame: CameraFrame, now_ns: int) -> tuple[float, float, Mode] | None:
         handoff = time.perf_counter_ns()
         pre = (time.time_ns() - frame.capture_ns) / 1e6
+        # A camera on the wall clock gives a small positive figure; the sim's clock (sim time
+        # mapped to wall time) drifts, so then only handoff -> applied is measured.
         with self._cv:
             if self._frame is not None:
                 self.skipped += 1
-            self._frame, self._frame_t = frame, (handoff, pre if 0 <= pre < 5000 else 0.0)
+            self._frame, self._frame_t = frame, (handoff, pre if 0 <= pre < 250 else None)
             self._cv.notify()
             p = self._latest
             if p is None:
@@ -234,7 +237,8 @@ class AutopilotSource:
             if not p.served:
                 p.served = True
                 # Served now: the agent applies it right after this call returns.
-                self._latency_ms = p.pre_ms + (time.perf_counter_ns() - p.frame_handoff_ns) / 1e6
+                self._handoff_ms = (time.perf_counter_ns() - p.frame_handoff_ns) / 1e6
+                self._latency_ms = None if p.pre_ms is None else p.pre_ms + self._handoff_ms
         return LINEAR_SPEED, p.omega, Mode.AUTOPILOT
 
     def status(self) -> dict[str, Any]:
@@ -245,7 +249,8 @@ class AutopilotSource:
             "raw": None if p is None else round(p.omega, 5),
             "gates": None if p is None or p.gates is None else [round(g, 4) for g in p.gates],
             "inference_ms": None if p is None else round(p.inference_ms, 2),
-            "latency_ms": None if self._latency_ms is None else round(self._latency_ms, 2),
+            "latency_ms": None if self._latency_ms is None else round(self._latency_ms, 2),  # capture -> applied
+            "handoff_ms": None if self._handoff_ms is None else round(self._handoff_ms, 2),  # frame given -> applied
             "hz": round(self._hz, 2),
             "predictions": self.predictions,
             "skipped_frames": self.skipped,
