@@ -140,6 +140,7 @@ def main() -> None:
         root = args.data_dir or Path(tmp)
         for rate in (float(r) for r in args.rates.split(",")):
             results.append(run_rate(rate, args.seconds, args.queue, args.distinct, root))
+            print(json.dumps(results[-1]), file=sys.stderr, flush=True)  # partial results survive a crash
         capacity = writer_capacity(args.capacity_frames, args.distinct, root) if args.capacity_frames else None
     print(json.dumps({
         "bench": "record",
