@@ -211,9 +211,10 @@ def test_manager_pushes_a_run_with_progress(link: Link, run_dir: Path) -> None:
     assert link.store.current().name == f"netgated:{run_dir.name}"
 
 
-def test_routes_push_a_run_to_a_live_agent_and_show_the_driving_model(
+@pytest.mark.browser
+def test_routes_and_pages_push_a_run_to_a_live_agent_and_show_the_driving_model(
         monkeypatch: pytest.MonkeyPatch, server_settings: Any, zenoh_endpoint: str, start_agent: Any, run_dir: Path,
-        tmp_path: Path) -> None:
+        tmp_path: Path, chromium: Any) -> None:
     import shutil
     import time
 
@@ -255,5 +256,37 @@ def test_routes_push_a_run_to_a_live_agent_and_show_the_driving_model(
                 assert info["autopilot"]["run"] == "run-tiny" and info["store"]["current"]["sha256"] == sha
                 r = http.post("/api/deploy/robots/sim1/mode", json={"mode": "autopilot"})
                 assert r.status_code == 409  # nobody holds the lease: no heartbeat, no autopilot
+            check_pages(chromium, srv.url, sha)
         finally:
             service.close()
+
+
+def check_pages(chromium: Any, url: str, sha: str) -> None:
+    """The Deploy page lists the run and the robot's model; the Drive widget shows what drives."""
+    page = chromium.new_page()
+    try:
+        page.goto(url + "/#/system")
+        page.evaluate("""async () => {
+            const host = document.createElement('div'); host.id = 'deploy-host'; document.body.append(host);
+            const m = await import('/js/pages/deploy.js');
+            window.__deployCleanup = await m.mount(host, { params: new URLSearchParams('robot=sim1'), navigate() {} });
+        }""")
+        page.wait_for_selector("#deploy-runs [data-push='run-tiny']", timeout=10_000)
+        page.wait_for_function("document.querySelector('#driving-model')?.textContent.includes('netgated:run-tiny')",
+                               timeout=10_000)
+        assert sha[:12] in page.inner_text("#deploy-robot-info")
+        sent = page.evaluate("""async () => {
+            const { mountAutopilot } = await import('/js/autopilot_widget.js');
+            const sent = [];
+            const w = mountAutopilot(document.body, { robotId: 'sim1', sendIntent: (i) => sent.push(i) });
+            const robots = await (await fetch('/api/robots')).json();
+            w.update(robots.find((r) => r.robot_id === 'sim1').state);
+            document.body.dispatchEvent(new KeyboardEvent('keydown', { key: 'p', bubbles: true }));
+            return sent;
+        }""")
+        assert sent == ["autopilot"]
+        text = page.inner_text("#autopilot")
+        assert "netgated:run-tiny (onnx)" in text and sha[:12] in text and "rad/s" in text
+        page.evaluate("window.__deployCleanup()")
+    finally:
+        page.close()
