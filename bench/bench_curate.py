@@ -7,7 +7,9 @@ frames of realistic JPEG/PNG size). Figures:
 
 - ``index``: building the frame index of one recording (first open; later opens use the cache).
 - ``build``: dataset build with 1 and 2 decoding threads (the goal: >= 1000 frames/s on 2 cores),
-  from recordings whose index is cached; ``build_cold`` includes indexing.
+  from recordings whose index is cached; ``build_cold`` includes indexing. Each also gives the
+  CPU time per frame (all threads) and the rate that implies on two otherwise idle cores, since
+  wall-clock figures on a shared machine say more about the neighbours than about the code.
 - ``fetch_reader``: one color JPEG + one depth frame by index through :class:`FrameReader`,
   random order; ``fetch_http``: the same through the real server (``/frames/{i}/color.jpg`` +
   ``depth.jpg``, the viewer's requests), random order and a sequential scrub.
@@ -31,6 +33,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
+def _cpu() -> float:
+    """CPU seconds used by this process so far (user + system, all threads)."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def pct(xs: list[float]) -> dict[str, float]:
     a = np.asarray(xs) * 1e3
     return {"p50_ms": round(float(np.percentile(a, 50)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2),
@@ -51,7 +61,8 @@ def main() -> None:
     from server.datasets.build import BuildConfig, build_dataset
     from server.settings import DataDir
 
-    out: dict[str, object] = {"machine": f"{platform.machine()}, {os.cpu_count()} cpus", "python": platform.python_version()}
+    out: dict[str, object] = {"machine": f"{platform.machine()}, {os.cpu_count()} cpus", "python": platform.python_version(),
+                              "loadavg_at_start": os.getloadavg()}
     with tempfile.TemporaryDirectory(prefix="bench-curate-") as tmp:
         paths = DataDir(Path(tmp) / "data").ensure()
         cat = Catalog(paths.catalog)
@@ -72,12 +83,15 @@ def main() -> None:
         out["build_cold"] = {"workers": 2, **cold.card["build"]}
         builds = {}
         for workers in (1, 2, 2):
+            c0 = _cpu()
             row = build_dataset(lib, BuildConfig(sessions=sids, workers=workers))
+            cpu_s = _cpu() - c0
             assert row.hash == cold.hash
             key = f"workers_{workers}"
             prev = builds.get(key)
             if prev is None or row.card["build"]["frames_per_s"] > prev["frames_per_s"]:
-                builds[key] = {"frames": row.frames, **row.card["build"]}
+                builds[key] = {"frames": row.frames, **row.card["build"], "cpu_ms_per_frame": round(cpu_s / row.frames * 1e3, 3),
+                               "implied_frames_per_s_on_2_idle_cores": round(2 * row.frames / cpu_s, 1)}
         out["build"] = builds
         out["build_goal_frames_per_s"] = 1000
 
@@ -111,6 +125,7 @@ def main() -> None:
         out["fetch_http"] = http_fetches(paths, cat, sids[0], idx.n, args.fetches)
         lib.close()
         cat.close()
+    out["loadavg_at_end"] = os.getloadavg()
     print(json.dumps(out, indent=1))
 
 

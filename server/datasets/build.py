@@ -146,7 +146,9 @@ class _Out:
 
     The files are created (header and size) by ``np.lib.format.open_memmap``; rows are then
     written with ``os.pwrite`` from a per-thread buffer instead of through the mapping, because
-    first-touch page faults on a fresh mapping cost more than decoding the JPEG on a VM.
+    first-touch page faults on a fresh mapping cost more than decoding the JPEG on a VM, into
+    blocks reserved up front with ``posix_fallocate`` (extending a sparse file as it is written
+    ran at ~170 MB/s on ext4 here, a preallocated one at ~3 GB/s).
     """
 
     def __init__(self, folder: Path, n: int, size: int) -> None:
@@ -156,8 +158,14 @@ class _Out:
         for name, dtype, shape in (("color.npy", np.uint8, (n, size, size, 3)), ("depth.npy", np.uint16, (n, size, size))):
             mm = np.lib.format.open_memmap(folder / name, mode="w+", dtype=dtype, shape=shape)
             self.offsets.append(int(mm.offset))
+            size_bytes = int(mm.offset) + int(mm.nbytes)
             del mm
-            self.fds.append(os.open(folder / name, os.O_WRONLY))
+            fd = os.open(folder / name, os.O_WRONLY)
+            try:  # reserve the blocks now: growing a sparse file block by block is 10x slower on ext4
+                os.posix_fallocate(fd, 0, size_bytes)
+            except (OSError, AttributeError):
+                pass  # a filesystem without fallocate just writes slower
+            self.fds.append(fd)
         self.row_bytes = (size * size * 3, size * size * 2)
         self._local = threading.local()
 
