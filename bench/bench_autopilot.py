@@ -127,12 +127,47 @@ def loop(source: Any, seconds: float) -> dict[str, Any]:
     }
 
 
+def push(file: Path, chunk_size: int) -> dict[str, Any]:
+    """Push ``file`` over loopback Zenoh (shared memory off) to a DeployService; install, no load."""
+    from robot_agent.deploy import DeployService, ModelStore
+    from robot_agent.zenoh_config import connector, free_tcp_endpoint, listener
+    from server.deploy import agent_models, push_model
+
+    ep = free_tcp_endpoint()
+    server = listener(ep).open()
+    with tempfile.TemporaryDirectory(prefix="bench-store-") as store:
+        svc = DeployService("bench", connector(ep), ModelStore(store))
+        svc.start()
+        try:
+            deadline = time.monotonic() + 10
+            while True:  # until the agent's queryable is reachable
+                try:
+                    agent_models(server, "bench", 0.5)
+                    break
+                except Exception:  # noqa: BLE001
+                    if time.monotonic() > deadline:
+                        raise
+            marks: list[float] = []
+            t0 = time.perf_counter()
+            push_model(server, "bench", file, name=file.name, chunk_size=chunk_size,
+                       progress=lambda s, n: marks.append(time.perf_counter()) if s == n else None)
+            total = time.perf_counter() - t0
+        finally:
+            svc.close()
+            server.close()
+    size = file.stat().st_size
+    transfer = (marks[-1] - t0) if marks else total
+    return {"bytes": size, "chunk_bytes": chunk_size, "total_s": round(total, 2), "transfer_s": round(transfer, 2),
+            "mb_per_s": round(size / 1e6 / transfer, 1), "verify_install_s": round(total - transfer, 2)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=30)
     ap.add_argument("--seconds", type=float, default=8.0)
     ap.add_argument("--models", default="netgated,netconemb")
     ap.add_argument("--skip-loop", action="store_true")
+    ap.add_argument("--parts", default="inference,loop,push", help="comma list of inference, loop, push")
     ap.add_argument("--workdir", default=None, help="keep exports here (default: a temp dir)")
     ns = ap.parse_args()
 
@@ -143,7 +178,10 @@ def main() -> None:
     out: dict[str, Any] = {"bench": "autopilot", "host": {"cpu": platform.processor() or platform.machine(),
                                                           "cores": os.cpu_count(), "load_avg": os.getloadavg()},
                            "models": {}}
-    out["baseline_loop_no_model"] = None if ns.skip_loop else loop(None, ns.seconds)
+    parts = set(ns.parts.split(","))
+    if ns.skip_loop:
+        parts.discard("loop")
+    out["baseline_loop_no_model"] = loop(None, ns.seconds) if "loop" in parts else None
     for arch in ns.models.split(","):
         run = work / arch
         if not (run / "export" / "model.onnx").exists():
@@ -161,12 +199,15 @@ def main() -> None:
                                "inference": {}}
         variants = {"onnx_fp32": lambda th: OnnxPredictor(onnx, th), "onnx_int8": lambda th: OnnxPredictor(int8, th),
                     "torchscript_fp32": lambda th: TorchScriptPredictor(ts, th)}
-        for name, make in variants.items():
-            for th in (1, 2):
-                res["inference"][f"{name}_t{th}"] = time_predictor(make(th), ns.runs)
-        best = min(res["inference"], key=lambda k: res["inference"][k]["median_ms"])
+        if "push" in parts:
+            res["push"] = push(onnx, 1 << 20)
+        if "inference" in parts:
+            for name, make in variants.items():
+                for th in (1, 2):
+                    res["inference"][f"{name}_t{th}"] = time_predictor(make(th), ns.runs)
+        best = min(res["inference"], key=lambda k: res["inference"][k]["median_ms"]) if res["inference"] else "onnx_fp32_t1"
         res["fastest"] = best
-        if not ns.skip_loop:
+        if "loop" in parts:
             res["loop"] = {}
             for name in sorted({best, "onnx_fp32_t1"}):
                 variant, th = name.rsplit("_t", 1)

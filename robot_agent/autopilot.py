@@ -194,12 +194,14 @@ class AutopilotSource:
     """Drives from a :class:`Predictor` on a thread of its own (see the module docstring).
 
     ``propose`` returns ``(0.1, omega, Mode.AUTOPILOT)`` for the newest prediction, or None
-    before the first one. The agent quantizes (or clamps) omega itself.
+    before the first one and whenever the newest is older than ``max_age_s`` (a stuck model).
+    The agent quantizes (or clamps) omega itself.
     """
 
     name = "autopilot"
 
-    def __init__(self, predictor: Predictor, info: ModelInfo | None = None, *, warmup: bool = True) -> None:
+    def __init__(self, predictor: Predictor, info: ModelInfo | None = None, *, warmup: bool = True,
+                 max_age_s: float = 0.5) -> None:
         self.predictor = predictor
         self.info = info or describe(predictor)
         self._cv = threading.Condition()
@@ -215,6 +217,8 @@ class AutopilotSource:
         self._latency_ms: float | None = None
         self._handoff_ms: float | None = None
         self._warmup = warmup
+        self.max_age_ns = int(max_age_s * 1e9)
+        self.stale = 0
         self.ready = threading.Event()
         self._thread = threading.Thread(target=self._work, name="autopilot", daemon=True)
         self._thread.start()
@@ -233,6 +237,11 @@ class AutopilotSource:
             self._cv.notify()
             p = self._latest
             if p is None:
+                return None
+            if handoff - p.frame_handoff_ns > self.max_age_ns:
+                # The model thread is stuck (or far too slow): offer nothing rather than an old
+                # steering angle. (The agent then stops in autopilot mode where it supports that.)
+                self.stale += 1
                 return None
             if not p.served:
                 p.served = True
@@ -255,6 +264,7 @@ class AutopilotSource:
             "predictions": self.predictions,
             "skipped_frames": self.skipped,
             "errors": self.errors,
+            "stale": self.stale,
             "threads": getattr(self.predictor, "threads", None),
         }
 

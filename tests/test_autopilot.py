@@ -178,3 +178,33 @@ def test_model_drives_the_sim_and_the_operator_takes_over(sim_agent: tuple[Any, 
     op.wait_state(lambda s: s.stop_reason == "no_model" and s.applied["linear"] == 0.0)
     op.command = None  # the server goes quiet: the watchdog stops it
     op.wait_state(lambda s: s.stop_reason == "cmd_timeout")
+
+
+def test_a_stuck_model_offers_nothing_rather_than_an_old_angle(export_dir: Path) -> None:
+    inner = load_model(export_dir)
+    release, first_done = threading.Event(), threading.Event()
+
+    class Stuck:
+        backend, path = "stuck", inner.path
+
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def predict(self, rgb: np.ndarray, depth: np.ndarray) -> tuple[float, Any]:
+            self.calls += 1
+            if self.calls > 1:
+                release.wait(10)  # hangs until the test ends
+            out = inner.predict(rgb, depth)
+            first_done.set()
+            return out
+
+    src = AutopilotSource(Stuck(), warmup=False, max_age_s=0.1)
+    try:
+        src.propose(frame(), time.time_ns())
+        assert first_done.wait(5)
+        assert src.propose(frame(), time.time_ns()) is not None  # fresh: served
+        release.wait(0.15)  # let the prediction age past max_age_s while the model hangs
+        assert src.propose(frame(), time.time_ns()) is None and src.status()["stale"] == 1
+    finally:
+        release.set()
+        src.close()
