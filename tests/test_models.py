@@ -60,3 +60,14 @@ def test_unknown_names_are_rejected() -> None:
         make_config("resnet")
     with pytest.raises(ValueError):
         build_model("netgated", make_config("netgated", "tiny", gate_activation="tanh"))
+
+
+def test_pool_before_relu_equals_the_papers_order() -> None:
+    """The branch runs conv -> pool -> ReLU; it must equal the paper's conv -> ReLU -> pool exactly."""
+    torch.manual_seed(0)
+    g = build_model("netgated", make_config("netgated", "tiny"))
+    x = torch.randn(2, 3, 240, 240)
+    ref = x
+    for conv in [m for m in g.rgb_branch if isinstance(m, torch.nn.Conv2d)]:
+        ref = torch.nn.functional.max_pool2d(torch.relu(conv(ref)), 2)
+    assert torch.equal(g.rgb_branch(x), ref.flatten(1))

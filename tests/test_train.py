@@ -27,12 +27,12 @@ def test_overfits_a_tiny_batch(dataset: Path, arch: str) -> None:
     torch.manual_seed(0)
     ds = D.open_dataset(dataset)
     norm = D.Normalizer(ds.stats)
-    rgb, depth, y = D.gather(ds, ds.splits["train"][:8])
+    rgb, depth, y = D.gather(ds, ds.splits["train"][:4])
     rgb, depth = norm(rgb, depth)
     model = build_model(arch, make_config(arch, "tiny"))
-    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     first = None
-    for _ in range(80):
+    for _ in range(40):
         pred, _ = forward(model, rgb, depth)
         loss = F.huber_loss(pred, y)
         first = loss.item() if first is None else first

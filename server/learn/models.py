@@ -31,10 +31,15 @@ from torch import nn
 
 
 def branch(in_ch: int, channels: tuple[int, ...]) -> nn.Sequential:
-    """[conv3x3 same -> ReLU -> maxpool2] per entry of ``channels``, then flatten."""
+    """[conv3x3 same -> ReLU -> maxpool2] per entry of ``channels``, then flatten.
+
+    Computed as conv -> maxpool -> ReLU: ReLU is monotonic, so max(relu(x)) == relu(max(x))
+    exactly (values and gradients), and the ReLU then touches a 4x smaller tensor. The
+    parameter names (0, 3, 6, 9 ... for the convs) are the same either way.
+    """
     layers: list[nn.Module] = []
     for out_ch in channels:
-        layers += [nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=1, padding=1), nn.ReLU(inplace=True), nn.MaxPool2d(2)]
+        layers += [nn.Conv2d(in_ch, out_ch, kernel_size=3, stride=1, padding=1), nn.MaxPool2d(2), nn.ReLU(inplace=True)]
         in_ch = out_ch
     layers.append(nn.Flatten())
     return nn.Sequential(*layers)

@@ -155,7 +155,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
     if dev.channels_last:
         model = model.to(memory_format=torch.channels_last)
     norm = D.Normalizer(ds.stats).to(dev.device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    # The fused Adam kernel updates all parameters in one pass: NetConEmb's update touches 84M
+    # parameters (x4 tensors) per step, which on CPU is a large share of the step time.
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=dev.device.type in ("cpu", "cuda"))
 
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": []}
     last = run_dir / "last.pt"
