@@ -142,12 +142,13 @@ def test_bad_builds_fail_cleanly(built: tuple[Library, list[str], D.DatasetRow],
     idx = lib.index(lib.session(b))
     off = int(idx.chunk_offset[2])
     data[off + 50 : off + 90] = b"\xff" * 40
+    original = path.read_bytes()
     path.write_bytes(bytes(data))  # a corrupt recording (same size: only the CRC can tell)
     try:
         with pytest.raises(RecordingCorrupt):
             build_dataset(lib, BuildConfig(sessions=[b]))
     finally:
-        pass
+        path.write_bytes(original)  # the module's other tests use this session
     assert len(D.list_datasets(lib.catalog)) == before
     assert not any(lib.paths.tmp.iterdir()) and len(list(lib.paths.datasets.iterdir())) == before
 
@@ -183,3 +184,22 @@ def test_exports(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path)
     png = t.column("observation.images.color")[0].as_py()["bytes"]
     rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     assert np.array_equal(rgb, np.load(folder / "color.npy", mmap_mode="r")[0])
+
+
+def test_dataset_cli(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from server.cli_dataset import dataset
+
+    lib, (_a, b), row = built
+    run = lambda *a: CliRunner().invoke(dataset, [*a, "--data-dir", str(lib.paths.root)])  # noqa: E731
+    r = run("show", row.id)
+    assert r.exit_code == 0 and row.hash in r.output and "latency shift 70 ms" in r.output
+    r = run("build", "--from-card", row.id, "--workers", "1")
+    assert r.exit_code == 0 and "reproduces the card's hash" in r.output, r.output
+    assert row.id in run("list").output
+    r = run("build")
+    assert r.exit_code != 0 and "at least one session" in r.output
+    r = run("export", row.id, "--format", "numpy", "-o", str(tmp_path / "x"))
+    assert r.exit_code == 0 and (tmp_path / "x/frames.csv").exists()
+    assert "no dataset" in run("show", "nope").output

@@ -101,3 +101,29 @@ def test_export_refuses_empty_and_source(lib: Library) -> None:
     with pytest.raises(ExportError, match="overwrite its source"):
         export_session(lib.recording_path(row), idx, eff, [], lib.recording_path(row), sid)
     assert S.get(lib.catalog, sid).frames == 12
+
+
+def test_sessions_cli_edit_export_trash(lib: Library) -> None:
+    import click
+    from click.testing import CliRunner
+
+    from server.cli_sessions_curate import COMMANDS
+
+    group = click.Group("sessions", commands={c.name: c for c in COMMANDS})
+    sid = record_session(lib.paths, lib.catalog, 30)
+    run = lambda *a: CliRunner().invoke(group, [*a, "--data-dir", str(lib.paths.root)])  # noqa: E731
+    r = run("edit", sid[:18], "exclude", "5", "10")
+    assert r.exit_code == 0 and "removes 5" in r.output and "25 effective" in r.output
+    r = run("edit", sid, "exclude", "8", "12")
+    assert r.exit_code == 1 and "overlaps exclude" in r.output
+    r = run("edit", sid, "trim", "0", "31")
+    assert r.exit_code == 1 and "<= 30" in r.output
+    assert "nothing to redo" in run("redo", sid).output
+    assert "undid" in run("undo", sid).output and "redid" in run("redo", sid).output
+    r = run("export", sid)
+    assert r.exit_code == 0 and "25 of 30 frames" in r.output
+    assert run("export", sid).exit_code == 1  # exists; --force overwrites
+    assert run("export", sid, "--force").exit_code == 0
+    assert run("delete", sid).exit_code == 0 and "already in the trash" in run("delete", sid).output
+    assert run("restore", sid).exit_code == 0
+    assert "no session" in run("delete", "zzz").output
