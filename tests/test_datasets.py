@@ -191,8 +191,8 @@ def test_dataset_cli(built: tuple[Library, list[str], D.DatasetRow], tmp_path: P
 
     from server.cli_dataset import dataset
 
-    lib, (_a, b), row = built
-    run = lambda *a: CliRunner().invoke(dataset, [*a, "--data-dir", str(lib.paths.root)])  # noqa: E731
+    lib, _, row = built
+    run = lambda *a: CliRunner().invoke(dataset, [*a, "--data-dir", str(lib.paths.root)])
     r = run("show", row.id)
     assert r.exit_code == 0 and row.hash in r.output and "latency shift 70 ms" in r.output
     r = run("build", "--from-card", row.id, "--workers", "1")
