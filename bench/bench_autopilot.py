@@ -197,8 +197,8 @@ def main() -> None:
         res: dict[str, Any] = {"params": card["params"], "export_s": export_s,
                                "bytes": {"onnx": onnx.stat().st_size, "onnx_int8": int8.stat().st_size, "ts": ts.stat().st_size},
                                "inference": {}}
-        variants = {"onnx_fp32": lambda th: OnnxPredictor(onnx, th), "onnx_int8": lambda th: OnnxPredictor(int8, th),
-                    "torchscript_fp32": lambda th: TorchScriptPredictor(ts, th)}
+        variants = {"onnx_fp32": lambda th, f=onnx: OnnxPredictor(f, th), "onnx_int8": lambda th, f=int8: OnnxPredictor(f, th),
+                    "torchscript_fp32": lambda th, f=ts: TorchScriptPredictor(f, th)}
         if "push" in parts:
             res["push"] = push(onnx, 1 << 20)
         if "inference" in parts:
