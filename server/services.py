@@ -56,9 +56,9 @@ def _make_jobs(services: Services) -> Any:
     """The job queue (training, evaluation...: each job its own process), started; or None,
     logged, if it fails: driving and recording must come up regardless."""
     try:
-        from server.jobs import JobQueue
+        from server.jobs import DEFAULT_KINDS, JobQueue
 
-        jobs = JobQueue(services.catalog, services.paths)
+        jobs = JobQueue(services.catalog, services.paths, kinds={**DEFAULT_KINDS, "dataset_build": "server.datasets.worker"})
         jobs.start()
         return jobs
     except Exception:  # noqa: BLE001

@@ -44,12 +44,17 @@ class DataDir:
         return self.root / "exports"
 
     @property
+    def cache(self) -> Path:
+        """Derived data that can be rebuilt at any time (frame indexes of recordings)."""
+        return self.root / "cache"
+
+    @property
     def tmp(self) -> Path:
         """Scratch space on the same filesystem, so that finished work can be renamed into place."""
         return self.root / "tmp"
 
     def ensure(self) -> "DataDir":
-        for p in (self.root, self.recordings, self.trash, self.datasets, self.runs, self.exports, self.tmp):
+        for p in (self.root, self.recordings, self.trash, self.datasets, self.runs, self.exports, self.cache, self.tmp):
             p.mkdir(parents=True, exist_ok=True)
         return self
 
@@ -69,6 +74,10 @@ class Settings:
     operator_timeout_s: float = 0.5
     command_rate_hz: float = 20.0
     recorder_queue: int = 512
+    # Login required (server/auth.py). Off in this default so that tests building
+    # ``Settings(...)`` can call the API directly; ``steerlab serve`` and ``demo`` turn it on.
+    auth: bool = False
+    token: str | None = field(default_factory=lambda: os.environ.get("STEERLAB_TOKEN") or None, repr=False)
 
     @property
     def paths(self) -> DataDir:
