@@ -2,7 +2,10 @@
 
 ``create_app(settings)`` builds the app and nothing else: no Zenoh session, no database and no
 thread exists until the lifespan starts, and the lifespan closes all of them (robots stopped
-first). Routers come from :data:`server.routes.ROUTER_MODULES`; the web UI is served from
+first). :class:`~server.auth.AuthMiddleware` wraps the whole app: with ``settings.auth`` every
+``/api`` and ``/ws`` request needs a login, and every WebSocket's ``Origin`` is checked always.
+``app.state.on_ready(app)``, if set, runs once the lifespan is up (the CLIs print the sign-in
+link from it). Routers come from :data:`server.routes.ROUTER_MODULES`; the web UI is served from
 ``web/`` as static files, with no build step.
 """
 
@@ -18,6 +21,7 @@ from typing import AsyncIterator
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
+from server.auth import AuthMiddleware
 from server.routes import ROUTER_MODULES
 from server.services import close_services, open_services
 from server.settings import Settings
@@ -39,8 +43,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.auth:
+            from server.auth import AuthStore
+
+            settings.paths.ensure()
+            app.state.auth = AuthStore.open(settings.data_dir, settings.token)
         services = await open_services(settings)
         app.state.services = services
+        hook = getattr(app.state, "on_ready", None)
+        if hook is not None:
+            hook(app)
         try:
             yield
         finally:
@@ -53,12 +65,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.state.auth = None
+    # Wraps everything, the static files and every router included: login, roles and the
+    # Origin check of every WebSocket (server/auth.py).
+    app.add_middleware(AuthMiddleware, enabled=settings.auth, store_of=lambda scope: scope["app"].state.auth)
     for name in ROUTER_MODULES:
         module = importlib.import_module(f"server.routes.{name}")
         app.include_router(module.router)
-        ws_router = getattr(module, "ws_router", None)
-        if ws_router is not None:
-            app.include_router(ws_router)
+        for extra in ("ws_router", "page_router"):
+            extra_router = getattr(module, extra, None)
+            if extra_router is not None:
+                app.include_router(extra_router)
     root = web_root()
     if root is not None:
         app.mount("/", StaticFiles(directory=root, html=True), name="web")

@@ -52,12 +52,13 @@ def start_sim_agent(endpoint: str, robot_id: str, world: str, seed: int, autodri
               help="Zenoh endpoint the server listens on and the agent connects to.")
 @click.option("--autodrive", is_flag=True, help="Let the sim's expert drive whenever no operator does.")
 @click.option("--log-level", default="info", type=click.Choice(["debug", "info", "warning", "error"]))
+@click.option("--no-auth", is_flag=True, help="No login (anyone who reaches the port can drive). Not for shared networks.")
 def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: int, endpoint: str,
-         autodrive: bool, log_level: str) -> None:
+         autodrive: bool, log_level: str, no_auth: bool) -> None:
     """Start the server and a simulated robot; open the printed URL to drive it."""
     from robot_agent.sim import WORLD_PRESETS
     from robot_agent.zenoh_config import listener
-    from server.cli_serve import BackgroundServer
+    from server.cli_serve import NO_AUTH_WARNING, BackgroundServer, announce_login
     from server.settings import Settings
 
     if world not in WORLD_PRESETS:
@@ -65,7 +66,9 @@ def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    settings = Settings(data_dir=data_dir, host=host, port=port, zenoh=listener(endpoint))
+    settings = Settings(data_dir=data_dir, host=host, port=port, zenoh=listener(endpoint), auth=not no_auth)
+    if no_auth:
+        click.secho(NO_AUTH_WARNING, fg="red", bold=True, err=True)
     server = BackgroundServer(settings, log_level="warning")
     agent = None
     try:
@@ -74,6 +77,7 @@ def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: 
             agent = start_sim_agent(endpoint, robot_id, world, seed, autodrive)
             click.echo(f"steerlab demo: robot {robot_id!r} in the {world!r} world (seed {seed})")
             click.echo(f"  open {server.url}/#/drive?robot={robot_id}   (data in {data_dir}; Ctrl-C stops)")
+            announce_login(server.app, server.url, click.echo)
         while not stop.wait(0.5):
             if agent is not None and agent._thread is not None and not agent._thread.is_alive():
                 raise click.ClickException("the simulated agent died; see the log")

@@ -15,6 +15,25 @@ from typing import Any
 
 import click
 
+WS_MAX_SIZE = 64 * 1024
+NO_AUTH_WARNING = ("WARNING: --no-auth: anyone who can reach this port can drive the robot and delete "
+                   "recordings. Use it only on a machine nobody else can reach.")
+
+
+def announce_login(app: Any, base_url: str, echo: Any = None) -> None:
+    """Print how to sign in: a one-time link, and the operator token if it was made just now."""
+    store = app.state.auth
+    if store is None:
+        return
+    from server.auth import login_url
+
+    echo = echo or (lambda text: click.echo(text, err=True))
+    echo(f"  sign in (one-time link, valid 1 h): {login_url(base_url, store.issue_link('operator', 'operator'))}")
+    if store.first_token is not None:
+        echo(f"  operator token (shown once; store it, the server keeps only a hash): {store.first_token}")
+        echo("  API clients: Authorization: Bearer <token>")
+        store.first_token = None
+
 
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port free on ``host`` right now."""
@@ -61,8 +80,10 @@ def _uvicorn_server(app: Any, host: str, port: int, log_level: str = "info") -> 
                     signal.signal(sig, handler)
 
     # ws_ping keeps dead sockets from lingering; our own 0.5 s heartbeat does the safety part.
+    # ws_max_size: no browser message is near 64 KiB; a bigger frame closes the socket (1009).
     return _Server(uvicorn.Config(app, host=host, port=port, log_level=log_level, lifespan="on",
-                                  ws_ping_interval=5.0, ws_ping_timeout=5.0))
+                                  ws_ping_interval=5.0, ws_ping_timeout=5.0, ws_max_size=WS_MAX_SIZE,
+                                  h11_max_incomplete_event_size=64 * 1024))
 
 
 class BackgroundServer:
@@ -108,11 +129,13 @@ class BackgroundServer:
 
 
 def build_settings(data_dir: Path | None, host: str | None, port: int | None, listen: tuple[str, ...],
-                   connect: tuple[str, ...], zenoh_config: Path | None) -> Any:
-    """Settings from the environment, overridden by whatever the command line gave."""
+                   connect: tuple[str, ...], zenoh_config: Path | None, auth: bool = True) -> Any:
+    """Settings from the environment, overridden by whatever the command line gave. Login is
+    required unless ``auth`` is False (``--no-auth``)."""
     from server.settings import Settings
 
     s = Settings()
+    s.auth = auth
     if data_dir is not None:
         s.data_dir = data_dir
     if host is not None:
@@ -138,13 +161,19 @@ def build_settings(data_dir: Path | None, host: str | None, port: int | None, li
 @click.option("--connect", multiple=True, help="Zenoh endpoint to connect to (a router), instead of listening.")
 @click.option("--zenoh-config", type=click.Path(exists=True, path_type=Path), help="A Zenoh JSON5 config file.")
 @click.option("--log-level", default="info", type=click.Choice(["debug", "info", "warning", "error"]))
+@click.option("--no-auth", is_flag=True, help="Serve without login (anyone who reaches the port can drive). Not for shared networks.")
 def serve(data_dir: Path | None, host: str | None, port: int | None, listen: tuple[str, ...],
-          connect: tuple[str, ...], zenoh_config: Path | None, log_level: str) -> None:
+          connect: tuple[str, ...], zenoh_config: Path | None, log_level: str, no_auth: bool) -> None:
     """Run the steerlab server: web UI, JSON API (/docs) and the Zenoh side."""
     from server.app import create_app
 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings = build_settings(data_dir, host, port, listen, connect, zenoh_config)
-    server = _uvicorn_server(create_app(settings), settings.host, settings.port, log_level)
-    click.echo(f"steerlab server on http://{settings.host}:{settings.port}  (data: {settings.data_dir})")
+    settings = build_settings(data_dir, host, port, listen, connect, zenoh_config, auth=not no_auth)
+    if no_auth:
+        click.secho(NO_AUTH_WARNING, fg="red", bold=True, err=True)
+    app = create_app(settings)
+    base = f"http://{settings.host}:{settings.port}"
+    app.state.on_ready = lambda a: announce_login(a, base)
+    server = _uvicorn_server(app, settings.host, settings.port, log_level)
+    click.echo(f"steerlab server on {base}  (data: {settings.data_dir})")
     server.run()

@@ -57,6 +57,7 @@ class Client:
     name: str
     send: Send
     last_heard: float = field(default_factory=time.monotonic)
+    can_drive: bool = True  # False for a signed-in viewer: watch and e-stop only
 
 
 @dataclass
@@ -136,12 +137,12 @@ class ControlHub:
 
     # -- clients -----------------------------------------------------------------------------
 
-    def join(self, robot_id: str, name: str, send: Send) -> Client:
-        """Register a control socket; it gets the lease if nobody holds it."""
+    def join(self, robot_id: str, name: str, send: Send, can_drive: bool = True) -> Client:
+        """Register a control socket; it gets the lease if nobody holds it and it may drive."""
         ch = self.channel(robot_id)
-        client = Client(next(self._ids), name[:32] or "operator", send)
+        client = Client(next(self._ids), name[:32] or "operator", send, can_drive=can_drive)
         ch.clients[client.id] = client
-        if ch.holder is None:
+        if ch.holder is None and can_drive:
             ch.holder, ch.released_at, ch.holder_cid = client, None, 0
         self._tell_roles(ch)
         self._post(client, ch.snapshot())
@@ -167,6 +168,9 @@ class ControlHub:
             self._post(client, {"type": "pong", "t": msg.get("t"), "server_ns": time.time_ns()})
         elif kind == "estop":
             self.estop(robot_id)
+        elif kind in ("takeover", "intent", "release") and not client.can_drive:
+            self._post(client, {"type": "error", "cid": msg.get("cid") if isinstance(msg.get("cid"), int) else None,
+                                "message": "viewer role: you can watch and e-stop, not drive"})
         elif kind == "takeover":
             if ch.holder is not client:
                 previous = ch.holder
@@ -198,7 +202,7 @@ class ControlHub:
             self._post(client, {"type": "sent", "cid": cid, "seq": cmd.seq})
             self._broadcast(ch, ch.snapshot())
         else:
-            self._post(client, {"type": "error", "message": f"unknown message type {kind!r}"})
+            self._post(client, {"type": "error", "message": f"unknown message type {str(kind)[:64]!r}"})
 
     def estop(self, robot_id: str, reason: str = "estop") -> dict[str, Any]:
         """Stop the robot now, whoever holds the lease (REST and socket e-stop)."""
@@ -221,7 +225,7 @@ class ControlHub:
         elif intent == "level":
             try:
                 ch.level = clamp_level(int(msg.get("level", 0)))
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):  # e.g. a level of 1e999 (inf)
                 return False
         elif intent == "go":
             ch.going, ch.stop_reason = True, None

@@ -1,7 +1,9 @@
 """The server's routers, one module per resource.
 
 Each module named in :data:`ROUTER_MODULES` exposes ``router`` (prefix ``/api/<resource>``)
-and may expose ``ws_router`` for WebSocket endpoints under ``/ws/``. Add a module here to
+and may expose ``ws_router`` for WebSocket endpoints under ``/ws/`` (and ``page_router`` for
+top-level pages such as ``/login``). Keep endpoints under ``/api/`` and ``/ws/``: the auth
+middleware treats every other path as a public static file. Add a module here to
 mount it; :func:`server.app.create_app` includes them in this order.
 """
 
@@ -12,7 +14,7 @@ from typing import Any
 from fastapi import HTTPException, Request, WebSocket
 
 ROUTER_MODULES: list[str] = [
-    "health", "robots", "control", "live", "recording", "system",  # server engineer
+    "health", "auth", "robots", "control", "live", "recording", "system",  # server engineer, hardening
     "sessions", "datasets",  # curate engineer
     "runs", "jobs",  # learn engineer
 ]

@@ -22,6 +22,7 @@ router = APIRouter(prefix="/api/control", tags=["control"])
 ws_router = APIRouter(tags=["control"])
 
 OUTBOX = 256
+MAX_MESSAGE = 4096  # characters; control messages are ~100 (uvicorn caps frames at ws_max_size too)
 
 
 @router.get("/{robot_id}")
@@ -69,14 +70,25 @@ async def control_socket(ws: WebSocket, robot_id: str, name: str = "operator") -
         except asyncio.QueueFull:
             log.debug("control outbox of %s full: dropping a %s message", robot_id, msg.get("type"))
 
-    client = hub.join(robot_id, name, post)
+    from server.auth import principal_from
+
+    client = hub.join(robot_id, name, post, can_drive=principal_from(ws).can("operator"))
     writer = asyncio.create_task(_writer(ws, outbox))
     try:
         while True:
-            text = await ws.receive_text()
+            frame = await ws.receive()
+            if frame["type"] == "websocket.disconnect":
+                break
+            text = frame.get("text")
+            if text is None:  # a binary frame: this socket speaks JSON text only
+                await ws.close(code=1003)
+                break
+            if len(text) > MAX_MESSAGE:
+                await ws.close(code=1009)
+                break
             try:
                 msg = json.loads(text)
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, RecursionError):
                 post({"type": "error", "message": "not JSON"})
                 continue
             if not isinstance(msg, dict):

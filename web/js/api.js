@@ -15,6 +15,10 @@ async function request(method, path, body) {
     init.body = JSON.stringify(body);
   }
   const res = await fetch(path, init);
+  if (res.status === 401 && !location.hash.startsWith('#/login')) {
+    // Not signed in (or the session ended): the login page, then back here.
+    location.hash = '#/login';
+  }
   const text = await res.text();
   const data = text ? JSON.parse(text) : null;
   if (!res.ok) throw new ApiError(res.status, (data && data.detail) || res.statusText);

@@ -1,7 +1,10 @@
 // The hash router: #/<page>?<params>. Loads the page module, mounts it into <main>, and
 // runs its cleanup before the next page mounts.
 import { PAGES, DEFAULT_PAGE } from './pages.js';
-import { getJSON } from './api.js';
+import { getJSON, postJSON } from './api.js';
+
+// The login page is not in the registry's nav: it is reached when the API says 401.
+const LOGIN = { name: 'login', title: 'Sign in', nav: false, load: () => import('./pages/login.js') };
 
 const root = document.getElementById('app');
 const nav = document.getElementById('nav');
@@ -31,7 +34,8 @@ function renderNav(active) {
 
 async function route() {
   const { name, params } = parseHash();
-  const page = PAGES.find((p) => p.name === name) || PAGES.find((p) => p.name === DEFAULT_PAGE);
+  const page = name === 'login' ? LOGIN
+    : PAGES.find((p) => p.name === name) || PAGES.find((p) => p.name === DEFAULT_PAGE);
   const token = ++mountToken;
   if (cleanup) { try { cleanup(); } catch (e) { console.error(e); } cleanup = null; }
   renderNav(page.name);
@@ -64,7 +68,34 @@ async function pollHealth() {
   }
 }
 
+// Who is signed in: a badge with the role and a sign-out button; no session -> the login page.
+async function showWho() {
+  const me = await getJSON('/api/auth/me').catch(() => null);
+  let who = document.getElementById('who');
+  if (!who) {
+    who = document.createElement('span');
+    who.id = 'who';
+    who.className = 'who';
+    document.querySelector('.topbar').append(who);
+  }
+  who.replaceChildren();
+  if (!me || !me.auth) return;
+  if (!me.role) {
+    if (!location.hash.startsWith('#/login')) location.hash = '#/login';
+    return;
+  }
+  who.dataset.role = me.role;
+  who.append(`${me.name} · ${me.role} `);
+  const out = document.createElement('button');
+  out.id = 'logout';
+  out.textContent = 'Sign out';
+  out.addEventListener('click', async () => { await postJSON('/api/auth/logout').catch(() => null); location.hash = '#/login'; showWho(); });
+  who.append(out);
+}
+
 window.addEventListener('hashchange', route);
+window.addEventListener('steerlab-auth', showWho);
+showWho();
 route();
 pollHealth();
 setInterval(pollHealth, 5000);
