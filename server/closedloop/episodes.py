@@ -6,9 +6,9 @@ either a model (:class:`SyncAutopilot`, run inline each tick so that results do 
 how fast this machine is) or the privileged-geometry expert, for reference. A scripted
 :class:`SafetyOperator` is the agent's local command source: it sends autopilot-mode commands
 (the heartbeat a server would send) or, for the expert, the expert's teleop commands, and it
-takes over when the robot collides or gets stuck (an *intervention*, see docs/deploy.md): for
-``takeover_s`` it turns in place towards open space, then drives on with the expert's steering
-until it hands back. Every tick is logged to a trace for the metrics and the plot.
+takes over when the robot collides or gets stuck (an *intervention*, see docs/deploy.md): it
+turns in place towards open space until the way ahead is clear (at most ``MAX_TURN_S``), then
+drives on with the expert's steering for ``takeover_s`` and hands back. Every tick is logged to a trace for the metrics and the plot.
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ log = logging.getLogger(__name__)
 
 RATE_HZ = 30.0
 TAKEOVER_S = 3.0
+MAX_TURN_S = 10.0
 TURN_RATE = 0.3
 CLEAR_AHEAD_M = 0.8
 
@@ -107,7 +108,8 @@ class SafetyOperator:
         self.result, self.seconds, self.takeover_s = result, seconds, takeover_s
         self.done = threading.Event()
         self._t0: int | None = None
-        self._until = -math.inf
+        self._phase: str | None = None  # None (driver in control) | "turn" | "drive"
+        self._phase_until = -math.inf
         self._last_collisions = 0
         self._turn = 0.0
 
@@ -124,16 +126,18 @@ class SafetyOperator:
         if t >= self.seconds:
             self.done.set()
             return 0.0, 0.0, Mode.STOP
-        if t >= self._until and (new_hit or stuck):
-            self._until = t + self.takeover_s
+        if self._phase is None and (new_hit or stuck):
+            self._phase, self._phase_until = "turn", t + MAX_TURN_S
             self._turn = self._open_side(x, y, yaw)
             self.result.interventions.append({"t": round(t, 3), "x": x, "y": y, "cause": "collision" if new_hit else "stuck"})
-        if t < self._until:
+        if self._phase == "turn":
             ahead = self.world.layout.ray_free_length(x, y, yaw, 0.2, CLEAR_AHEAD_M + 0.1)
-            if ahead < CLEAR_AHEAD_M:  # still facing the obstacle: turn in place
-                linear, angular = 0.0, self._turn
-            else:
-                linear, angular = LINEAR_SPEED, expert_w
+            if ahead >= CLEAR_AHEAD_M or t >= self._phase_until:
+                self._phase, self._phase_until = "drive", t + self.takeover_s
+        if self._phase == "drive" and t >= self._phase_until:
+            self._phase = None  # hand back
+        if self._phase is not None:
+            linear, angular = (0.0, self._turn) if self._phase == "turn" else (LINEAR_SPEED, expert_w)
             self._log(t, x, y, yaw, angular, "safety", status, stuck)
             return linear, angular, Mode.TELEOP
         if self.model is None:

@@ -145,8 +145,8 @@ td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}th:first-child{{t
 .legend span{{display:inline-block;width:12px;height:4px;margin:0 4px 2px 12px}}</style></head><body>
 <h1>Closed-loop evaluation</h1>
 <p>{s['episodes']} episodes of {s['seconds']:g} s sim time per driver in {html.escape(', '.join(s['worlds']))}, seeds from
-{s['seed0']} (held out from training), autopilot latency {s['delay_ticks']} tick(s) at {s['rate_hz']:g} Hz; take-over
-{s['takeover_s']:g} s after a collision or 1 s stuck. Definitions: docs/deploy.md.</p>
+{s['seed0']} (held out from training), autopilot latency {s['delay_ticks']} tick(s) at {s['rate_hz']:g} Hz; after a collision or 1 s stuck the safety
+operator turns in place until clear, drives {s['takeover_s']:g} s, and hands back. Definitions: docs/deploy.md.</p>
 <table><tr><th></th>{head}</tr>{''.join(body)}</table>
 <h2>Steering levels (share of driving time)</h2>{levels_svg(shares)}
 <p class="legend">Paths:<span style="background:{COLORS['model']}"></span>model<span style="background:{COLORS['expert']}"></span>expert
