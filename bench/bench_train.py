@@ -1,7 +1,8 @@
 """Training throughput and inference latency of the full-size nets, optimized vs a naive baseline.
 
 Baseline: fp32, eager, NCHW, ``torch.optim.Adam`` defaults. Optimized (what steerlab uses):
-bf16 autocast where the CPU has native bf16 (AVX-512 BF16 / AMX), channels_last, fused Adam;
+bf16 autocast on the convolutions where the CPU has native bf16 (AVX-512 BF16 / AMX; the memory-bound
+FC layers stay fp32, see models.fc_region), channels_last, fused Adam;
 for inference also ONNX Runtime (fp32) on the exported graph. Baseline and optimized
 iterations are interleaved (A, B, A, B, ...) so that load from other processes hits both alike;
 medians are reported. Prints one JSON object.
@@ -142,7 +143,9 @@ def main() -> None:
         torch.set_num_threads(a.threads)
     dev = choose_device("cpu")
     result: dict[str, object] = {"device": dev.describe(), "threads": torch.get_num_threads(), "torch": torch.__version__,
-                                 "baseline": "fp32 eager NCHW, Adam default", "optimized": f"{dev.describe()['amp']} autocast, channels_last, fused Adam",
+                                 "baseline": "fp32 eager NCHW, Adam default",
+                                 "optimized": f"{dev.describe()['amp']} autocast on the convolutions (FC layers fp32), channels_last, "
+                                              "fused Adam; ONNX Runtime fp32 for inference",
                                  "nets": {}}
     t0 = time.perf_counter()
     for arch in a.nets.split(","):

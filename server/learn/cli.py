@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -126,9 +128,20 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
     tcfg = TrainConfig.from_dict(json.loads((folder / "config.json").read_text()))
     if catalog is not None:
         R.update_run(catalog, run_id, status="training")
-    summary = run_training(tcfg, folder, resume=True, on_event=Bar() if rank == 0 else None)
+    stop = threading.Event()
+    previous = _install_stop_handlers(stop)
+    try:
+        summary = run_training(tcfg, folder, resume=True, on_event=Bar() if rank == 0 else None, should_stop=stop.is_set)
+    except Exception as exc:
+        if catalog is not None:
+            R.update_run(catalog, run_id, status="failed", note=f"{type(exc).__name__}: {exc}")
+        raise
+    finally:
+        _restore_handlers(previous)
     if catalog is None:
         return
+    if summary["status"] == "cancelled":
+        click.echo(f"stopped; continue with: steerlab train --resume {run_id}", err=True)
     R.update_run(catalog, run_id, status=worker.STATUS_OF[summary["status"]], epochs_done=summary["epochs_done"],
                  best_val_loss=summary["best_val_loss"], best_epoch=summary["best_epoch"])
     for step in after:
@@ -139,6 +152,21 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
         else:
             worker.do_export(paths, run_id)
     click.echo(run_id)
+
+
+def _install_stop_handlers(stop: threading.Event) -> dict[int, Any]:
+    """Ctrl-C / SIGTERM stop training after the current step with a resumable checkpoint."""
+    previous: dict[int, Any] = {}
+    if threading.current_thread() is not threading.main_thread():
+        return previous
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    return previous
+
+
+def _restore_handlers(previous: dict[int, Any]) -> None:
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
 
 
 def _wait_for_config(path: Path, timeout: float = 60.0) -> None:

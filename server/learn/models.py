@@ -22,6 +22,7 @@ A checkpoint stores ``{"arch": name, "config": asdict(config), "state_dict": ...
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -51,6 +52,18 @@ def flat_size(image_size: int, channels: tuple[int, ...]) -> int:
     for _ in channels:
         side //= 2
     return side * side * channels[-1]
+
+
+def fc_region(x: torch.Tensor) -> Any:
+    """Run the fully connected part in fp32 even under autocast.
+
+    At batch 10 the big FC layers are memory-bound: casting their weights to bf16 on every step
+    (83M parameters for NetConEmb) costs more than bf16 saves, while the convolutions are
+    compute-bound and gain from bf16 (AMX / tensor cores). Measured in bench/bench_train.py.
+    """
+    if torch.is_autocast_enabled(x.device.type):
+        return torch.autocast(x.device.type, enabled=False)
+    return contextlib.nullcontext()
 
 
 def mlp(sizes: list[int], last_relu: bool = False) -> nn.Sequential:
@@ -86,8 +99,9 @@ class NetConEmb(nn.Module):
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         f_rgb = self.rgb_branch(rgb)  # (N, 3, 240, 240) -> (N, 14400)
         f_depth = self.depth_branch(depth)  # (N, 1, 240, 240) -> (N, 14400)
-        fused = torch.cat([f_rgb, f_depth], dim=1)  # (N, 28800)
-        return self.head(fused).squeeze(1)  # (N,) angular velocity, rad/s
+        with fc_region(f_rgb):
+            fused = torch.cat([f_rgb.float(), f_depth.float()], dim=1)  # (N, 28800)
+            return self.head(fused).squeeze(1)  # (N,) angular velocity, rad/s
 
 
 # ----------------------------------------------------------------------------------------------
@@ -133,12 +147,15 @@ class NetGated(nn.Module):
         return logits
 
     def forward(self, rgb: torch.Tensor, depth: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        e_rgb = F.relu(self.rgb_embed(self.rgb_branch(rgb)))  # (N, 7200) -> (N, 1440)
-        e_depth = F.relu(self.depth_embed(self.depth_branch(depth)))  # (N, 7200) -> (N, 1440)
-        w = self.gates(self.gate(torch.cat([e_rgb, e_depth], dim=1)))  # (N, 2880) -> (N, 64) -> (N, 2)
-        gated = w[:, 0:1] * e_rgb + w[:, 1:2] * e_depth  # (N, 1440)
-        omega = self.head(gated).squeeze(1)  # (N, 1440) -> 720 -> 32 -> (N,)
-        return omega, w  # w[:, 0] = w_rgb, w[:, 1] = w_depth
+        f_rgb = self.rgb_branch(rgb)  # (N, 3, 240, 240) -> (N, 7200)
+        f_depth = self.depth_branch(depth)  # (N, 1, 240, 240) -> (N, 7200)
+        with fc_region(f_rgb):
+            e_rgb = F.relu(self.rgb_embed(f_rgb.float()))  # (N, 7200) -> (N, 1440)
+            e_depth = F.relu(self.depth_embed(f_depth.float()))  # (N, 7200) -> (N, 1440)
+            w = self.gates(self.gate(torch.cat([e_rgb, e_depth], dim=1)))  # (N, 2880) -> (N, 64) -> (N, 2)
+            gated = w[:, 0:1] * e_rgb + w[:, 1:2] * e_depth  # (N, 1440)
+            omega = self.head(gated).squeeze(1)  # (N, 1440) -> 720 -> 32 -> (N,)
+            return omega, w  # w[:, 0] = w_rgb, w[:, 1] = w_depth
 
 
 # ----------------------------------------------------------------------------------------------
