@@ -8,6 +8,7 @@ the same :func:`data_dir_option`.
 
 from __future__ import annotations
 
+import importlib
 import json
 import logging
 import threading
@@ -115,9 +116,47 @@ def format_detail(row: db.SessionRow, paths: DataDir) -> str:
     return "\n".join(lines)
 
 
-@click.group()
+# Other areas' commands for this group: "module:attribute" naming a list of click commands.
+# Imported on first use (they import this module for its helpers).
+EXTENSIONS: list[str] = ["server.cli_sessions_curate:COMMANDS"]
+
+
+class SessionsGroup(click.Group):
+    """The ``sessions`` group: its own commands plus those listed in :data:`EXTENSIONS`."""
+
+    _extended = False
+
+    def _extend(self) -> None:
+        if self._extended:
+            return
+        self._extended = True
+        for target in EXTENSIONS:
+            module_name, attr = target.split(":", 1)
+            try:
+                module = importlib.import_module(module_name)
+            except ModuleNotFoundError as exc:
+                if exc.name == module_name:
+                    continue  # that area is not installed (or not written yet)
+                raise
+            for cmd in getattr(module, attr):
+                if cmd.name not in self.commands:
+                    self.add_command(cmd)
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        self._extend()
+        return super().list_commands(ctx)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        cmd = super().get_command(ctx, cmd_name)
+        if cmd is None:
+            self._extend()
+            cmd = super().get_command(ctx, cmd_name)
+        return cmd
+
+
+@click.group(cls=SessionsGroup)
 def sessions() -> None:
-    """Recorded sessions: record one unattended, list them, show one."""
+    """Recorded sessions: record unattended, list, show, and curate them."""
 
 
 @sessions.command("list")

@@ -116,3 +116,13 @@ def test_record_command_with_the_expert(data_dir: Path) -> None:
     facts = scan(data_dir / row.path)
     assert facts.frames == row.frames >= 18 and facts.last_seq - facts.first_seq + 1 == row.frames + row.lost_gap
     catalog.close()
+
+
+def test_the_group_includes_the_curation_commands(data_dir: Path) -> None:
+    pytest.importorskip("server.cli_sessions_curate")
+    res = CliRunner().invoke(main, ["sessions", "--help"])
+    assert res.exit_code == 0
+    listed = {ln.split()[0] for ln in res.output.split("Commands:")[1].splitlines() if ln.strip()}
+    assert {"record", "list", "show", "export", "delete", "edit"} <= listed
+    res = CliRunner().invoke(main, ["sessions", "delete", "--data-dir", str(data_dir), "zzz"])
+    assert res.exit_code != 0 and "no session" in res.output
