@@ -147,9 +147,11 @@ class Agent:
         self.drive.stop()
         self._session = self.zenoh_settings.open()
         s = self._session
-        self._frames_pub = s.declare_publisher(
-            self.keys.frames, priority=zenoh.Priority.DATA, congestion_control=zenoh.CongestionControl.DROP
-        )
+        # In real time a late frame is worth less than the next one, so the link may drop it
+        # (the recorder counts the gap). Faster than real time nothing is waiting on the wall
+        # clock, so unattended collection blocks instead of losing frames.
+        frames_cc = zenoh.CongestionControl.DROP if self.config.realtime else zenoh.CongestionControl.BLOCK
+        self._frames_pub = s.declare_publisher(self.keys.frames, priority=zenoh.Priority.DATA, congestion_control=frames_cc)
         self._state_pub = s.declare_publisher(
             self.keys.state, priority=zenoh.Priority.DATA_HIGH, congestion_control=zenoh.CongestionControl.DROP
         )
