@@ -34,6 +34,9 @@ TAKEOVER_S = 3.0
 MAX_TURN_S = 10.0
 TURN_RATE = 0.3
 CLEAR_AHEAD_M = 0.8
+CLEARANCE_M = 0.17
+"""Disc radius for the free-space checks: just under the chassis radius (0.177 m), so a robot
+touching an obstacle still sees the free directions away from it."""
 
 
 @dataclass
@@ -131,7 +134,7 @@ class SafetyOperator:
             self._turn = self._open_side(x, y, yaw)
             self.result.interventions.append({"t": round(t, 3), "x": x, "y": y, "cause": "collision" if new_hit else "stuck"})
         if self._phase == "turn":
-            ahead = self.world.layout.ray_free_length(x, y, yaw, 0.2, CLEAR_AHEAD_M + 0.1)
+            ahead = self.world.layout.ray_free_length(x, y, yaw, CLEARANCE_M, CLEAR_AHEAD_M + 0.1)
             if ahead >= CLEAR_AHEAD_M or t >= self._phase_until:
                 self._phase, self._phase_until = "drive", t + self.takeover_s
         if self._phase == "drive" and t >= self._phase_until:
@@ -151,8 +154,8 @@ class SafetyOperator:
     def _open_side(self, x: float, y: float, yaw: float) -> float:
         """Turn towards the side with more free space (left is positive angular)."""
         lay = self.world.layout
-        left = max(lay.ray_free_length(x, y, yaw + a, 0.2, 3.0) for a in (0.6, 1.2, 1.8))
-        right = max(lay.ray_free_length(x, y, yaw - a, 0.2, 3.0) for a in (0.6, 1.2, 1.8))
+        left = max(lay.ray_free_length(x, y, yaw + a, CLEARANCE_M, 3.0) for a in (0.6, 1.2, 1.8))
+        right = max(lay.ray_free_length(x, y, yaw - a, CLEARANCE_M, 3.0) for a in (0.6, 1.2, 1.8))
         return TURN_RATE if left >= right else -TURN_RATE
 
     def _log(self, t: float, x: float, y: float, yaw: float, angular: float, driver: str, status: Any, stuck: bool) -> None:
