@@ -35,7 +35,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Awaitable, Callable
-from urllib.parse import parse_qs, urlsplit
+from urllib.parse import urlsplit
 
 ROLES = ("viewer", "operator")
 COOKIE = "steerlab_session"
@@ -44,6 +44,7 @@ LINK_TTL_S = 3600
 SCRYPT = {"n": 2**14, "r": 8, "p": 1, "dklen": 32}
 MAX_FAILURES_PER_MIN = 20
 PRINCIPAL_KEY = "steerlab.principal"
+MAX_BODY = 1024 * 1024  # no request body is near this: files are imported by path, not uploaded
 
 PUBLIC_API = {"/api/health", "/api/auth/login", "/api/auth/me", "/login"}
 PROTECTED_PAGES = {"/docs", "/redoc", "/openapi.json", "/docs/oauth2-redirect"}
@@ -296,6 +297,12 @@ class AuthMiddleware:
         if kind == "websocket" and not origin_ok(headers):
             await _deny_ws(send, 1008)  # another site's page
             return
+        if kind == "http":
+            length = headers.get("content-length")
+            if length is not None and (not length.isdigit() or int(length) > MAX_BODY):
+                await _deny(kind, send, 413, f"request body over {MAX_BODY} bytes")
+                return
+            receive = _limited(receive, MAX_BODY)
         if not self.enabled:
             scope[PRINCIPAL_KEY] = Principal("operator", "open", "open")
             await self.app(scope, receive, send)
@@ -324,6 +331,22 @@ class AuthMiddleware:
         await self.app(scope, receive, send)
 
 
+def _limited(receive: Any, limit: int) -> Any:
+    """``receive`` that ends a (chunked) body running past ``limit`` as a client disconnect."""
+    seen = 0
+
+    async def inner() -> Any:
+        nonlocal seen
+        msg = await receive()
+        if msg.get("type") == "http.request":
+            seen += len(msg.get("body", b""))
+            if seen > limit:
+                return {"type": "http.disconnect"}
+        return msg
+
+    return inner
+
+
 async def _deny_ws(send: Any, code: int) -> None:
     # Closing before accept makes the server answer the handshake with HTTP 403.
     await send({"type": "websocket.close", "code": code})
@@ -338,6 +361,7 @@ async def _deny(kind: str, send: Any, status: int, detail: str) -> None:
     if status == 401:
         headers.append((b"www-authenticate", b'Bearer realm="steerlab"'))
     await send({"type": "http.response.start", "status": status, "headers": headers})
+    # The request body (if any) is left unread; uvicorn discards it with the connection.
     await send({"type": "http.response.body", "body": body})
 
 
@@ -349,8 +373,3 @@ def principal_from(conn: Any) -> Principal:
 
 def login_url(base_url: str, code: str) -> str:
     return f"{base_url}/login?token={code}"
-
-
-def query_param(scope: Scope, name: str) -> str | None:
-    vals = parse_qs(scope.get("query_string", b"").decode("latin-1")).get(name)
-    return vals[0] if vals else None
