@@ -58,26 +58,6 @@ def time_predictor(predictor: Any, runs: int) -> dict[str, float]:
     return {"median_ms": round(statistics.median(ts), 2), "p90_ms": round(ts[int(0.9 * (len(ts) - 1))], 2)}
 
 
-class WallClockCamera:
-    """The sim camera with capture_ns on the wall clock at the end of rendering, as a real
-    camera backend reports it; the sim's own clock lags wall time when the loop drops a tick."""
-
-    def __init__(self, inner: Any) -> None:
-        self.inner = inner
-        self.intrinsics = inner.intrinsics
-
-    def start(self) -> None:
-        self.inner.start()
-
-    def capture(self) -> Any:
-        from dataclasses import replace
-
-        return replace(self.inner.capture(), capture_ns=time.time_ns())
-
-    def close(self) -> None:
-        self.inner.close()
-
-
 def loop(source: Any, seconds: float) -> dict[str, Any]:
     """The real agent + sim at 30 Hz real time, autopilot heartbeat at 20 Hz over loopback Zenoh."""
     from robot_agent.agent import Agent, AgentConfig
@@ -92,7 +72,6 @@ def loop(source: Any, seconds: float) -> dict[str, Any]:
     sub = server.declare_subscriber(keys.state, lambda s: states.append(State.decode(s.payload.to_bytes())))
     pub = server.declare_publisher(keys.cmd)
     cam, drive, world = build_sim("office", seed=1000, camera_hz=30.0)
-    cam = WallClockCamera(cam)
     agent = Agent(AgentConfig(robot_id="bench", rate_hz=30, realtime=True), camera=cam, drive=drive,
                   zenoh=connector(ep), world=world, autopilot=source)
     stop = threading.Event()

@@ -65,3 +65,15 @@ def test_straight_model_and_expert_on_two_episodes(tmp_path: Path) -> None:
     events = [json.loads(x) for x in (tmp_path / "cl" / "progress.jsonl").read_text().splitlines()]
     assert [ev["type"] for ev in events] == ["start"] + ["episode"] * 4 + ["end"]
     assert not math.isnan(a["speedup"])
+
+
+def test_an_episode_is_reproducible(tmp_path: Path) -> None:
+    from robot_agent.autopilot import load_model
+    from server.closedloop.episodes import run_episode
+    from server.closedloop.fixtures import make_run
+
+    make_run(tmp_path / "r", "netconemb", "tiny", seed=2)  # random weights: steering depends on the images
+    predictor = load_model(tmp_path / "r" / "export")
+    a, b = (run_episode("office", 1003, 2.0, predictor=predictor, rate_hz=10) for _ in range(2))
+    assert len(a.ticks) == len(b.ticks) > 15
+    assert [(t.x, t.y, t.yaw, t.angular) for t in a.ticks] == [(t.x, t.y, t.yaw, t.angular) for t in b.ticks]
