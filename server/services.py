@@ -40,6 +40,9 @@ class Services:
     recovered: list[str] = field(default_factory=list)
     started_at: float = field(default_factory=time.time)
     live_viewers: dict[str, int] = field(default_factory=dict)
+    watch: Any = None
+    # robot id -> the last recording the server ended by itself (robot lost, disk full...)
+    recording_ended: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 def _make_recorder(paths: DataDir, catalog: Catalog, settings: Settings) -> Any:
@@ -92,12 +95,16 @@ async def open_services(settings: Settings) -> Services:
     control.start()
     services = Services(settings, paths, catalog, recorder, bridge, topology, control, DepthCache(), recovered=recovered)
     services.jobs = _make_jobs(services)
+    services.watch = asyncio.create_task(_watch(services), name="robot-watch")
     log.info("server up: data in %s, zenoh %s", paths.root, settings.zenoh.listen or settings.zenoh.connect)
     return services
 
 
 async def close_services(services: Services) -> None:
     """Stop robots, close recordings and jobs, then close Zenoh and the catalog."""
+    if services.watch is not None:
+        services.watch.cancel()
+        await asyncio.gather(services.watch, return_exceptions=True)
     try:
         await services.control.close()
     finally:
@@ -113,3 +120,68 @@ async def close_services(services: Services) -> None:
             # Zenoh's close blocks while it flushes; keep it off the loop.
             await asyncio.to_thread(services.bridge.close)
             services.catalog.close()
+
+
+WATCH_PERIOD_S = 0.1
+
+
+async def _watch(services: Services) -> None:
+    """Notice robots that vanish and recordings that fail, and act (on the event loop).
+
+    A robot is *lost* when its liveliness token is gone (its process died or its Zenoh session
+    closed) or no State came for ``robot_lost_s`` (a cut network: Zenoh's lease takes seconds
+    to notice). Then the server stops driving it, so that it does not drive off again by
+    itself when the link comes back, and its recording gets a ``robot_lost`` event; when
+    States flow again, a ``robot_back`` event with the time lost (the frames lost show up as
+    the usual ``gap``). A recording whose robot stays lost for ``recording_lost_timeout_s``, or
+    whose writer failed (disk full), is stopped: the file is finished or recovered, and
+    ``services.recording_ended`` keeps why for the UI and the API.
+    """
+    lost_since: dict[str, float] = {}
+    while True:
+        await asyncio.sleep(WATCH_PERIOD_S)
+        try:
+            await _watch_tick(services, lost_since, time.time())
+        except Exception:  # noqa: BLE001 - the watch must keep watching
+            log.exception("robot watch tick failed")
+
+
+async def _watch_tick(services: Services, lost_since: dict[str, float], now: float) -> None:
+    s, rec = services.settings, services.recorder
+    for robot in services.bridge.list_robots():
+        rid = robot.robot_id
+        stale = robot.state_received is None or now - robot.state_received > s.robot_lost_s
+        lost = not robot.alive or stale
+        if lost and rid not in lost_since:
+            lost_since[rid] = now
+            reason = "liveliness" if not robot.alive else "state_timeout"
+            log.warning("robot %s lost (%s)", rid, reason)
+            ch = services.control.channels.get(rid)
+            if ch is not None and ch.going:
+                services.control.estop(rid, reason="robot_lost")
+            if rec is not None:
+                _, fs, _ = robot.latest.get()
+                rec.mark(rid, {"type": "robot_lost", "reason": reason, "last_seq": None if fs is None else fs.seq})
+        elif not lost and rid in lost_since:
+            gone = now - lost_since.pop(rid)
+            log.warning("robot %s back after %.1f s", rid, gone)
+            if rec is not None:
+                rec.mark(rid, {"type": "robot_back", "lost_s": round(gone, 3)})
+        if rec is None:
+            continue
+        status = rec.status(rid)
+        if status is None:
+            continue
+        why = None
+        if status.get("error"):
+            why = f"recording failed: {status['error']}"
+        elif rid in lost_since and now - lost_since[rid] > s.recording_lost_timeout_s:
+            why = f"robot lost for more than {s.recording_lost_timeout_s:g} s"
+        if why is not None:
+            log.error("stopping the recording of %s: %s", rid, why)
+            rec.mark(rid, {"type": "ended", "reason": why})
+            try:
+                row = await asyncio.to_thread(rec.stop, rid)
+            except Exception as exc:  # noqa: BLE001 - e.g. a stuck writer; recovered at next start
+                row = {"session_id": status["session_id"], "error": str(exc)}
+            services.recording_ended[rid] = {"reason": why, "at": now, "session": row}

@@ -204,6 +204,18 @@ class RecordingManager:
         if session is not None:
             session.offer("state", st)
 
+    def mark(self, robot_id: str, event: dict[str, Any]) -> bool:
+        """Add an event (``robot_lost``, ``robot_back``...) to the robot's session, stamped now;
+        False when it is not recording."""
+        session = self._active.get(robot_id)
+        if session is None:
+            return False
+        import time
+
+        with session.lock:
+            session.counters.events.append((dict(event), time.time_ns()))
+        return True
+
     # -- queries ------------------------------------------------------------------------------
 
     def status(self, robot_id: str) -> dict[str, Any] | None:
