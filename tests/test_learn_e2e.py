@@ -211,11 +211,13 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str]) -> None:
             assert page.locator(".plots img").count() >= 4
             page.goto(f"http://127.0.0.1:{port}/harness.html?page=runs")
             page.wait_for_selector(f"text={cli_runs[0]}", timeout=20000)
-            for box in page.locator("table input[type=checkbox]").all():
+            boxes = page.locator("table input[type=checkbox]").all()
+            assert len(boxes) >= 2  # every run in the data dir is listed, all of them evaluated
+            for box in boxes:
                 box.check()
             page.click("text=Compare selected")
             page.wait_for_selector("text=Ablation (Table 3)", timeout=20000)
-            assert page.locator("text=Depth images").count() == 2
+            assert page.locator("text=Depth images").count() == len(boxes)
             browser.close()
     finally:
         server.should_exit = True

@@ -61,6 +61,10 @@ def test_stop_after_two_steps_then_resume_equals_uninterrupted(dataset: Path, tm
     b, _ = load_checkpoint(tmp_path / "resumed" / "last.pt")
     for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
         assert torch.equal(va, vb), k
+    # the interrupted epoch reports the same train loss as the uninterrupted one
+    straight_epochs = [e for e in events(tmp_path / "straight") if e["type"] == "epoch"]
+    resumed_epochs = [e for e in events(tmp_path / "resumed") if e["type"] == "epoch"]
+    assert [e["train_loss"] for e in resumed_epochs] == pytest.approx([e["train_loss"] for e in straight_epochs], abs=1e-7)
     ev = events(tmp_path / "resumed")
     assert [e["resumed_at"] for e in ev if e["type"] == "start"] == [0, 2]
     epochs = [e for e in ev if e["type"] == "epoch"]

@@ -192,7 +192,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
     while state["epoch"] < cfg.epochs and not stopping:
         epoch = state["epoch"]
         batches = D.epoch_batches(ds.splits["train"], per_rank, cfg.seed, epoch, True, rank, world)
-        loss_sum, n_seen, data_s, comp_s = 0.0, 0, 0.0, 0.0
+        # a run resumed mid-epoch carries the epoch's partial loss sum over
+        loss_sum, n_seen = state.get("epoch_loss_sum", 0.0), state.get("epoch_n", 0)
+        data_s, comp_s = 0.0, 0.0
         t0 = time.perf_counter()
         for batch in D.iterate(ds, batches[state["step_in_epoch"]:], cfg.num_workers):
             t1 = time.perf_counter()
@@ -213,6 +215,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
             n_seen += len(y)
             state["step_in_epoch"] += 1
             state["global_step"] += 1
+            state["epoch_loss_sum"], state["epoch_n"] = loss_sum, n_seen
             if is_main and state["global_step"] % max(cfg.log_every, 1) == 0:
                 remaining = total_steps - (epoch * steps_per_epoch + state["step_in_epoch"])
                 log.emit({"type": "step", "epoch": epoch, "step": state["global_step"], "loss": lv,
@@ -245,7 +248,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         rec = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss, "gates": gates, "best": improved,
                "data_s": data_s, "compute_s": comp_s, "data_fraction": data_s / max(data_s + comp_s, 1e-9)}
         state["history"].append(rec)
-        state["epoch"], state["step_in_epoch"] = epoch + 1, 0
+        state["epoch"], state["step_in_epoch"], state["epoch_loss_sum"], state["epoch_n"] = epoch + 1, 0, 0.0, 0
         if is_main and improved:
             _atomic_save(model_checkpoint(model, cfg, ds, {"epoch": epoch, "val_loss": val_loss}), run_dir / "best.pt")
         save_last()
