@@ -108,19 +108,23 @@ def bench_streaming(rate: float, seconds: float) -> dict:
         while time.time() < t_end and not seqs:
             time.sleep(0.01)
         lat.clear(), seqs.clear()
+        sent0, dropped0 = agent.counters.frames_sent, agent.counters.frames_dropped
         cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
         time.sleep(seconds)
+        sent1, dropped1 = agent.counters.frames_sent, agent.counters.frames_dropped
         cpu1, wall1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-        got = list(seqs)
-        span = (got[-1] - got[0] + 1) if got else 0
+        time.sleep(0.5)  # let frames in flight arrive before counting
+        lo, hi = sent0 + dropped0 + 1, sent1 + dropped1  # frame seq = sent + dropped + 1
+        got = [q for q in seqs if lo <= q <= hi]
         cpu = (cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime) / (wall1 - wall0)
         return {
             "rate_hz": rate,
             "seconds": seconds,
-            "fps_received": round(len(got) / (wall1 - wall0), 2),
+            "fps_received": round(len(got) / (wall1 - wall0), 2),  # frames of the window, arrived
             "frames_received": len(got),
-            "frames_lost_in_transit": span - len(set(got)),
-            "frames_dropped_by_agent": agent.counters.frames_dropped,
+            "frames_sent": sent1 - sent0,
+            "frames_lost_in_transit": max(0, (sent1 - sent0) - len(set(got))),
+            "frames_dropped_by_agent": dropped1 - dropped0,
             "latency_p50_ms": pct(lat, 50),
             "latency_p99_ms": pct(lat, 99),
             "process_cpu_percent": round(100 * cpu, 1),

@@ -128,6 +128,11 @@ class Agent:
         self._wall0_ns = 0
         self.started = threading.Event()
 
+    @property
+    def session(self) -> Any:
+        """The agent's open Zenoh session (after :meth:`start`), for services on the robot."""
+        return self._session
+
     # -- clock -------------------------------------------------------------------------------
 
     def now_ns(self) -> int:
@@ -169,6 +174,7 @@ class Agent:
     def stop(self) -> None:
         """Stop the robot, end the loop, and close every device and the Zenoh session."""
         self._stop.set()
+        self.set_autopilot(None)
         for t in (self._thread, getattr(self, "_watchdog_thread", None)):
             if t is not None and t is not threading.current_thread():
                 t.join(timeout=10)
@@ -195,15 +201,10 @@ class Agent:
             self.camera.close()  # the loop thread closes it; this covers a loop that never ran
         self.drive.close()
 
-    def run_forever(self, stop_event: threading.Event) -> None:
-        """Start, block until ``stop_event`` is set (e.g. by a signal handler), then stop."""
-        self.start()
-        try:
-            while not stop_event.wait(0.5):
-                if self._thread is not None and not self._thread.is_alive():
-                    raise RuntimeError("agent loop died; see the log")
-        finally:
-            self.stop()
+    @property
+    def running(self) -> bool:
+        """True while the loop thread is alive."""
+        return self._thread is not None and self._thread.is_alive()
 
     # -- commands ----------------------------------------------------------------------------
 
@@ -348,9 +349,10 @@ class Agent:
         now = self.now_ns()
         if self.autopilot is not None:
             proposal = self.autopilot.propose(frame, now)
-            if proposal is not None:
-                with self._lock:
-                    self._autopilot_angular = proposal[1]
+            with self._lock:
+                # None means the model has no fresh output (still loading, or hung): then
+                # autopilot mode stops with "no_model" rather than steering on a stale angle.
+                self._autopilot_angular = None if proposal is None else proposal[1]
         if self.source is not None and not self._operator_live(now):
             proposal = self.source.propose(frame, now)
             if proposal is not None:

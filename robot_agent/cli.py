@@ -55,6 +55,11 @@ def zenoh_from_cli(connect: tuple[str, ...], listen: tuple[str, ...], config: Pa
 @click.option("--reaction-delay", default=0.25, show_default=True, type=float, help="Expert reaction delay (s).")
 @click.option("--expert-noise", default=0.1, show_default=True, type=float, help="Expert steering noise (0..1).")
 @click.option("--speed", default=1.0, show_default=True, type=float, help="Sim pacing: multiple of real time; 0 = as fast as possible.")
+@click.option("--model", type=click.Path(exists=True, path_type=Path), help="Exported model (file or a run's export/ folder) for autopilot mode.")
+@click.option("--model-store", type=click.Path(file_okay=False, path_type=Path), help="Folder of pushed models; enables deploy from the server.")
+@click.option("--model-backend", type=click.Choice(["auto", "onnx", "torchscript"]), default="auto", show_default=True)
+@click.option("--autopilot-threads", type=click.IntRange(1, 64), default=None, help="Inference threads (1 suits a 2-core robot).")
+@click.option("--autopilot-quantize/--autopilot-clamp", default=True, show_default=True, help="Quantize model output to the steering levels, or only clamp it.")
 @click.option("--connect", multiple=True, help="Zenoh endpoint to connect to (default tcp/127.0.0.1:7447).")
 @click.option("--listen", multiple=True, help="Zenoh endpoint to listen on.")
 @click.option("--zenoh-config", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="A Zenoh JSON5 config file.")
@@ -98,6 +103,7 @@ def agent(**o: Any) -> None:
         realtime=o["speed"] == 1.0,
         speed=o["speed"],
         autodrive=o["autodrive"],
+        autopilot_quantize=o["autopilot_quantize"],
     )
     try:
         config.validate()
@@ -109,5 +115,20 @@ def agent(**o: Any) -> None:
         signal.signal(sig, lambda *_: stop.set())
     click.echo(f"steerlab agent {config.robot_id}: {'sim ' + o['world'] if o['sim'] else o['camera_type']} "
                f"at {config.rate_hz:g} Hz; zenoh connect={zs.connect} listen={zs.listen}")
-    Agent(config, camera, drive, zs, world=world, source=source).run_forever(stop)
+    robot = Agent(config, camera, drive, zs, world=world, source=source)
+    robot.start()
+    deploy = None
+    try:
+        if o["model"] is not None or o["model_store"] is not None:
+            from robot_agent.onboard import attach_autopilot
+
+            deploy = attach_autopilot(robot, model=o["model"], store_dir=o["model_store"],
+                                      backend=o["model_backend"], threads=o["autopilot_threads"])
+        while not stop.wait(0.5):
+            if not robot.running:
+                raise click.ClickException("agent loop died; see the log")
+    finally:
+        if deploy is not None:
+            deploy.close()
+        robot.stop()
     click.echo("agent stopped")

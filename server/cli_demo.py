@@ -41,6 +41,17 @@ def start_sim_agent(endpoint: str, robot_id: str, world: str, seed: int, autodri
     return agent
 
 
+def attach_demo_autopilot(agent: Any, data_dir: Path) -> Any:
+    """Let the demo robot take models pushed from the UI, if a model runtime is installed."""
+    try:
+        from robot_agent.onboard import attach_autopilot
+
+        return attach_autopilot(agent, store_dir=data_dir / "robot-models")
+    except ImportError as exc:
+        log.warning("deploy disabled: %s (install steerlab[autopilot])", exc)
+        return None
+
+
 @click.command()
 @click.option("--world", default="office", show_default=True, help="Sim world preset (empty_room, office, corridor, ...).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Sim world seed.")
@@ -70,7 +81,7 @@ def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: 
     if no_auth:
         click.secho(NO_AUTH_WARNING, fg="red", bold=True, err=True)
     server = BackgroundServer(settings, log_level="warning")
-    agent = None
+    agent = deploy = None
     try:
         server.start()
         if not stop.is_set():
@@ -78,12 +89,15 @@ def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: 
             click.echo(f"steerlab demo: robot {robot_id!r} in the {world!r} world (seed {seed})")
             click.echo(f"  open {server.url}/#/drive?robot={robot_id}   (data in {data_dir}; Ctrl-C stops)")
             announce_login(server.app, server.url, click.echo)
+            deploy = attach_demo_autopilot(agent, data_dir)
         while not stop.wait(0.5):
-            if agent is not None and agent._thread is not None and not agent._thread.is_alive():
+            if agent is not None and not agent.running:
                 raise click.ClickException("the simulated agent died; see the log")
     finally:
         click.echo("stopping: robot, recordings, Zenoh…")
         server.stop()
+        if deploy is not None:
+            deploy.close()
         if agent is not None:
             agent.stop()
         for sig, handler in previous.items():

@@ -38,10 +38,16 @@ MAX_PENDING = 64
 Send = Callable[[dict[str, Any]], None]  # non-blocking: the socket's writer task drains it
 
 
-def level_to_twist(level: int, going: bool) -> tuple[float, float, Mode]:
-    """The (linear, angular, mode) of a steering level; stopped means STOP and zeros."""
+def level_to_twist(level: int, going: bool, autopilot: bool = False) -> tuple[float, float, Mode]:
+    """The (linear, angular, mode) of a steering level; stopped means STOP and zeros.
+
+    In autopilot the agent steers from its model; the command is then only the heartbeat
+    that keeps it allowed to drive, so its angular velocity is 0.
+    """
     if not going:
         return 0.0, 0.0, Mode.STOP
+    if autopilot:
+        return LINEAR_SPEED, 0.0, Mode.AUTOPILOT
     return LINEAR_SPEED, round(level * ANGULAR_STEP, 6), Mode.TELEOP
 
 
@@ -69,6 +75,7 @@ class Channel:
     holder: Client | None = None
     level: int = 0
     going: bool = False
+    autopilot: bool = False
     stop_reason: str | None = "idle"
     last_sent: Command | None = None
     released_at: float | None = None
@@ -77,12 +84,13 @@ class Channel:
     holder_cid: int = 0  # the operator's last intent applied here: lets its UI drop stale echoes
 
     def snapshot(self) -> dict[str, Any]:
-        lin, ang, mode = level_to_twist(self.level, self.going)
+        lin, ang, mode = level_to_twist(self.level, self.going, self.autopilot)
         return {
             "type": "control",
             "robot_id": self.robot_id,
             "level": self.level,
             "going": self.going,
+            "autopilot": self.autopilot,
             "linear": lin,
             "angular": ang,
             "mode": mode.name.lower(),
@@ -207,7 +215,7 @@ class ControlHub:
     def estop(self, robot_id: str, reason: str = "estop") -> dict[str, Any]:
         """Stop the robot now, whoever holds the lease (REST and socket e-stop)."""
         ch = self.channel(robot_id)
-        ch.going, ch.stop_reason = False, reason
+        ch.going, ch.autopilot, ch.stop_reason = False, False, reason
         self._send(ch)
         if ch.holder is None:
             ch.released_at = time.monotonic()  # keep repeating STOP for a moment
@@ -216,7 +224,15 @@ class ControlHub:
 
     def _apply_intent(self, ch: Channel, msg: dict[str, Any]) -> bool:
         intent = msg.get("intent")
-        if intent == "left":
+        if intent == "autopilot":
+            ch.autopilot, ch.going, ch.stop_reason = True, True, None
+            return True
+        if intent not in ("left", "right", "straight", "level", "go", "stop", "teleop"):
+            return False
+        ch.autopilot = False  # any steering intent is a take-over
+        if intent == "teleop":
+            pass
+        elif intent == "left":
             ch.level = clamp_level(ch.level + 1)
         elif intent == "right":
             ch.level = clamp_level(ch.level - 1)
@@ -239,12 +255,12 @@ class ControlHub:
 
     def _stop(self, ch: Channel, reason: str) -> None:
         was = ch.going
-        ch.going, ch.stop_reason = False, reason
+        ch.going, ch.autopilot, ch.stop_reason = False, False, reason
         if was or ch.last_sent is None or ch.last_sent.mode != Mode.STOP:
             self._send(ch)
 
     def _send(self, ch: Channel) -> Command:
-        lin, ang, mode = level_to_twist(ch.level, ch.going)
+        lin, ang, mode = level_to_twist(ch.level, ch.going, ch.autopilot)
         sender = self.sender if ch.holder is None else f"{self.sender}/{ch.holder.name}"
         sender = sender.encode("utf-8")[:64].decode("utf-8", "ignore")  # the wire allows 64 bytes
         cmd = Command(next(self._seq), time.time_ns(), lin, ang, mode, sender)

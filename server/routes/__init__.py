@@ -17,6 +17,7 @@ ROUTER_MODULES: list[str] = [
     "health", "auth", "robots", "control", "live", "recording", "system",  # server engineer, hardening
     "sessions", "datasets",  # curate engineer
     "runs", "jobs",  # learn engineer
+    "deploy",  # deploy engineer
 ]
 
 

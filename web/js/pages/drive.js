@@ -6,6 +6,7 @@ import { ControlSocket, LEVELS, ANGULAR_STEP } from '../control.js';
 import { LiveView } from '../live.js';
 import { bindKeyboard, bindGamepad } from '../input.js';
 import { el, bytes, duration, ms } from '../format.js';
+import { mountAutopilot } from '../autopilot_widget.js';
 
 const OPERATOR_KEY = 'steerlab.operator';
 
@@ -78,6 +79,7 @@ export async function mount(root, ctx) {
       field('st-conn', 'robot'), field('st-motion', 'motion'), field('st-watchdog', 'watchdog'),
       field('st-fps', 'fps'), field('st-age', 'frame age'), field('st-rtt', 'command RTT'),
       field('st-applied', 'applied'), field('st-pose', 'pose'), field('st-collisions', 'collisions')),
+    el('div', { id: 'autopilot-slot' }),
     el('div', { class: 'recbar' }, recBtn,
       field('rec-elapsed', 'elapsed'), field('rec-frames', 'frames'), field('rec-size', 'size'), field('rec-lost', 'dropped')),
     sessionsList,
@@ -115,7 +117,7 @@ export async function mount(root, ctx) {
     else if (intent === 'right') ui.level = Math.max(-3, ui.level - 1);
     else if (intent === 'straight') ui.level = 0;
     else if (intent === 'level') ui.level = extra.level;
-    else if (intent === 'go') ui.going = true;
+    else if (intent === 'go' || intent === 'autopilot') ui.going = true;
     else if (intent === 'stop') ui.going = false;
     renderControl();
     ui.unconfirmed = control.intent(intent, extra, t0);
@@ -143,6 +145,7 @@ export async function mount(root, ctx) {
   }
 
   // ---- sockets --------------------------------------------------------------------------
+  const autopilot = mountAutopilot($('autopilot-slot'), { robotId, sendIntent: (i) => act(i) });
   const control = new ControlSocket(robotId, operatorName(), {
     onRole: (m) => {
       if (m.role === 'operator' && ui.role !== 'operator') ui.unconfirmed = 0;
@@ -158,7 +161,7 @@ export async function mount(root, ctx) {
       if (m.stop_reason && m.stop_reason !== 'operator' && m.stop_reason !== 'idle') flash(`stopped: ${m.stop_reason}`);
       renderControl();
     },
-    onState: (st) => { ui.lastState = st; ui.stateAt = performance.now(); renderState(); },
+    onState: (st) => { ui.lastState = st; ui.stateAt = performance.now(); renderState(); autopilot.update(st); },
     onAck: (rtt) => { ui.rtt = rtt; set('st-rtt', ms(rtt)); },
     onError: (msg) => flash(msg),
     onStatus: (open) => {
@@ -236,5 +239,6 @@ export async function mount(root, ctx) {
     unbindPad();
     live.close();
     control.close();
+    autopilot.close();
   };
 }
