@@ -203,3 +203,22 @@ def test_dataset_cli(built: tuple[Library, list[str], D.DatasetRow], tmp_path: P
     r = run("export", row.id, "--format", "numpy", "-o", str(tmp_path / "x"))
     assert r.exit_code == 0 and (tmp_path / "x/frames.csv").exists()
     assert "no dataset" in run("show", "nope").output
+
+
+def test_mode_filter_keeps_only_take_over_frames(tmp_path: Path) -> None:
+    """DAgger: from an autopilot session, keep only the frames an operator drove."""
+    from robot_agent.protocol import Mode
+
+    paths = DataDir(tmp_path / "data").ensure()
+    cat = Catalog(paths.catalog)
+    lib = Library(paths, cat)
+    modes = [Mode.TELEOP if 40 <= i < 70 else Mode.AUTOPILOT for i in range(100)]
+    labels = [0.3 if m == Mode.TELEOP else -0.1 for m in modes]
+    sid = record_session(paths, cat, 100, seed=3, labels=labels, modes=modes)
+    row = build_dataset(lib, BuildConfig(sessions=[sid], split="random", seed=0, modes=["teleop"]))
+    folder = paths.datasets / row.id
+    assert np.load(folder / "labels.npy").tolist() == pytest.approx([0.3] * 30)
+    assert np.load(folder / "frames.npz")["frame_seq"].tolist() == list(range(41, 71))
+    assert row.card["sessions"][0]["seed"] == 3
+    with pytest.raises(BuildError, match="no frames"):
+        build_dataset(lib, BuildConfig(sessions=[sid], split="random", modes=["stop"]))

@@ -34,6 +34,7 @@ import numpy as np
 from server.catalog import datasets as D
 from server.catalog import edits as E
 from server.curate import edits as ed
+from server.curate.frames import MODES
 from server.curate.labels import check_shift, shift_labels
 from server.curate.library import Library
 from server.datasets import card as C
@@ -71,6 +72,8 @@ class BuildConfig:
     # session id -> edits to apply; None: each session's active edits at build time
     edits: dict[str, list[dict[str, Any]]] | None = None
     workers: int = 2
+    # drive modes whose frames to keep (e.g. ["teleop"]: take-overs of autopilot); None keeps all
+    modes: list[str] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -96,6 +99,16 @@ class _Plan:
     edits: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
 
 
+def _mode_mask(idx: Any, modes: list[str] | None) -> np.ndarray:
+    """Frames whose applied label was given in one of ``modes`` (all frames for None)."""
+    if not modes:
+        return np.ones(idx.n, bool)
+    unknown = set(modes) - set(MODES)
+    if unknown:
+        raise BuildError(f"unknown drive modes {sorted(unknown)}; known: {list(MODES)}")
+    return np.isin(idx.mode, [MODES.index(m) for m in modes])
+
+
 def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
     if not cfg.sessions:
         raise BuildError("a dataset needs at least one session")
@@ -119,12 +132,12 @@ def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
         except ed.EditError as exc:
             raise BuildError(f"session {row.id}: {exc}") from None
         sh = shift_labels(idx.capture_ns, eff.labels, shift)
-        use = np.flatnonzero(eff.keep & sh.valid)
+        use = np.flatnonzero(eff.keep & sh.valid & _mode_mask(idx, cfg.modes))
         pinned[row.id] = [{k: v for k, v in e.to_dict().items() if k != "id"} for e in edits]
         ids.append(row.id)
         readers.append(lib.reader(row))
         cards.append({
-            "id": row.id, "robot_id": row.robot_id, "world": row.world, "recording": row.path,
+            "id": row.id, "robot_id": row.robot_id, "world": row.world, "seed": row.seed, "recording": row.path,
             "recording_bytes": lib.recording_path(row).stat().st_size, "recorded_frames": idx.n,
             "effective_frames": eff.kept, "dropped_by_shift": int((eff.keep & ~sh.valid).sum()),
             "frames": len(use), "edits": pinned[row.id],
