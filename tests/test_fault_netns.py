@@ -58,7 +58,14 @@ with BackgroundServer(s) as srv:
     def pings():
         while not stop.wait(0.1):
             ws.send('{"type":"ping"}')
+    def drain():  # read everything: an unread socket stops answering the server's keepalive pings
+        try:
+            for _ in ws:
+                pass
+        except Exception:
+            pass
     threading.Thread(target=pings, daemon=True).start()
+    threading.Thread(target=drain, daemon=True).start()
     ws.send(json.dumps({"type": "intent", "intent": "go", "cid": 1}))
     gate = threading.Event()
     while sv.recorder.status(rid)["frames"] < 30:
