@@ -88,17 +88,19 @@ def exact_loss(path: Path) -> dict[str, int]:
 
     states: list[tuple[int, int, int]] = []
     seqs: list[int] = []
-    last_capture = 0
+    first_capture, last_capture = 2**63, 0
     for channel, _msg, ros in decoded(path, topics=["/steerlab/frame", "/steerlab/state"]):
         if channel.topic == "/steerlab/frame":
             seqs.append(int(ros.frame_seq))
+            first_capture = min(first_capture, int(ros.capture_ns))
             last_capture = max(last_capture, int(ros.capture_ns))
         else:
             st = json.loads(ros.data)
             states.append((int(st["stamp_ns"]), int(st["frames_sent"]), int(st["frames_dropped"])))
-    # States travel at a higher priority than frames and may overtake the last ones before the
-    # recording stops: end at a State at least 0.5 s before the last frame.
-    states = [states[0]] + [s for s in states[1:] if s[0] <= last_capture - 500_000_000] if states else []
+    # States and frames travel separately (other priorities, other Zenoh threads), so near the
+    # start and the stop of a recording one may be in the file without the other: count only
+    # between States at least 0.5 s inside the span of the recorded frames.
+    states = [s for s in states if first_capture + 500_000_000 <= s[0] <= last_capture - 500_000_000]
     if len(states) < 2:
         return {"published_between_states": 0, "recorded_between_states": 0, "lost_in_transport": 0}
     (t1, s1, d1), (_, s2, d2) = states[0], states[-1]

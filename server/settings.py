@@ -80,7 +80,7 @@ class Settings:
     # A robot whose liveliness token is gone, or that sent no State for robot_lost_s, is lost:
     # the server stops driving it (the operator must say go again) and marks its recording;
     # a recording whose robot stays lost for recording_lost_timeout_s is ended.
-    robot_lost_s: float = 1.0
+    robot_lost_s: float = 2.0
     recording_lost_timeout_s: float = 30.0
     token: str | None = field(default_factory=lambda: os.environ.get("STEERLAB_TOKEN") or None, repr=False)
 
