@@ -114,16 +114,16 @@ def bench_infer(arch: str, runs: int, amp: torch.dtype | None, onnx: bool) -> di
         rc, dc, _ = batch(n, True)
         fns = {}
         with torch.inference_mode():
-            fns["baseline"] = timed(lambda: model(r, d))
+            fns["baseline"] = timed(lambda r=r, d=d: model(r, d))
 
-            def optimized() -> None:
+            def optimized(rc: torch.Tensor = rc, dc: torch.Tensor = dc) -> None:
                 with torch.autocast("cpu", dtype=amp or torch.float32, enabled=amp is not None):
                     model_cl(rc, dc)
 
             fns["optimized_torch"] = timed(optimized)
             if sess is not None:
                 feed = {"rgb": r.numpy(), "depth": d.numpy()}
-                fns["onnxruntime"] = timed(lambda: sess.run(None, feed))
+                fns["onnxruntime"] = timed(lambda feed=feed: sess.run(None, feed))
             med = interleaved(fns, runs, warmup=3)
         out[f"batch{n}"] = {f"{k}_ms": 1000 * v for k, v in med.items()}
         best = min(v for k, v in med.items() if k != "baseline")

@@ -37,10 +37,11 @@ def test_torchrun_two_cpu_ranks_match_single_process(tmp_path: Path) -> None:
     assert single["global_step"] == events[-1]["global_step"]  # same number of (global) steps
     a, _ = load_checkpoint(run / "last.pt")
     b, _ = load_checkpoint(tmp_path / "single" / "last.pt")
-    for (name, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
+    for (name, va), vb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
         assert torch.allclose(va, vb, atol=2e-5, rtol=1e-4), name
     ddp_epochs = [e for e in events if e["type"] == "epoch"]
     single_epochs = [json.loads(line) for line in (tmp_path / "single" / "progress.jsonl").read_text().splitlines() if '"epoch"' in line]
     single_epochs = [e for e in single_epochs if e["type"] == "epoch"]
-    for x, y in zip(ddp_epochs, single_epochs):
+    assert len(ddp_epochs) == 2
+    for x, y in zip(ddp_epochs, single_epochs, strict=True):
         assert abs(x["val_loss"] - y["val_loss"]) < 1e-5 and abs(x["train_loss"] - y["train_loss"]) < 1e-5

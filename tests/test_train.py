@@ -59,7 +59,7 @@ def test_stop_after_two_steps_then_resume_equals_uninterrupted(dataset: Path, tm
 
     a, _ = load_checkpoint(tmp_path / "straight" / "last.pt")
     b, _ = load_checkpoint(tmp_path / "resumed" / "last.pt")
-    for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
+    for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
         assert torch.equal(va, vb), k
     # the interrupted epoch reports the same train loss as the uninterrupted one
     straight_epochs = [e for e in events(tmp_path / "straight") if e["type"] == "epoch"]

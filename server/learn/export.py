@@ -89,8 +89,8 @@ def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, ch
     sess = ort.InferenceSession(str(out_dir / "model.onnx"), providers=["CPUExecutionProvider"])
     onnx_out = sess.run(None, {"rgb": check_rgb.numpy(), "depth": check_depth.numpy()})
     parity = {
-        "torchscript_max_abs_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(ref, ts)),
-        "onnx_max_abs_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(ref, onnx_out)),
+        "torchscript_max_abs_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(ref, ts, strict=True)),
+        "onnx_max_abs_diff": max(float(np.max(np.abs(a - b))) for a, b in zip(ref, onnx_out, strict=True)),
         "frames": check_n,
     }
     parity["ok"] = parity["torchscript_max_abs_diff"] < 1e-4 and parity["onnx_max_abs_diff"] < 1e-4
@@ -156,6 +156,6 @@ def card_markdown(card: dict[str, Any]) -> str:
         if inf:
             lines += ["", f"Inference, batch {inf['batch']}: {inf['median_ms']:.2f} ms median on {inf['name']} ({inf['amp']})."]
     p = card["parity"]
-    lines += ["", f"## Export parity", "", f"Max |difference| vs checkpoint on {p['frames']} frames: TorchScript "
+    lines += ["", "## Export parity", "", f"Max |difference| vs checkpoint on {p['frames']} frames: TorchScript "
               f"{p['torchscript_max_abs_diff']:.2e}, ONNX {p['onnx_max_abs_diff']:.2e}.", ""]
     return "\n".join(lines)
