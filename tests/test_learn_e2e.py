@@ -224,3 +224,26 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str]) -> None:
         thread.join(10)
         catalog.close()
     assert errors == []
+
+
+def test_reads_a_dataset_from_the_real_builder(tmp_path: Path) -> None:
+    """Contract with `steerlab dataset build`: its output opens, normalizes and trains here."""
+    from server.curate.library import Library
+    from server.curate.sample import record_session
+    from server.datasets.build import BuildConfig, build_dataset
+    from server.learn import data as D
+    from server.learn.config import TrainConfig
+    from server.learn.train import train
+
+    paths = DataDir(tmp_path / "data").ensure()
+    catalog = Catalog(paths.catalog)
+    try:
+        session = record_session(paths, catalog, 30, seed=1)
+        row = build_dataset(Library(paths, catalog), BuildConfig(sessions=[session], split="random", seed=0))
+    finally:
+        catalog.close()
+    ds = D.open_dataset(paths.datasets / row.id)
+    assert ds.color.dtype == np.uint8 and ds.color.shape[1:] == (240, 240, 3) and ds.depth.dtype == np.uint16
+    assert ds.hash == row.hash and len(ds.splits["train"]) + len(ds.splits["val"]) + len(ds.splits["test"]) == 30
+    s = train(TrainConfig(dataset=str(ds.path), model="netconemb", preset="tiny", epochs=1, amp="off", max_steps=2), tmp_path / "run")
+    assert s["status"] == "stopped" and s["global_step"] == 2 and s["dataset"]["hash"] == row.hash
