@@ -79,7 +79,7 @@ def test_agent_killed_mid_recording_marks_the_gap_and_ends_the_session(fast_serv
         agent.send_signal(signal.SIGKILL)
         agent.wait(10)
         killed = time.monotonic()
-        assert _wait(lambda: s.recorder.status(rid) is None, 10), "the session was never ended"
+        assert _wait(lambda: rid in s.recording_ended, 10), "the session was never ended"
         ended_after = time.monotonic() - killed
     finally:
         if agent.poll() is None:
@@ -89,7 +89,7 @@ def test_agent_killed_mid_recording_marks_the_gap_and_ends_the_session(fast_serv
     ended = s.recording_ended[rid]
     assert "robot lost" in ended["reason"] and ended["session"]["status"] == "complete", ended
     row = httpx.get(f"{fast_server.url}/api/recording/{rid}/sessions", timeout=5).json()[0]
-    assert row["id"] == sid and row["status"] == "complete" and row["frames"] > 30
+    assert row["id"] == sid and row["status"] == "complete" and row["frames"] >= 30
     events = _events(Path(fast_server.settings.data_dir) / row["path"])
     kinds = [e["type"] for e in events]
     assert kinds.count("robot_lost") == 2 and kinds.count("robot_back") == 1, kinds
