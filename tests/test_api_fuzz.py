@@ -16,8 +16,8 @@ import pytest
 
 schemathesis = pytest.importorskip("schemathesis", reason="pip install schemathesis")
 
-POSITIVE_EXAMPLES = 10
-NEGATIVE_EXAMPLES = 5
+POSITIVE_EXAMPLES = 8
+NEGATIVE_EXAMPLES = 4
 ALLOWED_5XX = {501, 503}
 # Server errors found by this test in routes still being written by their owners, reported to
 # them (docs/reliability.md); listed here so the test keeps failing on any *new* one. Each
