@@ -18,6 +18,8 @@ def robot_summary(s: Any, robot: Any) -> dict[str, Any]:
     out["control"] = None if ch is None else ch.snapshot()
     out["recording"] = _rec_status(s, robot.robot_id)
     out["viewers"] = s.live_viewers.get(robot.robot_id, 0)
+    # The last recording the server ended by itself (robot lost, disk full): why, and its row.
+    out["recording_ended"] = getattr(s, "recording_ended", {}).get(robot.robot_id)
     return out
 
 
