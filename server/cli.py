@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "train": "server.learn.cli:train",
     "eval": "server.learn.cli:eval_",
     "report": "server.learn.cli:report",
+    "export": "server.learn.cli:export",
 }
 
 

@@ -77,3 +77,23 @@ def test_an_episode_is_reproducible(tmp_path: Path) -> None:
     a, b = (run_episode("office", 1003, 2.0, predictor=predictor, rate_hz=10) for _ in range(2))
     assert len(a.ticks) == len(b.ticks) > 15
     assert [(t.x, t.y, t.yaw, t.angular) for t in a.ticks] == [(t.x, t.y, t.yaw, t.angular) for t in b.ticks]
+
+
+def test_eval_cli_closed_loop(tmp_path: Path) -> None:
+    """``steerlab eval RUN --closed-loop`` drives the model and the expert and names the report."""
+    from click.testing import CliRunner
+
+    from server.cli import main
+    from server.closedloop.fixtures import make_run
+
+    make_run(tmp_path / "runs" / "straight", "netgated", "tiny", omega=0.0)
+    res = CliRunner().invoke(main, ["eval", "straight", "--closed-loop", "--episodes", "1", "--seconds", "3",
+                                    "--worlds", "office", "--json", "--data-dir", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.output[res.output.index("{"):])
+    assert set(summary["drivers"]) == {"straight", "expert"}
+    assert Path(summary["report"]).exists()
+    missing = CliRunner().invoke(main, ["eval", "nope", "--closed-loop", "--data-dir", str(tmp_path)])
+    assert missing.exit_code != 0 and "has no export" in missing.output
+    two = CliRunner().invoke(main, ["eval", "a", "b", "--data-dir", str(tmp_path)])
+    assert two.exit_code != 0 and "one RUN" in two.output

@@ -179,14 +179,59 @@ def _wait_for_config(path: Path, timeout: float = 60.0) -> None:
 
 
 @click.command("eval")
-@click.argument("run_id")
+@click.argument("run_ids", nargs=-1, required=True)
 @click.option("--device", default="auto", show_default=True)
 @click.option("--amp", type=click.Choice(["auto", "bf16", "fp16", "off"]), default="auto", show_default=True)
 @click.option("--timing-runs", type=int, default=50, show_default=True, help="timed forward passes (batch 5) after warm-up.")
 @click.option("--json", "as_json", is_flag=True, help="print metrics.json instead of tables.")
+@click.option("--closed-loop", is_flag=True, help="drive the exported models in held-out sim worlds instead (RUN... may be several).")
+@click.option("--episodes", type=click.IntRange(1, 1000), default=5, show_default=True, help="closed loop: episodes per model.")
+@click.option("--seconds", type=click.FloatRange(1, 3600), default=60.0, show_default=True, help="closed loop: sim seconds per episode.")
+@click.option("--worlds", default="", help="closed loop: comma list of sim presets (default: the training worlds).")
 @data_dir_option
-def eval_(run_id: str, device: str, amp: str, timing_runs: int, as_json: bool, data_dir: Path) -> None:
-    """Evaluate a run's best checkpoint on the test split (paper Tables 2 and 3)."""
+def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_runs: int, as_json: bool, closed_loop: bool,
+          episodes: int, seconds: float, worlds: str, data_dir: Path) -> None:
+    """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator."""
+    if closed_loop:
+        _closed_loop(list(run_ids), episodes, seconds, worlds, data_dir, as_json)
+        return
+    if len(run_ids) != 1:
+        raise click.UsageError("offline evaluation takes one RUN; use --closed-loop to compare several")
+    _evaluate(run_ids[0], device, amp, timing_runs, as_json, data_dir)
+
+
+def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str, data_dir: Path, as_json: bool) -> None:
+    from server.closedloop.cli import run_closed_loop
+
+    bar: Any = None
+
+    def progress(ev: dict[str, Any]) -> None:
+        nonlocal bar
+        if ev["type"] == "start":
+            bar = click.progressbar(length=ev["total"], label="episodes", show_pos=True, width=30, file=sys.stderr)
+            bar.__enter__()
+        elif ev["type"] == "episode" and bar is not None:
+            bar.label = f"{ev['driver']} {ev['preset']}#{ev['seed']}"
+            bar.update(1)
+        elif ev["type"] == "end" and bar is not None:
+            bar.__exit__(None, None, None)
+
+    try:
+        summary = run_closed_loop(run_ids, episodes, seconds, data_dir=data_dir,
+                                  worlds=[w for w in worlds.split(",") if w] or None, progress=progress)
+    except FileNotFoundError as exc:
+        raise click.ClickException(str(exc)) from None
+    if as_json:
+        click.echo(json.dumps(summary, indent=2, default=lambda _: None))
+        return
+    for name, d in summary["drivers"].items():
+        agg = d["aggregate"]
+        click.echo(f"{name:<24} " + "  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                                            for k, v in agg.items() if not isinstance(v, (dict, list))))
+    click.echo(f"report: {summary['report']}")
+
+
+def _evaluate(run_id: str, device: str, amp: str, timing_runs: int, as_json: bool, data_dir: Path) -> None:
     from server.catalog import Catalog
     from server.catalog import runs as R
     from server.learn import service
