@@ -85,6 +85,7 @@ def test_agent_killed_mid_recording_marks_the_gap_and_ends_the_session(fast_serv
         if agent.poll() is None:
             agent.kill()
             agent.wait()
+    print(json.dumps({"session_ended_after_kill_s": round(ended_after, 3)}))
     assert 2.0 <= ended_after < 6.0, ended_after
     ended = s.recording_ended[rid]
     assert "robot lost" in ended["reason"] and ended["session"]["status"] == "complete", ended
@@ -167,6 +168,7 @@ def test_server_killed_with_9_stops_the_robot_in_cmd_timeout_and_recovers_the_re
             server.wait(10)
             assert spy.stopped.wait(2), "the robot kept driving after the server died"
         last_cmd_age = (spy.stopped_at - killed)
+        print(json.dumps({"robot_stopped_after_server_kill_s": round(last_cmd_age, 3)}))
         state = agent._state()
         assert state.stop_reason == "cmd_timeout" and state.applied["linear"] == 0.0, state
         assert last_cmd_age <= 0.3 + 0.1, f"stopped {last_cmd_age:.3f} s after the kill (cmd_timeout 0.3 s)"
