@@ -195,7 +195,8 @@ def test_guessing_tokens_is_rate_limited(auth_server: Any) -> None:
         assert c.post("/api/auth/login", json={"token": auth_server.token}).status_code == 429
 
 
-def test_login_page_in_chromium(auth_server: Any, chromium: Any) -> None:
+def test_login_page_in_chromium(auth_server: Any, chromium: Any, start_agent: Any) -> None:
+    start_agent("sim1")
     page = chromium.new_page()
     try:
         page.goto(f"{auth_server.url}/#/drive")
@@ -207,6 +208,8 @@ def test_login_page_in_chromium(auth_server: Any, chromium: Any) -> None:
         page.click("#login-submit")
         page.wait_for_selector('#who[data-role="operator"]', timeout=10000)
         assert page.evaluate("location.hash").startswith("#/drive")
+        # The Drive page's control socket is let in by the session cookie (same origin).
+        page.wait_for_selector('#role[data-state="operator"]', timeout=10000)
         assert page.evaluate("document.cookie") == ""  # HttpOnly: scripts never see the session
     finally:
         page.close()
