@@ -5,8 +5,8 @@
 import { getJSON, postJSON } from '../api.js';
 import { el, bytes } from '../format.js';
 
-const STYLE = `.deploy table{border-collapse:collapse;margin:.5em 0}.deploy td,.deploy th{border:1px solid #ccc;padding:3px 8px}
-.deploy th{background:#f4f4f4;color:#222}.deploy section{margin:1.5em 0}.deploy progress{width:14em}
+const STYLE = `.deploy table{border-collapse:collapse;margin:.5em 0}.deploy td,.deploy th{border-bottom:1px solid var(--line);padding:.3rem .6rem;text-align:left}
+.deploy th{color:var(--muted);font-weight:600}.deploy section{margin:1.5em 0}.deploy progress{width:14em}
 .deploy label{margin-right:1em}.deploy input[type=number]{width:6em}`;
 
 const num = (v, d = 3) => (v === null || v === undefined || Number.isNaN(v) ? '–' : (+v).toPrecision(d));
