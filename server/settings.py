@@ -74,9 +74,9 @@ class Settings:
     operator_timeout_s: float = 0.5
     command_rate_hz: float = 20.0
     recorder_queue: int = 512
-    # Login required (server/auth.py). Off in this default so that tests building
-    # ``Settings(...)`` can call the API directly; ``steerlab serve`` and ``demo`` turn it on.
-    auth: bool = False
+    # Login required (server/auth.py). Off in this default (unless STEERLAB_AUTH=1) so that
+    # tests building ``Settings(...)`` can call the API directly; ``serve`` and ``demo`` turn it on.
+    auth: bool = field(default_factory=lambda: _env("AUTH", "0") == "1")
     # A robot whose liveliness token is gone, or that sent no State for robot_lost_s, is lost:
     # the server stops driving it (the operator must say go again) and marks its recording;
     # a recording whose robot stays lost for recording_lost_timeout_s is ended.
