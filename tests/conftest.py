@@ -41,12 +41,15 @@ def zenoh_endpoint() -> str:
 
 @pytest.fixture
 def server_settings(data_dir: Path, zenoh_endpoint: str) -> Any:
-    """Server settings on a free HTTP port, listening for Zenoh on ``zenoh_endpoint``."""
+    """Server settings on a free HTTP port, listening for Zenoh on ``zenoh_endpoint``.
+
+    Login is off here (the tests call the API directly); tests of access control set
+    ``auth = True`` themselves (tests/test_auth.py)."""
     from robot_agent.zenoh_config import listener
     from server.cli_serve import free_port
     from server.settings import Settings
 
-    return Settings(data_dir=data_dir, host="127.0.0.1", port=free_port(), zenoh=listener(zenoh_endpoint))
+    return Settings(data_dir=data_dir, host="127.0.0.1", port=free_port(), zenoh=listener(zenoh_endpoint), auth=False)
 
 
 @pytest.fixture
