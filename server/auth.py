@@ -108,6 +108,8 @@ class AuthStore:
             raise ValueError(f"role must be one of {ROLES}")
         kid = secrets.token_hex(4)
         token = secret or f"stl_{kid}_{secrets.token_urlsafe(24)}"
+        if secret:  # a token chosen outside (STEERLAB_TOKEN) is found by a short hash of it
+            kid = _digest(secret)[:8]
         salt = secrets.token_bytes(16)
         entry = {"kid": kid, "role": role, "name": name[:64], "salt": salt.hex(), "hash": _scrypt(token, salt),
                  "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
@@ -138,9 +140,11 @@ class AuthStore:
             hit = self._verified.get(key)
             if hit is not None:
                 return hit
+            # At most one scrypt per request: the token names its entry (or hashes to it), so
+            # a stream of made-up tokens costs no CPU.
             parts = token.split("_")
-            candidates = [self._tokens[parts[1]]] if len(parts) >= 3 and parts[1] in self._tokens else \
-                list(self._tokens.values())
+            kid = parts[1] if len(parts) >= 3 and parts[1] in self._tokens else _digest(token)[:8]
+            candidates = [self._tokens[kid]] if kid in self._tokens else []
         for t in candidates:
             if hmac.compare_digest(_scrypt(token, bytes.fromhex(t["salt"])), t["hash"]):
                 p = Principal(t["role"], t["name"], "token")
@@ -316,6 +320,12 @@ class AuthMiddleware:
             return
         principal = principal_of(store, headers)
         if principal is None:
+            client = (scope.get("client") or ("?", 0))[0]
+            if store.too_many_failures(client):
+                await _deny(kind, send, 429, "too many failed sign-ins; wait a minute")
+                return
+            if "authorization" in headers:
+                store.failed(client)  # a wrong token counts like a wrong password
             await _deny(kind, send, 401, "login required")
             return
         method = scope.get("method", "GET")
