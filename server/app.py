@@ -85,9 +85,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 
 def _version() -> str:
-    try:
-        from importlib.metadata import version
+    from robot_agent import software_version
 
-        return version("steerlab")
-    except Exception:  # noqa: BLE001 - running from a checkout without install
-        return "0.0.0+checkout"
+    return software_version()

@@ -17,18 +17,12 @@ from typing import Any
 
 import numpy as np
 
+from robot_agent import software_version
 from server.datasets.split import FRACTIONS, label_distribution
 
 CARD_VERSION = 1
 
 
-def software_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("steerlab")
-    except Exception:  # noqa: BLE001 - not installed (running from a checkout)
-        return "0+unknown"
 
 
 def make_card(ds_id: str, digest: str, cfg: Any, sessions: list[dict[str, Any]], edits: dict[str, Any],

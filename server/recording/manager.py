@@ -15,6 +15,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
+from robot_agent import software_version
 from robot_agent.protocol import Command, Frameset, State, validate_robot_id
 from server.catalog import Catalog
 from server.catalog import sessions as db
@@ -42,13 +43,6 @@ class NotRecording(RecordingError):
     """This robot has no session being recorded."""
 
 
-def software_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("steerlab")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def _iso(dt: datetime) -> str:
