@@ -222,3 +222,15 @@ def test_mode_filter_keeps_only_take_over_frames(tmp_path: Path) -> None:
     assert row.card["sessions"][0]["seed"] == 3
     with pytest.raises(BuildError, match="no frames"):
         build_dataset(lib, BuildConfig(sessions=[sid], split="random", modes=["stop"]))
+
+
+def test_build_from_more_sessions_than_the_library_keeps_open(tmp_path: Path) -> None:
+    """A build must not read through readers that the viewer's reader cache evicts and closes."""
+    paths = DataDir(tmp_path / "data").ensure()
+    cat = Catalog(paths.catalog)
+    lib = Library(paths, cat, open_readers=2)
+    ids = [record_session(paths, cat, 40, seed=s, robot_id=f"r{s}") for s in range(5)]
+    row = build_dataset(lib, BuildConfig(sessions=ids, split="random", seed=0))
+    assert row.frames == 200
+    for sid in ids:  # the viewer keeps working alongside
+        lib.reader(lib.session(sid))

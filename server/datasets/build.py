@@ -34,7 +34,7 @@ import numpy as np
 from server.catalog import datasets as D
 from server.catalog import edits as E
 from server.curate import edits as ed
-from server.curate.frames import MODES
+from server.curate.frames import MODES, FrameReader
 from server.curate.labels import check_shift, shift_labels
 from server.curate.library import Library
 from server.datasets import card as C
@@ -135,7 +135,7 @@ def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
         use = np.flatnonzero(eff.keep & sh.valid & _mode_mask(idx, cfg.modes))
         pinned[row.id] = [{k: v for k, v in e.to_dict().items() if k != "id"} for e in edits]
         ids.append(row.id)
-        readers.append(lib.reader(row))
+        readers.append(FrameReader(lib.recording_path(row), idx))  # own fds: the library's cache evicts
         cards.append({
             "id": row.id, "robot_id": row.robot_id, "world": row.world, "seed": row.seed, "recording": row.path,
             "recording_bytes": lib.recording_path(row).stat().st_size, "recorded_frames": idx.n,
@@ -280,70 +280,74 @@ def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = No
     if not 16 <= size <= 1024:
         raise BuildError(f"image size {size} outside 16..1024")
     plan = _plan(lib, cfg)
-    n = len(plan.frame)
     try:
-        splits = make_split(cfg.split, plan.sess, plan.capture_ns, cfg.seed, cfg.block_s)
-    except ValueError as exc:
-        raise BuildError(str(exc)) from None
-    train = np.zeros(n, bool)
-    train[splits["train"]] = True
-    ds_id = dataset_id or new_dataset_id()
-    paths = lib.paths
-    tmp = paths.tmp / f"{ds_id}.building"
-    final = paths.datasets / ds_id
-    if final.exists():
-        raise BuildError(f"dataset folder {final} already exists")
-    tmp.mkdir(parents=True, exist_ok=False)
-    try:
-        out = _Out(tmp, n, size)
-        blocks = [np.arange(i, min(i + BLOCK_ROWS, n)) for i in range(0, n, BLOCK_ROWS)]
-        digests: list[bytes] = [b""] * len(blocks)
-        stats = StatsAccumulator()
-        done = 0
-        t_decode = time.perf_counter()
+        n = len(plan.frame)
         try:
-            with ThreadPoolExecutor(max_workers=max(1, int(cfg.workers)), thread_name_prefix="ds-build") as pool:
-                futures = [pool.submit(_decode_block, plan, b, out, train) for b in blocks]
-                try:
-                    for k, fut in enumerate(futures):
-                        digests[k], acc = fut.result()
-                        stats.merge(acc)
-                        done += len(blocks[k])
-                        if progress:
-                            progress(done, n)
-                except BaseException:
-                    for fut in futures:  # a failure or a cancel: do not decode the rest
-                        fut.cancel()
-                    raise
-            t_sync = time.perf_counter()
-        finally:
-            out.close(sync=True)
-        digest = content_hash(digests, plan.labels, splits, n, size)
-        elapsed = time.perf_counter() - t_start
-        timing = {"plan_s": round(t_decode - t_start, 3), "decode_s": round(t_sync - t_decode, 3),
-                  "sync_s": round(time.perf_counter() - t_sync, 3),
-                  "decode_frames_per_s": round(n / max(t_sync - t_decode, 1e-9), 1)}
-        np.save(tmp / "labels.npy", plan.labels)
-        np.savez(tmp / "splits.npz", **splits)
-        np.savez(tmp / "frames.npz", session=plan.sess, frame_seq=plan.seq, capture_ns=plan.capture_ns, frame=plan.frame,
-                 session_ids=np.asarray(plan.session_ids))
-        st = stats.result()
-        (tmp / "stats.json").write_text(json.dumps(st, indent=1))
-        card = C.make_card(ds_id, digest, cfg, plan.sessions_card, plan.edits, plan.labels, splits, st,
-                           {"elapsed_s": round(elapsed, 3), "frames_per_s": round(n / elapsed, 1) if elapsed else None,
-                            "workers": int(cfg.workers), **timing},
-                           software_version)
-        C.write_card(tmp / "card.json", card)
-        _fsync_dir(tmp)
-        os.replace(tmp, final)
-        _fsync_dir(paths.datasets, files=False)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    row = D.DatasetRow(id=ds_id, hash=digest, frames=n, path=os.path.relpath(final, paths.root), name=cfg.name, card=card,
-                       sessions=plan.session_ids)
-    D.insert(lib.catalog, row, [(c["id"], c["frames"]) for c in plan.sessions_card])
-    return D.get(lib.catalog, ds_id) or row
+            splits = make_split(cfg.split, plan.sess, plan.capture_ns, cfg.seed, cfg.block_s)
+        except ValueError as exc:
+            raise BuildError(str(exc)) from None
+        train = np.zeros(n, bool)
+        train[splits["train"]] = True
+        ds_id = dataset_id or new_dataset_id()
+        paths = lib.paths
+        tmp = paths.tmp / f"{ds_id}.building"
+        final = paths.datasets / ds_id
+        if final.exists():
+            raise BuildError(f"dataset folder {final} already exists")
+        tmp.mkdir(parents=True, exist_ok=False)
+        try:
+            out = _Out(tmp, n, size)
+            blocks = [np.arange(i, min(i + BLOCK_ROWS, n)) for i in range(0, n, BLOCK_ROWS)]
+            digests: list[bytes] = [b""] * len(blocks)
+            stats = StatsAccumulator()
+            done = 0
+            t_decode = time.perf_counter()
+            try:
+                with ThreadPoolExecutor(max_workers=max(1, int(cfg.workers)), thread_name_prefix="ds-build") as pool:
+                    futures = [pool.submit(_decode_block, plan, b, out, train) for b in blocks]
+                    try:
+                        for k, fut in enumerate(futures):
+                            digests[k], acc = fut.result()
+                            stats.merge(acc)
+                            done += len(blocks[k])
+                            if progress:
+                                progress(done, n)
+                    except BaseException:
+                        for fut in futures:  # a failure or a cancel: do not decode the rest
+                            fut.cancel()
+                        raise
+                t_sync = time.perf_counter()
+            finally:
+                out.close(sync=True)
+            digest = content_hash(digests, plan.labels, splits, n, size)
+            elapsed = time.perf_counter() - t_start
+            timing = {"plan_s": round(t_decode - t_start, 3), "decode_s": round(t_sync - t_decode, 3),
+                      "sync_s": round(time.perf_counter() - t_sync, 3),
+                      "decode_frames_per_s": round(n / max(t_sync - t_decode, 1e-9), 1)}
+            np.save(tmp / "labels.npy", plan.labels)
+            np.savez(tmp / "splits.npz", **splits)
+            np.savez(tmp / "frames.npz", session=plan.sess, frame_seq=plan.seq, capture_ns=plan.capture_ns, frame=plan.frame,
+                     session_ids=np.asarray(plan.session_ids))
+            st = stats.result()
+            (tmp / "stats.json").write_text(json.dumps(st, indent=1))
+            card = C.make_card(ds_id, digest, cfg, plan.sessions_card, plan.edits, plan.labels, splits, st,
+                               {"elapsed_s": round(elapsed, 3), "frames_per_s": round(n / elapsed, 1) if elapsed else None,
+                                "workers": int(cfg.workers), **timing},
+                               software_version)
+            C.write_card(tmp / "card.json", card)
+            _fsync_dir(tmp)
+            os.replace(tmp, final)
+            _fsync_dir(paths.datasets, files=False)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        row = D.DatasetRow(id=ds_id, hash=digest, frames=n, path=os.path.relpath(final, paths.root), name=cfg.name, card=card,
+                           sessions=plan.session_ids)
+        D.insert(lib.catalog, row, [(c["id"], c["frames"]) for c in plan.sessions_card])
+        return D.get(lib.catalog, ds_id) or row
+    finally:
+        for reader in plan.readers:
+            reader.close()
 
 
 def _fsync_dir(path: Path, files: bool = True) -> None:
