@@ -150,7 +150,9 @@ async def _watch_tick(services: Services, lost_since: dict[str, float], now: flo
     s, rec = services.settings, services.recorder
     for robot in services.bridge.list_robots():
         rid = robot.robot_id
-        stale = robot.state_received is None or now - robot.state_received > s.robot_lost_s
+        # A robot just seen (token first, State a moment later) is not lost yet.
+        heard = robot.state_received if robot.state_received is not None else (robot.alive_since or robot.first_seen)
+        stale = now - heard > s.robot_lost_s
         lost = not robot.alive or stale
         if lost and rid not in lost_since:
             lost_since[rid] = now
