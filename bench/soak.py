@@ -158,6 +158,10 @@ class Soak:
         self.agent = subprocess.Popen(
             [sys.executable, "-m", "server.cli", "agent", "--sim", "--world", "empty_room", "--robot-id", ROBOT,
              "--rate", "30", "--connect", ep, "--log-level", "WARNING"], cwd=ROOT, stdout=sys.stderr)
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
         try:
             async with httpx.AsyncClient(base_url=self.url, timeout=30) as http:
                 self.http = http
@@ -178,6 +182,7 @@ class Soak:
                 except subprocess.TimeoutExpired:
                     p.kill()
             tmp.cleanup()
+            self.pool.shutdown()
         return self._report(elapsed)
 
     async def _wait_ready(self) -> None:
@@ -208,8 +213,11 @@ class Soak:
         st = await self._state()
         row = r.json()
         path = self.data / row["path"]
-        in_file = await asyncio.to_thread(frames_in_file, path)
-        exact = await asyncio.to_thread(exact_loss, path)
+        # In another process: decoding a 10-minute file in a thread would hold the GIL long
+        # enough to starve the operator's pings (and the server would stop the robot).
+        loop = asyncio.get_running_loop()
+        in_file = await loop.run_in_executor(self.pool, frames_in_file, path)
+        exact = await loop.run_in_executor(self.pool, exact_loss, path)
         missed = (st.get("frames_dropped") or 0) - (sess["agent_dropped_start"] or 0)
         sess.update(status=row["status"], frames=row["frames"], frames_in_file=in_file, lost_gap=row["lost_gap"],
                     lost_overflow=row["lost_overflow"], lost_bad=row["lost_bad"], agent_missed_ticks=missed,
@@ -261,9 +269,10 @@ class Soak:
                 while time.monotonic() < end:
                     await ws.send(json.dumps({"type": "ping", "t": time.monotonic() * 1000}))
                     i += 1
-                    if i % 50 == 0:  # every 5 s
+                    if i % 50 == 0:  # every 5 s: a new steering level, and go (in case anything stopped it)
                         await ws.send(json.dumps({"type": "intent", "intent": "level", "level": (i // 50) % 7 - 3,
                                                   "cid": i}))
+                        await ws.send(json.dumps({"type": "intent", "intent": "go", "cid": i + 1}))
                     await asyncio.sleep(0.1)
                 await ws.send(json.dumps({"type": "intent", "intent": "stop"}))
                 rd.cancel()
