@@ -138,6 +138,12 @@ def test_no_traversal_through_ids_files_or_static_paths(live_server: Any) -> Non
                 r = c.get(template.format(t))
                 assert r.status_code in (400, 404, 405, 409, 422), (template, t, r.status_code)
                 assert secret not in r.content and b"root:x:0:0" not in r.content, (template, t)
+        for template in ("/api/sessions/{}/export", "/api/datasets/{}/export", "/api/sessions/{}/restore",
+                         "/api/runs/{}/cancel", "/api/runs/{}/export"):
+            for t in TRAVERSALS:
+                r = c.post(template.format(t), json={"format": "numpy"})
+                assert r.status_code in (400, 404, 405, 409, 422), (template, t, r.status_code)
+        assert not list(Path(live_server.settings.data_dir).parent.glob("*numpy*"))  # nothing written outside
         for raw in ("/../catalog.db", "/js/../../server/auth.py", "/%2e%2e/%2e%2e/etc/passwd"):
             r = c.get(raw)
             assert r.status_code in (400, 404), (raw, r.status_code)
