@@ -21,9 +21,10 @@ STEERING_LEVELS: tuple[float, ...] = tuple(round(i * ANGULAR_STEP, 1) for i in r
 
 def quantize_angular(value: float) -> float:
     """Nearest steering level in -0.3..0.3 rad/s (0.1 steps); NaN gives 0."""
-    if not math.isfinite(value):
-        return 0.0 if math.isnan(value) else math.copysign(ANGULAR_LIMIT, value)
-    level = max(-3, min(3, round(value / ANGULAR_STEP)))
+    if math.isnan(value):
+        return 0.0
+    value = max(-ANGULAR_LIMIT, min(ANGULAR_LIMIT, value))
+    level = round(value / ANGULAR_STEP)
     return round(level * ANGULAR_STEP, 1)
 
 

@@ -92,9 +92,13 @@ def build_test_sim(world: str, seed: int) -> tuple[Any, Any, Any]:
     return cam, drive, w
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def chromium() -> Iterator[Any]:
-    """A headless Debian Chromium (Playwright ``Browser``); tests open their own pages."""
+    """A headless Debian Chromium (Playwright ``Browser``); tests open their own pages.
+
+    Module-scoped: Playwright's sync API keeps an event loop running on the main thread
+    while it is open, which would break ``asyncio.run`` in later, unrelated test modules.
+    """
     if not Path(CHROMIUM).exists() or shutil.which(CHROMIUM) is None:
         pytest.skip(f"{CHROMIUM} not installed")
     from playwright.sync_api import sync_playwright

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -67,18 +66,19 @@ def test_index_and_reader_match_mcap_reader(recording: tuple[DataDir, Path]) -> 
             r.color_jpeg(90)
 
 
-def test_random_access_is_fast(recording: tuple[DataDir, Path]) -> None:
+def test_random_access_matches_sequential_reads(recording: tuple[DataDir, Path]) -> None:
+    """Scrubbing jumps around; every jump must land on exactly the frame a sequential read gives.
+
+    (How fast a jump is, is measured in ``bench/bench_curate.py``, not asserted here.)
+    """
     _, path = recording
     idx = build_index(path)
+    with FrameReader(path, idx) as r:
+        sequential = [(r.color_jpeg(i), r.depth_mm(i).tobytes()) for i in range(idx.n)]
     rng = np.random.default_rng(0)
-    times = []
     with FrameReader(path, idx) as r:
         for i in rng.integers(0, idx.n, 60):
-            t = time.perf_counter()
-            r.color_jpeg(int(i))
-            r.depth_mm(int(i))
-            times.append(time.perf_counter() - t)
-    assert np.percentile(times, 99) < 0.05, times  # the viewer's budget: 50 ms a frame
+            assert (r.color_jpeg(int(i)), r.depth_mm(int(i)).tobytes()) == sequential[int(i)]
 
 
 def test_cache_is_reused_and_invalidated(recording: tuple[DataDir, Path], tmp_path: Path) -> None:

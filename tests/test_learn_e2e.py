@@ -5,6 +5,7 @@ import json
 import re
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -157,7 +158,7 @@ def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
 
 
 @pytest.mark.browser
-def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str]) -> None:
+def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any) -> None:
     """The Runs and Run pages against the real API: charts drawn, Tables 2/3 shown, compare works."""
     import socket
     import threading
@@ -165,8 +166,6 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str]) -> None:
     import uvicorn
     from fastapi.responses import HTMLResponse
     from fastapi.staticfiles import StaticFiles
-    from playwright.sync_api import sync_playwright
-
     from server.learn.evaluate import evaluate
     from server.routes import jobs as jobs_routes
     from server.routes import runs as runs_routes
@@ -201,24 +200,22 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str]) -> None:
     thread.start()
     errors: list[str] = []
     try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=["--no-sandbox"])
-            page = browser.new_page()
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(f"http://127.0.0.1:{port}/harness.html?page=run&id={cli_runs[1]}")
-            page.wait_for_selector("text=Test metrics (Table 2)", timeout=20000)
-            page.wait_for_function("document.querySelectorAll('svg.chart polyline').length >= 5", timeout=20000)  # step, 2 epoch, 2 gates
-            assert page.locator(".plots img").count() >= 4
-            page.goto(f"http://127.0.0.1:{port}/harness.html?page=runs")
-            page.wait_for_selector(f"text={cli_runs[0]}", timeout=20000)
-            boxes = page.locator("table input[type=checkbox]").all()
-            assert len(boxes) >= 2  # every run in the data dir is listed, all of them evaluated
-            for box in boxes:
-                box.check()
-            page.click("text=Compare selected")
-            page.wait_for_selector("text=Ablation (Table 3)", timeout=20000)
-            assert page.locator("text=Depth images").count() == len(boxes)
-            browser.close()
+        page = chromium.new_page()
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"http://127.0.0.1:{port}/harness.html?page=run&id={cli_runs[1]}")
+        page.wait_for_selector("text=Test metrics (Table 2)", timeout=20000)
+        page.wait_for_function("document.querySelectorAll('svg.chart polyline').length >= 5", timeout=20000)  # step, 2 epoch, 2 gates
+        assert page.locator(".plots img").count() >= 4
+        page.goto(f"http://127.0.0.1:{port}/harness.html?page=runs")
+        page.wait_for_selector(f"text={cli_runs[0]}", timeout=20000)
+        boxes = page.locator("table input[type=checkbox]").all()
+        assert len(boxes) >= 2  # every run in the data dir is listed, all of them evaluated
+        for box in boxes:
+            box.check()
+        page.click("text=Compare selected")
+        page.wait_for_selector("text=Ablation (Table 3)", timeout=20000)
+        assert page.locator("text=Depth images").count() == len(boxes)
+        page.close()
     finally:
         server.should_exit = True
         thread.join(10)
