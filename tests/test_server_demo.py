@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -26,13 +27,20 @@ def test_demo_starts_records_and_stops_cleanly(tmp_path: Path, zenoh_endpoint: s
         assert proc.stdout is not None
         for line in proc.stdout:  # blocks until the demo prints; the pytest timeout guards it
             lines.append(line)
-            if "open http" in line:
+            if "API clients" in line:
                 break
-        assert f"http://127.0.0.1:{port}/#/drive?robot=sim1" in "".join(lines), lines
+        text = "".join(lines)
+        assert f"http://127.0.0.1:{port}/#/drive?robot=sim1" in text, lines
+        assert "/login?token=" in text, lines  # the one-time sign-in link
+        token = re.search(r"operator token[^:]*: (\S+)", text)
+        assert token, lines
         base = f"http://127.0.0.1:{port}"
-        robots = httpx.get(f"{base}/api/robots", timeout=5).json()
+        assert httpx.get(f"{base}/api/robots", timeout=5).status_code == 401  # login required
+        auth = {"Authorization": f"Bearer {token.group(1)}"}
+        robots = httpx.get(f"{base}/api/robots", headers=auth, timeout=5).json()
         assert robots and robots[0]["robot_id"] == "sim1" and robots[0]["alive"]
-        sid = httpx.post(f"{base}/api/recording/sim1/start", json={"operator": "t"}, timeout=10).json()["session_id"]
+        sid = httpx.post(f"{base}/api/recording/sim1/start", json={"operator": "t"}, headers=auth,
+                         timeout=10).json()["session_id"]
         proc.send_signal(sig)
         out, _ = proc.communicate(timeout=30)
         lines.append(out)
