@@ -42,6 +42,30 @@ def same_origin(ws: WebSocket) -> bool:
     return urlsplit(origin).netloc.lower() == host.lower()
 
 
+async def admit_robot_socket(ws: WebSocket, robot_id: str) -> Any:
+    """Accept a robot's WebSocket and return the services, or close it and return None.
+
+    Closes with 1008 (policy violation) for a bad robot id or another site's page, and 1013
+    (try again later) while the server is still starting.
+    """
+    from robot_agent.protocol import validate_robot_id
+
+    try:
+        validate_robot_id(robot_id)
+    except ValueError:
+        await ws.close(code=1008)
+        return None
+    if not same_origin(ws):
+        await ws.close(code=1008)
+        return None
+    services = getattr(ws.app.state, "services", None)
+    if services is None:
+        await ws.close(code=1013)
+        return None
+    await ws.accept()
+    return services
+
+
 def check_robot_id(robot_id: str) -> str:
     """Validate a robot id from a path, as a 422 instead of a 500."""
     from robot_agent.protocol import validate_robot_id

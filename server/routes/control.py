@@ -14,7 +14,7 @@ from typing import Any
 
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 
-from server.routes import check_robot_id, same_origin, services_of
+from server.routes import admit_robot_socket, check_robot_id, services_of
 
 log = logging.getLogger(__name__)
 
@@ -46,21 +46,9 @@ async def _writer(ws: WebSocket, outbox: asyncio.Queue[dict[str, Any]]) -> None:
 @ws_router.websocket("/ws/control/{robot_id}")
 async def control_socket(ws: WebSocket, robot_id: str, name: str = "operator") -> None:
     """One browser's control channel to ``robot_id`` (operator or viewer)."""
-    services = getattr(ws.app.state, "services", None)
-    try:
-        from robot_agent.protocol import validate_robot_id
-
-        validate_robot_id(robot_id)
-    except ValueError:
-        await ws.close(code=1008)
-        return
-    if not same_origin(ws):
-        await ws.close(code=1008)  # policy violation: another site's page
-        return
+    services = await admit_robot_socket(ws, robot_id)
     if services is None:
-        await ws.close(code=1013)
         return
-    await ws.accept()
     hub = services.control
     outbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=OUTBOX)
 

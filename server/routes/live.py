@@ -12,7 +12,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
 from server.live import IN_FLIGHT, stream_latest
-from server.routes import check_robot_id, same_origin, services_of
+from server.routes import admit_robot_socket, check_robot_id, services_of
 
 router = APIRouter(prefix="/api/live", tags=["live"])
 ws_router = APIRouter(tags=["live"])
@@ -37,19 +37,9 @@ async def live_socket(ws: WebSocket, robot_id: str, depth: int = 1, flow: int = 
     The viewer acknowledges each frame it has shown (``{"ack": seq}``); with ``flow=0`` the
     server sends without waiting for acks (for simple scripts that read continuously).
     """
-    services: Any = getattr(ws.app.state, "services", None)
-    try:
-        check_robot_id(robot_id)
-    except HTTPException:
-        await ws.close(code=1008)
-        return
-    if not same_origin(ws):
-        await ws.close(code=1008)  # policy violation: another site's page
-        return
+    services: Any = await admit_robot_socket(ws, robot_id)
     if services is None:
-        await ws.close(code=1013)
         return
-    await ws.accept()
     robot = services.bridge.robot(robot_id)
     services.live_viewers[robot_id] = services.live_viewers.get(robot_id, 0) + 1
     credits = asyncio.BoundedSemaphore(IN_FLIGHT) if flow else None
