@@ -226,21 +226,28 @@ class ZenohBridge:
             log.warning("dropped undecodable %s on %s: %s (%d so far)", kind, key, exc, self.decode_errors)
         self._notify()
 
-    def _on_frames(self, sample: Any) -> None:
+    def _decode(self, sample: Any, kind: str, decoder: Callable[[bytes], Any]) -> tuple[str, str, int, Any] | None:
+        """(key, robot id, payload size, message) of a sample, or None after counting why not."""
         key = str(sample.key_expr)
-        received_ns = time.time_ns()
         try:
             robot_id = robot_id_from_key(key)
         except ValueError as exc:
-            self._bad(key, None, "frames", exc)
-            return
+            self._bad(key, None, kind, exc)
+            return None
         payload = sample.payload.to_bytes()
         try:
-            fs = Frameset.decode(payload)
+            return key, robot_id, len(payload), decoder(payload)
         except ProtocolError as exc:
-            self._bad(key, robot_id, "frames", exc)
+            self._bad(key, robot_id, kind, exc)
+            return None
+
+    def _on_frames(self, sample: Any) -> None:
+        received_ns = time.time_ns()
+        got = self._decode(sample, "frames", Frameset.decode)
+        if got is None:
             return
-        self.topology.received(key, robot_id, "frames", len(payload), fs.seq)
+        key, robot_id, size, fs = got
+        self.topology.received(key, robot_id, "frames", size, fs.seq)
         if self.recorder is not None:
             _guard(self.recorder.on_frameset, robot_id, fs, received_ns)
         robot = self.robot(robot_id)
@@ -252,19 +259,11 @@ class ZenohBridge:
             _guard(fn, robot_id, fs, received_ns)
 
     def _on_state(self, sample: Any) -> None:
-        key = str(sample.key_expr)
-        try:
-            robot_id = robot_id_from_key(key)
-        except ValueError as exc:
-            self._bad(key, None, "state", exc)
+        got = self._decode(sample, "state", State.decode)
+        if got is None:
             return
-        payload = sample.payload.to_bytes()
-        try:
-            st = State.decode(payload)
-        except ProtocolError as exc:
-            self._bad(key, robot_id, "state", exc)
-            return
-        self.topology.received(key, robot_id, "state", len(payload))
+        key, robot_id, size, st = got
+        self.topology.received(key, robot_id, "state", size)
         robot = self.robot(robot_id)
         assert robot is not None
         robot.state, robot.state_received = st, time.time()
