@@ -272,3 +272,28 @@ def test_killed_training_job_is_marked_failed_and_resumes(tmp_path: Path) -> Non
         # Reported to the learn engineer (docs/reliability.md): JobQueue marks the job failed,
         # but the run row keeps the status the dead worker last wrote.
         pytest.xfail(f"known bug: run left as {run['status']!r} after its training job was killed")
+
+
+def test_recovery_without_room_for_a_copy_finishes_the_file_in_place(tmp_path: Path, monkeypatch: Any) -> None:
+    """The disk-full path without a tmpfs: a file cut mid-chunk, and no room for the copy."""
+    import errno
+
+    from server.recording import recover
+    from server.recording.summary import scan
+    from tests.test_bad_input import _recording
+
+    good = _recording(tmp_path / "src", n=90)
+    data = good.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+
+    def no_room(*_: Any) -> Any:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(recover, "_copy_complete", no_room)
+    rec = recover.recover_file(cut)
+    assert rec.in_place and rec.crashed_path is None and 0 < rec.messages
+    facts = scan(cut)
+    assert 0 < facts.frames < 90 and facts.metadata["steerlab.recovery"]["why"].startswith("disk full")
+    assert _events(cut)[-1]["type"] == "recovered"
+    assert cut.stat().st_size < len(data) * 0.7 + 1024  # cut at the last complete record, plus a footer
