@@ -268,10 +268,7 @@ def test_killed_training_job_is_marked_failed_and_resumes(tmp_path: Path) -> Non
     finally:
         q.stop()
         catalog.close()
-    if run["status"] != "failed":
-        # Reported to the learn engineer (docs/reliability.md): JobQueue marks the job failed,
-        # but the run row keeps the status the dead worker last wrote.
-        pytest.xfail(f"known bug: run left as {run['status']!r} after its training job was killed")
+    assert run is not None and run["status"] == "failed", run  # the queue marks what the dead worker could not
 
 
 def test_recovery_without_room_for_a_copy_finishes_the_file_in_place(tmp_path: Path, monkeypatch: Any) -> None:

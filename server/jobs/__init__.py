@@ -25,6 +25,7 @@ from typing import Any, Callable
 
 from server.catalog import Catalog
 from server.catalog import jobs as J
+from server.catalog import runs as R
 from server.jobs import progress as P
 from server.settings import DataDir
 
@@ -204,8 +205,21 @@ class JobQueue:
                 J.finish(self.catalog, job_id, "cancelled", rc)
             else:
                 J.finish(self.catalog, job_id, "failed", rc, _tail(entry.log_path))
+                self._fail_run(entry.job, rc)
             del self._running[job_id]
             self._notify()
+
+    def _fail_run(self, job: dict[str, Any], rc: int) -> None:
+        """A worker killed outright (kill -9, out of memory) cannot mark its own run: do it here.
+
+        Its last checkpoint stays, so the run can be resumed.
+        """
+        run_id = job.get("run_id")
+        if not run_id or job.get("kind") != "train":
+            return
+        run = R.get_run(self.catalog, run_id)
+        if run is not None and run["status"] not in ("done", "evaluated", "failed"):
+            R.update_run(self.catalog, run_id, status="failed", note=f"training job {job['id']} ended with code {rc}")
 
     def _terminate(self, entry: _Running) -> None:
         now = time.monotonic()
