@@ -25,6 +25,11 @@ def load_mujoco() -> ModuleType:
     other ``import mujoco`` in the process; every sim module imports mujoco through here.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
+    # Mesa's software rasterizer (llvmpipe) splits each frame across one thread per core by
+    # default; on a busy 2-core machine those threads wait for the scheduler and a 2 ms render
+    # now and then takes 50-100 ms. Rendering 240x240 on the calling thread keeps the p99
+    # near the median. GPU drivers ignore the variable.
+    os.environ.setdefault("LP_NUM_THREADS", "0")
     import mujoco
 
     return mujoco
