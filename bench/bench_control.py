@@ -153,7 +153,8 @@ class Rig:
         root = Path(__file__).resolve().parents[1]
         self.server = subprocess.Popen(
             [sys.executable, "-m", "server.cli", "serve", "--data-dir", self.tmp.name, "--port", str(port),
-             "--listen", ep, "--log-level", "warning"], cwd=root)
+             # --no-auth: this measures the control path; bench_load.py measures with login on.
+             "--listen", ep, "--log-level", "warning", "--no-auth"], cwd=root)
         ctx = mp.get_context("spawn")
         self.stop = ctx.Event()
         self._conn, child = ctx.Pipe(duplex=False)

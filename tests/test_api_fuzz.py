@@ -22,9 +22,7 @@ ALLOWED_5XX = {501, 503}
 # Server errors found by this test in routes still being written by their owners, reported to
 # them (docs/reliability.md); listed here so the test keeps failing on any *new* one. Each
 # entry: operation template -> the bug. Remove an entry when its owner fixes it.
-KNOWN_BUGS = {
-    "/api/jobs/{job_id}": "job_id > 2**63-1 overflows SQLite INTEGER (OverflowError -> 500); validate the range",
-}
+KNOWN_BUGS: dict[str, str] = {}
 
 
 def _fuzz(op: Any, mode: Any, n: int, base_url: str, headers: dict[str, str], failures: list[str],

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import Path as PathParam
 from fastapi.responses import PlainTextResponse
 
 from server.catalog import jobs as J
@@ -21,6 +22,9 @@ def _job_or_404(request: Request, job_id: int) -> dict[str, Any]:
     return job
 
 
+JobId = Annotated[int, PathParam(ge=1, le=2**63 - 1, description="a job id (SQLite INTEGER range)")]
+
+
 @router.get("")
 def list_jobs(request: Request, status: str | None = None, run_id: str | None = None,
               limit: int = Query(100, ge=1, le=1000)) -> list[dict[str, Any]]:
@@ -28,12 +32,12 @@ def list_jobs(request: Request, status: str | None = None, run_id: str | None = 
 
 
 @router.get("/{job_id}")
-def get_job(request: Request, job_id: int) -> dict[str, Any]:
+def get_job(request: Request, job_id: JobId) -> dict[str, Any]:
     return _job_or_404(request, job_id)
 
 
 @router.get("/{job_id}/log", response_class=PlainTextResponse)
-def job_log(request: Request, job_id: int, tail: int = Query(200, ge=1, le=100_000)) -> str:
+def job_log(request: Request, job_id: JobId, tail: int = Query(200, ge=1, le=100_000)) -> str:
     job = _job_or_404(request, job_id)
     path = Path(job["log_path"]) if job.get("log_path") else None
     if path is None or not path.exists():
@@ -42,7 +46,7 @@ def job_log(request: Request, job_id: int, tail: int = Query(200, ge=1, le=100_0
 
 
 @router.post("/{job_id}/cancel")
-def cancel_job(request: Request, job_id: int) -> dict[str, Any]:
+def cancel_job(request: Request, job_id: JobId) -> dict[str, Any]:
     _job_or_404(request, job_id)
     s = services_of(request)
     job = s.jobs.cancel(job_id) if getattr(s, "jobs", None) is not None else J.request_cancel(s.catalog, job_id)
