@@ -26,16 +26,18 @@ from typing import Any
 import numpy as np
 
 from server.curate import mcapio
+from server.recording.ros2msgs import (  # the recorder owns the MCAP layout
+    TOPIC_APPLIED,
+    TOPIC_COLOR,
+    TOPIC_DEPTH,
+    TOPIC_EVENTS,
+    TOPIC_FRAME,
+    TOPIC_INFO,
+    TOPIC_SENT,
+    TOPIC_STATE,
+)
 
 INDEX_VERSION = 3
-TOPIC_COLOR = "/camera/color/image_raw/compressed"
-TOPIC_DEPTH = "/camera/depth/image_rect_raw"
-TOPIC_INFO = "/camera/color/camera_info"
-TOPIC_FRAME = "/steerlab/frame"
-TOPIC_APPLIED = "/cmd_vel/applied"
-TOPIC_SENT = "/cmd_vel/sent"
-TOPIC_STATE = "/steerlab/state"
-TOPIC_EVENTS = "/steerlab/events"
 PER_FRAME_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_INFO, TOPIC_FRAME, TOPIC_APPLIED)
 MODES = ("stop", "teleop", "autopilot")
 
