@@ -84,6 +84,15 @@ def start_agent(zenoh_endpoint: str) -> Iterator[Callable[..., Any]]:
         a.stop()
 
 
+@pytest.fixture
+def sim_server(live_server: Any, start_agent: Callable[..., Any]) -> Any:
+    """The live server with a sim agent ``sim1`` connected and its first State received."""
+    start_agent("sim1")
+    bridge = live_server.services.bridge
+    assert bridge.wait_for(lambda: (r := bridge.robot("sim1", create=False)) is not None and r.state is not None, 15)
+    return live_server
+
+
 def build_test_sim(world: str, seed: int) -> tuple[Any, Any, Any]:
     """The MuJoCo sim (``robot_agent.sim.build_sim``), as the agent runs it."""
     from robot_agent.sim import build_sim

@@ -2,32 +2,24 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any
 
 import pytest
 
 pytestmark = pytest.mark.browser
 
 
-@pytest.fixture
-def rig(live_server: Any, start_agent: Callable[..., Any]) -> Any:
-    start_agent("sim1")
-    bridge = live_server.services.bridge
-    assert bridge.wait_for(lambda: (r := bridge.robot("sim1", create=False)) is not None and r.state is not None, 15)
-    return live_server
+def _state(sim_server: Any) -> Any:
+    return sim_server.services.bridge.robot("sim1").state
 
 
-def _state(rig: Any) -> Any:
-    return rig.services.bridge.robot("sim1").state
-
-
-def test_drive_page_frames_keys_and_recording(rig: Any, chromium: Any, tmp_path: Any) -> None:
-    bridge = rig.services.bridge
+def test_drive_page_frames_keys_and_recording(sim_server: Any, chromium: Any, tmp_path: Any) -> None:
+    bridge = sim_server.services.bridge
     page = chromium.new_page(viewport={"width": 1200, "height": 900})
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     try:
-        page.goto(f"{rig.url}/#/drive?robot=sim1")
+        page.goto(f"{sim_server.url}/#/drive?robot=sim1")
         page.wait_for_function("(window.__steerlabG2G || []).length >= 3", timeout=15000)
         page.wait_for_selector('#role[data-state="operator"]', timeout=5000)
         assert page.locator("#robot-picker").input_value() == "sim1"
@@ -36,19 +28,19 @@ def test_drive_page_frames_keys_and_recording(rig: Any, chromium: Any, tmp_path:
         page.keyboard.press("ArrowLeft")
         page.keyboard.press("KeyA")
         assert page.locator(".lvl.active").get_attribute("data-level") == "2"
-        yaw0 = _state(rig).pose[2]
+        yaw0 = _state(sim_server).pose[2]
         page.keyboard.press("ArrowUp")
-        assert bridge.wait_for(lambda: _state(rig).stop_reason is None and _state(rig).applied["angular"] == 0.2, 5)
-        assert bridge.wait_for(lambda: _state(rig).pose[2] - yaw0 > 0.03, 5)
+        assert bridge.wait_for(lambda: _state(sim_server).stop_reason is None and _state(sim_server).applied["angular"] == 0.2, 5)
+        assert bridge.wait_for(lambda: _state(sim_server).pose[2] - yaw0 > 0.03, 5)
         page.wait_for_function("document.querySelector('#st-rtt').textContent.endsWith('ms')", timeout=5000)
         page.wait_for_function("document.querySelector('#st-watchdog').textContent === 'ok'", timeout=5000)
         page.keyboard.press("ArrowRight")
         page.keyboard.press("ArrowRight")
         page.keyboard.press("KeyD")
         assert page.locator(".lvl.active").get_attribute("data-level") == "-1"
-        assert bridge.wait_for(lambda: _state(rig).applied["angular"] == -0.1, 5)
+        assert bridge.wait_for(lambda: _state(sim_server).applied["angular"] == -0.1, 5)
         page.keyboard.press("Space")  # emergency stop
-        assert bridge.wait_for(lambda: _state(rig).stop_reason == "stop_command", 5)
+        assert bridge.wait_for(lambda: _state(sim_server).stop_reason == "stop_command", 5)
         page.wait_for_function("document.querySelector('#st-watchdog').textContent.startsWith('stopped')", timeout=5000)
 
         page.click("#record")
@@ -62,34 +54,34 @@ def test_drive_page_frames_keys_and_recording(rig: Any, chromium: Any, tmp_path:
         page.close()
 
 
-def test_second_browser_views_then_takes_over(rig: Any, chromium: Any) -> None:
+def test_second_browser_views_then_takes_over(sim_server: Any, chromium: Any) -> None:
     ctx_a, ctx_b = chromium.new_context(), chromium.new_context()
     try:
         a, b = ctx_a.new_page(), ctx_b.new_page()
-        a.goto(f"{rig.url}/#/drive?robot=sim1")
+        a.goto(f"{sim_server.url}/#/drive?robot=sim1")
         a.wait_for_selector('#role[data-state="operator"]', timeout=10000)
-        b.goto(f"{rig.url}/#/drive?robot=sim1")
+        b.goto(f"{sim_server.url}/#/drive?robot=sim1")
         b.wait_for_selector('#role[data-state="viewer"]', timeout=10000)
         assert b.locator("#btn-go").is_disabled()
         b.click("#takeover")
         b.wait_for_selector('#role[data-state="operator"]', timeout=5000)
         a.wait_for_selector('#role[data-state="viewer"]', timeout=5000)
         b.keyboard.press("KeyW")
-        bridge = rig.services.bridge
-        assert bridge.wait_for(lambda: _state(rig).stop_reason is None, 5)
-        assert rig.services.control.status("sim1")["operator"] == b.evaluate("localStorage.getItem('steerlab.operator')")
+        bridge = sim_server.services.bridge
+        assert bridge.wait_for(lambda: _state(sim_server).stop_reason is None, 5)
+        assert sim_server.services.control.status("sim1")["operator"] == b.evaluate("localStorage.getItem('steerlab.operator')")
         # Closing the operator's tab stops the robot.
         b.close()
-        assert bridge.wait_for(lambda: _state(rig).stop_reason is not None, 2)
+        assert bridge.wait_for(lambda: _state(sim_server).stop_reason is not None, 2)
     finally:
         ctx_a.close()
         ctx_b.close()
 
 
-def test_system_page_draws_the_graph(rig: Any, chromium: Any) -> None:
+def test_system_page_draws_the_graph(sim_server: Any, chromium: Any) -> None:
     page = chromium.new_page()
     try:
-        page.goto(f"{rig.url}/#/system")
+        page.goto(f"{sim_server.url}/#/system")
         page.wait_for_selector('#system-graph .edge-label[data-key="steerlab/sim1/frames"]', timeout=10000)
         page.wait_for_selector('#system-graph .node.agent.ok', timeout=5000)
         row = page.locator('table.keys tr[data-key="steerlab/sim1/frames"] td.num').first
@@ -108,21 +100,21 @@ Object.defineProperty(navigator, 'getGamepads', { value: () => [window.__pad] })
 """
 
 
-def test_gamepad_stick_steers_and_buttons_go_stop(rig: Any, chromium: Any) -> None:
-    bridge = rig.services.bridge
+def test_gamepad_stick_steers_and_buttons_go_stop(sim_server: Any, chromium: Any) -> None:
+    bridge = sim_server.services.bridge
     page = chromium.new_page()
     try:
         page.add_init_script(FAKE_GAMEPAD)
-        page.goto(f"{rig.url}/#/drive?robot=sim1")
+        page.goto(f"{sim_server.url}/#/drive?robot=sim1")
         page.wait_for_selector('#role[data-state="operator"]', timeout=10000)
         page.wait_for_function("document.querySelector('#gamepad').textContent.includes('test pad')", timeout=5000)
         page.evaluate("window.__pad.axes[0] = -0.95")  # stick hard left
         page.wait_for_function("document.querySelector('.lvl.active').dataset.level === '3'", timeout=5000)
         page.evaluate("window.__pad.buttons[0].pressed = true")  # A: go
-        assert bridge.wait_for(lambda: _state(rig).stop_reason is None and _state(rig).applied["angular"] == 0.3, 5)
+        assert bridge.wait_for(lambda: _state(sim_server).stop_reason is None and _state(sim_server).applied["angular"] == 0.3, 5)
         page.evaluate("window.__pad.buttons[0].pressed = false; window.__pad.axes[0] = 0.4")  # a little right
-        assert bridge.wait_for(lambda: _state(rig).applied["angular"] == -0.1, 5)
+        assert bridge.wait_for(lambda: _state(sim_server).applied["angular"] == -0.1, 5)
         page.evaluate("window.__pad.buttons[1].pressed = true")  # B: stop
-        assert bridge.wait_for(lambda: _state(rig).stop_reason == "stop_command", 5)
+        assert bridge.wait_for(lambda: _state(sim_server).stop_reason == "stop_command", 5)
     finally:
         page.close()

@@ -14,16 +14,8 @@ from robot_agent.codec import decode_color
 from server.live import unpack_frame
 
 
-@pytest.fixture
-def rig(live_server: Any, start_agent: Callable[..., Any]) -> Any:
-    start_agent("sim1")
-    bridge = live_server.services.bridge
-    assert bridge.wait_for(lambda: (r := bridge.robot("sim1", create=False)) is not None and r.state is not None, 15)
-    return live_server
-
-
-def test_health_robots_and_openapi(rig: Any) -> None:
-    with httpx.Client(base_url=rig.url, timeout=5) as http:
+def test_health_robots_and_openapi(sim_server: Any) -> None:
+    with httpx.Client(base_url=sim_server.url, timeout=5) as http:
         h = http.get("/api/health").json()
         assert h["ok"] and h["zenoh"]["open"] and h["robots"] == 1 and h["recording"]
         robots = http.get("/api/robots").json()
@@ -41,8 +33,8 @@ def test_health_robots_and_openapi(rig: Any) -> None:
         assert page.status_code == 200 and "/js/app.js" in page.text
 
 
-def test_live_socket_sends_newest_frames(rig: Any) -> None:
-    url = rig.url.replace("http://", "ws://") + "/ws/live/sim1?flow=0"
+def test_live_socket_sends_newest_frames(sim_server: Any) -> None:
+    url = sim_server.url.replace("http://", "ws://") + "/ws/live/sim1?flow=0"
     with connect(url, open_timeout=5, max_size=None) as ws:
         frames = [unpack_frame(ws.recv(timeout=5)) for _ in range(4)]
     seqs = [h["seq"] for h, _, _ in frames]
@@ -53,20 +45,20 @@ def test_live_socket_sends_newest_frames(rig: Any) -> None:
     img = decode_color(color)
     assert img.shape == (240, 240, 3) and img.std() > 1  # a rendered scene, not a blank
     assert decode_color(depth).shape == (240, 240, 3)
-    assert rig.services.live_viewers["sim1"] in (0, 1)
+    assert sim_server.services.live_viewers["sim1"] in (0, 1)
 
 
-def test_slow_viewer_gets_latest_not_a_backlog(rig: Any) -> None:
+def test_slow_viewer_gets_latest_not_a_backlog(sim_server: Any) -> None:
     """A viewer that stops reading for a while then resumes sees a fresh frame, not old ones."""
-    url = rig.url.replace("http://", "ws://") + "/ws/live/sim1?depth=0"
+    url = sim_server.url.replace("http://", "ws://") + "/ws/live/sim1?depth=0"
     with connect(url, open_timeout=5, max_size=None) as ws:
         first = unpack_frame(ws.recv(timeout=5))[0]
         ws.send('{"ack": %d}' % first["seq"])
         # Stand still for ~20 frame periods, measured by the robot's own frame counter.
-        robot = rig.services.bridge.robot("sim1")
+        robot = sim_server.services.bridge.robot("sim1")
         start = robot.frames
         done = threading.Event()
-        rig.services.bridge.add_frame_listener(lambda *_: done.set() if robot.frames >= start + 20 else None)
+        sim_server.services.bridge.add_frame_listener(lambda *_: done.set() if robot.frames >= start + 20 else None)
         assert done.wait(10)
         newest = robot.latest.get()[1].seq
         # At most IN_FLIGHT (2) frames were in flight; the one after them is current.
@@ -79,13 +71,13 @@ def test_slow_viewer_gets_latest_not_a_backlog(rig: Any) -> None:
     assert len(seqs) == 3
 
 
-def test_system_graph_counts_rates_and_decode_errors(rig: Any, zenoh_endpoint: str) -> None:
+def test_system_graph_counts_rates_and_decode_errors(sim_server: Any, zenoh_endpoint: str) -> None:
     from robot_agent.zenoh_config import connector
 
-    bridge = rig.services.bridge
+    bridge = sim_server.services.bridge
     rogue = connector(zenoh_endpoint).open()
     try:
-        topo = rig.services.topology
+        topo = sim_server.services.topology
         rogue.put("steerlab/sim1/frames", b"not a frameset")
         rogue.put("steerlab/sim1/state", b"STL\x01\x03{bad json")
         # Both garbage messages are counted; the bridge logs and carries on.
@@ -93,7 +85,7 @@ def test_system_graph_counts_rates_and_decode_errors(rig: Any, zenoh_endpoint: s
         assert bridge.decode_errors == 2
     finally:
         rogue.close()
-    with httpx.Client(base_url=rig.url, timeout=5) as http:
+    with httpx.Client(base_url=sim_server.url, timeout=5) as http:
         data = http.get("/api/system").json()
     assert {n["id"] for n in data["nodes"]} == {"server", "sim1"}
     edges = {e["key"]: e for e in data["edges"]}
@@ -107,13 +99,13 @@ def test_system_graph_counts_rates_and_decode_errors(rig: Any, zenoh_endpoint: s
     assert bridge.wait_for(lambda: bridge.robot("sim1").frames > n + 2, 5)
 
 
-def test_record_start_status_stop_listed(rig: Any) -> None:
-    with httpx.Client(base_url=rig.url, timeout=10) as http:
+def test_record_start_status_stop_listed(sim_server: Any) -> None:
+    with httpx.Client(base_url=sim_server.url, timeout=10) as http:
         assert http.get("/api/recording/sim1").json() is None
         started = http.post("/api/recording/sim1/start", json={"operator": "alice"}).json()
         sid = started["session_id"]
         assert http.post("/api/recording/sim1/start", json={}).status_code == 409
-        bridge = rig.services.bridge
+        bridge = sim_server.services.bridge
         n = bridge.robot("sim1").frames
         assert bridge.wait_for(lambda: bridge.robot("sim1").frames >= n + 10, 10)
         st = http.get("/api/recording/sim1").json()
@@ -123,15 +115,15 @@ def test_record_start_status_stop_listed(rig: Any) -> None:
         listed = http.get("/api/recording/sim1/sessions").json()
     assert listed[0]["id"] == sid and listed[0]["status"] != "recording"
     assert listed[0]["frames"] >= 5 and listed[0]["operator"] == "alice"
-    assert (rig.services.paths.root / listed[0]["path"]).stat().st_size > 1000
+    assert (sim_server.services.paths.root / listed[0]["path"]).stat().st_size > 1000
     assert summary is not None
 
 
-def test_estop_over_rest_without_a_lease(rig: Any) -> None:
-    with httpx.Client(base_url=rig.url, timeout=5) as http:
+def test_estop_over_rest_without_a_lease(sim_server: Any) -> None:
+    with httpx.Client(base_url=sim_server.url, timeout=5) as http:
         ctl = http.post("/api/control/sim1/estop").json()
     assert ctl["going"] is False and ctl["stop_reason"] == "estop"
-    bridge = rig.services.bridge
+    bridge = sim_server.services.bridge
     assert bridge.wait_for(lambda: bridge.robot("sim1").state.stop_reason == "stop_command", 3)
     assert np.isfinite(bridge.robot("sim1").state.pose[2])
 
@@ -165,14 +157,14 @@ def test_several_robots_listed_and_driven_apart(live_server: Any, start_agent: C
     assert bridge.robot("sim1").alive
 
 
-def test_websockets_refuse_other_sites_pages(rig: Any) -> None:
+def test_websockets_refuse_other_sites_pages(sim_server: Any) -> None:
     """A page on another origin must not be able to drive or watch the robot."""
     from websockets.exceptions import InvalidStatus
 
-    base = rig.url.replace("http://", "ws://")
+    base = sim_server.url.replace("http://", "ws://")
     for path in ("/ws/control/sim1", "/ws/live/sim1"):
         with pytest.raises(InvalidStatus):
             connect(base + path, origin="http://evil.example", open_timeout=5).__enter__()
-        with connect(base + path, origin=rig.url, open_timeout=5) as ws:
+        with connect(base + path, origin=sim_server.url, open_timeout=5) as ws:
             assert ws.recv(timeout=5)
-    assert rig.services.control.status("sim1")["operator"] is None
+    assert sim_server.services.control.status("sim1")["operator"] is None
