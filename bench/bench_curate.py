@@ -141,7 +141,7 @@ def http_fetches(paths: object, cat: object, sid: str, n: int, fetches: int) -> 
     for m in ("sessions", "datasets"):
         if m not in app_module.ROUTER_MODULES:
             app_module.ROUTER_MODULES = [*app_module.ROUTER_MODULES, m]
-    settings = Settings(data_dir=paths.root, host="127.0.0.1", port=free_port(), zenoh=listener(free_tcp_endpoint()))  # type: ignore[attr-defined]
+    settings = Settings(data_dir=paths.root, host="127.0.0.1", port=free_port(), zenoh=listener(free_tcp_endpoint()), auth=False)  # type: ignore[attr-defined]
     res: dict[str, object] = {}
     with BackgroundServer(settings) as srv, httpx.Client(base_url=srv.url, timeout=30) as c:
         c.get(f"/api/sessions/{sid}/timeline").raise_for_status()

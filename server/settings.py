@@ -44,6 +44,12 @@ class DataDir:
         return self.root / "exports"
 
     @property
+    def imports(self) -> Path:
+        """Files put here (by scp, a share, a USB stick) can be imported through the API; no
+        other path on the server can, so a login cannot be used to read the server's disk."""
+        return self.root / "imports"
+
+    @property
     def cache(self) -> Path:
         """Derived data that can be rebuilt at any time (frame indexes of recordings)."""
         return self.root / "cache"
@@ -54,7 +60,8 @@ class DataDir:
         return self.root / "tmp"
 
     def ensure(self) -> "DataDir":
-        for p in (self.root, self.recordings, self.trash, self.datasets, self.runs, self.exports, self.cache, self.tmp):
+        for p in (self.root, self.recordings, self.trash, self.datasets, self.runs, self.exports, self.imports, self.cache,
+                  self.tmp):
             p.mkdir(parents=True, exist_ok=True)
         return self
 
@@ -74,9 +81,9 @@ class Settings:
     operator_timeout_s: float = 0.5
     command_rate_hz: float = 20.0
     recorder_queue: int = 512
-    # Login required (server/auth.py). Off in this default (unless STEERLAB_AUTH=1) so that
-    # tests building ``Settings(...)`` can call the API directly; ``serve`` and ``demo`` turn it on.
-    auth: bool = field(default_factory=lambda: _env("AUTH", "0") == "1")
+    # Login required (server/auth.py): on unless STEERLAB_AUTH=0 or ``auth=False`` (``--no-auth``),
+    # so an app built without thinking about it is never open to the whole network.
+    auth: bool = field(default_factory=lambda: _env("AUTH", "1") != "0")
     # A robot whose liveliness token is gone, or that sent no State for robot_lost_s, is lost:
     # the server stops driving it (the operator must say go again) and marks its recording;
     # a recording whose robot stays lost for recording_lost_timeout_s is ended.

@@ -188,25 +188,49 @@ def _recording(dir_: Path, n: int = 60) -> Path:
 def test_corrupt_mcap_imports_are_refused_with_a_reason(live_server: Any, tmp_path: Path) -> None:
     good = _recording(tmp_path / "src")
     data = good.read_bytes()
-    cases = {
+    damaged = {
         "empty.mcap": b"",
         "random.mcap": bytes(range(256)) * 64,
         "magic_only.mcap": data[:8],
-        "half.mcap": data[: len(data) // 2],
-        "flipped.mcap": data[:200] + bytes(b ^ 0xFF for b in data[200:400]) + data[400:],
-        "no_footer.mcap": data[:-40],
+        "flipped_records.mcap": data[:200] + bytes(b ^ 0xFF for b in data[200:400]) + data[400:],
+        "flipped_chunk.mcap": data[:2000] + bytes(b ^ 0xFF for b in data[2000:2100]) + data[2100:],
     }
+    # A file cut short keeps a readable prefix: like a recovered crash, it may be imported.
+    truncated = {"half.mcap": data[: len(data) // 2], "no_footer.mcap": data[:-40]}
+    imports = live_server.services.paths.imports
     with httpx.Client(base_url=live_server.url, timeout=60) as c:
-        for name, content in cases.items():
-            path = tmp_path / name
-            path.write_bytes(content)
-            r = c.post("/api/sessions/import", json={"path": str(path)})
-            # A readable prefix may be imported (recovery semantics) or refused; never a 500.
-            assert r.status_code in (200, 400, 404, 409, 422), (name, r.status_code, r.text[:300])
+        for name, content in {**damaged, **truncated}.items():
+            (imports / name).write_bytes(content)
+            r = c.post("/api/sessions/import", json={"path": name})
+            if name in damaged:
+                assert r.status_code == 422, (name, r.status_code, r.text[:300])
+            else:
+                assert r.status_code in (200, 422), (name, r.status_code, r.text[:300])
             if r.status_code >= 400:
                 assert r.json()["detail"], name
+            assert (imports / name).read_bytes() == content, f"{name}: the source was changed"
             _alive(live_server)
-        r = c.post("/api/sessions/import", json={"path": str(good)})
+        (imports / "sub").mkdir()
+        (imports / "sub" / "good.mcap").write_bytes(data)
+        r = c.post("/api/sessions/import", json={"path": "sub/good.mcap"})
         assert r.status_code == 200, r.text
-        r = c.post("/api/sessions/import", json={"path": str(tmp_path / "missing.mcap")})
-        assert r.status_code == 404
+        listed = {f["name"] for f in c.get("/api/sessions/imports").json()["files"]}
+        assert {"sub/good.mcap", "empty.mcap"} <= listed
+        assert c.post("/api/sessions/import", json={"path": "missing.mcap"}).status_code == 404
+
+
+def test_imports_only_read_the_imports_folder(live_server: Any, tmp_path: Path) -> None:
+    """A signed-in operator cannot make the server read (or probe for) files outside imports/."""
+    good = _recording(tmp_path / "src")
+    imports = live_server.services.paths.imports
+    (imports / "link.mcap").symlink_to(good)
+    catalog = live_server.services.paths.catalog
+    with httpx.Client(base_url=live_server.url, timeout=60) as c:
+        for path in (str(good), "../catalog.db", "../../" + good.name, "sub/../../catalog.db", "link.mcap",
+                     str(catalog), "/etc/passwd"):
+            r = c.post("/api/sessions/import", json={"path": path})
+            assert r.status_code == 403, (path, r.status_code, r.text[:200])
+            assert "imports" in r.json()["detail"]
+        assert c.post("/api/sessions/import", json={"path": "a\x00b"}).status_code in (400, 422)
+        assert c.get("/api/sessions").json() == []
+        _alive(live_server)

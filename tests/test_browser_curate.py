@@ -150,3 +150,34 @@ def test_datasets_page_builds(served: Any, chromium: Any) -> None:
         assert errors == [], errors
     finally:
         ctx.close()
+
+
+def test_sessions_page_imports_a_file_from_the_imports_folder(served: Any, chromium: Any) -> None:
+    import shutil
+
+    paths = DataDir(Path(served.settings.data_dir))
+    src = next(paths.recordings.glob(f"{served.sid}.mcap"))
+    shutil.copy(src, paths.imports / "from-usb.mcap")
+    (paths.imports / "broken.mcap").write_bytes(b"not an mcap at all")
+    ctx = chromium.new_context(viewport={"width": 1200, "height": 900})
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    _register_pages(page)
+    try:
+        page.goto(f"{served.url}/#/sessions")
+        page.locator(f"tr[data-session='{served.sid}']").wait_for(timeout=15000)
+        page.click("#import-panel summary")
+        page.wait_for_selector("tr[data-import='from-usb.mcap']", timeout=10000)
+        assert str(paths.imports.resolve()) in page.inner_text("#imports-folder")
+        page.click("button.import[data-file='broken.mcap']")
+        page.wait_for_function("() => document.querySelector('#import-status').textContent.includes('not a readable MCAP')",
+                               timeout=15000)
+        page.click("button.import[data-file='from-usb.mcap']")
+        page.wait_for_function("() => document.querySelector('#import-status').textContent.includes('120 frames')",
+                               timeout=30000)
+        page.wait_for_function("() => document.querySelectorAll('#sessions-table tr[data-session]').length === 2",
+                               timeout=10000)
+        assert errors == [], errors
+    finally:
+        ctx.close()

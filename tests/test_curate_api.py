@@ -138,16 +138,16 @@ def test_import_and_dataset_build_job(curate_server: Any, tmp_path: Path) -> Non
     from tests.test_import import write_ros2_bag
 
     a, b = curate_server.sessions
-    bag = write_ros2_bag(tmp_path, n=12)
+    bag = write_ros2_bag(curate_server.paths.imports, n=12).relative_to(curate_server.paths.imports).as_posix()
     with httpx.Client(base_url=curate_server.url, timeout=60) as c:
-        r = c.post("/api/sessions/import", json={"path": str(bag), "color_topic": "/rgb/image_raw",
+        r = c.post("/api/sessions/import", json={"path": bag, "color_topic": "/rgb/image_raw",
                                                   "depth_topic": "/depth/image_raw", "cmd_topic": "/cmd_vel"})
         assert r.status_code == 200, r.text
         imported = r.json()["session_id"]
         assert r.json()["frames"] == 12
-        bad = c.post("/api/sessions/import", json={"path": str(bag), "color_topic": "/nope"})
+        bad = c.post("/api/sessions/import", json={"path": bag, "color_topic": "/nope"})
         assert bad.status_code == 422 and "not in the file" in bad.json()["detail"]
-        assert c.post("/api/sessions/import", json={"path": str(tmp_path / "none.mcap")}).status_code == 404
+        assert c.post("/api/sessions/import", json={"path": "none.mcap"}).status_code == 404
 
         pv = c.post("/api/datasets/preview", json={"sessions": [a, imported], "latency_shift_ms": 0}).json()
         assert pv["frames_after"] == 90 + 12

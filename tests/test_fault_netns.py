@@ -45,7 +45,7 @@ def say(**kw):
     print(json.dumps({"t": time.time(), **kw}), flush=True)
 
 s = Settings(data_dir=Path(sys.argv[1]), host="127.0.0.1", port=free_port(), zenoh=listener(sys.argv[2]),
-             robot_lost_s=1.0, recording_lost_timeout_s=60.0)
+             robot_lost_s=1.0, recording_lost_timeout_s=60.0, auth=False)
 with BackgroundServer(s) as srv:
     sv, rid, url = srv.services, "net1", srv.url
     ok = sv.bridge.wait_for(lambda: (r := sv.bridge.robot(rid, create=False)) is not None and r.alive

@@ -117,7 +117,7 @@ def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
     for mod in (runs_routes, jobs_routes):
         app.include_router(mod.router)
     app.include_router(runs_routes.ws_router)
-    app.state.services = SimpleNamespace(settings=Settings(data_dir=data.root), paths=data, catalog=catalog, jobs=queue)
+    app.state.services = SimpleNamespace(settings=Settings(data_dir=data.root, auth=False), paths=data, catalog=catalog, jobs=queue)
     queue.start()
     try:
         with TestClient(app) as client:
@@ -181,7 +181,7 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
     for mod in (runs_routes, jobs_routes):
         app.include_router(mod.router)
     app.include_router(runs_routes.ws_router)
-    app.state.services = SimpleNamespace(settings=Settings(data_dir=data.root), paths=data, catalog=catalog, jobs=None)
+    app.state.services = SimpleNamespace(settings=Settings(data_dir=data.root, auth=False), paths=data, catalog=catalog, jobs=None)
 
     @app.get("/harness.html", response_class=HTMLResponse)
     def harness() -> str:  # mounts one page module the way web/js/app.js does

@@ -60,7 +60,11 @@ class TopRecord:
 
 
 def _parse(cls: type, content: bytes) -> object:
-    return cls.read(ReadDataStream(io.BytesIO(content)))  # type: ignore[attr-defined]
+    """One record's body; a damaged one (bad UTF-8, lengths past its end) is McapFormatError."""
+    try:
+        return cls.read(ReadDataStream(io.BytesIO(content)))  # type: ignore[attr-defined]
+    except (ValueError, EOFError, struct.error, IndexError) as exc:
+        raise McapFormatError(f"damaged {cls.__name__} record: {exc}") from None
 
 
 def walk(fd: int, file_size: int) -> Iterator[TopRecord]:

@@ -66,6 +66,18 @@ def list_sessions(request: Request, q: str = "", sort: str = "started_at", desc:
     return http_errors(lambda: library(request).list_view(q, sort, desc, deleted))
 
 
+@router.get("/imports")
+def list_imports(request: Request) -> dict[str, Any]:
+    """The files waiting in the ``imports/`` folder (name relative to it, size, modification time)."""
+    root = library(request).paths.imports.resolve()
+    files = []
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and not p.name.startswith(".") and root in p.resolve().parents:
+            st = p.stat()
+            files.append({"name": p.relative_to(root).as_posix(), "bytes": st.st_size, "modified": st.st_mtime})
+    return {"folder": str(root), "files": files}
+
+
 @router.get("/{sid}")
 def get_session(sid: str, request: Request) -> dict[str, Any]:
     """The catalog row, plus the effective frames and edits when the recording is readable."""
@@ -244,9 +256,10 @@ def restore(sid: str, request: Request) -> dict[str, Any]:
 
 
 class ImportBody(BaseModel):
-    """Import an MCAP on the server's disk: ours, or a ROS 2 bag with a topic mapping."""
+    """Import an MCAP from the data directory's ``imports/`` folder: ours, or a ROS 2 bag with a
+    topic mapping. ``path`` is relative to that folder (an absolute path inside it also works)."""
 
-    path: str
+    path: str = Field(min_length=1, max_length=4096)
     color_topic: str | None = None
     depth_topic: str | None = None
     cmd_topic: str | None = None
@@ -256,18 +269,31 @@ class ImportBody(BaseModel):
     jpeg_quality: int = Field(default=90, ge=1, le=100)
 
 
+def import_source(imports: Path, name: str) -> Path:
+    """The file ``name`` names inside ``imports``: 403 if it resolves anywhere else (``..``,
+    an absolute path, a symlink out), 404 if there is no such file."""
+    root = imports.resolve()
+    if "\x00" in name:
+        raise HTTPException(400, "the path contains a NUL byte")
+    path = (root / name).resolve()
+    if path != root and root not in path.parents:
+        raise HTTPException(403, f"imports are read only from {root}; copy the file there and give its name")
+    if not path.is_file():
+        raise HTTPException(404, f"no file {name!r} in {root}")
+    return path
+
+
 @router.post("/import")
 async def import_session(body: ImportBody, request: Request) -> dict[str, Any]:
-    """Import a file into a new session; 422 with the reason if its topics don't fit."""
+    """Import a file from ``imports/`` into a new session; 422 with the reason if it is damaged
+    or its topics don't fit. The source file is only read."""
     from server.curate.importer import TopicMap, import_mcap
 
     lib = library(request)
     mapping = TopicMap(body.color_topic, body.depth_topic, body.cmd_topic, body.camera_info_topic)
 
     def go() -> dict[str, Any]:
-        path = Path(body.path)
-        if not path.is_file():
-            raise HTTPException(404, f"no file {path} on the server")
+        path = import_source(lib.paths.imports, body.path)
         res = import_mcap(lib.paths, lib.catalog, path, mapping, robot_id=body.robot_id, max_skew_ms=body.max_skew_ms,
                           jpeg_quality=body.jpeg_quality)  # fmt: skip
         return res.to_dict()

@@ -1,10 +1,12 @@
 // The Sessions page (#/sessions): every recorded session with date, robot, world, duration,
 // frames, size, a histogram of its steering labels, a recovered flag and a thumbnail. Search,
-// sort, open the viewer, move to the trash and restore, and pick sessions for a dataset.
+// sort, open the viewer, move to the trash and restore, pick sessions for a dataset, and import
+// files from the server's imports/ folder.
 import { getJSON, postJSON, deleteJSON } from '../api.js';
 import { el, bytes, duration } from '../format.js';
 import { labelBars } from '../labelbars.js';
 import { useCurateStyle } from '../curate_style.js';
+import { importPanel } from '../import_panel.js';
 
 const COLUMNS = [
   ['', null], ['session', 'id'], ['started', 'started_at'], ['robot', 'robot_id'], ['world', 'world'],
@@ -83,7 +85,7 @@ export async function mount(root, ctx) {
       tbody.replaceChildren(...list.map(row));
       count.textContent = `${list.length} ${state.trash ? 'in the trash' : `session${list.length === 1 ? '' : 's'}`}`;
       if (!list.length) tbody.append(el('tr', {}, el('td', { colspan: COLUMNS.length, class: 'muted' },
-        state.trash ? 'The trash is empty.' : 'No sessions yet: record one on the Drive page, or `steerlab sessions import`.')));
+        state.trash ? 'The trash is empty.' : 'No sessions yet: record one on the Drive page, or import a file above.')));
     } catch (e) {
       error.textContent = e.message;
     }
@@ -93,11 +95,12 @@ export async function mount(root, ctx) {
   search.addEventListener('input', () => { clearTimeout(timer); timer = setTimeout(() => { state.q = search.value; load(); }, 150); });
   trashToggle.addEventListener('click', () => { state.trash = !state.trash; state.picked.clear(); buildBtn.disabled = true; load(); });
   buildBtn.addEventListener('click', () => ctx.navigate('datasets', { sessions: [...state.picked].join(',') }));
+  const imports = importPanel(() => load());
 
   root.append(el('section', { class: 'page sessions-page' },
     el('div', { class: 'cur-toolbar' }, el('h1', { style: 'margin:0' }, 'Sessions'), search, count,
       el('span', { class: 'spacer' }), buildBtn, trashToggle),
-    error, table));
+    error, imports.element, table));
   await load();
   return () => clearTimeout(timer);
 }
