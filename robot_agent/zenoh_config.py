@@ -14,6 +14,13 @@ from pathlib import Path
 from typing import Any
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+# Batches (64 KiB each) queued per link for the ``data`` priority, which frames use. Zenoh's
+# default of 2 is less than one 240x240 frameset (~150 KiB in 3 fragments), so a frame
+# published while the previous one is still leaving had to wait for room and, with
+# ``CongestionControl.DROP``, was dropped after a CPU hiccup of a few ms (the soak lost 1 in
+# 13,000 that way). 16 batches hold ~6 framesets: a burst is absorbed, while a link that is
+# really too slow still drops, so latency stays bounded.
+DATA_TX_QUEUE_BATCHES = 16
 
 
 @dataclass
@@ -49,6 +56,8 @@ class ZenohSettings:
             # Off unless asked for here, or in the user's own config file.
             conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(self.multicast_scouting)))
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
+        if not self.config_file:
+            conf.insert_json5("transport/link/tx/queue/size/data", str(DATA_TX_QUEUE_BATCHES))
         return conf
 
     def open(self) -> Any:

@@ -43,6 +43,7 @@ class Services:
     watch: Any = None
     # robot id -> the last recording the server ended by itself (robot lost, disk full...)
     recording_ended: dict[str, dict[str, Any]] = field(default_factory=dict)
+    trimmer: Any = None
 
 
 def _make_recorder(paths: DataDir, catalog: Catalog, settings: Settings) -> Any:
@@ -71,6 +72,9 @@ def _make_jobs(services: Services) -> Any:
 
 async def open_services(settings: Settings) -> Services:
     """Build and start everything; call on the event loop (from the app's lifespan)."""
+    from server.memory import Trimmer, tune_allocator
+
+    tune_allocator(settings.malloc_arena_max)  # before Zenoh's and the recorder's threads
     paths = settings.paths.ensure()
     catalog = Catalog(paths.catalog)
     recorder = _make_recorder(paths, catalog, settings)
@@ -95,6 +99,7 @@ async def open_services(settings: Settings) -> Services:
     control.start()
     services = Services(settings, paths, catalog, recorder, bridge, topology, control, DepthCache(), recovered=recovered)
     services.jobs = _make_jobs(services)
+    services.trimmer = Trimmer().start()
     services.watch = asyncio.create_task(_watch(services), name="robot-watch")
     log.info("server up: data in %s, zenoh %s", paths.root, settings.zenoh.listen or settings.zenoh.connect)
     return services
@@ -102,6 +107,8 @@ async def open_services(settings: Settings) -> Services:
 
 async def close_services(services: Services) -> None:
     """Stop robots, close recordings and jobs, then close Zenoh and the catalog."""
+    if services.trimmer is not None:
+        services.trimmer.stop()
     if services.watch is not None:
         services.watch.cancel()
         await asyncio.gather(services.watch, return_exceptions=True)

@@ -89,6 +89,8 @@ class Settings:
     # a recording whose robot stays lost for recording_lost_timeout_s is ended.
     robot_lost_s: float = 2.0
     recording_lost_timeout_s: float = 30.0
+    # glibc malloc arenas (server/memory.py): a few keep memory flat over long recordings; 0 = default.
+    malloc_arena_max: int = field(default_factory=lambda: int(_env("MALLOC_ARENA_MAX", "2")))
     token: str | None = field(default_factory=lambda: os.environ.get("STEERLAB_TOKEN") or None, repr=False)
 
     @property
