@@ -71,6 +71,7 @@ class Trimmer:
     def __init__(self, period_s: float = TRIM_PERIOD_S) -> None:
         self.period_s = period_s
         self.trims = 0
+        self.trimmed = threading.Event()  # set after each trim (for whoever wants to wait on one)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="malloc-trim", daemon=True)
 
@@ -83,6 +84,7 @@ class Trimmer:
         while not self._stop.wait(self.period_s):
             trim()
             self.trims += 1
+            self.trimmed.set()
 
     def stop(self) -> None:
         self._stop.set()
