@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -47,13 +48,23 @@ def _register_pages(page: Any) -> None:
     page.route(re.compile(r".*/js/pages\.js$"), handle)
 
 
-def test_scrub_trim_undo(served: Any, chromium: Any) -> None:
+@contextmanager
+def _page(chromium: Any) -> Iterator[Any]:
+    """A fresh browser page with the curation pages registered; fails the test on any page error."""
     ctx = chromium.new_context(viewport={"width": 1200, "height": 900})
     page = ctx.new_page()
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     _register_pages(page)
     try:
+        yield page
+        assert errors == [], errors
+    finally:
+        ctx.close()
+
+
+def test_scrub_trim_undo(served: Any, chromium: Any) -> None:
+    with _page(chromium) as page:
         page.goto(f"{served.url}/#/sessions")
         row = page.locator(f"tr[data-session='{served.sid}']")
         row.wait_for(timeout=15000)
@@ -123,18 +134,10 @@ def test_scrub_trim_undo(served: Any, chromium: Any) -> None:
         page.wait_for_function(f"() => Number(document.querySelector('.session-viewer').dataset.frame) > {start + 5}",
                                timeout=10000)
         page.click("#play")
-        assert errors == [], errors
-    finally:
-        ctx.close()
 
 
 def test_datasets_page_builds(served: Any, chromium: Any) -> None:
-    ctx = chromium.new_context(viewport={"width": 1200, "height": 900})
-    page = ctx.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    _register_pages(page)
-    try:
+    with _page(chromium) as page:
         page.goto(f"{served.url}/#/datasets?sessions={served.sid}")
         page.wait_for_selector("#ds-preview svg", timeout=15000)
         assert "120 frames" in page.inner_text("#ds-preview-text")
@@ -147,9 +150,6 @@ def test_datasets_page_builds(served: Any, chromium: Any) -> None:
         page.wait_for_selector("#ds-detail [data-dataset]", timeout=10000)
         assert "browser" in page.inner_text("#ds-detail")
         assert page.locator("#datasets-table tbody tr[data-dataset]").count() == 1
-        assert errors == [], errors
-    finally:
-        ctx.close()
 
 
 def test_sessions_page_imports_a_file_from_the_imports_folder(served: Any, chromium: Any) -> None:
@@ -159,12 +159,7 @@ def test_sessions_page_imports_a_file_from_the_imports_folder(served: Any, chrom
     src = next(paths.recordings.glob(f"{served.sid}.mcap"))
     shutil.copy(src, paths.imports / "from-usb.mcap")
     (paths.imports / "broken.mcap").write_bytes(b"not an mcap at all")
-    ctx = chromium.new_context(viewport={"width": 1200, "height": 900})
-    page = ctx.new_page()
-    errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    _register_pages(page)
-    try:
+    with _page(chromium) as page:
         page.goto(f"{served.url}/#/sessions")
         page.locator(f"tr[data-session='{served.sid}']").wait_for(timeout=15000)
         page.click("#import-panel summary")
@@ -178,6 +173,3 @@ def test_sessions_page_imports_a_file_from_the_imports_folder(served: Any, chrom
                                timeout=30000)
         page.wait_for_function("() => document.querySelectorAll('#sessions-table tr[data-session]').length === 2",
                                timeout=10000)
-        assert errors == [], errors
-    finally:
-        ctx.close()
