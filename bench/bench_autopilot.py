@@ -108,7 +108,8 @@ def loop(source: Any, seconds: float) -> dict[str, Any]:
 
 def push(file: Path, chunk_size: int) -> dict[str, Any]:
     """Push ``file`` over loopback Zenoh (shared memory off) to a DeployService; install, no load."""
-    from robot_agent.deploy import DeployService, ModelStore
+    from robot_agent.deploy import DeployService
+    from robot_agent.model_store import ModelStore
     from robot_agent.zenoh_config import connector, free_tcp_endpoint, listener
     from server.deploy import agent_models, push_model
 

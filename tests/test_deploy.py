@@ -9,18 +9,9 @@ from typing import Any, Iterator
 
 import pytest
 
-from robot_agent.deploy import (
-    Begin,
-    Chunk,
-    Code,
-    Commit,
-    DeployService,
-    ModelStore,
-    Reply,
-    StatusQuery,
-    decode_request,
-    sha256_bytes,
-)
+from robot_agent.deploy import DeployService
+from robot_agent.deploy_wire import Begin, Chunk, Code, Commit, Reply, StatusQuery, decode_request, sha256_bytes
+from robot_agent.model_store import ModelStore
 from robot_agent.protocol import BadMagic, MalformedField, ProtocolError, TruncatedMessage, UnsupportedVersion
 from robot_agent.zenoh_config import connector, listener
 from server.deploy import DeployManager, DeployRejected, agent_models, push_model, request
