@@ -5,11 +5,18 @@ the client is a second Zenoh session in this process, connected over TCP on loop
 shared memory off, so the figures stand for a network link rather than same-process delivery.
 
     python bench/bench_agent.py [--commands 1000] [--seconds 20]
+    python bench/bench_agent.py --tx-queue-ab 3 --burn 2 --seconds 15
+
+``--tx-queue-ab N`` instead compares, in the same run, 90 Hz streaming with Zenoh's default
+transmit queue for the ``data`` priority (2 batches) against steerlab's
+(``DATA_TX_QUEUE_BATCHES``), N rounds each, alternating; ``--burn K`` runs K busy-looping
+processes meanwhile, as another user's work would on a shared machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import json
 import os
 import resource
@@ -135,12 +142,53 @@ def bench_streaming(rate: float, seconds: float) -> dict:
         server.close()
 
 
+def _burn(stop: "mp.synchronize.Event") -> None:
+    while not stop.is_set():
+        sum(i * i for i in range(10_000))
+
+
+def tx_queue_ab(rounds: int, seconds: float, burners: int) -> dict:
+    """90 Hz streaming with Zenoh's default data queue vs ours (and a longer wait before a
+    drop), alternating, under ``burners`` busy processes."""
+    import robot_agent.zenoh_config as zc
+
+    ours = (zc.DATA_TX_QUEUE_BATCHES, zc.WAIT_BEFORE_DROP_US)
+    variants = {"zenoh_default_q2_wait1ms": (2, 1000), f"steerlab_q{ours[0]}_wait{ours[1] // 1000}ms": ours,
+                "q16_wait5ms": (16, 5000)}
+    stop = mp.Event()
+    procs = [mp.Process(target=_burn, args=(stop,), daemon=True) for _ in range(burners)]
+    for pr in procs:
+        pr.start()
+    runs: dict[str, list[dict]] = {name: [] for name in variants}
+    try:
+        for _ in range(rounds):
+            for name, (size, wait_us) in variants.items():
+                zc.DATA_TX_QUEUE_BATCHES, zc.WAIT_BEFORE_DROP_US = size, wait_us
+                runs[name].append(bench_streaming(90.0, seconds))
+    finally:
+        zc.DATA_TX_QUEUE_BATCHES, zc.WAIT_BEFORE_DROP_US = ours
+        stop.set()
+        for pr in procs:
+            pr.join(5)
+    summary = {name: {"frames_sent": sum(r["frames_sent"] for r in rs),
+                      "frames_lost_in_transit": sum(r["frames_lost_in_transit"] for r in rs),
+                      "frames_dropped_by_agent": sum(r["frames_dropped_by_agent"] for r in rs),
+                      "latency_p99_ms": [r["latency_p99_ms"] for r in rs]} for name, rs in runs.items()}
+    return {"rate_hz": 90.0, "rounds": rounds, "seconds": seconds, "burners": burners, "summary": summary, "runs": runs}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--commands", type=int, default=1000)
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--tx-queue-ab", type=int, default=0, metavar="N", help="Compare data tx queue sizes, N rounds each.")
+    ap.add_argument("--burn", type=int, default=0, metavar="K", help="Busy processes beside the --tx-queue-ab runs.")
     a = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
+    if a.tx_queue_ab:
+        print(json.dumps({"machine": f"{os.cpu_count()} cores, CPU only", "tx_queue_ab": tx_queue_ab(a.tx_queue_ab, a.seconds, a.burn)},
+                         indent=2))
+        return
     out = {
         "machine": f"{os.cpu_count()} cores, CPU only",
         "command_latency": bench_command_latency(a.commands),

@@ -64,6 +64,19 @@ def slope_mb_per_h(samples: list[tuple[float, float]]) -> float | None:
     return round(60 * sum((t - mx) * (v - my) for t, v in samples) / den, 2)
 
 
+FLAT_SLOPE_MB_PER_H = 5.0
+FLAT_SPREAD_MB = 10.0
+
+
+def memory_flat(rss: dict[str, Any]) -> bool | None:
+    """The soak's verdict on one process: after warm-up, a least-squares slope within
+    ±:data:`FLAT_SLOPE_MB_PER_H` and no sample more than :data:`FLAT_SPREAD_MB` above the first
+    (a week at 5 MB/h would be under 1 GB, and a leak of one session's worth shows as a step)."""
+    if rss["slope_mb_per_h"] is None:
+        return None
+    return abs(rss["slope_mb_per_h"]) <= FLAT_SLOPE_MB_PER_H and rss["max_mb"] - rss["first_mb"] <= FLAT_SPREAD_MB
+
+
 def frames_in_file(path: Path) -> int:
     """Messages on ``/steerlab/frame`` according to the MCAP summary (one per recorded frame)."""
     from mcap.reader import make_reader
@@ -303,8 +316,11 @@ class Soak:
         for proc in ("server", "agent"):
             key = f"{proc}_rss_mb"
             vals = [(s["minute"], s[key]) for s in warm if s[key] is not None]
-            out[f"{proc}_rss"] = {"first_mb": vals[0][1] if vals else None, "last_mb": vals[-1][1] if vals else None,
-                                  "max_mb": max((v for _, v in vals), default=None), "slope_mb_per_h": slope_mb_per_h(vals)}
+            rss = {"first_mb": vals[0][1] if vals else None, "last_mb": vals[-1][1] if vals else None,
+                   "min_mb": min((v for _, v in vals), default=None), "max_mb": max((v for _, v in vals), default=None),
+                   "slope_mb_per_h": slope_mb_per_h(vals)}
+            rss["flat"] = memory_flat(rss)
+            out[f"{proc}_rss"] = rss
         tot = {k: sum(s[k] for s in self.sessions) for k in
                ("frames", "frames_in_file", "lost_gap", "lost_overflow", "lost_bad", "agent_missed_ticks",
                 "published_between_states", "recorded_between_states", "lost_in_transport")}

@@ -21,6 +21,8 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 # 13,000 that way). 16 batches hold ~6 framesets: a burst is absorbed, while a link that is
 # really too slow still drops, so latency stays bounded.
 DATA_TX_QUEUE_BATCHES = 16
+# How long a DROP publisher waits for room in a full queue before dropping (µs; Zenoh's default).
+WAIT_BEFORE_DROP_US = 1000
 
 
 @dataclass
@@ -58,6 +60,7 @@ class ZenohSettings:
         conf.insert_json5("transport/shared_memory/enabled", json.dumps(self.shared_memory))
         if not self.config_file:
             conf.insert_json5("transport/link/tx/queue/size/data", str(DATA_TX_QUEUE_BATCHES))
+            conf.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop", str(WAIT_BEFORE_DROP_US))
         return conf
 
     def open(self) -> Any:
