@@ -294,3 +294,81 @@ def test_recovery_without_room_for_a_copy_finishes_the_file_in_place(tmp_path: P
     assert 0 < facts.frames < 90 and facts.metadata["steerlab.recovery"]["why"].startswith("disk full")
     assert _events(cut)[-1]["type"] == "recovered"
     assert cut.stat().st_size < len(data) * 0.7 + 1024  # cut at the last complete record, plus a footer
+
+
+def _crash_at_a_record_boundary(paths: Any, catalog: Any, n: int) -> tuple[str, Path]:
+    """A session whose process "died" right after a chunk was written: whole records, no
+    footer, nothing partial to cut off (the worst case for finishing a file on a full disk)."""
+    from server.recording import RecordingManager
+    from server.recording.synthetic import framesets
+
+    rec = RecordingManager(paths, catalog, chunk_bytes=64 * 1024)
+    sid = rec.start("r1", {"operator": "t"})
+    for fs in framesets(n, distinct=4):
+        rec.on_frameset("r1", fs, time.time_ns())
+    session = rec._active.pop("r1")
+    session.finish()  # the writer drained its queue ...
+    session.writer.flush()  # ... and its last chunk is on disk
+    session.writer.abort()  # then the process died: no summary, no footer
+    path = paths.root / f"recordings/{sid}.mcap"
+    # End the file on a page boundary with one more whole record, so the footer needs a new page.
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Metadata
+
+    page = os.sysconf("SC_PAGE_SIZE")
+    pad = (-(path.stat().st_size + 29)) % page  # a Metadata "pad" {"x": pad bytes} takes 29 + pad
+    b = RecordBuilder()
+    Metadata("pad", {"x": "a" * pad}).write(b)
+    with open(path, "ab") as f:
+        f.write(b.end())
+    assert path.stat().st_size % page == 0
+    return sid, path
+
+
+def _fill(folder: Path) -> None:
+    """Fill the filesystem of ``folder`` to the last byte."""
+    with open(folder / "filler", "wb", buffering=0) as f:
+        block = b"\xff" * 65536
+        while block:
+            try:
+                f.write(block)
+            except OSError:
+                block = block[: len(block) // 2]
+
+
+def test_a_full_disk_with_nothing_to_cut_still_closes_the_file(small_disk: Path, data_dir: Path) -> None:
+    from server.catalog.db import Catalog
+    from server.catalog import sessions as db
+    from server.recording import RecordingManager
+    from server.recording.summary import scan
+    from server.settings import DataDir
+
+    paths = DataDir(data_dir).ensure()
+    cat = Catalog(paths.catalog)
+    try:
+        # Without the reserve the footer does not fit: the session fails, its file stays unfinished.
+        bare, bare_path = _crash_at_a_record_boundary(paths, cat, 40)
+        (small_disk / ".steerlab-reserve").unlink()
+        _fill(small_disk)
+        RecordingManager(paths, cat).recover_unfinished()
+        failed = db.get(cat, bare)
+        assert failed.status == "failed" and "No space left" in (failed.error or ""), failed
+        (small_disk / "filler").unlink()
+
+        # With it (held by every recorder): the reserve is given up and the file is closed in place.
+        sid, path = _crash_at_a_record_boundary(paths, cat, 40)
+        assert (small_disk / ".steerlab-reserve").stat().st_size > 0
+        bare_path.unlink()
+        _fill(small_disk)
+        assert RecordingManager(paths, cat).recover_unfinished() == [sid]
+        row = db.get(cat, sid)
+        assert row.status == "recovered" and row.frames == 40, row
+        assert scan(path).frames == 40
+        assert _events(path)[-1]["type"] == "recovered"
+        assert not (small_disk / ".steerlab-reserve").exists()
+        # Room again: the next recorder holds a new reserve.
+        (small_disk / "filler").unlink()
+        RecordingManager(paths, cat)
+        assert (small_disk / ".steerlab-reserve").stat().st_size > 0
+    finally:
+        cat.close()

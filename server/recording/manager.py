@@ -21,6 +21,7 @@ from server.catalog import Catalog
 from server.catalog import sessions as db
 from server.recording import ros2msgs as m
 from server.recording.recover import CRASHED_SUFFIX, FileBusy, recover_file
+from server.recording.reserve import FULL_DISK, SpaceReserve
 from server.recording.session import ActiveSession
 from server.recording.summary import scan, write_thumbnail
 from server.recording.writer import CHUNK_BYTES, SessionWriter, meta_strings
@@ -75,6 +76,8 @@ class RecordingManager:
         self.writer_factory: WriterFactory = writer_factory or SessionWriter
         self._lock = threading.Lock()
         self._active: dict[str, ActiveSession] = {}
+        self.reserve = SpaceReserve(self.paths.recordings)
+        self.reserve.ensure()
 
     # -- lifecycle ----------------------------------------------------------------------------
 
@@ -91,6 +94,7 @@ class RecordingManager:
         with self._lock:
             if robot_id in self._active:
                 raise AlreadyRecording(f"robot {robot_id!r} is already recording {self._active[robot_id].session_id}")
+            self.reserve.ensure()  # made again after a full disk used it, if there is room now
             now = datetime.now(timezone.utc)
             sid = self._new_id(robot_id, now)
             meta.setdefault("software_version", software_version())
@@ -250,7 +254,13 @@ class RecordingManager:
             db.update(self.catalog, row.id, status="failed", error="recording file missing")
             return "failed"
         mtime = datetime.fromtimestamp(path.stat().st_mtime, timezone.utc)
-        rec = recover_file(path)
+        try:
+            rec = recover_file(path)
+        except OSError as exc:
+            # The disk is so full that even the footer does not fit: use the reserve.
+            if exc.errno not in FULL_DISK or not self.reserve.release():
+                raise
+            rec = recover_file(path)
         facts = scan(path)
         crashed = rec.crashed_path
         if crashed is None and m.METADATA_RECOVERY in facts.metadata:

@@ -7,6 +7,7 @@ thumbnail of every session (the middle frame is only known once the session has 
 from __future__ import annotations
 
 import json
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +17,8 @@ from server.recording import ros2msgs as m
 from server.recording.writer import empty_histogram, level_key
 
 THUMB_WIDTH = 120
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -111,6 +114,11 @@ def write_thumbnail(path: Path, out: Path, first_ns: int | None, last_ns: int | 
     if not ok:
         return False
     tmp = out.with_name(out.name + ".tmp")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, out)
+    try:
+        tmp.write_bytes(buf.tobytes())
+        os.replace(tmp, out)
+    except OSError as exc:  # a full disk: the session is kept, only without a thumbnail
+        tmp.unlink(missing_ok=True)
+        log.warning("no thumbnail for %s: %s", path.name, exc)
+        return False
     return True
