@@ -25,6 +25,14 @@ def _alive(srv: Any) -> None:
     assert r.status_code == 200 and r.json()["ok"], r.text
 
 
+def _close_code(ws: Any) -> int | None:
+    """Read until the server closes ``ws``; the code it closed with (fails if it never does)."""
+    with pytest.raises(ConnectionClosed) as info:
+        for _ in range(100):
+            ws.recv(timeout=5)
+    return info.value.rcvd.code if info.value.rcvd is not None else None
+
+
 def _ws(srv: Any, path: str) -> Any:
     return connect(srv.url.replace("http://", "ws://") + path, max_size=None, open_timeout=5)
 
@@ -79,10 +87,7 @@ def test_control_socket_answers_bad_messages_with_errors_and_keeps_working(live_
 def test_oversized_frames_close_the_socket_with_1009(live_server: Any, path: str) -> None:
     with _ws(live_server, path) as ws:
         ws.send("x" * (WS_MAX_SIZE + 1))
-        with pytest.raises(ConnectionClosed) as info:
-            for _ in range(100):
-                ws.recv(timeout=5)
-        assert info.value.rcvd is not None and info.value.rcvd.code == 1009
+        assert _close_code(ws) == 1009
     _alive(live_server)
 
 
@@ -92,10 +97,7 @@ def test_control_messages_over_4k_close_the_socket_with_1009(live_server: Any) -
     with _ws(live_server, "/ws/control/sim1") as ws:
         _until(ws, "role")
         ws.send(json.dumps({"type": "ping", "t": "x" * MAX_MESSAGE}))
-        with pytest.raises(ConnectionClosed) as info:
-            for _ in range(100):
-                ws.recv(timeout=5)
-        assert info.value.rcvd is not None and info.value.rcvd.code == 1009
+        assert _close_code(ws) == 1009
     _alive(live_server)
 
 
@@ -103,10 +105,7 @@ def test_binary_frames_on_the_control_socket_close_it_with_1003(live_server: Any
     with _ws(live_server, "/ws/control/sim1") as ws:
         _until(ws, "role")
         ws.send(b"\x00\xff" * 100)
-        with pytest.raises(ConnectionClosed) as info:
-            for _ in range(100):
-                ws.recv(timeout=5)
-        assert info.value.rcvd is not None and info.value.rcvd.code == 1003
+        assert _close_code(ws) == 1003
     _alive(live_server)
 
 

@@ -17,7 +17,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Any, Iterator
 
 from server.recording import ros2msgs as m
 
@@ -100,10 +100,38 @@ def recover_file(path: Path) -> Recovery:
     return Recovery(path, crashed, messages, original_bytes, good, stop_reason)
 
 
+@dataclass
+class _Prefix:
+    """Where the complete records of a file end, and why reading stopped there."""
+
+    good: int = len(MCAP_MAGIC)
+    stop_reason: str = "end of file"
+
+
+def _complete_records(f: IO[bytes], prefix: _Prefix) -> Iterator[list[Any]]:
+    """Each complete top-level record of ``f`` in order, as a list (a chunk's records, CRC-checked
+    and unpacked whole before any is yielded: all or nothing), keeping ``prefix.good`` at the end
+    of the last one; stops at the first record that is cut off or corrupt, saying why."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    it = StreamReader(f, emit_chunks=True, validate_crcs=True).records
+    while True:
+        try:
+            record = next(it)
+            inner = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
+        except StopIteration:
+            return
+        except Exception as exc:  # noqa: BLE001 - truncated (EndOfFile, struct.error) or corrupt (CRC, zstd)
+            prefix.stop_reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+            return
+        prefix.good = f.tell()
+        yield inner
+
+
 def _copy_complete(src: IO[bytes], tmp: Path, original_bytes: int, path: Path) -> tuple[int, int, str]:
     """Copy every complete record of ``src`` into a finished MCAP at ``tmp``."""
-    from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader, breakup_chunk
+    from mcap.records import Channel, Header, Message, Metadata, Schema
     from mcap.writer import CompressionType, Writer
 
     with open(tmp, "wb") as out:
@@ -112,21 +140,9 @@ def _copy_complete(src: IO[bytes], tmp: Path, original_bytes: int, path: Path) -
         channel_ids: dict[int, int] = {}
         topics: dict[str, int] = {}
         started = False
-        messages, last_ns, good = 0, 0, 8
-        stop_reason = "end of file"
-        reader = StreamReader(src, emit_chunks=True, validate_crcs=True)
-        it = reader.records
-        while True:
-            try:
-                record = next(it)
-                # Unpack a chunk fully (CRC-checked) before copying any of it: all or nothing.
-                inner = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
-            except StopIteration:
-                break
-            except Exception as exc:  # truncated (EndOfFile, struct.error) or corrupt (CRC, zstd): stop here
-                stop_reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-                break
-            good = src.tell()
+        messages, last_ns = 0, 0
+        prefix = _Prefix()
+        for inner in _complete_records(src, prefix):
             for rec in inner:
                 if isinstance(rec, Header):
                     writer.start(profile=rec.profile, library=f"{rec.library} + steerlab-recover")
@@ -145,6 +161,7 @@ def _copy_complete(src: IO[bytes], tmp: Path, original_bytes: int, path: Path) -
                     last_ns = max(last_ns, rec.log_time)
                 elif isinstance(rec, Metadata):
                     writer.add_metadata(rec.name, dict(rec.metadata))
+        good, stop_reason = prefix.good, prefix.stop_reason
         if not started:
             out.close()
             tmp.unlink(missing_ok=True)
@@ -171,30 +188,19 @@ def _copy_complete(src: IO[bytes], tmp: Path, original_bytes: int, path: Path) -
 def _valid_prefix(path: Path) -> tuple[int, int, str, int, int | None]:
     """(end offset of the last complete record, messages, stop reason, last log time, events
     channel id) of an unfinished file, reading only."""
-    from mcap.records import Channel, Chunk, Message
-    from mcap.stream_reader import StreamReader, breakup_chunk
+    from mcap.records import Channel, Message
 
-    good, messages, last_ns, events = 8, 0, 0, None
-    stop_reason = "end of file"
+    messages, last_ns, events = 0, 0, None
+    prefix = _Prefix()
     with open(path, "rb") as f:
-        it = StreamReader(f, emit_chunks=True, validate_crcs=True).records
-        while True:
-            try:
-                record = next(it)
-                inner = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
-            except StopIteration:
-                break
-            except Exception as exc:  # noqa: BLE001 - the first cut-off or corrupt record ends the prefix
-                stop_reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-                break
-            good = f.tell()
+        for inner in _complete_records(f, prefix):
             for rec in inner:
                 if isinstance(rec, Message):
                     messages += 1
                     last_ns = max(last_ns, rec.log_time)
                 elif isinstance(rec, Channel) and rec.topic == m.TOPIC_EVENTS:
                     events = rec.id
-    return good, messages, stop_reason, last_ns, events
+    return prefix.good, messages, prefix.stop_reason, last_ns, events
 
 
 def finish_in_place(path: Path, original_bytes: int, why: str) -> tuple[int, int, str]:
