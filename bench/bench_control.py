@@ -91,20 +91,30 @@ def _agent_child(endpoint: str, world: str, conn: Any, stop: Any) -> None:
     conn.send(("fps", agent.counters.fps))
 
 
-def _viewers_child(url: str, n: int, counts: Any, stop: Any) -> None:
-    """``n`` live viewers in their own process, acknowledging every frame like the browser."""
+def _viewers_child(url: str, n: int, counts: Any, stop: Any, skipped: Any = None, token: str | None = None) -> None:
+    """``n`` live viewers in their own process, acknowledging every frame like the browser.
+
+    ``counts[i]`` counts viewer i's frames; ``skipped[i]`` (optional) the seqs it never saw
+    (newest-frame-only: a busy viewer skips by design); ``token`` signs in with a Bearer token.
+    """
     from websockets.sync.client import connect
 
     from server.live import unpack_frame
 
+    headers = {"Authorization": f"Bearer {token}"} if token else None
+
     def run(i: int) -> None:
-        with connect(url, max_size=None) as ws:
+        last = None
+        with connect(url, max_size=None, additional_headers=headers) as ws:
             while not stop.is_set():
                 try:
                     header = unpack_frame(ws.recv(timeout=1))[0]
                 except TimeoutError:
                     continue
                 counts[i] += 1
+                if skipped is not None and last is not None and header["seq"] > last + 1:
+                    skipped[i] += header["seq"] - last - 1
+                last = header["seq"]
                 ws.send(json.dumps({"ack": header["seq"]}))
 
     threads = [threading.Thread(target=run, args=(i,), daemon=True) for i in range(n)]

@@ -41,35 +41,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from bench_control import _agent_child, summary  # noqa: E402  the same robot process as the control benchmark
+from bench_control import _agent_child, _viewers_child, summary  # noqa: E402  the same robot and viewers as the control benchmark
 from soak import exact_loss, frames_in_file  # noqa: E402
-
-
-def _viewers_child(url: str, n: int, token: str, counts: Any, skipped: Any, stop: Any) -> None:
-    """``n`` live viewers, each acknowledging every frame like the browser."""
-    from websockets.sync.client import connect
-
-    from server.live import unpack_frame
-
-    def run(i: int) -> None:
-        last = None
-        with connect(url, max_size=None, additional_headers={"Authorization": f"Bearer {token}"}) as ws:
-            while not stop.is_set():
-                try:
-                    header = unpack_frame(ws.recv(timeout=1))[0]
-                except TimeoutError:
-                    continue
-                counts[i] += 1
-                if last is not None and header["seq"] > last + 1:
-                    skipped[i] += header["seq"] - last - 1
-                last = header["seq"]
-                ws.send(json.dumps({"ack": header["seq"]}))
-
-    threads = [threading.Thread(target=run, args=(i,), daemon=True) for i in range(n)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
 
 
 class Load:
@@ -138,7 +111,7 @@ class Load:
         proc = None
         if viewers:
             live = self.url.replace("http://", "ws://") + "/ws/live/sim1"
-            proc = self.ctx.Process(target=_viewers_child, args=(live, viewers, self.token, counts, skipped, stop))
+            proc = self.ctx.Process(target=_viewers_child, args=(live, viewers, counts, stop, skipped, self.token))
             proc.start()
             self._wait(lambda: all(c > 0 for c in counts[:viewers]), 30, "viewers")
         self.http.post("/api/recording/sim1/start", json={"operator": "bench"}).raise_for_status()
