@@ -9,8 +9,8 @@ and freed in another leaves arenas fragmented: the memory is free but stays resi
 Two standard glibc knobs fix it, applied by :func:`tune_allocator` when the server starts:
 
 - ``M_ARENA_MAX``: at most a few arenas, so frees land in an arena that is reused soon;
-- ``malloc_trim(0)`` from a :class:`Trimmer` thread every ``period_s`` and after each
-  recording: free pages inside every arena go back to the kernel.
+- ``malloc_trim(0)`` from a :class:`Trimmer` thread every ``period_s`` (30 s): free pages
+  inside every arena go back to the kernel.
 
 Neither changes what the program does; on a C library without them (musl, macOS) both are
 no-ops. ``STEERLAB_MALLOC_ARENA_MAX=0`` leaves glibc's default.
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import logging
 import threading
 from typing import Any
@@ -31,6 +32,7 @@ DEFAULT_ARENA_MAX = 2
 TRIM_PERIOD_S = 30.0
 
 
+@functools.cache
 def _glibc() -> Any | None:
     """The process's C library if it is glibc (it has ``malloc_trim`` and ``mallopt``), else None."""
     try:

@@ -11,6 +11,7 @@ import logging
 import os
 import secrets
 import threading
+import time
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
@@ -42,8 +43,6 @@ class AlreadyRecording(RecordingError):
 
 class NotRecording(RecordingError):
     """This robot has no session being recorded."""
-
-
 
 
 def _iso(dt: datetime) -> str:
@@ -208,8 +207,6 @@ class RecordingManager:
         session = self._active.get(robot_id)
         if session is None:
             return False
-        import time
-
         with session.lock:
             session.counters.events.append((dict(event), time.time_ns()))
         return True
