@@ -13,12 +13,11 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from server.closedloop.episodes import RATE_HZ, TAKEOVER_S, EpisodeResult, run_episode
-from server.closedloop.metrics import aggregate, episode_metrics
+from server.closedloop.episodes import RATE_HZ, TAKEOVER_S, EpisodeResult
+from server.closedloop.metrics import INTERVAL_METHODS, aggregate, comparisons, episode_metrics
+from server.closedloop.pool import EpisodeTask, run_tasks
 from server.closedloop.report import render_report
-
-HELD_OUT_SEED0 = 1000
-"""Evaluation seeds start here; recording seeds (the sim's default 0 and small numbers) stay below."""
+from server.closedloop.suite import HELD_OUT_SEED0, Suite, check_held_out, get_suite
 
 
 def training_worlds(run_dir: Path) -> list[str]:
@@ -59,28 +58,44 @@ def episode_plan(worlds: list[str], episodes: int, seed0: int, exclude: set[tupl
     return plan
 
 
+def custom_suite(worlds: list[str], episodes: int, seconds: float, seed0: int, exclude: set[tuple[str, int]], *,
+                 rate_hz: float = RATE_HZ, delay_ticks: int = 1, takeover_s: float = TAKEOVER_S, noise: bool = True) -> Suite:
+    """An ad-hoc suite (``--episodes/--seconds/--worlds``): not versioned, named ``custom``."""
+    plan = episode_plan(worlds, episodes, seed0, exclude)
+    return Suite("custom", 0, tuple(plan), seconds, rate_hz=rate_hz, delay_ticks=delay_ticks, takeover_s=takeover_s,
+                 noise=noise, description=f"{episodes} episodes in {', '.join(worlds)} from seed {seed0}")
+
+
 def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0, *, data_dir: str | Path = "./steerlab-data",
                     worlds: list[str] | None = None, seed0: int = HELD_OUT_SEED0, backend: str = "onnx",
-                    threads: int | None = None, expert: bool = True, delay_ticks: int = 1, takeover_s: float = TAKEOVER_S,
+                    threads: int | None = 1, expert: bool = True, delay_ticks: int = 1, takeover_s: float = TAKEOVER_S,
                     out: str | Path | None = None, noise: bool = True, rate_hz: float = RATE_HZ,
-                    progress: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+                    progress: Callable[[dict[str, Any]], None] | None = None, suite: str | Suite | None = None,
+                    record: bool = True, workers: int = 1, tags: dict[str, Any] | None = None) -> dict[str, Any]:
     """Evaluate each run's exported model closed-loop; return the summary (also written to ``out``).
 
-    Every model (and the expert) drives the same ``episodes`` (world, seed) pairs. ``worlds``
-    defaults to the presets of the first run's training sessions (unseen seeds of seen worlds),
-    or ``["office"]`` when the dataset card does not say.
+    With ``suite`` (a name from :data:`server.closedloop.suite.SUITES`, or a :class:`Suite`) the
+    suite's fixed episodes and settings are driven and the other episode arguments are ignored;
+    without, an ad-hoc plan of ``episodes`` (world, seed) pairs is made from ``worlds`` (default:
+    the presets of the first run's training sessions, or ``["office"]``). Every model and the
+    expert drive the same episodes. ``record`` writes each episode as a session (tagged with
+    the suite, driver and episode, plus ``tags``); ``workers`` > 1 drives episodes in that many
+    processes.
     """
-    from robot_agent.autopilot import describe, load_model
-
     data = Path(data_dir)
     run_dirs = {r: data / "runs" / r for r in run_ids}
     for r, d in run_dirs.items():
         if not (d / "export").is_dir():
             raise FileNotFoundError(f"run {r!r} has no export/ (export the model first)")
-    first = next(iter(run_dirs.values()), None)
-    worlds = list(worlds or (training_worlds(first) if first else []) or ["office"])
     exclude = set().union(*(training_pairs(d) for d in run_dirs.values())) if run_dirs else set()
-    plan = episode_plan(worlds, episodes, seed0, exclude)
+    if suite is not None:
+        sv = get_suite(suite) if isinstance(suite, str) else suite
+        check_held_out(sv, exclude)
+    else:
+        first = next(iter(run_dirs.values()), None)
+        worlds = list(worlds or (training_worlds(first) if first else []) or ["office"])
+        sv = custom_suite(worlds, episodes, seconds, seed0, exclude, rate_hz=rate_hz, delay_ticks=delay_ticks,
+                          takeover_s=takeover_s, noise=noise)
     out_dir = Path(out) if out else data / "closedloop" / time.strftime("%Y%m%d-%H%M%S")
     out_dir.mkdir(parents=True, exist_ok=True)
     log = open(out_dir / "progress.jsonl", "a", encoding="utf-8")
@@ -91,46 +106,73 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
         if progress is not None:
             progress(ev)
 
-    drivers: list[tuple[str, Any, Any]] = []
-    for r, d in run_dirs.items():
-        predictor = load_model(d / "export", backend, threads)
-        drivers.append((r, predictor, describe(predictor, r)))
-    if expert:
-        drivers.append(("expert", None, None))
-    total = len(plan) * len(drivers)
-    emit({"type": "start", "drivers": [n for n, _, _ in drivers], "plan": plan, "seconds": seconds, "total": total})
-    results: dict[str, list[EpisodeResult]] = {}
+    if record:  # migrate the catalog here, once, before episode processes open it side by side
+        from server.catalog import Catalog
+        from server.settings import DataDir
+
+        Catalog(DataDir(data).ensure().catalog).close()
+    names = list(run_dirs) + (["expert"] if expert else [])
+    tasks = [EpisodeTask(driver=name, preset=w, seed=seed, seconds=sv.seconds, episode=i,
+                         export=str(run_dirs[name] / "export") if name in run_dirs else None, backend=backend, threads=threads,
+                         rate_hz=sv.rate_hz, delay_ticks=sv.delay_ticks, takeover_s=sv.takeover_s, noise=sv.noise,
+                         data_dir=str(data) if record else None,
+                         metadata={"suite": sv.tag, "driver": name, "closedloop": out_dir.name, **(tags or {})})
+             for name in names for i, (w, seed) in enumerate(sv.pairs)]
+    plan = [list(p) for p in sv.pairs]
+    emit({"type": "start", "drivers": names, "plan": plan, "seconds": sv.seconds, "total": len(tasks), "suite": sv.tag,
+          "workers": workers})
+    done = [0]
+    t_start = time.perf_counter()
+
+    def on_done(i: int, task: EpisodeTask, ep: EpisodeResult) -> None:
+        done[0] += 1
+        m = episode_metrics(ep)
+        emit({"type": "episode", "driver": task.driver, "done": done[0], "total": len(tasks), "session_id": ep.session_id,
+              **{k: m[k] for k in ("preset", "seed", "driving_distance_m", "driving_collisions", "interventions", "wall_s")}})
+
+    try:
+        eps = run_tasks(tasks, workers, on_done)
+    finally:
+        emit({"type": "end", "done": done[0], "total": len(tasks)})
+        log.close()
+    wall = time.perf_counter() - t_start
+    results: dict[str, list[EpisodeResult]] = {n: [] for n in names}
+    for task, ep in zip(tasks, eps):
+        results[task.driver].append(ep)
     summary: dict[str, Any] = {
-        "settings": {"episodes": episodes, "seconds": seconds, "worlds": worlds, "seed0": seed0, "plan": plan,
-                     "rate_hz": rate_hz, "delay_ticks": delay_ticks, "takeover_s": takeover_s, "backend": backend,
-                     "noise": noise},
+        "suite": sv.to_dict(),
+        "settings": {"episodes": len(sv.pairs), "seconds": sv.seconds, "worlds": sv.worlds, "seed0": min(s for _, s in sv.pairs),
+                     "plan": plan, "rate_hz": sv.rate_hz, "delay_ticks": sv.delay_ticks, "takeover_s": sv.takeover_s,
+                     "backend": backend, "noise": sv.noise, "workers": workers, "recorded": record},
+        "intervals": dict(INTERVAL_METHODS),
+        "wall_s": round(wall, 1),
         "drivers": {},
     }
-    done = 0
-    try:
-        for name, predictor, info in drivers:
-            results[name] = []
-            for preset, seed in plan:
-                ep = run_episode(preset, seed, seconds, predictor=predictor, info=info, delay_ticks=delay_ticks,
-                                 takeover_s=takeover_s, noise=noise, rate_hz=rate_hz)
-                results[name].append(ep)
-                done += 1
-                m = episode_metrics(ep)
-                emit({"type": "episode", "driver": name, "done": done, "total": total, **{k: m[k] for k in (
-                    "preset", "seed", "driving_distance_m", "driving_collisions", "interventions", "wall_s")}})
-            per = [episode_metrics(e) for e in results[name]]
-            summary["drivers"][name] = {"model": None if info is None else info.summary(), "aggregate": aggregate(per),
-                                        "episodes": per}
-    finally:
-        emit({"type": "end", "done": done, "total": total})
-        log.close()
+    for name in names:
+        per = [{**episode_metrics(e), "session_id": e.session_id} for e in results[name]]
+        info = None
+        if name in run_dirs:
+            card = run_dirs[name] / "export" / "model_card.json"
+            info = json.loads(card.read_text()).get("model") if card.exists() else None
+        summary["drivers"][name] = {"model": info, "aggregate": aggregate(per), "episodes": per}
+    summary["differ_from_expert"] = comparisons(summary["drivers"])
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=_nan_safe))
     (out_dir / "report.html").write_text(render_report(summary, results), encoding="utf-8")
     for r, d in run_dirs.items():
         (d / "closedloop.json").write_text(json.dumps({"report": str(out_dir / "report.html"), **summary["drivers"][r],
-                                                       "settings": summary["settings"]}, indent=1, default=_nan_safe))
+                                                       "settings": summary["settings"], "suite": summary["suite"],
+                                                       "expert": summary["drivers"].get("expert", {}).get("aggregate"),
+                                                       "differ_from_expert": summary["differ_from_expert"].get(r)},
+                                                      indent=1, default=_nan_safe))
     summary["report"] = str(out_dir / "report.html")
     return summary
+
+
+def default_workers() -> int:
+    """One episode process per core, at most 2 (the VM has 2; more only add contention)."""
+    import os
+
+    return max(1, min(2, os.cpu_count() or 1))
 
 
 def _nan_safe(v: Any) -> Any:
@@ -142,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m server.closedloop", description=main.__doc__)
-    ap.add_argument("runs", nargs="+")
+    ap.add_argument("runs", nargs="*", help="run ids (none: the expert alone)")
     ap.add_argument("--data-dir", default="./steerlab-data")
     ap.add_argument("--episodes", type=int, default=5)
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -152,10 +194,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=RATE_HZ, help="agent loop rate in Hz (sim time)")
     ap.add_argument("--no-expert", action="store_true")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--suite", default=None, help="a named suite (standard | quick); overrides episodes/seconds/worlds")
+    ap.add_argument("--workers", type=int, default=default_workers(), help="episodes driven in parallel processes")
+    ap.add_argument("--no-record", action="store_true", help="do not record the episodes as sessions")
     ns = ap.parse_args(argv)
     summary = run_closed_loop(ns.runs, ns.episodes, ns.seconds, data_dir=ns.data_dir,
                               worlds=[w for w in ns.worlds.split(",") if w] or None, seed0=ns.seed0, backend=ns.backend,
-                              expert=not ns.no_expert, out=ns.out, rate_hz=ns.rate,
+                              expert=not ns.no_expert, out=ns.out, rate_hz=ns.rate, suite=ns.suite, workers=ns.workers,
+                              record=not ns.no_record,
                               progress=lambda ev: print(json.dumps(ev), flush=True))
     print(json.dumps({"report": summary["report"]}), flush=True)
     return 0

@@ -19,7 +19,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -39,6 +39,34 @@ CLEARANCE_M = 0.17
 touching an obstacle still sees the free directions away from it."""
 
 
+EventSink = Callable[[dict[str, Any], int], None]
+"""Gets each take-over and hand-back as an event, with the agent's clock (sim time as wall ns)."""
+
+
+class Mixing:
+    """DAgger's β-mixing of expert and policy, drawn per segment of ``segment_s`` sim seconds.
+
+    At the start of each segment the expert takes the wheel with probability ``beta`` (a
+    seeded draw), else the policy drives it. Segments rather than single ticks let the policy
+    reach the states its own mistakes lead to, which is what DAgger needs labelled.
+    """
+
+    def __init__(self, beta: float, seed: int, segment_s: float = 1.0) -> None:
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta must be in [0, 1], got {beta}")
+        self.beta, self.segment_s = beta, segment_s
+        self._rng = np.random.default_rng([seed, 7919])
+        self._segment = -1
+        self._expert = False
+
+    def expert_drives(self, t: float) -> bool:
+        seg = int(t // self.segment_s)
+        while self._segment < seg:  # one draw per segment, also for segments a take-over skipped
+            self._segment += 1
+            self._expert = bool(self._rng.random() < self.beta)
+        return self._expert
+
+
 @dataclass
 class Tick:
     """One loop tick as the safety operator saw it (sim time, pose, what drove)."""
@@ -48,7 +76,7 @@ class Tick:
     y: float
     yaw: float
     angular: float  # the angular velocity commanded for this tick (after quantization)
-    driver: str  # "model" (or "expert" in reference runs) | "safety" during an intervention
+    driver: str  # "model" (or "expert" in reference runs) | "mix" (expert by β-mixing) | "safety" (intervention)
     collisions: int
     in_collision: bool
     stuck: bool
@@ -66,6 +94,7 @@ class EpisodeResult:
     interventions: list[dict[str, Any]] = field(default_factory=list)
     wall_s: float = 0.0
     model_ms: float | None = None
+    session_id: str | None = None  # the recorded session, when the episode was recorded
 
 
 class SyncAutopilot:
@@ -106,9 +135,11 @@ class SafetyOperator:
     name = "safety-operator"
 
     def __init__(self, world: Any, drive: Any, expert: Any, result: EpisodeResult, *, model: SyncAutopilot | None,
-                 seconds: float, takeover_s: float = TAKEOVER_S) -> None:
+                 seconds: float, takeover_s: float = TAKEOVER_S, mixing: Mixing | None = None,
+                 on_event: EventSink | None = None) -> None:
         self.world, self.drive, self.expert, self.model = world, drive, expert, model
         self.result, self.seconds, self.takeover_s = result, seconds, takeover_s
+        self.mixing, self.on_event = mixing, on_event
         self.done = threading.Event()
         self._t0: int | None = None
         self._phase: str | None = None  # None (driver in control) | "turn" | "drive"
@@ -132,13 +163,16 @@ class SafetyOperator:
         if self._phase is None and (new_hit or stuck):
             self._phase, self._phase_until = "turn", t + MAX_TURN_S
             self._turn = self._open_side(x, y, yaw)
-            self.result.interventions.append({"t": round(t, 3), "x": x, "y": y, "cause": "collision" if new_hit else "stuck"})
+            cause = "collision" if new_hit else "stuck"
+            self.result.interventions.append({"t": round(t, 3), "x": x, "y": y, "cause": cause})
+            self._event({"type": "takeover", "cause": cause, "t_s": round(t, 3)}, now_ns)
         if self._phase == "turn":
             ahead = self.world.layout.ray_free_length(x, y, yaw, CLEARANCE_M, CLEAR_AHEAD_M + 0.1)
             if ahead >= CLEAR_AHEAD_M or t >= self._phase_until:
                 self._phase, self._phase_until = "drive", t + self.takeover_s
         if self._phase == "drive" and t >= self._phase_until:
             self._phase = None  # hand back
+            self._event({"type": "handback", "t_s": round(t, 3)}, now_ns)
         if self._phase is not None:
             linear, angular = (0.0, self._turn) if self._phase == "turn" else (LINEAR_SPEED, expert_w)
             self._log(t, x, y, yaw, angular, "safety", status, stuck)
@@ -146,10 +180,17 @@ class SafetyOperator:
         if self.model is None:
             self._log(t, x, y, yaw, expert_w, "expert", status, stuck)
             return LINEAR_SPEED, expert_w, Mode.TELEOP
+        if self.mixing is not None and self.mixing.expert_drives(t):
+            self._log(t, x, y, yaw, expert_w, "mix", status, stuck)
+            return LINEAR_SPEED, expert_w, Mode.TELEOP
         # The model's newest output is what the agent applies in autopilot mode this tick.
         w = 0.0 if self.model.last is None else quantize_angular(self.model.last)
         self._log(t, x, y, yaw, w, "model", status, stuck)
         return LINEAR_SPEED, 0.0, Mode.AUTOPILOT
+
+    def _event(self, event: dict[str, Any], now_ns: int) -> None:
+        if self.on_event is not None:
+            self.on_event(event, now_ns)
 
     def _open_side(self, x: float, y: float, yaw: float) -> float:
         """Turn towards the side with more free space (left is positive angular)."""
@@ -164,8 +205,13 @@ class SafetyOperator:
 
 def run_episode(preset: str, seed: int, seconds: float, *, predictor: Any = None, info: Any = None, delay_ticks: int = 1,
                 expert_delay_s: float = 0.25, expert_noise: float = 0.1, noise: bool = True,
-                takeover_s: float = TAKEOVER_S, rate_hz: float = RATE_HZ, timeout_s: float | None = None) -> EpisodeResult:
-    """Drive ``seconds`` of sim time in ``preset``/``seed`` with the model (or the expert if None)."""
+                takeover_s: float = TAKEOVER_S, rate_hz: float = RATE_HZ, timeout_s: float | None = None,
+                mixing: Mixing | None = None, recording: Any = None, robot_id: str | None = None) -> EpisodeResult:
+    """Drive ``seconds`` of sim time in ``preset``/``seed`` with the model (or the expert if None).
+
+    ``mixing`` lets the expert drive segments of a model's episode (DAgger roll-outs);
+    ``recording`` (a :class:`server.closedloop.record.EpisodeRecording`) records it as a session.
+    """
     from robot_agent.agent import Agent, AgentConfig
     from robot_agent.sim import build_sim
     from robot_agent.sim.expert import ExpertDriver
@@ -175,22 +221,30 @@ def run_episode(preset: str, seed: int, seconds: float, *, predictor: Any = None
     expert = ExpertDriver(world, reaction_delay_s=expert_delay_s, noise=expert_noise, seed=seed)
     result = EpisodeResult("model" if predictor is not None else "expert", preset, seed, seconds)
     model = SyncAutopilot(predictor, info, delay_ticks) if predictor is not None else None
-    operator = SafetyOperator(world, drive, expert, result, model=model, seconds=seconds, takeover_s=takeover_s)
+    operator = SafetyOperator(world, drive, expert, result, model=model, seconds=seconds, takeover_s=takeover_s,
+                              mixing=mixing, on_event=recording.on_event if recording is not None else None)
     # A lonely Zenoh peer (no endpoints, no scouting): the agent is complete, nothing leaves the process.
-    cfg = AgentConfig(robot_id=f"eval-{preset}-{seed}".replace("_", "-")[:64], rate_hz=rate_hz, realtime=False, speed=0.0,
-                      cmd_timeout=0.3, max_cmd_age=None)
-    agent = Agent(cfg, camera=cam, drive=drive, zenoh=ZenohSettings(), world=world, source=operator, autopilot=model)
+    zenoh: Any = ZenohSettings() if recording is None else recording.zenoh(ZenohSettings())
+    rid = robot_id or f"eval-{preset}-{seed}".replace("_", "-")[:64]
+    cfg = AgentConfig(robot_id=rid, rate_hz=rate_hz, realtime=False, speed=0.0, cmd_timeout=0.3, max_cmd_age=None)
+    agent = Agent(cfg, camera=cam, drive=drive, zenoh=zenoh, world=world, source=operator, autopilot=model)
     t0 = time.perf_counter()
-    agent.start()
+    if recording is not None:
+        result.session_id = recording.start()
     try:
+        agent.start()
         budget = timeout_s if timeout_s is not None else max(60.0, seconds * 20)
         if not operator.done.wait(budget):
             raise TimeoutError(f"episode {preset}/{seed} did not finish {seconds} s of sim time in {budget:.0f} s")
     finally:
         try:
-            agent.stop()
-        except Exception:  # noqa: BLE001 - a renderer that fails to close must not lose the episode
-            log.exception("agent.stop failed after an episode")
+            if recording is not None:
+                recording.end()
+        finally:
+            try:
+                agent.stop()
+            except Exception:  # noqa: BLE001 - a renderer that fails to close must not lose the episode
+                log.exception("agent.stop failed after an episode")
     result.wall_s = time.perf_counter() - t0
     if model is not None and model.ms:
         result.model_ms = float(np.median(model.ms))

@@ -14,6 +14,7 @@ import numpy as np
 
 from robot_agent.safety import STEERING_LEVELS, level_of
 from server.closedloop.episodes import EpisodeResult
+from server.closedloop.intervals import METHODS, differ, rate_per_100m, wilson_interval
 
 LEVEL_KEYS = [f"{w:+.1f}" for w in STEERING_LEVELS]
 
@@ -79,6 +80,10 @@ def aggregate(per_episode: Iterable[dict[str, Any]]) -> dict[str, Any]:
         "collisions": collisions,
         "interventions": interventions,
         "collisions_per_100m": (100.0 * collisions / dist) if dist > 0 else math.nan,
+        # 95 % intervals (see server.closedloop.intervals): exact Poisson for rates, Wilson for the share
+        "collisions_per_100m_ci": rate_per_100m(collisions, dist),
+        "interventions_per_100m_ci": rate_per_100m(interventions, dist),
+        "collision_free_share_ci": wilson_interval(sum(1 for e in eps if e["driving_collisions"] == 0), len(eps)),
         "mean_distance_between_collisions_m": _between(dist, collisions),
         "mean_distance_between_interventions_m": _between(dist, interventions),
         "time_stuck_s": sum(e["time_stuck_s"] for e in eps),
@@ -87,3 +92,21 @@ def aggregate(per_episode: Iterable[dict[str, Any]]) -> dict[str, Any]:
         "level_share": share,
         "speedup": float(np.median([e["speedup"] for e in eps if e.get("speedup")] or [math.nan])),
     }
+
+
+CI_KEYS = ("collisions_per_100m_ci", "interventions_per_100m_ci", "collision_free_share_ci")
+
+
+def comparisons(drivers: dict[str, dict[str, Any]], reference: str = "expert") -> dict[str, dict[str, bool]]:
+    """For each driver but ``reference``: does it *differ* from it on each interval figure?
+
+    Differ means the two 95 % intervals do not overlap; otherwise the suite cannot tell them apart.
+    """
+    if reference not in drivers:
+        return {}
+    ref = drivers[reference]["aggregate"]
+    return {name: {k: differ(d["aggregate"][k], ref[k]) for k in CI_KEYS if k in d["aggregate"] and k in ref}
+            for name, d in drivers.items() if name != reference}
+
+
+INTERVAL_METHODS = METHODS

@@ -17,10 +17,16 @@ from server.closedloop.episodes import EpisodeResult
 from server.closedloop.metrics import LEVEL_KEYS
 
 PLOT_PX = 300
-COLORS = {"model": "#1f77b4", "expert": "#2ca02c", "safety": "#ff7f0e"}
+COLORS = {"model": "#1f77b4", "expert": "#2ca02c", "safety": "#ff7f0e", "mix": "#9467bd"}
 
 
 def _fmt(v: Any, digits: int = 2) -> str:
+    if isinstance(v, dict) and "lo" in v:
+        scale = 100.0 if "n" in v else 1.0  # shares in percent
+        unit = " %" if "n" in v else ""
+        if any(isinstance(v[k], float) and math.isnan(v[k]) for k in ("value", "lo", "hi")):
+            return "n/a"
+        return f"{scale * v['value']:.{digits}f}{unit} [{scale * v['lo']:.{digits}f}, {scale * v['hi']:.{digits}f}]"
     if isinstance(v, dict) and "value" in v:
         return ("&ge; " if v["lower_bound"] else "") + _fmt(v["value"], digits)
     if isinstance(v, float):
@@ -110,7 +116,9 @@ ROWS = [
     ("episodes", "episodes", 0),
     ("driving_distance_m", "distance driven (m)", 1),
     ("collisions", "collisions", 0),
-    ("collisions_per_100m", "collisions per 100 m", 1),
+    ("collisions_per_100m_ci", "collisions per 100 m [95% CI]", 1),
+    ("interventions_per_100m_ci", "interventions per 100 m [95% CI]", 1),
+    ("collision_free_share_ci", "collision-free episodes [95% CI]", 0),
     ("mean_distance_between_collisions_m", "mean distance between collisions (m)", 1),
     ("interventions", "interventions", 0),
     ("mean_distance_between_interventions_m", "mean distance between interventions (m)", 1),
@@ -130,12 +138,24 @@ def render_report(summary: dict[str, Any], episodes: dict[str, list[EpisodeResul
         body.append(f"<tr><th>{label}</th>{cells}</tr>")
     shares = {n: summary["drivers"][n]["aggregate"]["level_share"] for n in names}
     s = summary["settings"]
+    suite = summary.get("suite") or {}
+    methods = summary.get("intervals") or {}
+    verdicts = []
+    for n, flags in (summary.get("differ_from_expert") or {}).items():
+        said = [k.replace("_ci", "").replace("_", " ") for k, v in flags.items() if v]
+        verdicts.append(f"<li>{html.escape(n)} differs from the expert on: {html.escape(', '.join(said))}</li>" if said else
+                        f"<li>{html.escape(n)}: the suite cannot tell it from the expert (all intervals overlap)</li>")
+    suite_p = (f"<p>Suite <b>{html.escape(suite.get('tag', ''))}</b>: {html.escape(suite.get('description', ''))}. "
+               f"Intervals: rates by {html.escape(methods.get('rate', ''))}, the collision-free share by "
+               f"{html.escape(methods.get('share', ''))}; two drivers differ only where their intervals do not overlap. "
+               f"Wall time {summary.get('wall_s', 0):g} s with {s.get('workers', 1)} process(es).</p>"
+               f"<ul>{''.join(verdicts)}</ul>") if suite else ""
     sections = []
     for n in names:
         plots = []
         for ep, m in zip(episodes.get(n, []), summary["drivers"][n]["episodes"]):
             cap = (f"{ep.preset} seed {ep.seed}: {m['driving_distance_m']:.1f} m, {m['driving_collisions']} collisions, "
-                   f"{m['interventions']} interventions")
+                   f"{m['interventions']} interventions" + (f", session {ep.session_id}" if ep.session_id else ""))
             plots.append(f"<figure>{trajectory_svg(ep, cap)}<figcaption>{html.escape(cap)}</figcaption></figure>")
         sections.append(f"<h2>{html.escape(n)}</h2><div class='grid'>{''.join(plots)}</div>")
     return f"""<!doctype html><html lang="en"><head><meta charset="utf-8"><title>steerlab closed-loop evaluation</title>
@@ -147,6 +167,7 @@ td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}th:first-child{{t
 <p>{s['episodes']} episodes of {s['seconds']:g} s sim time per driver in {html.escape(', '.join(s['worlds']))}, seeds from
 {s['seed0']} (held out from training), autopilot latency {s['delay_ticks']} tick(s) at {s['rate_hz']:g} Hz; after a collision or 1 s stuck the safety
 operator turns in place until clear, drives {s['takeover_s']:g} s, and hands back. Definitions: docs/deploy.md.</p>
+{suite_p}
 <table><tr><th></th>{head}</tr>{''.join(body)}</table>
 <h2>Steering levels (share of driving time)</h2>{levels_svg(shares)}
 <p class="legend">Paths:<span style="background:{COLORS['model']}"></span>model<span style="background:{COLORS['expert']}"></span>expert

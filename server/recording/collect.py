@@ -50,6 +50,7 @@ class RobotSubscriber:
         self.keys = Keys(robot_id)
         self.zenoh_settings = zenoh_settings
         self.recorder = recorder
+        self.accepting = True  # cleared to stop feeding the recorder while the agent still runs
         self.frames = 0
         self.decode_errors = 0
         self.first_frame = threading.Event()
@@ -58,12 +59,19 @@ class RobotSubscriber:
 
     def start(self) -> None:
         self._session = self.zenoh_settings.open()
+        self.attach(self._session)
+
+    def attach(self, session: Any) -> None:
+        """Subscribe on an open session that someone else owns (e.g. the agent's own, in-process:
+        Zenoh delivers its publications to its local subscribers, nothing crosses a socket)."""
         self._subs = [
-            self._session.declare_subscriber(self.keys.frames, self._on_frames),
-            self._session.declare_subscriber(self.keys.state, self._on_state),
+            session.declare_subscriber(self.keys.frames, self._on_frames),
+            session.declare_subscriber(self.keys.state, self._on_state),
         ]
 
     def _on_frames(self, sample: Any) -> None:
+        if not self.accepting:
+            return
         received_ns = time.time_ns()
         try:
             fs = Frameset.decode(sample.payload.to_bytes())
@@ -76,6 +84,8 @@ class RobotSubscriber:
         self.first_frame.set()
 
     def _on_state(self, sample: Any) -> None:
+        if not self.accepting:
+            return
         try:
             st = State.decode(sample.payload.to_bytes())
         except ProtocolError as exc:

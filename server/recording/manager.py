@@ -201,14 +201,15 @@ class RecordingManager:
         if session is not None:
             session.offer("state", st)
 
-    def mark(self, robot_id: str, event: dict[str, Any]) -> bool:
-        """Add an event (``robot_lost``, ``robot_back``...) to the robot's session, stamped now;
-        False when it is not recording."""
+    def mark(self, robot_id: str, event: dict[str, Any], stamp_ns: int | None = None) -> bool:
+        """Add an event (``robot_lost``, ``robot_back``, ``takeover``...) to the robot's session,
+        stamped now or at ``stamp_ns`` (the robot's clock, e.g. sim time faster than real
+        time); False when it is not recording."""
         session = self._active.get(robot_id)
         if session is None:
             return False
         with session.lock:
-            session.counters.events.append((dict(event), time.time_ns()))
+            session.counters.events.append((dict(event), time.time_ns() if stamp_ns is None else int(stamp_ns)))
         return True
 
     # -- queries ------------------------------------------------------------------------------
