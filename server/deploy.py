@@ -252,7 +252,8 @@ class ClosedLoopJobs:
         self.root = self.data_dir / "closedloop"
         self.procs: dict[str, Any] = {}
 
-    def start(self, run_ids: list[str], episodes: int, seconds: float, worlds: list[str] | None = None) -> dict[str, Any]:
+    def start(self, run_ids: list[str], episodes: int, seconds: float, worlds: list[str] | None = None,
+              suite: str | None = None) -> dict[str, Any]:
         import subprocess
         import sys
 
@@ -267,8 +268,10 @@ class ClosedLoopJobs:
                str(episodes), "--seconds", str(seconds), "--out", str(out)]
         if worlds:
             cmd += ["--worlds", ",".join(worlds)]
+        if suite:
+            cmd += ["--suite", suite]
         (out / "request.json").write_text(json.dumps({"runs": run_ids, "episodes": episodes, "seconds": seconds,
-                                                      "worlds": worlds}))
+                                                      "worlds": worlds, "suite": suite}))
         with open(out / "log.txt", "wb") as logf:
             self.procs[job_id] = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
                                                   cwd=str(Path(__file__).resolve().parent.parent))

@@ -173,3 +173,23 @@ operator turns in place until clear, drives {s['takeover_s']:g} s, and hands bac
 <p class="legend">Paths:<span style="background:{COLORS['model']}"></span>model<span style="background:{COLORS['expert']}"></span>expert
 <span style="background:{COLORS['safety']}"></span>safety operator (take-over); red cross: collision.</p>
 {''.join(sections)}</body></html>"""
+
+
+def summary_lines(summary: dict[str, Any]) -> list[str]:
+    """The headline figures as text lines (the CLI prints them): rates with intervals, verdicts."""
+    suite = summary.get("suite") or {}
+    lines = [f"suite {suite.get('tag', '?')}: {suite.get('description', '')}; wall {summary.get('wall_s', 0):g} s"]
+    for name, d in summary["drivers"].items():
+        a = d["aggregate"]
+        lines.append(f"{name:<28} {a['driving_distance_m']:7.1f} m  collisions/100m {_txt(a['collisions_per_100m_ci'])}  "
+                     f"interventions/100m {_txt(a['interventions_per_100m_ci'])}  collision-free {_txt(a['collision_free_share_ci'])}")
+    for name, flags in (summary.get("differ_from_expert") or {}).items():
+        said = [k.replace("_ci", "") for k, v in flags.items() if v]
+        lines.append(f"{name}: " + (f"differs from the expert on {', '.join(said)}" if said else "indistinguishable from the expert"))
+    methods = summary.get("intervals") or {}
+    lines.append(f"intervals: rates {methods.get('rate', '')}; share {methods.get('share', '')}")
+    return lines
+
+
+def _txt(v: dict[str, Any]) -> str:
+    return html.unescape(_fmt(v, 1))

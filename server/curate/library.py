@@ -225,7 +225,7 @@ class Library:
                 markers.append({"type": "watchdog", "t_ns": ns, "detail": "watchdog stop (no command in time)"})
             prev_col, prev_stop = max(prev_col, col), stop
         for ev in idx.events:
-            if ev.get("type") in ("gap", "overflow", "recovered", "seq_reset"):
+            if ev.get("type") in ("gap", "overflow", "recovered", "seq_reset", "takeover", "handback"):
                 detail = {k: v for k, v in ev.items() if k not in ("t_ns", "type")}
                 markers.append({"type": ev["type"], "t_ns": ev["t_ns"], "detail": detail})
         for m in markers:

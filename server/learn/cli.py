@@ -188,20 +188,31 @@ def _wait_for_config(path: Path, timeout: float = 60.0) -> None:
 @click.option("--episodes", type=click.IntRange(1, 1000), default=5, show_default=True, help="closed loop: episodes per model.")
 @click.option("--seconds", type=click.FloatRange(1, 3600), default=60.0, show_default=True, help="closed loop: sim seconds per episode.")
 @click.option("--worlds", default="", help="closed loop: comma list of sim presets (default: the training worlds).")
+@click.option("--suite", type=click.Choice(["standard", "quick"]), default=None,
+              help="closed loop: a named, versioned suite of held-out episodes (overrides --episodes/--seconds/--worlds).")
+@click.option("--workers", type=click.IntRange(1, 64), default=None, help="closed loop: episode processes (default: cores, at most 2).")
+@click.option("--no-record", is_flag=True, help="closed loop: do not record the episodes as sessions.")
 @data_dir_option
 def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_runs: int, as_json: bool, closed_loop: bool,
-          episodes: int, seconds: float, worlds: str, data_dir: Path) -> None:
-    """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator."""
+          episodes: int, seconds: float, worlds: str, suite: str | None, workers: int | None, no_record: bool,
+          data_dir: Path) -> None:
+    """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator.
+
+    Closed loop, RUN may be `expert` alone to drive only the reference.
+    """
     if closed_loop:
-        _closed_loop(list(run_ids), episodes, seconds, worlds, data_dir, as_json)
+        _closed_loop([r for r in run_ids if r != "expert"], episodes, seconds, worlds, data_dir, as_json, suite, workers,
+                     not no_record)
         return
     if len(run_ids) != 1:
         raise click.UsageError("offline evaluation takes one RUN; use --closed-loop to compare several")
     _evaluate(run_ids[0], device, amp, timing_runs, as_json, data_dir)
 
 
-def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str, data_dir: Path, as_json: bool) -> None:
-    from server.closedloop.cli import run_closed_loop
+def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str, data_dir: Path, as_json: bool,
+                 suite: str | None = None, workers: int | None = None, record: bool = True) -> None:
+    from server.closedloop.cli import default_workers, run_closed_loop
+    from server.closedloop.report import summary_lines
 
     bar: Any = None
 
@@ -218,16 +229,15 @@ def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str,
 
     try:
         summary = run_closed_loop(run_ids, episodes, seconds, data_dir=data_dir,
-                                  worlds=[w for w in worlds.split(",") if w] or None, progress=progress)
-    except FileNotFoundError as exc:
+                                  worlds=[w for w in worlds.split(",") if w] or None, progress=progress, suite=suite,
+                                  workers=workers or default_workers(), record=record)
+    except (FileNotFoundError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     if as_json:
         click.echo(json.dumps(summary, indent=2, default=lambda _: None))
         return
-    for name, d in summary["drivers"].items():
-        agg = d["aggregate"]
-        click.echo(f"{name:<24} " + "  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
-                                            for k, v in agg.items() if not isinstance(v, (dict, list))))
+    for line in summary_lines(summary):
+        click.echo(line)
     click.echo(f"report: {summary['report']}")
 
 

@@ -36,6 +36,7 @@ class ClosedLoopRequest(BaseModel):
     episodes: int = Field(5, ge=1, le=100)
     seconds: float = Field(60.0, gt=0, le=3600)
     worlds: list[str] | None = None
+    suite: Literal["standard", "quick"] | None = None  # a named suite overrides episodes, seconds and worlds
 
 
 def _parts(request: Request) -> tuple[Any, Any, Any]:
@@ -156,7 +157,7 @@ def start_closed_loop(body: ClosedLoopRequest, request: Request) -> dict[str, An
     """Evaluate models closed-loop in held-out sim worlds, in a separate process."""
     _, _, jobs = _parts(request)
     try:
-        return jobs.start(body.run_ids, body.episodes, body.seconds, body.worlds)
+        return jobs.start(body.run_ids, body.episodes, body.seconds, body.worlds, body.suite)
     except FileNotFoundError as exc:
         raise HTTPException(404, str(exc)) from None
 

@@ -1,6 +1,6 @@
 // The session timeline: a canvas showing, over capture time, the steering applied (recorded)
 // and the effective label (after relabels), the commands sent, frames removed by trims and
-// excludes, relabelled ranges, collision / watchdog / gap markers, the selection and the
+// excludes, relabelled ranges, collision / watchdog / gap / take-over markers, the selection and the
 // playhead. Drag to scrub; shift-drag (or the In/Out buttons of the viewer) to select a range.
 //
 //   const tl = createTimeline(canvas, data, { onSeek: (i) => ..., onSelect: (a, b) => ... });
@@ -12,6 +12,7 @@ const COLORS = {
   applied: '#8b97a5', label: '#4aa3ff', sent: '#f0b429', removed: 'rgba(255,90,95,0.18)', trim: 'rgba(139,151,165,0.28)',
   exclude: '#ff5a5f', relabel: '#f0b429', sel: 'rgba(74,163,255,0.22)', head: '#ffffff', grid: '#2b343e',
   collision: '#ff5a5f', watchdog: '#ff9f1a', gap: '#b58cff', overflow: '#b58cff', recovered: '#3ccf7a', seq_reset: '#b58cff',
+  takeover: '#ff7f0e', handback: '#2ca02c',
 };
 
 function lowerBound(arr, v) {
