@@ -46,6 +46,13 @@ class CommandSource(Protocol):
         """(linear, angular, mode) to drive now, or None to leave the robot to the operator."""
 
 
+class Labeler(Protocol):
+    """Something that knows what the expert would do at each capture (the sim's expert)."""
+
+    def label(self, now_ns: int) -> float | None:
+        """The expert's angular velocity (rad/s) for the capture just taken, or None."""
+
+
 @dataclass
 class AgentConfig:
     """How the agent runs. ``speed`` only matters when ``realtime`` is False: 0 runs as fast as
@@ -62,6 +69,11 @@ class AgentConfig:
     autodrive: bool = False
     autopilot_quantize: bool = True
     expert: dict[str, Any] = field(default_factory=dict)
+    max_ticks: int | None = None
+    """Stop capturing after this many ticks (offline collection of an exact length); None runs on."""
+    wait_for_subscriber_s: float = 0.0
+    """Before the first tick, wait up to this long for a subscriber of the frames, so that
+    frame 1 is the first one anybody receives (offline collection: deterministic start)."""
 
     def validate(self) -> None:
         Keys(self.robot_id)
@@ -73,6 +85,8 @@ class AgentConfig:
             raise ValueError("cmd_timeout must be positive")
         if self.speed < 0:
             raise ValueError("speed must be >= 0")
+        if self.max_ticks is not None and self.max_ticks < 1:
+            raise ValueError("max_ticks must be at least 1")
 
 
 class _Counters:
@@ -100,6 +114,7 @@ class Agent:
         source: CommandSource | None = None,
         autopilot: CommandSource | None = None,
         on_applied: Callable[[Command, int], None] | None = None,
+        labeler: Labeler | None = None,
     ) -> None:
         config.validate()
         self.config = config
@@ -110,6 +125,8 @@ class Agent:
         self.zenoh_settings = zenoh
         self.source = source
         self.autopilot = autopilot
+        self.labeler = labeler
+        self._labeler_failed = False
         self._autopilot_angular: float | None = None
         self.on_applied = on_applied
         max_age = config.max_cmd_age if config.realtime else None
@@ -127,6 +144,8 @@ class Agent:
         self._sim_ns = 0
         self._wall0_ns = 0
         self.started = threading.Event()
+        self.finished = threading.Event()
+        """Set when the loop has ended: after ``max_ticks``, on stop, or on a failure."""
 
     @property
     def session(self) -> Any:
@@ -292,8 +311,17 @@ class Agent:
         # The camera lives on this thread: GL contexts (the sim) and many SDKs are thread-bound.
         self.camera.start()
         self.started.set()
+        ticks = 0
         try:
+            self._await_subscriber()
             while not self._stop.is_set():
+                if self.config.max_ticks is not None and ticks >= self.config.max_ticks:
+                    with self._lock:
+                        self._stop_reason = "shutdown"
+                        self.drive.stop()
+                    self._state_pub.put(self._state().encode())
+                    break
+                ticks += 1
                 self._tick()
                 now = self.now_ns()
                 if now - last_state_ns >= state_every_ns:
@@ -315,6 +343,20 @@ class Agent:
             raise
         finally:
             self.camera.close()
+            self.finished.set()
+
+    def _await_subscriber(self) -> None:
+        """Wait (up to ``wait_for_subscriber_s``) until someone subscribes to the frames."""
+        limit = self.config.wait_for_subscriber_s
+        if limit <= 0:
+            return
+        deadline = time.monotonic() + limit
+        while not self._stop.is_set() and time.monotonic() < deadline:
+            if self._frames_pub.matching_status.matching:
+                return
+            self._stop.wait(0.005)
+        if not self._stop.is_set():
+            log.warning("no subscriber for %s within %.1f s; capturing anyway", self.keys.frames, limit)
 
     def _pace(self, next_wall: float, period: float) -> float:
         """Sleep until the next tick; count the ticks a slow tick made us miss as dropped frames."""
@@ -345,7 +387,7 @@ class Agent:
                 self._apply(self.gate.decide(self.now_ns()))
             return
         self.counters.camera_error = None
-        self._publish_frame(frame, applied)
+        self._publish_frame(frame, applied, self._expert_label())
         now = self.now_ns()
         if self.autopilot is not None:
             proposal = self.autopilot.propose(frame, now)
@@ -363,7 +405,18 @@ class Agent:
         with self._lock:
             self._apply(self.gate.decide(now))
 
-    def _publish_frame(self, frame: CameraFrame, applied: AppliedCommand) -> None:
+    def _expert_label(self) -> float | None:
+        """The labeler's action for this capture; a failing labeler is logged once and skipped."""
+        if self.labeler is None or self._labeler_failed:
+            return None
+        try:
+            return self.labeler.label(self.now_ns())
+        except Exception:  # noqa: BLE001 - a label must never stop the robot's loop
+            self._labeler_failed = True
+            log.exception("the expert labeler failed; frames carry no expert label from now on")
+            return None
+
+    def _publish_frame(self, frame: CameraFrame, applied: AppliedCommand, expert: float | None = None) -> None:
         seq = self.counters.frames_sent + self.counters.frames_dropped + 1
         fs = Frameset(
             seq=seq,
@@ -372,6 +425,7 @@ class Agent:
             applied=applied,
             color_jpeg=codec.encode_color(frame.color, self.config.jpeg_quality),
             depth_png=codec.encode_depth(frame.depth_mm),
+            expert_angular=expert,
         )
         self._frames_pub.put(fs.encode())
         self.counters.frames_sent += 1

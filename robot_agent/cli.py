@@ -70,19 +70,20 @@ def agent(**o: Any) -> None:
     from robot_agent.agent import Agent, AgentConfig
     from robot_agent.hardware.base import UnknownBackend, make_camera, make_drive
 
-    world = source = None
+    world = source = labeler = None
     if o["sim"]:
         from robot_agent.sim import build_sim
+        from robot_agent.sim.expert import ExpertDriver
+        from robot_agent.sources import ExpertSource
 
         realtime = o["speed"] == 1.0
         camera, drive, world = build_sim(o["world"], o["seed"], realtime=realtime, camera_hz=o["rate"])
+        # The expert labels every frame in the sim (what it would do), and drives with --autodrive.
+        labeler = ExpertSource(
+            ExpertDriver(world, reaction_delay_s=o["reaction_delay"], noise=o["expert_noise"], seed=o["seed"])
+        )
         if o["autodrive"]:
-            from robot_agent.sim.expert import ExpertDriver
-            from robot_agent.sources import ExpertSource
-
-            source = ExpertSource(
-                ExpertDriver(world, reaction_delay_s=o["reaction_delay"], noise=o["expert_noise"], seed=o["seed"])
-            )
+            source = labeler
     else:
         if o["autodrive"]:
             raise click.UsageError("--autodrive needs --sim: the expert uses the simulator's geometry")
@@ -115,7 +116,7 @@ def agent(**o: Any) -> None:
         signal.signal(sig, lambda *_: stop.set())
     click.echo(f"steerlab agent {config.robot_id}: {'sim ' + o['world'] if o['sim'] else o['camera_type']} "
                f"at {config.rate_hz:g} Hz; zenoh connect={zs.connect} listen={zs.listen}")
-    robot = Agent(config, camera, drive, zs, world=world, source=source)
+    robot = Agent(config, camera, drive, zs, world=world, source=source, labeler=labeler)
     robot.start()
     deploy = None
     try:

@@ -203,6 +203,16 @@ class _Reader:
         except UnicodeDecodeError as exc:
             raise MalformedField(f"{what} is not UTF-8: {exc}") from None
 
+    def take(self, n: int, what: str) -> bytes:
+        if self.pos + n > len(self.buf):
+            raise TruncatedMessage(f"{what} claims {n} bytes, {len(self.buf) - self.pos} remain")
+        out = bytes(self.buf[self.pos : self.pos + n])
+        self.pos += n
+        return out
+
+    def done(self) -> bool:
+        return self.pos >= len(self.buf)
+
     def end(self) -> None:
         if self.pos != len(self.buf):
             raise MalformedField(f"{len(self.buf) - self.pos} trailing bytes")
@@ -281,6 +291,10 @@ class Command:
 _INTRINSICS = struct.Struct("<HHddddd")
 _APPLIED = struct.Struct("<QddB")
 _FRAME_HEAD = struct.Struct("<QQ")
+_EXT_HEAD = struct.Struct("<BH")
+_F64 = struct.Struct("<d")
+EXT_EXPERT = 1
+"""Frameset extension tag: the sim expert's angular velocity (rad/s, f64) for this capture."""
 
 
 @dataclass(frozen=True)
@@ -322,11 +336,16 @@ class Frameset:
     applied: AppliedCommand
     color_jpeg: bytes
     depth_png: bytes
+    expert_angular: float | None = None
+    """What the sim expert would command for this capture (rad/s), whoever drives; None if no expert."""
 
     def encode(self) -> bytes:
         i, a = self.intrinsics, self.applied
         if len(self.color_jpeg) > MAX_IMAGE_BYTES or len(self.depth_png) > MAX_IMAGE_BYTES:
             raise ValueError("image exceeds MAX_IMAGE_BYTES")
+        ext = b""
+        if self.expert_angular is not None:
+            ext = _EXT_HEAD.pack(EXT_EXPERT, _F64.size) + _F64.pack(float(self.expert_angular))
         return b"".join(
             (
                 _pack_header(MsgType.FRAMESET),
@@ -337,6 +356,7 @@ class Frameset:
                 self.color_jpeg,
                 _U32.pack(len(self.depth_png)),
                 self.depth_png,
+                ext,
             )
         )
 
@@ -353,8 +373,15 @@ class Frameset:
         applied = AppliedCommand(aseq, _finite(lin, "linear"), _finite(ang, "angular"), _mode(mode))
         color = r.blob(MAX_IMAGE_BYTES, "color")
         depth = r.blob(MAX_IMAGE_BYTES, "depth")
-        r.end()
-        return cls(seq, capture_ns, Intrinsics(w, h, fx, fy, cx, cy, scale), applied, color, depth)
+        expert = None
+        while not r.done():  # optional extensions: (tag u8, length u16, bytes); unknown tags are skipped
+            tag, n = r.unpack(_EXT_HEAD)
+            body = r.take(n, "extension")
+            if tag == EXT_EXPERT:
+                if n != _F64.size:
+                    raise MalformedField(f"expert extension of {n} bytes, expected {_F64.size}")
+                expert = _finite(_F64.unpack(body)[0], "expert_angular")
+        return cls(seq, capture_ns, Intrinsics(w, h, fx, fy, cx, cy, scale), applied, color, depth, expert)
 
 
 # ---------------------------------------------------------------------------------------------

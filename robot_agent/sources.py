@@ -23,13 +23,20 @@ class ExpertSource:
         self.expert = expert
         self._t0_ns = t0_ns
 
-    def propose(self, frame: CameraFrame, now_ns: int) -> tuple[float, float, Mode]:
-        """Steer by the expert. Its reaction delay is in sim seconds, so it gets sim time."""
+    def _time(self, now_ns: int) -> float:
+        """Sim seconds where the world has them (the expert's delay is in sim time), else since start."""
         world = getattr(self.expert, "world", None)
         if world is not None and hasattr(world, "sim_time"):
-            t = float(world.sim_time)
-        else:
-            if self._t0_ns is None:
-                self._t0_ns = now_ns
-            t = (now_ns - self._t0_ns) / 1e9
-        return LINEAR_SPEED, float(self.expert.decide(t)), Mode.TELEOP
+            return float(world.sim_time)
+        if self._t0_ns is None:
+            self._t0_ns = now_ns
+        return (now_ns - self._t0_ns) / 1e9
+
+    def propose(self, frame: CameraFrame, now_ns: int) -> tuple[float, float, Mode]:
+        """Steer by the expert, as its operator would: with its reaction delay and noise."""
+        return LINEAR_SPEED, float(self.expert.decide(self._time(now_ns))), Mode.TELEOP
+
+    def label(self, now_ns: int) -> float:
+        """The expert's ideal action for the world as it is now (no delay, no noise): the
+        frame's expert label, recorded whoever drives (automated DAgger labels with it)."""
+        return float(self.expert.observe(self._time(now_ns)))

@@ -28,15 +28,15 @@ def start_sim_agent(endpoint: str, robot_id: str, world: str, seed: int, autodri
     from robot_agent.sim import build_sim
     from robot_agent.zenoh_config import connector
 
-    camera, drive, sim_world = build_sim(world, seed, realtime=True, camera_hz=rate_hz)
-    source = None
-    if autodrive:
-        from robot_agent.sim.expert import ExpertDriver
-        from robot_agent.sources import ExpertSource
+    from robot_agent.sim.expert import ExpertDriver
+    from robot_agent.sources import ExpertSource
 
-        source = ExpertSource(ExpertDriver(sim_world, seed=seed))
+    camera, drive, sim_world = build_sim(world, seed, realtime=True, camera_hz=rate_hz)
+    # The expert labels every frame (what it would do), and drives only with autodrive.
+    expert = ExpertSource(ExpertDriver(sim_world, seed=seed))
     config = AgentConfig(robot_id=robot_id, rate_hz=rate_hz, cmd_timeout=0.3, autodrive=autodrive, realtime=True)
-    agent = Agent(config, camera, drive, connector(endpoint), world=sim_world, source=source)
+    agent = Agent(config, camera, drive, connector(endpoint), world=sim_world, source=expert if autodrive else None,
+                  labeler=expert)
     agent.start()
     return agent
 

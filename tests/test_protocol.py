@@ -47,6 +47,7 @@ framesets = st.builds(
     st.builds(AppliedCommand, u64, finite, finite, modes),
     st.binary(max_size=512),
     st.binary(max_size=512),
+    st.none() | finite,
 )
 
 
@@ -58,6 +59,24 @@ def test_command_round_trip(cmd: Command) -> None:
 @given(framesets)
 def test_frameset_round_trip(fs: Frameset) -> None:
     assert Frameset.decode(fs.encode()) == fs
+
+
+def test_frameset_extensions() -> None:
+    """The expert label rides in an optional extension; unknown extensions are skipped."""
+    fs = Frameset(7, 9, Intrinsics(2, 2, 1.0, 1.0, 1.0, 1.0, 0.001), AppliedCommand(3, 0.1, 0.2, Mode.TELEOP),
+                  b"jpg", b"png", expert_angular=-0.3)
+    raw = fs.encode()
+    assert Frameset.decode(raw).expert_angular == -0.3
+    plain = Frameset.decode(Frameset(**{**fs.__dict__, "expert_angular": None}).encode())
+    assert plain.expert_angular is None
+    unknown = raw + struct.pack("<BH", 200, 3) + b"abc"
+    assert Frameset.decode(unknown) == fs
+    with pytest.raises(TruncatedMessage):
+        Frameset.decode(raw + struct.pack("<BH", 200, 9) + b"abc")
+    with pytest.raises(MalformedField):
+        Frameset.decode(raw[: -11] + struct.pack("<BH", 1, 4) + b"abcd")
+    with pytest.raises(MalformedField):
+        Frameset.decode(raw[: -8] + struct.pack("<d", float("nan")))
 
 
 @given(st.binary(max_size=4096))

@@ -86,9 +86,10 @@ def test_collect_over_zenoh_with_the_sim(data_dir: Path) -> None:
     cfg = CollectConfig(seconds=1.5, world="empty_room", seed=2, speed=0, rate_hz=30)
     summary = collect(rec, cfg, progress=seen.append, build=build)
     assert summary is not None and summary["status"] == "complete"
-    assert summary["frames"] >= 30 and summary["duration_s"] >= 1.5 and summary["lost_overflow"] == 0
-    facts = scan(paths.root / summary["path"])  # every seq in the span is written or counted as lost
-    assert facts.frames == summary["frames"] and facts.last_seq - facts.first_seq + 1 == facts.frames + summary["lost_gap"]
+    # Faster than real time: exactly seconds x rate frames, from seq 1, none lost.
+    assert summary["frames"] == 45 and summary["lost_overflow"] == 0 and summary["lost_gap"] == 0
+    facts = scan(paths.root / summary["path"])
+    assert facts.frames == 45 and (facts.first_seq, facts.last_seq) == (1, 45)
     assert summary["label_histogram"]["0.2"] >= summary["frames"] - 3  # the applied command, as labels
     assert seen and seen[-1]["session_id"] == summary["id"]
     row = db.get(catalog, summary["id"])
@@ -112,9 +113,9 @@ def test_record_command_with_the_expert(data_dir: Path) -> None:
     assert "status       complete" in res.output and "labels       -0.3:" in res.output
     catalog = Catalog(data_dir / "catalog.db")
     (row,) = db.list_sessions(catalog)
-    assert row.world == "empty_room" and row.metadata["speed"] == 0.0 and row.duration_s >= 1.2
+    assert row.world == "empty_room" and row.metadata["speed"] == 0.0
     facts = scan(data_dir / row.path)
-    assert facts.frames == row.frames >= 18 and facts.last_seq - facts.first_seq + 1 == row.frames + row.lost_gap
+    assert facts.frames == row.frames == 36 and (facts.first_seq, facts.last_seq) == (1, 36)  # 1.2 s at 30 Hz
     catalog.close()
 
 

@@ -54,6 +54,18 @@ class ExpertDriver:
         self._wobble_until = -math.inf
         self._wobble = 0.0
         self._last_t = -math.inf
+        self._observed_t: float | None = None
+
+    def observe(self, t_s: float) -> float:
+        """The best level for the world at time ``t_s`` (no delay, no noise), planned once per time.
+
+        Both the label of a capture and the driving decision at that tick read this, so the
+        expert plans once per tick whether it drives, labels, or both.
+        """
+        if self._observed_t != t_s:
+            self._planned = self.plan(self._planned)
+            self._observed_t = t_s
+        return self._planned
 
     def decide(self, t_s: float) -> float:
         """The angular velocity (rad/s, one of :data:`LEVELS`) to apply at time ``t_s``."""
@@ -61,8 +73,7 @@ class ExpertDriver:
             self._seen.clear()
         dt = 0.0 if self._last_t == -math.inf or t_s < self._last_t else t_s - self._last_t
         self._last_t = t_s
-        self._planned = self.plan(self._planned)
-        self._seen.append((t_s, self._planned))
+        self._seen.append((t_s, self.observe(t_s)))
         while self._seen and self._seen[0][0] <= t_s - self.reaction_delay_s + 1e-9:
             self._released = self._seen.popleft()[1]
         return self._humanize(t_s, dt, self._released)

@@ -179,7 +179,10 @@ def run_episode(preset: str, seed: int, seconds: float, *, predictor: Any = None
     # A lonely Zenoh peer (no endpoints, no scouting): the agent is complete, nothing leaves the process.
     cfg = AgentConfig(robot_id=f"eval-{preset}-{seed}".replace("_", "-")[:64], rate_hz=rate_hz, realtime=False, speed=0.0,
                       cmd_timeout=0.3, max_cmd_age=None)
-    agent = Agent(cfg, camera=cam, drive=drive, zenoh=ZenohSettings(), world=world, source=operator, autopilot=model)
+    from robot_agent.sources import ExpertSource
+
+    agent = Agent(cfg, camera=cam, drive=drive, zenoh=ZenohSettings(), world=world, source=operator, autopilot=model,
+                  labeler=ExpertSource(expert))
     t0 = time.perf_counter()
     agent.start()
     try:

@@ -16,6 +16,7 @@ scrub costs a few milliseconds a frame.
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
 from collections import OrderedDict
@@ -37,7 +38,7 @@ from server.recording.ros2msgs import (  # the recorder owns the MCAP layout
     TOPIC_STATE,
 )
 
-INDEX_VERSION = 3
+INDEX_VERSION = 4
 PER_FRAME_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_INFO, TOPIC_FRAME, TOPIC_APPLIED)
 MODES = ("stop", "teleop", "autopilot")
 
@@ -64,6 +65,7 @@ _ARRAYS = (
     "chunk_offset", "chunk_length", "chunk_usize", "chunk_comp", "chunk_crc",
     "sent_ns", "sent_linear", "sent_angular",
     "state_ns", "state_collisions", "state_in_collision", "state_watchdog_ok",
+    "expert_angular",
 )  # fmt: skip
 
 
@@ -175,6 +177,8 @@ def _build(fd: int, size: int, key: str, path: Path) -> FrameIndex:
             msg = decode(m.channel_id, data)
             frames.setdefault(m.log_time, {})["info"] = (
                 int(msg.frame_seq), int(msg.cmd_seq), float(msg.linear), float(msg.angular), str(msg.mode))
+            # Recordings from before the expert label (or without an expert) have none: NaN.
+            frames[m.log_time]["expert"] = float(getattr(msg, "expert_angular", math.nan))
         elif topic == TOPIC_APPLIED:
             msg = decode(m.channel_id, data)
             frames.setdefault(m.log_time, {})["applied"] = (float(msg.twist.linear.x), float(msg.twist.angular.z))
@@ -225,6 +229,7 @@ def _build(fd: int, size: int, key: str, path: Path) -> FrameIndex:
         raise MissingTopics(f"recording {path} lacks {', '.join(missing)}; it has {', '.join(have)}."
                             " Use `steerlab sessions import` with a topic mapping for other layouts")
     rows = []
+    experts: list[float] = []
     incomplete = 0
     for t in sorted(frames):
         f = frames[t]
@@ -236,6 +241,7 @@ def _build(fd: int, size: int, key: str, path: Path) -> FrameIndex:
         else:
             fseq, cseq, (lin, ang), mode = len(rows), 0, f["applied"], "teleop"
         rows.append((fseq, t, cseq, lin, ang, MODES.index(mode) if mode in MODES else 1, *f["color"], *f["depth"]))
+        experts.append(f.get("expert", math.nan))
     if not rows:
         raise MissingTopics(f"recording {path} holds no complete frame (color, depth and label at one capture time)")
     cols = list(zip(*rows))
@@ -256,6 +262,7 @@ def _build(fd: int, size: int, key: str, path: Path) -> FrameIndex:
     arrays["state_collisions"] = np.asarray([x[1] for x in st], "i8")
     arrays["state_in_collision"] = np.asarray([x[2] for x in st], bool)
     arrays["state_watchdog_ok"] = np.asarray([x[3] for x in st], bool)
+    arrays["expert_angular"] = np.asarray(experts, "f8")
     h, w, enc, _big = geometry[0]
     topics = {channels[ch].topic: {"schema": schemas[channels[ch].schema_id].name if channels[ch].schema_id in schemas
                                    else "", "messages": n} for ch, n in topic_counts.items()}

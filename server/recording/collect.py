@@ -4,6 +4,12 @@
 (the server's side) and a simulated agent connected to it on a free loopback port. The
 agent's framesets and states are decoded and handed to the same :class:`RecordingManager`
 the server uses, so a collected session is indistinguishable from one a person drove.
+
+Faster than real time a collection is deterministic: the recording is open before the
+agent's first tick, the agent waits for the subscriber before capturing frame 1, captures
+exactly ``seconds * rate_hz`` frames, and nothing is dropped on the way (the agent's frames
+publisher blocks, and the subscriber waits for room in the recorder's queue). So the same
+world, seed and length give the same frames and labels on every run.
 """
 
 from __future__ import annotations
@@ -46,8 +52,9 @@ class RobotSubscriber:
     decode, and hands off without blocking.
     """
 
-    def __init__(self, zenoh_settings: Any, robot_id: str, recorder: RecordingManager) -> None:
+    def __init__(self, zenoh_settings: Any, robot_id: str, recorder: RecordingManager, backpressure: bool = False) -> None:
         self.keys = Keys(robot_id)
+        self.backpressure = backpressure
         self.zenoh_settings = zenoh_settings
         self.recorder = recorder
         self.frames = 0
@@ -72,6 +79,8 @@ class RobotSubscriber:
             log.warning("undecodable frameset: %s", exc)
             return
         self.frames += 1
+        if self.backpressure and not self.recorder.wait_for_room(self.keys.robot_id):
+            log.warning("recorder queue still full after 10 s; frame %d may overflow", fs.seq)
         self.recorder.on_frameset(self.keys.robot_id, fs, received_ns)
         self.first_frame.set()
 
@@ -125,34 +134,55 @@ def collect(
 
     stop = stop or threading.Event()
     endpoint = free_tcp_endpoint()
-    sub = RobotSubscriber(listener(endpoint), cfg.robot_id, recorder)
+    offline = cfg.speed != 1.0
+    sub = RobotSubscriber(listener(endpoint), cfg.robot_id, recorder, backpressure=offline)
     sub.start()
     agent = None
     try:
         camera, drive, world, source = build(cfg)
+        n_frames = max(1, round(cfg.seconds * cfg.rate_hz))
         config = AgentConfig(
-            robot_id=cfg.robot_id, rate_hz=cfg.rate_hz, autodrive=True, realtime=cfg.speed == 1.0, speed=cfg.speed
-        )
-        agent = Agent(config, camera=camera, drive=drive, zenoh=connector(endpoint), world=world, source=source)
-        agent.start()
-        # Record from the first frame that arrives: earlier ones were published before the
-        # agent's session learnt of our subscriber, and belong to no session.
-        if not _wait(sub.first_frame, stop, first_frame_timeout_s):
-            if stop.is_set():
-                return None
-            raise RuntimeError(f"no frames from the agent within {first_frame_timeout_s:g} s")
+            robot_id=cfg.robot_id, rate_hz=cfg.rate_hz, autodrive=True, realtime=not offline, speed=cfg.speed,
+            max_ticks=n_frames if offline else None, wait_for_subscriber_s=first_frame_timeout_s if offline else 0.0,
+        )  # fmt: skip
+        labeler = source if hasattr(source, "label") else None
+        agent = Agent(config, camera=camera, drive=drive, zenoh=connector(endpoint), world=world, source=source,
+                      labeler=labeler)
         meta = {
             "operator": cfg.operator, "world": cfg.world, "seed": cfg.seed, "speed": cfg.speed,
             "rate_hz": cfg.rate_hz, "expert_noise": cfg.expert_noise, "reaction_delay_s": cfg.reaction_delay_s,
-            "collector": "steerlab sessions record",
+            "collector": "steerlab sessions record", "frames_planned": n_frames if offline else None,
         }  # fmt: skip
-        recorder.start(cfg.robot_id, meta)
+        if offline:
+            # Open the recording first: the agent captures frame 1 only once our subscriber is
+            # matched, and every frame from there on belongs to this session.
+            recorder.start(cfg.robot_id, meta)
+            agent.start()
+        else:
+            agent.start()
+            # In real time, record from the first frame that arrives: earlier ones were
+            # published before the agent's session learnt of our subscriber.
+            if not _wait(sub.first_frame, stop, first_frame_timeout_s):
+                if stop.is_set():
+                    return None
+                raise RuntimeError(f"no frames from the agent within {first_frame_timeout_s:g} s")
+            recorder.start(cfg.robot_id, meta)
         try:
             while not stop.wait(0.25):
                 st = recorder.status(cfg.robot_id) or {}
                 if progress:
                     progress(st)
-                if st.get("duration_s", 0.0) >= cfg.seconds or (st.get("error") is not None):
+                if st.get("error") is not None:
+                    break
+                if offline and agent.finished.is_set():
+                    # The last frames may still be on the wire: wait for them (bounded).
+                    deadline = time.monotonic() + 10.0
+                    while sub.frames < n_frames and time.monotonic() < deadline and not stop.wait(0.02):
+                        pass
+                    if sub.frames < n_frames:
+                        log.warning("received %d of the %d frames the agent captured", sub.frames, n_frames)
+                    break
+                if not offline and st.get("duration_s", 0.0) >= cfg.seconds:
                     break
         finally:
             # Stop recording while the agent still runs: frames after this belong to no session.

@@ -191,6 +191,20 @@ class RecordingManager:
         if session is not None:
             session.offer_frameset(fs, received_ns)
 
+    def wait_for_room(self, robot_id: str, timeout_s: float = 10.0, margin: int = 8) -> bool:
+        """Block until the robot's session queue has room for ``margin`` more items.
+
+        Only for producers that may wait (offline collection, whose agent blocks on Zenoh's
+        congestion control in turn), so that a faster-than-real-time recording never
+        overflows; live robots never call it. False if still full after ``timeout_s``.
+        """
+        session = self._active.get(robot_id)
+        if session is None:
+            return True
+        q = session.queue
+        with q.not_full:
+            return q.not_full.wait_for(lambda: q.maxsize - len(q.queue) >= margin, timeout_s)  # under q.mutex
+
     def on_command_sent(self, robot_id: str, cmd: Command) -> None:
         session = self._active.get(robot_id)
         if session is not None:

@@ -10,6 +10,7 @@ accepts; keeping them here means the topic layout is defined in one place.
 from __future__ import annotations
 
 import json
+import math
 import struct
 from typing import Any
 
@@ -56,6 +57,7 @@ MSGDEFS: dict[str, str] = {
     "std_msgs/msg/String": "string data\n",
     "steerlab_msgs/msg/FrameInfo": (
         "uint64 frame_seq\nint64 capture_ns\nuint64 cmd_seq\nfloat64 linear\nfloat64 angular\nstring mode\n"
+        "float64 expert_angular\n"
     ),
 }
 
@@ -143,6 +145,8 @@ def frame_info(fs: Frameset) -> dict[str, Any]:
         "linear": a.linear,
         "angular": a.angular,
         "mode": a.mode.name.lower(),
+        # What the sim expert would command for this capture; NaN when there is no expert.
+        "expert_angular": math.nan if fs.expert_angular is None else float(fs.expert_angular),
     }
 
 
