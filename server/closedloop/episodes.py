@@ -156,7 +156,9 @@ class SafetyOperator:
         stuck = bool(self.world.stuck)
         new_hit = status.collisions > self._last_collisions
         self._last_collisions = status.collisions
-        expert_w = float(self.expert.decide(t))
+        # The expert plans once per sim time: the frame's expert label (the agent's labeler) and
+        # this decision read the same plan, so labelling does not change how the expert drives.
+        expert_w = float(self.expert.decide(float(getattr(self.world, "sim_time", t))))
         if t >= self.seconds:
             self.done.set()
             return 0.0, 0.0, Mode.STOP
@@ -215,6 +217,7 @@ def run_episode(preset: str, seed: int, seconds: float, *, predictor: Any = None
     from robot_agent.agent import Agent, AgentConfig
     from robot_agent.sim import build_sim
     from robot_agent.sim.expert import ExpertDriver
+    from robot_agent.sources import ExpertSource
     from robot_agent.zenoh_config import ZenohSettings
 
     cam, drive, world = build_sim(preset, seed, realtime=False, noise=noise, camera_hz=rate_hz)
@@ -227,7 +230,8 @@ def run_episode(preset: str, seed: int, seconds: float, *, predictor: Any = None
     zenoh: Any = ZenohSettings() if recording is None else recording.zenoh(ZenohSettings())
     rid = robot_id or f"eval-{preset}-{seed}".replace("_", "-")[:64]
     cfg = AgentConfig(robot_id=rid, rate_hz=rate_hz, realtime=False, speed=0.0, cmd_timeout=0.3, max_cmd_age=None)
-    agent = Agent(cfg, camera=cam, drive=drive, zenoh=zenoh, world=world, source=operator, autopilot=model)
+    agent = Agent(cfg, camera=cam, drive=drive, zenoh=zenoh, world=world, source=operator, autopilot=model,
+                  labeler=ExpertSource(expert))
     t0 = time.perf_counter()
     if recording is not None:
         result.session_id = recording.start()

@@ -39,7 +39,9 @@ class EpisodeRecording:
 
     def __init__(self, recorder: RecordingManager, robot_id: str, metadata: dict[str, Any]) -> None:
         self.recorder, self.robot_id, self.metadata = recorder, robot_id, metadata
-        self.subscriber = RobotSubscriber(ZenohSettings(), robot_id, recorder)
+        # Backpressure: the episode runs as fast as it can and must never lose a frame, so the
+        # agent's tick waits for room in the recorder's queue (the callback runs on its thread).
+        self.subscriber = RobotSubscriber(ZenohSettings(), robot_id, recorder, backpressure=True)
         self.session_id: str | None = None
 
     def zenoh(self, base: ZenohSettings) -> TappedZenoh:
