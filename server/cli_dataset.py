@@ -51,9 +51,12 @@ def dataset() -> None:
 @click.option("--mode", "modes", multiple=True, type=click.Choice(["teleop", "autopilot", "stop"]),
               help="Keep only frames labelled in this drive mode (repeatable); e.g. --mode teleop keeps an "
                    "operator's take-overs of autopilot sessions (DAgger).")
+@click.option("--label", type=click.Choice(["applied", "expert"]), default="applied", show_default=True,
+              help="Label frames with the command applied at capture, or with the sim expert's action for that "
+                   "capture (recorded whoever drove: automated DAgger); sessions without expert labels are refused.")
 def build_cmd(data_dir: Path | None, sessions: tuple[str, ...], name: str, split_mode: str, seed: int, block_s: float,
               latency: float, workers: int, from_card: str | None, all_sessions: bool,
-              modes: tuple[str, ...]) -> None:  # fmt: skip
+              modes: tuple[str, ...], label: str) -> None:  # fmt: skip
     """Build a dataset from SESSIONS (ids or unique prefixes), with their edits applied."""
     from server.catalog import sessions as S
     from server.curate.frames import RecordingError
@@ -81,7 +84,8 @@ def build_cmd(data_dir: Path | None, sessions: tuple[str, ...], name: str, split
             if not ids:
                 raise click.UsageError("name at least one session (or --all-sessions)")
             cfg = BuildConfig(sessions=list(dict.fromkeys(ids)), name=name, split=split_mode, seed=seed, block_s=block_s,
-                              latency_shift_ms=latency, workers=workers, modes=list(modes) or None)  # fmt: skip
+                              latency_shift_ms=latency, workers=workers, modes=list(modes) or None,
+                              label=label)  # fmt: skip
         with click.progressbar(length=1, label="decoding", show_pos=True, width=30) as bar:
             def progress(done: int, total: int) -> None:
                 bar.length = total

@@ -74,6 +74,11 @@ class BuildConfig:
     workers: int = 2
     # drive modes whose frames to keep (e.g. ["teleop"]: take-overs of autopilot); None keeps all
     modes: list[str] | None = None
+    # what each frame is labelled with: "applied" (the command applied at capture, after
+    # edits and the latency shift) or "expert" (the sim expert's action for that capture,
+    # recorded whoever drove: automated DAgger; trims and excludes apply, relabels and the
+    # latency shift do not, the label already belongs to the capture)
+    label: str = "applied"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -109,12 +114,33 @@ def _mode_mask(idx: Any, modes: list[str] | None) -> np.ndarray:
     return np.isin(idx.mode, [MODES.index(m) for m in modes])
 
 
+LABELS = ("applied", "expert")
+
+
+@dataclass
+class _Labels:
+    labels: np.ndarray
+    valid: np.ndarray
+
+
+def expert_labels(session_id: str, idx: Any) -> _Labels:
+    """The recorded expert action of each frame; refuses a session that carries none."""
+    expert = idx.arrays.get("expert_angular")
+    valid = np.isfinite(expert) if expert is not None else np.zeros(idx.n, bool)
+    if not valid.any():
+        raise BuildError(f"session {session_id} carries no expert labels (it was recorded without a sim expert, or "
+                         "before frames carried them); build it with label 'applied', or record it again in the sim")
+    return _Labels(np.where(valid, expert, 0.0).astype(np.float64), valid)
+
+
 def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
     if not cfg.sessions:
         raise BuildError("a dataset needs at least one session")
     if len(set(cfg.sessions)) != len(cfg.sessions):
         raise BuildError("a session is listed twice")
     shift = check_shift(cfg.latency_shift_ms)
+    if cfg.label not in LABELS:
+        raise BuildError(f"unknown label {cfg.label!r}; use one of {list(LABELS)}")
     ids, readers, cards, parts, pinned = [], [], [], [], {}
     for pos, sid in enumerate(cfg.sessions):
         row = lib.session(sid)
@@ -131,7 +157,10 @@ def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
             eff = ed.apply(idx.n, edits, idx.angular)
         except ed.EditError as exc:
             raise BuildError(f"session {row.id}: {exc}") from None
-        sh = shift_labels(idx.capture_ns, eff.labels, shift)
+        if cfg.label == "expert":
+            sh = expert_labels(row.id, idx)
+        else:
+            sh = shift_labels(idx.capture_ns, eff.labels, shift)
         use = np.flatnonzero(eff.keep & sh.valid & _mode_mask(idx, cfg.modes))
         pinned[row.id] = [{k: v for k, v in e.to_dict().items() if k != "id"} for e in edits]
         ids.append(row.id)
@@ -373,6 +402,7 @@ def config_from_card(card: dict[str, Any], workers: int = 2) -> BuildConfig:
         seed=int(card["split"]["seed"]),
         block_s=float(card["split"].get("block_s", 3.0)),
         latency_shift_ms=float(card.get("latency_shift_ms", 0.0)),
+        label=str(b.get("label", "applied")),
         image_size=int(b.get("image_size", 240)),
         edits={s["id"]: list(s["edits"]) for s in card["sessions"]},
         workers=workers,

@@ -2,7 +2,7 @@
 
 Keys: ``id``, ``name``, ``hash``, ``counts``, ``label_distribution`` (per split and all),
 ``sessions`` (each with the edits applied, frames used, recording size), ``split`` (mode,
-seed, block length, fractions), ``latency_shift_ms``, ``build_config``, ``stats``,
+seed, block length, fractions), ``latency_shift_ms``, ``label`` (``applied`` or ``expert``), ``build_config``, ``stats``,
 ``layout`` (files, dtypes, shapes), ``build`` (elapsed time, frames/s), ``created_at`` and
 ``software_version``. The hash covers content only, never timestamps.
 """
@@ -25,6 +25,12 @@ CARD_VERSION = 1
 
 
 
+def _label_meaning(cfg: Any) -> str:
+    if getattr(cfg, "label", "applied") == "expert":
+        return "angular velocity rad/s the sim expert would command at capture (expert label)"
+    return "angular velocity rad/s applied at capture" + (f" + {cfg.latency_shift_ms:g} ms" if cfg.latency_shift_ms else "")
+
+
 def make_card(ds_id: str, digest: str, cfg: Any, sessions: list[dict[str, Any]], edits: dict[str, Any],
               labels: np.ndarray, splits: dict[str, np.ndarray], stats: dict[str, Any], build: dict[str, Any],
               version: str = "") -> dict[str, Any]:  # fmt: skip
@@ -45,13 +51,13 @@ def make_card(ds_id: str, digest: str, cfg: Any, sessions: list[dict[str, Any]],
         "sessions": sessions,
         "split": {"mode": cfg.split, "seed": int(cfg.seed), "block_s": float(cfg.block_s), "fractions": list(FRACTIONS)},
         "latency_shift_ms": float(cfg.latency_shift_ms),
+        "label": getattr(cfg, "label", "applied"),
         "build_config": config,
         "stats": stats,
         "layout": {
             "color.npy": {"dtype": "uint8", "shape": [n, size, size, 3], "order": "RGB"},
             "depth.npy": {"dtype": "uint16", "shape": [n, size, size], "unit": "mm", "invalid": 0},
-            "labels.npy": {"dtype": "float32", "shape": [n], "meaning": "angular velocity rad/s applied at capture"
-                           + (f" + {cfg.latency_shift_ms:g} ms" if cfg.latency_shift_ms else "")},
+            "labels.npy": {"dtype": "float32", "shape": [n], "meaning": _label_meaning(cfg)},
             "splits.npz": {"train": "int64", "val": "int64", "test": "int64"},
             "frames.npz": {"session": "int32 index into sessions", "frame_seq": "int64", "capture_ns": "int64",
                            "frame": "int64 index in the recording"},

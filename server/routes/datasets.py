@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import threading
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
 from pydantic import BaseModel, Field
@@ -30,6 +30,7 @@ class BuildBody(BaseModel):
     block_s: float = Field(default=3.0, gt=0, le=600)
     latency_shift_ms: float = Field(default=0.0, ge=0, le=2000)
     image_size: int = Field(default=240, ge=16, le=1024)
+    label: Literal["applied", "expert"] = Field(default="applied", description="applied command, or the sim expert's action")
 
 
 def _check(lib: Any, body: BuildBody) -> list[str]:
@@ -43,7 +44,14 @@ def _check(lib: Any, body: BuildBody) -> list[str]:
         row = http_errors(lambda sid=sid: lib.session(sid))
         if row.status == "recording":
             raise HTTPException(409, f"session {row.id} is still recording")
-        http_errors(lambda row=row: lib.index(row))  # missing/corrupt file -> 404/422 now
+        idx = http_errors(lambda row=row: lib.index(row))  # missing/corrupt file -> 404/422 now
+        if getattr(body, "label", "applied") == "expert":
+            from server.datasets.build import BuildError, expert_labels
+
+            try:
+                expert_labels(row.id, idx)
+            except BuildError as exc:
+                raise HTTPException(422, str(exc)) from None
         ids.append(row.id)
     if len(set(ids)) != len(ids):
         raise HTTPException(422, "a session is listed twice")
@@ -102,7 +110,7 @@ def build(body: BuildBody, request: Request) -> dict[str, Any]:
     lib = library(request)
     ids = _check(lib, body)
     cfg = BuildConfig(sessions=ids, name=body.name, split=body.split, seed=body.seed, block_s=body.block_s,
-                      latency_shift_ms=body.latency_shift_ms, image_size=body.image_size)  # fmt: skip
+                      latency_shift_ms=body.latency_shift_ms, image_size=body.image_size, label=body.label)  # fmt: skip
     jobs = getattr(s, "jobs", None)
     if jobs is not None and hasattr(jobs, "submit"):
         kinds = getattr(jobs, "kinds", None)

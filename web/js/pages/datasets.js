@@ -14,6 +14,8 @@ export async function mount(root, ctx) {
   const name = el('input', { id: 'ds-name', placeholder: 'name (optional)' });
   const split = el('select', { id: 'ds-split' }, el('option', { value: 'block' }, 'block split (no leakage)'),
     el('option', { value: 'random' }, 'random split (the paper)'));
+  const label = el('select', { id: 'ds-label' }, el('option', { value: 'applied' }, 'applied command'),
+    el('option', { value: 'expert' }, 'expert action (sim sessions: DAgger)'));
   const seed = el('input', { id: 'ds-seed', type: 'number', value: 0, style: 'width:5rem' });
   const blockS = el('input', { id: 'ds-block', type: 'number', value: 3, min: 0.5, step: 0.5, style: 'width:5rem' });
   const shift = el('input', { id: 'ds-shift', type: 'number', value: 0, min: 0, max: 2000, step: 10, style: 'width:6rem' });
@@ -57,7 +59,7 @@ export async function mount(root, ctx) {
       el('h2', {}, `${d.id} ${d.name ? `· ${d.name}` : ''}`),
       el('p', { class: 'muted' }, `hash ${d.hash.slice(0, 16)}… · ${c.counts.total} frames (train ${c.counts.train}, val ${c.counts.val},`
         + ` test ${c.counts.test}) · ${c.split.mode} split, seed ${c.split.seed}${c.split.mode === 'block' ? `, ${c.split.block_s} s blocks` : ''}`
-        + ` · latency shift ${c.latency_shift_ms} ms · built ${new Date(c.created_at).toLocaleString()}`
+        + ` · latency shift ${c.latency_shift_ms} ms · ${c.label === 'expert' ? 'expert labels' : 'applied labels'} · built ${new Date(c.created_at).toLocaleString()}`
         + (c.build && c.build.frames_per_s ? ` at ${c.build.frames_per_s} frames/s` : '')),
       el('div', { style: 'display:flex;gap:1rem;flex-wrap:wrap' },
         ...['train', 'val', 'test'].map((k) => el('div', {}, el('div', { class: 'muted' }, k),
@@ -113,7 +115,8 @@ export async function mount(root, ctx) {
     error.textContent = '';
     try {
       const job = await postJSON('/api/datasets', { sessions: chosen(), name: name.value, split: split.value,
-        seed: Number(seed.value) || 0, block_s: Number(blockS.value) || 3, latency_shift_ms: Number(shift.value) || 0 });
+        seed: Number(seed.value) || 0, block_s: Number(blockS.value) || 3, latency_shift_ms: Number(shift.value) || 0,
+        label: label.value });
       buildBtn.disabled = true;
       poll(job.id);
     } catch (e) { error.textContent = e.message; }
@@ -126,6 +129,7 @@ export async function mount(root, ctx) {
       el('div', { class: 'cur-panel cur-form' }, el('h2', {}, 'Build a dataset'), pick,
         el('label', {}, 'name ', name), el('label', {}, 'split ', split, ' seed ', seed),
         el('label', {}, 'block length ', blockS, ' s'), el('label', {}, 'latency shift ', shift, ' ms'),
+        el('label', {}, 'labels ', label),
         buildBtn, progress, error),
       el('div', { class: 'cur-panel' }, el('h2', {}, 'Labels'), preview)),
     el('table', { class: 'cur', id: 'datasets-table', style: 'margin-top:1rem' },
