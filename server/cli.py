@@ -24,6 +24,7 @@ COMMANDS: dict[str, str] = {
     "eval": "server.learn.cli:eval_",
     "report": "server.learn.cli:report",
     "export": "server.learn.cli:export",
+    "dagger": "server.closedloop.dagger_cli:dagger",
 }
 
 

@@ -62,7 +62,8 @@ def _make_jobs(services: Services) -> Any:
     try:
         from server.jobs import DEFAULT_KINDS, JobQueue
 
-        jobs = JobQueue(services.catalog, services.paths, kinds={**DEFAULT_KINDS, "dataset_build": "server.datasets.worker"})
+        jobs = JobQueue(services.catalog, services.paths, kinds={**DEFAULT_KINDS, "dataset_build": "server.datasets.worker",
+                                                                       "dagger": "server.closedloop.worker"})
         jobs.start()
         return jobs
     except Exception:  # noqa: BLE001

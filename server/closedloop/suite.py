@@ -56,7 +56,7 @@ class Suite:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["pairs"] = [list(p) for p in self.pairs]
-        return {**d, "tag": self.tag, "nominal_m": self.nominal_m()}
+        return {**d, "tag": self.tag, "worlds": self.worlds, "nominal_m": self.nominal_m()}
 
 
 def _grid(worlds: tuple[str, ...], seeds: range) -> tuple[tuple[str, int], ...]:

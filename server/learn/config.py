@@ -30,6 +30,7 @@ class TrainConfig:
     num_workers: int = 0  # DataLoader worker processes for prefetch; 0 = in the training loop
     log_every: int = 1  # steps between step events
     max_steps: int = 0  # stop (resumably) after this many global steps; 0 = no limit
+    init_from: str = ""  # warm start: a checkpoint (e.g. a parent run's best.pt) whose weights start training
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:

@@ -166,6 +166,12 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         model.load_state_dict(ckpt["state_dict"])
         opt.load_state_dict(ckpt["optimizer"])
         state.update(ckpt["state"])
+    elif cfg.init_from:
+        # Warm start (DAgger's next iteration): the parent's weights, a fresh optimizer and epoch count.
+        parent = torch.load(cfg.init_from, map_location="cpu", weights_only=False)
+        if parent.get("arch", cfg.model) != cfg.model:
+            raise ValueError(f"cannot warm-start a {cfg.model} from a {parent.get('arch')} checkpoint ({cfg.init_from})")
+        model.load_state_dict(parent["state_dict"])
     net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
 
     # batch_train is the global batch: each of the world ranks takes batch_train / world of it, so

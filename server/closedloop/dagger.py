@@ -1,0 +1,222 @@
+"""Automated DAgger in the simulator: roll out, label with the expert, aggregate, retrain, measure.
+
+``run_dagger(DaggerConfig(from_run=R, iterations=N), data_dir)``; the CLI is ``steerlab dagger``
+and the server runs it as the job kind ``dagger`` (:mod:`server.closedloop.worker`).
+
+Iteration 0 measures the starting run and the expert on the closed-loop suite. Each iteration
+i = 1..N then does five things, every product an ordinary steerlab object:
+
+1. **roll out** the current policy in the *training* worlds: the suite's world kinds with seeds
+   from :data:`ROLLOUT_SEED0` (below the suites' held-out seeds), ``rollouts`` episodes of
+   ``seconds``, with β-mixing: per 1 s segment the expert drives with probability
+   β_i = ``beta0`` x ``decay`` ** (i - 1) (0.5, 0.25, 0.125... by default), else the policy;
+   the safety operator's take-overs apply as in the suite;
+2. **record** them as sessions (metadata: ``dagger``, ``iteration``, ``beta``, ``from_run``);
+   every frame carries the expert's action for that capture, whoever drove;
+3. **aggregate**: a dataset labelled with the expert's action (``label="expert"``) over the
+   starting run's own sessions and every roll-out so far;
+4. **retrain** a run warm-started from the previous iteration's best checkpoint
+   (``init_from``), then export it;
+5. **measure** it on the suite (the expert's figures from iteration 0 stand: the suite is
+   deterministic, so the expert drives the same episodes the same way).
+
+The lineage goes to ``<data>/dagger/<id>/dagger.json`` (every iteration: run, dataset,
+sessions, β, suite figures) and to each new run's ``lineage.json``; ``runs/<id>/dagger.json``
+holds the curve so far, which the run's page and report draw.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from server.closedloop.suite import TRAINING_SEED_MAX, get_suite
+
+ROLLOUT_SEED0 = 500
+"""Roll-out seeds count up from here (recording sessions by hand usually use small seeds)."""
+ROLLOUT_MODES = ["teleop", "autopilot"]
+"""Frames kept from roll-outs: the expert's and the policy's (with expert labels both are right); not the stop frames."""
+
+Progress = Callable[[dict[str, Any]], None]
+
+
+@dataclass
+class DaggerConfig:
+    """What one DAgger chain does; stored in its ``dagger.json``."""
+
+    from_run: str
+    iterations: int = 3
+    suite: str = "standard"
+    rollouts: int = 8
+    seconds: float = 60.0
+    worlds: list[str] = field(default_factory=list)  # default: the suite's world kinds
+    beta0: float = 0.5
+    decay: float = 0.5
+    epochs: int = 20
+    lr: float | None = None  # default: the starting run's
+    device: str = "auto"
+    workers: int = 1
+    seed: int = 0
+    dagger_id: str = ""
+
+    def __post_init__(self) -> None:
+        if self.iterations < 1 or self.rollouts < 1 or self.seconds <= 0 or self.epochs < 1:
+            raise ValueError("iterations, rollouts and epochs must be >= 1 and seconds > 0")
+        if not (0.0 <= self.beta0 <= 1.0 and 0.0 <= self.decay <= 1.0):
+            raise ValueError("beta0 and decay must be in [0, 1]")
+        get_suite(self.suite)
+        last_seed = ROLLOUT_SEED0 + self.iterations * self.rollouts - 1
+        if last_seed > TRAINING_SEED_MAX:
+            raise ValueError(f"{self.iterations} x {self.rollouts} roll-outs need seeds up to {last_seed}, past the "
+                             f"training range (<= {TRAINING_SEED_MAX})")
+
+    def beta(self, iteration: int) -> float:
+        """β for ``iteration`` (1-based): the expert's share of the roll-out's segments."""
+        return self.beta0 * self.decay ** (iteration - 1)
+
+    def rollout_pairs(self, iteration: int, worlds: list[str]) -> list[tuple[str, int]]:
+        """The (world, seed) pairs of an iteration's roll-outs: distinct across iterations, all training seeds."""
+        base = ROLLOUT_SEED0 + (iteration - 1) * self.rollouts
+        return [(worlds[k % len(worlds)], base + k) for k in range(self.rollouts)]
+
+
+def _new_id(from_run: str) -> str:
+    import os
+
+    return f"dagger-{time.strftime('%Y%m%d-%H%M%S')}-{os.urandom(2).hex()}"
+
+
+def _curve_point(iteration: int, run_id: str, summary: dict[str, Any], beta: float | None) -> dict[str, Any]:
+    d = summary["drivers"][run_id]["aggregate"]
+    return {"iteration": iteration, "run": run_id, "beta": beta, "distance_m": d["driving_distance_m"],
+            "collisions": d["collisions"], "collisions_per_100m": d["collisions_per_100m_ci"],
+            "interventions_per_100m": d["interventions_per_100m_ci"], "collision_free_share": d["collision_free_share_ci"],
+            "report": summary.get("report")}
+
+
+def _base_sessions(run_dir: Path) -> list[str]:
+    """The sessions of the starting run's dataset (none for a run without one)."""
+    cfg_file = run_dir / "config.json"
+    ds = json.loads(cfg_file.read_text()).get("dataset") if cfg_file.exists() else ""
+    card = Path(ds) / "card.json" if ds else None
+    if card is None or not card.exists():
+        return []
+    return [s["id"] for s in json.loads(card.read_text()).get("sessions", [])]
+
+
+def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | None = None,
+               should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+    """Run the chain; return the final ``dagger.json`` content (see the module docstring)."""
+    from server.catalog import Catalog
+    from server.closedloop.cli import run_closed_loop
+    from server.closedloop.curve import write_curve_report
+    from server.closedloop.pool import EpisodeTask, run_tasks
+    from server.curate.library import Library
+    from server.datasets.build import BuildConfig, build_dataset
+    from server.learn import service
+    from server.learn.config import TrainConfig
+    from server.learn.export import best_checkpoint, export_run
+    from server.learn.train import train
+    from server.catalog import runs as R
+    from server.settings import DataDir
+
+    paths = DataDir(Path(data_dir)).ensure()
+    catalog = Catalog(paths.catalog)
+    emit = progress or (lambda ev: None)
+    stop = should_stop or (lambda: False)
+    start_dir = service.run_dir(paths, cfg.from_run)
+    if not (start_dir / "config.json").exists():
+        raise FileNotFoundError(f"no run {cfg.from_run!r} in {paths.runs}")
+    parent_cfg = TrainConfig.from_dict(json.loads((start_dir / "config.json").read_text()))
+    if not (start_dir / "export").is_dir():
+        emit({"type": "phase", "phase": "export", "iteration": 0, "run": cfg.from_run})
+        export_run(start_dir)
+    suite = get_suite(cfg.suite)
+    worlds = list(cfg.worlds) or suite.worlds
+    cfg.dagger_id = cfg.dagger_id or _new_id(cfg.from_run)
+    out = paths.root / "dagger" / cfg.dagger_id
+    out.mkdir(parents=True, exist_ok=True)
+    state: dict[str, Any] = {"id": cfg.dagger_id, "config": asdict(cfg), "suite": suite.to_dict(),
+                             "beta_schedule": f"beta_i = {cfg.beta0:g} x {cfg.decay:g}^(i-1), drawn per 1 s segment",
+                             "base_sessions": _base_sessions(start_dir), "iterations": [], "expert": None, "status": "running"}
+
+    def save() -> None:
+        (out / "dagger.json").write_text(json.dumps(state, indent=1, default=lambda _: None))
+        for it in state["iterations"]:
+            (paths.runs / it["run"] / "dagger.json").write_text(json.dumps(
+                {"id": state["id"], "suite": state["suite"], "expert": state["expert"],
+                 "curve": [p["point"] for p in state["iterations"]], "report": str(out / "report.html")},
+                indent=1, default=lambda _: None))
+        write_curve_report(state, out / "report.html")
+
+    tags = {"dagger": cfg.dagger_id}
+    total = cfg.iterations + 1
+    emit({"type": "start", "dagger": cfg.dagger_id, "iterations": cfg.iterations, "total": total, "suite": suite.tag})
+    emit({"type": "phase", "phase": "suite", "iteration": 0, "run": cfg.from_run, "done": 0, "total": total})
+    s0 = run_closed_loop([cfg.from_run], data_dir=paths.root, suite=suite, workers=cfg.workers, out=out / "suite-0",
+                         tags={**tags, "iteration": 0})
+    state["expert"] = {"collisions_per_100m": s0["drivers"]["expert"]["aggregate"]["collisions_per_100m_ci"],
+                       "interventions_per_100m": s0["drivers"]["expert"]["aggregate"]["interventions_per_100m_ci"],
+                       "collision_free_share": s0["drivers"]["expert"]["aggregate"]["collision_free_share_ci"],
+                       "distance_m": s0["drivers"]["expert"]["aggregate"]["driving_distance_m"]}
+    state["iterations"].append({"iteration": 0, "run": cfg.from_run, "sessions": [], "dataset": None, "beta": None,
+                                "point": _curve_point(0, cfg.from_run, s0, None)})
+    save()
+    current, rollout_sessions = cfg.from_run, []
+    for i in range(1, cfg.iterations + 1):
+        if stop():
+            state["status"] = "stopped"
+            break
+        beta = cfg.beta(i)
+        cur_dir = service.run_dir(paths, current)
+        emit({"type": "phase", "phase": "rollout", "iteration": i, "beta": beta, "done": i, "total": total})
+        tasks = [EpisodeTask(driver=current, preset=w, seed=seed, seconds=cfg.seconds, episode=k, export=str(cur_dir / "export"),
+                             rate_hz=suite.rate_hz, delay_ticks=suite.delay_ticks, takeover_s=suite.takeover_s,
+                             noise=suite.noise, beta=beta, mix_seed=seed, data_dir=str(paths.root),
+                             metadata={**tags, "iteration": i, "beta": beta, "from_run": current, "driver": current,
+                                       "purpose": "dagger roll-out"})
+                 for k, (w, seed) in enumerate(cfg.rollout_pairs(i, worlds))]
+        eps = run_tasks(tasks, cfg.workers)
+        new_sessions = [e.session_id for e in eps if e.session_id]
+        rollout_sessions += new_sessions
+        emit({"type": "phase", "phase": "dataset", "iteration": i, "sessions": len(new_sessions), "done": i, "total": total})
+        lib = Library(paths, catalog)
+        sessions = list(dict.fromkeys(state["base_sessions"] + rollout_sessions))
+        ds = build_dataset(lib, BuildConfig(sessions=sessions, name=f"{cfg.dagger_id} iteration {i}", label="expert",
+                                            modes=ROLLOUT_MODES, seed=cfg.seed))
+        run_id = f"{cfg.dagger_id}-it{i}"
+        emit({"type": "phase", "phase": "train", "iteration": i, "run": run_id, "dataset": ds.id, "done": i, "total": total})
+        service.create_run(catalog, paths, ds.id, run_id, model=parent_cfg.model, preset=parent_cfg.preset,
+                           model_overrides=parent_cfg.model_overrides, epochs=cfg.epochs,
+                           lr=parent_cfg.lr if cfg.lr is None else cfg.lr, seed=cfg.seed, device=cfg.device,
+                           amp=parent_cfg.amp, init_from=str(best_checkpoint(cur_dir)))
+        new_dir = service.run_dir(paths, run_id)
+        lineage = {"dagger": cfg.dagger_id, "iteration": i, "parent_run": current, "beta": beta, "dataset": ds.id,
+                   "sessions": new_sessions, "aggregated_sessions": sessions}
+        (new_dir / "lineage.json").write_text(json.dumps(lineage, indent=1))
+        R.update_run(catalog, run_id, status="training", note=f"DAgger {cfg.dagger_id} iteration {i} from {current}")
+        tcfg = TrainConfig.from_dict(json.loads((new_dir / "config.json").read_text()))
+        summary = train(tcfg, new_dir, resume=True, should_stop=stop)
+        R.update_run(catalog, run_id, status="trained" if summary["status"] != "cancelled" else "cancelled",
+                     epochs_done=summary["epochs_done"], best_val_loss=summary["best_val_loss"], best_epoch=summary["best_epoch"])
+        if summary["status"] == "cancelled":
+            state["status"] = "stopped"
+            break
+        export_run(new_dir)
+        emit({"type": "phase", "phase": "suite", "iteration": i, "run": run_id, "done": i, "total": total})
+        si = run_closed_loop([run_id], data_dir=paths.root, suite=suite, expert=False, workers=cfg.workers,
+                             out=out / f"suite-{i}", tags={**tags, "iteration": i})
+        state["iterations"].append({**lineage, "run": run_id, "point": _curve_point(i, run_id, si, beta)})
+        save()
+        current = run_id
+        emit({"type": "iteration", "iteration": i, "run": run_id, "done": i + 1, "total": total,
+              "collisions_per_100m": state["iterations"][-1]["point"]["collisions_per_100m"]["value"]})
+    if state["status"] == "running":
+        state["status"] = "done"
+    save()
+    catalog.close()
+    emit({"type": "end", "dagger": cfg.dagger_id, "status": state["status"], "report": str(out / "report.html")})
+    return state

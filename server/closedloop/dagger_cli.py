@@ -1,0 +1,79 @@
+"""``steerlab dagger --from RUN --iterations N``: automated DAgger in the simulator, in the foreground.
+
+With ``--queue`` it adds a ``dagger`` job for the server's queue instead (as the Runs page's
+button does). See :mod:`server.closedloop.dagger` and docs/deploy.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import click
+
+
+@click.command()
+@click.option("--from", "from_run", required=True, help="the run to start from (trained; exported if it is not).")
+@click.option("--iterations", type=click.IntRange(1, 50), default=3, show_default=True)
+@click.option("--suite", type=click.Choice(["standard", "quick"]), default="standard", show_default=True,
+              help="closed-loop suite measured after every iteration.")
+@click.option("--rollouts", type=click.IntRange(1, 100), default=8, show_default=True, help="roll-out episodes per iteration.")
+@click.option("--seconds", type=click.FloatRange(1, 3600), default=60.0, show_default=True, help="sim seconds per roll-out.")
+@click.option("--worlds", default="", help="comma list of training world presets (default: the suite's kinds).")
+@click.option("--beta0", type=click.FloatRange(0, 1), default=0.5, show_default=True, help="expert share in iteration 1.")
+@click.option("--decay", type=click.FloatRange(0, 1), default=0.5, show_default=True, help="beta_i = beta0 * decay^(i-1).")
+@click.option("--epochs", type=click.IntRange(1, 10000), default=20, show_default=True, help="training epochs per iteration.")
+@click.option("--lr", type=float, default=None, help="learning rate (default: the starting run's).")
+@click.option("--device", default="auto", show_default=True)
+@click.option("--workers", type=click.IntRange(1, 64), default=None, help="episode processes (default: cores, at most 2).")
+@click.option("--queue", is_flag=True, help="add a job for the server's queue instead of running here.")
+@click.option("--data-dir", type=click.Path(file_okay=False, path_type=Path),
+              default=lambda: os.environ.get("STEERLAB_DATA_DIR", "./steerlab-data"), show_default="./steerlab-data")
+def dagger(from_run: str, iterations: int, suite: str, rollouts: int, seconds: float, worlds: str, beta0: float, decay: float,
+           epochs: int, lr: float | None, device: str, workers: int | None, queue: bool, data_dir: Path) -> None:
+    """Roll out, label with the expert, aggregate, retrain warm-started, measure on the suite; N times."""
+    from server.closedloop.cli import default_workers
+    from server.closedloop.dagger import DaggerConfig, run_dagger
+
+    try:
+        cfg = DaggerConfig(from_run=from_run, iterations=iterations, suite=suite, rollouts=rollouts, seconds=seconds,
+                           worlds=[w for w in worlds.split(",") if w], beta0=beta0, decay=decay, epochs=epochs, lr=lr,
+                           device=device, workers=workers or default_workers())
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+    if queue:
+        from server.catalog import Catalog
+        from server.catalog import jobs as J
+        from server.settings import DataDir
+
+        job = J.enqueue(Catalog(DataDir(data_dir).ensure().catalog), "dagger", asdict(cfg), from_run)
+        click.echo(json.dumps({"job_id": job["id"]}))
+        return
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    def show(ev: dict[str, Any]) -> None:
+        if ev["type"] == "phase":
+            click.echo(f"[{ev.get('done', 0)}/{ev.get('total', '?')}] iteration {ev['iteration']}: {ev['phase']}"
+                       + (f" (beta {ev['beta']:.3f})" if "beta" in ev else "") + (f" {ev['run']}" if ev.get("run") else ""), err=True)
+        elif ev["type"] == "iteration":
+            click.echo(f"iteration {ev['iteration']}: {ev['run']} {ev['collisions_per_100m']:.2f} collisions per 100 m", err=True)
+
+    try:
+        state = run_dagger(cfg, data_dir, progress=show, should_stop=stop.is_set)
+    except (FileNotFoundError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    ex = state["expert"]["collisions_per_100m"]
+    click.echo(f"expert: {ex['value']:.2f} [{ex['lo']:.2f}, {ex['hi']:.2f}] collisions per 100 m")
+    for it in state["iterations"]:
+        c = it["point"]["collisions_per_100m"]
+        click.echo(f"iteration {it['iteration']}: {it['run']}  {c['value']:.2f} [{c['lo']:.2f}, {c['hi']:.2f}]")
+    click.echo(f"report: {data_dir / 'dagger' / state['id'] / 'report.html'}")
