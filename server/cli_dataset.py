@@ -42,17 +42,19 @@ def dataset() -> None:
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--block-s", default=3.0, show_default=True, type=click.FloatRange(0, 600, min_open=True),
               help="Block length in seconds (block split).")
-@click.option("--latency-ms", "latency", default=0.0, show_default=True, type=click.FloatRange(0, 2000),
-              help="Label each frame with the command applied this long after its capture.")
+@click.option("--latency-ms", "latency", default=None, type=click.FloatRange(0, 2000),
+              help="Label each frame with the command applied this long after its capture "
+                   "[default: auto, each session's response lag: its driver's reaction time rounded up to a tick, plus a tick].")
+@click.option("--include-stopped", is_flag=True, help="Keep frames where the robot stood still (left out by default).")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(1, 64), help="Decoding threads.")
 @click.option("--from-card", "from_card", default=None,
               help="Rebuild from a card: a dataset id, its folder or a card.json (ignores the other options).")
 @click.option("--all-sessions", is_flag=True, help="Use every complete or recovered session not in the trash.")
 @click.option("--mode", "modes", multiple=True, type=click.Choice(["teleop", "autopilot", "stop"]),
-              help="Keep only frames labelled in this drive mode (repeatable); e.g. --mode teleop keeps an "
-                   "operator's take-overs of autopilot sessions (DAgger).")
+              help="Keep only frames labelled in this drive mode (repeatable) [default: teleop, i.e. an operator "
+                   "or the sim expert drove; add --mode autopilot to keep autopilot frames too].")
 def build_cmd(data_dir: Path | None, sessions: tuple[str, ...], name: str, split_mode: str, seed: int, block_s: float,
-              latency: float, workers: int, from_card: str | None, all_sessions: bool,
+              latency: float | None, include_stopped: bool, workers: int, from_card: str | None, all_sessions: bool,
               modes: tuple[str, ...]) -> None:  # fmt: skip
     """Build a dataset from SESSIONS (ids or unique prefixes), with their edits applied."""
     from server.catalog import sessions as S
@@ -81,7 +83,8 @@ def build_cmd(data_dir: Path | None, sessions: tuple[str, ...], name: str, split
             if not ids:
                 raise click.UsageError("name at least one session (or --all-sessions)")
             cfg = BuildConfig(sessions=list(dict.fromkeys(ids)), name=name, split=split_mode, seed=seed, block_s=block_s,
-                              latency_shift_ms=latency, workers=workers, modes=list(modes) or None)  # fmt: skip
+                              latency_shift_ms=latency, workers=workers, modes=list(modes) or None,
+                              include_stopped=include_stopped)  # fmt: skip
         with click.progressbar(length=1, label="decoding", show_pos=True, width=30) as bar:
             def progress(done: int, total: int) -> None:
                 bar.length = total
@@ -119,7 +122,7 @@ def list_cmd(data_dir: Path | None, as_json: bool) -> None:
     click.echo(f"{'id':<26} {'frames':>7} {'split':<7} {'shift':>6}  {'hash':<12}  sessions  name")
     for r in rows:
         sp = r.card.get("split", {})
-        click.echo(f"{r.id:<26} {r.frames:>7} {sp.get('mode', ''):<7} {r.card.get('latency_shift_ms', 0):>4g}ms  "
+        click.echo(f"{r.id:<26} {r.frames:>7} {sp.get('mode', ''):<7} {_shift_text(r.card.get('latency_shift_ms', 0)):>7}  "
                    f"{r.hash[:12]}  {len(r.sessions):>8}  {r.name}")  # fmt: skip
     catalog.close()
 
@@ -142,7 +145,7 @@ def show_cmd(data_dir: Path | None, dataset_id: str, as_json: bool) -> None:
     click.echo(f"{row.id}  {row.name}\n  path   {paths.root / row.path}\n  hash   {row.hash}\n  frames {c['total']} "
                f"(train {c['train']}, val {c['val']}, test {c['test']})\n  split  {sp['mode']} seed {sp['seed']}"
                f"{blocks}; latency shift "
-               f"{card['latency_shift_ms']:g} ms\n  built  {card['created_at']} by steerlab {card['software_version']}")  # fmt: skip
+               f"{_shift_text(card['latency_shift_ms'])}\n  built  {card['created_at']} by steerlab {card['software_version']}")  # fmt: skip
     click.echo("  labels " + "  ".join(f"{k}:{v}" for k, v in card["label_distribution"]["all"].items()))
     st = card["stats"]
     click.echo(f"  stats  rgb mean {[round(x, 1) for x in st['rgb_mean']]} std {[round(x, 1) for x in st['rgb_std']]}, "
@@ -171,3 +174,8 @@ def export_cmd(data_dir: Path | None, dataset_id: str, fmt: str, output: Path | 
     except (ExportUnavailable, FileExistsError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(f"{res['path']}: {res['frames']} frames ({fmt})")
+
+
+def _shift_text(shift: object) -> str:
+    """A card's latency shift for a table: "400 ms", or "auto" (each session its own)."""
+    return f"{shift:g} ms" if isinstance(shift, (int, float)) else str(shift)

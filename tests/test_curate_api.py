@@ -152,7 +152,8 @@ def test_import_and_dataset_build_job(curate_server: Any, tmp_path: Path) -> Non
         pv = c.post("/api/datasets/preview", json={"sessions": [a, imported], "latency_shift_ms": 0}).json()
         assert pv["frames_after"] == 90 + 12
         assert c.post("/api/datasets", json={"sessions": [a], "split": "diagonal"}).status_code == 422
-        job = c.post("/api/datasets", json={"sessions": [a, b, imported], "name": "api", "split": "random", "seed": 2})
+        job = c.post("/api/datasets", json={"sessions": [a, b, imported], "name": "api", "split": "random", "seed": 2,
+                                            "latency_shift_ms": 0})
         assert job.status_code == 200, job.text
         jid = job.json()["id"]
         jobs = curate_server.services.jobs

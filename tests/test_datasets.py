@@ -215,7 +215,7 @@ def test_mode_filter_keeps_only_take_over_frames(tmp_path: Path) -> None:
     modes = [Mode.TELEOP if 40 <= i < 70 else Mode.AUTOPILOT for i in range(100)]
     labels = [0.3 if m == Mode.TELEOP else -0.1 for m in modes]
     sid = record_session(paths, cat, 100, seed=3, labels=labels, modes=modes)
-    row = build_dataset(lib, BuildConfig(sessions=[sid], split="random", seed=0, modes=["teleop"]))
+    row = build_dataset(lib, BuildConfig(sessions=[sid], split="random", seed=0, modes=["teleop"], latency_shift_ms=0.0))
     folder = paths.datasets / row.id
     assert np.load(folder / "labels.npy").tolist() == pytest.approx([0.3] * 30)
     assert np.load(folder / "frames.npz")["frame_seq"].tolist() == list(range(41, 71))
@@ -224,13 +224,53 @@ def test_mode_filter_keeps_only_take_over_frames(tmp_path: Path) -> None:
         build_dataset(lib, BuildConfig(sessions=[sid], split="random", modes=["stop"]))
 
 
+def test_defaults_keep_moving_operator_frames_with_the_response_lag(tmp_path: Path) -> None:
+    """By default a dataset keeps frames an operator drove forward, labelled with the response lag."""
+    from robot_agent.protocol import Mode
+
+    from server.datasets.build import auto_shift_ms
+
+    paths = DataDir(tmp_path / "data").ensure()
+    cat = Catalog(paths.catalog)
+    lib = Library(paths, cat)
+    modes = [Mode.AUTOPILOT if i < 10 else Mode.STOP if i < 20 else Mode.TELEOP for i in range(60)]
+    linear = [0.0 if 25 <= i < 30 else 0.1 for i in range(60)]  # teleop, but standing still
+    sid = record_session(paths, cat, 60, seed=1, modes=modes, linear=linear, rate_hz=10.0)
+    # No reaction time in this session's metadata: 0.25 s, rounded up to 3 ticks, plus one.
+    assert auto_shift_ms(lib.session(sid), lib.index(lib.session(sid))) == 400.0
+    row = build_dataset(lib, BuildConfig(sessions=[sid], split="random", seed=0))
+    kept = np.load(paths.datasets / row.id / "frames.npz")["frame_seq"].tolist()
+    # frames 21..60 are teleop; 26..30 stand still; the last 4 have no frame 400 ms later
+    assert kept == [*range(21, 26), *range(31, 57)]
+    s = row.card["sessions"][0]
+    assert (s["latency_shift_ms"], s["dropped_by_mode"], s["dropped_stopped"]) == (400.0, 20, 5)
+    assert row.card["latency_shift_ms"] == "auto" and row.card["frames_kept"] == {"modes": ["teleop"], "stopped": False}
+    labels = np.load(paths.datasets / row.id / "labels.npy")
+    idx = lib.index(lib.session(sid))
+    assert labels[0] == pytest.approx(idx.angular[20 + 4])  # frame 21 takes frame 25's label
+    everything = build_dataset(lib, BuildConfig(sessions=[sid], split="random", seed=0, latency_shift_ms=0.0,
+                                                modes=["teleop", "autopilot", "stop"], include_stopped=True))
+    assert everything.frames == 60
+    cat.close()
+
+
+def test_a_rebuild_from_an_old_card_keeps_every_frame(tmp_path: Path) -> None:
+    """Cards from before the label defaults rebuild as they were built: all modes, stopped frames, no shift."""
+    from server.datasets.build import config_from_card
+
+    old = {"sessions": [{"id": "s1", "edits": []}], "split": {"mode": "random", "seed": 0}, "latency_shift_ms": 0.0,
+           "build_config": {"sessions": ["s1"], "split": "random", "latency_shift_ms": 0.0, "modes": None}}
+    cfg = config_from_card(old)
+    assert (cfg.latency_shift_ms, cfg.include_stopped, sorted(cfg.modes or [])) == (0.0, True, ["autopilot", "stop", "teleop"])
+
+
 def test_build_from_more_sessions_than_the_library_keeps_open(tmp_path: Path) -> None:
     """A build must not read through readers that the viewer's reader cache evicts and closes."""
     paths = DataDir(tmp_path / "data").ensure()
     cat = Catalog(paths.catalog)
     lib = Library(paths, cat, open_readers=2)
     ids = [record_session(paths, cat, 40, seed=s, robot_id=f"r{s}") for s in range(5)]
-    row = build_dataset(lib, BuildConfig(sessions=ids, split="random", seed=0))
+    row = build_dataset(lib, BuildConfig(sessions=ids, split="random", seed=0, latency_shift_ms=0.0))
     assert row.frames == 200
     for sid in ids:  # the viewer keeps working alongside
         lib.reader(lib.session(sid))

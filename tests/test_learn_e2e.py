@@ -236,7 +236,8 @@ def test_reads_a_dataset_from_the_real_builder(tmp_path: Path) -> None:
     catalog = Catalog(paths.catalog)
     try:
         session = record_session(paths, catalog, 30, seed=1)
-        row = build_dataset(Library(paths, catalog), BuildConfig(sessions=[session], split="random", seed=0))
+        row = build_dataset(Library(paths, catalog), BuildConfig(sessions=[session], split="random", seed=0,
+                                                                 latency_shift_ms=0.0))
     finally:
         catalog.close()
     ds = D.open_dataset(paths.datasets / row.id)

@@ -82,3 +82,32 @@ def shift_effect(capture_ns: np.ndarray, labels: np.ndarray, keep: np.ndarray, s
         "dropped": int((keep & ~s.valid).sum()),
         "changed": changed,
     }
+
+
+def response_lag(capture_ns: np.ndarray, applied: np.ndarray, expert: np.ndarray, max_lag: int = 20) -> dict[str, object]:
+    """How long after a capture the command given in response to it shows up as a label.
+
+    ``expert[k]`` is what the sim's expert decided from the world at capture ``k`` (its plan, no
+    delay or noise); ``applied[k]`` is the command the agent applied at capture ``k``, i.e. the
+    label. For each lag ``L`` in frames this measures how often ``applied[k + L]`` equals
+    ``expert[k]``; the lag with the best agreement is the response latency, and the shift that
+    labels a frame with the response to what it shows. Frames without an expert label are skipped.
+    """
+    t = np.asarray(capture_ns, np.int64)
+    a = np.round(np.asarray(applied, np.float64), 1)
+    e = np.round(np.asarray(expert, np.float64), 1)
+    n = len(t)
+    if n < 2:
+        raise ValueError("need at least two frames")
+    period_ms = float(np.median(np.diff(t))) / 1e6
+    rows = []
+    for lag in range(0, min(max_lag, n - 1) + 1):
+        ok = np.isfinite(e[: n - lag])
+        if not ok.any():
+            raise ValueError("no frame carries an expert label")
+        agree = float((a[lag:][ok] == e[: n - lag][ok]).mean())
+        mae = float(np.abs(a[lag:][ok] - e[: n - lag][ok]).mean())
+        rows.append({"lag_frames": lag, "lag_ms": round(lag * period_ms, 1), "agreement": round(agree, 4), "mae": round(mae, 4)})
+    best = max(rows, key=lambda r: (r["agreement"], -r["lag_frames"]))
+    return {"period_ms": round(period_ms, 2), "best": best, "by_lag": rows}
+

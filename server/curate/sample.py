@@ -25,12 +25,13 @@ def record_session(
     distinct: int | None = 12,
     labels: Sequence[float] | None = None,
     modes: Sequence[Mode] | None = None,
+    linear: Sequence[float] | None = None,
     world: str = "empty_room",
     rate_hz: float = 30.0,
     t0_ns: int = 1_700_000_000_000_000_000,
 ) -> str:
     """Record ``n_frames`` framesets (labels cycling through the levels, or ``labels``; drive modes
-    ``modes``, teleop by default); return the session id."""
+    ``modes``, teleop by default; forward speeds ``linear``, 0.1 m/s by default); return the session id."""
     from server.recording import RecordingManager
     from server.recording.synthetic import framesets
 
@@ -41,10 +42,11 @@ def record_session(
     collisions = 0
     cmd_seq = 0
     for i, fs in enumerate(fsets):
-        if labels is not None or modes is not None:
+        if labels is not None or modes is not None or linear is not None:
             a = fs.applied
             angular = a.angular if labels is None else float(labels[i])
-            fs = replace(fs, applied=AppliedCommand(a.seq, a.linear, angular, a.mode if modes is None else modes[i]))
+            lin = a.linear if linear is None else float(linear[i])
+            fs = replace(fs, applied=AppliedCommand(a.seq, lin, angular, a.mode if modes is None else modes[i]))
         t = fs.capture_ns
         # two commands per frame at 30 fps is ~ the 20 Hz resend rate, close enough for a sample
         if i % 3 != 2:

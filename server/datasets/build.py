@@ -67,13 +67,17 @@ class BuildConfig:
     split: str = "block"
     seed: int = 0
     block_s: float = 3.0
-    latency_shift_ms: float = 0.0
+    # ms after capture whose command labels a frame; None: per session, the measured response
+    # lag of who drove it (see :func:`auto_shift_ms`)
+    latency_shift_ms: float | None = None
     image_size: int = 240
     # session id -> edits to apply; None: each session's active edits at build time
     edits: dict[str, list[dict[str, Any]]] | None = None
     workers: int = 2
-    # drive modes whose frames to keep (e.g. ["teleop"]: take-overs of autopilot); None keeps all
+    # drive modes whose frames to keep; None: DEFAULT_MODES (an operator or the expert drove)
     modes: list[str] | None = None
+    # keep frames whose applied forward speed is 0 (the robot stopped); off, as in the paper
+    include_stopped: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -99,10 +103,42 @@ class _Plan:
     edits: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
 
 
+DEFAULT_MODES = ["teleop"]
+"""The paper's frames are all teleoperated at 0.1 m/s: by default a dataset keeps the frames an
+operator (or the sim's expert, which drives as one) was driving, and leaves out autopilot frames."""
+
+HUMAN_REACTION_S = 0.25
+"""Reaction time assumed for sessions that carry none in their metadata (the expert's default)."""
+
+
+def auto_shift_ms(row: Any, idx: Any) -> float:
+    """The latency shift that labels each frame of a session with the response to what it shows.
+
+    A command given in response to capture ``k`` reaches the labels after the driver's reaction
+    time, rounded up to the next tick (the agent acts once per tick), plus one tick (a frame is
+    labelled with the command applied *before* it was captured). ``bench/label_latency.py``
+    measures this on sim recordings, against the expert's per-frame decisions: 400 ms at
+    10 frames/s and 300 ms at 30 frames/s for its 0.25 s reaction (docs/learning.md).
+    The reaction time comes from the session's metadata (``reaction_delay_s``, written by
+    ``sessions record``), else :data:`HUMAN_REACTION_S`; the rate from ``rate_hz``, else the
+    recording's median frame interval.
+    """
+    meta = row.metadata or {}
+    reaction = meta.get("reaction_delay_s")
+    reaction = float(reaction) if isinstance(reaction, (int, float)) and reaction >= 0 else HUMAN_REACTION_S
+    rate = meta.get("rate_hz")
+    if not (isinstance(rate, (int, float)) and rate > 0):
+        gaps = np.diff(np.asarray(idx.capture_ns, np.int64))
+        rate = 1e9 / float(np.median(gaps)) if len(gaps) else 30.0
+    ticks = int(np.ceil(reaction * float(rate) - 1e-6)) + 1
+    return float(np.ceil(ticks * 1000.0 / float(rate) - 1e-6))
+
+
 def _mode_mask(idx: Any, modes: list[str] | None) -> np.ndarray:
-    """Frames whose applied label was given in one of ``modes`` (all frames for None)."""
+    """Frames whose applied label was given in one of ``modes`` (:data:`DEFAULT_MODES` for None)."""
+    modes = DEFAULT_MODES if modes is None else modes
     if not modes:
-        return np.ones(idx.n, bool)
+        raise BuildError("no drive mode selected")
     unknown = set(modes) - set(MODES)
     if unknown:
         raise BuildError(f"unknown drive modes {sorted(unknown)}; known: {list(MODES)}")
@@ -114,7 +150,8 @@ def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
         raise BuildError("a dataset needs at least one session")
     if len(set(cfg.sessions)) != len(cfg.sessions):
         raise BuildError("a session is listed twice")
-    shift = check_shift(cfg.latency_shift_ms)
+    if cfg.latency_shift_ms is not None:
+        check_shift(cfg.latency_shift_ms)
     ids, readers, cards, parts, pinned = [], [], [], [], {}
     for pos, sid in enumerate(cfg.sessions):
         row = lib.session(sid)
@@ -131,8 +168,14 @@ def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
             eff = ed.apply(idx.n, edits, idx.angular)
         except ed.EditError as exc:
             raise BuildError(f"session {row.id}: {exc}") from None
-        sh = shift_labels(idx.capture_ns, eff.labels, shift)
-        use = np.flatnonzero(eff.keep & sh.valid & _mode_mask(idx, cfg.modes))
+        shift = auto_shift_ms(row, idx) if cfg.latency_shift_ms is None else float(cfg.latency_shift_ms)
+        try:
+            sh = shift_labels(idx.capture_ns, eff.labels, check_shift(shift))
+        except ValueError as exc:
+            raise BuildError(f"session {row.id}: {exc}") from None
+        moving = np.ones(idx.n, bool) if cfg.include_stopped else np.asarray(idx.linear) > 0
+        mode_ok = _mode_mask(idx, cfg.modes)
+        use = np.flatnonzero(eff.keep & sh.valid & mode_ok & moving)
         pinned[row.id] = [{k: v for k, v in e.to_dict().items() if k != "id"} for e in edits]
         ids.append(row.id)
         readers.append(FrameReader(lib.recording_path(row), idx))  # own fds: the library's cache evicts
@@ -140,6 +183,8 @@ def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
             "id": row.id, "robot_id": row.robot_id, "world": row.world, "seed": row.seed, "recording": row.path,
             "recording_bytes": lib.recording_path(row).stat().st_size, "recorded_frames": idx.n,
             "effective_frames": eff.kept, "dropped_by_shift": int((eff.keep & ~sh.valid).sum()),
+            "latency_shift_ms": shift, "dropped_by_mode": int((eff.keep & ~mode_ok).sum()),
+            "dropped_stopped": int((eff.keep & mode_ok & ~moving).sum()),
             "frames": len(use), "edits": pinned[row.id],
             "first_seq": int(idx.seq[0]), "last_seq": int(idx.seq[-1]),
         })  # fmt: skip
@@ -372,8 +417,19 @@ def config_from_card(card: dict[str, Any], workers: int = 2) -> BuildConfig:
         split=card["split"]["mode"],
         seed=int(card["split"]["seed"]),
         block_s=float(card["split"].get("block_s", 3.0)),
-        latency_shift_ms=float(card.get("latency_shift_ms", 0.0)),
+        latency_shift_ms=_card_shift(card),
         image_size=int(b.get("image_size", 240)),
         edits={s["id"]: list(s["edits"]) for s in card["sessions"]},
         workers=workers,
+        # Cards from before the label defaults kept every mode and the stopped frames.
+        modes=b["modes"] if "include_stopped" in b else (b.get("modes") or list(MODES)),
+        include_stopped=bool(b.get("include_stopped", True)),
     )
+
+
+def _card_shift(card: dict[str, Any]) -> float | None:
+    """The shift a card was built with: a number, or None for the per-session automatic one."""
+    b = card.get("build_config") or {}
+    if "latency_shift_ms" in b:
+        return None if b["latency_shift_ms"] is None else float(b["latency_shift_ms"])
+    return float(card.get("latency_shift_ms", 0.0))

@@ -44,14 +44,18 @@ def make_card(ds_id: str, digest: str, cfg: Any, sessions: list[dict[str, Any]],
         "label_distribution": dist,
         "sessions": sessions,
         "split": {"mode": cfg.split, "seed": int(cfg.seed), "block_s": float(cfg.block_s), "fractions": list(FRACTIONS)},
-        "latency_shift_ms": float(cfg.latency_shift_ms),
+        # "auto": each session's own shift, given in its entry of "sessions"
+        "latency_shift_ms": "auto" if cfg.latency_shift_ms is None else float(cfg.latency_shift_ms),
+        "frames_kept": {"modes": cfg.modes if cfg.modes is not None else ["teleop"],
+                        "stopped": bool(cfg.include_stopped)},
         "build_config": config,
         "stats": stats,
         "layout": {
             "color.npy": {"dtype": "uint8", "shape": [n, size, size, 3], "order": "RGB"},
             "depth.npy": {"dtype": "uint16", "shape": [n, size, size], "unit": "mm", "invalid": 0},
             "labels.npy": {"dtype": "float32", "shape": [n], "meaning": "angular velocity rad/s applied at capture"
-                           + (f" + {cfg.latency_shift_ms:g} ms" if cfg.latency_shift_ms else "")},
+                           + (" + each session's latency_shift_ms" if cfg.latency_shift_ms is None
+                              else f" + {cfg.latency_shift_ms:g} ms" if cfg.latency_shift_ms else "")},
             "splits.npz": {"train": "int64", "val": "int64", "test": "int64"},
             "frames.npz": {"session": "int32 index into sessions", "frame_seq": "int64", "capture_ns": "int64",
                            "frame": "int64 index in the recording"},

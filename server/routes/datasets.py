@@ -28,8 +28,11 @@ class BuildBody(BaseModel):
     split: str = Field(default="block", description="block | random")
     seed: int = 0
     block_s: float = Field(default=3.0, gt=0, le=600)
-    latency_shift_ms: float = Field(default=0.0, ge=0, le=2000)
+    latency_shift_ms: float | None = Field(default=None, ge=0, le=2000,
+                                           description="null: each session's measured response lag (auto)")
     image_size: int = Field(default=240, ge=16, le=1024)
+    include_stopped: bool = Field(default=False, description="keep frames where the robot stood still")
+    include_autopilot: bool = Field(default=False, description="keep frames an autopilot drove")
 
 
 def _check(lib: Any, body: BuildBody) -> list[str]:
@@ -102,7 +105,9 @@ def build(body: BuildBody, request: Request) -> dict[str, Any]:
     lib = library(request)
     ids = _check(lib, body)
     cfg = BuildConfig(sessions=ids, name=body.name, split=body.split, seed=body.seed, block_s=body.block_s,
-                      latency_shift_ms=body.latency_shift_ms, image_size=body.image_size)  # fmt: skip
+                      latency_shift_ms=body.latency_shift_ms, image_size=body.image_size,
+                      include_stopped=body.include_stopped,
+                      modes=["teleop", "autopilot"] if body.include_autopilot else None)  # fmt: skip
     jobs = getattr(s, "jobs", None)
     if jobs is not None and hasattr(jobs, "submit"):
         kinds = getattr(jobs, "kinds", None)
@@ -138,7 +143,8 @@ def build_job(job_id: str, request: Request) -> dict[str, Any]:
 
 class PreviewBody(BaseModel):
     sessions: list[str] = Field(min_length=1)
-    latency_shift_ms: float = Field(default=0.0, ge=0, le=2000)
+    latency_shift_ms: float | None = Field(default=None, ge=0, le=2000,
+                                           description="null: each session's measured response lag (auto)")
 
 
 @router.post("/preview")
@@ -150,15 +156,23 @@ def preview(body: PreviewBody, request: Request) -> dict[str, Any]:
     total: dict[str, Any] = {"frames_before": 0, "frames_after": 0, "dropped": 0, "changed": 0, "sessions": []}
     before: dict[str, int] = histogram([])  # type: ignore[arg-type]
     after = dict(before)
+    from server.datasets.build import auto_shift_ms
+
+    def shift_of(sid: str) -> float:
+        if body.latency_shift_ms is not None:
+            return body.latency_shift_ms
+        row = lib.session(sid)
+        return auto_shift_ms(row, lib.index(row))
+
     for sid in body.sessions:
-        eff = http_errors(lambda sid=sid: lib.label_shift(lib.session(sid), body.latency_shift_ms))
+        eff = http_errors(lambda sid=sid: lib.label_shift(lib.session(sid), shift_of(sid)))
         for k in ("frames_before", "frames_after", "dropped", "changed"):
             total[k] += eff[k]
         for k in before:
             before[k] += eff["before"][k]
             after[k] += eff["after"][k]
         total["sessions"].append({"id": lib.session(sid).id, **{k: eff[k] for k in ("frames_before", "frames_after")}})
-    return {**total, "before": before, "after": after, "shift_ms": body.latency_shift_ms}
+    return {**total, "before": before, "after": after, "shift_ms": body.latency_shift_ms if body.latency_shift_ms is not None else "auto"}
 
 
 @router.get("/{dataset_id}")

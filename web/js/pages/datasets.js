@@ -16,7 +16,9 @@ export async function mount(root, ctx) {
     el('option', { value: 'random' }, 'random split (the paper)'));
   const seed = el('input', { id: 'ds-seed', type: 'number', value: 0, style: 'width:5rem' });
   const blockS = el('input', { id: 'ds-block', type: 'number', value: 3, min: 0.5, step: 0.5, style: 'width:5rem' });
-  const shift = el('input', { id: 'ds-shift', type: 'number', value: 0, min: 0, max: 2000, step: 10, style: 'width:6rem' });
+  // Empty means auto: each session's own response lag (its driver's reaction time plus a tick).
+  const shift = el('input', { id: 'ds-shift', type: 'number', value: '', placeholder: 'auto', min: 0, max: 2000, step: 10, style: 'width:6rem' });
+  const shiftValue = () => (shift.value === '' ? null : Number(shift.value));
   const preview = el('div', { id: 'ds-preview' });
   const buildBtn = el('button', { id: 'ds-build' }, 'Build');
   const progress = el('div', { id: 'ds-progress' });
@@ -32,10 +34,10 @@ export async function mount(root, ctx) {
     preview.replaceChildren();
     if (!ids.length) { preview.append(el('p', { class: 'muted' }, 'Pick sessions to see the labels.')); return; }
     try {
-      const r = await postJSON('/api/datasets/preview', { sessions: ids, latency_shift_ms: Number(shift.value) || 0 });
+      const r = await postJSON('/api/datasets/preview', { sessions: ids, latency_shift_ms: shiftValue() });
       preview.append(labelBars(r.before, { after: r.after, width: 280, height: 60, labels: true }),
         el('p', { class: 'muted', id: 'ds-preview-text' }, `${r.frames_after} frames after edits`
-          + `${r.shift_ms ? ` and a ${r.shift_ms} ms shift (${r.changed} labels change, ${r.dropped} dropped at the ends)` : ''}`
+          + `${r.shift_ms ? ` and a ${shiftText(r.shift_ms)} shift (${r.changed} labels change, ${r.dropped} dropped at the ends)` : ''}`
           + ' · blue: at capture, green: shifted'));
     } catch (e) { preview.append(el('p', { class: 'error' }, e.message)); }
   }
@@ -57,7 +59,7 @@ export async function mount(root, ctx) {
       el('h2', {}, `${d.id} ${d.name ? `· ${d.name}` : ''}`),
       el('p', { class: 'muted' }, `hash ${d.hash.slice(0, 16)}… · ${c.counts.total} frames (train ${c.counts.train}, val ${c.counts.val},`
         + ` test ${c.counts.test}) · ${c.split.mode} split, seed ${c.split.seed}${c.split.mode === 'block' ? `, ${c.split.block_s} s blocks` : ''}`
-        + ` · latency shift ${c.latency_shift_ms} ms · built ${new Date(c.created_at).toLocaleString()}`
+        + ` · latency shift ${shiftText(c.latency_shift_ms)} · built ${new Date(c.created_at).toLocaleString()}`
         + (c.build && c.build.frames_per_s ? ` at ${c.build.frames_per_s} frames/s` : '')),
       el('div', { style: 'display:flex;gap:1rem;flex-wrap:wrap' },
         ...['train', 'val', 'test'].map((k) => el('div', {}, el('div', { class: 'muted' }, k),
@@ -83,7 +85,7 @@ export async function mount(root, ctx) {
     list.replaceChildren(...rows.map((d) => {
       const tr = el('tr', { class: 'row', 'data-dataset': d.id },
         el('td', {}, el('code', {}, d.id)), el('td', {}, d.name || ''), el('td', { class: 'num' }, String(d.frames)),
-        el('td', {}, `${d.split.mode || ''}`), el('td', { class: 'num' }, `${d.latency_shift_ms} ms`),
+        el('td', {}, `${d.split.mode || ''}`), el('td', { class: 'num' }, shiftText(d.latency_shift_ms)),
         el('td', {}, el('code', {}, d.hash.slice(0, 12))), el('td', { class: 'num' }, String(d.sessions.length)));
       tr.addEventListener('click', async () => showDetail(await getJSON(`/api/datasets/${d.id}`)));
       return tr;
@@ -113,7 +115,7 @@ export async function mount(root, ctx) {
     error.textContent = '';
     try {
       const job = await postJSON('/api/datasets', { sessions: chosen(), name: name.value, split: split.value,
-        seed: Number(seed.value) || 0, block_s: Number(blockS.value) || 3, latency_shift_ms: Number(shift.value) || 0 });
+        seed: Number(seed.value) || 0, block_s: Number(blockS.value) || 3, latency_shift_ms: shiftValue() });
       buildBtn.disabled = true;
       poll(job.id);
     } catch (e) { error.textContent = e.message; }
@@ -136,4 +138,9 @@ export async function mount(root, ctx) {
     await showPreview();
   } catch (e) { error.textContent = e.message; }
   return () => { alive = false; clearTimeout(pollTimer); };
+}
+
+/** A dataset's latency shift for display: "400 ms", or "auto" (each session its own). */
+function shiftText(v) {
+  return typeof v === 'number' ? `${v} ms` : String(v ?? 'auto');
 }
