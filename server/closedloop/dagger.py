@@ -186,7 +186,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
         lib = Library(paths, catalog)
         sessions = list(dict.fromkeys(state["base_sessions"] + rollout_sessions))
         ds = build_dataset(lib, BuildConfig(sessions=sessions, name=f"{cfg.dagger_id} iteration {i}", label="expert",
-                                            modes=ROLLOUT_MODES, seed=cfg.seed))
+                                            modes=ROLLOUT_MODES, seed=cfg.seed, latency_shift_ms=0.0))
         run_id = f"{cfg.dagger_id}-it{i}"
         emit({"type": "phase", "phase": "train", "iteration": i, "run": run_id, "dataset": ds.id, "done": i, "total": total})
         service.create_run(catalog, paths, ds.id, run_id, model=parent_cfg.model, preset=parent_cfg.preset,

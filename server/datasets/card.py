@@ -28,7 +28,8 @@ CARD_VERSION = 1
 def _label_meaning(cfg: Any) -> str:
     if getattr(cfg, "label", "applied") == "expert":
         return "angular velocity rad/s the sim expert would command at capture (expert label)"
-    return "angular velocity rad/s applied at capture" + (f" + {cfg.latency_shift_ms:g} ms" if cfg.latency_shift_ms else "")
+    return "angular velocity rad/s applied at capture" + (" + each session's latency_shift_ms" if cfg.latency_shift_ms is None
+                                                          else f" + {cfg.latency_shift_ms:g} ms" if cfg.latency_shift_ms else "")
 
 
 def make_card(ds_id: str, digest: str, cfg: Any, sessions: list[dict[str, Any]], edits: dict[str, Any],
@@ -50,8 +51,11 @@ def make_card(ds_id: str, digest: str, cfg: Any, sessions: list[dict[str, Any]],
         "label_distribution": dist,
         "sessions": sessions,
         "split": {"mode": cfg.split, "seed": int(cfg.seed), "block_s": float(cfg.block_s), "fractions": list(FRACTIONS)},
-        "latency_shift_ms": float(cfg.latency_shift_ms),
+        # "auto": each session's own shift, given in its entry of "sessions"
+        "latency_shift_ms": "auto" if cfg.latency_shift_ms is None else float(cfg.latency_shift_ms),
         "label": getattr(cfg, "label", "applied"),
+        "frames_kept": {"modes": cfg.kept_modes(),
+                        "stopped": bool(cfg.include_stopped)},
         "build_config": config,
         "stats": stats,
         "layout": {
