@@ -52,7 +52,8 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
             preds = {k: z[k] for k in z.files}
     return {"run": run_dir.name, "config": _json(run_dir / "config.json") or {}, "summary": _json(run_dir / "train_summary.json"),
             "metrics": _json(run_dir / "metrics.json"), "card": _json(run_dir / "export" / "model_card.json"),
-            "epochs": [epochs[k] for k in sorted(epochs)], "steps": steps, "start": start, "predictions": preds}
+            "epochs": [epochs[k] for k in sorted(epochs)], "steps": steps, "start": start, "predictions": preds,
+            "closedloop": _json(run_dir / "closedloop.json"), "dagger": _json(run_dir / "dagger.json")}
 
 
 def figures(d: dict[str, Any]) -> dict[str, str]:
@@ -82,6 +83,10 @@ def figures(d: dict[str, Any]) -> dict[str, str]:
     m = d["metrics"]
     if m and m.get("confusion"):
         out["confusion"] = plots.heatmap(m["confusion"]["counts"], m["confusion"]["levels"], "Quantized predictions (test)")
+    if d.get("dagger"):
+        from server.closedloop.curve import curve_svg
+
+        out["dagger"] = curve_svg(d["dagger"]["curve"], d["dagger"].get("expert"))
     return out
 
 
@@ -129,9 +134,21 @@ def render(d: dict[str, Any], figs: dict[str, str]) -> str:
     else:
         parts.append("<p class='muted'>Not evaluated yet: run <code>steerlab eval RUN</code>.</p>")
     titles = {"loss": "Loss curves (Fig. 7)", "gates": "Gate weights (Fig. 6)", "scatter": "True vs predicted (Fig. 8)",
-              "residuals": "Residuals (Fig. 9)", "confusion": "Confusion matrix of quantized predictions"}
+              "residuals": "Residuals (Fig. 9)", "confusion": "Confusion matrix of quantized predictions",
+              "dagger": "DAgger: collisions per 100 m per iteration (95% exact Poisson intervals), expert in green"}
     for name, svg in figs.items():
         parts.append(f"<div class='fig'><h2>{titles.get(name, name)}</h2>{svg}</div>")
+    cl = d.get("closedloop")
+    if cl and cl.get("aggregate", {}).get("collisions_per_100m_ci"):
+        a, ex = cl["aggregate"], cl.get("expert") or {}
+        ci = lambda v: "n/a" if not v else f"{v['value']:.2f} [{v['lo']:.2f}, {v['hi']:.2f}]"
+        suite = (cl.get("suite") or {}).get("tag", "custom")
+        parts.append(f"<h2>Closed loop (suite {escape(suite)})</h2>" + _table(
+            ["figure (95% CI)", "this run", "expert"],
+            [["distance driven (m)", f"{a['driving_distance_m']:.1f}", f"{ex.get('driving_distance_m', 0):.1f}" if ex else "n/a"],
+             ["collisions per 100 m", ci(a["collisions_per_100m_ci"]), ci(ex.get("collisions_per_100m_ci"))],
+             ["interventions per 100 m", ci(a["interventions_per_100m_ci"]), ci(ex.get("interventions_per_100m_ci"))],
+             ["collision-free share", ci(a["collision_free_share_ci"]), ci(ex.get("collision_free_share_ci"))]]))
     if d["card"]:
         c = d["card"]
         parts.append("<h2>Export</h2>" + _table(["file", "value"], [["onnx", "export/model.onnx"], ["torchscript", "export/model.ts"],

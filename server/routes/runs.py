@@ -26,6 +26,7 @@ ws_router = APIRouter(tags=["runs"])
 
 ACTIVE = ("queued", "running")
 FILES = {"report.html", "metrics.json", "metrics.csv", "config.json", "train_summary.json", "progress.jsonl", "best.pt",
+         "closedloop.json", "dagger.json", "lineage.json",
          "export/model.onnx", "export/model.ts", "export/model_card.json", "export/model_card.md"}
 
 
@@ -113,6 +114,9 @@ def get_run(request: Request, run_id: str) -> dict[str, Any]:
     for key, rel in (("train_summary", "train_summary.json"), ("metrics_full", "metrics.json"), ("model_card", "export/model_card.json")):
         p = folder / rel
         out[key] = json.loads(p.read_text()) if p.exists() else None
+    for key, rel in (("closedloop", "closedloop.json"), ("dagger", "dagger.json"), ("lineage", "lineage.json")):
+        p = folder / rel
+        out[key] = json.loads(p.read_text()) if p.exists() else None
     out["files"] = sorted(f for f in FILES if (folder / f).exists()) + sorted(f"plots/{p.name}" for p in (folder / "plots").glob("*.svg"))
     out["jobs"] = J.list_jobs(s.catalog, run_id=run_id, limit=20)
     return out
@@ -133,6 +137,50 @@ def cancel(request: Request, run_id: str) -> dict[str, Any]:
     for j in active:
         s.jobs.cancel(j["id"]) if getattr(s, "jobs", None) is not None else J.request_cancel(s.catalog, j["id"])
     return {"cancelled": [j["id"] for j in active]}
+
+
+class DaggerRequest(BaseModel):
+    """``steerlab dagger`` from the Runs page; fields as in :class:`server.closedloop.dagger.DaggerConfig`."""
+
+    iterations: int = Field(3, ge=1, le=50)
+    suite: Literal["standard", "quick"] = "standard"
+    rollouts: int = Field(8, ge=1, le=100)
+    seconds: float = Field(60.0, gt=0, le=3600)
+    epochs: int = Field(20, ge=1, le=10_000)
+    beta0: float = Field(0.5, ge=0, le=1)
+    decay: float = Field(0.5, ge=0, le=1)
+
+
+@router.post("/{run_id}/dagger", status_code=202)
+def start_dagger(request: Request, run_id: str, body: DaggerRequest) -> dict[str, Any]:
+    """Queue automated DAgger from this run (job kind ``dagger``): roll-outs, expert labels, retraining, suite."""
+    from server.closedloop.dagger import DaggerConfig
+
+    _, folder = _run_or_404(request, run_id)
+    if not ((folder / "best.pt").exists() or (folder / "last.pt").exists()):
+        raise HTTPException(409, "the run has no checkpoint yet")
+    try:
+        cfg = DaggerConfig(from_run=run_id, **body.model_dump())
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
+    from dataclasses import asdict
+
+    return _submit(request, "dagger", asdict(cfg), run_id)
+
+
+@router.get("/{run_id}/dagger.svg")
+def dagger_svg(request: Request, run_id: str) -> Any:
+    """The run's DAgger curve (collisions per 100 m per iteration, with intervals, against the expert)."""
+    from fastapi.responses import Response
+
+    from server.closedloop.curve import curve_svg
+
+    _, folder = _run_or_404(request, run_id)
+    p = folder / "dagger.json"
+    if not p.exists():
+        raise HTTPException(404, f"run {run_id} is not part of a DAgger chain")
+    d = json.loads(p.read_text())
+    return Response(curve_svg(d["curve"], d.get("expert")), media_type="image/svg+xml")
 
 
 @router.post("/{run_id}/{action}", status_code=202)

@@ -1,7 +1,8 @@
 // The Run page (#/run?id=RUN): live training curves (loss per step, train/val loss per epoch,
 // NetGated's gate weights), throughput and ETA, then the test metrics (Tables 2 and 3, error per
 // steering level), the report's plots, downloads, and actions (cancel, resume, eval, report,
-// export). Progress comes over WS /ws/runs/{id}/progress, falling back to polling
+// export, DAgger), the closed-loop figures with 95% intervals and, for a run of a DAgger chain, the
+// curve of collisions per 100 m per iteration against the expert. Progress comes over WS /ws/runs/{id}/progress, falling back to polling
 // GET /api/runs/{id}/progress?offset=N.
 import { getJSON, postJSON, wsURL } from '../api.js';
 import { el, duration } from '../format.js';
@@ -13,6 +14,63 @@ const STYLE = `.lab table{border-collapse:collapse;margin:.5em 0}.lab td,.lab th
 
 const num = (v, d = 4) => (v === null || v === undefined ? '–' : (+v).toPrecision(d));
 const MAX_STEPS = 2000;
+
+const ci = (v, scale = 1) => (v && v.value !== null && Number.isFinite(v.value)
+  ? `${(scale * v.value).toFixed(2)} [${(scale * v.lo).toFixed(2)}, ${(scale * v.hi).toFixed(2)}]` : '–');
+
+// "DAgger…": queue automated DAgger from this run (job kind "dagger"); the chain's runs appear on the Runs page.
+function daggerForm(id, onQueued) {
+  const iterations = el('input', { id: 'dagger-iterations', type: 'number', value: 3, min: 1, max: 50, style: 'width:4rem' });
+  const suite = el('select', { id: 'dagger-suite' }, el('option', { value: 'standard' }, 'standard suite'),
+    el('option', { value: 'quick' }, 'quick suite'));
+  const rollouts = el('input', { id: 'dagger-rollouts', type: 'number', value: 8, min: 1, max: 100, style: 'width:4rem' });
+  const seconds = el('input', { id: 'dagger-seconds', type: 'number', value: 60, min: 1, max: 3600, style: 'width:5rem' });
+  const epochs = el('input', { id: 'dagger-epochs', type: 'number', value: 20, min: 1, style: 'width:4rem' });
+  const status = el('span', { class: 'muted', id: 'dagger-status' });
+  const button = el('button', { type: 'button', id: 'dagger-start', onclick: async () => {
+    try {
+      const job = await postJSON(`/api/runs/${encodeURIComponent(id)}/dagger`, { iterations: Number(iterations.value),
+        suite: suite.value, rollouts: Number(rollouts.value), seconds: Number(seconds.value), epochs: Number(epochs.value) });
+      status.textContent = `queued as job ${job.id}`;
+      onQueued();
+    } catch (e) { status.textContent = e.message; }
+  } }, 'Start DAgger');
+  return el('details', { class: 'dagger-form' }, el('summary', {}, 'DAgger (automated, in the sim)'),
+    el('p', { class: 'muted' }, 'Roll out this run with β-mixing (β = 0.5, 0.25, …) in training worlds, label every frame with '
+      + 'the expert, aggregate, retrain warm-started, and measure each iteration on the suite.'),
+    el('label', {}, 'iterations ', iterations), ' ', suite, ' ', el('label', {}, 'roll-outs ', rollouts),
+    ' ', el('label', {}, 'of ', seconds, ' s'), ' ', el('label', {}, 'epochs ', epochs), ' ', button, ' ', status);
+}
+
+function closedLoopSection(run, base) {
+  const parts = [];
+  const cl = run.closedloop;
+  if (cl && cl.aggregate && cl.aggregate.collisions_per_100m_ci) {
+    const a = cl.aggregate;
+    const ex = cl.expert || {};
+    parts.push(el('h2', {}, `Closed loop (suite ${(cl.suite && cl.suite.tag) || 'custom'})`),
+      table(['figure (95% CI)', 'this run', 'expert'], [
+        ['distance driven (m)', num(a.driving_distance_m, 4), num(ex.driving_distance_m, 4)],
+        ['collisions per 100 m', ci(a.collisions_per_100m_ci), ci(ex.collisions_per_100m_ci)],
+        ['interventions per 100 m', ci(a.interventions_per_100m_ci), ci(ex.interventions_per_100m_ci)],
+        ['collision-free episodes (%)', ci(a.collision_free_share_ci, 100), ci(ex.collision_free_share_ci, 100)]]));
+  }
+  const d = run.dagger;
+  if (d) {
+    parts.push(el('h2', {}, `DAgger ${d.id}`),
+      el('img', { id: 'dagger-curve', src: `${base}/dagger.svg?v=${encodeURIComponent(run.updated_at)}`, alt: 'DAgger curve' }),
+      table(['iteration', 'run', 'β', 'distance (m)', 'collisions / 100 m', 'interventions / 100 m'],
+        d.curve.map((p) => [p.iteration, p.run, p.beta === null ? '–' : p.beta.toFixed(3), num(p.distance_m, 4),
+          ci(p.collisions_per_100m), ci(p.interventions_per_100m)])),
+      el('p', { class: 'muted' }, `expert on the same episodes: ${ci(d.expert && d.expert.collisions_per_100m)} collisions per 100 m`));
+  }
+  if (run.lineage) {
+    const l = run.lineage;
+    parts.push(el('p', { class: 'muted', id: 'run-lineage' }, `DAgger ${l.dagger} iteration ${l.iteration}: from run ${l.parent_run}, `
+      + `β ${l.beta}, dataset ${l.dataset}, ${l.sessions.length} new roll-out session(s), ${l.aggregated_sessions.length} session(s) in all`));
+  }
+  return parts;
+}
 
 function table(headers, rows) {
   return el('table', {}, el('tr', {}, headers.map((h) => el('th', {}, h))),
@@ -90,7 +148,8 @@ export async function mount(root, ctx) {
         action('report', 'Write report'), action('export', 'Export ONNX + TorchScript'),
         el('a', { href: `${base}/report.html?refresh=true`, download: `${id}-report.html` }, 'Download report'),
         ...['metrics.json', 'metrics.csv', 'export/model.onnx', 'export/model.ts', 'export/model_card.md']
-          .filter((f) => run.files.includes(f)).map((f) => el('a', { href: `${base}/files/${f}` }, ` ${f}`))));
+          .filter((f) => run.files.includes(f)).map((f) => el('a', { href: `${base}/files/${f}` }, ` ${f}`))),
+      daggerForm(id, () => { lastRunJSON = null; refresh(); }));
     const m = run.metrics_full;
     const parts = [];
     if (m) {
@@ -104,7 +163,8 @@ export async function mount(root, ctx) {
       parts.push(el('h2', {}, 'Error per steering level'), table(['level', 'n', 'MAE', 'RMSE', 'bias', 'quantized acc.'],
         m.per_level.map((r) => [r.level.toFixed(1), r.n, num(r.mae, 3), num(r.rmse, 3), num(r.bias, 3), num(r.accuracy, 3)])));
     }
-    const plots = run.files.filter((f) => f.startsWith('plots/'));
+    parts.push(...closedLoopSection(run, base));
+    const plots = run.files.filter((f) => f.startsWith('plots/') && f !== 'plots/dagger.svg');
     if (plots.length) {
       parts.push(el('h2', {}, 'Plots'), el('div', { class: 'plots' }, plots.map((f) => el('img', { src: `${base}/files/${f}?v=${encodeURIComponent(run.updated_at)}`, alt: f }))));
     }
