@@ -40,6 +40,7 @@ def test_exact_poisson_and_wilson_intervals() -> None:
     assert not differ(rate_per_100m(0, 6.0), rate_per_100m(2, 6.0))  # 6 m of driving tells nothing apart
 
 
+@pytest.mark.timeout(600)
 def test_the_expert_drives_the_same_episodes_every_time(tmp_path: Path) -> None:
     """Determinism: the quick suite's expert, recorded in two processes, then inline unrecorded."""
     from server.closedloop.cli import run_closed_loop

@@ -97,6 +97,20 @@ def _curve_point(iteration: int, run_id: str, summary: dict[str, Any], beta: flo
             "report": summary.get("report")}
 
 
+def _attach_expert(path: Path, s0: dict[str, Any]) -> None:
+    """Give an iteration's closed-loop figures the expert's from iteration 0 (same suite, same
+    episodes, deterministic), and say on which figures the run differs from it."""
+    from server.closedloop.metrics import CI_KEYS
+    from server.closedloop.intervals import differ
+
+    cl = json.loads(path.read_text())
+    ex = s0["drivers"]["expert"]["aggregate"]
+    cl["expert"] = ex
+    cl["expert_report"] = s0.get("report")
+    cl["differ_from_expert"] = {k: differ(cl["aggregate"][k], ex[k]) for k in CI_KEYS}
+    path.write_text(json.dumps(cl, indent=1, default=lambda _: None))
+
+
 def _base_sessions(run_dir: Path) -> list[str]:
     """The sessions of the starting run's dataset (none for a run without one)."""
     cfg_file = run_dir / "config.json"
@@ -209,6 +223,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
         emit({"type": "phase", "phase": "suite", "iteration": i, "run": run_id, "done": i, "total": total})
         si = run_closed_loop([run_id], data_dir=paths.root, suite=suite, expert=False, workers=cfg.workers,
                              out=out / f"suite-{i}", tags={**tags, "iteration": i})
+        _attach_expert(new_dir / "closedloop.json", s0)
         state["iterations"].append({**lineage, "run": run_id, "point": _curve_point(i, run_id, si, beta)})
         save()
         current = run_id

@@ -1,0 +1,69 @@
+"""Automated DAgger: one iteration end to end, queued from the Runs page's endpoint as a server job."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+
+from server.closedloop.dagger import DaggerConfig
+from server.closedloop.episodes import Mixing
+
+
+def test_beta_schedule_and_roll_out_seeds() -> None:
+    cfg = DaggerConfig(from_run="r", iterations=3, suite="quick", rollouts=4)
+    assert [cfg.beta(i) for i in (1, 2, 3)] == [0.5, 0.25, 0.125]
+    pairs = [p for i in (1, 2, 3) for p in cfg.rollout_pairs(i, ["office", "crowd"])]
+    assert len(set(pairs)) == 12 and all(500 <= s < 1000 for _, s in pairs)  # training seeds, never the suite's
+    with pytest.raises(ValueError, match="training range"):
+        DaggerConfig(from_run="r", iterations=50, rollouts=100)
+    m = Mixing(0.25, seed=7)
+    draws = [m.expert_drives(t / 10) for t in range(4000)]  # 400 one-second segments
+    assert all(len(set(draws[k:k + 10])) == 1 for k in range(0, 4000, 10))  # one draw per segment
+    assert 0.15 < np.mean(draws) < 0.35
+    assert draws == [Mixing(0.25, seed=7).expert_drives(t / 10) for t in range(4000)]  # seeded
+
+
+@pytest.mark.timeout(900)  # about 2 min of sim and a tiny training on an idle 2-core machine; more under load
+def test_one_dagger_iteration_end_to_end(live_server: Any) -> None:
+    from server.catalog import runs as R
+    from server.catalog import sessions as S
+    from server.closedloop.fixtures import make_run
+
+    s = live_server.services
+    make_run(s.paths.runs / "base", "netgated", "tiny")
+    R.create_run(s.catalog, "base", "untrained", None, "netgated", {"model": "netgated", "preset": "tiny"})
+    with httpx.Client(base_url=live_server.url, timeout=10) as http:
+        assert http.post("/api/runs/base/dagger", json={"iterations": 0}).status_code == 422
+        assert http.post("/api/runs/nope/dagger", json={}).status_code == 404
+        job = http.post("/api/runs/base/dagger", json={"iterations": 1, "suite": "quick", "rollouts": 1, "seconds": 4,
+                                                        "epochs": 1}).json()
+        assert job["kind"] == "dagger"
+        done = s.jobs.wait(job["id"], timeout=1200)
+        assert done["status"] == "done", (done.get("error"), open(done["log_path"]).read()[-3000:])
+        base = http.get("/api/runs/base").json()
+        chain = base["dagger"]
+        assert [p["iteration"] for p in chain["curve"]] == [0, 1] and chain["suite"]["tag"] == "quick@v1"
+        it1 = chain["curve"][1]["run"]
+        run = http.get(f"/api/runs/{it1}").json()
+        lineage = run["lineage"]
+        assert lineage["parent_run"] == "base" and lineage["iteration"] == 1 and lineage["beta"] == 0.5
+        assert run["config"]["init_from"].endswith("base/best.pt")  # warm-started from the previous iteration
+        assert run["closedloop"]["suite"]["tag"] == "quick@v1" and run["closedloop"]["expert"] is not None
+        svg = http.get(f"/api/runs/{it1}/dagger.svg")
+        assert svg.status_code == 200 and "<svg" in svg.text and "iteration 1" in svg.text
+        assert http.get("/api/runs/base/nope.svg").status_code in (404, 405)
+    # The roll-out is an ordinary session with its lineage, and the iteration's dataset holds it, expert-labelled.
+    (sid,) = lineage["sessions"]
+    row = S.get(s.catalog, sid)
+    assert row.metadata["dagger"] == chain["id"] and row.metadata["iteration"] == 1 and row.seed >= 500
+    card = json.loads((s.paths.datasets / lineage["dataset"] / "card.json").read_text())
+    assert card["label"] == "expert" and [c["id"] for c in card["sessions"]] == [sid]
+    suite_sessions = S.list_sessions(s.catalog)
+    tagged = [r for r in suite_sessions if r.metadata.get("suite") == "quick@v1"]
+    assert {r.metadata["driver"] for r in tagged} == {"base", "expert", it1}  # iteration 0 with the expert, then it1
+    report = (s.paths.root / "dagger" / chain["id"] / "report.html").read_text()
+    assert "exact Poisson" in report and it1 in report
