@@ -175,7 +175,7 @@ def test_exports(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path)
     out = tmp_path / "lerobot"
     res = export_lerobot(folder, out)
     info = json.loads((out / "meta/info.json").read_text())
-    assert info["codebase_version"] == "v3.0" and info["total_frames"] == row.frames and info["total_episodes"] == 2
+    assert info["codebase_version"] == "v3.0" and info["total_frames"] == row.frames and info["total_episodes"] == 3  # the excluded range splits a
     t = pq.read_table(out / "data/chunk-000/file-000.parquet")
     assert t.num_rows == row.frames and "observation.images.color" in t.column_names
     ep = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pydict()

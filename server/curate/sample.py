@@ -28,9 +28,11 @@ def record_session(
     world: str = "empty_room",
     rate_hz: float = 30.0,
     t0_ns: int = 1_700_000_000_000_000_000,
+    drop: Sequence[int] = (),
 ) -> str:
     """Record ``n_frames`` framesets (labels cycling through the levels, or ``labels``; drive modes
-    ``modes``, teleop by default); return the session id."""
+    ``modes``, teleop by default); return the session id. Frames whose index is in ``drop`` never
+    reach the recorder, as if lost on the way (a loss gap)."""
     from server.recording import RecordingManager
     from server.recording.synthetic import framesets
 
@@ -40,6 +42,7 @@ def record_session(
     fsets = framesets(n_frames, seed=seed, t0_ns=t0_ns, rate_hz=rate_hz, distinct=distinct)
     collisions = 0
     cmd_seq = 0
+    dropped = set(drop)
     for i, fs in enumerate(fsets):
         if labels is not None or modes is not None:
             a = fs.applied
@@ -50,7 +53,8 @@ def record_session(
         if i % 3 != 2:
             cmd_seq += 1
             rec.on_command_sent(robot_id, Command(cmd_seq, t - period // 2, 0.1, fs.applied.angular, Mode.TELEOP, "server"))
-        rec.on_frameset(robot_id, fs, t + 5_000_000)
+        if i not in dropped:
+            rec.on_frameset(robot_id, fs, t + 5_000_000)
         if i % 3 == 0:
             hit = i == n_frames // 2
             collisions += int(hit)

@@ -1,20 +1,27 @@
 """Export a built dataset as a LeRobotDataset v3.0 folder (images, no videos).
 
-Layout written (LeRobot ``CODEBASE_VERSION = "v3.0"``):
+Layout written (LeRobot ``CODEBASE_VERSION = "v3.0"``, as LeRobot 0.4 reads it):
 
-- ``meta/info.json``: codebase_version, fps, totals, ``data_path`` =
-  ``data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet``, ``video_path`` null, features;
-- ``meta/stats.json``: min/max/mean/std/count per feature (images per channel, in [0, 1]);
-- ``meta/tasks.parquet``: one task, "avoid obstacles" (columns ``task_index``, ``task``);
-- ``meta/episodes/chunk-000/file-000.parquet``: one episode per source session, with its
-  ``dataset_from_index``/``dataset_to_index`` and data file;
+- ``meta/info.json``: codebase_version, fps (the recordings' rate), totals, ``data_path`` =
+  ``data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet``, ``video_path`` null, and the
+  features; a ``shape [1]`` feature is a plain scalar column, as LeRobot maps it; depth has
+  ``info.is_depth_map``;
+- ``meta/stats.json``: min/max/mean/std/count and q01..q99 per feature (images per channel,
+  colour in [0, 1], depth in mm);
+- ``meta/tasks.parquet``: one task, "avoid obstacles", as the index of a ``task_index`` column;
+- ``meta/episodes/chunk-000/file-000.parquet``: one row per episode with its data and metadata
+  file indices, ``dataset_from_index``/``dataset_to_index``, ``stats/<feature>/<stat>`` and the
+  source session (``steerlab.session``). An episode is a run of evenly spaced frames of one
+  session: every gap (lost frames, an excluded range) starts a new one, because LeRobot
+  resolves ``delta_timestamps`` by frame index;
 - ``data/chunk-000/file-000.parquet``: one row per frame: ``observation.images.color`` (PNG
-  bytes, RGB), ``observation.images.depth`` (16-bit PNG bytes, mm), ``action`` = [angular
-  velocity], ``timestamp`` (true capture time since the episode start, not frame/fps),
-  ``frame_index``, ``episode_index``, ``index``, ``task_index``; plus ``steerlab.split``.
-- ``meta/steerlab.json``: our card and the per-frame split (LeRobot splits are by episode).
+  bytes, RGB), ``observation.images.depth`` (16-bit PNG bytes, mm), ``action`` (angular
+  velocity, float32), ``timestamp`` (capture time since the episode start), ``frame_index``,
+  ``episode_index``, ``index``, ``task_index``: exactly the columns ``info.json`` declares;
+- ``meta/steerlab.json``: our card, the per-frame split and each episode's session and splits
+  (LeRobot splits are by episode; ours are per frame).
 
-Needs ``pyarrow`` (``pip install pyarrow``); without it this raises a clear error.
+Needs ``pyarrow`` and ``pandas`` (``pip install steerlab[lerobot]``); without it this raises a clear error.
 """
 
 from __future__ import annotations
@@ -26,6 +33,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from server.datasets import lerobot_stats as S
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -45,19 +54,50 @@ def _pyarrow() -> Any:
     return pa, pq
 
 
-def _img_stats(arr: np.ndarray, rows: np.ndarray, scale: float) -> dict[str, Any]:
-    x = arr[rows].astype(np.float64) / scale
-    axes = tuple(range(x.ndim - 1)) if x.ndim == 4 else tuple(range(x.ndim))
-    ch = (lambda v: [[[float(a)]] for a in np.atleast_1d(v)])  # LeRobot's (C, 1, 1) image stats
-    return {"min": ch(x.min(axis=axes)), "max": ch(x.max(axis=axes)), "mean": ch(x.mean(axis=axes)),
-            "std": ch(x.std(axis=axes)), "count": [len(rows)]}
+def episode_bounds(sess: np.ndarray, seq: np.ndarray, frame: np.ndarray, cap: np.ndarray,
+                   period_ns: float) -> np.ndarray:
+    """Row indices where an episode starts: a new session, or any gap in one.
+
+    A gap is a frame-sequence or recording-index step other than one (lost frames, an excluded
+    range) or a capture-time step over 1.5 frame periods. LeRobot resolves ``delta_timestamps``
+    by frame index, so an episode must hold evenly spaced frames only.
+    """
+    n = len(sess)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    new = np.r_[True, (sess[1:] != sess[:-1]) | (np.diff(seq) != 1) | (np.diff(frame) != 1)
+                | (np.diff(cap) > 1.5 * period_ns)]
+    return np.flatnonzero(new).astype(np.int64)
 
 
-def export_lerobot(dataset_dir: Path, out: Path, fps: int = 30, robot_type: str = "steerlab-diffdrive",
-                   stats_sample: int = 512) -> dict[str, Any]:  # fmt: skip
-    """Write ``out`` (must not exist) from the dataset folder; return a summary."""
+def _frame_period_ns(sess: np.ndarray, cap: np.ndarray) -> float:
+    """The median capture-time step inside sessions (the recording rate)."""
+    d = np.diff(cap)[sess[1:] == sess[:-1]]
+    d = d[d > 0]
+    return float(np.median(d)) if len(d) else 1e9 / 30
+
+
+def _png(img: np.ndarray, rgb: bool) -> bytes:
     import cv2
 
+    return cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if rgb else img)[1].tobytes()
+
+
+def _write_tasks(path: Path) -> None:
+    """``meta/tasks.parquet`` as LeRobot writes it: a pandas frame indexed by the task string."""
+    try:
+        import pandas as pd
+    except ImportError:
+        raise ExportUnavailable("the LeRobot export needs pandas: pip install pandas") from None
+    pd.DataFrame({"task_index": [0]}, index=pd.Index([TASK], name="task")).to_parquet(path)
+
+
+def export_lerobot(dataset_dir: Path, out: Path, fps: int | None = None, robot_type: str = "steerlab-diffdrive",
+                   stats_sample: int = 512, episode_stats_sample: int = 64) -> dict[str, Any]:  # fmt: skip
+    """Write ``out`` (must not exist) from the dataset folder; return a summary.
+
+    ``fps`` defaults to the recordings' own rate (the median capture step).
+    """
     pa, pq = _pyarrow()
     dataset_dir, out = Path(dataset_dir), Path(out)
     if out.exists():
@@ -65,22 +105,20 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int = 30, robot_type: str 
     card = json.loads((dataset_dir / "card.json").read_text())
     color = np.load(dataset_dir / "color.npy", mmap_mode="r")
     depth = np.load(dataset_dir / "depth.npy", mmap_mode="r")
-    labels = np.load(dataset_dir / "labels.npy")
+    labels = np.load(dataset_dir / "labels.npy").astype(np.float32)
     with np.load(dataset_dir / "splits.npz") as z:
         splits = {k: z[k] for k in ("train", "val", "test")}
     with np.load(dataset_dir / "frames.npz") as z:
-        sess, cap = z["session"], z["capture_ns"]
+        sess, seq, cap, frame = z["session"], z["frame_seq"], z["capture_ns"], z["frame"]
     n, size = len(labels), int(color.shape[1])
-    split_of = np.empty(n, dtype=object)
-    for k, v in splits.items():
-        split_of[v] = k
+    period = _frame_period_ns(sess, cap)
+    fps = int(fps) if fps else max(1, round(1e9 / period))
+    starts = episode_bounds(sess, seq, frame, cap, period)
+    ends = np.r_[starts[1:], n].astype(np.int64)
     tmp = out.with_name(f".{out.name}.part")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "data/chunk-000").mkdir(parents=True)
     (tmp / "meta/episodes/chunk-000").mkdir(parents=True)
-    # episodes: maximal runs of one session (rows are grouped by session)
-    starts = np.flatnonzero(np.r_[True, sess[1:] != sess[:-1]])
-    ends = np.r_[starts[1:], n]
     episode = np.zeros(n, np.int64)
     frame_index = np.zeros(n, np.int64)
     timestamp = np.zeros(n, np.float32)
@@ -88,60 +126,82 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int = 30, robot_type: str 
         episode[a:b] = e
         frame_index[a:b] = np.arange(b - a)
         timestamp[a:b] = (cap[a:b] - cap[a]) / 1e9
-    png_c = [cv2.imencode(".png", cv2.cvtColor(np.asarray(color[i]), cv2.COLOR_RGB2BGR))[1].tobytes() for i in range(n)]
-    png_d = [cv2.imencode(".png", np.asarray(depth[i]))[1].tobytes() for i in range(n)]
     image_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-    table = pa.table({
-        "observation.images.color": pa.array([{"bytes": b, "path": None} for b in png_c], type=image_type),
-        "observation.images.depth": pa.array([{"bytes": b, "path": None} for b in png_d], type=image_type),
-        "action": pa.array([[float(x)] for x in labels], type=pa.list_(pa.float32(), 1)),
+    images = lambda arr, rgb: pa.array([{"bytes": _png(np.asarray(arr[i]), rgb), "path": None} for i in range(n)],
+                                       type=image_type)  # fmt: skip
+    columns = {
+        "observation.images.color": images(color, True),
+        "observation.images.depth": images(depth, False),
+        "action": pa.array(labels, type=pa.float32()),
         "timestamp": pa.array(timestamp, type=pa.float32()),
         "frame_index": pa.array(frame_index, type=pa.int64()),
         "episode_index": pa.array(episode, type=pa.int64()),
         "index": pa.array(np.arange(n), type=pa.int64()),
         "task_index": pa.array(np.zeros(n, np.int64), type=pa.int64()),
-        "steerlab.split": pa.array(split_of.tolist(), type=pa.string()),
-    })  # fmt: skip
-    pq.write_table(table, tmp / DATA_PATH.format(chunk_index=0, file_index=0))
-    ep_table = pa.table({
-        "episode_index": pa.array(np.arange(len(starts)), type=pa.int64()),
-        "tasks": pa.array([[TASK]] * len(starts), type=pa.list_(pa.string())),
+    }
+    pq.write_table(pa.table(columns), tmp / DATA_PATH.format(chunk_index=0, file_index=0))
+
+    def feature_stats(rows: np.ndarray) -> dict[str, dict[str, Any]]:
+        d = np.asarray(depth[rows])
+        return {
+            "observation.images.color": S.image_stats(np.asarray(color[rows]), 255.0),
+            "observation.images.depth": S.image_stats(d[..., None] if d.ndim == 3 else d, 1.0),
+        }
+
+    def scalar_stats(a: int, b: int) -> dict[str, dict[str, Any]]:
+        return {"action": S.vector_stats(labels[a:b]), "timestamp": S.vector_stats(timestamp[a:b]),
+                "frame_index": S.vector_stats(frame_index[a:b]), "episode_index": S.vector_stats(episode[a:b]),
+                "index": S.vector_stats(np.arange(a, b)), "task_index": S.vector_stats(np.zeros(b - a))}  # fmt: skip
+
+    ep_stats = []
+    for a, b in zip(starts, ends):
+        rows = np.unique(np.linspace(a, b - 1, min(int(b - a), episode_stats_sample)).astype(np.int64))
+        ep_stats.append(S.flatten({**feature_stats(rows), **scalar_stats(int(a), int(b))}))
+    session_of = [card["sessions"][int(sess[a])]["id"] for a in starts]
+    ne = len(starts)
+    zeros = np.zeros(ne, np.int64)
+    ep_columns: dict[str, Any] = {
+        "episode_index": pa.array(np.arange(ne), type=pa.int64()),
+        "tasks": pa.array([[TASK]] * ne, type=pa.list_(pa.string())),
         "length": pa.array(ends - starts, type=pa.int64()),
-        "data/chunk_index": pa.array(np.zeros(len(starts), np.int64)),
-        "data/file_index": pa.array(np.zeros(len(starts), np.int64)),
-        "dataset_from_index": pa.array(starts.astype(np.int64)),
-        "dataset_to_index": pa.array(ends.astype(np.int64)),
-        "steerlab.session": pa.array([card["sessions"][int(sess[a])]["id"] for a in starts], type=pa.string()),
-    })  # fmt: skip
-    pq.write_table(ep_table, tmp / "meta/episodes/chunk-000/file-000.parquet")
-    pq.write_table(pa.table({"task_index": pa.array([0], type=pa.int64()), "task": pa.array([TASK])}),
-                   tmp / "meta/tasks.parquet")
+        "data/chunk_index": pa.array(zeros), "data/file_index": pa.array(zeros),
+        "dataset_from_index": pa.array(starts), "dataset_to_index": pa.array(ends),
+        "meta/episodes/chunk_index": pa.array(zeros), "meta/episodes/file_index": pa.array(zeros),
+        "steerlab.session": pa.array(session_of, type=pa.string()),
+        "steerlab.first_frame_seq": pa.array(seq[starts].astype(np.int64)),
+        "steerlab.first_capture_ns": pa.array(cap[starts].astype(np.int64)),
+    }  # fmt: skip
+    for key in (ep_stats[0] if ep_stats else {}):
+        ep_columns[key] = pa.array([s[key] for s in ep_stats])
+    pq.write_table(pa.table(ep_columns), tmp / "meta/episodes/chunk-000/file-000.parquet")
+    _write_tasks(tmp / "meta/tasks.parquet")
     img = lambda c: {"dtype": "image", "shape": [size, size, c], "names": ["height", "width", "channels"]}
+    scalar = lambda dt: {"dtype": dt, "shape": [1], "names": None}
     features = {
         "observation.images.color": img(3),
-        "observation.images.depth": {**img(1), "info": {"unit": "mm", "bit_depth": 16, "invalid": 0}},
+        "observation.images.depth": {**img(1), "info": {"is_depth_map": True, "unit": "mm", "bit_depth": 16,
+                                                        "invalid": 0}},
         "action": {"dtype": "float32", "shape": [1], "names": ["angular_velocity"]},
-        "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-        "frame_index": {"dtype": "int64", "shape": [1], "names": None},
-        "episode_index": {"dtype": "int64", "shape": [1], "names": None},
-        "index": {"dtype": "int64", "shape": [1], "names": None},
-        "task_index": {"dtype": "int64", "shape": [1], "names": None},
-    }
+        "timestamp": scalar("float32"), "frame_index": scalar("int64"), "episode_index": scalar("int64"),
+        "index": scalar("int64"), "task_index": scalar("int64"),
+    }  # fmt: skip
     info = {
-        "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(starts),
+        "codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": ne,
         "total_frames": n, "total_tasks": 1, "chunks_size": 1000, "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 200, "fps": int(fps), "splits": {"train": f"0:{len(starts)}"},
+        "video_files_size_in_mb": 200, "fps": fps, "splits": {"train": f"0:{ne}"},
         "data_path": DATA_PATH, "video_path": None, "features": features,
     }  # fmt: skip
-    sample = np.linspace(0, n - 1, min(n, stats_sample)).astype(np.int64)
-    stats = {
-        "observation.images.color": _img_stats(color, sample, 255.0),
-        "observation.images.depth": _img_stats(depth[..., None] if depth.ndim == 3 else depth, sample, 1.0),
-        "action": {"min": [float(labels.min())], "max": [float(labels.max())], "mean": [float(labels.mean())],
-                   "std": [float(labels.std())], "count": [n]},
-    }  # fmt: skip
+    sample = np.unique(np.linspace(0, n - 1, min(n, stats_sample)).astype(np.int64))
+    stats = {**feature_stats(sample), **scalar_stats(0, n)}
     (tmp / "meta/info.json").write_text(json.dumps(info, indent=2))
     (tmp / "meta/stats.json").write_text(json.dumps(stats, indent=2))
-    (tmp / "meta/steerlab.json").write_text(json.dumps({"card": card, "splits": {k: v.tolist() for k, v in splits.items()}}))
+    split_of = {int(i): k for k, v in splits.items() for i in v}
+    (tmp / "meta/steerlab.json").write_text(json.dumps({
+        "card": card, "splits": {k: v.tolist() for k, v in splits.items()},
+        "episodes": [{"episode_index": e, "session": session_of[e], "from": int(a), "to": int(b),
+                      "splits": sorted({split_of[i] for i in range(int(a), int(b))})}
+                     for e, (a, b) in enumerate(zip(starts, ends))],
+    }))  # fmt: skip
     os.replace(tmp, out)
-    return {"format": "lerobot", "path": str(out), "frames": n, "episodes": len(starts), "codebase_version": CODEBASE_VERSION}
+    return {"format": "lerobot", "path": str(out), "frames": n, "episodes": ne, "fps": fps,
+            "codebase_version": CODEBASE_VERSION}
