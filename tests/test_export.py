@@ -62,7 +62,7 @@ def test_export_is_original_minus_edits(lib: Library) -> None:
         if topic in PER_FRAME_TOPICS:
             if frame_of[ns] not in kept:
                 continue
-        elif not t_lo <= ns <= t_hi:
+        elif topic != "/tf_static" and not t_lo <= ns <= t_hi:  # the static transform always stays
             continue
         expected.append((topic, ns, raw, dec))
     assert [(a[0], a[1]) for a in new] == [(b[0], b[1]) for b in expected]

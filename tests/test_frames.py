@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from server.catalog import sessions as S
+from server.recording.ros2msgs import TOPIC_DEPTH
 from server.catalog.db import Catalog
 from server.curate.frames import (
     FrameIndex,
@@ -41,7 +42,7 @@ def ground_truth(path: Path) -> dict[int, dict[str, object]]:
 
     out: dict[int, dict[str, object]] = {}
     with open(path, "rb") as f:
-        topics = ["/camera/color/image_raw/compressed", "/camera/depth/image_rect_raw", "/steerlab/frame"]
+        topics = ["/camera/color/image_raw/compressed", TOPIC_DEPTH, "/steerlab/frame"]
         for _s, ch, m, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=topics):
             out.setdefault(m.log_time, {})[ch.topic] = msg
     return out
@@ -60,7 +61,7 @@ def test_index_and_reader_match_mcap_reader(recording: tuple[DataDir, Path]) -> 
         for i in (0, 1, 44, 89, 17):
             msgs = truth[int(idx.capture_ns[i])]
             assert r.color_jpeg(i) == bytes(msgs["/camera/color/image_raw/compressed"].data)
-            d = msgs["/camera/depth/image_rect_raw"]
+            d = msgs[TOPIC_DEPTH]
             assert np.array_equal(r.depth_mm(i), np.frombuffer(bytes(d.data), "<u2").reshape(d.height, d.width))
         with pytest.raises(IndexError):
             r.color_jpeg(90)

@@ -21,7 +21,7 @@ from server.recording.synthetic import framesets
 from server.settings import DataDir
 
 N = 24
-PER_FRAME = (m.TOPIC_COLOR, m.TOPIC_DEPTH, m.TOPIC_INFO, m.TOPIC_FRAME, m.TOPIC_APPLIED)
+PER_FRAME = (m.TOPIC_COLOR, m.TOPIC_DEPTH, m.TOPIC_INFO, m.TOPIC_DEPTH_INFO, m.TOPIC_FRAME, m.TOPIC_APPLIED)
 
 
 @pytest.fixture
@@ -206,7 +206,9 @@ def test_chunks_hold_whole_framesets(paths: DataDir, catalog: Catalog) -> None:
                     if isinstance(r, Message):
                         where[r.log_time].append(chunks)
     for fs in sent:
-        assert len(where[fs.capture_ns]) == 5 and len(set(where[fs.capture_ns])) == 1, fs.seq
+        # the first frame also carries the start event and /tf_static, stamped with its capture time
+        assert len(where[fs.capture_ns]) == len(PER_FRAME) + 2 * (fs is sent[0]), fs.seq
+        assert len(set(where[fs.capture_ns])) == 1, fs.seq
     assert chunks >= 10
 
 

@@ -1,7 +1,7 @@
 """Export a session with its edits applied as a new MCAP file; the original is never touched.
 
 - Trim: everything outside the kept time span (first to last kept capture) is left out, on
-  every topic.
+  every topic but ``/tf_static`` (a static transform holds for the whole file).
 - Exclude: the frames in an excluded range are removed from every per-frame topic (color,
   depth, camera info, ``/steerlab/frame``, ``/cmd_vel/applied``); continuous streams (commands
   sent, states, events) inside the kept span stay, as they happened.
@@ -31,6 +31,8 @@ from server.curate.frames import (
     FrameIndex,
     RecordingCorrupt,
 )
+from server.recording.ros2msgs import TOPIC_TF_STATIC
+from server.recording.ros2writer import library_string
 
 METADATA_EXPORT = "steerlab.export"
 _STALE_METADATA = {"steerlab.summary"}  # counts of the original file, wrong for the export
@@ -111,7 +113,7 @@ def export_session(
     try:
         with open(tmp, "wb") as out:
             w = Writer(out, chunk_size=1024 * 1024, compression=CompressionType.ZSTD)
-            w.start(profile="ros2", library="steerlab-curate-export")
+            w.start(profile="ros2", library=library_string("export"))
             schemas: dict[int, Any] = {}
             channels: dict[int, Any] = {}
             new_schema: dict[int, int] = {}
@@ -151,7 +153,7 @@ def export_session(
                             i = frame_at.get(m.log_time)
                             if i is None or not effective.keep[i]:
                                 continue
-                        elif not t_lo <= m.log_time <= t_hi:
+                        elif topic != TOPIC_TF_STATIC and not t_lo <= m.log_time <= t_hi:
                             continue
                         data = buf[m.data_offset : m.data_offset + m.data_length]
                         if topic in (TOPIC_FRAME, TOPIC_APPLIED) and i in relabel_to:

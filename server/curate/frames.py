@@ -31,15 +31,17 @@ from server.recording.ros2msgs import (  # the recorder owns the MCAP layout
     TOPIC_APPLIED,
     TOPIC_COLOR,
     TOPIC_DEPTH,
+    TOPIC_DEPTH_LEGACY,
     TOPIC_EVENTS,
     TOPIC_FRAME,
+    TOPIC_DEPTH_INFO,
     TOPIC_INFO,
     TOPIC_SENT,
     TOPIC_STATE,
 )
 
 INDEX_VERSION = 4
-PER_FRAME_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_INFO, TOPIC_FRAME, TOPIC_APPLIED)
+PER_FRAME_TOPICS = (TOPIC_COLOR, TOPIC_DEPTH, TOPIC_DEPTH_LEGACY, TOPIC_INFO, TOPIC_DEPTH_INFO, TOPIC_FRAME, TOPIC_APPLIED)
 MODES = ("stop", "teleop", "autopilot")
 
 
@@ -168,7 +170,7 @@ def _build(fd: int, size: int, key: str, path: Path) -> FrameIndex:
         data = memoryview(buf)[m.data_offset : m.data_offset + m.data_length]
         if topic == TOPIC_COLOR:
             frames.setdefault(m.log_time, {})["color"] = (ci, m.data_offset, m.data_length)
-        elif topic == TOPIC_DEPTH:
+        elif topic in (TOPIC_DEPTH, TOPIC_DEPTH_LEGACY):
             frames.setdefault(m.log_time, {})["depth"] = (ci, m.data_offset, m.data_length)
             if not geometry:
                 _, h, w, enc, big, _step, _px = mcapio.raw_image(data)
@@ -221,7 +223,9 @@ def _build(fd: int, size: int, key: str, path: Path) -> FrameIndex:
     saw_end = _has_footer(fd, size)
 
     by_topic = {c.topic: c for c in channels.values()}
-    missing = [t for t in (TOPIC_COLOR, TOPIC_DEPTH) if t not in by_topic]
+    missing = [t for t in (TOPIC_COLOR,) if t not in by_topic]
+    if TOPIC_DEPTH not in by_topic and TOPIC_DEPTH_LEGACY not in by_topic:
+        missing.append(TOPIC_DEPTH)
     if TOPIC_FRAME not in by_topic and TOPIC_APPLIED not in by_topic:
         missing.append(f"{TOPIC_FRAME} (or {TOPIC_APPLIED})")
     if missing:

@@ -167,8 +167,10 @@ def import_mcap(paths: DataDir, catalog: Catalog, src: Path, mapping: TopicMap |
     if not src.is_file():
         raise ImportError_(f"no file {src}")
     mapping = mapping or TopicMap()
+    from server.recording import ros2msgs as m
+
     channels = _channels(src)
-    ours = {"/camera/color/image_raw/compressed", "/camera/depth/image_rect_raw", "/steerlab/frame"} <= set(channels)
+    ours = {m.TOPIC_COLOR, m.TOPIC_FRAME} <= set(channels) and bool({m.TOPIC_DEPTH, m.TOPIC_DEPTH_LEGACY} & set(channels))
     if ours and not any((mapping.color, mapping.depth, mapping.cmd)):
         return _import_steerlab(paths, catalog, src, robot_id)
     return _import_ros2(paths, catalog, src, mapping, channels, robot_id, max_skew_ms, jpeg_quality)

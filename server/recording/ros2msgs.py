@@ -55,6 +55,14 @@ MSGDEFS: dict[str, str] = {
         ("geometry_msgs/Vector3", _VECTOR3),
     ),
     "std_msgs/msg/String": "string data\n",
+    "tf2_msgs/msg/TFMessage": _concat(
+        "geometry_msgs/TransformStamped[] transforms\n",
+        ("geometry_msgs/TransformStamped", "std_msgs/Header header\nstring child_frame_id\nTransform transform\n"),
+        *_HEADER_DEPS,
+        ("geometry_msgs/Transform", "Vector3 translation\nQuaternion rotation\n"),
+        ("geometry_msgs/Vector3", _VECTOR3),
+        ("geometry_msgs/Quaternion", "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n"),
+    ),
     "steerlab_msgs/msg/FrameInfo": (
         "uint64 frame_seq\nint64 capture_ns\nuint64 cmd_seq\nfloat64 linear\nfloat64 angular\nstring mode\n"
         "float64 expert_angular\n"
@@ -63,8 +71,12 @@ MSGDEFS: dict[str, str] = {
 
 # Topic -> ROS 2 type: the MCAP layout of docs/recording.md.
 TOPIC_COLOR = "/camera/color/image_raw/compressed"
-TOPIC_DEPTH = "/camera/depth/image_rect_raw"
+# Depth is aligned to colour: RealSense's ROS names for that stream (align_depth enabled).
+TOPIC_DEPTH = "/camera/aligned_depth_to_color/image_raw"
+TOPIC_DEPTH_LEGACY = "/camera/depth/image_rect_raw"  # recordings made before the rename
 TOPIC_INFO = "/camera/color/camera_info"
+TOPIC_DEPTH_INFO = "/camera/aligned_depth_to_color/camera_info"
+TOPIC_TF_STATIC = "/tf_static"
 TOPIC_FRAME = "/steerlab/frame"
 TOPIC_APPLIED = "/cmd_vel/applied"
 TOPIC_SENT = "/cmd_vel/sent"
@@ -75,6 +87,8 @@ TOPICS: dict[str, str] = {
     TOPIC_COLOR: "sensor_msgs/msg/CompressedImage",
     TOPIC_DEPTH: "sensor_msgs/msg/Image",
     TOPIC_INFO: "sensor_msgs/msg/CameraInfo",
+    TOPIC_DEPTH_INFO: "sensor_msgs/msg/CameraInfo",
+    TOPIC_TF_STATIC: "tf2_msgs/msg/TFMessage",
     TOPIC_FRAME: "steerlab_msgs/msg/FrameInfo",
     TOPIC_APPLIED: "geometry_msgs/msg/TwistStamped",
     TOPIC_SENT: "geometry_msgs/msg/TwistStamped",
@@ -134,6 +148,22 @@ def camera_info(ns: int, k: Intrinsics) -> dict[str, Any]:
         "binning_y": 0,
         "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
     }
+
+
+def tf_static(ns: int) -> dict[str, Any]:
+    """``base_link`` -> ``camera_color_optical_frame``: the camera mount, in ROS's optical axes.
+
+    The translation is the sim robot's camera mount; the rotation turns ``base_link``'s
+    x-forward, z-up axes into the optical frame's z-forward, y-down ones.
+    """
+    from robot_agent.sim.robot import CAMERA_POS
+
+    x, y, z = (float(v) for v in CAMERA_POS)
+    return {"transforms": [{
+        "header": header(ns, BASE_FRAME), "child_frame_id": CAMERA_FRAME,
+        "transform": {"translation": {"x": x, "y": y, "z": z},
+                      "rotation": {"x": -0.5, "y": 0.5, "z": -0.5, "w": 0.5}},
+    }]}  # fmt: skip
 
 
 def frame_info(fs: Frameset) -> dict[str, Any]:

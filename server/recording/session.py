@@ -65,10 +65,12 @@ class ActiveSession:
         self.started_mono = time.monotonic()
         self.error: str | None = None
         self.accepting = True
+        self._pending_events: list[tuple[dict[str, Any], int]] = []
         self.thread = threading.Thread(target=self._run, name=f"recorder-{session_id}", daemon=True)
 
     def start(self) -> None:
-        self.writer.write_event({"type": "start", "session_id": self.session_id, "robot_id": self.robot_id}, time.time_ns())
+        # stamped with the first frame's capture time, so the file stays in log-time order
+        self.writer.defer_start_event({"type": "start", "session_id": self.session_id, "robot_id": self.robot_id})
         self.thread.start()
 
     # -- producers (any thread, never block) ------------------------------------------------
@@ -116,7 +118,13 @@ class ActiveSession:
 
     # -- writer thread ----------------------------------------------------------------------
 
-    def _drain_events(self) -> None:
+    def _drain_events(self, upto_ns: int | None = None) -> None:
+        """Write the events noticed so far whose stamp is at most ``upto_ns`` (all if None).
+
+        A gap event is stamped with the capture time of the frame after the gap and noticed when
+        that frame arrives, while earlier frames may still be queued: it waits here until the
+        writer reaches that frame, so the file stays in log-time order.
+        """
         c = self.counters
         with self.lock:
             events, c.events = c.events, []
@@ -125,11 +133,14 @@ class ActiveSession:
                     (
                         {"type": "overflow", "from_seq": c.overflow_from, "to_seq": c.overflow_to,
                          "lost": c.overflow_pending, "dropped_other": c.dropped_other},
-                        time.time_ns(),
+                        self.writer.recorder_ns(),
                     )
                 )
                 c.overflow_pending, c.overflow_from, c.overflow_to = 0, None, None
-        for event, ns in events:
+        pending = sorted(self._pending_events + events, key=lambda e: e[1])
+        ready = [e for e in pending if upto_ns is None or e[1] <= upto_ns]
+        self._pending_events = pending[len(ready):] if upto_ns is not None else []
+        for event, ns in ready:
             self.writer.write_event(event, ns)
 
     def _handle(self, item: tuple[str, Any, int]) -> None:
@@ -159,7 +170,9 @@ class ActiveSession:
                     item = None
                 if item is _STOP:
                     break
-                self._drain_events()
+                frame = item[1] if isinstance(item, tuple) and item[0] == "frame" else None
+                last = self.writer.last_capture_ns
+                self._drain_events(frame.capture_ns if frame is not None else -1 if last is None else last)
                 if item is not None:
                     self._handle(item)
                 if time.monotonic() >= next_sync:

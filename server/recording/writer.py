@@ -12,6 +12,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -89,19 +90,16 @@ class SessionWriter:
     """
 
     def __init__(self, path: Path, session_meta: dict[str, str], chunk_bytes: int = CHUNK_BYTES) -> None:
-        from mcap.writer import CompressionType
-        from mcap_ros2.writer import Writer
+        from server.recording.ros2writer import Ros2Writer
 
         self.path = Path(path)
         self.sink = FileSink(self.path)
         self.chunk_bytes = chunk_bytes
-        self._w = Writer(self.sink, chunk_size=_NEVER, compression=CompressionType.ZSTD)
-        # mcap_ros2's Writer exposes no flush(); closing a chunk at a frame boundary needs the
-        # mcap Writer it wraps. Fail loudly here, not mid-session, if a release renames it.
-        self._mcap = getattr(self._w, "_writer", None)
-        if self._mcap is None or not hasattr(self._mcap, "flush"):
+        try:
+            self._w = Ros2Writer(self.sink, chunk_size=_NEVER)
+        except Exception:
             self.sink.close()
-            raise RuntimeError("this mcap-ros2-support version does not expose its mcap Writer")
+            raise
         self._schemas = {name: self._w.register_msgdef(name, text) for name, text in m.MSGDEFS.items()}
         self._w.add_metadata(m.METADATA_SESSION, session_meta)
         self._pending = 0
@@ -113,6 +111,7 @@ class SessionWriter:
         self.last_capture_ns: int | None = None
         self.histogram = empty_histogram()
         self.closed = False
+        self._start_event: dict[str, Any] | None = None
 
     @property
     def bytes(self) -> int:
@@ -127,6 +126,23 @@ class SessionWriter:
         if self._pending >= self.chunk_bytes:
             self.flush()
 
+    def defer_start_event(self, event: dict[str, Any]) -> None:
+        """Write ``event`` just before the first frame, stamped with its capture time (or at close)."""
+        self._start_event = event
+
+    def recorder_ns(self) -> int:
+        """The stamp of an event the recorder itself notices: the last capture time written.
+
+        Frames carry the robot's clock (sim time at ``--speed`` other than 1), so stamping such
+        events with the wall clock would put them out of log-time order.
+        """
+        return self.last_capture_ns if self.last_capture_ns is not None else time.time_ns()
+
+    def _write_start(self, ns: int) -> None:
+        if self._start_event is not None:
+            event, self._start_event = self._start_event, None
+            self.write_event(event, ns)
+
     def write_frameset(self, fs: Frameset) -> None:
         """All messages of one capture, stamped with its capture time, in one chunk."""
         k = fs.intrinsics
@@ -137,13 +153,17 @@ class SessionWriter:
         if depth.shape != (k.height, k.width):
             raise BadFrame(f"depth is {depth.shape[1]}x{depth.shape[0]}, intrinsics say {k.width}x{k.height}")
         raw = depth.astype("<u2", copy=False).tobytes()
+        ns = fs.capture_ns
+        self._write_start(ns)
         if not self._camera_written:
             self._w.add_metadata(m.METADATA_CAMERA, {key: str(v) for key, v in k.to_dict().items()})
+            self._put(m.TOPIC_TF_STATIC, m.tf_static(ns), ns, 200)
             self._camera_written = True
-        ns = fs.capture_ns
         self._put(m.TOPIC_COLOR, m.compressed_image(fs), ns, len(fs.color_jpeg))
         self._put(m.TOPIC_DEPTH, m.depth_image(ns, raw, k.width, k.height), ns, len(raw))
-        self._put(m.TOPIC_INFO, m.camera_info(ns, k), ns, 300)
+        info = m.camera_info(ns, k)
+        self._put(m.TOPIC_INFO, info, ns, 300)
+        self._put(m.TOPIC_DEPTH_INFO, info, ns, 300)
         self._put(m.TOPIC_FRAME, m.frame_info(fs), ns, 48)
         self._put(m.TOPIC_APPLIED, m.applied_twist(fs), ns, 80)
         self.frames += 1
@@ -170,7 +190,7 @@ class SessionWriter:
     def flush(self) -> None:
         """Close the open chunk (if any) and hand it to the kernel."""
         if self._pending:
-            self._mcap.flush()
+            self._w.flush()
             self._pending = 0
         self.durable_frames = self.frames
 
@@ -184,6 +204,7 @@ class SessionWriter:
         if self.closed:
             return
         try:
+            self._write_start(time.time_ns())  # a session that never got a frame
             self.flush()
             if summary is not None:
                 self._w.add_metadata(m.METADATA_SUMMARY, {k: _meta_str(v) for k, v in summary.items()})
