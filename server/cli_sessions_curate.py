@@ -55,23 +55,33 @@ def _print_edits(view: dict[str, Any]) -> None:
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Output file [default: <data>/exports/<id>.edited.mcap].")
 @click.option("--force", is_flag=True, help="Overwrite the output if it exists.")
-def export_cmd(data_dir: Path | None, session_id: str, output: Path | None, force: bool) -> None:
-    """Write a new MCAP with the session's edits applied (the recording is never changed)."""
+@click.option("--rosbag2", "bag_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Write a rosbag2 folder (metadata.yaml + MCAP storage) here instead of one MCAP file.")
+def export_cmd(data_dir: Path | None, session_id: str, output: Path | None, force: bool, bag_dir: Path | None) -> None:
+    """Write a new MCAP (or rosbag2 folder) with the session's edits applied (the recording is never changed)."""
     from server.catalog import edits as E
     from server.curate.export import export_session
+    from server.curate.rosbag2 import write_bag
 
+    if bag_dir is not None and output is not None:
+        raise click.UsageError("give either -o FILE or --rosbag2 DIR")
     with _library(data_dir) as lib:
         row = lib.session(session_id)
         idx, eff = lib.effective(row)
+        edits = E.active_edits(lib.catalog, row.id)
+        if bag_dir is not None:
+            res = write_bag(bag_dir, lambda dest: export_session(lib.recording_path(row), idx, eff, edits, dest, row.id),
+                            overwrite=force)  # fmt: skip
+            click.echo(f"{bag_dir}: rosbag2 (mcap) with {res.frames} of {idx.n} frames, {res.messages} messages")
+            return
         dest = output or lib.paths.exports / f"{row.id}.edited.mcap"
-        res = export_session(lib.recording_path(row), idx, eff, E.active_edits(lib.catalog, row.id), dest, row.id,
-                             overwrite=force)  # fmt: skip
+        res = export_session(lib.recording_path(row), idx, eff, edits, dest, row.id, overwrite=force)
         click.echo(f"{res.path}: {res.frames} of {idx.n} frames, {res.messages} messages, {res.bytes / 1e6:.1f} MB")
 
 
 @click.command("import")
 @data_dir_option
-@click.argument("path", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("path", type=click.Path(exists=True, path_type=Path))
 @click.option("--color-topic", default=None, help="Color topic (CompressedImage, or Image rgb8/bgr8).")
 @click.option("--depth-topic", default=None, help="Depth topic (Image 16UC1 mm or 32FC1 m).")
 @click.option("--cmd-topic", default=None, help="Command topic (Twist or TwistStamped).")
@@ -81,7 +91,7 @@ def export_cmd(data_dir: Path | None, session_id: str, output: Path | None, forc
               help="Largest color/depth time difference that still pairs them.")
 def import_cmd(data_dir: Path | None, path: Path, color_topic: str | None, depth_topic: str | None, cmd_topic: str | None,
                camera_info_topic: str | None, robot_id: str, max_skew_ms: float) -> None:  # fmt: skip
-    """Import an MCAP (ours, or a ROS 2 bag with a topic mapping) as a new session."""
+    """Import an MCAP file or a rosbag2 folder (ours, or any ROS 2 bag, topics guessed or given) as a new session."""
     from server.curate.importer import TopicMap, import_mcap
 
     with _library(data_dir) as lib:

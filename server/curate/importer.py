@@ -163,17 +163,29 @@ def _recorder(paths: DataDir, catalog: Catalog, messages: int) -> Any:
 def import_mcap(paths: DataDir, catalog: Catalog, src: Path, mapping: TopicMap | None = None, *,
                 robot_id: str = "imported", max_skew_ms: float = 20.0, jpeg_quality: int = 90) -> ImportResult:  # fmt: skip
     """Import ``src`` into a new session (see the module docstring)."""
-    src = Path(src)
-    if not src.is_file():
-        raise ImportError_(f"no file {src}")
-    mapping = mapping or TopicMap()
+    from server.curate.rosbag2 import Rosbag2Error, storage_files
     from server.recording import ros2msgs as m
 
-    channels = _channels(src)
+    src = Path(src)
+    if src.is_dir():  # a rosbag2 folder: its metadata.yaml names the storage files, in order
+        try:
+            files = storage_files(src)
+        except Rosbag2Error as exc:
+            raise ImportError_(str(exc)) from None
+    elif src.is_file():
+        files = [src]
+    else:
+        raise ImportError_(f"no file or rosbag2 folder {src}")
+    mapping = mapping or TopicMap()
+    channels: dict[str, str] = {}
+    for path in files:
+        channels.update(_channels(path))
     ours = {m.TOPIC_COLOR, m.TOPIC_FRAME} <= set(channels) and bool({m.TOPIC_DEPTH, m.TOPIC_DEPTH_LEGACY} & set(channels))
     if ours and not any((mapping.color, mapping.depth, mapping.cmd)):
-        return _import_steerlab(paths, catalog, src, robot_id)
-    return _import_ros2(paths, catalog, src, mapping, channels, robot_id, max_skew_ms, jpeg_quality)
+        if len(files) > 1:
+            raise ImportError_(f"{src}: a steerlab recording split over {len(files)} storage files; import each file")
+        return _import_steerlab(paths, catalog, files[0], robot_id)
+    return _import_ros2(paths, catalog, src, files, mapping, channels, robot_id, max_skew_ms, jpeg_quality)
 
 
 def _import_steerlab(paths: DataDir, catalog: Catalog, src: Path, robot_id: str) -> ImportResult:
@@ -222,7 +234,15 @@ def _import_steerlab(paths: DataDir, catalog: Catalog, src: Path, robot_id: str)
     return ImportResult(sid, int(summary.get("frames", 0)), str(src), "steerlab")
 
 
-def _import_ros2(paths: DataDir, catalog: Catalog, src: Path, mapping: TopicMap, channels: dict[str, str],
+def _decoded(files: list[Path], topics: list[str], make_reader: Any, factory: Any) -> Any:
+    """(message, channel, decoded) of ``topics`` from each file in turn (a bag's storage files)."""
+    for path in files:
+        with open(path, "rb") as f:
+            for _s, ch, m, msg in make_reader(f, decoder_factories=[factory()]).iter_decoded_messages(topics=topics):
+                yield m, ch, msg
+
+
+def _import_ros2(paths: DataDir, catalog: Catalog, src: Path, files: list[Path], mapping: TopicMap, channels: dict[str, str],
                  robot_id: str, max_skew_ms: float, quality: int) -> ImportResult:  # fmt: skip
     import cv2
     from mcap.reader import make_reader
@@ -243,21 +263,20 @@ def _import_ros2(paths: DataDir, catalog: Catalog, src: Path, mapping: TopicMap,
     intrinsics: list[Any] = []
     topics = [t for t in (color_t, depth_t, cmd_t, info_t) if t]
     try:
-        with open(src, "rb") as f:
-            for _s, ch, m, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=topics):
-                t = _stamp(msg, m.log_time)
-                if ch.topic == color_t:
-                    jpeg = color_jpeg(msg, quality)
-                    shape = (msg.height, msg.width) if hasattr(msg, "height") else None
-                    colors.append((t, jpeg, shape or (0, 0)))
-                elif ch.topic == depth_t:
-                    d = depth_mm(msg)
-                    depths.append((t, encode_depth(d), d.shape))
-                elif ch.topic == cmd_t:
-                    tw = getattr(msg, "twist", msg)
-                    cmds.append((t, float(tw.linear.x), float(tw.angular.z)))
-                elif ch.topic == info_t and not intrinsics:
-                    intrinsics.append(msg)
+        for m, ch, msg in _decoded(files, topics, make_reader, DecoderFactory):
+            t = _stamp(msg, m.log_time)
+            if ch.topic == color_t:
+                jpeg = color_jpeg(msg, quality)
+                shape = (msg.height, msg.width) if hasattr(msg, "height") else None
+                colors.append((t, jpeg, shape or (0, 0)))
+            elif ch.topic == depth_t:
+                d = depth_mm(msg)
+                depths.append((t, encode_depth(d), d.shape))
+            elif ch.topic == cmd_t:
+                tw = getattr(msg, "twist", msg)
+                cmds.append((t, float(tw.linear.x), float(tw.angular.z)))
+            elif ch.topic == info_t and not intrinsics:
+                intrinsics.append(msg)
     except ImportError_:
         raise
     except Exception as exc:  # noqa: BLE001 - any decoding failure is a bad input file

@@ -68,13 +68,25 @@ def list_sessions(request: Request, q: str = "", sort: str = "started_at", desc:
 
 @router.get("/imports")
 def list_imports(request: Request) -> dict[str, Any]:
-    """The files waiting in the ``imports/`` folder (name relative to it, size, modification time)."""
+    """What waits in the ``imports/`` folder: files, and rosbag2 folders (a directory with a
+    ``metadata.yaml``) as one entry each, ``kind: "rosbag2"``; names are relative to it."""
+    from server.curate.rosbag2 import is_bag_dir
+
     root = library(request).paths.imports.resolve()
+    entries: list[Path] = sorted(p for p in root.rglob("*") if root in p.resolve().parents)
+    bags = [p for p in entries if is_bag_dir(p)]
     files = []
-    for p in sorted(root.rglob("*")):
-        if p.is_file() and not p.name.startswith(".") and root in p.resolve().parents:
+    for p in entries:
+        if p.name.startswith(".") or any(b in p.parents for b in bags):
+            continue
+        if p in bags:
+            size = sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+            files.append({"name": p.relative_to(root).as_posix(), "bytes": size, "modified": p.stat().st_mtime,
+                          "kind": "rosbag2"})  # fmt: skip
+        elif p.is_file():
             st = p.stat()
-            files.append({"name": p.relative_to(root).as_posix(), "bytes": st.st_size, "modified": st.st_mtime})
+            files.append({"name": p.relative_to(root).as_posix(), "bytes": st.st_size, "modified": st.st_mtime,
+                          "kind": "file"})  # fmt: skip
     return {"folder": str(root), "files": files}
 
 
@@ -278,8 +290,10 @@ def import_source(imports: Path, name: str) -> Path:
     path = (root / name).resolve()
     if path != root and root not in path.parents:
         raise HTTPException(403, f"imports are read only from {root}; copy the file there and give its name")
-    if not path.is_file():
-        raise HTTPException(404, f"no file {name!r} in {root}")
+    from server.curate.rosbag2 import is_bag_dir
+
+    if not path.is_file() and not is_bag_dir(path):
+        raise HTTPException(404, f"no file or rosbag2 folder {name!r} in {root}")
     return path
 
 
