@@ -41,7 +41,7 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     a = record_session(paths, cat, 120, seed=1, drop=range(30, 33))  # a loss gap after frame 29
     b = record_session(paths, cat, 50, seed=2, robot_id="sim2")
     lib.add_edit(a, Edit("exclude", 67, 77))  # recording frames 67..76
-    row = build_dataset(lib, BuildConfig(sessions=[a, b], split="block", seed=3, block_s=1.0))
+    row = build_dataset(lib, BuildConfig(sessions=[a, b], split="block", seed=3, block_s=1.0, latency_shift_ms=0.0))
     folder = paths.root / row.path
     out = root / "export"
     summary = export_lerobot(folder, out)
