@@ -140,7 +140,7 @@ def child_server(data_dir: str, port: int, endpoint: str) -> None:
 
     logging.basicConfig(level="WARNING")
     settings = Settings(data_dir=Path(data_dir), host="127.0.0.1", port=port, zenoh=listener(endpoint), auth=False)
-    _uvicorn_server(create_app(settings), "127.0.0.1", port, "warning").run()
+    _uvicorn_server(create_app(settings), settings, "warning").run()
 
 
 class Soak:

@@ -18,11 +18,12 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import AsyncIterator
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from server.auth import AuthMiddleware
-from server.routes import ROUTER_MODULES
+from server.errors import install_error_handlers
+from server.routes import ROUTER_MODULES, check_path_params
 from server.services import close_services, open_services
 from server.settings import Settings
 
@@ -43,6 +44,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        import asyncio
+
+        from server.connections import quiet_accept_errors
+
+        quiet_accept_errors(asyncio.get_running_loop())
         if settings.auth:
             from server.auth import AuthStore
 
@@ -68,10 +74,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.auth = None
     # Wraps everything, the static files and every router included: login, roles and the
     # Origin check of every WebSocket (server/auth.py).
-    app.add_middleware(AuthMiddleware, enabled=settings.auth, store_of=lambda scope: scope["app"].state.auth)
+    app.add_middleware(AuthMiddleware, enabled=settings.auth, store_of=lambda scope: scope["app"].state.auth,
+                       allowed_hosts=allowed_hosts(settings))
+    install_error_handlers(app)
     for name in ROUTER_MODULES:
         module = importlib.import_module(f"server.routes.{name}")
-        app.include_router(module.router)
+        app.include_router(module.router, dependencies=[Depends(check_path_params)])
         for extra in ("ws_router", "page_router"):
             extra_router = getattr(module, extra, None)
             if extra_router is not None:
@@ -82,6 +90,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     else:
         log.warning("web/ not found: serving the API only")
     return app
+
+
+def allowed_hosts(settings: Settings) -> list[str]:
+    """Names a request's ``Host`` may give besides IP literals and localhost: the configured
+    host, this machine's names, and ``settings.allowed_hosts``."""
+    import socket
+
+    names = [settings.host, socket.gethostname(), socket.getfqdn(), *settings.allowed_hosts]
+    return [n for n in names if n]
 
 
 def _version() -> str:

@@ -42,11 +42,13 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def _uvicorn_server(app: Any, host: str, port: int, log_level: str = "info") -> Any:
+def _uvicorn_server(app: Any, settings: Any, log_level: str = "info") -> Any:
     import contextlib
     import signal
 
     import uvicorn
+
+    from server.connections import default_max_connections, guarded_protocol
 
     class _Server(uvicorn.Server):
         """uvicorn.Server that signals when it is serving (startup done, socket bound), and
@@ -81,9 +83,19 @@ def _uvicorn_server(app: Any, host: str, port: int, log_level: str = "info") -> 
 
     # ws_ping keeps dead sockets from lingering; our own 0.5 s heartbeat does the safety part.
     # ws_max_size: no browser message is near 64 KiB; a bigger frame closes the socket (1009).
-    return _Server(uvicorn.Config(app, host=host, port=port, log_level=log_level, lifespan="on",
+    # http: uvicorn's h11 with a request-head timeout and a connection cap (server/connections.py).
+    # Proxy headers (X-Forwarded-For) are trusted only from the configured proxies: uvicorn's
+    # default trusts 127.0.0.1, which let any local client forge its address.
+    # timeout_graceful_shutdown: open requests get 1 s at Ctrl-C, then the lifespan closes
+    # recordings and jobs whatever is still open.
+    max_conn = settings.max_connections or default_max_connections()
+    proxies = settings.trusted_proxies
+    return _Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level=log_level, lifespan="on",
+                                  http=guarded_protocol(max_conn, settings.header_timeout_s),
                                   ws_ping_interval=5.0, ws_ping_timeout=5.0, ws_max_size=WS_MAX_SIZE,
-                                  h11_max_incomplete_event_size=64 * 1024))
+                                  h11_max_incomplete_event_size=64 * 1024, timeout_keep_alive=5,
+                                  timeout_graceful_shutdown=1, proxy_headers=bool(proxies),
+                                  forwarded_allow_ips=",".join(proxies) if proxies else None))
 
 
 class BackgroundServer:
@@ -94,7 +106,7 @@ class BackgroundServer:
 
         self.settings = settings
         self.app = create_app(settings)
-        self.server = _uvicorn_server(self.app, settings.host, settings.port, log_level)
+        self.server = _uvicorn_server(self.app, settings, log_level)
         self._thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
 
     @property
@@ -129,7 +141,8 @@ class BackgroundServer:
 
 
 def build_settings(data_dir: Path | None, host: str | None, port: int | None, listen: tuple[str, ...],
-                   connect: tuple[str, ...], zenoh_config: Path | None, auth: bool = True) -> Any:
+                   connect: tuple[str, ...], zenoh_config: Path | None, auth: bool = True,
+                   trusted_proxies: tuple[str, ...] = (), allowed_hosts: tuple[str, ...] = ()) -> Any:
     """Settings from the environment, overridden by whatever the command line gave. Login is
     required unless ``auth`` is False (``--no-auth``)."""
     from server.settings import Settings
@@ -150,6 +163,10 @@ def build_settings(data_dir: Path | None, host: str | None, port: int | None, li
             s.zenoh.listen = []
     if zenoh_config is not None:
         s.zenoh.config_file = zenoh_config
+    if trusted_proxies:
+        s.trusted_proxies = list(trusted_proxies)
+    if allowed_hosts:
+        s.allowed_hosts = [*s.allowed_hosts, *allowed_hosts]
     return s
 
 
@@ -162,18 +179,24 @@ def build_settings(data_dir: Path | None, host: str | None, port: int | None, li
 @click.option("--zenoh-config", type=click.Path(exists=True, path_type=Path), help="A Zenoh JSON5 config file.")
 @click.option("--log-level", default="info", type=click.Choice(["debug", "info", "warning", "error"]))
 @click.option("--no-auth", is_flag=True, help="Serve without login (anyone who reaches the port can drive). Not for shared networks.")
+@click.option("--trusted-proxy", "trusted_proxies", multiple=True,
+              help="Address of a reverse proxy whose X-Forwarded-For/-Proto to trust [env STEERLAB_TRUSTED_PROXIES]; none by default.")
+@click.option("--allowed-host", "allowed_hosts", multiple=True,
+              help="A host name the server is reached by, besides IP addresses and localhost [env STEERLAB_ALLOWED_HOSTS].")
 def serve(data_dir: Path | None, host: str | None, port: int | None, listen: tuple[str, ...],
-          connect: tuple[str, ...], zenoh_config: Path | None, log_level: str, no_auth: bool) -> None:
+          connect: tuple[str, ...], zenoh_config: Path | None, log_level: str, no_auth: bool,
+          trusted_proxies: tuple[str, ...], allowed_hosts: tuple[str, ...]) -> None:
     """Run the steerlab server: web UI, JSON API (/docs) and the Zenoh side."""
     from server.app import create_app
 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings = build_settings(data_dir, host, port, listen, connect, zenoh_config, auth=not no_auth)
+    settings = build_settings(data_dir, host, port, listen, connect, zenoh_config, auth=not no_auth,
+                              trusted_proxies=trusted_proxies, allowed_hosts=allowed_hosts)
     if no_auth:
         click.secho(NO_AUTH_WARNING, fg="red", bold=True, err=True)
     app = create_app(settings)
     base = f"http://{settings.host}:{settings.port}"
     app.state.on_ready = lambda a: announce_login(a, base)
-    server = _uvicorn_server(app, settings.host, settings.port, log_level)
+    server = _uvicorn_server(app, settings, log_level)
     click.echo(f"steerlab server on {base}  (data: {settings.data_dir})")
     server.run()

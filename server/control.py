@@ -106,8 +106,12 @@ class ControlHub:
     """All robots' control channels and the resend/watchdog loop."""
 
     def __init__(self, publish: Callable[[str, Command], None], rate_hz: float = 20.0,
-                 operator_timeout_s: float = 0.5, sender: str = "steerlab-server") -> None:
+                 operator_timeout_s: float = 0.5, sender: str = "steerlab-server",
+                 known: Callable[[str], bool] | None = None) -> None:
+        """``known(robot_id)`` says whether a robot has shown itself; a channel for any other id
+        lives only while a socket is joined to it, so made-up ids cannot grow the hub."""
         self._publish = publish
+        self._known = known or (lambda _rid: True)
         self.period = 1.0 / rate_hz
         self.operator_timeout_s = operator_timeout_s
         self.sender = sender
@@ -143,6 +147,11 @@ class ControlHub:
             ch = self.channels[robot_id] = Channel(robot_id)
         return ch
 
+    def _prune(self, ch: Channel) -> None:
+        """Forget the channel of a robot that never showed itself once nobody uses it."""
+        if not ch.clients and ch.holder is None and not self._known(ch.robot_id):
+            self.channels.pop(ch.robot_id, None)
+
     # -- clients -----------------------------------------------------------------------------
 
     def join(self, robot_id: str, name: str, send: Send, can_drive: bool = True) -> Client:
@@ -166,6 +175,7 @@ class ControlHub:
             self._stop(ch, "operator_left")
         self._tell_roles(ch)
         self._broadcast(ch, ch.snapshot())
+        self._prune(ch)
 
     def handle(self, robot_id: str, client: Client, msg: dict[str, Any]) -> None:
         """Apply one message from a control socket. Every message counts as a heartbeat."""
@@ -213,7 +223,13 @@ class ControlHub:
             self._post(client, {"type": "error", "message": f"unknown message type {str(kind)[:64]!r}"})
 
     def estop(self, robot_id: str, reason: str = "estop") -> dict[str, Any]:
-        """Stop the robot now, whoever holds the lease (REST and socket e-stop)."""
+        """Stop the robot now, whoever holds the lease (REST and socket e-stop). A robot that
+        never showed itself gets one STOP, and no channel."""
+        ch = self.channels.get(robot_id)
+        if ch is None and not self._known(robot_id):
+            ch = Channel(robot_id, going=False, stop_reason=reason)
+            self._send(ch)
+            return ch.snapshot()
         ch = self.channel(robot_id)
         ch.going, ch.autopilot, ch.stop_reason = False, False, reason
         self._send(ch)
@@ -322,6 +338,8 @@ class ControlHub:
                 self._send(ch)
             elif ch.released_at is not None:
                 ch.released_at = None
+            if ch.released_at is None:
+                self._prune(ch)
 
     # -- messaging ---------------------------------------------------------------------------
 
@@ -358,4 +376,5 @@ class ControlHub:
             pass
 
     def status(self, robot_id: str) -> dict[str, Any]:
-        return self.channel(robot_id).snapshot()
+        ch = self.channels.get(robot_id)
+        return (ch or Channel(robot_id)).snapshot()

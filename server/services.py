@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -40,6 +41,8 @@ class Services:
     recovered: list[str] = field(default_factory=list)
     started_at: float = field(default_factory=time.time)
     live_viewers: dict[str, int] = field(default_factory=dict)
+    # live and control sockets open per user (server.routes.admit_robot_socket)
+    user_sockets: dict[str, int] = field(default_factory=dict)
     watch: Any = None
     # robot id -> the last recording the server ended by itself (robot lost, disk full...)
     recording_ended: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -75,6 +78,8 @@ async def open_services(settings: Settings) -> Services:
     from server.memory import Trimmer, tune_allocator
 
     tune_allocator(settings.malloc_arena_max)  # before Zenoh's and the recorder's threads
+    # Recordings hold camera video: what the server (and its jobs) write is the owner's only.
+    os.umask(0o077)
     paths = settings.paths.ensure()
     catalog = Catalog(paths.catalog)
     recorder = _make_recorder(paths, catalog, settings)
@@ -85,7 +90,8 @@ async def open_services(settings: Settings) -> Services:
             log.warning("recovered %d unfinished recording(s): %s", len(recovered), recovered)
     topology = Topology()
     bridge = ZenohBridge(settings.zenoh, topology, recorder)
-    control = ControlHub(bridge.send_command, settings.command_rate_hz, settings.operator_timeout_s)
+    control = ControlHub(bridge.send_command, settings.command_rate_hz, settings.operator_timeout_s,
+                         known=lambda rid: any(r.robot_id == rid for r in bridge.list_robots()))
     bridge.add_frame_listener(lambda rid, fs, _ns: control.on_applied(rid, fs.applied.seq, "frame"))
     bridge.add_state_listener(control.on_state)
     loop = asyncio.get_running_loop()
@@ -112,6 +118,12 @@ async def close_services(services: Services) -> None:
     if services.watch is not None:
         services.watch.cancel()
         await asyncio.gather(services.watch, return_exceptions=True)
+    # Jobs get SHUTDOWN_JOB_GRACE_S to checkpoint while recordings close (both on threads, at
+    # once), so Ctrl-C ends within a few seconds whatever runs; a job is requeued either way.
+    jobs = None
+    if services.jobs is not None:
+        jobs = asyncio.ensure_future(asyncio.to_thread(services.jobs.stop, SHUTDOWN_JOB_GRACE_S + 1.0,
+                                                       SHUTDOWN_JOB_GRACE_S))
     try:
         await services.control.close()
     finally:
@@ -119,14 +131,17 @@ async def close_services(services: Services) -> None:
             if services.recorder is not None:
                 await asyncio.to_thread(services.recorder.close)
         finally:
-            if services.jobs is not None:
+            if jobs is not None:
                 try:
-                    await asyncio.to_thread(services.jobs.stop)
+                    await jobs
                 except Exception:  # noqa: BLE001
                     log.exception("closing the job queue failed")
             # Zenoh's close blocks while it flushes; keep it off the loop.
             await asyncio.to_thread(services.bridge.close)
             services.catalog.close()
+
+
+SHUTDOWN_JOB_GRACE_S = 1.5
 
 
 WATCH_PERIOD_S = 0.1

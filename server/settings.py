@@ -60,14 +60,22 @@ class DataDir:
         return self.root / "tmp"
 
     def ensure(self) -> "DataDir":
+        """Create the folders, readable by the owner only: recordings hold camera video.
+        An existing root is narrowed to 0700 too, which closes everything under it."""
         for p in (self.root, self.recordings, self.trash, self.datasets, self.runs, self.exports, self.imports, self.cache,
                   self.tmp):
-            p.mkdir(parents=True, exist_ok=True)
+            p.mkdir(mode=0o700, parents=True, exist_ok=True)
+        if self.root.stat().st_mode & 0o077:
+            os.chmod(self.root, 0o700)
         return self
 
 
 def _env(name: str, default: str) -> str:
     return os.environ.get(f"STEERLAB_{name}", default)
+
+
+def _list(value: str) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()]
 
 
 @dataclass
@@ -92,6 +100,16 @@ class Settings:
     # glibc malloc arenas (server/memory.py): a few keep memory flat over long recordings; 0 = default.
     malloc_arena_max: int = field(default_factory=lambda: int(_env("MALLOC_ARENA_MAX", "2")))
     token: str | None = field(default_factory=lambda: os.environ.get("STEERLAB_TOKEN") or None, repr=False)
+    # Limits against clients that hold connections (server/connections.py): 0 = half the
+    # open-files limit. A request head must be complete within header_timeout_s.
+    max_connections: int = field(default_factory=lambda: int(_env("MAX_CONNECTIONS", "0")))
+    header_timeout_s: float = 10.0
+    # Live-frame and control sockets one user (token or session) may hold at once.
+    max_sockets_per_user: int = field(default_factory=lambda: int(_env("MAX_SOCKETS_PER_USER", "32")))
+    # Reverse proxies whose X-Forwarded-For is trusted; none by default (docs/server.md).
+    trusted_proxies: list[str] = field(default_factory=lambda: _list(_env("TRUSTED_PROXIES", "")))
+    # Host names (besides IP literals and localhost) the server answers to: DNS rebinding guard.
+    allowed_hosts: list[str] = field(default_factory=lambda: _list(_env("ALLOWED_HOSTS", "")))
 
     @property
     def paths(self) -> DataDir:

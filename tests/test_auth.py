@@ -191,8 +191,9 @@ def test_guessing_tokens_is_rate_limited(auth_server: Any) -> None:
         codes = [c.post("/api/auth/login", json={"token": f"guess{i}"}).status_code
                  for i in range(MAX_FAILURES_PER_MIN + 1)]
         assert codes[:MAX_FAILURES_PER_MIN] == [401] * MAX_FAILURES_PER_MIN and codes[-1] == 429
-        # Even the right token waits out the minute: the limiter does not tell guesses apart.
-        assert c.post("/api/auth/login", json={"token": auth_server.token}).status_code == 429
+        # The right token is never locked out by someone's guessing from the same address...
+        assert c.post("/api/auth/login", json={"token": auth_server.token}).status_code == 200
+        assert c.post("/api/auth/login", json={"token": "guess-again"}).status_code == 429
         # Guessing Bearer tokens on the API is limited the same way...
         assert c.get("/api/robots", headers=_bearer("stl_guess_x")).status_code == 429
         # ...but whoever holds a valid token is not locked out by someone else's guessing.

@@ -79,7 +79,7 @@ def test_control_socket_answers_bad_messages_with_errors_and_keeps_working(live_
         assert _until(ws, "pong")["t"] == 5
         ws.send('{"type": "ping", "t": {"deep": [[[[1]]]]}}')  # echoed as given, harmless
         assert _until(ws, "pong")["t"] == {"deep": [[[[1]]]]}
-    assert live_server.services.control.channel("sim1").level == 2
+        assert live_server.services.control.channels["sim1"].level == 2
     _alive(live_server)
 
 

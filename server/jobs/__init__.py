@@ -69,6 +69,7 @@ class JobQueue:
         self._changed = threading.Condition()
         self._running: dict[int, _Running] = {}
         self._thread: threading.Thread | None = None
+        self._grace_s: float | None = None
         self.listeners: list[Callable[[dict[str, Any]], None]] = []  # called with (job_id, progress) dicts
 
     # -- public API -----------------------------------------------------------------------
@@ -80,8 +81,12 @@ class JobQueue:
         self._thread = threading.Thread(target=self._loop, name="steerlab-jobs", daemon=True)
         self._thread.start()
 
-    def stop(self, timeout: float | None = None) -> None:
-        """Terminate running jobs, requeue them, and stop the dispatcher."""
+    def stop(self, timeout: float | None = None, grace_s: float | None = None) -> None:
+        """Terminate running jobs, requeue them, and stop the dispatcher. A job gets
+        ``grace_s`` (default ``kill_after_s``) after SIGTERM to save a checkpoint, then SIGKILL;
+        either way it is requeued and resumes from its last checkpoint."""
+        if grace_s is not None:
+            self._grace_s = grace_s
         self._stopping.set()
         self._wake.set()
         if self._thread is not None:
@@ -239,7 +244,7 @@ class JobQueue:
                 self._terminate(entry)
 
     def _shutdown(self) -> None:
-        deadline = time.monotonic() + self.kill_after_s
+        deadline = time.monotonic() + (self._grace_s if self._grace_s is not None else self.kill_after_s)
         for entry in self._running.values():
             self._terminate(entry)
         while self._running and time.monotonic() < deadline:

@@ -42,11 +42,30 @@ def same_origin(ws: WebSocket) -> bool:
     return urlsplit(origin).netloc.lower() == host.lower()
 
 
+SLOT_KEY = "steerlab.socket_slot"
+TOO_MANY_SOCKETS = 1008  # close code past Settings.max_sockets_per_user, with a reason
+
+
+def socket_owner(ws: WebSocket) -> str:
+    """Who a socket counts against: its token (or the token its session came from), its
+    session's name, or with auth off its client address."""
+    from server.auth import principal_from
+
+    p = principal_from(ws)
+    if p.kid is not None:
+        return f"token:{p.kid}"
+    if p.via == "open":
+        return f"addr:{ws.client.host if ws.client else '?'}"
+    return f"{p.via}:{p.name}"
+
+
 async def admit_robot_socket(ws: WebSocket, robot_id: str) -> Any:
     """Accept a robot's WebSocket and return the services, or close it and return None.
 
-    Closes with 1008 (policy violation) for a bad robot id or another site's page, and 1013
-    (try again later) while the server is still starting.
+    Closes with 1008 (policy violation) for a bad robot id, another site's page, or a user
+    already holding ``max_sockets_per_user`` live/control sockets (the reason says which),
+    and 1013 (try again later) while the server is still starting. An admitted socket holds
+    a slot until :func:`release_robot_socket`.
     """
     from robot_agent.protocol import validate_robot_id
 
@@ -62,8 +81,25 @@ async def admit_robot_socket(ws: WebSocket, robot_id: str) -> Any:
     if services is None:
         await ws.close(code=1013)
         return None
+    owner, cap = socket_owner(ws), services.settings.max_sockets_per_user
     await ws.accept()
+    if services.user_sockets.get(owner, 0) >= cap:
+        await ws.close(code=TOO_MANY_SOCKETS, reason=f"too many sockets: at most {cap} per user")
+        return None
+    services.user_sockets[owner] = services.user_sockets.get(owner, 0) + 1
+    ws.scope[SLOT_KEY] = owner
     return services
+
+
+def release_robot_socket(ws: WebSocket, services: Any) -> None:
+    """Give back the slot :func:`admit_robot_socket` took (call in the handler's ``finally``)."""
+    owner = ws.scope.pop(SLOT_KEY, None)
+    if owner is not None:
+        left = services.user_sockets.get(owner, 1) - 1
+        if left > 0:
+            services.user_sockets[owner] = left
+        else:
+            services.user_sockets.pop(owner, None)
 
 
 def check_robot_id(robot_id: str) -> str:
@@ -74,3 +110,15 @@ def check_robot_id(robot_id: str) -> str:
         return validate_robot_id(robot_id)
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
+
+
+MAX_PATH_PARAM = 256
+
+
+def check_path_params(request: Request) -> None:
+    """Every router's guard (see :func:`server.app.create_app`): a path parameter is at most
+    :data:`MAX_PATH_PARAM` characters and holds no control characters (``%00``), so no id
+    reaches a file system call that would fail with "name too long" or "embedded null byte"."""
+    for name, value in request.path_params.items():
+        if isinstance(value, str) and (len(value) > MAX_PATH_PARAM or any(ord(c) < 32 or ord(c) == 127 for c in value)):
+            raise HTTPException(422, f"{name}: at most {MAX_PATH_PARAM} characters, no control characters")

@@ -8,27 +8,32 @@ to the app.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import Path as PathParam
 from fastapi.responses import RedirectResponse
-from pydantic import BaseModel, Field
+from pydantic import Field
 
-from server.auth import COOKIE, SESSION_TTL_S, AuthStore, Principal, cookie_of, headers_of, login_url, principal_from
+from server.routes.body import Body
+from server.auth import COOKIE, PRINCIPAL_KEY, SESSION_TTL_S, AuthStore, Principal, cookie_of, headers_of, login_url, principal_from
 
 router = APIRouter(prefix="/api/auth", tags=["auth"])
 page_router = APIRouter(tags=["auth"])
 
 
-class LoginRequest(BaseModel):
+class LoginRequest(Body):
     """A token (or the password it stands for) typed into the login page."""
 
     token: str = Field(min_length=1, max_length=256)
 
 
-class TokenRequest(BaseModel):
+class TokenRequest(Body):
+    """A new token: its role, a name to tell it by, and optionally how long it is valid."""
+
     role: Literal["operator", "viewer"] = "viewer"
     name: str = Field(default="viewer", min_length=1, max_length=64, pattern=r"^[\w .@-]+$")
+    expires_in_days: float | None = Field(default=None, gt=0, le=3650, description="None: until revoked")
 
 
 def _store(request: Request) -> AuthStore:
@@ -49,13 +54,17 @@ def _client(request: Request) -> str:
 
 @router.post("/login")
 def login(body: LoginRequest, request: Request, response: Response) -> dict[str, Any]:
-    """Exchange a token for a session cookie (HttpOnly, SameSite=Strict)."""
+    """Exchange a token for a session cookie (HttpOnly, SameSite=Strict).
+
+    A valid token always signs in, however many wrong ones came from the same address: the
+    limit answers wrong tokens with 429 (tokens are too long to guess; it keeps the noise down).
+    """
     store = _store(request)
     client = _client(request)
-    if store.too_many_failures(client):
-        raise HTTPException(429, "too many failed sign-ins; wait a minute")
     principal = store.verify_token(body.token)
     if principal is None:
+        if store.too_many_failures(client):
+            raise HTTPException(429, "too many failed sign-ins; wait a minute")
         store.failed(client)
         raise HTTPException(401, "wrong token")
     _set_cookie(response, request, store.new_session(principal))
@@ -76,9 +85,7 @@ def me(request: Request) -> dict[str, Any]:
     store = getattr(request.app.state, "auth", None)
     if store is None:
         return {"auth": False, "role": "operator", "name": None}
-    from server.auth import principal_of
-
-    p = principal_of(store, headers_of(request.scope))
+    p = request.scope.get(PRINCIPAL_KEY)  # set by the middleware, failures counted there
     return {"auth": True, "role": None if p is None else p.role, "name": None if p is None else p.name}
 
 
@@ -91,16 +98,21 @@ def list_tokens(request: Request) -> list[dict[str, Any]]:
 
 @router.post("/tokens", status_code=201)
 def create_token(body: TokenRequest, request: Request) -> dict[str, Any]:
-    """A new token, shown once, and a one-time sign-in link for the same role."""
+    """A new token, shown once, and a one-time sign-in link for the same role (a session
+    signed in by the link ends when the token is revoked)."""
     store = _store(request)
-    token = store.add_token(body.role, body.name)
-    code = store.issue_link(body.role, body.name)
-    return {"token": token, "kid": token.split("_")[1], "role": body.role,
+    expires = None if body.expires_in_days is None else body.expires_in_days * 86400
+    token = store.add_token(body.role, body.name, expires_in_s=expires)
+    kid = token.split("_")[1]
+    code = store.issue_link(body.role, body.name, kid=kid)
+    entry = next(t for t in store.list_tokens() if t["kid"] == kid)
+    return {"token": token, "kid": kid, "role": body.role, "expires_at": entry["expires_at"],
             "link": login_url(str(request.base_url).rstrip("/"), code)}
 
 
 @router.delete("/tokens/{kid}")
-def revoke_token(kid: str, request: Request) -> dict[str, Any]:
+def revoke_token(kid: Annotated[str, PathParam(max_length=64)], request: Request) -> dict[str, Any]:
+    """Revoke a token: its sessions end and its open WebSockets close (code 4001) at once."""
     if not _store(request).revoke(kid):
         raise HTTPException(404, f"no token {kid!r}")
     return {"revoked": kid}

@@ -14,7 +14,7 @@ from typing import Any
 
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 
-from server.routes import admit_robot_socket, check_robot_id, services_of
+from server.routes import admit_robot_socket, check_robot_id, release_robot_socket, services_of
 
 log = logging.getLogger(__name__)
 
@@ -88,3 +88,4 @@ async def control_socket(ws: WebSocket, robot_id: str, name: str = "operator") -
     finally:
         hub.leave(robot_id, client)
         writer.cancel()
+        release_robot_socket(ws, services)

@@ -13,16 +13,17 @@ import threading
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from server.routes import services_of
+from server.routes.body import Body
 from server.routes.sessions import http_errors, library
 
 router = APIRouter(prefix="/api/datasets", tags=["datasets"])
 _thread_ids = itertools.count(1)
 
 
-class BuildBody(BaseModel):
+class BuildBody(Body):
     sessions: list[str] = Field(min_length=1)
     name: str = Field(default="", max_length=200)
     split: str = Field(default="block", description="block | random")
@@ -130,13 +131,14 @@ def build_job(job_id: str, request: Request) -> dict[str, Any]:
         return _job_view(_threads(request)[job_id])
     from server.catalog import jobs as J
 
-    job = J.get_job(s.catalog, int(job_id)) if job_id.isdigit() else None
+    numeric = job_id.isascii() and job_id.isdigit() and int(job_id) < 2**63  # SQLite INTEGER range
+    job = J.get_job(s.catalog, int(job_id)) if numeric else None
     if job is None:
         raise HTTPException(404, f"no build job {job_id}")
     return _job_view(job)
 
 
-class PreviewBody(BaseModel):
+class PreviewBody(Body):
     sessions: list[str] = Field(min_length=1)
     latency_shift_ms: float = Field(default=0.0, ge=0, le=2000)
 
@@ -175,7 +177,7 @@ def show(dataset_id: str, request: Request) -> dict[str, Any]:
     return row.to_dict()
 
 
-class ExportBody(BaseModel):
+class ExportBody(Body):
     format: str = Field(default="lerobot", description="lerobot | numpy")
 
 

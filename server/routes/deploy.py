@@ -14,24 +14,25 @@ from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from server.routes import check_robot_id, services_of
+from server.routes.body import Body
 
 router = APIRouter(prefix="/api/deploy", tags=["deploy"])
 
 
-class PushRequest(BaseModel):
+class PushRequest(Body):
     run_id: str = Field(min_length=1, max_length=200)
     backend: Literal["onnx", "torchscript"] = "onnx"
     activate: bool = True
 
 
-class ModeRequest(BaseModel):
+class ModeRequest(Body):
     mode: Literal["autopilot", "teleop", "stop"]
 
 
-class ClosedLoopRequest(BaseModel):
+class ClosedLoopRequest(Body):
     run_ids: list[str] = Field(min_length=1, max_length=8)
     episodes: int = Field(5, ge=1, le=100)
     seconds: float = Field(60.0, gt=0, le=3600)
@@ -139,10 +140,10 @@ def set_mode(robot_id: str, body: ModeRequest, request: Request) -> dict[str, An
     s, _, _ = _parts(request)
     robot_id = check_robot_id(robot_id)
     hub = s.control
-    ch = hub.channel(robot_id)
     if body.mode == "stop":
         return hub.estop(robot_id, "operator")
-    if ch.holder is None:
+    ch = hub.channels.get(robot_id)
+    if ch is None or ch.holder is None:
         raise HTTPException(409, "no operator holds this robot: open its Drive page first (autopilot needs the heartbeat)")
     hub.handle(robot_id, ch.holder, {"type": "intent", "intent": body.mode})
     snap = hub.status(robot_id)

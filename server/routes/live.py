@@ -12,7 +12,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
 from server.live import IN_FLIGHT, stream_latest
-from server.routes import admit_robot_socket, check_robot_id, services_of
+from server.routes import admit_robot_socket, check_robot_id, release_robot_socket, services_of
 
 router = APIRouter(prefix="/api/live", tags=["live"])
 ws_router = APIRouter(tags=["live"])
@@ -62,3 +62,4 @@ async def live_socket(ws: WebSocket, robot_id: str, depth: int = 1, flow: int = 
         sender.cancel()
         await asyncio.gather(sender, return_exceptions=True)
         services.live_viewers[robot_id] = max(0, services.live_viewers.get(robot_id, 1) - 1)
+        release_robot_socket(ws, services)

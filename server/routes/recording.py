@@ -7,14 +7,15 @@ import platform
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from server.routes import check_robot_id, services_of
+from server.routes.body import Body
 
 router = APIRouter(prefix="/api/recording", tags=["recording"])
 
 
-class StartRequest(BaseModel):
+class StartRequest(Body):
     """Who records, and notes to keep in the session's metadata."""
 
     operator: str = Field(default="operator", max_length=64)

@@ -14,8 +14,10 @@ from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, HTMLResponse
-from pydantic import BaseModel, Field
+from pydantic import Field
 
+from server.routes.body import Body
+from server.auth import principal_from
 from server.catalog import jobs as J
 from server.catalog import runs as R
 from server.learn import service
@@ -29,8 +31,8 @@ FILES = {"report.html", "metrics.json", "metrics.csv", "config.json", "train_sum
          "export/model.onnx", "export/model.ts", "export/model_card.json", "export/model_card.md"}
 
 
-class NewRun(BaseModel):
-    dataset_id: str = Field(min_length=1)
+class NewRun(Body):
+    dataset_id: str = Field(min_length=1, max_length=128)
     model: Literal["netconemb", "netgated"] = "netconemb"
     preset: Literal["paper", "tiny"] = "paper"
     epochs: int = Field(200, ge=1, le=100_000)
@@ -41,6 +43,11 @@ class NewRun(BaseModel):
     amp: Literal["auto", "bf16", "fp16", "off"] = "auto"
     after: list[Literal["eval", "report", "export"]] = ["eval", "report"]
     timing_runs: int = Field(50, ge=1, le=10_000)  # timed inference passes during eval
+
+
+def _operator(request: Request, why: str) -> None:
+    if not principal_from(request).can("operator"):
+        raise HTTPException(403, f"viewer role: {why}, which needs an operator")
 
 
 def _submit(request: Request, kind: str, args: dict[str, Any], run_id: str) -> dict[str, Any]:
@@ -94,13 +101,15 @@ def _compare(request: Request, ids: str) -> dict[str, Any]:
 
 
 @router.get("/compare")
-def compare(request: Request, ids: str = Query(..., description="comma-separated run ids")) -> dict[str, Any]:
-    """Tables 2 and 3 of several runs side by side."""
+def compare(request: Request, ids: str = Query(..., max_length=4096, description="comma-separated run ids")) -> dict[str, Any]:
+    """Tables 2 and 3 of several runs side by side (writes the comparison: operators only)."""
+    _operator(request, "comparing runs writes a report")
     return _compare(request, ids)
 
 
 @router.get("/compare.html", response_class=HTMLResponse)
-def compare_html(request: Request, ids: str = Query(...)) -> HTMLResponse:
+def compare_html(request: Request, ids: str = Query(..., max_length=4096)) -> HTMLResponse:
+    _operator(request, "comparing runs writes a report")
     res = _compare(request, ids)
     return HTMLResponse(Path(res["html"]).read_text(encoding="utf-8"))
 
@@ -153,11 +162,14 @@ def act(request: Request, run_id: str, action: Literal["resume", "eval", "report
 
 @router.get("/{run_id}/report.html", response_class=HTMLResponse)
 def report_html(request: Request, run_id: str, refresh: bool = False) -> HTMLResponse:
-    """The self-contained report (written now if missing or asked to refresh)."""
+    """The self-contained report (written now if missing, once; ``refresh`` rewrites it and is
+    an operator's: a viewer's GET must not make the server write at will)."""
     from server.learn.report import write_report
 
     _, folder = _run_or_404(request, run_id)
     path = folder / "report.html"
+    if refresh:
+        _operator(request, "refreshing a report rewrites it")
     if refresh or not path.exists():
         write_report(folder)
     return HTMLResponse(path.read_text(encoding="utf-8"), headers={"Content-Disposition": f'inline; filename="{run_id}-report.html"'})
@@ -177,20 +189,45 @@ def run_file(request: Request, run_id: str, name: str) -> FileResponse:
 
 @ws_router.websocket("/ws/runs/{run_id}/progress")
 async def progress_ws(websocket: WebSocket, run_id: str) -> None:
-    """Send every progress event (from ``?offset=``), then new ones as training appends them."""
-    s = services_of(websocket)
+    """Send every progress event (from ``?offset=``), then new ones as training appends them.
+
+    The handler ends when the client goes (or the server shuts down): a reader task waits on
+    the socket while the loop polls the file, so a page left open and closed costs nothing.
+    A bad ``offset`` (not a non-negative integer below 2**63) closes with 1008.
+    """
+    s = getattr(websocket.app.state, "services", None)
+    if s is None:
+        await websocket.close(code=1013)
+        return
+    raw = websocket.query_params.get("offset", "0") or "0"
     try:
         folder = service.run_dir(s.paths, run_id)
+        offset = int(raw) if raw.isascii() and raw.isdigit() and len(raw) < 19 else -1
+        if offset < 0:
+            raise ValueError(f"bad offset {raw[:32]!r}")
     except ValueError:
         await websocket.close(code=1008)
         return
     await websocket.accept()
-    offset = int(websocket.query_params.get("offset", "0") or 0)
+    gone = asyncio.ensure_future(_until_disconnect(websocket))
     try:
-        while True:
+        while not gone.done():
             events, offset = await asyncio.to_thread(service.read_progress, folder, offset)
             if events:
                 await websocket.send_json({"events": events, "offset": offset})
-            await asyncio.sleep(0.5)
-    except WebSocketDisconnect:
-        return
+            await asyncio.wait({gone}, timeout=PROGRESS_POLL_S)
+    except (WebSocketDisconnect, RuntimeError, OSError):
+        pass  # the client went while we were sending
+    finally:
+        gone.cancel()
+
+
+PROGRESS_POLL_S = 0.5
+
+
+async def _until_disconnect(ws: WebSocket) -> None:
+    """Read (and ignore) what the client sends until it disconnects."""
+    while True:
+        msg = await ws.receive()
+        if msg.get("type") == "websocket.disconnect":
+            return

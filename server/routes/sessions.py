@@ -15,9 +15,10 @@ from typing import Any, TypeVar
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from server.routes import services_of
+from server.routes.body import Body
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
 T = TypeVar("T")
@@ -147,7 +148,7 @@ def thumbnail(sid: str, request: Request) -> Response:
     return http_errors(go)
 
 
-class EditBody(BaseModel):
+class EditBody(Body):
     """A new edit: frames ``[start, end)`` by index in the recording."""
 
     kind: str = Field(description="trim | exclude | relabel")
@@ -207,7 +208,7 @@ def labels(sid: str, request: Request, shift_ms: float = 0.0) -> dict[str, Any]:
     return http_errors(lambda: lib.label_shift(lib.session(sid), shift_ms))
 
 
-class ExportBody(BaseModel):
+class ExportBody(Body):
     overwrite: bool = True
 
 
@@ -255,7 +256,7 @@ def restore(sid: str, request: Request) -> dict[str, Any]:
     return http_errors(lambda: lib.restore(sid).to_dict())
 
 
-class ImportBody(BaseModel):
+class ImportBody(Body):
     """Import an MCAP from the data directory's ``imports/`` folder: ours, or a ROS 2 bag with a
     topic mapping. ``path`` is relative to that folder (an absolute path inside it also works)."""
 
