@@ -166,10 +166,10 @@ def report_html(request: Request, run_id: str, refresh: bool = False) -> HTMLRes
     an operator's: a viewer's GET must not make the server write at will)."""
     from server.learn.report import write_report
 
-    _, folder = _run_or_404(request, run_id)
-    path = folder / "report.html"
     if refresh:
         _operator(request, "refreshing a report rewrites it")
+    _, folder = _run_or_404(request, run_id)
+    path = folder / "report.html"
     if refresh or not path.exists():
         write_report(folder)
     return HTMLResponse(path.read_text(encoding="utf-8"), headers={"Content-Disposition": f'inline; filename="{run_id}-report.html"'})
@@ -205,8 +205,9 @@ async def progress_ws(websocket: WebSocket, run_id: str) -> None:
         offset = int(raw) if raw.isascii() and raw.isdigit() and len(raw) < 19 else -1
         if offset < 0:
             raise ValueError(f"bad offset {raw[:32]!r}")
-    except ValueError:
-        await websocket.close(code=1008)
+    except ValueError as exc:
+        await websocket.accept()  # then close: the client sees the code and the reason
+        await websocket.close(code=1008, reason=str(exc)[:120])
         return
     await websocket.accept()
     gone = asyncio.ensure_future(_until_disconnect(websocket))

@@ -276,11 +276,15 @@ def import_source(imports: Path, name: str) -> Path:
     root = imports.resolve()
     if "\x00" in name:
         raise HTTPException(400, "the path contains a NUL byte")
-    path = (root / name).resolve()
+    try:
+        path = (root / name).resolve()
+        is_file = path.is_file()
+    except OSError as exc:  # a name or component too long for the file system, a loop of links
+        raise HTTPException(422, f"bad path: {exc.strerror or exc}") from None
     if path != root and root not in path.parents:
         raise HTTPException(403, f"imports are read only from {root}; copy the file there and give its name")
-    if not path.is_file():
-        raise HTTPException(404, f"no file {name!r} in {root}")
+    if not is_file:
+        raise HTTPException(404, f"no file {name[:200]!r} in {root}")
     return path
 
 
