@@ -9,8 +9,9 @@ under uvicorn with login on (as an operator, so requests reach the routes). Dete
 
 from __future__ import annotations
 
+import json
 import time
-from typing import Any
+from typing import Any, Iterator
 
 import pytest
 
@@ -81,3 +82,90 @@ def test_no_request_makes_a_server_error(server_settings: Any) -> None:
     assert sum(n for c, n in codes.items() if c < 300) > len(ops) // 2, codes  # not all refused
     assert health, "the server's Zenoh session went away during the fuzzing"
     assert elapsed < 90, f"fuzzing took {elapsed:.0f} s"
+
+
+# -- edge values: what schema-driven generation does not produce --------------------------------
+# JSON generators never produce NaN or Infinity (Python's parser accepts them), rarely a
+# superscript digit, an integer past SQLite's range, a NUL or a 5,000-character id. Each of
+# these once got a 500; every path parameter and every body field of every operation gets them.
+
+EDGE_PATH_VALUES = ["%C2%B2", "9223372036854775808", "-1", "%00", "a" * 5000, "..", "%2e%2e%2f", "x%20y"]
+EDGE_BODY_VALUES = ["NaN", "Infinity", "-Infinity", "1e999", json.dumps("s" * 10_000), "9223372036854775808"]
+
+
+def _resolve(schema: dict[str, Any], spec: dict[str, Any]) -> dict[str, Any]:
+    while "$ref" in schema:
+        schema = spec["components"]["schemas"][schema["$ref"].rsplit("/", 1)[1]]
+    for key in ("anyOf", "allOf", "oneOf"):
+        if key in schema:
+            options = [o for o in schema[key] if o.get("type") != "null"]
+            return _resolve(options[0], spec) if options else {}
+    return schema
+
+
+def _plain_value(schema: dict[str, Any], spec: dict[str, Any]) -> Any:
+    """A simple value of ``schema``'s type (the enum's first, a list's one item)."""
+    s = _resolve(schema, spec)
+    if "enum" in s:
+        return s["enum"][0]
+    return {"string": "x1", "integer": 1, "number": 1.0, "boolean": True, "object": {},
+            "array": [_plain_value(s.get("items", {}), spec)] if s.get("minItems") else []}.get(s.get("type"), "x1")
+
+
+def _body_schema(op: dict[str, Any], spec: dict[str, Any]) -> dict[str, Any] | None:
+    content = (op.get("requestBody") or {}).get("content", {}).get("application/json")
+    if content is None:
+        return None
+    s = _resolve(content["schema"], spec)
+    return s if s.get("type") == "object" and s.get("properties") else None
+
+
+def _edge_requests(spec: dict[str, Any]) -> Iterator[tuple[str, str, str | None, str]]:
+    """(method, path, JSON body text, what) of every edge case of every operation."""
+    for template, item in spec["paths"].items():
+        for method, op in item.items():
+            params = [p["name"] for p in op.get("parameters", []) if p["in"] == "path"]
+            plain = {n: "x1" for n in params}
+            body_schema = _body_schema(op, spec)
+            body = None if body_schema is None else {
+                k: _plain_value(v, spec) for k, v in body_schema["properties"].items()}
+            text = None if body is None else json.dumps(body)
+            for name in params:
+                for value in EDGE_PATH_VALUES:
+                    path = template.format(**{**plain, name: value})
+                    yield method.upper(), path, text, f"path {name}={value[:20]}"
+            if body is None:
+                continue
+            path = template.format(**plain)
+            for field in body:
+                for value in EDGE_BODY_VALUES:
+                    edited = json.dumps({**body, field: "@EDGE@"}).replace('"@EDGE@"', value)
+                    yield method.upper(), path, edited, f"body {field}={value[:20]}"
+            yield method.upper(), path, json.dumps({**body, "zz_unknown_field": True}), "unknown field"
+
+
+def test_edge_values_in_every_parameter_and_field_get_a_4xx(server_settings: Any) -> None:
+    import httpx
+
+    from server.cli_serve import BackgroundServer
+
+    with BackgroundServer(server_settings) as srv:  # auth off: every request reaches its route
+        spec = srv.app.openapi()
+        cases = list(_edge_requests(spec))
+        assert len(cases) > 300
+        failures: list[str] = []
+        with httpx.Client(base_url=srv.url, timeout=15, headers={"Content-Type": "application/json"}) as c:
+            for method, path, body, what in cases:
+                try:
+                    r = c.request(method, path, content=body)
+                except httpx.TransportError as exc:  # dropped without an answer: as bad as a 500
+                    failures.append(f"{method} {path[:80]} ({what}) -> no answer: {exc!r}")
+                    continue
+                if r.status_code >= 500 and r.status_code not in ALLOWED_5XX:
+                    failures.append(f"{method} {path[:80]} ({what}) -> {r.status_code} {r.text[:120]}")
+                elif what == "unknown field" and r.status_code != 422 and "zz_unknown_field" not in r.text:
+                    if r.status_code < 400:
+                        failures.append(f"{method} {path[:80]}: an unknown field was accepted ({r.status_code})")
+        alive = httpx.get(f"{srv.url}/api/health", timeout=10).status_code == 200
+    assert not failures, "\n".join(failures[:40])
+    assert alive
