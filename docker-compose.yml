@@ -23,7 +23,7 @@ services:
     ports:
       - "7447:7447"           # TLS only (see docker/zenoh/router.json5): robots connect here
     volumes:
-      - ./docker/zenoh/router.json5:/etc/zenoh/router.json5:ro
+      - ./docker/secrets/router.json5:/etc/zenoh/router.json5:ro
       - ./docker/secrets/tls:/etc/zenoh/tls:ro
       - ./docker/secrets/credentials.txt:/etc/zenoh/credentials.txt:ro
     healthcheck:
@@ -63,7 +63,7 @@ services:
     command: ["steerlab", "agent", "--robot-id", "sim1", "--sim", "--world", "office",
               "--zenoh-config", "/etc/zenoh/agent.json5"]
     volumes:
-      - ./docker/secrets/agent.json5:/etc/zenoh/agent.json5:ro
+      - ./docker/secrets/agent-sim1.json5:/etc/zenoh/agent.json5:ro
       - ./docker/secrets/tls/ca.pem:/etc/zenoh/tls/ca.pem:ro
     depends_on:
       zenohd:
@@ -92,7 +92,7 @@ services:
       - "${ARDUINO_DEVICE:-/dev/ttyACM0}:/dev/arduino"
     volumes:
       - /dev/bus/usb:/dev/bus/usb     # the camera, also after a replug (new device number)
-      - ./docker/secrets/agent.json5:/etc/zenoh/agent.json5:ro
+      - ./docker/secrets/agent-${ROBOT_ID:-robot1}.json5:/etc/zenoh/agent.json5:ro
       - ./docker/secrets/tls/ca.pem:/etc/zenoh/tls/ca.pem:ro
     device_cgroup_rules:
       - "c 189:* rmw"                 # USB character devices, present now or plugged later

@@ -2,10 +2,14 @@
 # Generate the fleet's TLS material and credentials into docker/secrets/ (git-ignored):
 #   secrets/tls/ca.pem, ca-key.pem     a private CA (keep ca-key.pem offline once done)
 #   secrets/tls/router.pem, router-key.pem   the router's certificate for the names below
-#   secrets/credentials.txt            user:password lines for zenohd (random passwords)
-#   secrets/server.json5, agent.json5  docker/zenoh/{server,agent}.json5 with those passwords
-# Usage: docker/make-certs.sh [extra DNS name or IP of the router host ...]
-# STEERLAB_SECRETS_DIR overrides the output folder.
+#   secrets/credentials.txt            user:password lines for zenohd (random passwords):
+#                                      steerlab-server, and robot-<id> for each robot
+#   secrets/router.json5               docker/zenoh/router.json5 with per-robot ACL rules
+#   secrets/server.json5               docker/zenoh/server.json5 with its password
+#   secrets/agent-<id>.json5           docker/zenoh/agent.json5 for robot <id> (its own user)
+# Usage: STEERLAB_ROBOTS="sim1 bot2" docker/make-certs.sh [extra DNS name or IP of the router host ...]
+# STEERLAB_ROBOTS (default "sim1") lists the fleet; rerun with more ids to add robots
+# (existing passwords are kept). STEERLAB_SECRETS_DIR overrides the output folder.
 set -eu
 here=$(cd "$(dirname "$0")" && pwd)
 out="${STEERLAB_SECRETS_DIR:-$here/secrets}"
@@ -37,13 +41,8 @@ chmod 644 ca.pem router.pem
 chmod 644 router-key.pem
 
 cd "$out"
-if [ ! -f credentials.txt ]; then
-  server_pw=$(openssl rand -hex 16)
-  agent_pw=$(openssl rand -hex 16)
-  printf 'steerlab-server:%s\nsteerlab-agent:%s\n' "$server_pw" "$agent_pw" > credentials.txt
-  sed "s/CHANGE-ME-server/$server_pw/" "$here/zenoh/server.json5" > server.json5
-  sed "s/CHANGE-ME-agent/$agent_pw/" "$here/zenoh/agent.json5" > agent.json5
-fi
+# Per-robot users and ACL (docker/fleet_acl.py needs only the Python standard library).
+python3 "$here/fleet_acl.py" "$out" ${STEERLAB_ROBOTS:-sim1}
 # The containers run as an unprivileged user that must read these; the CA key stays private.
-chmod 644 credentials.txt server.json5 agent.json5
+chmod 644 credentials.txt router.json5 server.json5 agent-*.json5
 echo "wrote $out (router names: $san)"

@@ -11,6 +11,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import json
+import sys
 import threading
 from pathlib import Path
 
@@ -65,6 +66,15 @@ def make_test_pki(out: Path) -> dict[str, Path]:
     return paths
 
 
+def _fleet_acl():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fleet_acl", CONF.parent / "fleet_acl.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def _set(conf: "zenoh.Config", key: str, value: object) -> None:
     conf.insert_json5(key, json.dumps(value))
 
@@ -73,12 +83,19 @@ class Net:
     """The committed configs, re-pointed at a loopback port and the test certificates."""
 
     def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
         self.pki = make_test_pki(tmp)
         self.endpoint = free_tcp_endpoint().replace("tcp/", "tls/")
         self.sessions: list = []
 
+    def router_file(self) -> Path:
+        """The committed router template with the ACL of robots r1 and r2, as the fleet script writes it."""
+        path = self.tmp / "router.json5"
+        path.write_text(_fleet_acl().render_router((CONF / "router.json5").read_text(), ["r1", "r2"]))
+        return path
+
     def router(self) -> "zenoh.Session":
-        conf = zenoh.Config.from_file(str(CONF / "router.json5"))
+        conf = zenoh.Config.from_file(str(self.router_file()))
         _set(conf, "listen/endpoints", [self.endpoint])
         _set(conf, "transport/link/tls/root_ca_certificate", str(self.pki["ca"]))
         _set(conf, "transport/link/tls/listen_certificate", str(self.pki["cert"]))
@@ -87,8 +104,13 @@ class Net:
         _set(conf, "transport/shared_memory/enabled", False)
         return self._open(conf)
 
-    def client(self, role: str, user: str | None = "same", password: str | None = "same") -> "zenoh.Session":
+    def client(self, role: str, user: str | None = "same", password: str | None = "same",
+               robot: str = "r1") -> "zenoh.Session":
+        """A session with the committed ``role`` config (an agent: robot ``robot``'s user)."""
         conf = zenoh.Config.from_file(str(CONF / f"{role}.json5"))
+        if role == "agent":
+            _set(conf, "transport/auth/usrpwd/user", f"robot-{robot}")
+            _set(conf, "transport/auth/usrpwd/password", f"CHANGE-ME-{robot}")
         _set(conf, "connect/endpoints", [self.endpoint])
         _set(conf, "transport/link/tls/root_ca_certificate", str(self.pki["ca"]))
         _set(conf, "transport/shared_memory/enabled", False)
@@ -164,6 +186,42 @@ def test_only_the_server_commands_and_only_agents_send_frames(net: Net) -> None:
     assert b"forged-frame" not in server_frames.items
 
 
+def test_a_robot_can_neither_speak_for_another_nor_hear_its_commands(net: Net) -> None:
+    """Robot r2 (valid credentials of its own) tries to publish as r1 and to listen to r1's commands."""
+    server, r1, r2 = net.client("server"), net.client("agent", robot="r1"), net.client("agent", robot="r2")
+    server_frames, server_state = Inbox(server, FRAMES), Inbox(server, "steerlab/r1/state")
+    r2_frames_seen = Inbox(server, "steerlab/r2/frames")
+    r1_cmds, r2_spying = Inbox(r1, CMD), Inbox(r2, CMD)  # r2 subscribes to r1's commands
+    r2_own_cmds = Inbox(r2, "steerlab/r2/cmd")
+    _deliver(r1, FRAMES, server_frames, b"r1-frame")
+    _deliver(server, CMD, r1_cmds, b"cmd-for-r1")
+    _deliver(server, "steerlab/r2/cmd", r2_own_cmds, b"cmd-for-r2")  # r2 hears its own
+
+    # r2 publishes frames and state as r1, then a marker on its own key along the same link.
+    r2.put(FRAMES, b"forged-by-r2")
+    r2.put("steerlab/r1/state", b"forged-state-by-r2")
+    _deliver(r2, "steerlab/r2/frames", r2_frames_seen, b"r2-marker")
+    _deliver(r1, FRAMES, server_frames, b"r1-marker")
+    _deliver(r1, "steerlab/r1/state", server_state, b"r1-state-marker")
+    assert b"forged-by-r2" not in server_frames.items
+    assert b"forged-state-by-r2" not in server_state.items
+    # Commands for r1 reach r1 (marker) and never r2, though r2 asked for them.
+    _deliver(server, CMD, r1_cmds, b"cmd-marker")
+    _deliver(server, "steerlab/r2/cmd", r2_own_cmds, b"cmd-for-r2-again")  # after r1's, to r2's link
+    assert r2_spying.items == []
+    # r2 cannot announce presence as r1 either.
+    seen: list[str] = []
+    sub = server.liveliness().declare_subscriber("steerlab/r1/alive", lambda s: seen.append(str(s.key_expr)), history=True)
+    token = r2.liveliness().declare_token("steerlab/r1/alive")
+    own = r2.liveliness().declare_token("steerlab/r2/alive")
+    got_own = threading.Event()
+    sub2 = server.liveliness().declare_subscriber("steerlab/r2/alive", lambda s: got_own.set(), history=True)
+    assert got_own.wait(3.0)
+    assert seen == []
+    for t in (token, own, sub, sub2):
+        t.undeclare()
+
+
 @pytest.mark.parametrize("user,password", [(None, None), ("steerlab-server", "guess"), ("mallory", "CHANGE-ME-server")])
 def test_clients_without_valid_credentials_are_refused(net: Net, user, password) -> None:
     server, agent = net.client("server"), net.client("agent")
@@ -208,6 +266,8 @@ def test_presence_reaches_server_and_agent_health_check(net: Net) -> None:
         conf = zenoh.Config.from_file(str(CONF / "agent.json5"))
         _set(conf, "connect/endpoints", [net.endpoint])
         _set(conf, "transport/link/tls/root_ca_certificate", str(net.pki["ca"]))
+        _set(conf, "transport/auth/usrpwd/user", "robot-r1")
+        _set(conf, "transport/auth/usrpwd/password", "CHANGE-ME-r1")
         return conf
 
     assert hc.agent_alive("r1", agent_conf(), 2.0)
@@ -222,12 +282,13 @@ def test_make_certs_script_output_works_with_the_committed_configs(tmp_path: Pat
 
     out = tmp_path / "secrets"
     subprocess.run(["sh", str(CONF.parent / "make-certs.sh")], check=True, capture_output=True,
-                   env={"PATH": "/usr/bin:/bin:/usr/local/bin", "STEERLAB_SECRETS_DIR": str(out)})
+                   env={"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin:/usr/local/bin",
+                        "STEERLAB_SECRETS_DIR": str(out), "STEERLAB_ROBOTS": "r1 r2"})
     assert "CHANGE-ME" not in (out / "server.json5").read_text()
     net = Net(tmp_path)
     net.pki = {"ca": out / "tls/ca.pem", "cert": out / "tls/router.pem", "key": out / "tls/router-key.pem"}
     try:
-        router = zenoh.Config.from_file(str(CONF / "router.json5"))
+        router = zenoh.Config.from_file(str(out / "router.json5"))
         for key, value in (("listen/endpoints", [net.endpoint]), ("transport/link/tls/root_ca_certificate", str(net.pki["ca"])),
                            ("transport/link/tls/listen_certificate", str(net.pki["cert"])),
                            ("transport/link/tls/listen_private_key", str(net.pki["key"])),
@@ -235,8 +296,8 @@ def test_make_certs_script_output_works_with_the_committed_configs(tmp_path: Pat
             _set(router, key, value)
         net._open(router)
         clients = []
-        for role in ("server", "agent"):
-            conf = zenoh.Config.from_file(str(out / f"{role}.json5"))
+        for name in ("server", "agent-r1"):
+            conf = zenoh.Config.from_file(str(out / f"{name}.json5"))
             _set(conf, "connect/endpoints", [net.endpoint])
             _set(conf, "transport/link/tls/root_ca_certificate", str(net.pki["ca"]))
             clients.append(net._open(conf))
