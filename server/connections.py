@@ -31,9 +31,9 @@ from uvicorn.protocols.http.h11_impl import H11Protocol
 log = logging.getLogger(__name__)
 
 HEADER_TIMEOUT_S = 10.0
+_BUSY_BODY = b'{"detail":"too many open connections; retry"}'
 BUSY = (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\nretry-after: 5\r\n"
-        b"connection: close\r\ncontent-length: 47\r\n\r\n"
-        b'{"detail":"too many open connections; retry"}\n')
+        b"connection: close\r\ncontent-length: " + str(len(_BUSY_BODY)).encode() + b"\r\n\r\n" + _BUSY_BODY)
 
 
 def default_max_connections() -> int:

@@ -1,0 +1,230 @@
+"""Attacks beside an operator driving and a recording: control p99, /api/health, frames lost, server CPU/RSS.
+
+The rig of ``bench_load.py`` (``steerlab serve`` with login on, the sim agent, the operator's
+control socket, a recording per phase), with one attack from docs/reliability.md running in
+threads of this process during each phase. Every attack is bounded in count and in time (it
+stops when the phase ends). A phase without an attack comes first, as the same-run baseline.
+
+    python bench/bench_attacks.py [--intents 100] [--only half_open,me_guess]
+
+Prints one JSON object: per phase the control latency (intent -> agent applies it, ms), the
+latency of ``GET /api/health`` polled every 100 ms, the recording's frames and losses, and the
+server's CPU (% of one core) and peak RSS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+from urllib.parse import urlsplit
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from bench_control import summary  # noqa: E402
+from bench_load import Load  # noqa: E402
+
+Attack = Callable[["AttackRig", threading.Event], int]
+
+
+class AttackRig(Load):
+    """bench_load's rig, plus attacks, a health poller and the server's CPU/RSS."""
+
+    def _proc(self) -> tuple[float, int]:
+        """(CPU seconds, RSS bytes) of the server process."""
+        stat = Path(f"/proc/{self.server.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        cpu = (int(stat[11]) + int(stat[12])) / os.sysconf("SC_CLK_TCK")
+        rss = next(int(line.split()[1]) * 1024 for line in Path(f"/proc/{self.server.pid}/status").read_text().splitlines()
+                   if line.startswith("VmRSS:"))
+        return cpu, rss
+
+    def run_phase(self, name: str, attack: Attack | None, intents: int) -> dict[str, Any]:
+        import httpx
+
+        stop = threading.Event()
+        health: list[float] = []
+        peak = [self._proc()[1]]
+        made = [0]
+
+        def poll() -> None:
+            with httpx.Client(base_url=self.url, timeout=30) as c:
+                while not stop.is_set():
+                    t = time.perf_counter()
+                    try:
+                        c.get("/api/health")
+                        health.append((time.perf_counter() - t) * 1000)
+                    except httpx.HTTPError:
+                        health.append(float("inf"))
+                    peak[0] = max(peak[0], self._proc()[1])
+                    stop.wait(0.1)
+
+        def attacker() -> None:
+            # The operator is driving already (its control socket open) when the attack starts.
+            with self.cv:
+                self.cv.wait_for(lambda: len(self.applied) > applied0, 30)
+            try:
+                made[0] = attack(self, stop) if attack else 0
+            except Exception as exc:  # noqa: BLE001 - reported, the phase goes on
+                made[0] = -1
+                print(f"attack {name} failed: {exc!r}", file=sys.stderr)
+
+        threads = [threading.Thread(target=poll, daemon=True), threading.Thread(target=attacker, daemon=True)]
+        applied0 = len(self.applied)
+        cpu0, t0 = self._proc()[0], time.monotonic()
+        for t in threads:
+            t.start()
+        try:
+            out = self.phase(0, intents)
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(30)
+        cpu1, elapsed = self._proc()[0], time.monotonic() - t0
+        finite = [h for h in health if h != float("inf")]
+        return {"attack": name, "attack_requests": made[0], "control_ms": out["control_ms"],
+                "health_ms": {**summary(finite, len(health)), "failed": len(health) - len(finite)},
+                "recording": out["recording"], "server_cpu_pct": round(100 * (cpu1 - cpu0) / elapsed, 1),
+                "server_rss_mb": round(peak[0] / 2**20, 1), "seconds": round(elapsed, 1)}
+
+
+# -- the attacks (each bounded in count, and stops with the phase) --------------------------
+
+def _addr(rig: AttackRig) -> tuple[str, int]:
+    u = urlsplit(rig.url)
+    return u.hostname or "127.0.0.1", u.port or 80
+
+
+def half_open(rig: AttackRig, stop: threading.Event, n: int = 1100) -> int:
+    """Half-sent request heads, held open (finding 1)."""
+    held = []
+    for _ in range(n):
+        if stop.is_set():
+            break
+        try:
+            s = socket.create_connection(_addr(rig), timeout=2)
+            s.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n")
+            held.append(s)
+        except OSError:
+            pass
+    stop.wait()
+    for s in held:
+        s.close()
+    return len(held)
+
+
+def _hammer(rig: AttackRig, stop: threading.Event, n: int, request: Callable[[Any, int], Any]) -> int:
+    import httpx
+
+    done = 0
+    with httpx.Client(base_url=rig.url, timeout=10) as c:
+        for i in range(n):
+            if stop.is_set():
+                break
+            try:
+                request(c, i)
+            except httpx.HTTPError:
+                pass
+            done += 1
+    return done
+
+
+def me_guess(rig: AttackRig, stop: threading.Event) -> int:
+    """Token guessing on the public /api/auth/me, with a real key id (findings 2, 3)."""
+    kid = rig.token.split("_")[1]
+    return _hammer(rig, stop, 3000, lambda c, i: c.get("/api/auth/me", headers={"Authorization": f"Bearer stl_{kid}_{i}"}))
+
+
+def wrong_tokens(rig: AttackRig, stop: threading.Event) -> int:
+    """Wrong bearer tokens on the API with spoofed X-Forwarded-For (findings 3, 14)."""
+    return _hammer(rig, stop, 3000, lambda c, i: c.get("/api/robots", headers={
+        "Authorization": f"Bearer stl_x_{i}", "X-Forwarded-For": f"10.0.{i // 256 % 256}.{i % 256}"}))
+
+
+def hub_ids(rig: AttackRig, stop: threading.Event) -> int:
+    """Control status and e-stops on made-up robot ids (finding 7)."""
+    h = {"Authorization": f"Bearer {rig.token}"}
+    return _hammer(rig, stop, 2000, lambda c, i: c.post(f"/api/control/ghost{i}/estop", headers=h))
+
+
+def bad_input(rig: AttackRig, stop: threading.Event) -> int:
+    """The inputs that once got a 500 (findings 11, 12, 15), round and round."""
+    h = {"Authorization": f"Bearer {rig.token}", "Content-Type": "application/json"}
+    cases = [("GET", "/api/datasets/jobs/%C2%B2", None), ("GET", "/api/deploy/closedloop/%00", None),
+             ("GET", "/api/deploy/closedloop/" + "a" * 5000, None),
+             ("POST", "/api/datasets/preview", '{"latency_shift_ms": NaN}'),
+             ("POST", "/api/runs", '{"dataset_id": "x", "lr": Infinity}'),
+             ("POST", "/api/runs", '{"dataset_id": "x", "export": true}')]
+    return _hammer(rig, stop, 2000, lambda c, i: c.request(cases[i % len(cases)][0], cases[i % len(cases)][1],
+                                                           content=cases[i % len(cases)][2], headers=h))
+
+
+def rebinding(rig: AttackRig, stop: threading.Event) -> int:
+    """Requests whose Host and Origin name another domain (finding 9)."""
+    port = _addr(rig)[1]
+    return _hammer(rig, stop, 2000, lambda c, i: c.post("/api/control/sim1/estop", headers={
+        "Host": f"evil.example:{port}", "Origin": f"http://evil.example:{port}"}))
+
+
+def _sockets(rig: AttackRig, stop: threading.Event, path: str, n: int, leave: bool) -> int:
+    from websockets.sync.client import connect
+
+    opened = []
+    h = {"Authorization": f"Bearer {rig.token}"}
+    for _ in range(n):
+        if stop.is_set():
+            break
+        try:
+            ws = connect(rig.url.replace("http://", "ws://") + path, additional_headers=h, open_timeout=5)
+        except Exception:  # noqa: BLE001 - refused (the cap): counted as an attempt
+            continue
+        if leave:
+            ws.close()
+        else:
+            opened.append(ws)
+    stop.wait()
+    for ws in opened:
+        ws.close()
+    return n
+
+
+def progress_pages(rig: AttackRig, stop: threading.Event) -> int:
+    """Run pages opened and left (finding 5)."""
+    return _sockets(rig, stop, "/ws/runs/x/progress", 500, leave=True)
+
+
+def live_sockets(rig: AttackRig, stop: threading.Event) -> int:
+    """One user's unread live sockets (finding 8)."""
+    return _sockets(rig, stop, "/ws/live/sim1?flow=0", 200, leave=False)
+
+
+ATTACKS: dict[str, Attack] = {"half_open": half_open, "me_guess": me_guess, "wrong_tokens": wrong_tokens,
+                              "hub_ids": hub_ids, "bad_input": bad_input, "rebinding": rebinding,
+                              "progress_pages": progress_pages, "live_sockets": live_sockets}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--intents", type=int, default=100, help="operator intents per phase (20 per second)")
+    ap.add_argument("--only", default="", help="comma-separated attacks (default: all)")
+    a = ap.parse_args()
+    names = [n for n in a.only.split(",") if n] or list(ATTACKS)
+    load = os.getloadavg()
+    with AttackRig() as rig:
+        phases = [rig.run_phase("none", None, a.intents)]
+        for name in names:
+            phases.append(rig.run_phase(name, ATTACKS[name], a.intents))
+    print(json.dumps({"benchmark": "attacks", "phases": phases, "auth": True, "cpus": os.cpu_count(),
+                      "loadavg_before": [round(x, 2) for x in load], "loadavg_after": [round(x, 2) for x in os.getloadavg()],
+                      "date": time.strftime("%Y-%m-%d")}))
+
+
+if __name__ == "__main__":
+    main()
