@@ -185,10 +185,9 @@ def _sockets(rig: AttackRig, stop: threading.Event, path: str, n: int, leave: bo
             ws = connect(rig.url.replace("http://", "ws://") + path, additional_headers=h, open_timeout=5)
         except Exception:  # noqa: BLE001 - refused (the cap): counted as an attempt
             continue
+        opened.append(ws)
         if leave:
             ws.close()
-        else:
-            opened.append(ws)
     stop.wait()
     for ws in opened:
         ws.close()

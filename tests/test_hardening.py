@@ -9,6 +9,7 @@ forged client addresses.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import socket
@@ -239,24 +240,23 @@ def test_made_up_robot_ids_leave_no_control_channels(auth_server: Any) -> None:
 
 
 def test_live_sockets_per_user_are_capped_with_a_clear_close(auth_server: Any) -> None:
-    viewer = _bearer(_viewer(auth_server)["token"])
+    made = _viewer(auth_server)
+    viewer = _bearer(made["token"])
     cap = auth_server.settings.max_sockets_per_user
-    held = [connect(_ws_url(auth_server, "/ws/live/sim1"), additional_headers=viewer) for _ in range(cap)]
-    try:
-        extra = connect(_ws_url(auth_server, "/ws/live/sim1"), additional_headers=viewer)
-        code, reason = _close_code(extra)
+    with contextlib.ExitStack() as stack:
+        held = [stack.enter_context(connect(_ws_url(auth_server, "/ws/live/sim1"), additional_headers=viewer))
+                for _ in range(cap)]
+        with connect(_ws_url(auth_server, "/ws/live/sim1"), additional_headers=viewer) as extra:
+            code, reason = _close_code(extra)
         assert code == 1008 and "too many sockets" in reason
         # Another user is not affected; and a slot given back can be used again.
         with connect(_ws_url(auth_server, "/ws/control/sim1"), additional_headers=_bearer(auth_server.token)) as op:
             assert json.loads(op.recv(timeout=5))["type"] in ("role", "control")
         held.pop().close()
-        _wait_for(lambda: auth_server.services.user_sockets.get(next(iter(auth_server.services.user_sockets))) < cap)
+        _wait_for(lambda: auth_server.services.user_sockets.get(f"token:{made['kid']}", 0) < cap)
         with connect(_ws_url(auth_server, "/ws/live/sim1"), additional_headers=viewer) as again:
             with pytest.raises(TimeoutError):
                 again.recv(timeout=0.3)  # open, waiting for frames (no robot), not closed
-    finally:
-        for h in held:
-            h.close()
 
 
 # -- 9, 10, 14. Host, cookies, proxies -------------------------------------------------------
