@@ -15,9 +15,10 @@ from typing import Any, TypeVar
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from server.routes import services_of
+from server.routes.body import Body
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
 T = TypeVar("T")
@@ -159,7 +160,7 @@ def thumbnail(sid: str, request: Request) -> Response:
     return http_errors(go)
 
 
-class EditBody(BaseModel):
+class EditBody(Body):
     """A new edit: frames ``[start, end)`` by index in the recording."""
 
     kind: str = Field(description="trim | exclude | relabel")
@@ -219,7 +220,7 @@ def labels(sid: str, request: Request, shift_ms: float = 0.0) -> dict[str, Any]:
     return http_errors(lambda: lib.label_shift(lib.session(sid), shift_ms))
 
 
-class ExportBody(BaseModel):
+class ExportBody(Body):
     overwrite: bool = True
 
 
@@ -267,7 +268,7 @@ def restore(sid: str, request: Request) -> dict[str, Any]:
     return http_errors(lambda: lib.restore(sid).to_dict())
 
 
-class ImportBody(BaseModel):
+class ImportBody(Body):
     """Import an MCAP from the data directory's ``imports/`` folder: ours, or a ROS 2 bag with a
     topic mapping. ``path`` is relative to that folder (an absolute path inside it also works)."""
 
@@ -287,13 +288,21 @@ def import_source(imports: Path, name: str) -> Path:
     root = imports.resolve()
     if "\x00" in name:
         raise HTTPException(400, "the path contains a NUL byte")
-    path = (root / name).resolve()
+    try:
+        path = (root / name).resolve()
+        is_file = path.is_file()
+    except OSError as exc:  # a name or component too long for the file system, a loop of links
+        raise HTTPException(422, f"bad path: {exc.strerror or exc}") from None
     if path != root and root not in path.parents:
         raise HTTPException(403, f"imports are read only from {root}; copy the file there and give its name")
     from server.curate.rosbag2 import is_bag_dir
 
-    if not path.is_file() and not is_bag_dir(path):
-        raise HTTPException(404, f"no file or rosbag2 folder {name!r} in {root}")
+    try:
+        is_bag = not is_file and is_bag_dir(path)
+    except OSError as exc:
+        raise HTTPException(422, f"bad path: {exc.strerror or exc}") from None
+    if not is_file and not is_bag:
+        raise HTTPException(404, f"no file or rosbag2 folder {name[:200]!r} in {root}")
     return path
 
 
