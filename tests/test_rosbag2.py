@@ -89,7 +89,7 @@ def test_sessions_page_lists_and_imports_a_bag_folder(tmp_path: Path) -> None:
     from server.settings import Settings
 
     settings = Settings(data_dir=tmp_path / "data", auth=False)
-    with TestClient(create_app(settings)) as client:
+    with TestClient(create_app(settings), base_url="http://127.0.0.1") as client:  # Host is checked
         imports = DataDir(tmp_path / "data").ensure().imports
         bag = write_ros2_bag(tmp_path / "src", 12, float_depth=False).parent
         shutil.copytree(bag, imports / "tb3_bag")
