@@ -73,7 +73,9 @@ class Bar:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--patience", type=int, default=0, show_default=True, help="early stopping patience in epochs (0 = off).")
 @click.option("--device", default="auto", show_default=True, help="auto | cpu | cuda | cuda:N")
-@click.option("--amp", type=click.Choice(["auto", "bf16", "fp16", "off"]), default="auto", show_default=True)
+@click.option("--amp", type=click.Choice(["auto", "bf16", "fp16", "off"]), default="off", show_default=True,
+              help="training precision: off = fp32 (what reproducing the paper uses); bf16 / fp16 autocast (fp16 with a "
+                   "gradient scaler) or auto (the device's fast type) only when asked. The run's config and card record it.")
 @click.option("--num-workers", type=int, default=0, show_default=True, help="DataLoader prefetch processes.")
 @click.option("--run-id", help="name of the run (default: <model>-<time>-<hex>); required under torchrun.")
 @click.option("--resume", "resume_id", help="continue an existing run from its last checkpoint.")
@@ -181,23 +183,38 @@ def _wait_for_config(path: Path, timeout: float = 60.0) -> None:
 @click.command("eval")
 @click.argument("run_ids", nargs=-1, required=True)
 @click.option("--device", default="auto", show_default=True)
-@click.option("--amp", type=click.Choice(["auto", "bf16", "fp16", "off"]), default="auto", show_default=True)
-@click.option("--timing-runs", type=int, default=50, show_default=True, help="timed forward passes (batch 5) after warm-up.")
+@click.option("--amp", type=click.Choice(["off", "bf16", "fp16", "auto"]), default="off", show_default=True,
+              help="precision of Tables 2 and 3: off = fp32 from the checkpoint's weights (TF32 off on CUDA); bf16 / fp16 / auto autocast.")
+@click.option("--timing-amp", type=click.Choice(["off", "bf16", "fp16", "auto"]), default="off", show_default=True,
+              help="precision the inference time is measured in (named in Table 2).")
+@click.option("--timing-runs", type=click.IntRange(1, 100_000), default=100, show_default=True,
+              help="timed batch-5 inferences after warm-up (mean and median reported).")
+@click.option("--warmup", type=click.IntRange(0, 10_000), default=10, show_default=True, help="untimed inferences before timing.")
+@click.option("--ablation-space", type=click.Choice(["normalized", "raw", "all"]), default="normalized", show_default=True,
+              help="Table 3: zero the missing modality in normalized input space (= the train-split mean), in raw space "
+                   "(black image, depth 0 = invalid), or both (all).")
 @click.option("--json", "as_json", is_flag=True, help="print metrics.json instead of tables.")
 @click.option("--closed-loop", is_flag=True, help="drive the exported models in held-out sim worlds instead (RUN... may be several).")
 @click.option("--episodes", type=click.IntRange(1, 1000), default=5, show_default=True, help="closed loop: episodes per model.")
 @click.option("--seconds", type=click.FloatRange(1, 3600), default=60.0, show_default=True, help="closed loop: sim seconds per episode.")
 @click.option("--worlds", default="", help="closed loop: comma list of sim presets (default: the training worlds).")
 @data_dir_option
-def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_runs: int, as_json: bool, closed_loop: bool,
-          episodes: int, seconds: float, worlds: str, data_dir: Path) -> None:
-    """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator."""
+def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_amp: str, timing_runs: int, warmup: int, ablation_space: str,
+          as_json: bool, closed_loop: bool, episodes: int, seconds: float, worlds: str, data_dir: Path) -> None:
+    """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator.
+
+    Also the way to rescore a run evaluated by an older steerlab: it rewrites metrics.json,
+    metrics.csv, predictions.npz, the catalog's numbers, and report.html and the model card where
+    they exist.
+    """
     if closed_loop:
         _closed_loop(list(run_ids), episodes, seconds, worlds, data_dir, as_json)
         return
     if len(run_ids) != 1:
         raise click.UsageError("offline evaluation takes one RUN; use --closed-loop to compare several")
-    _evaluate(run_ids[0], device, amp, timing_runs, as_json, data_dir)
+    spaces = ["normalized", "raw"] if ablation_space == "all" else [ablation_space]
+    _evaluate(run_ids[0], {"device": device, "amp": amp, "timing_amp": timing_amp, "timing_runs": timing_runs, "warmup": warmup,
+                           "ablation_spaces": spaces}, as_json, data_dir)
 
 
 def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str, data_dir: Path, as_json: bool) -> None:
@@ -231,29 +248,37 @@ def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str,
     click.echo(f"report: {summary['report']}")
 
 
-def _evaluate(run_id: str, device: str, amp: str, timing_runs: int, as_json: bool, data_dir: Path) -> None:
+def _evaluate(run_id: str, args: dict[str, Any], as_json: bool, data_dir: Path) -> None:
     from server.catalog import Catalog
     from server.catalog import runs as R
-    from server.learn import service
-    from server.learn.evaluate import evaluate
-    from server.learn.report import T2, T3, table2_rows, table3_rows
+    from server.learn import service, worker
+    from server.learn.report import run_tables
 
     paths = DataDir(data_dir)
     folder = service.run_dir(paths, run_id)
     if not folder.exists():
         raise click.ClickException(f"no run {run_id!r} in {paths.runs}")
-    m = evaluate(folder, device=device, amp=amp, timing_runs=timing_runs)
+    try:
+        m = worker.evaluate_and_refresh(folder, args, on_phase=lambda ph: click.echo(f"eval: {ph}", err=True))
+    except FileNotFoundError as exc:
+        raise click.ClickException(str(exc)) from None
     catalog = Catalog(paths.catalog)
-    if R.get_run(catalog, run_id):
-        R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(m))
+    try:
+        if R.get_run(catalog, run_id):  # a run folder copied in without its catalog row is evaluated all the same
+            R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(m))
+    finally:
+        catalog.close()
     if as_json:
         click.echo(json.dumps(m, indent=2))
         return
-    for headers, rows in ((T2, table2_rows(m, m["arch"])), (T3, table3_rows(m, m["arch"]))):
-        click.echo(" | ".join(headers))
-        for r in rows:
+    t = run_tables(m)
+    for table in (t["table2"], t["table3"]):
+        click.echo(" | ".join(table["headers"]))
+        for r in table["rows"]:
             click.echo(" | ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in r))
         click.echo("")
+    for note in t["notes"] + [f"{k}: {v}" for k, v in t["ablation_notes"].items()]:
+        click.echo(note)
     click.echo(f"wrote {folder / 'metrics.json'} and metrics.csv")
 
 

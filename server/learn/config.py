@@ -26,7 +26,7 @@ class TrainConfig:
     huber_delta: float = 1.0
     patience: int = 0  # early stopping after this many epochs without val improvement; 0 = off
     device: str = "auto"
-    amp: str = "auto"  # auto | bf16 | fp16 | off
+    amp: str = "off"  # training precision: off = fp32 (the default: the paper's numbers are reproduced in fp32) | bf16 | fp16 | auto
     num_workers: int = 0  # DataLoader worker processes for prefetch; 0 = in the training loop
     log_every: int = 1  # steps between step events
     max_steps: int = 0  # stop (resumably) after this many global steps; 0 = no limit

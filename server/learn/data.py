@@ -148,9 +148,14 @@ def iterate(ds: DatasetFiles, batches: list[np.ndarray], num_workers: int = 0) -
     yield from loader
 
 
-def ablate(rgb: torch.Tensor, depth: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """Zero one modality *in normalized space* (= feeding the dataset mean) for Table 3.
+ABLATION_SPACES = ("normalized", "raw")
 
+
+def ablate(rgb: torch.Tensor, depth: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Zero one modality for Table 3, on whatever tensors it is given.
+
+    On normalized inputs (the default, after :class:`Normalizer`) zero is the train-split mean;
+    on raw inputs (before it) zero is a black image (RGB 0) or invalid depth everywhere (0 mm).
     mode: "both" (no change), "color" (colour only: depth zeroed), "depth" (depth only: rgb zeroed).
     """
     if mode == "both":

@@ -8,8 +8,10 @@ or AMX); elsewhere oneDNN emulates it and it is slower than fp32. We read the CP
 from __future__ import annotations
 
 import platform
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import torch
 
@@ -26,6 +28,11 @@ class DeviceChoice:
     def autocast(self) -> torch.autocast:
         """An autocast context (disabled when amp_dtype is None)."""
         return torch.autocast(self.device.type, dtype=self.amp_dtype or torch.float32, enabled=self.amp_dtype is not None)
+
+    @property
+    def precision(self) -> str:
+        """What the numbers are computed in: "fp32", "bf16" or "fp16"."""
+        return {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}[self.amp_dtype]
 
     def describe(self) -> dict[str, object]:
         return {"device": str(self.device), "amp": str(self.amp_dtype).replace("torch.", "") if self.amp_dtype else "fp32",
@@ -70,3 +77,28 @@ def choose_device(requested: str = "auto", amp: str = "auto") -> DeviceChoice:
         auto_dtype = torch.bfloat16 if cpu_has_native_bf16() else None
     dtype = {"auto": auto_dtype, "bf16": torch.bfloat16, "fp16": torch.float16, "off": None}[amp]
     return DeviceChoice(device=device, amp_dtype=dtype, channels_last=True, name=name)
+
+
+@contextmanager
+def strict_fp32() -> Iterator[None]:
+    """Inside, fp32 convolutions and matmuls on CUDA run in IEEE fp32, not TF32 (restored after).
+
+    PyTorch lets cuDNN convolutions use TF32 by default, whose 10-bit mantissa is far coarser
+    than the errors Tables 2 and 3 resolve. No effect on CPU.
+    """
+    cudnn_conv = getattr(torch.backends.cudnn, "conv", None)
+    cuda_matmul = torch.backends.cuda.matmul
+    if cudnn_conv is not None and hasattr(cudnn_conv, "fp32_precision"):  # torch >= 2.9: the per-backend API
+        saved = (cudnn_conv.fp32_precision, cuda_matmul.fp32_precision)
+        cudnn_conv.fp32_precision, cuda_matmul.fp32_precision = "ieee", "ieee"
+        try:
+            yield
+        finally:
+            cudnn_conv.fp32_precision, cuda_matmul.fp32_precision = saved
+        return
+    legacy = (torch.backends.cudnn.allow_tf32, cuda_matmul.allow_tf32)
+    torch.backends.cudnn.allow_tf32, cuda_matmul.allow_tf32 = False, False
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.allow_tf32, cuda_matmul.allow_tf32 = legacy

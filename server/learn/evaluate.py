@@ -1,11 +1,18 @@
 """Evaluating a run's best checkpoint on the test split: the paper's Tables 2 and 3 and more.
 
-Writes ``metrics.json`` (everything), ``metrics.csv`` (one row per input mode) and
-``predictions.npz`` (test indices, labels, predictions per mode, gates) into the run folder.
+Writes ``metrics.json`` (everything), ``metrics.csv`` (one row per input mode and ablation space)
+and ``predictions.npz`` (test indices, labels, predictions per mode, gates) into the run folder.
 
-- Table 2: MAE, RMSE, MedAE (rad/s), variance score, and the inference time of one batch of 5
-  (median over >= 50 timed runs after warm-up, with the device named).
-- Table 3: the same with one modality zeroed *in normalized input space* (see data.ablate).
+- Table 2: MAE, RMSE, MedAE (rad/s), VS = R^2 (the paper's "variance score", scikit-learn's
+  ``r2_score``) and, as its own column, explained variance. Computed in fp32 from the checkpoint's
+  fp32 weights (the weights export writes), with TF32 off on CUDA; bf16/fp16 autocast only when
+  asked (``amp``), and metrics.json names the precision.
+- Inference time of one batch of 5, mean and median over >= 100 timed runs after warm-up, in two
+  variants: ``forward`` (inputs already normalized and on the device) and ``end_to_end`` (raw
+  uint8 RGB and uint16 depth in mm on the host, cast, copied to the device, normalized, forward,
+  omega copied back: what a deployed model pays). Its precision (``timing_amp``) is named.
+- Table 3: the same with one modality zeroed, by default in normalized input space (= the
+  train-split mean); ``ablation_spaces`` adds raw-space zeroing (black image, depth 0 = invalid).
 - Beyond the paper: error per steering level, confusion matrix of quantized predictions,
   quantized accuracy, and NetGated's mean gate weights on the test set.
 """
@@ -17,18 +24,27 @@ import json
 import statistics
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 
 from server.learn import data as D
 from server.learn import metrics as M
-from server.learn.device import DeviceChoice, choose_device
+from server.learn.device import DeviceChoice, choose_device, strict_fp32
 from server.learn.models import count_params, forward
 from server.learn.train import _prepare, load_checkpoint
 
 MODES = ("both", "color", "depth")
+ABLATION_NOTES = {
+    "normalized": "the missing modality is zeroed in normalized input space (= the train-split mean image)",
+    "raw": "the missing modality is zeroed in raw input space (black RGB image; depth 0 mm = invalid everywhere)",
+}
+TIMING_INCLUDES = {
+    "forward": "forward pass only: inputs already normalized and on the device; no host-device copies",
+    "end_to_end": "raw uint8 RGB + uint16 depth (mm) on the host -> float32 cast -> copy to the device -> normalization "
+                  "-> forward -> omega copied back to the host",
+}
 
 
 def best_checkpoint(run_dir: Path) -> Path:
@@ -40,89 +56,180 @@ def best_checkpoint(run_dir: Path) -> Path:
 
 @torch.no_grad()
 def predict(model: torch.nn.Module, ds: D.DatasetFiles, idx: np.ndarray, dev: DeviceChoice, batch: int = 5,
-            mode: str = "both") -> tuple[np.ndarray, np.ndarray | None]:
-    """Predictions (float64) for the given indices and the gates (N, 2) if the net has them."""
+            mode: str = "both", space: str = "normalized") -> tuple[np.ndarray, np.ndarray | None]:
+    """Predictions (float64) for the given indices and the gates (N, 2) if the net has them.
+
+    ``mode`` zeroes a modality (see data.ablate) in ``space``: "normalized" (after the
+    Normalizer) or "raw" (the camera values before it).
+    """
+    if space not in D.ABLATION_SPACES:
+        raise ValueError(f"ablation space must be one of {D.ABLATION_SPACES}, not {space!r}")
     norm = D.Normalizer(ds.stats).to(dev.device)
     preds, gates = [], []
-    for b in D.epoch_batches(idx, batch, 0, 0, shuffle=False):
-        rgb, depth, _ = _prepare(dev, norm, D.gather(ds, b))
-        rgb, depth = D.ablate(rgb, depth, mode)
-        with dev.autocast():
-            p, g = forward(model, rgb, depth)
-        preds.append(p.float().cpu().numpy())
-        if g is not None:
-            gates.append(g.float().cpu().numpy())
+    with strict_fp32():
+        for b in D.epoch_batches(idx, batch, 0, 0, shuffle=False):
+            raw_rgb, raw_depth, y = D.gather(ds, b)
+            if space == "raw":
+                raw_rgb, raw_depth = D.ablate(raw_rgb, raw_depth, mode)
+            rgb, depth, _ = _prepare(dev, norm, (raw_rgb, raw_depth, y))
+            if space == "normalized":
+                rgb, depth = D.ablate(rgb, depth, mode)
+            with dev.autocast():
+                p, g = forward(model, rgb, depth)
+            preds.append(p.float().cpu().numpy())
+            if g is not None:
+                gates.append(g.float().cpu().numpy())
     return np.concatenate(preds).astype(np.float64), (np.concatenate(gates) if gates else None)
 
 
-@torch.inference_mode()
-def time_inference(model: torch.nn.Module, dev: DeviceChoice, batch: int = 5, image_size: int = 240, runs: int = 50,
-                   warmup: int = 10) -> dict[str, Any]:
-    """Median / p90 wall time (ms) of one forward pass on a batch of ``batch`` normalized frames."""
-    g = torch.Generator().manual_seed(0)
-    rgb = torch.randn(batch, 3, image_size, image_size, generator=g).to(dev.device)
-    depth = torch.randn(batch, 1, image_size, image_size, generator=g).to(dev.device)
-    if dev.channels_last:
-        rgb, depth = rgb.contiguous(memory_format=torch.channels_last), depth.contiguous(memory_format=torch.channels_last)
+def _timed(fn: Callable[[], None], dev: DeviceChoice, runs: int, warmup: int) -> dict[str, float]:
+    """Mean / median / p90 wall time (ms) of ``fn`` over ``runs`` calls after ``warmup`` untimed ones."""
     sync = torch.cuda.synchronize if dev.device.type == "cuda" else (lambda: None)
     times = []
     for i in range(warmup + runs):
         sync()
         t0 = time.perf_counter()
-        with dev.autocast():
-            forward(model, rgb, depth)
+        fn()
         sync()
         if i >= warmup:
             times.append(1000 * (time.perf_counter() - t0))
     times.sort()
-    return {"batch": batch, "runs": runs, "warmup": warmup, "median_ms": statistics.median(times),
-            "p90_ms": times[int(0.9 * (len(times) - 1))], "threads": torch.get_num_threads(), **dev.describe()}
+    return {"mean_ms": statistics.fmean(times), "median_ms": statistics.median(times), "p90_ms": times[int(0.9 * (len(times) - 1))]}
 
 
-def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: str = "auto", amp: str = "auto",
-             timing_runs: int = 50, warmup: int = 10) -> dict[str, Any]:
-    """Evaluate the run's best checkpoint on its dataset's test split; write and return metrics."""
+@torch.inference_mode()
+def time_inference(model: torch.nn.Module, dev: DeviceChoice, frames: tuple[np.ndarray, np.ndarray], stats: dict[str, Any],
+                   runs: int = 100, warmup: int = 10) -> dict[str, Any]:
+    """Wall time of one batch (``frames``: raw uint8 RGB (B,H,W,3), uint16 depth mm (B,H,W)), two variants.
+
+    ``forward``: the model alone on inputs normalized and moved to the device beforehand.
+    ``end_to_end``: from the raw host arrays to omega on the host (see TIMING_INCLUDES).
+    """
+    if runs < 1 or warmup < 0:
+        raise ValueError("timing needs runs >= 1 and warmup >= 0")
+    rgb_np, depth_np = frames
+    norm = D.Normalizer(stats).to(dev.device)
+
+    def to_device(rgb_host: np.ndarray, depth_host: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        rgb = torch.from_numpy(rgb_host).to(dev.device, non_blocking=False)
+        depth = torch.from_numpy(depth_host.astype(np.float32)).to(dev.device, non_blocking=False)
+        rgb, depth = norm(rgb, depth)
+        if dev.channels_last:
+            rgb, depth = rgb.contiguous(memory_format=torch.channels_last), depth.contiguous(memory_format=torch.channels_last)
+        return rgb, depth
+
+    rgb_dev, depth_dev = to_device(rgb_np, depth_np)
+
+    def forward_only() -> None:
+        with dev.autocast():
+            forward(model, rgb_dev, depth_dev)
+
+    def end_to_end() -> None:
+        rgb, depth = to_device(rgb_np, depth_np)
+        with dev.autocast():
+            pred, _ = forward(model, rgb, depth)
+        pred.float().cpu().numpy()
+
+    with strict_fp32():
+        fwd = _timed(forward_only, dev, runs, warmup)
+        e2e = _timed(end_to_end, dev, runs, warmup)
+    return {"batch": int(rgb_np.shape[0]), "runs": runs, "warmup": warmup, "precision": dev.precision,
+            "forward": {**fwd, "includes": TIMING_INCLUDES["forward"]},
+            "end_to_end": {**e2e, "includes": TIMING_INCLUDES["end_to_end"]},
+            "threads": torch.get_num_threads(), **dev.describe()}
+
+
+def timing_frames(ds: D.DatasetFiles, idx: np.ndarray, batch: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """``batch`` raw test frames (repeated if the split is smaller), as the camera gives them."""
+    pick = np.sort(np.resize(idx, batch))
+    return np.ascontiguousarray(ds.color[pick]), np.ascontiguousarray(ds.depth[pick])
+
+
+def _spaces(ablation_spaces: Sequence[str]) -> tuple[str, ...]:
+    spaces = tuple(dict.fromkeys(ablation_spaces))
+    if not spaces or any(s not in D.ABLATION_SPACES for s in spaces):
+        raise ValueError(f"ablation spaces must be a non-empty subset of {D.ABLATION_SPACES}, not {list(ablation_spaces)}")
+    return spaces
+
+
+def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: str = "auto", amp: str = "off",
+             timing_amp: str = "off", timing_runs: int = 100, warmup: int = 10,
+             ablation_spaces: Sequence[str] = ("normalized",), on_phase: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Evaluate the run's best checkpoint on its dataset's test split; write and return metrics.
+
+    ``amp`` is the precision of Tables 2 and 3 ("off" = fp32, the default; "bf16" / "fp16" /
+    "auto" autocast on request); ``timing_amp`` that of the inference timing. The first of
+    ``ablation_spaces`` fills ``modes`` (color / depth); every space is in ``ablation``.
+    ``on_phase`` is told each step ("test: both", "test: color, normalized", ..., "timing").
+    """
+    spaces = _spaces(ablation_spaces)
+    phase = on_phase or (lambda _: None)
     run_dir = Path(run_dir)
     ckpt_path = best_checkpoint(run_dir)
     model, ckpt = load_checkpoint(ckpt_path)
     ds = D.open_dataset(dataset or ckpt["dataset"]["path"])
     dev = choose_device(device, amp)
+    timing_dev = choose_device(str(dev.device), timing_amp)
     model = model.to(dev.device)
     if dev.channels_last:
         model = model.to(memory_format=torch.channels_last)
     idx = ds.splits["test"]
     y = np.asarray(ds.labels[idx], dtype=np.float64)
-    result: dict[str, Any] = {"run": run_dir.name, "arch": ckpt["arch"], "params": count_params(model),
-                              "checkpoint": ckpt_path.name, "checkpoint_epoch": ckpt.get("epoch"),
-                              "dataset": {"id": ds.id, "hash": ds.hash, "test_n": int(len(idx))},
-                              "dataset_mismatch": bool(ckpt["dataset"].get("hash") and ckpt["dataset"]["hash"] != ds.hash),
-                              "ablation_note": "the missing modality is zeroed in normalized input space (= the train-split mean)"}
+    result: dict[str, Any] = {
+        "run": run_dir.name, "arch": ckpt["arch"], "params": count_params(model),
+        "checkpoint": ckpt_path.name, "checkpoint_epoch": ckpt.get("epoch"),
+        "dataset": {"id": ds.id, "hash": ds.hash, "test_n": int(len(idx))},
+        "dataset_mismatch": bool(ckpt["dataset"].get("hash") and ckpt["dataset"]["hash"] != ds.hash),
+        "scoring": {"version": M.SCORING_VERSION,
+                    "vs": "VS = R^2 = 1 - sum((y - y_hat)^2) / sum((y - mean y)^2) (scikit-learn r2_score)",
+                    "explained_variance": "1 - Var(y - y_hat) / Var(y) (scikit-learn explained_variance_score), blind to bias"},
+        "precision": dev.precision,
+        "precision_note": (f"Tables 2 and 3 computed in {dev.precision} on {dev.name} from {ckpt_path.name}'s fp32 weights"
+                           + (", TF32 off" if dev.device.type == "cuda" and dev.amp_dtype is None else "")),
+        "ablation_space": spaces[0], "ablation_note": ABLATION_NOTES[spaces[0]],
+    }
     store: dict[str, np.ndarray] = {"index": idx, "y_true": y}
-    modes: dict[str, Any] = {}
-    for mode in MODES:
-        pred, gates = predict(model, ds, idx, dev, batch=5, mode=mode)
-        store[f"pred_{mode}"] = pred
-        modes[mode] = M.regression_metrics(y, pred)
-        if mode == "both":
-            modes[mode]["quantized_accuracy"] = M.quantized_accuracy(y, pred)
-            result["per_level"] = M.per_level(y, pred)
-            result["confusion"] = {"levels": list(M.LEVELS), "counts": M.confusion_matrix(y, pred)}
-            if gates is not None:
-                store["gates"] = gates
-                result["test_gates"] = {"w_rgb": float(gates[:, 0].mean()), "w_depth": float(gates[:, 1].mean())}
+
+    def scored(pred: np.ndarray) -> dict[str, Any]:
+        return {**M.regression_metrics(y, pred), "precision": dev.precision}
+
+    phase(f"test: both inputs, {len(idx)} frames, {dev.precision} on {dev.name}")
+    pred, gates = predict(model, ds, idx, dev, batch=5, mode="both")
+    store["pred_both"] = pred
+    modes: dict[str, Any] = {"both": {**scored(pred), "quantized_accuracy": M.quantized_accuracy(y, pred)}}
+    result["per_level"] = M.per_level(y, pred)
+    result["confusion"] = {"levels": list(M.LEVELS), "counts": M.confusion_matrix(y, pred)}
+    if gates is not None:
+        store["gates"] = gates
+        result["test_gates"] = {"w_rgb": float(gates[:, 0].mean()), "w_depth": float(gates[:, 1].mean())}
+    ablation: dict[str, Any] = {}
+    for space in spaces:
+        ablation[space] = {"note": ABLATION_NOTES[space]}
+        for mode in ("color", "depth"):
+            phase(f"test: {mode} only, zeroed in {space} space")
+            p, _ = predict(model, ds, idx, dev, batch=5, mode=mode, space=space)
+            store[f"pred_{mode}_{space}"] = p
+            ablation[space][mode] = scored(p)
+            if space == spaces[0]:
+                store[f"pred_{mode}"] = p
+                modes[mode] = ablation[space][mode]
     result["modes"] = modes
-    result["inference"] = time_inference(model, dev, batch=5, image_size=ds.image_size, runs=timing_runs, warmup=warmup)
+    result["ablation"] = ablation
+    phase(f"timing: {timing_runs} batch-5 runs after {warmup} warm-up, {timing_dev.precision}, forward and end-to-end")
+    result["inference"] = time_inference(model, timing_dev, timing_frames(ds, idx), ds.stats, runs=timing_runs, warmup=warmup)
     np.savez(run_dir / "predictions.npz", **store)
     (run_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     write_csv(result, run_dir / "metrics.csv")
     return result
 
 
-CSV_FIELDS = ("run", "arch", "mode", "mae", "rmse", "medae", "variance_score", "n", "inference_median_ms", "device")
+CSV_FIELDS = ("run", "arch", "mode", "ablation_space", "mae", "rmse", "medae", "vs_r2", "explained_variance", "n", "precision",
+              "inference_mean_ms", "inference_median_ms", "end_to_end_mean_ms", "end_to_end_median_ms", "timing_precision",
+              "timing_runs", "device")
 
 
 def write_csv(result: dict[str, Any], path: Path) -> None:
-    """One row per input mode (both / color / depth) of one run's metrics."""
+    """One row per input mode (both, then color / depth per ablation space) of one run's metrics."""
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(CSV_FIELDS)
@@ -131,9 +238,13 @@ def write_csv(result: dict[str, Any], path: Path) -> None:
 
 
 def csv_rows(result: dict[str, Any]) -> list[list[Any]]:
+    inf = result["inference"]
+    timing = [inf["forward"]["mean_ms"], inf["forward"]["median_ms"], inf["end_to_end"]["mean_ms"], inf["end_to_end"]["median_ms"],
+              inf["precision"], inf["runs"], inf["name"]]
     rows = []
-    for mode, m in result["modes"].items():
-        inf = result["inference"]
-        rows.append([result["run"], result["arch"], mode, m["mae"], m["rmse"], m["medae"], m["variance_score"], m["n"],
-                     inf["median_ms"] if mode == "both" else "", inf["name"] if mode == "both" else ""])
+    entries = [("both", "", result["modes"]["both"])]
+    entries += [(mode, space, block[mode]) for space, block in result["ablation"].items() for mode in ("color", "depth")]
+    for mode, space, m in entries:
+        rows.append([result["run"], result["arch"], mode, space, *(m[k] for k in M.METRIC_KEYS), m["n"], m["precision"],
+                     *(timing if mode == "both" else [""] * len(timing))])
     return rows

@@ -96,7 +96,7 @@ def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, ch
     parity["ok"] = parity["torchscript_max_abs_diff"] < 1e-4 and parity["onnx_max_abs_diff"] < 1e-4
     if metrics is None and (run_dir / "metrics.json").exists():
         metrics = json.loads((run_dir / "metrics.json").read_text())
-    card = model_card(run_dir.name, ckpt, count_params(model), size, output_names, metrics, parity)
+    card = model_card(run_dir.name, ckpt, count_params(model), size, output_names, metrics, parity, training_precision(run_dir, ckpt))
     (out_dir / "model_card.json").write_text(json.dumps(card, indent=2))
     (out_dir / "model_card.md").write_text(card_markdown(card))
     if not parity["ok"]:
@@ -104,18 +104,62 @@ def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, ch
     return card
 
 
+def refresh_card(run_dir: str | Path, metrics: dict[str, Any]) -> bool:
+    """Put new metrics into an existing model card (json and md) without exporting again; False if none."""
+    run_dir = Path(run_dir)
+    path = run_dir / "export" / "model_card.json"
+    if not path.exists():
+        return False
+    card = json.loads(path.read_text())
+    card["metrics"] = card_metrics(metrics)
+    ckpt = {"train_config": card.get("train_config")}
+    card["training_precision"] = training_precision(run_dir, ckpt)
+    path.write_text(json.dumps(card, indent=2))
+    (run_dir / "export" / "model_card.md").write_text(card_markdown(card))
+    return True
+
+
+def card_metrics(metrics: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The card's metrics: Tables 2 and 3 (VS = R^2, explained variance apart), their precision, the timing.
+
+    A metrics.json of scoring version 1 (VS was explained variance, under autocast) is carried
+    with its old keys and ``scoring_version`` 1, so the card never calls it R^2.
+    """
+    if not metrics:
+        return None
+    version = int((metrics.get("scoring") or {}).get("version", 1))
+    keys = ("mae", "rmse", "medae", "vs_r2", "explained_variance") if version >= 2 else ("mae", "rmse", "medae", "variance_score")
+    table: dict[str, Any] = {mode: {k: m[k] for k in keys} for mode, m in metrics["modes"].items()}
+    table["scoring_version"] = version
+    table["precision"] = metrics.get("precision")
+    table["precision_note"] = metrics.get("precision_note")
+    table["ablation"] = {space: {mode: {k: b[mode][k] for k in keys} for mode in ("color", "depth")} | {"note": b.get("note")}
+                         for space, b in (metrics.get("ablation") or {}).items()}
+    table["inference"] = metrics.get("inference")
+    return table
+
+
+def training_precision(run_dir: Path, ckpt: dict[str, Any]) -> str:
+    """What the weights were trained in: the device's autocast as training resolved it (train_summary.json),
+    else the requested ``amp`` of the train config ("off" = fp32)."""
+    summary = run_dir / "train_summary.json"
+    if summary.exists():
+        amp = (json.loads(summary.read_text()).get("device") or {}).get("amp")
+        if amp:
+            return {"bfloat16": "bf16", "float16": "fp16"}.get(amp, amp)
+    amp = (ckpt.get("train_config") or {}).get("amp", "auto")
+    return {"off": "fp32"}.get(amp, f"autocast {amp}")
+
+
 def model_card(run_id: str, ckpt: dict[str, Any], params: int, size: int, outputs: list[str], metrics: dict[str, Any] | None,
-               parity: dict[str, Any]) -> dict[str, Any]:
-    table = None
-    if metrics:
-        table = {mode: {k: m[k] for k in ("mae", "rmse", "medae", "variance_score")} for mode, m in metrics["modes"].items()}
-        table["inference"] = metrics.get("inference")
+               parity: dict[str, Any], train_precision: str | None = None) -> dict[str, Any]:
     return {
         "run": run_id,
         "arch": ckpt["arch"],
         "params": params,
         "model_config": ckpt["config"],
         "train_config": ckpt.get("train_config"),
+        "training_precision": train_precision,
         "checkpoint_epoch": ckpt.get("epoch"),
         "best_val_loss": ckpt.get("val_loss"),
         "dataset": ckpt["dataset"],
@@ -127,7 +171,7 @@ def model_card(run_id: str, ckpt: dict[str, Any], params: int, size: int, output
                                else {"dtype": "float32", "shape": ["N", 2], "order": ["w_rgb", "w_depth"]}) for name in outputs},
             "files": {"torchscript": "model.ts", "onnx": "model.onnx", "onnx_opset": OPSET},
         },
-        "metrics": table,
+        "metrics": card_metrics(metrics),
         "parity": parity,
     }
 
@@ -137,6 +181,7 @@ def card_markdown(card: dict[str, Any]) -> str:
              f"- Parameters: {card['params']:,}",
              f"- Dataset: `{card['dataset'].get('id')}`, hash `{card['dataset'].get('hash')}`",
              f"- Best validation Huber loss: {card['best_val_loss']} (epoch {card['checkpoint_epoch']})",
+             f"- Training precision: {card.get('training_precision') or 'n/a'}",
              f"- Training: {json.dumps({k: card['train_config'].get(k) for k in ('epochs', 'lr', 'seed', 'batch_train', 'preset')}) if card['train_config'] else 'n/a'}",
              "", "## Interface", "",
              "| name | dtype | shape | meaning |", "|---|---|---|---|"]
@@ -146,16 +191,36 @@ def card_markdown(card: dict[str, Any]) -> str:
         lines.append(f"| output `{name}` | {spec['dtype']} | {spec['shape']} | {spec.get('unit', spec.get('order'))} |")
     lines += ["", "Normalization is inside the model. Files: `model.onnx` (opset "
               f"{card['interface']['files']['onnx_opset']}), `model.ts` (TorchScript).", ""]
-    if card["metrics"]:
-        lines += ["## Test metrics", "", "| input | MAE | RMSE | MedAE | VS |", "|---|---|---|---|---|"]
-        for mode in ("both", "color", "depth"):
-            m = card["metrics"].get(mode)
-            if m:
-                lines.append(f"| {mode} | {m['mae']:.4f} | {m['rmse']:.4f} | {m['medae']:.4f} | {m['variance_score']:.3f} |")
-        inf = card["metrics"].get("inference")
-        if inf:
-            lines += ["", f"Inference, batch {inf['batch']}: {inf['median_ms']:.2f} ms median on {inf['name']} ({inf['amp']})."]
+    lines += metrics_markdown(card["metrics"])
     p = card["parity"]
     lines += ["", "## Export parity", "", f"Max |difference| vs checkpoint on {p['frames']} frames: TorchScript "
               f"{p['torchscript_max_abs_diff']:.2e}, ONNX {p['onnx_max_abs_diff']:.2e}.", ""]
     return "\n".join(lines)
+
+
+def metrics_markdown(m: dict[str, Any] | None) -> list[str]:
+    """The card's "Test metrics" section: what was computed, in which precision, and the numbers."""
+    if not m:
+        return []
+    if m.get("scoring_version", 1) < 2:
+        lines = ["## Test metrics (old scoring)", "", "Scored before VS meant R^2: the last column is explained variance, computed "
+                 "under autocast. Rescore with `steerlab eval RUN`, then export again.", "",
+                 "| input | MAE | RMSE | MedAE | explained var. |", "|---|---|---|---|---|"]
+        lines += [f"| {mode} | {m[mode]['mae']:.4f} | {m[mode]['rmse']:.4f} | {m[mode]['medae']:.4f} | {m[mode]['variance_score']:.3f} |"
+                  for mode in ("both", "color", "depth") if m.get(mode)]
+        return lines
+    lines = ["## Test metrics", "", f"{m['precision_note']}. VS is R^2 = 1 - sum((y - y_hat)^2) / sum((y - mean y)^2); explained "
+             "variance = 1 - Var(y - y_hat) / Var(y) does not count a constant bias. Errors in rad/s, on the test split, batches of 5.", "",
+             "| input | zeroed in | MAE | RMSE | MedAE | VS (R^2) | explained var. |", "|---|---|---|---|---|---|---|"]
+    rows = [("both", "", m["both"])] + [(mode, space, b[mode]) for space, b in (m.get("ablation") or {}).items() for mode in ("color", "depth")]
+    lines += [f"| {mode} | {space} | {r['mae']:.4f} | {r['rmse']:.4f} | {r['medae']:.4f} | {r['vs_r2']:.3f} | {r['explained_variance']:.3f} |"
+              for mode, space, r in rows]
+    notes = {space: b["note"] for space, b in (m.get("ablation") or {}).items()}
+    lines += [""] + [f"- Ablation, {space}: {note}." for space, note in notes.items()]
+    inf = m.get("inference")
+    if inf:
+        lines += ["", f"Inference, batch {inf['batch']}, {inf['runs']} timed runs after {inf['warmup']} warm-up, {inf['precision']} on "
+                  f"{inf['name']}: forward {inf['forward']['mean_ms']:.2f} ms mean / {inf['forward']['median_ms']:.2f} ms median "
+                  f"({inf['forward']['includes']}); end-to-end {inf['end_to_end']['mean_ms']:.2f} ms mean / "
+                  f"{inf['end_to_end']['median_ms']:.2f} ms median ({inf['end_to_end']['includes']})."]
+    return lines

@@ -37,11 +37,27 @@ def medae(y_true: np.ndarray, y_pred: np.ndarray) -> float:
     return float(np.median(np.abs(t - p)))
 
 
-def explained_variance(y_true: np.ndarray, y_pred: np.ndarray) -> float:
-    """Variance score: 1 - Var(y - y_hat) / Var(y) (sklearn's explained_variance_score).
+def r2(y_true: np.ndarray, y_pred: np.ndarray) -> float:
+    """Coefficient of determination R^2 = 1 - sum((y - y_hat)^2) / sum((y - mean(y))^2).
 
-    A constant target has no variance to explain: 1.0 if the residuals are constant too, else 0.0
-    (sklearn's convention).
+    This is the paper's "variance score" (VS), scikit-learn's ``r2_score``. Unlike explained
+    variance it counts a constant bias as error, so a prediction offset by a constant scores
+    below 1 (and below 0 if the offset is large). A constant target: 1.0 if predicted exactly,
+    else 0.0 (scikit-learn's convention).
+    """
+    t, p = _pair(y_true, y_pred)
+    ss_res = float(np.sum((t - p) ** 2))
+    ss_tot = float(np.sum((t - np.mean(t)) ** 2))
+    if ss_tot == 0.0:
+        return 1.0 if ss_res == 0.0 else 0.0
+    return 1.0 - ss_res / ss_tot
+
+
+def explained_variance(y_true: np.ndarray, y_pred: np.ndarray) -> float:
+    """Explained variance 1 - Var(y - y_hat) / Var(y) (scikit-learn's ``explained_variance_score``).
+
+    Blind to a constant bias (the residuals' mean is removed); reported next to R^2, never as VS.
+    A constant target: 1.0 if the residuals are constant too, else 0.0 (scikit-learn's convention).
     """
     t, p = _pair(y_true, y_pred)
     var_t = float(np.var(t))
@@ -51,10 +67,26 @@ def explained_variance(y_true: np.ndarray, y_pred: np.ndarray) -> float:
     return 1.0 - var_r / var_t
 
 
+# metrics.json's "scoring" version: 2 = VS is R^2 and Tables 2/3 are computed in fp32 unless named.
+# Files without it (version 1) called explained variance "variance_score" and were scored under
+# autocast; ``steerlab eval RUN`` rescores them.
+SCORING_VERSION = 2
+
+
+def scoring_version(metrics: dict) -> int:
+    """The scoring version a metrics.json was written with (1 = before R^2 and fp32)."""
+    return int((metrics.get("scoring") or {}).get("version", 1))
+
+
+# Keys of one row of Table 2/3 in metrics.json: "vs_r2" is VS = R^2; "explained_variance" is its own column.
+METRIC_KEYS: tuple[str, ...] = ("mae", "rmse", "medae", "vs_r2", "explained_variance")
+
+
 def regression_metrics(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, float]:
-    """MAE, RMSE, MedAE (rad/s) and variance score, plus n."""
+    """MAE, RMSE, MedAE (rad/s), VS (= R^2) and explained variance, plus n."""
     t, p = _pair(y_true, y_pred)
-    return {"mae": mae(t, p), "rmse": rmse(t, p), "medae": medae(t, p), "variance_score": explained_variance(t, p), "n": int(t.size)}
+    return {"mae": mae(t, p), "rmse": rmse(t, p), "medae": medae(t, p), "vs_r2": r2(t, p),
+            "explained_variance": explained_variance(t, p), "n": int(t.size)}
 
 
 def quantize(values: np.ndarray, levels: tuple[float, ...] = LEVELS) -> np.ndarray:

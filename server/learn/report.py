@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from server.learn import metrics as M
 from server.learn import plots
 
 CSS = """body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}
@@ -96,19 +97,66 @@ def _table(headers: list[str], rows: list[list[Any]]) -> str:
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
+def _scores(m: dict[str, Any], row: dict[str, Any]) -> list[Any]:
+    """MAE, RMSE, MedAE (x10^3), VS (R^2), explained variance and precision of one Table 2/3 row.
+
+    A metrics.json of scoring version 1 has no R^2 (its "variance_score" was explained variance,
+    computed under autocast): VS stays empty and the precision cell says to rescore.
+    """
+    errors = [1e3 * row["mae"], 1e3 * row["rmse"], 1e3 * row["medae"]]
+    if M.scoring_version(m) < 2:
+        amp = (m.get("inference") or {}).get("amp", "?")
+        return [*errors, None, row.get("variance_score"), f"{amp}, old scoring: rescore with steerlab eval"]
+    return [*errors, row["vs_r2"], row["explained_variance"], row["precision"]]
+
+
+def _timing(m: dict[str, Any]) -> list[Any]:
+    """Forward mean / median, end-to-end mean / median (ms) and where and how they were timed."""
+    inf = m["inference"]
+    if "forward" not in inf:  # scoring version 1: the forward median only
+        return [None, inf["median_ms"], None, None, f"{inf['name']} ({inf['amp']}, {inf['runs']} runs)"]
+    return [inf["forward"]["mean_ms"], inf["forward"]["median_ms"], inf["end_to_end"]["mean_ms"], inf["end_to_end"]["median_ms"],
+            f"{inf['name']} ({inf['precision']}, {inf['runs']} runs)"]
+
+
+def ablation_blocks(m: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Ablation results per zeroing space ({"normalized": {"color": ..., "depth": ...}, ...})."""
+    if m.get("ablation"):
+        return m["ablation"]
+    return {"normalized": {"note": m.get("ablation_note", ""), "color": m["modes"]["color"], "depth": m["modes"]["depth"]}}
+
+
 def table2_rows(m: dict[str, Any], label: str) -> list[list[Any]]:
-    b, inf = m["modes"]["both"], m["inference"]
-    return [[label, 1e3 * b["mae"], 1e3 * b["rmse"], 1e3 * b["medae"], b["variance_score"], inf["median_ms"], f"{inf['name']} ({inf['amp']})"]]
+    return [[label, *_scores(m, m["modes"]["both"]), *_timing(m)]]
 
 
 def table3_rows(m: dict[str, Any], label: str) -> list[list[Any]]:
     names = {"color": "Color images", "depth": "Depth images"}
-    return [[label, names[k], 1e3 * m["modes"][k]["mae"], 1e3 * m["modes"][k]["rmse"], 1e3 * m["modes"][k]["medae"],
-             m["modes"][k]["variance_score"]] for k in ("color", "depth")]
+    return [[label, names[k], space, *_scores(m, block[k])] for space, block in ablation_blocks(m).items() for k in ("color", "depth")]
 
 
-T2 = ["Net", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS", "Inference ms (batch 5)", "device"]
-T3 = ["Net", "Test type", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS"]
+T2 = ["Net", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS (R²)", "explained var.", "precision", "inference ms mean (forward)",
+      "inference ms median (forward)", "end-to-end ms mean", "end-to-end ms median", "timed on (batch 5)"]
+T3 = ["Net", "Test type", "zeroed in", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS (R²)", "explained var.", "precision"]
+
+
+def scoring_notes(m: dict[str, Any]) -> list[str]:
+    """Sentences saying exactly what the tables of one metrics.json hold."""
+    if M.scoring_version(m) < 2:
+        return ["Scored by an older steerlab: its variance score was explained variance, not R², and it was computed under "
+                f"autocast ({(m.get('inference') or {}).get('amp', '?')}). Rescore with steerlab eval RUN."]
+    inf = m["inference"]
+    return [m["precision_note"] + ".", m["scoring"]["vs"] + "; explained variance = " + m["scoring"]["explained_variance"] + ".",
+            f"Inference, batch {inf['batch']}, {inf['runs']} timed runs after {inf['warmup']} warm-up runs, in {inf['precision']}: "
+            f"forward = {inf['forward']['includes']}; end-to-end = {inf['end_to_end']['includes']}."]
+
+
+def run_tables(m: dict[str, Any], label: str | None = None) -> dict[str, Any]:
+    """Tables 2 and 3 of one metrics.json as headers + rows, with the notes saying what they hold (for the UI)."""
+    label = label or m["arch"]
+    return {"table2": {"headers": T2, "rows": table2_rows(m, label)}, "table3": {"headers": T3, "rows": table3_rows(m, label)},
+            "notes": scoring_notes(m), "ablation_notes": {space: b.get("note", "") for space, b in ablation_blocks(m).items()},
+            "scoring_version": M.scoring_version(m)}
 
 
 def render(d: dict[str, Any], figs: dict[str, str]) -> str:
@@ -119,9 +167,14 @@ def render(d: dict[str, Any], figs: dict[str, str]) -> str:
     if s:
         parts.append(_table(["training", "value"], [[k, json.dumps(v) if isinstance(v, dict) else v] for k, v in s.items()]))
     if m:
-        parts.append("<h2>Test metrics (paper Table 2)</h2>" + _table(T2, table2_rows(m, m["arch"])))
-        parts.append("<h2>Ablation (paper Table 3)</h2><p class='muted'>" + escape(m.get("ablation_note", "")) + "</p>"
-                     + _table(T3, table3_rows(m, m["arch"])))
+        t = run_tables(m)
+        parts.append("<h2>Test metrics (paper Table 2)</h2>" + "".join(f"<p class='muted'>{escape(n)}</p>" for n in t["notes"])
+                     + _table(t["table2"]["headers"], t["table2"]["rows"]))
+        parts.append("<h2>Ablation (paper Table 3)</h2>" + "".join(f"<p class='muted'>{escape(space)}: {escape(note)}</p>"
+                                                                     for space, note in t["ablation_notes"].items())
+                     + _table(t["table3"]["headers"], t["table3"]["rows"]))
+        if "quantized_accuracy" in m["modes"]["both"]:
+            parts.append(f"<p>Quantized accuracy (prediction rounded to the nearest level): {m['modes']['both']['quantized_accuracy']:.3f}</p>")
         rows = [[f"{r['level']:+.1f}", r["n"], r["mae"], r["rmse"], r["bias"], r["accuracy"]] for r in m.get("per_level", [])]
         parts.append("<h2>Error per steering level</h2>" + _table(["level", "n", "MAE", "RMSE", "bias", "quantized acc."], rows))
         if m.get("test_gates"):
@@ -156,20 +209,23 @@ def write_report(run_dir: str | Path) -> Path:
 def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[str, Any]:
     """Tables 2 and 3 for several runs side by side, plus overlaid loss curves; writes html/json/csv."""
     data = [collect(r) for r in run_dirs]
-    t2, t3, series = [], [], []
+    t2, t3, series, notes = [], [], [], {}
     for i, d in enumerate(data):
         label = f"{d['config'].get('model', '?')} ({d['run']})"
         if d["metrics"]:
             t2 += table2_rows(d["metrics"], label)
             t3 += table3_rows(d["metrics"], label)
+            notes[d["run"]] = scoring_notes(d["metrics"])
         if d["epochs"]:
             x = [e["epoch"] + 1 for e in d["epochs"]]
             color = plots.PALETTE[i % len(plots.PALETTE)]
             series += [{"name": f"{d['run']} train", "x": x, "y": [e["train_loss"] for e in d["epochs"]], "color": color},
                        {"name": f"{d['run']} val", "x": x, "y": [e["val_loss"] for e in d["epochs"]], "color": color, "dash": True}]
-    result = {"runs": [d["run"] for d in data], "table2": {"headers": T2, "rows": t2}, "table3": {"headers": T3, "rows": t3}}
+    result = {"runs": [d["run"] for d in data], "table2": {"headers": T2, "rows": t2}, "table3": {"headers": T3, "rows": t3},
+              "notes": notes}
     html = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab comparison</title><style>{CSS}</style></head><body>",
-            "<h1>Run comparison</h1><h2>Test metrics (Table 2)</h2>", _table(T2, t2), "<h2>Ablation (Table 3)</h2>", _table(T3, t3)]
+            "<h1>Run comparison</h1><h2>Test metrics (Table 2)</h2>", _table(T2, t2), "<h2>Ablation (Table 3)</h2>", _table(T3, t3),
+            "".join(f"<p class='muted'>{escape(run)}: {escape(' '.join(n))}</p>" for run, n in notes.items())]
     if series:
         html.append("<div class='fig'>" + plots.line_chart(series, "Loss per epoch", "epoch", "Huber loss") + "</div>")
     html.append("</body></html>")

@@ -74,9 +74,15 @@ def read_progress(folder: Path, offset: int = 0, limit_bytes: int = 2_000_000) -
 
 
 def metrics_summary(metrics: dict[str, Any]) -> dict[str, Any]:
-    """The part of metrics.json stored in the catalog row (Tables 2 and 3 numbers)."""
-    out = {mode: {k: m[k] for k in ("mae", "rmse", "medae", "variance_score")} for mode, m in metrics["modes"].items()}
+    """The part of metrics.json stored in the catalog row (Tables 2 and 3 numbers, VS = R^2)."""
+    keys = ("mae", "rmse", "medae", "vs_r2", "explained_variance", "precision")
+    out: dict[str, Any] = {mode: {k: m.get(k) for k in keys} for mode, m in metrics["modes"].items()}
     inf = metrics.get("inference") or {}
-    out["inference_ms"] = inf.get("median_ms")
+    fwd = inf.get("forward") or {}
+    out["inference_ms"] = fwd.get("mean_ms")
+    out["inference_median_ms"] = fwd.get("median_ms", inf.get("median_ms"))
+    out["end_to_end_ms"] = (inf.get("end_to_end") or {}).get("mean_ms")
     out["inference_device"] = inf.get("name")
+    out["inference_precision"] = inf.get("precision", inf.get("amp"))
+    out["scoring_version"] = int((metrics.get("scoring") or {}).get("version", 1))
     return out

@@ -84,6 +84,15 @@ def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
     return model, ckpt
 
 
+def grad_scaler(dev: DeviceChoice) -> torch.amp.GradScaler:
+    """A gradient scaler, enabled only when autocast computes in fp16 (whose gradients underflow
+    without loss scaling); with fp32 or bf16 it is disabled and passes everything through unchanged."""
+    enabled = dev.amp_dtype == torch.float16
+    if not hasattr(torch.amp, "GradScaler"):  # torch < 2.3: the CUDA-only class
+        return torch.cuda.amp.GradScaler(enabled=enabled and dev.device.type == "cuda")
+    return torch.amp.GradScaler(dev.device.type, enabled=enabled)
+
+
 def _dist_info() -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -158,6 +167,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
     # The fused Adam kernel updates all parameters in one pass: NetConEmb's update touches 84M
     # parameters (x4 tensors) per step, which on CPU is a large share of the step time.
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=dev.device.type in ("cpu", "cuda"))
+    scaler = grad_scaler(dev)
 
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": []}
     last = run_dir / "last.pt"
@@ -165,6 +175,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         ckpt = torch.load(last, map_location="cpu", weights_only=False)
         model.load_state_dict(ckpt["state_dict"])
         opt.load_state_dict(ckpt["optimizer"])
+        if scaler.is_enabled() and ckpt.get("scaler"):
+            scaler.load_state_dict(ckpt["scaler"])
         state.update(ckpt["state"])
     net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
 
@@ -181,6 +193,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         if is_main:
             ck = model_checkpoint(model, cfg, ds, {"state": state})
             ck["optimizer"] = opt.state_dict()
+            if scaler.is_enabled():
+                ck["scaler"] = scaler.state_dict()
             _atomic_save(ck, last)
 
     status = "done"
@@ -203,8 +217,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
                 pred, _ = forward(net, rgb, depth)
             loss = F.huber_loss(pred.float(), y, delta=cfg.huber_delta)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            scaler.scale(loss).backward()  # a pass-through unless autocast runs in fp16
+            scaler.step(opt)
+            scaler.update()
             lv = loss.item()  # synchronizes, so the timing below is real
             t2 = time.perf_counter()
             data_s += t1 - t0

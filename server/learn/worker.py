@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from server.catalog import Catalog
 from server.catalog import runs as R
@@ -51,12 +51,38 @@ def do_train(catalog: Catalog, paths: DataDir, run_id: str, stop: threading.Even
     return summary["status"]
 
 
-def do_eval(catalog: Catalog, paths: DataDir, run_id: str, args: dict[str, Any]) -> None:
+def do_eval(catalog: Catalog, paths: DataDir, run_id: str, args: dict[str, Any]) -> dict[str, Any]:
+    """Evaluate (or rescore) the run's best checkpoint, store its numbers in the catalog, refresh report and card."""
+    P.emit({"type": "phase", "phase": "eval"})
+    metrics = evaluate_and_refresh(service.run_dir(paths, run_id), args, on_phase=lambda ph: P.emit({"type": "phase", "phase": ph}))
+    R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(metrics))
+    return metrics
+
+
+def evaluate_and_refresh(folder: Path, args: dict[str, Any], on_phase: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """``evaluate`` with a job's ``args``, then :func:`refresh_after_eval`.
+
+    ``args`` may set ``device``, ``amp`` / ``timing_amp`` ("off" = fp32, the default),
+    ``timing_runs`` (default 100), ``warmup`` (10) and ``ablation_spaces`` (["normalized"]).
+    """
     from server.learn.evaluate import evaluate
 
-    P.emit({"type": "phase", "phase": "eval"})
-    metrics = evaluate(service.run_dir(paths, run_id), timing_runs=int(args.get("timing_runs", 50)))
-    R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(metrics))
+    metrics = evaluate(folder, device=str(args.get("device", "auto")), amp=str(args.get("amp", "off")),
+                       timing_amp=str(args.get("timing_amp", "off")), timing_runs=int(args.get("timing_runs", 100)),
+                       warmup=int(args.get("warmup", 10)), ablation_spaces=tuple(args.get("ablation_spaces", ["normalized"])),
+                       on_phase=on_phase)
+    refresh_after_eval(folder, metrics)
+    return metrics
+
+
+def refresh_after_eval(folder: Path, metrics: dict[str, Any]) -> None:
+    """Rewrite the report and the model card where they exist, so none quotes metrics from an older scoring."""
+    from server.learn.export import refresh_card
+    from server.learn.report import write_report
+
+    if (folder / "report.html").exists():
+        write_report(folder)
+    refresh_card(folder, metrics)
 
 
 def do_report(paths: DataDir, run_id: str) -> None:

@@ -38,9 +38,9 @@ class NewRun(BaseModel):
     seed: int = 0
     patience: int = Field(0, ge=0)
     device: str = "auto"
-    amp: Literal["auto", "bf16", "fp16", "off"] = "auto"
+    amp: Literal["auto", "bf16", "fp16", "off"] = "off"  # training precision: fp32 unless asked
     after: list[Literal["eval", "report", "export"]] = ["eval", "report"]
-    timing_runs: int = Field(50, ge=1, le=10_000)  # timed inference passes during eval
+    timing_runs: int = Field(100, ge=1, le=10_000)  # timed inference passes (batch 5) during eval
 
 
 def _submit(request: Request, kind: str, args: dict[str, Any], run_id: str) -> dict[str, Any]:
@@ -107,12 +107,15 @@ def compare_html(request: Request, ids: str = Query(...)) -> HTMLResponse:
 
 @router.get("/{run_id}")
 def get_run(request: Request, run_id: str) -> dict[str, Any]:
+    from server.learn import report
+
     run, folder = _run_or_404(request, run_id)
     s = services_of(request)
     out = dict(run)
     for key, rel in (("train_summary", "train_summary.json"), ("metrics_full", "metrics.json"), ("model_card", "export/model_card.json")):
         p = folder / rel
         out[key] = json.loads(p.read_text()) if p.exists() else None
+    out["tables"] = report.run_tables(out["metrics_full"]) if out["metrics_full"] else None
     out["files"] = sorted(f for f in FILES if (folder / f).exists()) + sorted(f"plots/{p.name}" for p in (folder / "plots").glob("*.svg"))
     out["jobs"] = J.list_jobs(s.catalog, run_id=run_id, limit=20)
     return out

@@ -92,15 +92,17 @@ export async function mount(root, ctx) {
         ...['metrics.json', 'metrics.csv', 'export/model.onnx', 'export/model.ts', 'export/model_card.md']
           .filter((f) => run.files.includes(f)).map((f) => el('a', { href: `${base}/files/${f}` }, ` ${f}`))));
     const m = run.metrics_full;
+    const t = run.tables;
     const parts = [];
-    if (m) {
-      const b = m.modes.both;
-      parts.push(el('h2', {}, 'Test metrics (Table 2)'), table(['MAE ×10³', 'RMSE ×10³', 'MedAE ×10³', 'VS', 'quantized acc.', 'inference ms (batch 5)', 'device'],
-        [[num(1e3 * b.mae), num(1e3 * b.rmse), num(1e3 * b.medae), num(b.variance_score, 3), num(b.quantized_accuracy, 3),
-          num(m.inference.median_ms, 3), `${m.inference.name} (${m.inference.amp})`]]));
-      parts.push(el('h2', {}, 'Ablation (Table 3)'), el('p', { class: 'muted' }, m.ablation_note),
-        table(['input', 'MAE ×10³', 'RMSE ×10³', 'MedAE ×10³', 'VS'], ['both', 'color', 'depth'].map((k) => [k,
-          num(1e3 * m.modes[k].mae), num(1e3 * m.modes[k].rmse), num(1e3 * m.modes[k].medae), num(m.modes[k].variance_score, 3)])));
+    if (m && t) {
+      const fmtRow = (r) => r.map((v) => (typeof v === 'number' ? num(v) : v));
+      parts.push(el('h2', {}, 'Test metrics (Table 2)'), ...t.notes.map((n) => el('p', { class: 'muted' }, n)),
+        table(t.table2.headers, t.table2.rows.map(fmtRow)));
+      if (m.modes.both.quantized_accuracy !== undefined) {
+        parts.push(el('p', {}, `Quantized accuracy (prediction rounded to the nearest level): ${num(m.modes.both.quantized_accuracy, 3)}`));
+      }
+      parts.push(el('h2', {}, 'Ablation (Table 3)'), ...Object.entries(t.ablation_notes).map(([space, note]) => el('p', { class: 'muted' }, `${space}: ${note}`)),
+        table(t.table3.headers, t.table3.rows.map(fmtRow)));
       parts.push(el('h2', {}, 'Error per steering level'), table(['level', 'n', 'MAE', 'RMSE', 'bias', 'quantized acc.'],
         m.per_level.map((r) => [r.level.toFixed(1), r.n, num(r.mae, 3), num(r.rmse, 3), num(r.bias, 3), num(r.accuracy, 3)])));
     }

@@ -83,6 +83,7 @@ export async function mount(root, ctx) {
     compareBox.replaceChildren(el('h2', {}, 'Comparison'),
       el('h3', {}, 'Test metrics (Table 2)'), table(res.table2.headers, res.table2.rows.map(fmtRow)),
       el('h3', {}, 'Ablation (Table 3)'), table(res.table3.headers, res.table3.rows.map(fmtRow)),
+      ...Object.entries(res.notes || {}).map(([run, notes]) => el('p', { class: 'muted' }, `${run}: ${notes.join(' ')}`)),
       el('a', { href: `/api/runs/compare.html?ids=${encodeURIComponent(ids)}`, target: '_blank' }, 'Comparison as HTML'));
   }
 
@@ -90,14 +91,15 @@ export async function mount(root, ctx) {
     try {
       const [runs, jobs] = await Promise.all([getJSON('/api/runs'), getJSON('/api/jobs?limit=20')]);
       runsBox.replaceChildren(runs.length ? table(
-        ['', 'run', 'model', 'dataset', 'status', 'epochs', 'best val', 'MAE', 'RMSE', 'VS', 'inference ms'],
+        ['', 'run', 'model', 'dataset', 'status', 'epochs', 'best val', 'MAE', 'RMSE', 'VS (R²)', 'inference ms (mean)'],
         runs.map((r) => {
           const box = el('input', { type: 'checkbox', onchange: (e) => (e.target.checked ? selected.add(r.id) : selected.delete(r.id)) });
           box.checked = selected.has(r.id);
           const m = r.metrics && r.metrics.both;
           return [box, el('a', { href: `#/run?id=${encodeURIComponent(r.id)}` }, r.id), r.model, r.dataset_id, r.status,
             `${r.epochs_done}/${r.config.epochs}`, num(r.best_val_loss), m ? num(m.mae) : '–', m ? num(m.rmse) : '–',
-            m ? num(m.variance_score, 3) : '–', r.metrics ? num(r.metrics.inference_ms, 3) : '–'];
+            // VS is R²; a run scored before that (scoring version 1) shows "rescore" until evaluated again
+            m ? (m.vs_r2 === undefined ? 'rescore' : num(m.vs_r2, 3)) : '–', r.metrics ? num(r.metrics.inference_ms ?? r.metrics.inference_median_ms, 3) : '–'];
         })) : el('p', { class: 'muted' }, 'No runs yet.'));
       jobsBox.replaceChildren(jobs.length ? table(['job', 'kind', 'run', 'status', 'progress', ''],
         jobs.map((j) => [j.id, j.kind, j.run_id || '–', j.status,
