@@ -55,7 +55,8 @@ def test_cli_train_eval_report_export_and_parity(data: DataDir, cli_runs: list[s
     assert res.exit_code == 0, res.output
     assert "Color images" in res.output and "Depth images" in res.output
     m = json.loads((data.runs / runs[1] / "metrics.json").read_text())
-    assert m["inference"]["runs"] == 3 and m["inference"]["median_ms"] > 0 and m["test_gates"]
+    assert m["inference"]["runs"] == 3 and m["inference"]["forward"]["median_ms"] > 0 and m["test_gates"]
+    assert m["precision"] == "fp32" and "vs_r2" in m["modes"]["both"] and "explained_variance" in m["modes"]["both"]
     assert sum(map(sum, m["confusion"]["counts"])) == m["dataset"]["test_n"]
     catalog = Catalog(data.catalog)
     assert R.get_run(catalog, runs[1])["status"] == "evaluated"
@@ -204,6 +205,9 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.goto(f"http://127.0.0.1:{port}/harness.html?page=run&id={cli_runs[1]}")
         page.wait_for_selector("text=Test metrics (Table 2)", timeout=20000)
+        for header, tables in (("VS (R²)", 2), ("explained var.", 2), ("end-to-end ms mean", 1), ("zeroed in", 1)):
+            assert page.locator(f"th:text-is('{header}')").count() == tables, header
+        assert page.locator("text=computed in fp32").count() == 1
         page.wait_for_function("document.querySelectorAll('svg.chart polyline').length >= 5", timeout=20000)  # step, 2 epoch, 2 gates
         assert page.locator(".plots img").count() >= 4
         page.goto(f"http://127.0.0.1:{port}/harness.html?page=runs")
@@ -215,6 +219,7 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
         page.click("text=Compare selected")
         page.wait_for_selector("text=Ablation (Table 3)", timeout=20000)
         assert page.locator("text=Depth images").count() == len(boxes)
+        assert page.locator("th:text-is('VS (R²)')").count() == 3  # the runs list, Tables 2 and 3 of the comparison
         page.close()
     finally:
         server.should_exit = True
