@@ -209,3 +209,21 @@ def test_fp16_training_uses_a_gradient_scaler(trained: tuple[DataDir, str], tmp_
     assert ck["scaler"]["scale"] > 0  # the scaler's state travels with the checkpoint, so resume keeps it
     s = train(TrainConfig(**{**cfg.to_dict(), "max_steps": 0}), run)  # resume to the end of the epoch
     assert s["status"] == "done" and np.isfinite(s["best_val_loss"])
+
+
+def test_strict_fp32_turns_tf32_off_and_restores_it() -> None:
+    from server.learn.device import strict_fp32
+
+    conv = getattr(torch.backends.cudnn, "conv", None)
+    if conv is not None and hasattr(conv, "fp32_precision"):  # torch >= 2.9
+        def flags() -> tuple:
+            return conv.fp32_precision, torch.backends.cuda.matmul.fp32_precision
+        strict = ("ieee", "ieee")
+    else:
+        def flags() -> tuple:
+            return torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32
+        strict = (False, False)
+    before = flags()
+    with strict_fp32():
+        assert flags() == strict
+    assert flags() == before
