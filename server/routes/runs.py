@@ -115,7 +115,12 @@ def get_run(request: Request, run_id: str) -> dict[str, Any]:
     for key, rel in (("train_summary", "train_summary.json"), ("metrics_full", "metrics.json"), ("model_card", "export/model_card.json")):
         p = folder / rel
         out[key] = json.loads(p.read_text()) if p.exists() else None
-    out["tables"] = report.run_tables(out["metrics_full"]) if out["metrics_full"] else None
+    out["tables"] = None
+    if out["metrics_full"]:
+        try:
+            out["tables"] = report.run_tables(out["metrics_full"])
+        except (KeyError, TypeError, ValueError) as exc:  # a metrics.json neither scoring wrote: say so, don't 500
+            out["tables_error"] = f"metrics.json is not in a known layout ({type(exc).__name__}: {exc}); rescore with Evaluate"
     out["files"] = sorted(f for f in FILES if (folder / f).exists()) + sorted(f"plots/{p.name}" for p in (folder / "plots").glob("*.svg"))
     out["jobs"] = J.list_jobs(s.catalog, run_id=run_id, limit=20)
     return out

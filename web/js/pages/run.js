@@ -105,6 +105,8 @@ export async function mount(root, ctx) {
         table(t.table3.headers, t.table3.rows.map(fmtRow)));
       parts.push(el('h2', {}, 'Error per steering level'), table(['level', 'n', 'MAE', 'RMSE', 'bias', 'quantized acc.'],
         m.per_level.map((r) => [r.level.toFixed(1), r.n, num(r.mae, 3), num(r.rmse, 3), num(r.bias, 3), num(r.accuracy, 3)])));
+    } else if (run.tables_error) {
+      parts.push(el('p', { class: 'error' }, run.tables_error));
     }
     const plots = run.files.filter((f) => f.startsWith('plots/'));
     if (plots.length) {
