@@ -227,3 +227,31 @@ def test_strict_fp32_turns_tf32_off_and_restores_it() -> None:
     with strict_fp32():
         assert flags() == strict
     assert flags() == before
+
+
+def test_run_api_serves_old_scoring_tables_and_reports_an_unknown_layout(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from fastapi import FastAPI
+    from fastapi.testclient import TestClient
+
+    from server.routes import runs as runs_routes
+    from server.settings import Settings
+
+    data = DataDir(tmp_path / "data").ensure()
+    make_synthetic_dataset(data.datasets / "tiny", n=10, seed=0)
+    catalog = Catalog(data.catalog)
+    app = FastAPI()
+    app.include_router(runs_routes.router)
+    app.state.services = SimpleNamespace(settings=Settings(data_dir=data.root, auth=False), paths=data, catalog=catalog, jobs=None)
+    try:
+        run_id = service.create_run(catalog, data, "tiny", "r", model="netgated", preset="tiny")["id"]
+        with TestClient(app) as client:
+            (data.runs / run_id / "metrics.json").write_text(json.dumps({**OLD_METRICS, "run": run_id}))
+            t = client.get(f"/api/runs/{run_id}").json()["tables"]
+            assert t["scoring_version"] == 1 and t["table2"]["rows"][0][rep.T2.index("VS (R²)")] is None
+            (data.runs / run_id / "metrics.json").write_text(json.dumps({"modes": {}}))
+            r = client.get(f"/api/runs/{run_id}")
+            assert r.status_code == 200 and r.json()["tables"] is None and "rescore" in r.json()["tables_error"]
+    finally:
+        catalog.close()
