@@ -14,11 +14,10 @@ from click.testing import CliRunner
 
 from server.catalog import Catalog
 from server.catalog import runs as R
-from server.learn import cli
+from server.learn import cli, service
 from server.learn import data as D
 from server.learn import metrics as M
 from server.learn import report as rep
-from server.learn import service
 from server.learn.device import choose_device
 from server.learn.evaluate import evaluate, predict
 from server.learn.export import Deployable, export_run
