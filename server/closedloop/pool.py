@@ -72,7 +72,10 @@ def _recorder(data_dir: str) -> Any:
 
 def robot_id_for(task: EpisodeTask) -> str:
     """A valid robot id naming the driver and the episode (the recorder keys sessions by it)."""
-    slug = re.sub(r"[^A-Za-z0-9_-]", "-", task.driver)[-28:]
+    slug = re.sub(r"[^A-Za-z0-9_-]", "-", task.driver)
+    if len(slug) > 28:  # keep the tail (a DAgger run's iteration), from a word boundary
+        tail = slug[-28:]
+        slug = tail[tail.index("-") + 1:] if "-" in tail[:-1] else tail
     return f"cl-{slug}-{task.preset}-{task.seed}"[:64]
 
 
