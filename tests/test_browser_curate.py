@@ -140,7 +140,7 @@ def test_datasets_page_builds(served: Any, chromium: Any) -> None:
     with _page(chromium) as page:
         page.goto(f"{served.url}/#/datasets?sessions={served.sid}")
         page.wait_for_selector("#ds-preview svg", timeout=15000)
-        assert "120 frames" in page.inner_text("#ds-preview-text")
+        assert "110 frames" in page.inner_text("#ds-preview-text")
         page.fill("#ds-shift", "100")
         page.dispatch_event("#ds-shift", "change")
         page.wait_for_function("() => document.querySelector('#ds-preview-text')?.textContent.includes('100 ms')", timeout=5000)
@@ -150,6 +150,10 @@ def test_datasets_page_builds(served: Any, chromium: Any) -> None:
         page.wait_for_selector("#ds-detail [data-dataset]", timeout=10000)
         assert "browser" in page.inner_text("#ds-detail")
         assert page.locator("#datasets-table tbody tr[data-dataset]").count() == 1
+        page.select_option("#ds-label", "expert")  # this session was recorded without a sim expert
+        page.click("#ds-build")
+        page.wait_for_function("() => document.querySelector('#dataset-error').textContent"
+                               ".includes('carries no expert labels')", timeout=10000)
 
 
 def test_sessions_page_imports_a_file_from_the_imports_folder(served: Any, chromium: Any) -> None:

@@ -28,7 +28,7 @@ def test_beta_schedule_and_roll_out_seeds() -> None:
 
 
 @pytest.mark.timeout(900)  # about 2 min of sim and a tiny training on an idle 2-core machine; more under load
-def test_one_dagger_iteration_end_to_end(live_server: Any) -> None:
+def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> None:
     from server.catalog import runs as R
     from server.catalog import sessions as S
     from server.closedloop.fixtures import make_run
@@ -67,3 +67,30 @@ def test_one_dagger_iteration_end_to_end(live_server: Any) -> None:
     assert {r.metadata["driver"] for r in tagged} == {"base", "expert", it1}  # iteration 0 with the expert, then it1
     report = (s.paths.root / "dagger" / chain["id"] / "report.html").read_text()
     assert "exact Poisson" in report and it1 in report
+    # The run's page: closed-loop figures, the curve, the lineage, and the DAgger button.
+    ctx = chromium.new_context(viewport={"width": 1200, "height": 900})
+    page = ctx.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        page.goto(f"{live_server.url}/#/run?id={it1}")
+        page.wait_for_function("() => document.querySelector('#dagger-curve')?.naturalWidth > 0", timeout=15000)
+        assert "iteration 1: from run base" in page.inner_text("#run-lineage")
+        assert "collisions per 100 m" in page.inner_text("body")
+        page.click(".dagger-form summary")
+        page.fill("#dagger-iterations", "0")
+        page.click("#dagger-start")
+        page.wait_for_function("() => document.querySelector('#dagger-status').textContent.length > 0", timeout=10000)
+        assert "queued" not in page.inner_text("#dagger-status")  # refused: 0 iterations
+        page.fill("#dagger-iterations", "1")
+        page.select_option("#dagger-suite", "quick")
+        page.click("#dagger-start")
+        page.wait_for_function("() => document.querySelector('#dagger-status').textContent.startsWith('queued')", timeout=10000)
+        assert errors == [], errors
+    finally:
+        ctx.close()
+    from server.catalog import jobs as J
+
+    queued = sorted((j for j in J.list_jobs(s.catalog) if j["kind"] == "dagger"), key=lambda j: j["id"])
+    assert len(queued) == 2 and queued[-1]["args"]["from_run"] == it1 and queued[-1]["args"]["suite"] == "quick"
+    s.jobs.cancel(queued[-1]["id"])

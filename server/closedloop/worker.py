@@ -32,7 +32,12 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    state = run_dagger(cfg, Path(ns.data_dir), progress=P.emit, should_stop=stop.is_set)
+    try:
+        state = run_dagger(cfg, Path(ns.data_dir), progress=P.emit, should_stop=stop.is_set)
+    except Exception:
+        if stop.is_set():  # cancelled mid-step: the queue's SIGTERM also ended the episode processes
+            return P.EXIT_CANCELLED
+        raise
     P.emit({"type": "done", "dagger": state["id"], "status": state["status"]})
     return P.EXIT_CANCELLED if state["status"] == "stopped" else P.EXIT_DONE
 
