@@ -102,6 +102,9 @@ export async function mount(root, ctx) {
   }
 
   clForm.append(
+    el('label', {}, 'Suite ', el('select', { name: 'suite', id: 'closedloop-suite' },
+      el('option', { value: 'standard' }, 'standard (held out, ~320 m per driver)'), el('option', { value: 'quick' }, 'quick (smoke test)'),
+      el('option', { value: '' }, 'custom: episodes, seconds, worlds below'))),
     el('label', {}, 'Episodes ', el('input', { name: 'episodes', type: 'number', value: 5, min: 1 })),
     el('label', {}, 'Seconds ', el('input', { name: 'seconds', type: 'number', value: 60, min: 1 })),
     el('label', {}, 'Worlds ', el('input', { name: 'worlds', placeholder: 'default: training worlds' })),
@@ -112,7 +115,7 @@ export async function mount(root, ctx) {
     const worlds = String(f.get('worlds') || '').split(',').map((s) => s.trim()).filter(Boolean);
     try {
       await postJSON('/api/deploy/closedloop', { run_ids: [...picked], episodes: +f.get('episodes'), seconds: +f.get('seconds'),
-        worlds: worlds.length ? worlds : null });
+        worlds: worlds.length ? worlds : null, suite: f.get('suite') || null });
       status.textContent = 'closed-loop evaluation started';
     } catch (e) { status.textContent = `closed loop: ${e.message}`; }
     loadClosedLoop();
@@ -120,9 +123,11 @@ export async function mount(root, ctx) {
 
   async function loadClosedLoop() {
     const list = await getJSON('/api/deploy/closedloop').catch(() => []);
-    clBox.replaceChildren(list.length ? table(['id', 'runs', 'state', 'episodes', 'driver: coll./100 m · MDBI (m)', ''],
+    clBox.replaceChildren(list.length ? table(['id', 'runs', 'state', 'episodes', 'driver: coll./100 m [95% CI] · MDBI (m)', ''],
       list.slice(0, 10).map((j) => [j.id, (j.request.runs || []).join(', '), j.state, `${j.done}/${j.total ?? '?'}`,
-        j.summary ? Object.entries(j.summary).map(([n, a]) => `${n}: ${num(a.collisions_per_100m)} · ${dist(a.mean_distance_between_interventions_m)}`).join(' | ')
+        j.summary ? Object.entries(j.summary).map(([n, a]) => `${n}: ${num(a.collisions_per_100m)}`
+          + (a.collisions_per_100m_ci ? ` [${num(a.collisions_per_100m_ci.lo)}, ${num(a.collisions_per_100m_ci.hi)}]` : '')
+          + ` · ${dist(a.mean_distance_between_interventions_m)}`).join(' | ')
           : (j.log_tail ? j.log_tail.split('\n').slice(-2).join(' ') : ''),
         j.state === 'done' ? el('a', { href: `/api/deploy/closedloop/${j.id}/report`, target: '_blank' }, 'report') : '']))
       : el('p', { class: 'muted' }, 'No evaluations yet. Tick runs above, then evaluate.'));
