@@ -118,7 +118,7 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
                          data_dir=str(data) if record else None,
                          metadata={"suite": sv.tag, "driver": name, "closedloop": out_dir.name, **(tags or {})})
              for name in names for i, (w, seed) in enumerate(sv.pairs)]
-    plan = [list(p) for p in sv.pairs]
+    plan = [tuple(p) for p in sv.pairs]
     emit({"type": "start", "drivers": names, "plan": plan, "seconds": sv.seconds, "total": len(tasks), "suite": sv.tag,
           "workers": workers})
     done = [0]
