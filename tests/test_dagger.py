@@ -1,15 +1,16 @@
-"""Automated DAgger: one iteration end to end, queued from the Runs page's endpoint as a server job."""
+"""Automated DAgger: the β schedule, and one iteration end to end (stopped, then resumed as a server job; the run page)."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from typing import Any
 
 import httpx
 import numpy as np
 import pytest
 
-from server.closedloop.dagger import DaggerConfig
+from server.closedloop.dagger import DaggerConfig, new_dagger_id, run_dagger
 from server.closedloop.episodes import Mixing
 
 
@@ -36,17 +37,22 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     s = live_server.services
     make_run(s.paths.runs / "base", "netgated", "tiny")
     R.create_run(s.catalog, "base", "untrained", None, "netgated", {"model": "netgated", "preset": "tiny"})
+    # Iteration 0 (the start and the expert on the suite), then a stop; the server's job resumes the chain.
+    cfg = DaggerConfig(from_run="base", iterations=1, suite="quick", rollouts=1, seconds=4, epochs=1, workers=1,
+                       dagger_id=new_dagger_id())
+    stopped = run_dagger(cfg, s.paths.root, should_stop=lambda: True)
+    assert stopped["status"] == "stopped" and [it["iteration"] for it in stopped["iterations"]] == [0]
     with httpx.Client(base_url=live_server.url, timeout=10) as http:
         assert http.post("/api/runs/base/dagger", json={"iterations": 0}).status_code == 422
         assert http.post("/api/runs/nope/dagger", json={}).status_code == 404
-        job = http.post("/api/runs/base/dagger", json={"iterations": 1, "suite": "quick", "rollouts": 1, "seconds": 4,
-                                                        "epochs": 1}).json()
-        assert job["kind"] == "dagger"
+        assert http.post("/api/runs/base/dagger", json={"iterations": 1, "typo": 1}).status_code == 422
+        job = s.jobs.submit("dagger", asdict(cfg), "base")
         done = s.jobs.wait(job["id"], timeout=1200)
         assert done["status"] == "done", (done.get("error"), open(done["log_path"]).read()[-3000:])
         base = http.get("/api/runs/base").json()
         chain = base["dagger"]
         assert [p["iteration"] for p in chain["curve"]] == [0, 1] and chain["suite"]["tag"] == "quick@v1"
+        assert chain["id"] == cfg.dagger_id and chain["curve"][0] == stopped["iterations"][0]["point"]  # resumed, not redone
         it1 = chain["curve"][1]["run"]
         run = http.get(f"/api/runs/{it1}").json()
         lineage = run["lineage"]
@@ -64,7 +70,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     assert card["label"] == "expert" and [c["id"] for c in card["sessions"]] == [sid]
     suite_sessions = S.list_sessions(s.catalog)
     tagged = [r for r in suite_sessions if r.metadata.get("suite") == "quick@v1"]
-    assert {r.metadata["driver"] for r in tagged} == {"base", "expert", it1}  # iteration 0 with the expert, then it1
+    assert sorted(r.metadata["driver"] for r in tagged) == sorted(["base", "expert", it1] * 3)  # 3 episodes each, once
     report = (s.paths.root / "dagger" / chain["id"] / "report.html").read_text()
     assert "exact Poisson" in report and it1 in report
     # The run's page: closed-loop figures, the curve, the lineage, and the DAgger button.
@@ -93,4 +99,5 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
 
     queued = sorted((j for j in J.list_jobs(s.catalog) if j["kind"] == "dagger"), key=lambda j: j["id"])
     assert len(queued) == 2 and queued[-1]["args"]["from_run"] == it1 and queued[-1]["args"]["suite"] == "quick"
+    assert queued[-1]["args"]["dagger_id"].startswith("dagger-")  # a requeued job resumes its own chain
     s.jobs.cancel(queued[-1]["id"])

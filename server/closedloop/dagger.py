@@ -20,7 +20,10 @@ i = 1..N then does five things, every product an ordinary steerlab object:
 5. **measure** it on the suite (the expert's figures from iteration 0 stand: the suite is
    deterministic, so the expert drives the same episodes the same way).
 
-The lineage goes to ``<data>/dagger/<id>/dagger.json`` (every iteration: run, dataset,
+A chain resumes where it stopped when run again with the same ``dagger_id`` (``steerlab dagger
+--resume ID``; the server requeues a job cut off by a restart with the same id): finished
+iterations stand, a half-done one keeps its recorded roll-outs, its dataset and its training's
+``last.pt``. The lineage goes to ``<data>/dagger/<id>/dagger.json`` (every iteration: run, dataset,
 sessions, β, suite figures) and to each new run's ``lineage.json``; ``runs/<id>/dagger.json``
 holds the curve so far, which the run's page and report draw.
 """
@@ -83,10 +86,19 @@ class DaggerConfig:
         return [(worlds[k % len(worlds)], base + k) for k in range(self.rollouts)]
 
 
-def _new_id(from_run: str) -> str:
+def new_dagger_id() -> str:
+    """A fresh chain id; given to a job when it is queued, so that a requeued job resumes the same chain."""
     import os
 
     return f"dagger-{time.strftime('%Y%m%d-%H%M%S')}-{os.urandom(2).hex()}"
+
+
+def config_of(data_dir: str | Path, dagger_id: str) -> DaggerConfig:
+    """The config a chain was started with (to resume it)."""
+    path = Path(data_dir) / "dagger" / dagger_id / "dagger.json"
+    if "/" in dagger_id or not path.exists():
+        raise FileNotFoundError(f"no DAgger chain {dagger_id!r} in {Path(data_dir) / 'dagger'}")
+    return DaggerConfig(**json.loads(path.read_text())["config"])
 
 
 def _curve_point(iteration: int, run_id: str, summary: dict[str, Any], beta: float | None) -> dict[str, Any]:
@@ -97,16 +109,15 @@ def _curve_point(iteration: int, run_id: str, summary: dict[str, Any], beta: flo
             "report": summary.get("report")}
 
 
-def _attach_expert(path: Path, s0: dict[str, Any]) -> None:
+def _attach_expert(path: Path, ex: dict[str, Any], report: str | None) -> None:
     """Give an iteration's closed-loop figures the expert's from iteration 0 (same suite, same
     episodes, deterministic), and say on which figures the run differs from it."""
     from server.closedloop.metrics import CI_KEYS
     from server.closedloop.intervals import differ
 
     cl = json.loads(path.read_text())
-    ex = s0["drivers"]["expert"]["aggregate"]
     cl["expert"] = ex
-    cl["expert_report"] = s0.get("report")
+    cl["expert_report"] = report
     cl["differ_from_expert"] = {k: differ(cl["aggregate"][k], ex[k]) for k in CI_KEYS}
     path.write_text(json.dumps(cl, indent=1, default=lambda _: None))
 
@@ -150,12 +161,19 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
         export_run(start_dir)
     suite = get_suite(cfg.suite)
     worlds = list(cfg.worlds) or suite.worlds
-    cfg.dagger_id = cfg.dagger_id or _new_id(cfg.from_run)
+    cfg.dagger_id = cfg.dagger_id or new_dagger_id()
     out = paths.root / "dagger" / cfg.dagger_id
     out.mkdir(parents=True, exist_ok=True)
     state: dict[str, Any] = {"id": cfg.dagger_id, "config": asdict(cfg), "suite": suite.to_dict(),
                              "beta_schedule": f"beta_i = {cfg.beta0:g} x {cfg.decay:g}^(i-1), drawn per 1 s segment",
-                             "base_sessions": _base_sessions(start_dir), "iterations": [], "expert": None, "status": "running"}
+                             "base_sessions": _base_sessions(start_dir), "iterations": [], "expert": None,
+                             "expert_aggregate": None, "pending": None, "status": "running"}
+    if (out / "dagger.json").exists():  # resume the chain (a requeued job, or `steerlab dagger --resume`)
+        old = json.loads((out / "dagger.json").read_text())
+        if old.get("config", {}).get("from_run") != cfg.from_run:
+            raise ValueError(f"DAgger {cfg.dagger_id} started from {old.get('config', {}).get('from_run')!r}, not {cfg.from_run!r}")
+        state.update({k: old[k] for k in ("iterations", "expert", "expert_aggregate", "pending", "base_sessions") if k in old})
+        state["status"] = "running"
 
     def save() -> None:
         (out / "dagger.json").write_text(json.dumps(state, indent=1, default=lambda _: None))
@@ -168,49 +186,62 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
 
     tags = {"dagger": cfg.dagger_id}
     total = cfg.iterations + 1
-    emit({"type": "start", "dagger": cfg.dagger_id, "iterations": cfg.iterations, "total": total, "suite": suite.tag})
-    emit({"type": "phase", "phase": "suite", "iteration": 0, "run": cfg.from_run, "done": 0, "total": total})
-    s0 = run_closed_loop([cfg.from_run], data_dir=paths.root, suite=suite, workers=cfg.workers, out=out / "suite-0",
-                         tags={**tags, "iteration": 0})
-    state["expert"] = {"collisions_per_100m": s0["drivers"]["expert"]["aggregate"]["collisions_per_100m_ci"],
-                       "interventions_per_100m": s0["drivers"]["expert"]["aggregate"]["interventions_per_100m_ci"],
-                       "collision_free_share": s0["drivers"]["expert"]["aggregate"]["collision_free_share_ci"],
-                       "distance_m": s0["drivers"]["expert"]["aggregate"]["driving_distance_m"]}
-    state["iterations"].append({"iteration": 0, "run": cfg.from_run, "sessions": [], "dataset": None, "beta": None,
-                                "point": _curve_point(0, cfg.from_run, s0, None)})
-    save()
-    current, rollout_sessions = cfg.from_run, []
-    for i in range(1, cfg.iterations + 1):
+    emit({"type": "start", "dagger": cfg.dagger_id, "iterations": cfg.iterations, "total": total, "suite": suite.tag,
+          "resumed_at": len(state["iterations"])})
+    if not state["iterations"]:
+        emit({"type": "phase", "phase": "suite", "iteration": 0, "run": cfg.from_run, "done": 0, "total": total})
+        s0 = run_closed_loop([cfg.from_run], data_dir=paths.root, suite=suite, workers=cfg.workers, out=out / "suite-0",
+                             tags={**tags, "iteration": 0})
+        ex = s0["drivers"]["expert"]["aggregate"]
+        state["expert_aggregate"] = ex
+        state["expert_report"] = s0.get("report")
+        state["expert"] = {"collisions_per_100m": ex["collisions_per_100m_ci"], "interventions_per_100m": ex["interventions_per_100m_ci"],
+                           "collision_free_share": ex["collision_free_share_ci"], "distance_m": ex["driving_distance_m"]}
+        state["iterations"].append({"iteration": 0, "run": cfg.from_run, "sessions": [], "dataset": None, "beta": None,
+                                    "point": _curve_point(0, cfg.from_run, s0, None)})
+        save()
+    current = state["iterations"][-1]["run"]
+    rollout_sessions = [sid for it in state["iterations"] for sid in it.get("sessions") or []]
+    for i in range(len(state["iterations"]), cfg.iterations + 1):
         if stop():
             state["status"] = "stopped"
             break
         beta = cfg.beta(i)
         cur_dir = service.run_dir(paths, current)
-        emit({"type": "phase", "phase": "rollout", "iteration": i, "beta": beta, "done": i, "total": total})
-        tasks = [EpisodeTask(driver=current, preset=w, seed=seed, seconds=cfg.seconds, episode=k, export=str(cur_dir / "export"),
-                             rate_hz=suite.rate_hz, delay_ticks=suite.delay_ticks, takeover_s=suite.takeover_s,
-                             noise=suite.noise, beta=beta, mix_seed=seed, data_dir=str(paths.root),
-                             metadata={**tags, "iteration": i, "beta": beta, "from_run": current, "driver": current,
-                                       "purpose": "dagger roll-out"})
-                 for k, (w, seed) in enumerate(cfg.rollout_pairs(i, worlds))]
-        eps = run_tasks(tasks, cfg.workers)
-        new_sessions = [e.session_id for e in eps if e.session_id]
-        rollout_sessions += new_sessions
-        emit({"type": "phase", "phase": "dataset", "iteration": i, "sessions": len(new_sessions), "done": i, "total": total})
-        lib = Library(paths, catalog)
-        sessions = list(dict.fromkeys(state["base_sessions"] + rollout_sessions))
-        ds = build_dataset(lib, BuildConfig(sessions=sessions, name=f"{cfg.dagger_id} iteration {i}", label="expert",
-                                            modes=ROLLOUT_MODES, seed=cfg.seed, latency_shift_ms=0.0))
+        pending = state["pending"] if (state["pending"] or {}).get("iteration") == i else {"iteration": i}
+        state["pending"] = pending
+        if "sessions" not in pending:  # 1-2. roll out and record
+            emit({"type": "phase", "phase": "rollout", "iteration": i, "beta": beta, "done": i, "total": total})
+            tasks = [EpisodeTask(driver=current, preset=w, seed=seed, seconds=cfg.seconds, episode=k,
+                                 export=str(cur_dir / "export"), rate_hz=suite.rate_hz, delay_ticks=suite.delay_ticks,
+                                 takeover_s=suite.takeover_s, noise=suite.noise, beta=beta, mix_seed=seed,
+                                 data_dir=str(paths.root),
+                                 metadata={**tags, "iteration": i, "beta": beta, "from_run": current, "driver": current,
+                                           "purpose": "dagger roll-out"})
+                     for k, (w, seed) in enumerate(cfg.rollout_pairs(i, worlds))]
+            pending["sessions"] = [e.session_id for e in run_tasks(tasks, cfg.workers) if e.session_id]
+            save()
+        new_sessions = pending["sessions"]
+        sessions = list(dict.fromkeys(state["base_sessions"] + rollout_sessions + new_sessions))
+        if "dataset" not in pending:  # 3. aggregate
+            emit({"type": "phase", "phase": "dataset", "iteration": i, "sessions": len(new_sessions), "done": i, "total": total})
+            ds = build_dataset(Library(paths, catalog), BuildConfig(
+                sessions=sessions, name=f"{cfg.dagger_id} iteration {i}", label="expert", modes=ROLLOUT_MODES, seed=cfg.seed,
+                latency_shift_ms=0.0))
+            pending["dataset"] = ds.id
+            save()
         run_id = f"{cfg.dagger_id}-it{i}"
-        emit({"type": "phase", "phase": "train", "iteration": i, "run": run_id, "dataset": ds.id, "done": i, "total": total})
-        service.create_run(catalog, paths, ds.id, run_id, model=parent_cfg.model, preset=parent_cfg.preset,
-                           model_overrides=parent_cfg.model_overrides, epochs=cfg.epochs,
-                           lr=parent_cfg.lr if cfg.lr is None else cfg.lr, seed=cfg.seed, device=cfg.device,
-                           amp=parent_cfg.amp, init_from=str(best_checkpoint(cur_dir)))
         new_dir = service.run_dir(paths, run_id)
-        lineage = {"dagger": cfg.dagger_id, "iteration": i, "parent_run": current, "beta": beta, "dataset": ds.id,
+        lineage = {"dagger": cfg.dagger_id, "iteration": i, "parent_run": current, "beta": beta, "dataset": pending["dataset"],
                    "sessions": new_sessions, "aggregated_sessions": sessions}
-        (new_dir / "lineage.json").write_text(json.dumps(lineage, indent=1))
+        emit({"type": "phase", "phase": "train", "iteration": i, "run": run_id, "dataset": pending["dataset"], "done": i,
+              "total": total})
+        if not (new_dir / "config.json").exists():  # 4. retrain, warm-started (a resumed chain continues its last.pt)
+            service.create_run(catalog, paths, pending["dataset"], run_id, model=parent_cfg.model, preset=parent_cfg.preset,
+                               model_overrides=parent_cfg.model_overrides, epochs=cfg.epochs,
+                               lr=parent_cfg.lr if cfg.lr is None else cfg.lr, seed=cfg.seed, device=cfg.device,
+                               amp=parent_cfg.amp, init_from=str(best_checkpoint(cur_dir)))
+            (new_dir / "lineage.json").write_text(json.dumps(lineage, indent=1))
         R.update_run(catalog, run_id, status="training", note=f"DAgger {cfg.dagger_id} iteration {i} from {current}")
         tcfg = TrainConfig.from_dict(json.loads((new_dir / "config.json").read_text()))
         summary = train(tcfg, new_dir, resume=True, should_stop=stop)
@@ -221,10 +252,12 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
             break
         export_run(new_dir)
         emit({"type": "phase", "phase": "suite", "iteration": i, "run": run_id, "done": i, "total": total})
-        si = run_closed_loop([run_id], data_dir=paths.root, suite=suite, expert=False, workers=cfg.workers,
+        si = run_closed_loop([run_id], data_dir=paths.root, suite=suite, expert=False, workers=cfg.workers,  # 5. measure
                              out=out / f"suite-{i}", tags={**tags, "iteration": i})
-        _attach_expert(new_dir / "closedloop.json", s0)
+        _attach_expert(new_dir / "closedloop.json", state["expert_aggregate"], state.get("expert_report"))
         state["iterations"].append({**lineage, "run": run_id, "point": _curve_point(i, run_id, si, beta)})
+        state["pending"] = None
+        rollout_sessions += new_sessions
         save()
         current = run_id
         emit({"type": "iteration", "iteration": i, "run": run_id, "done": i + 1, "total": total,

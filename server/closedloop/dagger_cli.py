@@ -18,7 +18,8 @@ import click
 
 
 @click.command()
-@click.option("--from", "from_run", required=True, help="the run to start from (trained; exported if it is not).")
+@click.option("--from", "from_run", default=None, help="the run to start from (trained; exported if it is not).")
+@click.option("--resume", "resume_id", default=None, help="continue the chain with this id where it stopped (its own settings).")
 @click.option("--iterations", type=click.IntRange(1, 50), default=3, show_default=True)
 @click.option("--suite", type=click.Choice(["standard", "quick"]), default="standard", show_default=True,
               help="closed-loop suite measured after every iteration.")
@@ -34,16 +35,24 @@ import click
 @click.option("--queue", is_flag=True, help="add a job for the server's queue instead of running here.")
 @click.option("--data-dir", type=click.Path(file_okay=False, path_type=Path),
               default=lambda: os.environ.get("STEERLAB_DATA_DIR", "./steerlab-data"), show_default="./steerlab-data")
-def dagger(from_run: str, iterations: int, suite: str, rollouts: int, seconds: float, worlds: str, beta0: float, decay: float,
+def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: str, rollouts: int, seconds: float, worlds: str, beta0: float, decay: float,
            epochs: int, lr: float | None, device: str, workers: int | None, queue: bool, data_dir: Path) -> None:
     """Roll out, label with the expert, aggregate, retrain warm-started, measure on the suite; N times."""
     from server.closedloop.cli import default_workers
-    from server.closedloop.dagger import DaggerConfig, run_dagger
+    from server.closedloop.dagger import DaggerConfig, config_of, new_dagger_id, run_dagger
 
+    if (from_run is None) == (resume_id is None):
+        raise click.UsageError("give --from RUN (a new chain) or --resume ID (a stopped one)")
     try:
-        cfg = DaggerConfig(from_run=from_run, iterations=iterations, suite=suite, rollouts=rollouts, seconds=seconds,
-                           worlds=[w for w in worlds.split(",") if w], beta0=beta0, decay=decay, epochs=epochs, lr=lr,
-                           device=device, workers=workers or default_workers())
+        if resume_id:
+            cfg = config_of(data_dir, resume_id)
+        else:
+            assert from_run is not None
+            cfg = DaggerConfig(from_run=from_run, iterations=iterations, suite=suite, rollouts=rollouts, seconds=seconds,
+                               worlds=[w for w in worlds.split(",") if w], beta0=beta0, decay=decay, epochs=epochs, lr=lr,
+                               device=device, workers=workers or default_workers(), dagger_id=new_dagger_id())
+    except FileNotFoundError as exc:
+        raise click.ClickException(str(exc)) from None
     except ValueError as exc:
         raise click.BadParameter(str(exc)) from None
     if queue:
@@ -51,8 +60,8 @@ def dagger(from_run: str, iterations: int, suite: str, rollouts: int, seconds: f
         from server.catalog import jobs as J
         from server.settings import DataDir
 
-        job = J.enqueue(Catalog(DataDir(data_dir).ensure().catalog), "dagger", asdict(cfg), from_run)
-        click.echo(json.dumps({"job_id": job["id"]}))
+        job = J.enqueue(Catalog(DataDir(data_dir).ensure().catalog), "dagger", asdict(cfg), cfg.from_run)
+        click.echo(json.dumps({"job_id": job["id"], "dagger": cfg.dagger_id}))
         return
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -171,13 +171,13 @@ class DaggerRequest(Body):
 @router.post("/{run_id}/dagger", status_code=202)
 def start_dagger(request: Request, run_id: str, body: DaggerRequest) -> dict[str, Any]:
     """Queue automated DAgger from this run (job kind ``dagger``): roll-outs, expert labels, retraining, suite."""
-    from server.closedloop.dagger import DaggerConfig
+    from server.closedloop.dagger import DaggerConfig, new_dagger_id
 
     _, folder = _run_or_404(request, run_id)
     if not ((folder / "best.pt").exists() or (folder / "last.pt").exists()):
         raise HTTPException(409, "the run has no checkpoint yet")
     try:
-        cfg = DaggerConfig(from_run=run_id, **body.model_dump())
+        cfg = DaggerConfig(from_run=run_id, dagger_id=new_dagger_id(), **body.model_dump())
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
     from dataclasses import asdict
