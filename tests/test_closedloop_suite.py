@@ -8,7 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from server.closedloop.intervals import differ, poisson_interval, rate_per_100m, wilson_interval
+from server.closedloop.intervals import (
+    differ,
+    poisson_interval,
+    rate_per_100m,
+    wilson_interval,
+)
 from server.closedloop.suite import HELD_OUT_SEED0, SUITES, check_held_out, get_suite
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -48,7 +49,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         assert http.post("/api/runs/base/dagger", json={"iterations": 1, "typo": 1}).status_code == 422
         job = s.jobs.submit("dagger", asdict(cfg), "base")
         done = s.jobs.wait(job["id"], timeout=1200)
-        assert done["status"] == "done", (done.get("error"), open(done["log_path"]).read()[-3000:])
+        assert done["status"] == "done", (done.get("error"), Path(done["log_path"]).read_text()[-3000:])
         base = http.get("/api/runs/base").json()
         chain = base["dagger"]
         assert [p["iteration"] for p in chain["curve"]] == [0, 1] and chain["suite"]["tag"] == "quick@v1"

@@ -10,11 +10,17 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from server.closedloop.episodes import RATE_HZ, TAKEOVER_S, EpisodeResult
-from server.closedloop.metrics import INTERVAL_METHODS, aggregate, comparisons, episode_metrics
+from server.closedloop.metrics import (
+    INTERVAL_METHODS,
+    aggregate,
+    comparisons,
+    episode_metrics,
+)
 from server.closedloop.pool import EpisodeTask, run_tasks
 from server.closedloop.report import render_report
 from server.closedloop.suite import HELD_OUT_SEED0, Suite, check_held_out, get_suite

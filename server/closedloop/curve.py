@@ -34,8 +34,8 @@ def curve_svg(points: list[dict[str, Any]], expert: dict[str, Any] | None, key: 
     pw, ph = W - PAD_L - PAD_R, H - PAD_T - PAD_B
     x_of = lambda i: PAD_L + pw * (i + 0.5) / n
     y_of = lambda v: PAD_T + ph * (1 - v / ymax)
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" role="img" '
-             f'class="dagger-curve"><title>{html.escape(label)} per DAgger iteration, 95% intervals</title>',
+    parts = [(f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" role="img" '
+              f'class="dagger-curve"><title>{html.escape(label)} per DAgger iteration, 95% intervals</title>'),
              f'<rect x="0" y="0" width="{W}" height="{H}" fill="#fff"/>']
     for k in range(5):
         v = ymax * k / 4

@@ -32,9 +32,10 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from server.closedloop.suite import TRAINING_SEED_MAX, get_suite
 
@@ -112,8 +113,8 @@ def _curve_point(iteration: int, run_id: str, summary: dict[str, Any], beta: flo
 def _attach_expert(path: Path, ex: dict[str, Any], report: str | None) -> None:
     """Give an iteration's closed-loop figures the expert's from iteration 0 (same suite, same
     episodes, deterministic), and say on which figures the run differs from it."""
-    from server.closedloop.metrics import CI_KEYS
     from server.closedloop.intervals import differ
+    from server.closedloop.metrics import CI_KEYS
 
     cl = json.loads(path.read_text())
     cl["expert"] = ex
@@ -136,6 +137,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
                should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
     """Run the chain; return the final ``dagger.json`` content (see the module docstring)."""
     from server.catalog import Catalog
+    from server.catalog import runs as R
     from server.closedloop.cli import run_closed_loop
     from server.closedloop.curve import write_curve_report
     from server.closedloop.pool import EpisodeTask, run_tasks
@@ -145,7 +147,6 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
     from server.learn.config import TrainConfig
     from server.learn.export import best_checkpoint, export_run
     from server.learn.train import train
-    from server.catalog import runs as R
     from server.settings import DataDir
 
     paths = DataDir(Path(data_dir)).ensure()

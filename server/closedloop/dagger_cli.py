@@ -39,7 +39,12 @@ def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: 
            epochs: int, lr: float | None, device: str, workers: int | None, queue: bool, data_dir: Path) -> None:
     """Roll out, label with the expert, aggregate, retrain warm-started, measure on the suite; N times."""
     from server.closedloop.cli import default_workers
-    from server.closedloop.dagger import DaggerConfig, config_of, new_dagger_id, run_dagger
+    from server.closedloop.dagger import (
+        DaggerConfig,
+        config_of,
+        new_dagger_id,
+        run_dagger,
+    )
 
     if (from_run is None) == (resume_id is None):
         raise click.UsageError("give --from RUN (a new chain) or --resume ID (a stopped one)")

@@ -11,11 +11,12 @@ docs/deploy.md); ``workers=1`` runs inline, in this process.
 from __future__ import annotations
 
 import re
-from pathlib import Path
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from multiprocessing import get_context
-from typing import Any, Callable
+from pathlib import Path
+from typing import Any
 
 from server.closedloop.episodes import EpisodeResult, Mixing, run_episode
 
