@@ -23,6 +23,10 @@ JS: no data) and ``GET /api/health`` stay public, so the login page can load.
 - **WebSockets**: every ``websocket`` scope, whichever router serves it, has its ``Origin``
   checked (cross-site WebSocket hijacking) and, with auth on, its session. Revoking a token
   closes the sockets opened with it (or with a session it signed in) at once.
+- **Tokens in the URL**: the Foxglove relay (``/ws/foxglove/<robot>``) also takes the token as
+  ``?token=``, because a Foxglove client cannot set headers; a socket signed in that way may
+  come from any ``Origin`` (the Foxglove web app's page), and the query is redacted from the
+  server's log (:class:`RedactTokens`).
 - **Host**: every request's ``Host`` must be an IP literal, a localhost name or an allowed
   name (DNS rebinding: a page on a domain that resolves to 127.0.0.1 is refused).
 - **Failures** (wrong tokens and links) are counted per client address, on every path;
@@ -43,6 +47,7 @@ import ipaddress
 import json
 import math
 import os
+import re
 import secrets
 import threading
 import time
@@ -65,6 +70,10 @@ LOCAL_NAMES = {"localhost", "localhost.localdomain", "ip6-localhost", "ip6-loopb
 
 PUBLIC_API = {"/api/health", "/api/auth/login", "/api/auth/me", "/login"}
 PROTECTED_PAGES = {"/docs", "/redoc", "/openapi.json", "/docs/oauth2-redirect"}
+# Sockets that also take the token as ``?token=`` (a Foxglove client can set no header). Such
+# a socket may come from any Origin: a page cannot send that credential without knowing it.
+QUERY_TOKEN_PREFIXES = ("/ws/foxglove/",)
+QUERY_TOKEN_KEY = "steerlab.query_token"
 # Mutating requests a viewer may still make: safety first, and signing out.
 VIEWER_POSTS = ("/api/auth/logout",)
 
@@ -403,6 +412,32 @@ def credentials_in(headers: dict[str, str]) -> bool:
     return headers.get("authorization", "").lower().startswith("bearer ") or cookie_of(headers) is not None
 
 
+def query_token(scope: Scope) -> str | None:
+    """The ``token`` query parameter of a socket that may carry one (:data:`QUERY_TOKEN_PREFIXES`)."""
+    from urllib.parse import parse_qs
+
+    if scope.get("type") != "websocket" or not scope.get("path", "").startswith(QUERY_TOKEN_PREFIXES):
+        return None
+    raw = scope.get("query_string", b"").decode("latin-1")
+    values = parse_qs(raw, max_num_fields=16).get("token") if raw else None
+    return values[0] if values else None
+
+
+class RedactTokens:
+    """A logging filter that hides ``token=...`` in log lines (uvicorn logs socket URLs)."""
+
+    PATTERN = re.compile(r"(token=)[^&\s\"']+")
+
+    def filter(self, record: Any) -> bool:
+        try:
+            text = record.getMessage()
+        except Exception:  # noqa: BLE001 - a broken record is not ours to fix
+            return True
+        if "token=" in text:
+            record.msg, record.args = self.PATTERN.sub(r"\1<redacted>", text), None
+        return True
+
+
 def principal_of(store: AuthStore, headers: dict[str, str]) -> Principal | None:
     auth = headers.get("authorization", "")
     if auth.lower().startswith("bearer "):
@@ -443,7 +478,8 @@ class AuthMiddleware:
         if not host_ok(headers.get("host"), self.allowed_hosts):
             await _deny(kind, send, 421, "unknown Host: add it with --allowed-host (DNS rebinding guard)")
             return
-        if kind == "websocket" and not origin_ok(headers):
+        qtoken = query_token(scope) if self.enabled else None
+        if kind == "websocket" and not origin_ok(headers) and qtoken is None:
             await _deny_ws(send, 1008)  # another site's page
             return
         if kind == "http":
@@ -464,8 +500,13 @@ class AuthMiddleware:
             else:
                 await _deny(kind, send, 503, "server is starting")
             return
-        bearer = headers.get("authorization", "").lower().startswith("bearer ")
-        principal = await aprincipal_of(store, headers) if credentials_in(headers) else None
+        bearer = headers.get("authorization", "").lower().startswith("bearer ") or qtoken is not None
+        if qtoken is not None:
+            principal = await store.averify_token(qtoken)
+            if principal is not None:
+                scope[QUERY_TOKEN_KEY] = True
+        else:
+            principal = await aprincipal_of(store, headers) if credentials_in(headers) else None
         if principal is None and bearer:
             # A wrong token counts like a wrong password, on every path (/api/auth/me too). A
             # stale cookie does not: session ids are 256-bit, and a restart ends every session.

@@ -40,6 +40,7 @@ log = logging.getLogger(__name__)
 
 FrameListener = Callable[[str, Frameset, int], None]
 StateListener = Callable[[str, State], None]
+CommandListener = Callable[[str, Command], None]
 
 
 class LatestFrame:
@@ -134,6 +135,7 @@ class ZenohBridge:
         self._subs: list[Any] = []
         self._frame_listeners: list[FrameListener] = []
         self._state_listeners: list[StateListener] = []
+        self._command_listeners: list[CommandListener] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self.decode_errors = 0
         self._last_error_log = 0.0
@@ -175,6 +177,10 @@ class ZenohBridge:
         """Call ``fn(robot_id, state)`` on the Zenoh thread; it must not block."""
         self._state_listeners.append(fn)
 
+    def add_command_listener(self, fn: CommandListener) -> None:
+        """Call ``fn(robot_id, command)`` after each command sent; it must not block."""
+        self._command_listeners.append(fn)
+
     # -- robots ------------------------------------------------------------------------------
 
     def robot(self, robot_id: str, create: bool = True) -> Robot | None:
@@ -214,6 +220,8 @@ class ZenohBridge:
         self.topology.sent(Keys(robot_id).cmd, robot_id, "cmd", len(payload))
         if self.recorder is not None:
             _guard(self.recorder.on_command_sent, robot_id, cmd)
+        for fn in self._command_listeners:
+            _guard(fn, robot_id, cmd)
 
     # -- Zenoh callbacks (Zenoh threads) -----------------------------------------------------
 

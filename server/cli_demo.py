@@ -17,6 +17,7 @@ from typing import Any
 import click
 
 from robot_agent.zenoh_config import DEFAULT_ENDPOINT
+from server.cli_serve import foxglove_option
 
 log = logging.getLogger("steerlab.demo")
 
@@ -64,12 +65,13 @@ def attach_demo_autopilot(agent: Any, data_dir: Path) -> Any:
 @click.option("--autodrive", is_flag=True, help="Let the sim's expert drive whenever no operator does.")
 @click.option("--log-level", default="info", type=click.Choice(["debug", "info", "warning", "error"]))
 @click.option("--no-auth", is_flag=True, help="No login (anyone who reaches the port can drive). Not for shared networks.")
+@foxglove_option
 def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: int, endpoint: str,
-         autodrive: bool, log_level: str, no_auth: bool) -> None:
+         autodrive: bool, log_level: str, no_auth: bool, foxglove: int | None) -> None:
     """Start the server and a simulated robot; open the printed URL to drive it."""
     from robot_agent.sim import WORLD_PRESETS
     from robot_agent.zenoh_config import listener
-    from server.cli_serve import NO_AUTH_WARNING, BackgroundServer, announce_login
+    from server.cli_serve import NO_AUTH_WARNING, BackgroundServer, announce_foxglove, announce_login
     from server.settings import Settings
 
     if world not in WORLD_PRESETS:
@@ -77,7 +79,8 @@ def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    settings = Settings(data_dir=data_dir, host=host, port=port, zenoh=listener(endpoint), auth=not no_auth)
+    settings = Settings(data_dir=data_dir, host=host, port=port, zenoh=listener(endpoint), auth=not no_auth,
+                        foxglove_port=foxglove)
     if no_auth:
         click.secho(NO_AUTH_WARNING, fg="red", bold=True, err=True)
     server = BackgroundServer(settings, log_level="warning")
@@ -88,6 +91,7 @@ def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: 
             agent = start_sim_agent(endpoint, robot_id, world, seed, autodrive)
             click.echo(f"steerlab demo: robot {robot_id!r} in the {world!r} world (seed {seed})")
             click.echo(f"  open {server.url}/#/drive?robot={robot_id}   (data in {data_dir}; Ctrl-C stops)")
+            announce_foxglove(server.app, server.url, robot_id, click.echo)
             announce_login(server.app, server.url, click.echo)
             deploy = attach_demo_autopilot(agent, data_dir)
         while not stop.wait(0.5):

@@ -35,6 +35,21 @@ def announce_login(app: Any, base_url: str, echo: Any = None) -> None:
         store.first_token = None
 
 
+def announce_foxglove(app: Any, base_url: str, robot_id: str = "<robot>", echo: Any = None) -> None:
+    """Print the URL a Foxglove user opens, when Foxglove live is on."""
+    services = getattr(app.state, "services", None)
+    live = None if services is None else services.foxglove
+    if app.state.settings.foxglove_port is None:
+        return
+    echo = echo or (lambda text: click.echo(text, err=True))
+    if live is None:
+        echo("  Foxglove live failed to start; see the log")
+        return
+    url = base_url.replace("http://", "ws://").replace("https://", "wss://") + f"/ws/foxglove/{robot_id}"
+    echo(f"  Foxglove: Open connection -> Foxglove WebSocket -> {url}"
+         + ("?token=<token>" if app.state.auth is not None else ""))
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port free on ``host`` right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -88,6 +103,12 @@ def _uvicorn_server(app: Any, settings: Any, log_level: str = "info") -> Any:
     # default trusts 127.0.0.1, which let any local client forge its address.
     # timeout_graceful_shutdown: open requests get 1 s at Ctrl-C, then the lifespan closes
     # recordings and jobs whatever is still open.
+    from server.auth import RedactTokens
+
+    for name in ("uvicorn.error", "uvicorn.access"):  # socket URLs may carry ?token= (Foxglove)
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, RedactTokens) for f in logger.filters):
+            logger.addFilter(RedactTokens())
     max_conn = settings.max_connections or default_max_connections()
     proxies = settings.trusted_proxies
     return _Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level=log_level, lifespan="on",
@@ -142,7 +163,8 @@ class BackgroundServer:
 
 def build_settings(data_dir: Path | None, host: str | None, port: int | None, listen: tuple[str, ...],
                    connect: tuple[str, ...], zenoh_config: Path | None, auth: bool = True,
-                   trusted_proxies: tuple[str, ...] = (), allowed_hosts: tuple[str, ...] = ()) -> Any:
+                   trusted_proxies: tuple[str, ...] = (), allowed_hosts: tuple[str, ...] = (),
+                   foxglove: int | None = None) -> Any:
     """Settings from the environment, overridden by whatever the command line gave. Login is
     required unless ``auth`` is False (``--no-auth``)."""
     from server.settings import Settings
@@ -167,7 +189,17 @@ def build_settings(data_dir: Path | None, host: str | None, port: int | None, li
         s.trusted_proxies = list(trusted_proxies)
     if allowed_hosts:
         s.allowed_hosts = [*s.allowed_hosts, *allowed_hosts]
+    if foxglove is not None:
+        s.foxglove_port = foxglove
     return s
+
+
+def foxglove_option(fn: Any) -> Any:
+    """``--foxglove [PORT]``, shared by ``serve`` and ``demo``."""
+    return click.option(
+        "--foxglove", type=click.IntRange(0, 65535), is_flag=False, flag_value=0, default=None, metavar="[PORT]",
+        help="Serve the live streams to Foxglove at /ws/foxglove/<robot> (same login). PORT: the loopback port of "
+             "the foxglove-sdk server behind it [env STEERLAB_FOXGLOVE_PORT; any free port].")(fn)
 
 
 @click.command()
@@ -183,20 +215,21 @@ def build_settings(data_dir: Path | None, host: str | None, port: int | None, li
               help="Address of a reverse proxy whose X-Forwarded-For/-Proto to trust [env STEERLAB_TRUSTED_PROXIES]; none by default.")
 @click.option("--allowed-host", "allowed_hosts", multiple=True,
               help="A host name the server is reached by, besides IP addresses and localhost [env STEERLAB_ALLOWED_HOSTS].")
+@foxglove_option
 def serve(data_dir: Path | None, host: str | None, port: int | None, listen: tuple[str, ...],
           connect: tuple[str, ...], zenoh_config: Path | None, log_level: str, no_auth: bool,
-          trusted_proxies: tuple[str, ...], allowed_hosts: tuple[str, ...]) -> None:
+          trusted_proxies: tuple[str, ...], allowed_hosts: tuple[str, ...], foxglove: int | None) -> None:
     """Run the steerlab server: web UI, JSON API (/docs) and the Zenoh side."""
     from server.app import create_app
 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = build_settings(data_dir, host, port, listen, connect, zenoh_config, auth=not no_auth,
-                              trusted_proxies=trusted_proxies, allowed_hosts=allowed_hosts)
+                              trusted_proxies=trusted_proxies, allowed_hosts=allowed_hosts, foxglove=foxglove)
     if no_auth:
         click.secho(NO_AUTH_WARNING, fg="red", bold=True, err=True)
     app = create_app(settings)
     base = f"http://{settings.host}:{settings.port}"
-    app.state.on_ready = lambda a: announce_login(a, base)
+    app.state.on_ready = lambda a: (announce_login(a, base), announce_foxglove(a, base))
     server = _uvicorn_server(app, settings, log_level)
     click.echo(f"steerlab server on {base}  (data: {settings.data_dir})")
     server.run()

@@ -47,6 +47,7 @@ class Services:
     # robot id -> the last recording the server ended by itself (robot lost, disk full...)
     recording_ended: dict[str, dict[str, Any]] = field(default_factory=dict)
     trimmer: Any = None
+    foxglove: Any = None  # server.foxglove_live.FoxgloveLive while --foxglove is on
 
 
 def _make_recorder(paths: DataDir, catalog: Catalog, settings: Settings) -> Any:
@@ -71,6 +72,23 @@ def _make_jobs(services: Services) -> Any:
     except Exception:  # noqa: BLE001
         log.exception("job queue failed to start")
         return None
+
+
+def _make_foxglove(settings: Settings, bridge: ZenohBridge) -> Any:
+    """The Foxglove live server fed from the bridge, when ``settings.foxglove_port`` asks for it."""
+    if settings.foxglove_port is None:
+        return None
+    from server.foxglove_live import FoxgloveLive
+
+    try:
+        live = FoxgloveLive(settings.foxglove_port).start()
+    except Exception:  # noqa: BLE001 - e.g. the port is taken: driving and recording come up regardless
+        log.exception("Foxglove live failed to start on 127.0.0.1:%s", settings.foxglove_port)
+        return None
+    bridge.add_frame_listener(live.on_frameset)
+    bridge.add_state_listener(live.on_state)
+    bridge.add_command_listener(live.on_command)
+    return live
 
 
 async def open_services(settings: Settings) -> Services:
@@ -105,6 +123,7 @@ async def open_services(settings: Settings) -> Services:
     control.start()
     services = Services(settings, paths, catalog, recorder, bridge, topology, control, DepthCache(), recovered=recovered)
     services.jobs = _make_jobs(services)
+    services.foxglove = _make_foxglove(settings, bridge)
     services.trimmer = Trimmer().start()
     services.watch = asyncio.create_task(_watch(services), name="robot-watch")
     log.info("server up: data in %s, zenoh %s", paths.root, settings.zenoh.listen or settings.zenoh.connect)
@@ -115,6 +134,8 @@ async def close_services(services: Services) -> None:
     """Stop robots, close recordings and jobs, then close Zenoh and the catalog."""
     if services.trimmer is not None:
         services.trimmer.stop()
+    if services.foxglove is not None:
+        await asyncio.to_thread(services.foxglove.close)
     if services.watch is not None:
         services.watch.cancel()
         await asyncio.gather(services.watch, return_exceptions=True)

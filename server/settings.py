@@ -74,6 +74,10 @@ def _env(name: str, default: str) -> str:
     return os.environ.get(f"STEERLAB_{name}", default)
 
 
+def _opt_int(value: str) -> int | None:
+    return int(value) if value.strip() else None
+
+
 def _list(value: str) -> list[str]:
     return [v.strip() for v in value.split(",") if v.strip()]
 
@@ -108,6 +112,9 @@ class Settings:
     max_sockets_per_user: int = field(default_factory=lambda: int(_env("MAX_SOCKETS_PER_USER", "32")))
     # Reverse proxies whose X-Forwarded-For is trusted; none by default (docs/server.md).
     trusted_proxies: list[str] = field(default_factory=lambda: _list(_env("TRUSTED_PROXIES", "")))
+    # Foxglove live (server/foxglove_live.py): None = off; else the loopback port of the SDK's
+    # server (0 = any free port). Users connect through /ws/foxglove/<robot> (docs/server.md).
+    foxglove_port: int | None = field(default_factory=lambda: _opt_int(_env("FOXGLOVE_PORT", "")))
     # Host names (besides IP literals and localhost) the server answers to: DNS rebinding guard.
     allowed_hosts: list[str] = field(default_factory=lambda: _list(_env("ALLOWED_HOSTS", "")))
 

@@ -14,7 +14,7 @@ import math
 import struct
 from typing import Any
 
-from robot_agent.protocol import Command, Frameset, Intrinsics
+from robot_agent.protocol import Command, Frameset, Intrinsics, State
 
 SEP = "=" * 80
 
@@ -193,6 +193,30 @@ def applied_twist(fs: Frameset) -> dict[str, Any]:
 
 def sent_twist(cmd: Command) -> dict[str, Any]:
     return twist_stamped(cmd.stamp_ns, cmd.linear, cmd.angular)
+
+
+def frame_messages(fs: Frameset, depth_raw: bytes | None) -> list[tuple[str, dict[str, Any]]]:
+    """(topic, message) of every per-capture topic of one frameset, in the recorded order.
+
+    ``depth_raw`` is the depth image as little-endian 16-bit rows (``None`` leaves the depth
+    image out). The recorder and the Foxglove live stream both use this, so the live topics
+    and messages are the recorded ones.
+    """
+    k, ns = fs.intrinsics, fs.capture_ns
+    info = camera_info(ns, k)
+    out = [(TOPIC_COLOR, compressed_image(fs))]
+    if depth_raw is not None:
+        out.append((TOPIC_DEPTH, depth_image(ns, depth_raw, k.width, k.height)))
+    out += [(TOPIC_INFO, info), (TOPIC_DEPTH_INFO, info), (TOPIC_FRAME, frame_info(fs)),
+            (TOPIC_APPLIED, applied_twist(fs))]
+    return out
+
+
+def state_string(st: State) -> dict[str, str]:
+    """The ``/steerlab/state`` message: the agent's State as JSON."""
+    from dataclasses import asdict
+
+    return json_string(asdict(st))
 
 
 def json_string(obj: Any) -> dict[str, str]:

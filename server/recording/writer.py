@@ -159,13 +159,9 @@ class SessionWriter:
             self._w.add_metadata(m.METADATA_CAMERA, {key: str(v) for key, v in k.to_dict().items()})
             self._put(m.TOPIC_TF_STATIC, m.tf_static(ns), ns, 200)
             self._camera_written = True
-        self._put(m.TOPIC_COLOR, m.compressed_image(fs), ns, len(fs.color_jpeg))
-        self._put(m.TOPIC_DEPTH, m.depth_image(ns, raw, k.width, k.height), ns, len(raw))
-        info = m.camera_info(ns, k)
-        self._put(m.TOPIC_INFO, info, ns, 300)
-        self._put(m.TOPIC_DEPTH_INFO, info, ns, 300)
-        self._put(m.TOPIC_FRAME, m.frame_info(fs), ns, 48)
-        self._put(m.TOPIC_APPLIED, m.applied_twist(fs), ns, 80)
+        for topic, msg in m.frame_messages(fs, raw):
+            data = msg.get("data")
+            self._put(topic, msg, ns, len(data) if isinstance(data, bytes) else 300)
         self.frames += 1
         if self.first_capture_ns is None:
             self.first_capture_ns = ns
@@ -178,7 +174,7 @@ class SessionWriter:
         self._maybe_close_chunk()
 
     def write_state(self, st: State) -> None:
-        msg = m.json_string(_state_dict(st))
+        msg = m.state_string(st)
         self._put(m.TOPIC_STATE, msg, st.stamp_ns, len(msg["data"]))
         self._maybe_close_chunk()
 
@@ -227,12 +223,6 @@ def _meta_str(value: Any) -> str:
 def meta_strings(meta: dict[str, Any]) -> dict[str, str]:
     """MCAP metadata values must be strings: JSON-encode everything that is not."""
     return {str(k): _meta_str(v) for k, v in meta.items()}
-
-
-def _state_dict(st: State) -> dict[str, Any]:
-    from dataclasses import asdict
-
-    return asdict(st)
 
 
 __all__ = ["SessionWriter", "FileSink", "BadFrame", "level_key", "empty_histogram", "meta_strings", "LEVELS"]

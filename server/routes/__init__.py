@@ -18,6 +18,7 @@ ROUTER_MODULES: list[str] = [
     "sessions", "datasets",  # curate engineer
     "runs", "jobs",  # learn engineer
     "deploy",  # deploy engineer
+    "foxglove_relay",  # Foxglove live
 ]
 
 
@@ -59,22 +60,25 @@ def socket_owner(ws: WebSocket) -> str:
     return f"{p.via}:{p.name}"
 
 
-async def admit_robot_socket(ws: WebSocket, robot_id: str) -> Any:
+async def admit_robot_socket(ws: WebSocket, robot_id: str, subprotocol: str | None = None) -> Any:
     """Accept a robot's WebSocket and return the services, or close it and return None.
 
     Closes with 1008 (policy violation) for a bad robot id, another site's page, or a user
-    already holding ``max_sockets_per_user`` live/control sockets (the reason says which),
-    and 1013 (try again later) while the server is still starting. An admitted socket holds
-    a slot until :func:`release_robot_socket`.
+    already holding ``max_sockets_per_user`` robot sockets (the reason says which), and 1013
+    (try again later) while the server is still starting. A socket the middleware signed in
+    by an explicit ``?token=`` (:data:`server.auth.QUERY_TOKEN_KEY`) may come from any page:
+    no browser adds that credential by itself. An admitted socket holds a slot until
+    :func:`release_robot_socket`.
     """
     from robot_agent.protocol import validate_robot_id
+    from server.auth import QUERY_TOKEN_KEY
 
     try:
         validate_robot_id(robot_id)
     except ValueError:
         await ws.close(code=1008)
         return None
-    if not same_origin(ws):
+    if not same_origin(ws) and not ws.scope.get(QUERY_TOKEN_KEY):
         await ws.close(code=1008)
         return None
     services = getattr(ws.app.state, "services", None)
@@ -82,7 +86,7 @@ async def admit_robot_socket(ws: WebSocket, robot_id: str) -> Any:
         await ws.close(code=1013)
         return None
     owner, cap = socket_owner(ws), services.settings.max_sockets_per_user
-    await ws.accept()
+    await ws.accept(subprotocol=subprotocol)
     if services.user_sockets.get(owner, 0) >= cap:
         await ws.close(code=TOO_MANY_SOCKETS, reason=f"too many sockets: at most {cap} per user")
         return None
