@@ -215,3 +215,19 @@ def test_each_client_sees_only_its_robot_and_subscribes_only_to_what_it_was_show
                 '{"op":"setParameters"}', "not json", "[]", '{"op":"subscribe","subscriptions":7}'):
         assert filter_client(bad, shown) is None, bad
     assert filter_client('{"op":"unsubscribe","subscriptionIds":[0]}', shown) is not None
+
+
+def test_cli_option_and_the_printed_url(fox_server: Any) -> None:
+    from server.cli_demo import demo
+    from server.cli_serve import announce_foxglove, serve
+
+    for cmd in (serve, demo):
+        assert cmd.make_context(cmd.name, []).params["foxglove"] is None
+        assert cmd.make_context(cmd.name, ["--foxglove"]).params["foxglove"] == 0
+        assert cmd.make_context(cmd.name, ["--foxglove", "8765"]).params["foxglove"] == 8765
+        ctx = cmd.make_context(cmd.name, ["--foxglove", "--no-auth"])
+        assert ctx.params["foxglove"] == 0 and ctx.params["no_auth"] is True
+    lines: list[str] = []
+    announce_foxglove(fox_server.app, fox_server.url, "sim1", lines.append)
+    assert lines == [f"  Foxglove: Open connection -> Foxglove WebSocket -> "
+                     f"{fox_server.url.replace('http://', 'ws://')}/ws/foxglove/sim1?token=<token>"]
