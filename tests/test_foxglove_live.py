@@ -229,5 +229,16 @@ def test_cli_option_and_the_printed_url(fox_server: Any) -> None:
         assert ctx.params["foxglove"] == 0 and ctx.params["no_auth"] is True
     lines: list[str] = []
     announce_foxglove(fox_server.app, fox_server.url, "sim1", lines.append)
-    assert lines == [f"  Foxglove: Open connection -> Foxglove WebSocket -> "
-                     f"{fox_server.url.replace('http://', 'ws://')}/ws/foxglove/sim1?token=<token>"]
+    ws_url = fox_server.url.replace("http://", "ws://")
+    assert lines == [f"  Foxglove: Open connection -> Foxglove WebSocket -> {ws_url}/ws/foxglove/sim1?token=<token>"]
+
+
+def test_tokens_in_socket_urls_are_redacted_from_uvicorns_log() -> None:
+    import logging
+
+    from server.auth import RedactTokens
+
+    record = logging.LogRecord("uvicorn.error", logging.INFO, __file__, 1, '%s - "WebSocket %s" [accepted]',
+                               ("127.0.0.1:5000", "/ws/foxglove/sim1?token=stl_ab12cd34_secret&x=1"), None)
+    assert RedactTokens().filter(record)
+    assert record.getMessage() == '127.0.0.1:5000 - "WebSocket /ws/foxglove/sim1?token=<redacted>&x=1" [accepted]'
