@@ -102,3 +102,35 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     assert len(queued) == 2 and queued[-1]["args"]["from_run"] == it1 and queued[-1]["args"]["suite"] == "quick"
     assert queued[-1]["args"]["dagger_id"].startswith("dagger-")  # a requeued job resumes its own chain
     s.jobs.cancel(queued[-1]["id"])
+
+
+def test_warm_start_and_a_start_without_expert_labels_is_refused(tmp_path: Path) -> None:
+    """`init_from` starts training from the parent's weights (lr 0 keeps them); DAgger refuses, before any
+    roll-out, a run whose sessions carry no expert labels."""
+    import torch
+
+    from server.catalog import Catalog
+    from server.closedloop.fixtures import make_run
+    from server.curate.library import Library
+    from server.curate.sample import record_session
+    from server.datasets.build import BuildConfig, build_dataset
+    from server.learn.config import TrainConfig
+    from server.learn.train import train
+    from server.settings import DataDir
+
+    paths = DataDir(tmp_path).ensure()
+    cat = Catalog(paths.catalog)
+    sid = record_session(paths, cat, 60, seed=5)  # no sim expert: no expert labels
+    ds = build_dataset(Library(paths, cat), BuildConfig(sessions=[sid], split="random", latency_shift_ms=0.0))
+    make_run(paths.runs / "parent", "netgated", "tiny", seed=3, export=False)
+    child = paths.runs / "child"
+    cfg = TrainConfig(dataset=str(paths.datasets / ds.id), model="netgated", preset="tiny", epochs=1, lr=0.0,
+                      device="cpu", amp="off", init_from=str(paths.runs / "parent" / "best.pt"))
+    train(cfg, child)
+    parent_w = torch.load(paths.runs / "parent" / "best.pt", weights_only=False)["state_dict"]
+    child_w = torch.load(child / "best.pt", weights_only=False)["state_dict"]
+    assert all(torch.equal(parent_w[k], child_w[k]) for k in parent_w if k.endswith("weight"))
+    (child / "export").mkdir()  # so that DAgger does not export it first
+    with pytest.raises(ValueError, match="cannot aggregate.*carries no expert labels"):
+        run_dagger(DaggerConfig(from_run="child", iterations=1, suite="quick", rollouts=1, seconds=2), paths.root)
+    assert not (paths.root / "closedloop").exists() and len(list(paths.recordings.glob("*.mcap"))) == 1  # nothing ran

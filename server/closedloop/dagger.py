@@ -123,6 +123,17 @@ def _attach_expert(path: Path, ex: dict[str, Any], report: str | None) -> None:
     path.write_text(json.dumps(cl, indent=1, default=lambda _: None))
 
 
+def _check_expert_labels(lib: Any, sessions: list[str], run_id: str) -> None:
+    """Refuse, before any roll-out, a start whose own sessions cannot be relabelled by the expert."""
+    from server.datasets.build import BuildError, expert_labels
+
+    for sid in sessions:
+        try:
+            expert_labels(sid, lib.index(lib.session(sid)))
+        except BuildError as exc:
+            raise ValueError(f"run {run_id} was trained on a session DAgger cannot aggregate: {exc}") from None
+
+
 def _base_sessions(run_dir: Path) -> list[str]:
     """The sessions of the starting run's dataset (none for a run without one)."""
     cfg_file = run_dir / "config.json"
@@ -169,6 +180,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
                              "beta_schedule": f"beta_i = {cfg.beta0:g} x {cfg.decay:g}^(i-1), drawn per 1 s segment",
                              "base_sessions": _base_sessions(start_dir), "iterations": [], "expert": None,
                              "expert_aggregate": None, "pending": None, "status": "running"}
+    _check_expert_labels(Library(paths, catalog), state["base_sessions"], cfg.from_run)
     if (out / "dagger.json").exists():  # resume the chain (a requeued job, or `steerlab dagger --resume`)
         old = json.loads((out / "dagger.json").read_text())
         if old.get("config", {}).get("from_run") != cfg.from_run:

@@ -79,11 +79,14 @@ class Bar:
 @click.option("--num-workers", type=int, default=0, show_default=True, help="DataLoader prefetch processes.")
 @click.option("--run-id", help="name of the run (default: <model>-<time>-<hex>); required under torchrun.")
 @click.option("--resume", "resume_id", help="continue an existing run from its last checkpoint.")
+@click.option("--init-from", "init_from", default="",
+              help="warm start: a run id (its best checkpoint) or a checkpoint file whose weights start training.")
 @click.option("--then", "then", default="", help="comma list of steps after training: eval,report,export")
 @click.option("--queue", "queue", is_flag=True, help="add a job for the server's queue instead of training here.")
 @data_dir_option
 def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: float, seed: int, patience: int, device: str, amp: str,
-          num_workers: int, run_id: str | None, resume_id: str | None, then: str, queue: bool, data_dir: Path) -> None:
+          num_workers: int, run_id: str | None, resume_id: str | None, init_from: str, then: str, queue: bool,
+          data_dir: Path) -> None:
     """Train NetConEmb or NetGated on a built dataset (Huber loss, Adam, batches 10/5/5)."""
     from server.catalog import Catalog
     from server.catalog import jobs as J
@@ -107,7 +110,7 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
             raise click.UsageError("under torchrun, name the run with --run-id so that all ranks agree")
         run_id = run_id or service.new_run_id(model)
         cfg = dict(model=model, preset=preset, epochs=epochs, lr=lr, seed=seed, patience=patience, device=device, amp=amp,
-                   num_workers=num_workers)
+                   num_workers=num_workers, init_from=_checkpoint_of(paths, init_from) if init_from else "")
         if rank == 0:
             try:
                 service.create_run(catalog, paths, dataset_id, run_id, **cfg)
@@ -154,6 +157,22 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
         else:
             worker.do_export(paths, run_id)
     click.echo(run_id)
+
+
+def _checkpoint_of(paths: DataDir, ref: str) -> str:
+    """``--init-from``: a checkpoint file, or a run id meaning that run's best checkpoint."""
+    if Path(ref).is_file():
+        return str(Path(ref).resolve())
+    from server.learn import service
+
+    for name in ("best.pt", "last.pt"):
+        try:
+            p = service.run_dir(paths, ref) / name
+        except ValueError:
+            break
+        if p.exists():
+            return str(p)
+    raise click.BadParameter(f"{ref!r} is neither a checkpoint file nor a run with one", param_hint="--init-from")
 
 
 def _install_stop_handlers(stop: threading.Event) -> dict[int, Any]:
