@@ -1,6 +1,7 @@
 """Wall time of the closed-loop suite: the quick suite with 1 and 2 episode processes, and an estimate of the standard one.
 
     python bench/bench_suite.py [--suite quick] [--model tiny|paper|none] [--no-record]
+    python bench/bench_suite.py --episode-ab 4      # one 10 s expert episode, recorded or not, alternating
 
 Drives the expert and (unless ``--model none``) an untrained NetGated of the given size (its
 steering is arbitrary; inference cost is what counts) over the suite, once with ``workers=1``
@@ -24,7 +25,12 @@ def main() -> None:
     ap.add_argument("--suite", default="quick")
     ap.add_argument("--model", choices=["tiny", "paper", "none"], default="tiny")
     ap.add_argument("--no-record", action="store_true")
+    ap.add_argument("--episode-ab", type=int, default=0, metavar="N",
+                    help="instead: time office/1000 (10 s, expert) N times each without and with recording, alternating")
     ns = ap.parse_args()
+    if ns.episode_ab:
+        print(json.dumps(episode_ab(ns.episode_ab), indent=1))
+        return
     from server.closedloop.cli import run_closed_loop
     from server.closedloop.fixtures import make_run
     from server.closedloop.suite import get_suite
@@ -50,6 +56,20 @@ def main() -> None:
                 "standard_estimate_min_per_driver": round(len(std.pairs) * std.seconds / (sim_s / wall) / 60, 1)}
     out["load_avg_end"] = os.getloadavg()
     print(json.dumps(out, indent=1))
+
+
+def episode_ab(n: int) -> dict:
+    """The recorder's cost on one episode: the same seeded episode, unrecorded (baseline) and recorded, in turn."""
+    from server.closedloop.pool import EpisodeTask, run_task
+
+    out: dict = {"load_avg_start": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M"), "unrecorded_s": [], "recorded_s": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(n):
+            for key, data_dir in (("unrecorded_s", None), ("recorded_s", tmp)):
+                ep = run_task(EpisodeTask(driver="expert", preset="office", seed=1000, seconds=10.0, data_dir=data_dir))
+                out[key].append(round(ep.wall_s, 2))
+    out["load_avg_end"] = os.getloadavg()
+    return out
 
 
 if __name__ == "__main__":

@@ -92,6 +92,7 @@ def test_episodes_are_sessions_with_expert_labels_and_take_over_markers(tmp_path
     assert np.isfinite(expert).all() and np.abs(expert).max() > 0  # the expert would have steered ...
     auto = idx.mode == 2
     assert auto.any() and np.all(idx.angular[auto] == 0.0)  # ... while the model drove straight on
+    assert [d["id"] for d in lib.list_view(q="custom@v0 straight")] == [row.id]  # the Sessions page's search
     marks = lib.timeline(row)["markers"]
     kinds = [m["type"] for m in marks]
     assert "collision" in kinds and "takeover" in kinds and "handback" in kinds

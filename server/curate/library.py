@@ -187,14 +187,16 @@ class Library:
     # -- views ------------------------------------------------------------------------------
 
     def list_view(self, q: str = "", sort: str = "started_at", desc: bool = True, deleted: bool = False) -> list[dict[str, Any]]:
-        """Sessions for the list page: search over id/robot/world/operator/notes, sorted."""
+        """Sessions for the list page: search over id/robot/world/operator/notes and the closed-loop
+        tags (suite, driver, DAgger chain), sorted."""
         rows = S.list_sessions(self.catalog, include_deleted=True)
         rows = [r for r in rows if bool(r.deleted_at) == deleted]
         words = [w for w in q.lower().split() if w]
         counts = E.counts_by_session(self.catalog)
         out = []
         for r in rows:
-            hay = " ".join(str(x) for x in (r.id, r.robot_id, r.world, r.operator, r.status, r.metadata.get("notes", ""),
+            tags = [r.metadata.get(k, "") for k in ("notes", "suite", "driver", "dagger")]
+            hay = " ".join(str(x) for x in (r.id, r.robot_id, r.world, r.operator, r.status, *tags,
                                              "recovered" if r.recovered else "")).lower()
             if all(w in hay for w in words):
                 d = r.to_dict()

@@ -19,7 +19,7 @@ export async function mount(root, ctx) {
     q: ctx.params.get('q') || '', sort: ctx.params.get('sort') || 'started_at', desc: ctx.params.get('desc') !== '0',
     trash: ctx.params.get('trash') === '1', picked: new Set(),
   };
-  const search = el('input', { type: 'search', id: 'session-search', placeholder: 'search id, robot, world, operator…', value: state.q,
+  const search = el('input', { type: 'search', id: 'session-search', placeholder: 'search id, robot, world, operator, suite…', value: state.q,
     style: 'min-width:18rem' });
   const trashToggle = el('button', { id: 'trash-toggle' });
   const buildBtn = el('button', { id: 'build-selected', disabled: true }, 'Build dataset from selected');
