@@ -257,13 +257,28 @@ def _evaluate(run_id: str, device: str, amp: str, timing_runs: int, as_json: boo
     click.echo(f"wrote {folder / 'metrics.json'} and metrics.csv")
 
 
+def _formats(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
+    from server.learn.figures import parse_formats
+
+    try:
+        return parse_formats(value)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
 @click.command()
 @click.argument("run_ids", nargs=-1, required=True)
-@click.option("--compare", is_flag=True, help="one report with the runs side by side (Tables 2 and 3).")
+@click.option("--compare", is_flag=True, help="one report with the runs side by side (Tables 2 and 3, overlaid figures).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="folder for the comparison (default <data>/runs/).")
+@click.option("--figures", "figures_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="also copy the paper figures here (one subfolder per run when several).")
+@click.option("--format", "formats", default="svg,pdf,png", show_default=True, callback=_formats,
+              help="figure formats for --figures: a comma list of svg, pdf, png (PNG at 300 dpi).")
 @data_dir_option
-def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, data_dir: Path) -> None:
-    """Write a self-contained HTML report per run (or one comparison with --compare)."""
+def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, figures_dir: Path | None, formats: tuple[str, ...],
+           data_dir: Path) -> None:
+    """Write a self-contained HTML report per run (or one comparison with --compare), with its
+    figures as SVG, PDF and 300 dpi PNG."""
     from server.learn import report as rep
     from server.learn import service
 
@@ -271,13 +286,31 @@ def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, data_dir: 
     folders = [service.run_dir(paths, r) for r in run_ids]
     for f in folders:
         if not f.exists():
-            raise click.ClickException(f"no run {f.name!r} in {paths.runs}")
+            raise click.ClickException(f"no run {f.name!r} in {paths.runs} (the Runs page lists them)")
+    written: list[Path] = []
     if compare:
         res = rep.compare(folders, out or paths.runs, name="compare-" + "-vs-".join(run_ids) if len(run_ids) <= 3 else "compare")
+        if figures_dir:
+            written += _copy_figures(Path(res["figures_dir"]), figures_dir, formats)
         click.echo(res["html"])
-        return
-    for f in folders:
-        click.echo(rep.write_report(f))
+    else:
+        with click.progressbar(folders, label="reports", show_pos=True, file=sys.stderr,
+                               item_show_func=lambda f: f.name if f else None) as bar:
+            for f in bar:
+                html = rep.write_report(f)
+                if figures_dir:
+                    written += _copy_figures(f / "plots", figures_dir / f.name if len(folders) > 1 else figures_dir, formats)
+                click.echo(html)
+    where = f"; {len(written)} figure files in {figures_dir}" if figures_dir else ""
+    click.echo(f"wrote {1 if compare else len(folders)} report(s){where}", err=True)
+
+
+def _copy_figures(src: Path, dst: Path, formats: tuple[str, ...]) -> list[Path]:
+    """Copy the figure files of the given formats from a plots folder to ``dst``."""
+    import shutil
+
+    dst.mkdir(parents=True, exist_ok=True)
+    return [Path(shutil.copy2(p, dst / p.name)) for p in sorted(src.iterdir()) if p.suffix.lstrip(".") in formats]
 
 
 @click.command()

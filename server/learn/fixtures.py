@@ -71,3 +71,35 @@ def make_synthetic_dataset(path: str | Path, n: int = 40, seed: int = 0, size: i
     }
     (path / "card.json").write_text(json.dumps(card))
     return path
+
+
+def make_evaluated_run(run_dir: str | Path, arch: str = "netconemb", epochs: int = 6, n_test: int = 132, seed: int = 0) -> Path:
+    """Write a synthetic, already evaluated run folder (no torch): config, progress.jsonl with
+    ``epochs`` epochs, predictions.npz of ``n_test`` quantized labels with noisy predictions,
+    and metrics.json computed by :mod:`server.learn.metrics`, as evaluation lays them out.
+    For tests and screenshots of reports; the card says ``synthetic``."""
+    from server.learn import metrics as M
+
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    cfg = {"model": arch, "preset": "tiny", "epochs": epochs, "lr": 1e-3, "seed": seed, "dataset_id": "synthetic", "synthetic": True}
+    (run_dir / "config.json").write_text(json.dumps(cfg))
+    with open(run_dir / "progress.jsonl", "w", encoding="utf-8") as f:
+        for e in range(epochs):
+            ev = {"type": "epoch", "epoch": e, "train_loss": 0.02 * 0.7**e, "val_loss": 0.025 * 0.75**e, "best": True}
+            if arch == "netgated":
+                ev["gates"] = [0.5 + 0.03 * e, 0.5 - 0.03 * e]
+            f.write(json.dumps(ev) + "\n")
+    y = LEVELS[rng.integers(0, len(LEVELS), size=n_test)].astype(np.float64)
+    preds = {m: y + rng.normal(0, s, size=n_test) for m, s in (("both", 0.03), ("color", 0.06), ("depth", 0.08))}
+    np.savez(run_dir / "predictions.npz", index=np.arange(n_test), y_true=y, **{f"pred_{k}": v for k, v in preds.items()})
+    modes = {k: M.regression_metrics(y, v) for k, v in preds.items()}
+    modes["both"]["quantized_accuracy"] = M.quantized_accuracy(y, preds["both"])
+    metrics = {"run": run_dir.name, "arch": arch, "dataset": {"id": "synthetic", "test_n": n_test}, "modes": modes,
+               "per_level": M.per_level(y, preds["both"]),
+               "confusion": {"levels": list(M.LEVELS), "counts": M.confusion_matrix(y, preds["both"])},
+               "inference": {"median_ms": 1.0, "runs": 1, "name": "synthetic", "amp": "off"},
+               "ablation_note": "synthetic predictions"}
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return run_dir

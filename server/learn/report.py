@@ -1,9 +1,10 @@
 """Run reports: one self-contained HTML file per run, and a side-by-side comparison of runs.
 
-Torch-free (numpy only): it reads what training and evaluation wrote into the run folder
-(config.json, progress.jsonl, train_summary.json, metrics.json, predictions.npz, export card).
-Outputs: ``report.html`` and ``plots/*.svg`` in the run folder; compare writes
-``compare.html``, ``compare.json`` and ``compare.csv`` where it is told.
+Torch-free (numpy and matplotlib): it reads what training and evaluation wrote into the run
+folder (config.json, progress.jsonl, train_summary.json, metrics.json, predictions.npz, export
+card). Outputs: ``report.html`` and ``plots/<figure>.{svg,pdf,png}`` with ``plots/figures.json``
+(titles and captions) in the run folder; compare writes ``<name>.html``, ``.json``, ``.csv`` and
+the overlaid figures in ``<name>-figures/`` where it is told.
 """
 
 from __future__ import annotations
@@ -16,11 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from server.learn import plots
+from server.learn import figures as F
 
 CSS = """body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}
 td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}th{background:#f4f4f4}td:first-child,th:first-child{text-align:left}
-.fig{margin:1em 0}code{background:#f4f4f4;padding:1px 4px}.muted{color:#777}"""
+figure{margin:1.5em 0}figure svg{max-width:100%;height:auto}figcaption{color:#444;font-size:.9em;max-width:46em}
+code{background:#f4f4f4;padding:1px 4px}.muted{color:#595959}"""
 
 
 def _json(path: Path) -> Any:
@@ -55,36 +57,6 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
             "epochs": [epochs[k] for k in sorted(epochs)], "steps": steps, "start": start, "predictions": preds}
 
 
-def figures(d: dict[str, Any]) -> dict[str, str]:
-    """name -> SVG: loss (paper Fig. 7), gates (Fig. 6), scatter (Fig. 8), residuals (Fig. 9), confusion."""
-    out: dict[str, str] = {}
-    ep = d["epochs"]
-    if ep:
-        x = [e["epoch"] + 1 for e in ep]
-        out["loss"] = plots.line_chart([{"name": "train", "x": x, "y": [e["train_loss"] for e in ep]},
-                                        {"name": "validation", "x": x, "y": [e["val_loss"] for e in ep], "dash": True}],
-                                       "Huber loss per epoch", "epoch", "loss")
-        if any(e.get("gates") for e in ep):
-            g = [e.get("gates") or [None, None] for e in ep]
-            out["gates"] = plots.line_chart([{"name": "w_rgb", "x": x, "y": [v[0] for v in g]},
-                                             {"name": "w_depth", "x": x, "y": [v[1] for v in g]}],
-                                            "NetGated gate weights (mean over val set)", "epoch", "weight")
-    elif d["steps"]:
-        s = d["steps"][:: max(1, len(d["steps"]) // 500)]
-        out["loss"] = plots.line_chart([{"name": "train (step)", "x": [e["step"] for e in s], "y": [e["loss"] for e in s]}],
-                                       "Huber loss per step", "step", "loss")
-    p = d["predictions"]
-    if p is not None:
-        y, yhat = p["y_true"].tolist(), p["pred_both"].tolist()
-        out["scatter"] = plots.scatter(y, yhat, "True vs predicted angular velocity (test)", "true (rad/s)", "predicted (rad/s)", identity=True)
-        out["residuals"] = plots.scatter(y, [a - b for a, b in zip(y, yhat)], "Residuals vs true (test)", "true (rad/s)",
-                                         "true - predicted (rad/s)", zero_line=True, color=plots.PALETTE[1])
-    m = d["metrics"]
-    if m and m.get("confusion"):
-        out["confusion"] = plots.heatmap(m["confusion"]["counts"], m["confusion"]["levels"], "Quantized predictions (test)")
-    return out
-
-
 def _table(headers: list[str], rows: list[list[Any]]) -> str:
     def cell(v: Any) -> str:
         if isinstance(v, float):
@@ -111,7 +83,19 @@ T2 = ["Net", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS", "Inference ms (b
 T3 = ["Net", "Test type", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS"]
 
 
-def render(d: dict[str, Any], figs: dict[str, str]) -> str:
+def _svg_inline(fig: F.Fig) -> str:
+    """The figure's SVG without its XML prologue, to inline in HTML."""
+    text = F.encode(fig, "svg").decode("utf-8")
+    return text[text.index("<svg"):]
+
+
+def figure_html(figs: list[F.Fig]) -> str:
+    """Each figure inlined as SVG, headed by its title, with its caption."""
+    return "".join(f"<figure><h2>{escape(f.title)}</h2>{_svg_inline(f)}<figcaption>{escape(f.caption)}</figcaption></figure>"
+                   for f in figs)
+
+
+def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
     cfg, m, s = d["config"], d["metrics"], d["summary"]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab run {escape(d['run'])}</title><style>{CSS}</style></head><body>",
              f"<h1>Run <code>{escape(d['run'])}</code>: {escape(str(cfg.get('model', '?')))}</h1>"]
@@ -128,10 +112,7 @@ def render(d: dict[str, Any], figs: dict[str, str]) -> str:
             parts.append(f"<p>Mean gates on the test set: w_rgb {m['test_gates']['w_rgb']:.3f}, w_depth {m['test_gates']['w_depth']:.3f}</p>")
     else:
         parts.append("<p class='muted'>Not evaluated yet: run <code>steerlab eval RUN</code>.</p>")
-    titles = {"loss": "Loss curves (Fig. 7)", "gates": "Gate weights (Fig. 6)", "scatter": "True vs predicted (Fig. 8)",
-              "residuals": "Residuals (Fig. 9)", "confusion": "Confusion matrix of quantized predictions"}
-    for name, svg in figs.items():
-        parts.append(f"<div class='fig'><h2>{titles.get(name, name)}</h2>{svg}</div>")
+    parts.append(figure_html(figs))
     if d["card"]:
         c = d["card"]
         parts.append("<h2>Export</h2>" + _table(["file", "value"], [["onnx", "export/model.onnx"], ["torchscript", "export/model.ts"],
@@ -140,40 +121,46 @@ def render(d: dict[str, Any], figs: dict[str, str]) -> str:
     return "".join(parts)
 
 
+def write_figures(figs: list[F.Fig], out_dir: Path, formats: tuple[str, ...] = F.FORMATS) -> list[Path]:
+    """Save the figures and a ``figures.json`` manifest (name, title, caption, files) to ``out_dir``."""
+    paths = F.save(figs, out_dir, formats)
+    manifest = [{"name": f.name, "title": f.title, "caption": f.caption, "files": [f"{f.name}.{x}" for x in formats]} for f in figs]
+    (out_dir / "figures.json").write_text(json.dumps(manifest, indent=2))
+    return paths
+
+
 def write_report(run_dir: str | Path) -> Path:
-    """Write ``report.html`` (self-contained) and ``plots/*.svg``; return the HTML path."""
+    """Write ``report.html`` (self-contained) and ``plots/*.{svg,pdf,png}``; return the HTML path."""
     run_dir = Path(run_dir)
     d = collect(run_dir)
-    figs = figures(d)
-    (run_dir / "plots").mkdir(exist_ok=True)
-    for name, svg in figs.items():
-        (run_dir / "plots" / f"{name}.svg").write_text(svg)
+    figs = F.run_figures(d)
+    for old in (run_dir / "plots").glob("*") if (run_dir / "plots").is_dir() else ():
+        old.unlink()  # figures the run no longer has (e.g. the step curve once epochs exist)
+    write_figures(figs, run_dir / "plots")
     out = run_dir / "report.html"
     out.write_text(render(d, figs), encoding="utf-8")
     return out
 
 
 def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[str, Any]:
-    """Tables 2 and 3 for several runs side by side, plus overlaid loss curves; writes html/json/csv."""
+    """Tables 2 and 3 for several runs side by side, plus the overlaid figures; writes html/json/csv/figures."""
     data = [collect(r) for r in run_dirs]
-    t2, t3, series = [], [], []
-    for i, d in enumerate(data):
-        label = f"{d['config'].get('model', '?')} ({d['run']})"
+    t2, t3 = [], []
+    for d in data:
         if d["metrics"]:
-            t2 += table2_rows(d["metrics"], label)
-            t3 += table3_rows(d["metrics"], label)
-        if d["epochs"]:
-            x = [e["epoch"] + 1 for e in d["epochs"]]
-            color = plots.PALETTE[i % len(plots.PALETTE)]
-            series += [{"name": f"{d['run']} train", "x": x, "y": [e["train_loss"] for e in d["epochs"]], "color": color},
-                       {"name": f"{d['run']} val", "x": x, "y": [e["val_loss"] for e in d["epochs"]], "color": color, "dash": True}]
-    result = {"runs": [d["run"] for d in data], "table2": {"headers": T2, "rows": t2}, "table3": {"headers": T3, "rows": t3}}
-    html = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab comparison</title><style>{CSS}</style></head><body>",
-            "<h1>Run comparison</h1><h2>Test metrics (Table 2)</h2>", _table(T2, t2), "<h2>Ablation (Table 3)</h2>", _table(T3, t3)]
-    if series:
-        html.append("<div class='fig'>" + plots.line_chart(series, "Loss per epoch", "epoch", "Huber loss") + "</div>")
-    html.append("</body></html>")
+            t2 += table2_rows(d["metrics"], F.run_label(d))
+            t3 += table3_rows(d["metrics"], F.run_label(d))
+    figs = F.compare_figures(data)
     out_dir.mkdir(parents=True, exist_ok=True)
+    fig_dir = out_dir / f"{name}-figures"
+    for old in fig_dir.glob("*") if fig_dir.is_dir() else ():
+        old.unlink()
+    write_figures(figs, fig_dir)
+    result = {"runs": [d["run"] for d in data], "table2": {"headers": T2, "rows": t2}, "table3": {"headers": T3, "rows": t3},
+              "figures": json.loads((fig_dir / "figures.json").read_text()), "figures_dir": str(fig_dir)}
+    html = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab comparison</title><style>{CSS}</style></head><body>",
+            "<h1>Run comparison</h1><h2>Test metrics (Table 2)</h2>", _table(T2, t2), "<h2>Ablation (Table 3)</h2>", _table(T3, t3),
+            figure_html(figs), "</body></html>"]
     (out_dir / f"{name}.html").write_text("".join(html), encoding="utf-8")
     (out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
     with open(out_dir / f"{name}.csv", "w", newline="", encoding="utf-8") as f:

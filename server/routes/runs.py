@@ -8,12 +8,13 @@ JSON lines of progress.jsonl and the next byte offset) and ``WS /ws/runs/{id}/pr
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import json
 from pathlib import Path
 from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
-from fastapi.responses import FileResponse, HTMLResponse
+from fastapi.responses import FileResponse, HTMLResponse, Response
 from pydantic import BaseModel, Field
 
 from server.catalog import jobs as J
@@ -25,6 +26,7 @@ router = APIRouter(prefix="/api/runs", tags=["runs"])
 ws_router = APIRouter(tags=["runs"])
 
 ACTIVE = ("queued", "running")
+PLOT_TYPES = {"svg": "image/svg+xml", "pdf": "application/pdf", "png": "image/png", "json": "application/json"}
 FILES = {"report.html", "metrics.json", "metrics.csv", "config.json", "train_summary.json", "progress.jsonl", "best.pt",
          "export/model.onnx", "export/model.ts", "export/model_card.json", "export/model_card.md"}
 
@@ -90,13 +92,38 @@ def _compare(request: Request, ids: str) -> dict[str, Any]:
     if not names:
         raise HTTPException(422, "give ids=RUN1,RUN2,...")
     folders = [_run_or_404(request, n)[1] for n in names]
-    return report.compare(folders, s.paths.tmp / "compare", name="compare")
+    # One folder per set of runs, so that two comparisons at once do not write the same files.
+    key = hashlib.sha1(",".join(names).encode()).hexdigest()[:12]
+    return report.compare(folders, s.paths.tmp / "compare", name=f"compare-{key}")
 
 
 @router.get("/compare")
 def compare(request: Request, ids: str = Query(..., description="comma-separated run ids")) -> dict[str, Any]:
     """Tables 2 and 3 of several runs side by side."""
     return _compare(request, ids)
+
+
+def _figure_zip(folder: Path, formats: str, prefix: str) -> Response:
+    """The figure files of ``folder`` in the asked formats, zipped under ``prefix/``."""
+    from server.learn import figures as F
+
+    try:
+        fmts = F.parse_formats(formats)
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
+    paths = [p for p in folder.glob("*") if p.suffix.lstrip(".") in fmts] if folder.is_dir() else []
+    if not paths:
+        raise HTTPException(404, "no figures yet: evaluate the run and write its report first")
+    return Response(F.zip_files(paths, prefix), media_type="application/zip",
+                    headers={"Content-Disposition": f'attachment; filename="{prefix}.zip"'})
+
+
+@router.get("/compare/figures.zip")
+def compare_figures_zip(request: Request, ids: str = Query(..., description="comma-separated run ids"),
+                        formats: str = "svg,pdf,png") -> Response:
+    """The comparison's overlaid figures (loss, scatter, residuals) as a zip."""
+    res = _compare(request, ids)
+    return _figure_zip(Path(res["figures_dir"]), formats, "compare-figures")
 
 
 @router.get("/compare.html", response_class=HTMLResponse)
@@ -114,6 +141,8 @@ def get_run(request: Request, run_id: str) -> dict[str, Any]:
         p = folder / rel
         out[key] = json.loads(p.read_text()) if p.exists() else None
     out["files"] = sorted(f for f in FILES if (folder / f).exists()) + sorted(f"plots/{p.name}" for p in (folder / "plots").glob("*.svg"))
+    manifest = folder / "plots" / "figures.json"
+    out["figures"] = json.loads(manifest.read_text()) if manifest.exists() else []
     out["jobs"] = J.list_jobs(s.catalog, run_id=run_id, limit=20)
     return out
 
@@ -163,14 +192,22 @@ def report_html(request: Request, run_id: str, refresh: bool = False) -> HTMLRes
     return HTMLResponse(path.read_text(encoding="utf-8"), headers={"Content-Disposition": f'inline; filename="{run_id}-report.html"'})
 
 
+@router.get("/{run_id}/figures.zip")
+def figures_zip(request: Request, run_id: str, formats: str = "svg,pdf,png") -> Response:
+    """Every figure of the run (SVG, PDF, 300 dpi PNG, or the asked ``formats``) as one zip."""
+    _, folder = _run_or_404(request, run_id)
+    return _figure_zip(folder / "plots", formats, f"{run_id}-figures")
+
+
 @router.get("/{run_id}/files/{name:path}")
 def run_file(request: Request, run_id: str, name: str) -> FileResponse:
     _, folder = _run_or_404(request, run_id)
-    allowed = name in FILES or (name.startswith("plots/") and name.endswith(".svg") and "/" not in name[6:] and ".." not in name)
+    allowed = name in FILES or (name.startswith("plots/") and name.rsplit(".", 1)[-1] in PLOT_TYPES and "/" not in name[6:]
+                                and ".." not in name)
     path = folder / name
     if not allowed or not path.is_file():
         raise HTTPException(404, f"no file {name!r} in run {run_id}")
-    media = {"svg": "image/svg+xml", "json": "application/json", "csv": "text/csv", "html": "text/html", "md": "text/markdown"}
+    media = {**PLOT_TYPES, "csv": "text/csv", "html": "text/html", "md": "text/markdown"}
     return FileResponse(path, media_type=media.get(path.suffix.lstrip("."), "application/octet-stream"),
                         filename=f"{run_id}-{path.name}")
 
