@@ -148,9 +148,9 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
         if step == "eval":
             worker.do_eval(catalog, paths, run_id, {})
         elif step == "report":
-            worker.do_report(paths, run_id)
+            worker.do_report(paths, run_id, catalog)
         else:
-            worker.do_export(paths, run_id)
+            worker.do_export(paths, run_id, catalog)
     click.echo(run_id)
 
 

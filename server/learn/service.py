@@ -73,6 +73,13 @@ def read_progress(folder: Path, offset: int = 0, limit_bytes: int = 2_000_000) -
     return events, offset + end + 1
 
 
+def append_progress(folder: Path, event: dict[str, Any]) -> None:
+    """Append one event (with its time) to the run's progress.jsonl, as training does, so that
+    the Run page sees later stages (evaluating, writing the report, exporting) as they start."""
+    with open(folder / "progress.jsonl", "a", encoding="utf-8") as f:
+        f.write(json.dumps({"t": round(time.time(), 3), **event}) + "\n")
+
+
 def metrics_summary(metrics: dict[str, Any]) -> dict[str, Any]:
     """The part of metrics.json stored in the catalog row (Tables 2 and 3 numbers)."""
     out = {mode: {k: m[k] for k in ("mae", "rmse", "medae", "variance_score")} for mode, m in metrics["modes"].items()}

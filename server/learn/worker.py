@@ -51,26 +51,51 @@ def do_train(catalog: Catalog, paths: DataDir, run_id: str, stop: threading.Even
     return summary["status"]
 
 
+# The run's status while each later stage works; the Run page shows it as it happens.
+STAGE_STATUS = {"eval": "evaluating", "report": "writing report", "export": "exporting"}
+
+
+def _stage(catalog: Catalog | None, paths: DataDir, run_id: str, phase: str) -> str | None:
+    """Announce a stage on the job's progress, in progress.jsonl and in the run's status;
+    return the status the run had before, to restore when the stage does not change it."""
+    P.emit({"type": "phase", "phase": phase})
+    service.append_progress(service.run_dir(paths, run_id), {"type": "phase", "phase": phase})
+    if catalog is None:
+        return None
+    before = (R.get_run(catalog, run_id) or {}).get("status")
+    R.update_run(catalog, run_id, status=STAGE_STATUS[phase])
+    return before
+
+
+def _stage_done(catalog: Catalog | None, paths: DataDir, run_id: str, phase: str, status: str | None) -> None:
+    service.append_progress(service.run_dir(paths, run_id), {"type": "phase_end", "phase": phase})
+    if catalog is not None and status is not None:
+        R.update_run(catalog, run_id, status=status)
+
+
 def do_eval(catalog: Catalog, paths: DataDir, run_id: str, args: dict[str, Any]) -> None:
     from server.learn.evaluate import evaluate
 
-    P.emit({"type": "phase", "phase": "eval"})
+    _stage(catalog, paths, run_id, "eval")
     metrics = evaluate(service.run_dir(paths, run_id), timing_runs=int(args.get("timing_runs", 50)))
-    R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(metrics))
+    R.update_run(catalog, run_id, metrics=service.metrics_summary(metrics))
+    _stage_done(catalog, paths, run_id, "eval", "evaluated")
 
 
-def do_report(paths: DataDir, run_id: str) -> None:
+def do_report(paths: DataDir, run_id: str, catalog: Catalog | None = None) -> None:
     from server.learn.report import write_report
 
-    P.emit({"type": "phase", "phase": "report"})
+    before = _stage(catalog, paths, run_id, "report")
     write_report(service.run_dir(paths, run_id))
+    _stage_done(catalog, paths, run_id, "report", before)
 
 
-def do_export(paths: DataDir, run_id: str) -> None:
+def do_export(paths: DataDir, run_id: str, catalog: Catalog | None = None) -> None:
     from server.learn.export import export_run
 
-    P.emit({"type": "phase", "phase": "export"})
+    before = _stage(catalog, paths, run_id, "export")
     export_run(service.run_dir(paths, run_id))
+    _stage_done(catalog, paths, run_id, "export", before)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,15 +123,15 @@ def main(argv: list[str] | None = None) -> int:
             elif step == "eval":
                 do_eval(catalog, paths, run_id, args)
             elif step == "report":
-                do_report(paths, run_id)
+                do_report(paths, run_id, catalog)
             elif step == "export":
-                do_export(paths, run_id)
+                do_export(paths, run_id, catalog)
             else:
                 raise ValueError(f"unknown step {step!r}")
         P.emit({"type": "done", "steps": steps})
         return P.EXIT_DONE
     except Exception as exc:  # the queue records the log tail; mark the run too
-        if ns.kind == "train":
+        if ns.kind == "train" or (R.get_run(catalog, run_id) or {}).get("status") in STAGE_STATUS.values():
             R.update_run(catalog, run_id, status="failed", note=f"{type(exc).__name__}: {exc}")
         raise
     finally:

@@ -84,17 +84,22 @@ def create_run(request: Request, body: NewRun) -> dict[str, Any]:
     return {"run": R.get_run(s.catalog, run["id"]), "job": job}
 
 
-def _compare(request: Request, ids: str) -> dict[str, Any]:
-    from server.learn import report
-
-    s = services_of(request)
+def _compare_name(request: Request, ids: str) -> tuple[list[Path], Path, str]:
+    """The runs' folders, the comparison folder and the comparison's name for ``ids``: one name
+    per set of runs, so that two comparisons at once do not write the same files."""
     names = [i for i in ids.split(",") if i]
     if not names:
         raise HTTPException(422, "give ids=RUN1,RUN2,...")
     folders = [_run_or_404(request, n)[1] for n in names]
-    # One folder per set of runs, so that two comparisons at once do not write the same files.
     key = hashlib.sha1(",".join(names).encode()).hexdigest()[:12]
-    return report.compare(folders, s.paths.tmp / "compare", name=f"compare-{key}")
+    return folders, services_of(request).paths.tmp / "compare", f"compare-{key}"
+
+
+def _compare(request: Request, ids: str) -> dict[str, Any]:
+    from server.learn import report
+
+    folders, out, name = _compare_name(request, ids)
+    return report.compare(folders, out, name=name)
 
 
 @router.get("/compare")
@@ -124,6 +129,16 @@ def compare_figures_zip(request: Request, ids: str = Query(..., description="com
     """The comparison's overlaid figures (loss, scatter, residuals) as a zip."""
     res = _compare(request, ids)
     return _figure_zip(Path(res["figures_dir"]), formats, "compare-figures")
+
+
+@router.get("/compare/figure/{name}")
+def compare_figure(request: Request, name: str, ids: str = Query(..., description="comma-separated run ids")) -> FileResponse:
+    """One figure file of the comparison last computed for ``ids`` (GET /api/runs/compare first)."""
+    _, out, cname = _compare_name(request, ids)
+    path = out / f"{cname}-figures" / name
+    if "/" in name or ".." in name or name.rsplit(".", 1)[-1] not in PLOT_TYPES or not path.is_file():
+        raise HTTPException(404, f"no figure {name!r} for these runs: open the comparison first")
+    return FileResponse(path, media_type=PLOT_TYPES[name.rsplit(".", 1)[-1]])
 
 
 @router.get("/compare.html", response_class=HTMLResponse)

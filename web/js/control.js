@@ -81,10 +81,16 @@ export class ControlSocket {
   takeover() { return this.raw({ type: 'takeover' }); }
   release() { return this.raw({ type: 'release' }); }
 
+  /** Close for good: no more handler calls (the page that owned them may be gone). */
   close() {
     this.closed = true;
     clearInterval(this.beat);
     clearTimeout(this.retry);
-    if (this.ws) this.ws.close();
+    if (this.ws) {
+      this.ws.onopen = null;
+      this.ws.onclose = null;
+      this.ws.onmessage = null;
+      this.ws.close();
+    }
   }
 }

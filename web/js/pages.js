@@ -8,6 +8,7 @@ export const PAGES = [
   { name: 'datasets', title: 'Datasets', load: () => import('./pages/datasets.js') },
   { name: 'runs', title: 'Runs', load: () => import('./pages/runs.js') },
   { name: 'run', title: 'Run', nav: false, load: () => import('./pages/run.js') },
+  { name: 'compare', title: 'Compare', nav: false, load: () => import('./pages/compare.js') },
   { name: 'deploy', title: 'Deploy', load: () => import('./pages/deploy.js') },
   { name: 'system', title: 'System', load: () => import('./pages/system.js') },
 ];

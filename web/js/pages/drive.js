@@ -63,7 +63,7 @@ export async function mount(root, ctx) {
   const recBtn = el('button', { id: 'record', class: 'record', onclick: () => toggleRecord() }, '● Record');
   const sessionsList = el('ul', { id: 'sessions', class: 'sessions' });
 
-  root.append(el('section', { class: 'page drive' },
+  const page = el('section', { class: 'page drive' },
     el('div', { class: 'toolbar' },
       el('label', {}, 'Robot ', picker), roleBadge, el('span', { id: 'operator', class: 'muted' }), takeoverBtn,
       el('span', { class: 'spacer' }), estopBtn),
@@ -85,10 +85,18 @@ export async function mount(root, ctx) {
     sessionsList,
     el('p', { class: 'help muted' },
       '←/A, →/D step steering · ↑/W go · ↓/S stop · X straight · Space emergency stop · gamepad: stick steers, A go, B stop',
-      el('span', { id: 'gamepad' }))));
+      el('span', { id: 'gamepad' })));
+  root.append(page);
 
-  const $ = (id) => root.querySelector(`#${id}`);
-  const set = (id, text, cls = '') => { const e = $(id); e.textContent = text; e.dataset.state = cls; };
+  // Look elements up in this page's own section: after leaving the page (or re-mounting it),
+  // late socket callbacks find nothing and do nothing, instead of writing into another page.
+  const $ = (id) => page.querySelector(`#${id}`);
+  const set = (id, text, cls = '') => {
+    const e = $(id);
+    if (!e) return;
+    e.textContent = text;
+    e.dataset.state = cls;
+  };
 
   // ---- state ----------------------------------------------------------------------------
   const ui = { level: 0, going: false, unconfirmed: 0, role: null, lastState: null, stateAt: 0, rtt: null, recording: null };
@@ -99,8 +107,8 @@ export async function mount(root, ctx) {
     goBtn.classList.toggle('active', ui.going);
     stopBtn.classList.toggle('active', !ui.going);
     const operator = ui.role === 'operator';
-    root.querySelector('.page').dataset.role = ui.role || 'none';
-    for (const b of root.querySelectorAll('.drivebar button')) b.disabled = !operator;
+    page.dataset.role = ui.role || 'none';
+    for (const b of page.querySelectorAll('.drivebar button')) b.disabled = !operator;
     takeoverBtn.hidden = operator;
   }
 
@@ -125,8 +133,8 @@ export async function mount(root, ctx) {
 
   let flashTimer = 0;
   function flash(text) {
-    let f = root.querySelector('.flash');
-    if (!f) { f = el('div', { class: 'flash', role: 'status' }); root.querySelector('.page').append(f); }
+    let f = page.querySelector('.flash');
+    if (!f) { f = el('div', { class: 'flash', role: 'status' }); page.append(f); }
     f.textContent = text;
     clearTimeout(flashTimer);
     flashTimer = setTimeout(() => f.remove(), 2500);
@@ -226,7 +234,7 @@ export async function mount(root, ctx) {
   const unbindPad = bindGamepad(
     (level) => act('level', { level }),
     (b) => act(b),
-    (id) => { $('gamepad').textContent = id ? ` · gamepad: ${id}` : ''; });
+    (id) => set('gamepad', id ? ` · gamepad: ${id}` : ''));
   const slow = setInterval(pollSlow, 500);
   renderControl();
   renderRecording();
@@ -235,6 +243,7 @@ export async function mount(root, ctx) {
 
   return () => {
     clearInterval(slow);
+    clearTimeout(flashTimer);
     unbindKeys();
     unbindPad();
     live.close();

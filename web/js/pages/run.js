@@ -1,22 +1,31 @@
-// The Run page (#/run?id=RUN): live training curves (loss per step, train/val loss per epoch,
-// NetGated's gate weights), throughput and ETA, then the test metrics (Tables 2 and 3, error per
-// steering level), the report's plots, downloads, and actions (cancel, resume, eval, report,
-// export). Progress comes over WS /ws/runs/{id}/progress, falling back to polling
-// GET /api/runs/{id}/progress?offset=N.
+// The Run page (#/run?id=RUN): the run's stage as it happens (queued, training, evaluating,
+// writing the report, exporting), live training curves (loss per step, train/val loss per epoch,
+// NetGated's gate weights) with throughput and ETA, then the test metrics (Tables 2 and 3, error
+// per steering level), the paper figures with their captions, downloads (report, figures zip,
+// metrics, exported models), and the actions the run's state allows (cancel, resume, eval,
+// report, export). Progress comes over WS /ws/runs/{id}/progress, falling back to polling
+// GET /api/runs/{id}/progress?offset=N; each stage's start and end refresh the page at once.
 import { getJSON, postJSON, wsURL } from '../api.js';
 import { el, duration } from '../format.js';
 import { lineChart } from '../charts.js';
+import { num, table, figureGallery } from '../lab.js';
 
-const STYLE = `.lab table{border-collapse:collapse;margin:.5em 0}.lab td,.lab th{border:1px solid #ccc;padding:3px 8px;text-align:right}
-.lab th{background:#f4f4f4}.lab td:first-child,.lab th:first-child{text-align:left}.lab .charts{display:flex;flex-wrap:wrap;gap:1em}
-.lab .plots img{max-width:100%;margin:.5em 0}.lab section{margin:1.5em 0}`;
-
-const num = (v, d = 4) => (v === null || v === undefined ? '–' : (+v).toPrecision(d));
 const MAX_STEPS = 2000;
+const STAGE = { eval: 'evaluating on the test split…', report: 'writing the report and its figures…', export: 'exporting ONNX + TorchScript…' };
+const ACTIVE = ['queued', 'running'];
 
-function table(headers, rows) {
-  return el('table', {}, el('tr', {}, headers.map((h) => el('th', {}, h))),
-    rows.map((r) => el('tr', {}, r.map((c) => el('td', {}, String(c ?? '–'))))));
+/** Which actions the run's state allows: {cancel, resume, eval, report, export} -> enabled. */
+export function allowedActions(run) {
+  const busy = run.jobs.some((j) => ACTIVE.includes(j.status));
+  const checkpoint = run.files.includes('best.pt') || run.files.includes('last.pt');
+  const complete = run.epochs_done >= run.config.epochs || (run.note || '').includes('early stopped');
+  return {
+    cancel: busy,
+    resume: !busy && !complete && ['stopped', 'cancelled', 'failed', 'created'].includes(run.status),
+    eval: !busy && checkpoint,
+    report: !busy && run.files.includes('config.json'),
+    export: !busy && checkpoint,
+  };
 }
 
 export async function mount(root, ctx) {
@@ -25,16 +34,15 @@ export async function mount(root, ctx) {
     root.append(el('p', { class: 'error' }, 'No run given: open a run from the Runs page.'));
     return undefined;
   }
-  const style = el('style', {}, STYLE);
-  document.head.append(style);
   const head = el('div');
-  const live = el('p', { class: 'muted' }, 'waiting for progress…');
+  const stage = el('p', { id: 'run-stage', role: 'status', class: 'stage' });
+  const live = el('p', { class: 'muted', id: 'run-live' }, 'waiting for progress…');
   const stepChart = lineChart({ title: 'Loss per step', xlabel: 'step', ylabel: 'Huber loss', logY: true });
   const epochChart = lineChart({ title: 'Loss per epoch (Fig. 7)', xlabel: 'epoch', ylabel: 'Huber loss', logY: true });
   const gateChart = lineChart({ title: 'Gate weights, val mean (Fig. 6)', xlabel: 'epoch', ylabel: 'weight' });
   const gateBox = el('div', { hidden: true }, gateChart.svg);
   const results = el('div');
-  root.append(el('div', { class: 'lab' }, head, el('section', {}, live, el('div', { class: 'charts' }, stepChart.svg, epochChart.svg, gateBox)), results));
+  root.append(el('div', { class: 'lab' }, head, stage, el('section', {}, live, el('div', { class: 'charts' }, stepChart.svg, epochChart.svg, gateBox)), results));
 
   const steps = [];
   const epochs = new Map();
@@ -55,6 +63,11 @@ export async function mount(root, ctx) {
       } else if (e.type === 'end') {
         live.textContent = `${e.status}: best val ${num(e.best_val_loss)} at epoch ${e.best_epoch + 1}`;
         refresh();
+      } else if (e.type === 'phase') {
+        stage.textContent = STAGE[e.phase] || e.phase;
+        refresh();
+      } else if (e.type === 'phase_end') {
+        refresh();
       }
     }
     stepChart.update([{ name: 'train', x: steps.map((s) => s.step), y: steps.map((s) => s.loss) }]);
@@ -67,8 +80,10 @@ export async function mount(root, ctx) {
     }
   }
 
-  const action = (name, label) => el('button', { type: 'button', onclick: async () => {
-    try { await postJSON(`/api/runs/${encodeURIComponent(id)}/${name}`); } catch (e) { alert(e.message); }
+  const action = (name, label, enabled) => el('button', { type: 'button', 'data-action': name, disabled: !enabled, onclick: async (ev) => {
+    ev.target.disabled = true;
+    try { await postJSON(`/api/runs/${encodeURIComponent(id)}/${name}`); } catch (e) { stage.textContent = `${label}: ${e.message}`; }
+    lastRunJSON = '';
     refresh();
   } }, label);
 
@@ -78,35 +93,43 @@ export async function mount(root, ctx) {
       head.replaceChildren(el('p', { class: 'error' }, `Cannot load run ${id}: ${e.message}`));
       return;
     }
-    const key = JSON.stringify([run.status, run.updated_at, run.files]);
+    const key = JSON.stringify([run.status, run.updated_at, run.files, run.jobs.map((j) => j.status)]);
     if (key === lastRunJSON) return;
     lastRunJSON = key;
     const base = `/api/runs/${encodeURIComponent(id)}`;
     const c = run.config;
+    const can = allowedActions(run);
+    const job = run.jobs.find((j) => ACTIVE.includes(j.status));
+    if (!job) stage.textContent = '';
+    else if (job.status === 'queued') stage.textContent = 'queued: waiting for the job queue…';
+    else if (!stage.textContent) stage.textContent = run.status === 'training' ? 'training…' : `${run.status}…`;
     head.replaceChildren(el('h1', {}, `Run ${id}`),
       el('p', {}, `${run.model} (${c.preset}) on dataset ${run.dataset_id} · ${c.epochs} epochs · lr ${c.lr} · seed ${c.seed} · `,
-        el('strong', {}, run.status), run.note ? ` (${run.note})` : ''),
-      el('div', { class: 'toolbar' }, action('cancel', 'Cancel'), action('resume', 'Resume'), action('eval', 'Evaluate'),
-        action('report', 'Write report'), action('export', 'Export ONNX + TorchScript'),
-        el('a', { href: `${base}/report.html?refresh=true`, download: `${id}-report.html` }, 'Download report'),
+        el('strong', { id: 'run-status', 'data-status': run.status }, run.status), run.note ? ` (${run.note})` : ''),
+      el('div', { class: 'toolbar', id: 'run-actions' }, action('cancel', 'Cancel', can.cancel), action('resume', 'Resume', can.resume),
+        action('eval', 'Evaluate', can.eval), action('report', 'Write report', can.report),
+        action('export', 'Export ONNX + TorchScript', can.export)),
+      el('div', { class: 'toolbar downloads' }, 'Download: ',
+        el('a', { href: `${base}/report.html?refresh=true`, download: `${id}-report.html` }, 'report'),
+        run.figures.length ? el('a', { href: `${base}/figures.zip`, download: `${id}-figures.zip`, id: 'figures-zip' },
+          'figures (SVG, PDF, PNG 300 dpi)') : null,
         ...['metrics.json', 'metrics.csv', 'export/model.onnx', 'export/model.ts', 'export/model_card.md']
-          .filter((f) => run.files.includes(f)).map((f) => el('a', { href: `${base}/files/${f}` }, ` ${f}`))));
+          .filter((f) => run.files.includes(f)).map((f) => el('a', { href: `${base}/files/${f}` }, f))));
     const m = run.metrics_full;
     const parts = [];
     if (m) {
       const b = m.modes.both;
-      parts.push(el('h2', {}, 'Test metrics (Table 2)'), table(['MAE ×10³', 'RMSE ×10³', 'MedAE ×10³', 'VS', 'quantized acc.', 'inference ms (batch 5)', 'device'],
+      parts.push(el('h2', {}, 'Test metrics (Table 2)'), table(['MAE ×10³ (rad/s)', 'RMSE ×10³ (rad/s)', 'MedAE ×10³ (rad/s)', 'VS', 'quantized acc.', 'inference ms (batch 5)', 'device'],
         [[num(1e3 * b.mae), num(1e3 * b.rmse), num(1e3 * b.medae), num(b.variance_score, 3), num(b.quantized_accuracy, 3),
           num(m.inference.median_ms, 3), `${m.inference.name} (${m.inference.amp})`]]));
       parts.push(el('h2', {}, 'Ablation (Table 3)'), el('p', { class: 'muted' }, m.ablation_note),
-        table(['input', 'MAE ×10³', 'RMSE ×10³', 'MedAE ×10³', 'VS'], ['both', 'color', 'depth'].map((k) => [k,
+        table(['input', 'MAE ×10³ (rad/s)', 'RMSE ×10³ (rad/s)', 'MedAE ×10³ (rad/s)', 'VS'], ['both', 'color', 'depth'].map((k) => [k,
           num(1e3 * m.modes[k].mae), num(1e3 * m.modes[k].rmse), num(1e3 * m.modes[k].medae), num(m.modes[k].variance_score, 3)])));
-      parts.push(el('h2', {}, 'Error per steering level'), table(['level', 'n', 'MAE', 'RMSE', 'bias', 'quantized acc.'],
+      parts.push(el('h2', {}, 'Error per steering level'), table(['level (rad/s)', 'n', 'MAE (rad/s)', 'RMSE (rad/s)', 'bias (rad/s)', 'quantized acc.'],
         m.per_level.map((r) => [r.level.toFixed(1), r.n, num(r.mae, 3), num(r.rmse, 3), num(r.bias, 3), num(r.accuracy, 3)])));
     }
-    const plots = run.files.filter((f) => f.startsWith('plots/'));
-    if (plots.length) {
-      parts.push(el('h2', {}, 'Plots'), el('div', { class: 'plots' }, plots.map((f) => el('img', { src: `${base}/files/${f}?v=${encodeURIComponent(run.updated_at)}`, alt: f }))));
+    if (run.figures.length) {
+      parts.push(el('h2', {}, 'Figures'), figureGallery(run.figures, (name) => `${base}/files/plots/${name}?v=${encodeURIComponent(run.updated_at)}`));
     }
     results.replaceChildren(...parts);
   }
@@ -133,12 +156,11 @@ export async function mount(root, ctx) {
 
   await refresh();
   connect();
-  const timer = setInterval(refresh, 5000);
+  const timer = setInterval(refresh, 3000);
   return () => {
     closed = true;
     clearInterval(timer);
     clearTimeout(pollTimer);
     if (ws) { ws.onclose = null; ws.close(); }
-    style.remove();
   };
 }

@@ -1,37 +1,34 @@
 // The Runs page: every training run with its status and test metrics, a form to start a new
-// run (queued as a job), the job queue, and a side-by-side comparison of the runs you tick
-// (the paper's Tables 2 and 3). Data: GET /api/runs, /api/jobs, /api/runs/compare.
+// run (queued as a job) on one of the built datasets, the job queue, and the runs you tick
+// compared on the Compare page (the paper's Tables 2 and 3 and overlaid figures).
+// Data: GET /api/runs, /api/jobs, /api/datasets.
 import { getJSON, postJSON } from '../api.js';
 import { el } from '../format.js';
+import { num, table } from '../lab.js';
 
-const STYLE = `.lab table{border-collapse:collapse;margin:.5em 0}.lab td,.lab th{border:1px solid #ccc;padding:3px 8px;text-align:right}
-.lab th{background:#f4f4f4}.lab td:first-child,.lab th:first-child{text-align:left}.lab form label{margin-right:1em}
-.lab input[type=number]{width:6em}.lab section{margin:1.5em 0}`;
-
-const num = (v, d = 4) => (v === null || v === undefined ? '–' : (+v).toPrecision(d));
-
-function table(headers, rows) {
-  return el('table', {}, el('tr', {}, headers.map((h) => el('th', {}, h))),
-    rows.map((r) => el('tr', {}, r.map((c) => el('td', {}, c instanceof Node ? c : String(c ?? '–'))))));
-}
-
-async function datasetOptions() {
+async function datasetList() {
   try {
     const list = await getJSON('/api/datasets');
-    return (Array.isArray(list) ? list : list.datasets || []).map((d) => d.id);
+    return Array.isArray(list) ? list : list.datasets || [];
   } catch (e) {
     return [];
   }
 }
 
+function datasetField(datasets) {
+  if (!datasets.length) {
+    return el('span', { id: 'run-no-datasets' }, 'no dataset yet: ', el('a', { href: '#/datasets' }, 'build one on the Datasets page'));
+  }
+  return el('select', { name: 'dataset_id', id: 'run-dataset' }, datasets.map((d) => el('option', { value: d.id },
+    `${d.id}${d.name ? ` · ${d.name}` : ''} · ${d.frames} frames${d.counts && d.counts.train !== undefined
+      ? ` (train ${d.counts.train}, val ${d.counts.val}, test ${d.counts.test})` : ''}`)));
+}
+
 function newRunForm(datasets, onCreated) {
-  const status = el('span', { class: 'muted' });
+  const status = el('span', { class: 'muted', role: 'status' });
   const field = (label, input) => el('label', {}, `${label} `, input);
-  const dataset = datasets.length
-    ? el('select', { name: 'dataset_id' }, datasets.map((d) => el('option', { value: d }, d)))
-    : el('input', { name: 'dataset_id', placeholder: 'dataset id', required: true });
-  const form = el('form', {},
-    field('Dataset', dataset),
+  const form = el('form', { id: 'new-run' },
+    el('label', {}, 'Dataset ', datasetField(datasets)),
     field('Model', el('select', { name: 'model' }, el('option', { value: 'netconemb' }, 'NetConEmb'), el('option', { value: 'netgated' }, 'NetGated'))),
     field('Size', el('select', { name: 'preset' }, el('option', { value: 'paper' }, 'paper'), el('option', { value: 'tiny' }, 'tiny (smoke test)'))),
     field('Epochs', el('input', { name: 'epochs', type: 'number', value: 200, min: 1 })),
@@ -39,7 +36,7 @@ function newRunForm(datasets, onCreated) {
     field('Seed', el('input', { name: 'seed', type: 'number', value: 0 })),
     field('Early stop patience', el('input', { name: 'patience', type: 'number', value: 0, min: 0 })),
     field('then export', el('input', { name: 'export', type: 'checkbox' })),
-    el('button', { type: 'submit' }, 'Queue training'), ' ', status);
+    el('button', { type: 'submit', disabled: !datasets.length }, 'Queue training'), ' ', status);
   form.addEventListener('submit', async (ev) => {
     ev.preventDefault();
     const f = new FormData(form);
@@ -61,30 +58,17 @@ function newRunForm(datasets, onCreated) {
 }
 
 export async function mount(root, ctx) {
-  const style = el('style', {}, STYLE);
-  document.head.append(style);
   const runsBox = el('div');
   const jobsBox = el('div');
-  const compareBox = el('div');
   const selected = new Set();
-  const compareBtn = el('button', { type: 'button', onclick: () => compare() }, 'Compare selected');
+  const compareBtn = el('button', { type: 'button', id: 'compare-selected', disabled: true,
+    onclick: () => ctx.navigate('compare', { ids: [...selected].join(',') }) }, 'Compare selected');
+  const pick = (id, on) => { if (on) selected.add(id); else selected.delete(id); compareBtn.disabled = !selected.size; };
   root.append(el('div', { class: 'lab' },
     el('h1', {}, 'Runs'),
-    el('section', {}, el('h2', {}, 'New run'), newRunForm(await datasetOptions(), (id) => ctx.navigate('run', { id }))),
+    el('section', {}, el('h2', {}, 'New run'), newRunForm(await datasetList(), (id) => ctx.navigate('run', { id }))),
     el('section', {}, el('h2', {}, 'Runs'), runsBox, compareBtn),
-    el('section', {}, compareBox),
     el('section', {}, el('h2', {}, 'Job queue'), jobsBox)));
-
-  async function compare() {
-    if (!selected.size) return;
-    const ids = [...selected].join(',');
-    const res = await getJSON(`/api/runs/compare?ids=${encodeURIComponent(ids)}`);
-    const fmtRow = (r) => r.map((v) => (typeof v === 'number' ? num(v) : v));
-    compareBox.replaceChildren(el('h2', {}, 'Comparison'),
-      el('h3', {}, 'Test metrics (Table 2)'), table(res.table2.headers, res.table2.rows.map(fmtRow)),
-      el('h3', {}, 'Ablation (Table 3)'), table(res.table3.headers, res.table3.rows.map(fmtRow)),
-      el('a', { href: `/api/runs/compare.html?ids=${encodeURIComponent(ids)}`, target: '_blank' }, 'Comparison as HTML'));
-  }
 
   async function refresh() {
     try {
@@ -92,7 +76,7 @@ export async function mount(root, ctx) {
       runsBox.replaceChildren(runs.length ? table(
         ['', 'run', 'model', 'dataset', 'status', 'epochs', 'best val', 'MAE', 'RMSE', 'VS', 'inference ms'],
         runs.map((r) => {
-          const box = el('input', { type: 'checkbox', onchange: (e) => (e.target.checked ? selected.add(r.id) : selected.delete(r.id)) });
+          const box = el('input', { type: 'checkbox', 'aria-label': `select ${r.id}`, onchange: (e) => pick(r.id, e.target.checked) });
           box.checked = selected.has(r.id);
           const m = r.metrics && r.metrics.both;
           return [box, el('a', { href: `#/run?id=${encodeURIComponent(r.id)}` }, r.id), r.model, r.dataset_id, r.status,
@@ -113,5 +97,5 @@ export async function mount(root, ctx) {
 
   await refresh();
   const timer = setInterval(refresh, 3000);
-  return () => { clearInterval(timer); style.remove(); };
+  return () => clearInterval(timer);
 }
