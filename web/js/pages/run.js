@@ -12,6 +12,9 @@ import { num, table, figureGallery } from '../lab.js';
 
 const MAX_STEPS = 2000;
 const STAGE = { eval: 'evaluating on the test split…', report: 'writing the report and its figures…', export: 'exporting ONNX + TorchScript…' };
+// The run's status while a stage works (set by the job) -> what the page says.
+const STATUS_STAGE = { queued: 'queued: waiting for the job queue…', training: 'training…', evaluating: STAGE.eval,
+  'writing report': STAGE.report, exporting: STAGE.export };
 const ACTIVE = ['queued', 'running'];
 
 /** Which actions the run's state allows: {cancel, resume, eval, report, export} -> enabled. */
@@ -36,13 +39,14 @@ export async function mount(root, ctx) {
   }
   const head = el('div');
   const stage = el('p', { id: 'run-stage', role: 'status', class: 'stage' });
+  const actionError = el('p', { class: 'error', role: 'alert' });
   const live = el('p', { class: 'muted', id: 'run-live' }, 'waiting for progress…');
   const stepChart = lineChart({ title: 'Loss per step', xlabel: 'step', ylabel: 'Huber loss', logY: true });
   const epochChart = lineChart({ title: 'Loss per epoch (Fig. 7)', xlabel: 'epoch', ylabel: 'Huber loss', logY: true });
   const gateChart = lineChart({ title: 'Gate weights, val mean (Fig. 6)', xlabel: 'epoch', ylabel: 'weight' });
   const gateBox = el('div', { hidden: true }, gateChart.svg);
   const results = el('div');
-  root.append(el('div', { class: 'lab' }, head, stage, el('section', {}, live, el('div', { class: 'charts' }, stepChart.svg, epochChart.svg, gateBox)), results));
+  root.append(el('div', { class: 'lab' }, head, actionError, stage, el('section', {}, live, el('div', { class: 'charts' }, stepChart.svg, epochChart.svg, gateBox)), results));
 
   const steps = [];
   const epochs = new Map();
@@ -82,7 +86,8 @@ export async function mount(root, ctx) {
 
   const action = (name, label, enabled) => el('button', { type: 'button', 'data-action': name, disabled: !enabled, onclick: async (ev) => {
     ev.target.disabled = true;
-    try { await postJSON(`/api/runs/${encodeURIComponent(id)}/${name}`); } catch (e) { stage.textContent = `${label}: ${e.message}`; }
+    actionError.textContent = '';
+    try { await postJSON(`/api/runs/${encodeURIComponent(id)}/${name}`); } catch (e) { actionError.textContent = `${label}: ${e.message}`; }
     lastRunJSON = '';
     refresh();
   } }, label);
@@ -93,16 +98,15 @@ export async function mount(root, ctx) {
       head.replaceChildren(el('p', { class: 'error' }, `Cannot load run ${id}: ${e.message}`));
       return;
     }
+    const job = run.jobs.find((j) => ACTIVE.includes(j.status));
+    stage.textContent = (job && job.status === 'queued' ? STATUS_STAGE.queued : STATUS_STAGE[run.status])
+      || (job ? `${job.kind}…` : '');
     const key = JSON.stringify([run.status, run.updated_at, run.files, run.jobs.map((j) => j.status)]);
     if (key === lastRunJSON) return;
     lastRunJSON = key;
     const base = `/api/runs/${encodeURIComponent(id)}`;
     const c = run.config;
     const can = allowedActions(run);
-    const job = run.jobs.find((j) => ACTIVE.includes(j.status));
-    if (!job) stage.textContent = '';
-    else if (job.status === 'queued') stage.textContent = 'queued: waiting for the job queue…';
-    else if (!stage.textContent) stage.textContent = run.status === 'training' ? 'training…' : `${run.status}…`;
     head.replaceChildren(el('h1', {}, `Run ${id}`),
       el('p', {}, `${run.model} (${c.preset}) on dataset ${run.dataset_id} · ${c.epochs} epochs · lr ${c.lr} · seed ${c.seed} · `,
         el('strong', { id: 'run-status', 'data-status': run.status }, run.status), run.note ? ` (${run.note})` : ''),
