@@ -8,6 +8,8 @@ matches: datasets are reproducible.
 from __future__ import annotations
 
 import json
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +26,8 @@ def _resolve(catalog: Any, ident: str) -> Any:
         return row
     found = D.find(catalog, ident)
     if len(found) != 1:
-        raise click.ClickException(f"no dataset {ident!r}" if not found else f"{ident!r} matches {len(found)} datasets")
+        raise click.ClickException(f"no dataset {ident!r}; list them with: steerlab dataset list" if not found else
+                                   f"{ident!r} matches {len(found)} datasets ({', '.join(r.id for r in found[:5])}); give more of the id")
     return found[0]
 
 
@@ -82,7 +85,7 @@ def build_cmd(data_dir: Path | None, sessions: tuple[str, ...], name: str, split
                 raise click.UsageError("name at least one session (or --all-sessions)")
             cfg = BuildConfig(sessions=list(dict.fromkeys(ids)), name=name, split=split_mode, seed=seed, block_s=block_s,
                               latency_shift_ms=latency, workers=workers, modes=list(modes) or None)  # fmt: skip
-        with click.progressbar(length=1, label="decoding", show_pos=True, width=30) as bar:
+        with click.progressbar(length=1, label="decoding", show_pos=True, show_eta=True, width=30, file=sys.stderr) as bar:
             def progress(done: int, total: int) -> None:
                 bar.length = total
                 bar.update(done - bar.pos)
@@ -166,8 +169,15 @@ def export_cmd(data_dir: Path | None, dataset_id: str, fmt: str, output: Path | 
     row = _resolve(catalog, dataset_id)
     catalog.close()
     out = output or paths.exports / f"{row.id}-{fmt}"
+    t0 = time.monotonic()
     try:
-        res = (export_lerobot if fmt == "lerobot" else export_numpy)(paths.root / row.path, out)
+        with click.progressbar(length=max(row.frames, 1), label=f"exporting {row.id} ({fmt})", show_pos=True, show_eta=True,
+                               width=30, file=sys.stderr) as bar:
+            def progress(done: int, total: int) -> None:
+                bar.length = total
+                bar.update(done - bar.pos)
+
+            res = (export_lerobot if fmt == "lerobot" else export_numpy)(paths.root / row.path, out, progress=progress)
     except (ExportUnavailable, FileExistsError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None
-    click.echo(f"{res['path']}: {res['frames']} frames ({fmt})")
+    click.echo(f"{res['path']}: {res['frames']} frames ({fmt}) in {time.monotonic() - t0:.1f} s")

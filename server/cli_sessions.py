@@ -47,9 +47,10 @@ def resolve_session(catalog: Catalog, ident: str) -> db.SessionRow:
         return row
     matches = db.find(catalog, ident)
     if not matches:
-        raise click.ClickException(f"no session {ident!r}")
+        raise click.ClickException(f"no session {ident!r}; list them with: steerlab sessions list")
     if len(matches) > 1:
-        raise click.ClickException(f"{ident!r} matches {len(matches)} sessions: " + ", ".join(r.id for r in matches[:5]))
+        raise click.ClickException(f"{ident!r} matches {len(matches)} sessions: " + ", ".join(r.id for r in matches[:5])
+                                   + "; give more of the id")
     return matches[0]
 
 
@@ -244,5 +245,5 @@ def record_cmd(data_dir: Path | None, minutes: float, world: str, seed: int, rob
     row = db.get(catalog, summary["id"])
     assert row is not None
     click.echo(format_detail(row, paths))
-    if stop.is_set():
-        click.echo("(stopped early by a signal)")
+    click.echo(f"recorded {row.id}: {row.frames} frames, {_duration(row.duration_s)} min, {row.lost} lost, {_size(row.bytes)}"
+               + (" (stopped early by a signal)" if stop.is_set() else ""))

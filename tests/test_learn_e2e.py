@@ -205,7 +205,7 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
         page.goto(f"http://127.0.0.1:{port}/harness.html?page=run&id={cli_runs[1]}")
         page.wait_for_selector("text=Test metrics (Table 2)", timeout=20000)
         page.wait_for_function("document.querySelectorAll('svg.chart polyline').length >= 5", timeout=20000)  # step, 2 epoch, 2 gates
-        assert page.locator(".plots img").count() >= 4
+        assert page.locator(".figs figure img").count() >= 4 and "jitter" in page.inner_text(".figs")
         page.goto(f"http://127.0.0.1:{port}/harness.html?page=runs")
         page.wait_for_selector(f"text={cli_runs[0]}", timeout=20000)
         boxes = page.locator("table input[type=checkbox]").all()
@@ -213,7 +213,11 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
         for box in boxes:
             box.check()
         page.click("text=Compare selected")
+        nav = page.evaluate("window.nav")
+        assert nav[0] == "compare" and set(cli_runs) <= set(nav[1]["ids"].split(","))
+        page.goto(f"http://127.0.0.1:{port}/harness.html?page=compare&ids={nav[1]['ids']}")
         page.wait_for_selector("text=Ablation (Table 3)", timeout=20000)
+        page.wait_for_selector("figure[data-figure='loss'] img", timeout=20000)
         assert page.locator("text=Depth images").count() == len(boxes)
         page.close()
     finally:

@@ -23,9 +23,11 @@ import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
+
+from server.datasets.files import require_files
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -54,14 +56,16 @@ def _img_stats(arr: np.ndarray, rows: np.ndarray, scale: float) -> dict[str, Any
 
 
 def export_lerobot(dataset_dir: Path, out: Path, fps: int = 30, robot_type: str = "steerlab-diffdrive",
-                   stats_sample: int = 512) -> dict[str, Any]:  # fmt: skip
-    """Write ``out`` (must not exist) from the dataset folder; return a summary."""
+                   stats_sample: int = 512, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Write ``out`` (must not exist) from the dataset folder; return a summary.
+    ``progress(done, total)`` is called as frames are encoded."""
     import cv2
 
     pa, pq = _pyarrow()
     dataset_dir, out = Path(dataset_dir), Path(out)
+    require_files(dataset_dir)
     if out.exists():
-        raise FileExistsError(f"{out} already exists")
+        raise FileExistsError(f"{out} already exists; remove it or give another folder with -o")
     card = json.loads((dataset_dir / "card.json").read_text())
     color = np.load(dataset_dir / "color.npy", mmap_mode="r")
     depth = np.load(dataset_dir / "depth.npy", mmap_mode="r")
@@ -88,8 +92,12 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int = 30, robot_type: str 
         episode[a:b] = e
         frame_index[a:b] = np.arange(b - a)
         timestamp[a:b] = (cap[a:b] - cap[a]) / 1e9
-    png_c = [cv2.imencode(".png", cv2.cvtColor(np.asarray(color[i]), cv2.COLOR_RGB2BGR))[1].tobytes() for i in range(n)]
-    png_d = [cv2.imencode(".png", np.asarray(depth[i]))[1].tobytes() for i in range(n)]
+    png_c, png_d = [], []
+    for i in range(n):
+        png_c.append(cv2.imencode(".png", cv2.cvtColor(np.asarray(color[i]), cv2.COLOR_RGB2BGR))[1].tobytes())
+        png_d.append(cv2.imencode(".png", np.asarray(depth[i]))[1].tobytes())
+        if progress is not None:
+            progress(i + 1, n)
     image_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
     table = pa.table({
         "observation.images.color": pa.array([{"bytes": b, "path": None} for b in png_c], type=image_type),

@@ -13,18 +13,23 @@ import os
 import shutil
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
+from server.datasets.files import require_files
 
-def export_numpy(dataset_dir: Path, out: Path, workers: int = 2) -> dict[str, Any]:
-    """Write ``out`` (must not exist) from the dataset folder; return a summary."""
+
+def export_numpy(dataset_dir: Path, out: Path, workers: int = 2,
+                 progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Write ``out`` (must not exist) from the dataset folder; return a summary.
+    ``progress(done, total)`` is called as frames are written."""
     import cv2
 
     dataset_dir, out = Path(dataset_dir), Path(out)
+    require_files(dataset_dir)
     if out.exists():
-        raise FileExistsError(f"{out} already exists")
+        raise FileExistsError(f"{out} already exists; remove it or give another folder with -o")
     tmp = out.with_name(f".{out.name}.part")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "color").mkdir(parents=True)
@@ -45,7 +50,9 @@ def export_numpy(dataset_dir: Path, out: Path, workers: int = 2) -> dict[str, An
         cv2.imwrite(str(tmp / "depth" / f"{i:06d}.png"), np.asarray(depth[i]))
 
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        list(pool.map(write, range(len(labels))))
+        for done, _ in enumerate(pool.map(write, range(len(labels))), 1):
+            if progress is not None:
+                progress(done, len(labels))
     with open(tmp / "frames.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["row", "split", "session", "frame_seq", "capture_ns", "label"])

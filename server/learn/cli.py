@@ -208,7 +208,7 @@ def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str,
     def progress(ev: dict[str, Any]) -> None:
         nonlocal bar
         if ev["type"] == "start":
-            bar = click.progressbar(length=ev["total"], label="episodes", show_pos=True, width=30, file=sys.stderr)
+            bar = click.progressbar(length=ev["total"], label="episodes", show_pos=True, show_eta=True, width=30, file=sys.stderr)
             bar.__enter__()
         elif ev["type"] == "episode" and bar is not None:
             bar.label = f"{ev['driver']} {ev['preset']}#{ev['seed']}"
@@ -228,7 +228,8 @@ def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str,
         agg = d["aggregate"]
         click.echo(f"{name:<24} " + "  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
                                             for k, v in agg.items() if not isinstance(v, (dict, list))))
-    click.echo(f"report: {summary['report']}")
+    n = sum(len(d.get("episodes", [])) for d in summary["drivers"].values())
+    click.echo(f"{len(summary['drivers'])} drivers, {n} episodes; report: {summary['report']}")
 
 
 def _evaluate(run_id: str, device: str, amp: str, timing_runs: int, as_json: bool, data_dir: Path) -> None:
@@ -242,7 +243,16 @@ def _evaluate(run_id: str, device: str, amp: str, timing_runs: int, as_json: boo
     folder = service.run_dir(paths, run_id)
     if not folder.exists():
         raise click.ClickException(f"no run {run_id!r} in {paths.runs}")
-    m = evaluate(folder, device=device, amp=amp, timing_runs=timing_runs)
+    t0 = time.monotonic()
+    with click.progressbar(length=1, label=f"evaluating {run_id}", show_pos=True, show_eta=True, width=30, file=sys.stderr) as bar:
+        def progress(done: int, total: int) -> None:
+            bar.length = total
+            bar.update(done - bar.pos)
+
+        try:
+            m = evaluate(folder, device=device, amp=amp, timing_runs=timing_runs, progress=progress)
+        except FileNotFoundError as exc:
+            raise click.ClickException(str(exc)) from None
     catalog = Catalog(paths.catalog)
     if R.get_run(catalog, run_id):
         R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(m))
@@ -254,7 +264,10 @@ def _evaluate(run_id: str, device: str, amp: str, timing_runs: int, as_json: boo
         for r in rows:
             click.echo(" | ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in r))
         click.echo("")
-    click.echo(f"wrote {folder / 'metrics.json'} and metrics.csv")
+    b = m["modes"]["both"]
+    click.echo(f"{run_id}: test MAE {b['mae']:.4g} rad/s, RMSE {b['rmse']:.4g} rad/s on {m['dataset']['test_n']} frames, "
+               f"inference {m['inference']['median_ms']:.3g} ms in {time.monotonic() - t0:.1f} s; wrote {folder / 'metrics.json'} "
+               "and metrics.csv")
 
 
 def _formats(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:

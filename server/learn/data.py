@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Iterator, Sequence
 
 import numpy as np
+
+from server.datasets.files import require_files
 import torch
 from torch import nn
 
@@ -45,9 +47,7 @@ class DatasetFiles:
 def open_dataset(path: str | Path) -> DatasetFiles:
     """Open ``<data>/datasets/<id>/``; raise FileNotFoundError naming the missing file."""
     path = Path(path)
-    for name in ("color.npy", "depth.npy", "labels.npy", "splits.npz", "stats.json"):
-        if not (path / name).exists():
-            raise FileNotFoundError(f"dataset {path} has no {name}")
+    require_files(path, ("color.npy", "depth.npy", "labels.npy", "splits.npz", "stats.json"))
     with np.load(path / "splits.npz") as z:
         splits = {k: np.asarray(z[k], dtype=np.int64) for k in ("train", "val", "test")}
     card_path = path / "card.json"

@@ -17,7 +17,7 @@ import json
 import statistics
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -40,8 +40,9 @@ def best_checkpoint(run_dir: Path) -> Path:
 
 @torch.no_grad()
 def predict(model: torch.nn.Module, ds: D.DatasetFiles, idx: np.ndarray, dev: DeviceChoice, batch: int = 5,
-            mode: str = "both") -> tuple[np.ndarray, np.ndarray | None]:
-    """Predictions (float64) for the given indices and the gates (N, 2) if the net has them."""
+            mode: str = "both", on_batch: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Predictions (float64) for the given indices and the gates (N, 2) if the net has them;
+    ``on_batch(frames)`` after each batch, for progress."""
     norm = D.Normalizer(ds.stats).to(dev.device)
     preds, gates = [], []
     for b in D.epoch_batches(idx, batch, 0, 0, shuffle=False):
@@ -52,6 +53,8 @@ def predict(model: torch.nn.Module, ds: D.DatasetFiles, idx: np.ndarray, dev: De
         preds.append(p.float().cpu().numpy())
         if g is not None:
             gates.append(g.float().cpu().numpy())
+        if on_batch is not None:
+            on_batch(len(b))
     return np.concatenate(preds).astype(np.float64), (np.concatenate(gates) if gates else None)
 
 
@@ -80,8 +83,9 @@ def time_inference(model: torch.nn.Module, dev: DeviceChoice, batch: int = 5, im
 
 
 def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: str = "auto", amp: str = "auto",
-             timing_runs: int = 50, warmup: int = 10) -> dict[str, Any]:
-    """Evaluate the run's best checkpoint on its dataset's test split; write and return metrics."""
+             timing_runs: int = 50, warmup: int = 10, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Evaluate the run's best checkpoint on its dataset's test split; write and return metrics.
+    ``progress(done, total)`` counts test frames predicted (once per input mode), then the timing."""
     run_dir = Path(run_dir)
     ckpt_path = best_checkpoint(run_dir)
     model, ckpt = load_checkpoint(ckpt_path)
@@ -98,9 +102,16 @@ def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: 
                               "dataset_mismatch": bool(ckpt["dataset"].get("hash") and ckpt["dataset"]["hash"] != ds.hash),
                               "ablation_note": "the missing modality is zeroed in normalized input space (= the train-split mean)"}
     store: dict[str, np.ndarray] = {"index": idx, "y_true": y}
+    total, done = len(MODES) * len(idx) + 1, [0]
+
+    def on_batch(n: int) -> None:
+        done[0] += n
+        if progress is not None:
+            progress(done[0], total)
+
     modes: dict[str, Any] = {}
     for mode in MODES:
-        pred, gates = predict(model, ds, idx, dev, batch=5, mode=mode)
+        pred, gates = predict(model, ds, idx, dev, batch=5, mode=mode, on_batch=on_batch)
         store[f"pred_{mode}"] = pred
         modes[mode] = M.regression_metrics(y, pred)
         if mode == "both":
@@ -112,6 +123,7 @@ def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: 
                 result["test_gates"] = {"w_rgb": float(gates[:, 0].mean()), "w_depth": float(gates[:, 1].mean())}
     result["modes"] = modes
     result["inference"] = time_inference(model, dev, batch=5, image_size=ds.image_size, runs=timing_runs, warmup=warmup)
+    on_batch(1)
     np.savez(run_dir / "predictions.npz", **store)
     (run_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     write_csv(result, run_dir / "metrics.csv")
