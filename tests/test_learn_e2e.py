@@ -69,7 +69,8 @@ def test_cli_train_eval_report_export_and_parity(data: DataDir, cli_runs: list[s
     assert not re.search(r'(src|href)\s*=\s*["\']?(https?:|//)', html)  # self-contained
     res = runner.invoke(cli.report, [*runs, "--compare", *args])
     assert res.exit_code == 0, res.output
-    cmp = json.loads(Path(res.output.strip().replace(".html", ".json")).read_text())
+    cmp = json.loads(Path(res.stdout.strip().replace(".html", ".json")).read_text())
+    assert res.stderr.strip().splitlines()[-1] == "wrote 1 report(s)"
     assert len(cmp["table2"]["rows"]) == 2 and len(cmp["table3"]["rows"]) == 4
 
     res = runner.invoke(cli.export, [runs[1], *args])
@@ -135,7 +136,10 @@ def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
             assert job["status"] == "done", job["error"]
             p = client.get(f"/api/runs/{run_id}/progress").json()
             kinds = [e["type"] for e in p["events"]]
-            assert kinds[0] == "start" and kinds.count("epoch") == 2 and kinds[-1] == "end"
+            assert kinds[0] == "start" and kinds.count("epoch") == 2 and "end" in kinds
+            # then each later stage, as it starts and ends, for the Run page
+            stages = [(e["type"], e["phase"]) for e in p["events"][kinds.index("end") + 1:]]
+            assert stages == [("phase", "eval"), ("phase_end", "eval"), ("phase", "report"), ("phase_end", "report")]
             assert client.get(f"/api/runs/{run_id}/progress", params={"offset": p["offset"]}).json()["events"] == []
             run = client.get(f"/api/runs/{run_id}").json()
             assert run["status"] == "evaluated" and run["metrics_full"]["modes"]["both"]["n"] == 4
