@@ -13,23 +13,27 @@ import threading
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from server.routes import services_of
+from server.routes.body import Body
 from server.routes.sessions import http_errors, library
 
 router = APIRouter(prefix="/api/datasets", tags=["datasets"])
 _thread_ids = itertools.count(1)
 
 
-class BuildBody(BaseModel):
+class BuildBody(Body):
     sessions: list[str] = Field(min_length=1)
     name: str = Field(default="", max_length=200)
     split: str = Field(default="block", description="block | random")
     seed: int = 0
     block_s: float = Field(default=3.0, gt=0, le=600)
-    latency_shift_ms: float = Field(default=0.0, ge=0, le=2000)
+    latency_shift_ms: float | None = Field(default=None, ge=0, le=2000,
+                                           description="null: each session's measured response lag (auto)")
     image_size: int = Field(default=240, ge=16, le=1024)
+    include_stopped: bool = Field(default=False, description="keep frames where the robot stood still")
+    include_autopilot: bool = Field(default=False, description="keep frames an autopilot drove")
 
 
 def _check(lib: Any, body: BuildBody) -> list[str]:
@@ -102,7 +106,9 @@ def build(body: BuildBody, request: Request) -> dict[str, Any]:
     lib = library(request)
     ids = _check(lib, body)
     cfg = BuildConfig(sessions=ids, name=body.name, split=body.split, seed=body.seed, block_s=body.block_s,
-                      latency_shift_ms=body.latency_shift_ms, image_size=body.image_size)  # fmt: skip
+                      latency_shift_ms=body.latency_shift_ms, image_size=body.image_size,
+                      include_stopped=body.include_stopped,
+                      modes=["teleop", "autopilot"] if body.include_autopilot else None)  # fmt: skip
     jobs = getattr(s, "jobs", None)
     if jobs is not None and hasattr(jobs, "submit"):
         kinds = getattr(jobs, "kinds", None)
@@ -130,15 +136,17 @@ def build_job(job_id: str, request: Request) -> dict[str, Any]:
         return _job_view(_threads(request)[job_id])
     from server.catalog import jobs as J
 
-    job = J.get_job(s.catalog, int(job_id)) if job_id.isdigit() else None
+    numeric = job_id.isascii() and job_id.isdigit() and int(job_id) < 2**63  # SQLite INTEGER range
+    job = J.get_job(s.catalog, int(job_id)) if numeric else None
     if job is None:
         raise HTTPException(404, f"no build job {job_id}")
     return _job_view(job)
 
 
-class PreviewBody(BaseModel):
+class PreviewBody(Body):
     sessions: list[str] = Field(min_length=1)
-    latency_shift_ms: float = Field(default=0.0, ge=0, le=2000)
+    latency_shift_ms: float | None = Field(default=None, ge=0, le=2000,
+                                           description="null: each session's measured response lag (auto)")
 
 
 @router.post("/preview")
@@ -150,15 +158,23 @@ def preview(body: PreviewBody, request: Request) -> dict[str, Any]:
     total: dict[str, Any] = {"frames_before": 0, "frames_after": 0, "dropped": 0, "changed": 0, "sessions": []}
     before: dict[str, int] = histogram([])  # type: ignore[arg-type]
     after = dict(before)
+    from server.datasets.build import auto_shift_ms
+
+    def shift_of(sid: str) -> float:
+        if body.latency_shift_ms is not None:
+            return body.latency_shift_ms
+        row = lib.session(sid)
+        return auto_shift_ms(row, lib.index(row))
+
     for sid in body.sessions:
-        eff = http_errors(lambda sid=sid: lib.label_shift(lib.session(sid), body.latency_shift_ms))
+        eff = http_errors(lambda sid=sid: lib.label_shift(lib.session(sid), shift_of(sid)))
         for k in ("frames_before", "frames_after", "dropped", "changed"):
             total[k] += eff[k]
         for k in before:
             before[k] += eff["before"][k]
             after[k] += eff["after"][k]
         total["sessions"].append({"id": lib.session(sid).id, **{k: eff[k] for k in ("frames_before", "frames_after")}})
-    return {**total, "before": before, "after": after, "shift_ms": body.latency_shift_ms}
+    return {**total, "before": before, "after": after, "shift_ms": body.latency_shift_ms if body.latency_shift_ms is not None else "auto"}
 
 
 @router.get("/{dataset_id}")
@@ -175,7 +191,7 @@ def show(dataset_id: str, request: Request) -> dict[str, Any]:
     return row.to_dict()
 
 
-class ExportBody(BaseModel):
+class ExportBody(Body):
     format: str = Field(default="lerobot", description="lerobot | numpy")
 
 

@@ -15,9 +15,10 @@ from typing import Any, TypeVar
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from server.routes import services_of
+from server.routes.body import Body
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
 T = TypeVar("T")
@@ -68,13 +69,25 @@ def list_sessions(request: Request, q: str = "", sort: str = "started_at", desc:
 
 @router.get("/imports")
 def list_imports(request: Request) -> dict[str, Any]:
-    """The files waiting in the ``imports/`` folder (name relative to it, size, modification time)."""
+    """What waits in the ``imports/`` folder: files, and rosbag2 folders (a directory with a
+    ``metadata.yaml``) as one entry each, ``kind: "rosbag2"``; names are relative to it."""
+    from server.curate.rosbag2 import is_bag_dir
+
     root = library(request).paths.imports.resolve()
+    entries: list[Path] = sorted(p for p in root.rglob("*") if root in p.resolve().parents)
+    bags = [p for p in entries if is_bag_dir(p)]
     files = []
-    for p in sorted(root.rglob("*")):
-        if p.is_file() and not p.name.startswith(".") and root in p.resolve().parents:
+    for p in entries:
+        if p.name.startswith(".") or any(b in p.parents for b in bags):
+            continue
+        if p in bags:
+            size = sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+            files.append({"name": p.relative_to(root).as_posix(), "bytes": size, "modified": p.stat().st_mtime,
+                          "kind": "rosbag2"})  # fmt: skip
+        elif p.is_file():
             st = p.stat()
-            files.append({"name": p.relative_to(root).as_posix(), "bytes": st.st_size, "modified": st.st_mtime})
+            files.append({"name": p.relative_to(root).as_posix(), "bytes": st.st_size, "modified": st.st_mtime,
+                          "kind": "file"})  # fmt: skip
     return {"folder": str(root), "files": files}
 
 
@@ -147,7 +160,7 @@ def thumbnail(sid: str, request: Request) -> Response:
     return http_errors(go)
 
 
-class EditBody(BaseModel):
+class EditBody(Body):
     """A new edit: frames ``[start, end)`` by index in the recording."""
 
     kind: str = Field(description="trim | exclude | relabel")
@@ -207,7 +220,7 @@ def labels(sid: str, request: Request, shift_ms: float = 0.0) -> dict[str, Any]:
     return http_errors(lambda: lib.label_shift(lib.session(sid), shift_ms))
 
 
-class ExportBody(BaseModel):
+class ExportBody(Body):
     overwrite: bool = True
 
 
@@ -255,7 +268,7 @@ def restore(sid: str, request: Request) -> dict[str, Any]:
     return http_errors(lambda: lib.restore(sid).to_dict())
 
 
-class ImportBody(BaseModel):
+class ImportBody(Body):
     """Import an MCAP from the data directory's ``imports/`` folder: ours, or a ROS 2 bag with a
     topic mapping. ``path`` is relative to that folder (an absolute path inside it also works)."""
 
@@ -275,11 +288,21 @@ def import_source(imports: Path, name: str) -> Path:
     root = imports.resolve()
     if "\x00" in name:
         raise HTTPException(400, "the path contains a NUL byte")
-    path = (root / name).resolve()
+    try:
+        path = (root / name).resolve()
+        is_file = path.is_file()
+    except OSError as exc:  # a name or component too long for the file system, a loop of links
+        raise HTTPException(422, f"bad path: {exc.strerror or exc}") from None
     if path != root and root not in path.parents:
         raise HTTPException(403, f"imports are read only from {root}; copy the file there and give its name")
-    if not path.is_file():
-        raise HTTPException(404, f"no file {name!r} in {root}")
+    from server.curate.rosbag2 import is_bag_dir
+
+    try:
+        is_bag = not is_file and is_bag_dir(path)
+    except OSError as exc:
+        raise HTTPException(422, f"bad path: {exc.strerror or exc}") from None
+    if not is_file and not is_bag:
+        raise HTTPException(404, f"no file or rosbag2 folder {name[:200]!r} in {root}")
     return path
 
 

@@ -32,7 +32,8 @@ export async function mount(root, ctx) {
         'figures (SVG, PDF, PNG 300 dpi)') : null,
       el('a', { href: `/api/runs/compare.html?ids=${q}`, target: '_blank', rel: 'noopener' }, 'comparison as HTML')),
     el('h2', {}, 'Test metrics (Table 2)'), table(res.table2.headers, res.table2.rows.map(fmtRow)),
-    el('h2', {}, 'Ablation (Table 3)'), table(res.table3.headers, res.table3.rows.map(fmtRow)));
+    el('h2', {}, 'Ablation (Table 3)'), table(res.table3.headers, res.table3.rows.map(fmtRow)),
+    ...Object.entries(res.notes || {}).map(([run, notes]) => el('p', { class: 'muted' }, `${run}: ${notes.join(' ')}`)));
   if (res.figures.length) {
     box.append(el('h2', {}, 'Figures'), figureGallery(res.figures, (name) => `/api/runs/compare/figure/${name}?ids=${q}`));
   } else {

@@ -74,14 +74,15 @@ export async function mount(root, ctx) {
     try {
       const [runs, jobs] = await Promise.all([getJSON('/api/runs'), getJSON('/api/jobs?limit=20')]);
       runsBox.replaceChildren(runs.length ? table(
-        ['', 'run', 'model', 'dataset', 'status', 'epochs', 'best val', 'MAE', 'RMSE', 'VS', 'inference ms'],
+        ['', 'run', 'model', 'dataset', 'status', 'epochs', 'best val', 'MAE', 'RMSE', 'VS (R²)', 'inference ms (mean)'],
         runs.map((r) => {
           const box = el('input', { type: 'checkbox', 'aria-label': `select ${r.id}`, onchange: (e) => pick(r.id, e.target.checked) });
           box.checked = selected.has(r.id);
           const m = r.metrics && r.metrics.both;
           return [box, el('a', { href: `#/run?id=${encodeURIComponent(r.id)}` }, r.id), r.model, r.dataset_id, r.status,
             `${r.epochs_done}/${r.config.epochs}`, num(r.best_val_loss), m ? num(m.mae) : '–', m ? num(m.rmse) : '–',
-            m ? num(m.variance_score, 3) : '–', r.metrics ? num(r.metrics.inference_ms, 3) : '–'];
+            // VS is R²; a run scored before that (scoring version 1) shows "rescore" until evaluated again
+            m ? (m.vs_r2 === undefined ? 'rescore' : num(m.vs_r2, 3)) : '–', r.metrics ? num(r.metrics.inference_ms ?? r.metrics.inference_median_ms, 3) : '–'];
         })) : el('p', { class: 'muted' }, 'No runs yet.'));
       jobsBox.replaceChildren(jobs.length ? table(['job', 'kind', 'run', 'status', 'progress', ''],
         jobs.map((j) => [j.id, j.kind, j.run_id || '–', j.status,
