@@ -227,7 +227,7 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
         page.wait_for_selector("text=Ablation (Table 3)", timeout=20000)
         page.wait_for_selector("figure[data-figure='loss'] img", timeout=20000)
         assert page.locator("text=Depth images").count() == len(boxes)
-        assert page.locator("th:text-is('VS (R²)')").count() == 3  # the runs list, Tables 2 and 3 of the comparison
+        assert page.locator("th:text-is('VS (R²)')").count() == 2  # Tables 2 and 3 of the comparison (its own page)
         page.close()
     finally:
         server.should_exit = True

@@ -287,7 +287,7 @@ def _evaluate(run_id: str, args: dict[str, Any], as_json: bool, data_dir: Path) 
         click.echo(note)
     b = m["modes"]["both"]
     click.echo(f"{run_id}: test MAE {b['mae']:.4g} rad/s, RMSE {b['rmse']:.4g} rad/s on {m['dataset']['test_n']} frames, "
-               f"inference {m['inference']['median_ms']:.3g} ms in {time.monotonic() - t0:.1f} s; wrote {folder / 'metrics.json'} "
+               f"in {time.monotonic() - t0:.1f} s; wrote {folder / 'metrics.json'} "
                "and metrics.csv")
 
 
