@@ -70,7 +70,8 @@ def test_cli_train_eval_report_export_and_parity(data: DataDir, cli_runs: list[s
     assert not re.search(r'(src|href)\s*=\s*["\']?(https?:|//)', html)  # self-contained
     res = runner.invoke(cli.report, [*runs, "--compare", *args])
     assert res.exit_code == 0, res.output
-    cmp = json.loads(Path(res.output.strip().replace(".html", ".json")).read_text())
+    cmp = json.loads(Path(res.stdout.strip().replace(".html", ".json")).read_text())
+    assert res.stderr.strip().splitlines()[-1] == "wrote 1 report(s)"
     assert len(cmp["table2"]["rows"]) == 2 and len(cmp["table3"]["rows"]) == 4
 
     res = runner.invoke(cli.export, [runs[1], *args])
@@ -136,7 +137,10 @@ def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
             assert job["status"] == "done", job["error"]
             p = client.get(f"/api/runs/{run_id}/progress").json()
             kinds = [e["type"] for e in p["events"]]
-            assert kinds[0] == "start" and kinds.count("epoch") == 2 and kinds[-1] == "end"
+            assert kinds[0] == "start" and kinds.count("epoch") == 2 and "end" in kinds
+            # then each later stage, as it starts and ends, for the Run page
+            stages = [(e["type"], e["phase"]) for e in p["events"][kinds.index("end") + 1:]]
+            assert stages == [("phase", "eval"), ("phase_end", "eval"), ("phase", "report"), ("phase_end", "report")]
             assert client.get(f"/api/runs/{run_id}/progress", params={"offset": p["offset"]}).json()["events"] == []
             run = client.get(f"/api/runs/{run_id}").json()
             assert run["status"] == "evaluated" and run["metrics_full"]["modes"]["both"]["n"] == 4
@@ -209,7 +213,7 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
             assert page.locator(f"th:text-is('{header}')").count() == tables, header
         assert page.locator("text=computed in fp32").count() == 1
         page.wait_for_function("document.querySelectorAll('svg.chart polyline').length >= 5", timeout=20000)  # step, 2 epoch, 2 gates
-        assert page.locator(".plots img").count() >= 4
+        assert page.locator(".figs figure img").count() >= 4 and "jitter" in page.inner_text(".figs")
         page.goto(f"http://127.0.0.1:{port}/harness.html?page=runs")
         page.wait_for_selector(f"text={cli_runs[0]}", timeout=20000)
         boxes = page.locator("table input[type=checkbox]").all()
@@ -217,9 +221,13 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
         for box in boxes:
             box.check()
         page.click("text=Compare selected")
+        nav = page.evaluate("window.nav")
+        assert nav[0] == "compare" and set(cli_runs) <= set(nav[1]["ids"].split(","))
+        page.goto(f"http://127.0.0.1:{port}/harness.html?page=compare&ids={nav[1]['ids']}")
         page.wait_for_selector("text=Ablation (Table 3)", timeout=20000)
+        page.wait_for_selector("figure[data-figure='loss'] img", timeout=20000)
         assert page.locator("text=Depth images").count() == len(boxes)
-        assert page.locator("th:text-is('VS (R²)')").count() == 3  # the runs list, Tables 2 and 3 of the comparison
+        assert page.locator("th:text-is('VS (R²)')").count() == 2  # Tables 2 and 3 of the comparison (its own page)
         page.close()
     finally:
         server.should_exit = True

@@ -30,11 +30,12 @@ import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from server.datasets import lerobot_stats as S
+from server.datasets.files import require_files
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -93,15 +94,18 @@ def _write_tasks(path: Path) -> None:
 
 
 def export_lerobot(dataset_dir: Path, out: Path, fps: int | None = None, robot_type: str = "steerlab-diffdrive",
-                   stats_sample: int = 512, episode_stats_sample: int = 64) -> dict[str, Any]:  # fmt: skip
+                   stats_sample: int = 512, episode_stats_sample: int = 64,
+                   progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:  # fmt: skip
     """Write ``out`` (must not exist) from the dataset folder; return a summary.
 
-    ``fps`` defaults to the recordings' own rate (the median capture step).
+    ``fps`` defaults to the recordings' own rate (the median capture step). ``progress(done,
+    total)`` counts images encoded (colour, then depth: twice the frames).
     """
     pa, pq = _pyarrow()
     dataset_dir, out = Path(dataset_dir), Path(out)
+    require_files(dataset_dir)
     if out.exists():
-        raise FileExistsError(f"{out} already exists")
+        raise FileExistsError(f"{out} already exists; remove it or give another folder with -o")
     card = json.loads((dataset_dir / "card.json").read_text())
     color = np.load(dataset_dir / "color.npy", mmap_mode="r")
     depth = np.load(dataset_dir / "depth.npy", mmap_mode="r")
@@ -127,7 +131,15 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int | None = None, robot_t
         frame_index[a:b] = np.arange(b - a)
         timestamp[a:b] = (cap[a:b] - cap[a]) / 1e9
     image_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
-    images = lambda arr, rgb: pa.array([{"bytes": _png(np.asarray(arr[i]), rgb), "path": None} for i in range(n)],
+    done = [0]
+
+    def encoded(arr: np.ndarray, i: int, rgb: bool) -> bytes:
+        done[0] += 1
+        if progress is not None:
+            progress(done[0], 2 * n)
+        return _png(np.asarray(arr[i]), rgb)
+
+    images = lambda arr, rgb: pa.array([{"bytes": encoded(arr, i, rgb), "path": None} for i in range(n)],
                                        type=image_type)  # fmt: skip
     columns = {
         "observation.images.color": images(color, True),

@@ -1,19 +1,23 @@
-// The Run page (#/run?id=RUN): live training curves (loss per step, train/val loss per epoch,
-// NetGated's gate weights), throughput and ETA, then the test metrics (Tables 2 and 3, error per
-// steering level), the report's plots, downloads, and actions (cancel, resume, eval, report,
-// export, DAgger), the closed-loop figures with 95% intervals and, for a run of a DAgger chain, the
-// curve of collisions per 100 m per iteration against the expert. Progress comes over WS /ws/runs/{id}/progress, falling back to polling
-// GET /api/runs/{id}/progress?offset=N.
+// The Run page (#/run?id=RUN): the run's stage as it happens (queued, training, evaluating,
+// writing the report, exporting), live training curves (loss per step, train/val loss per epoch,
+// NetGated's gate weights) with throughput and ETA, then the test metrics (Tables 2 and 3, error
+// per steering level), the paper figures with their captions, downloads (report, figures zip,
+// metrics, exported models), and the actions the run's state allows (cancel, resume, eval,
+// report, export, DAgger), the closed-loop figures with 95% intervals and, for a run of a DAgger
+// chain, its curve of collisions per 100 m per iteration against the expert and its lineage.
+// Progress comes over WS /ws/runs/{id}/progress, falling back to polling
+// GET /api/runs/{id}/progress?offset=N; each stage's start and end refresh the page at once.
 import { getJSON, postJSON, wsURL } from '../api.js';
 import { el, duration } from '../format.js';
 import { lineChart } from '../charts.js';
+import { num, table, figureGallery } from '../lab.js';
 
-const STYLE = `.lab table{border-collapse:collapse;margin:.5em 0}.lab td,.lab th{border:1px solid #ccc;padding:3px 8px;text-align:right}
-.lab th{background:#f4f4f4}.lab td:first-child,.lab th:first-child{text-align:left}.lab .charts{display:flex;flex-wrap:wrap;gap:1em}
-.lab .plots img{max-width:100%;margin:.5em 0}.lab section{margin:1.5em 0}`;
-
-const num = (v, d = 4) => (v === null || v === undefined ? '–' : (+v).toPrecision(d));
 const MAX_STEPS = 2000;
+const STAGE = { eval: 'evaluating on the test split…', report: 'writing the report and its figures…', export: 'exporting ONNX + TorchScript…' };
+// The run's status while a stage works (set by the job) -> what the page says.
+const STATUS_STAGE = { queued: 'queued: waiting for the job queue…', training: 'training…', evaluating: STAGE.eval,
+  'writing report': STAGE.report, exporting: STAGE.export };
+const ACTIVE = ['queued', 'running'];
 
 const ci = (v, scale = 1) => (v && v.value !== null && Number.isFinite(v.value)
   ? `${(scale * v.value).toFixed(2)} [${(scale * v.lo).toFixed(2)}, ${(scale * v.hi).toFixed(2)}]` : '–');
@@ -72,9 +76,18 @@ function closedLoopSection(run, base) {
   return parts;
 }
 
-function table(headers, rows) {
-  return el('table', {}, el('tr', {}, headers.map((h) => el('th', {}, h))),
-    rows.map((r) => el('tr', {}, r.map((c) => el('td', {}, String(c ?? '–'))))));
+/** Which actions the run's state allows: {cancel, resume, eval, report, export} -> enabled. */
+export function allowedActions(run) {
+  const busy = run.jobs.some((j) => ACTIVE.includes(j.status));
+  const checkpoint = run.files.includes('best.pt') || run.files.includes('last.pt');
+  const complete = run.epochs_done >= run.config.epochs || (run.note || '').includes('early stopped');
+  return {
+    cancel: busy,
+    resume: !busy && !complete && ['stopped', 'cancelled', 'failed', 'created'].includes(run.status),
+    eval: !busy && checkpoint,
+    report: !busy && run.files.includes('config.json'),
+    export: !busy && checkpoint,
+  };
 }
 
 export async function mount(root, ctx) {
@@ -83,16 +96,16 @@ export async function mount(root, ctx) {
     root.append(el('p', { class: 'error' }, 'No run given: open a run from the Runs page.'));
     return undefined;
   }
-  const style = el('style', {}, STYLE);
-  document.head.append(style);
   const head = el('div');
-  const live = el('p', { class: 'muted' }, 'waiting for progress…');
+  const stage = el('p', { id: 'run-stage', role: 'status', class: 'stage' });
+  const actionError = el('p', { class: 'error', role: 'alert' });
+  const live = el('p', { class: 'muted', id: 'run-live' }, 'waiting for progress…');
   const stepChart = lineChart({ title: 'Loss per step', xlabel: 'step', ylabel: 'Huber loss', logY: true });
   const epochChart = lineChart({ title: 'Loss per epoch (Fig. 7)', xlabel: 'epoch', ylabel: 'Huber loss', logY: true });
   const gateChart = lineChart({ title: 'Gate weights, val mean (Fig. 6)', xlabel: 'epoch', ylabel: 'weight' });
   const gateBox = el('div', { hidden: true }, gateChart.svg);
   const results = el('div');
-  root.append(el('div', { class: 'lab' }, head, el('section', {}, live, el('div', { class: 'charts' }, stepChart.svg, epochChart.svg, gateBox)), results));
+  root.append(el('div', { class: 'lab' }, head, actionError, stage, el('section', {}, live, el('div', { class: 'charts' }, stepChart.svg, epochChart.svg, gateBox)), results));
 
   const steps = [];
   const epochs = new Map();
@@ -113,6 +126,11 @@ export async function mount(root, ctx) {
       } else if (e.type === 'end') {
         live.textContent = `${e.status}: best val ${num(e.best_val_loss)} at epoch ${e.best_epoch + 1}`;
         refresh();
+      } else if (e.type === 'phase') {
+        stage.textContent = STAGE[e.phase] || e.phase;
+        refresh();
+      } else if (e.type === 'phase_end') {
+        refresh();
       }
     }
     stepChart.update([{ name: 'train', x: steps.map((s) => s.step), y: steps.map((s) => s.loss) }]);
@@ -125,8 +143,11 @@ export async function mount(root, ctx) {
     }
   }
 
-  const action = (name, label) => el('button', { type: 'button', onclick: async () => {
-    try { await postJSON(`/api/runs/${encodeURIComponent(id)}/${name}`); } catch (e) { alert(e.message); }
+  const action = (name, label, enabled) => el('button', { type: 'button', 'data-action': name, disabled: !enabled, onclick: async (ev) => {
+    ev.target.disabled = true;
+    actionError.textContent = '';
+    try { await postJSON(`/api/runs/${encodeURIComponent(id)}/${name}`); } catch (e) { actionError.textContent = `${label}: ${e.message}`; }
+    lastRunJSON = '';
     refresh();
   } }, label);
 
@@ -136,20 +157,28 @@ export async function mount(root, ctx) {
       head.replaceChildren(el('p', { class: 'error' }, `Cannot load run ${id}: ${e.message}`));
       return;
     }
-    const key = JSON.stringify([run.status, run.updated_at, run.files]);
+    const job = run.jobs.find((j) => ACTIVE.includes(j.status));
+    stage.textContent = (job && job.status === 'queued' ? STATUS_STAGE.queued : STATUS_STAGE[run.status])
+      || (job ? `${job.kind}…` : '');
+    const key = JSON.stringify([run.status, run.updated_at, run.files, run.jobs.map((j) => j.status)]);
     if (key === lastRunJSON) return;
     lastRunJSON = key;
     const base = `/api/runs/${encodeURIComponent(id)}`;
     const c = run.config;
+    const can = allowedActions(run);
     head.replaceChildren(el('h1', {}, `Run ${id}`),
       el('p', {}, `${run.model} (${c.preset}) on dataset ${run.dataset_id} · ${c.epochs} epochs · lr ${c.lr} · seed ${c.seed} · `,
-        el('strong', {}, run.status), run.note ? ` (${run.note})` : ''),
-      el('div', { class: 'toolbar' }, action('cancel', 'Cancel'), action('resume', 'Resume'), action('eval', 'Evaluate'),
-        action('report', 'Write report'), action('export', 'Export ONNX + TorchScript'),
-        el('a', { href: `${base}/report.html?refresh=true`, download: `${id}-report.html` }, 'Download report'),
+        el('strong', { id: 'run-status', 'data-status': run.status }, run.status), run.note ? ` (${run.note})` : ''),
+      el('div', { class: 'toolbar', id: 'run-actions' }, action('cancel', 'Cancel', can.cancel), action('resume', 'Resume', can.resume),
+        action('eval', 'Evaluate', can.eval), action('report', 'Write report', can.report),
+        action('export', 'Export ONNX + TorchScript', can.export)),
+      el('div', { class: 'toolbar downloads' }, 'Download: ',
+        el('a', { href: `${base}/report.html?refresh=true`, download: `${id}-report.html` }, 'report'),
+        run.figures.length ? el('a', { href: `${base}/figures.zip`, download: `${id}-figures.zip`, id: 'figures-zip' },
+          'figures (SVG, PDF, PNG 300 dpi)') : null,
         ...['metrics.json', 'metrics.csv', 'export/model.onnx', 'export/model.ts', 'export/model_card.md']
-          .filter((f) => run.files.includes(f)).map((f) => el('a', { href: `${base}/files/${f}` }, ` ${f}`))),
-      daggerForm(id, () => { lastRunJSON = null; refresh(); }));
+          .filter((f) => run.files.includes(f)).map((f) => el('a', { href: `${base}/files/${f}` }, f))),
+      daggerForm(id, () => { lastRunJSON = ''; refresh(); }));
     const m = run.metrics_full;
     const t = run.tables;
     const parts = [];
@@ -162,15 +191,14 @@ export async function mount(root, ctx) {
       }
       parts.push(el('h2', {}, 'Ablation (Table 3)'), ...Object.entries(t.ablation_notes).map(([space, note]) => el('p', { class: 'muted' }, `${space}: ${note}`)),
         table(t.table3.headers, t.table3.rows.map(fmtRow)));
-      parts.push(el('h2', {}, 'Error per steering level'), table(['level', 'n', 'MAE', 'RMSE', 'bias', 'quantized acc.'],
+      parts.push(el('h2', {}, 'Error per steering level'), table(['level (rad/s)', 'n', 'MAE (rad/s)', 'RMSE (rad/s)', 'bias (rad/s)', 'quantized acc.'],
         m.per_level.map((r) => [r.level.toFixed(1), r.n, num(r.mae, 3), num(r.rmse, 3), num(r.bias, 3), num(r.accuracy, 3)])));
     } else if (run.tables_error) {
       parts.push(el('p', { class: 'error' }, run.tables_error));
     }
     parts.push(...closedLoopSection(run, base));
-    const plots = run.files.filter((f) => f.startsWith('plots/') && f !== 'plots/dagger.svg');
-    if (plots.length) {
-      parts.push(el('h2', {}, 'Plots'), el('div', { class: 'plots' }, plots.map((f) => el('img', { src: `${base}/files/${f}?v=${encodeURIComponent(run.updated_at)}`, alt: f }))));
+    if (run.figures.length) {
+      parts.push(el('h2', {}, 'Figures'), figureGallery(run.figures, (name) => `${base}/files/plots/${name}?v=${encodeURIComponent(run.updated_at)}`));
     }
     results.replaceChildren(...parts);
   }
@@ -197,12 +225,11 @@ export async function mount(root, ctx) {
 
   await refresh();
   connect();
-  const timer = setInterval(refresh, 5000);
+  const timer = setInterval(refresh, 3000);
   return () => {
     closed = true;
     clearInterval(timer);
     clearTimeout(pollTimer);
     if (ws) { ws.onclose = null; ws.close(); }
-    style.remove();
   };
 }
