@@ -85,7 +85,8 @@ def push_model(session: Any, robot_id: str, path: str | Path, *, name: str, card
     total = -(-size // chunk_size)
     digest = _sha256_file(path)
     tid = os.urandom(16)
-    begin = Begin(tid, size, chunk_size, total, digest, name, path.name, card or {})
+    # The agent knows two file names, one per backend; every ONNX precision variant is a "model.onnx" there.
+    begin = Begin(tid, size, chunk_size, total, digest, name, "model.ts" if path.suffix == ".ts" else "model.onnx", card or {})
     reply = request(session, robot_id, begin.encode(), timeout_s)
     if not reply.ok:
         raise DeployRejected(reply.code, reply.body)
@@ -139,17 +140,39 @@ def _sha256_file(path: Path) -> bytes:
     return h.digest()
 
 
+BACKEND_FILES = {"onnx": "model.onnx", "onnx-int8fc": "model_int8fc.onnx", "torchscript": "model.ts"}
+BACKEND_VARIANT = {"onnx": "fp32", "onnx-int8fc": "int8-fc", "torchscript": "fp32"}
+
+
+class NotDeployable(ValueError):
+    """The export exists but its card says it may not drive (e.g. an int8 variant too far off fp32)."""
+
+
 def export_of(run_dir: Path, backend: str = "onnx") -> tuple[Path, dict[str, Any]]:
-    """The exported model file of a run (``export/model.onnx`` or ``model.ts``) and its card."""
+    """The exported model file of a run for ``backend`` (see :data:`BACKEND_FILES`) and its slim card.
+
+    ``onnx-int8fc`` is the int8 fully-connected variant; it is refused (:class:`NotDeployable`)
+    unless the model card measured its test MAE within 1 % of fp32.
+    """
+    if backend not in BACKEND_FILES:
+        raise ValueError(f"backend must be one of {sorted(BACKEND_FILES)}, not {backend!r}")
     export = run_dir / "export"
-    file = export / ("model.onnx" if backend == "onnx" else "model.ts")
+    file = export / BACKEND_FILES[backend]
     if not file.exists():
         raise FileNotFoundError(f"run {run_dir.name} has no {file.name}; export it first")
     card_file = export / "model_card.json"
     card = json.loads(card_file.read_text()) if card_file.exists() else {}
+    variant_name = BACKEND_VARIANT[backend]
+    variant = (card.get("variants") or {}).get(variant_name)
+    if variant_name != "fp32" and not (variant and variant.get("deployable")):
+        why = (variant or {}).get("not_deployable_because", "its accuracy was not measured at export")
+        raise NotDeployable(f"run {run_dir.name}'s {variant_name} model is not deployable: {why}")
     # Only the parts the robot shows; the card's normalization and configs stay on the server.
     slim = {k: card.get(k) for k in ("run", "arch", "params", "dataset", "metrics") if k in card}
     slim.setdefault("run", run_dir.name)
+    slim["precision"] = variant_name
+    if variant:
+        slim["variant"] = {k: variant.get(k) for k in ("precision", "test_mae", "mae_delta_pct", "batch5_ms")}
     return file, slim
 
 
@@ -202,7 +225,7 @@ class DeployManager:
             push = Push(next(self._ids), robot_id, run_id, backend, size=file.stat().st_size)
             self.pushes[push.id] = push
             cancel = self._cancel[push.id] = threading.Event()
-        name = f"{card.get('arch', 'model')}:{run_id}"
+        name = f"{card.get('arch', 'model')}:{run_id}" + ("" if card["precision"] == "fp32" else f":{card['precision']}")
 
         def run() -> None:
             def progress(sent: int, size: int) -> None:

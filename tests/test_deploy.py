@@ -202,6 +202,38 @@ def test_manager_pushes_a_run_with_progress(link: Link, run_dir: Path) -> None:
     assert link.store.current().name == f"netgated:{run_dir.name}"
 
 
+def test_int8_variant_is_pushed_only_when_its_measured_accuracy_allows(link: Link, run_dir: Path, tmp_path: Path) -> None:
+    import json
+    import shutil
+    import time
+
+    from server.deploy import NotDeployable, export_of
+
+    # The fixture's run has no dataset, so export could not measure the int8 variant: refused.
+    with pytest.raises(NotDeployable, match="not measured"):
+        export_of(run_dir, "onnx-int8fc")
+    with pytest.raises(ValueError, match="backend"):
+        export_of(run_dir, "int4")
+    # A copy whose card carries a measured delta within 1 % (as an export on a dataset writes it).
+    run = tmp_path / "runs" / "run-int8"
+    shutil.copytree(run_dir, run)
+    card_file = run / "export" / "model_card.json"
+    card = json.loads(card_file.read_text())
+    card["variants"]["int8-fc"].update(test_mae=0.101, mae_delta_pct=0.4, deployable=True)
+    card_file.write_text(json.dumps(card))
+    file, slim = export_of(run, "onnx-int8fc")
+    assert file.name == "model_int8fc.onnx" and slim["precision"] == "int8-fc" and slim["variant"]["mae_delta_pct"] == 0.4
+    mgr = DeployManager(lambda: link.server, run.parent, chunk_size=CHUNK)
+    push = mgr.start("sim1", run.name, "onnx-int8fc")
+    deadline = time.monotonic() + 30
+    while push.state == "running" and time.monotonic() < deadline:
+        link.service._thread.join(0.02)
+    assert push.state == "done", push.error
+    current = link.store.current()
+    assert current.name == "netgated:run-int8:int8-fc" and current.card["precision"] == "int8-fc"
+    assert current.sha256 == sha_hex(file) and link.activated[-1].sha256 == current.sha256  # loaded for real
+
+
 @pytest.mark.browser
 def test_routes_and_pages_push_a_run_to_a_live_agent_and_show_the_driving_model(
         monkeypatch: pytest.MonkeyPatch, server_settings: Any, zenoh_endpoint: str, start_agent: Any, run_dir: Path,
@@ -235,6 +267,9 @@ def test_routes_and_pages_push_a_run_to_a_live_agent_and_show_the_driving_model(
                 while http.get("/api/deploy/robots/sim1").json()["store"] is None:  # agent's queryable reachable
                     assert time.monotonic() < deadline
                 assert http.post("/api/deploy/robots/sim1/push", json={"run_id": "nope"}).status_code == 404
+                refused = http.post("/api/deploy/robots/sim1/push", json={"run_id": "run-tiny", "backend": "onnx-int8fc"})
+                assert refused.status_code == 409 and "not deployable" in refused.json()["detail"]
+                assert listed[0]["variants"]["int8-fc"]["deployable"] is False
                 p = http.post("/api/deploy/robots/sim1/push", json={"run_id": "run-tiny"})
                 assert p.status_code == 202, p.text
                 while (d := http.get("/api/deploy/pushes", params={"robot_id": "sim1"}).json()[0])["state"] == "running":
@@ -263,6 +298,8 @@ def check_pages(chromium: Any, url: str, sha: str) -> None:
             window.__deployCleanup = await m.mount(host, { params: new URLSearchParams('robot=sim1'), navigate() {} });
         }""")
         page.wait_for_selector("#deploy-runs [data-push='run-tiny']", timeout=10_000)
+        assert "not deployable" in page.inner_text("#deploy-runs")  # int8 variant shown, its button withheld
+        assert page.query_selector("#deploy-runs [data-push-int8]") is None
         page.wait_for_function("document.querySelector('#driving-model')?.textContent.includes('netgated:run-tiny')",
                                timeout=10_000)
         assert sha[:12] in page.inner_text("#deploy-robot-info")

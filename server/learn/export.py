@@ -11,8 +11,10 @@ outputs
 
 N is dynamic. The models compute in fp32. Normalization ((x - mean) / std per channel with the
 dataset's train-split statistics) is inside the graph, so the caller never needs stats.json.
-Files in ``runs/<id>/export/``: ``model.ts`` (TorchScript), ``model.onnx``, ``model_card.json``,
-``model_card.md``.
+Files in ``runs/<id>/export/``: ``model.ts`` (TorchScript), ``model.onnx``, ``model_int8fc.onnx``
+(the same graph with int8 fully connected weights, see :mod:`server.learn.quantize`),
+``model_card.json``, ``model_card.md``. The card's ``variants`` give each ONNX file's precision,
+batch-5 time and test MAE measured at export, and whether it is deployable (MAE within 1 %).
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from server.learn import data as D
+from server.learn import quantize as Q
 from server.learn.data import Normalizer
 from server.learn.evaluate import best_checkpoint
 from server.learn.models import count_params
@@ -59,11 +63,21 @@ def _outputs(out: Any) -> list[np.ndarray]:
     return [o.detach().cpu().numpy() for o in outs]
 
 
-def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, check_n: int = 3) -> dict[str, Any]:
-    """Write TorchScript + ONNX + model card for the run; verify both against the checkpoint.
+def _open_dataset(ckpt: dict[str, Any]) -> D.DatasetFiles | None:
+    """The run's dataset if it is still there (the int8 variant's accuracy is measured on its test split)."""
+    try:
+        return D.open_dataset(ckpt["dataset"]["path"])
+    except (KeyError, FileNotFoundError):
+        return None
 
-    Parity: on ``check_n`` random raw frames, each export's outputs must match the eager
+
+def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, check_n: int = 3,
+               timing_runs: int = 10) -> dict[str, Any]:
+    """Write TorchScript + ONNX (fp32 and int8-FC) + model card for the run; verify against the checkpoint.
+
+    Parity: on ``check_n`` random raw frames, each fp32 export's outputs must match the eager
     checkpoint model (with the same Normalizer) to 1e-4 absolute; the max differences are recorded.
+    The int8-FC variant is judged on the test split instead (its MAE vs the fp32 file's).
     """
     import onnxruntime as ort
 
@@ -86,6 +100,7 @@ def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, ch
         check_rgb, check_depth = example_inputs(check_n, size, seed=1)
         ref = _outputs(wrapper(check_rgb, check_depth))
         ts = _outputs(torch.jit.load(str(out_dir / "model.ts"))(check_rgb, check_depth))
+    Q.quantize_fc(out_dir / "model.onnx", out_dir / Q.VARIANTS["int8-fc"][0])
     sess = ort.InferenceSession(str(out_dir / "model.onnx"), providers=["CPUExecutionProvider"])
     onnx_out = sess.run(None, {"rgb": check_rgb.numpy(), "depth": check_depth.numpy()})
     parity = {
@@ -96,7 +111,8 @@ def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, ch
     parity["ok"] = parity["torchscript_max_abs_diff"] < 1e-4 and parity["onnx_max_abs_diff"] < 1e-4
     if metrics is None and (run_dir / "metrics.json").exists():
         metrics = json.loads((run_dir / "metrics.json").read_text())
-    card = model_card(run_dir.name, ckpt, count_params(model), size, output_names, metrics, parity)
+    variants = Q.measure_variants(out_dir, _open_dataset(ckpt), size, timing_runs)
+    card = model_card(run_dir.name, ckpt, count_params(model), size, output_names, metrics, parity, variants)
     (out_dir / "model_card.json").write_text(json.dumps(card, indent=2))
     (out_dir / "model_card.md").write_text(card_markdown(card))
     if not parity["ok"]:
@@ -105,7 +121,7 @@ def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, ch
 
 
 def model_card(run_id: str, ckpt: dict[str, Any], params: int, size: int, outputs: list[str], metrics: dict[str, Any] | None,
-               parity: dict[str, Any]) -> dict[str, Any]:
+               parity: dict[str, Any], variants: dict[str, Any] | None = None) -> dict[str, Any]:
     table = None
     if metrics:
         table = {mode: {k: m[k] for k in ("mae", "rmse", "medae", "variance_score")} for mode, m in metrics["modes"].items()}
@@ -127,8 +143,10 @@ def model_card(run_id: str, ckpt: dict[str, Any], params: int, size: int, output
                                else {"dtype": "float32", "shape": ["N", 2], "order": ["w_rgb", "w_depth"]}) for name in outputs},
             "files": {"torchscript": "model.ts", "onnx": "model.onnx", "onnx_opset": OPSET},
         },
+        "precision": "fp32",
         "metrics": table,
         "parity": parity,
+        "variants": variants or {},
     }
 
 
@@ -158,4 +176,14 @@ def card_markdown(card: dict[str, Any]) -> str:
     p = card["parity"]
     lines += ["", "## Export parity", "", f"Max |difference| vs checkpoint on {p['frames']} frames: TorchScript "
               f"{p['torchscript_max_abs_diff']:.2e}, ONNX {p['onnx_max_abs_diff']:.2e}.", ""]
+    if card.get("variants"):
+        lines += ["## Precision variants (ONNX, measured at export)", "",
+                  "| variant | file | precision | MB | batch 5 | test MAE | MAE vs fp32 | deployable |", "|---|---|---|---|---|---|---|---|"]
+        for name, v in card["variants"].items():
+            mae = f"{v['test_mae']:.4f}" if v.get("test_mae") is not None else "n/a"
+            delta = f"{v['mae_delta_pct']:+.2f} %" if v.get("mae_delta_pct") is not None else "n/a"
+            ok = "yes" if v["deployable"] else f"no: {v.get('not_deployable_because', '')}"
+            lines.append(f"| {name} | `{v['file']}` | {v['precision']} | {v['bytes'] / 1e6:.1f} | {v['batch5_ms']:.1f} ms "
+                         f"({v['threads']} threads) | {mae} | {delta} | {ok} |")
+        lines.append("")
     return "\n".join(lines)

@@ -23,7 +23,7 @@ router = APIRouter(prefix="/api/deploy", tags=["deploy"])
 
 class PushRequest(BaseModel):
     run_id: str = Field(min_length=1, max_length=200)
-    backend: Literal["onnx", "torchscript"] = "onnx"
+    backend: Literal["onnx", "onnx-int8fc", "torchscript"] = "onnx"
     activate: bool = True
 
 
@@ -73,7 +73,10 @@ def deployable_runs(request: Request) -> list[dict[str, Any]]:
             "run_id": d.name, "arch": card.get("arch"), "params": card.get("params"),
             "dataset": (card.get("dataset") or {}).get("id"),
             "test_mae": ((card.get("metrics") or {}).get("both") or {}).get("mae"),
-            "files": {n: (export / n).stat().st_size for n in ("model.onnx", "model.ts") if (export / n).exists()},
+            "files": {n: (export / n).stat().st_size for n in ("model.onnx", "model_int8fc.onnx", "model.ts") if (export / n).exists()},
+            "variants": {k: {f: v.get(f) for f in ("file", "test_mae", "mae_delta_pct", "batch5_ms", "deployable",
+                                                     "not_deployable_because")}
+                         for k, v in (card.get("variants") or {}).items()},
             "closed_loop": None if cl is None else {"report": cl.get("report"), **{k: cl["aggregate"].get(k) for k in (
                 "collisions_per_100m", "interventions", "driving_distance_m")}},
         })
@@ -106,12 +109,14 @@ async def robot_model(robot_id: str, request: Request, store: bool = True) -> di
 @router.post("/robots/{robot_id}/push", status_code=202)
 def push(robot_id: str, body: PushRequest, request: Request) -> dict[str, Any]:
     """Start pushing a run's model to the robot; poll ``GET /api/deploy/pushes`` for progress."""
+    from server.deploy import NotDeployable
+
     _, mgr, _ = _parts(request)
     try:
         return mgr.start(check_robot_id(robot_id), body.run_id, body.backend, body.activate).to_dict()
     except FileNotFoundError as exc:
         raise HTTPException(404, str(exc)) from None
-    except RuntimeError as exc:
+    except (RuntimeError, NotDeployable) as exc:
         raise HTTPException(409, str(exc)) from None
 
 

@@ -71,23 +71,37 @@ export async function mount(root, ctx) {
     loadRobotInfo();
   }
 
-  async function push(runId) {
+  async function push(runId, backend = 'onnx') {
     try {
-      await postJSON(`/api/deploy/robots/${encodeURIComponent(robotSel.value)}/push`, { run_id: runId });
-      status.textContent = `pushing ${runId} to ${robotSel.value}…`;
+      await postJSON(`/api/deploy/robots/${encodeURIComponent(robotSel.value)}/push`, { run_id: runId, backend });
+      status.textContent = `pushing ${runId} (${backend}) to ${robotSel.value}…`;
     } catch (e) { status.textContent = `push: ${e.message}`; }
     loadPushes();
   }
 
+  // The int8 fully-connected variant, as the export measured it: its test MAE vs fp32 and batch-5 time.
+  const int8Of = (r) => (r.variants || {})['int8-fc'];
+  const int8Ok = (r) => Boolean(int8Of(r) && int8Of(r).deployable);
+  function int8Cell(r) {
+    const v = int8Of(r);
+    if (!v) return '–';
+    const fp = (r.variants || {}).fp32 || {};
+    const delta = v.mae_delta_pct == null ? 'MAE n/a' : `MAE ${v.mae_delta_pct >= 0 ? '+' : ''}${v.mae_delta_pct.toFixed(2)} %`;
+    const speed = `${num(v.batch5_ms)} ms vs ${num(fp.batch5_ms)} ms (batch 5)`;
+    return el('span', { title: v.not_deployable_because || '' }, `${delta}, ${speed}${v.deployable ? '' : ', not deployable'}`);
+  }
+
   async function loadRuns() {
     runs = await getJSON('/api/deploy/runs').catch(() => []);
-    runsBox.replaceChildren(runs.length ? table(['', 'run', 'model', 'params', 'dataset', 'test MAE', 'ONNX size', 'closed-loop coll./100 m', ''],
+    runsBox.replaceChildren(runs.length ? table(['', 'run', 'model', 'params', 'dataset', 'test MAE', 'ONNX size', 'int8-FC variant',
+      'closed-loop coll./100 m', ''],
       runs.map((r) => [
         el('input', { type: 'checkbox', 'data-run': r.run_id, checked: picked.has(r.run_id),
           onchange: (ev) => { if (ev.target.checked) picked.add(r.run_id); else picked.delete(r.run_id); } }),
         r.run_id, r.arch, r.params ? r.params.toLocaleString() : '–', r.dataset, num(r.test_mae),
-        bytes(r.files['model.onnx']), r.closed_loop ? num(r.closed_loop.collisions_per_100m) : '–',
-        el('button', { 'data-push': r.run_id, onclick: () => push(r.run_id) }, 'Push to robot')]))
+        bytes(r.files['model.onnx']), int8Cell(r), r.closed_loop ? num(r.closed_loop.collisions_per_100m) : '–',
+        el('span', {}, el('button', { 'data-push': r.run_id, onclick: () => push(r.run_id) }, 'Push to robot'),
+          int8Ok(r) ? el('button', { 'data-push-int8': r.run_id, onclick: () => push(r.run_id, 'onnx-int8fc') }, 'Push int8-FC') : '')]))
       : el('p', { class: 'muted' }, 'No exported runs yet: export a run from its page (or steerlab train --then export).'));
   }
 
