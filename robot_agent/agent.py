@@ -10,6 +10,7 @@ drives only while no operator command is live, so a person can always take over.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -18,6 +19,7 @@ from typing import Any, Callable, Protocol
 
 from robot_agent import codec
 from robot_agent.backends.errors import CameraTimeout, DeviceUnavailable
+from robot_agent.frame_encoder import FrameEncoder
 from robot_agent.hardware.base import Camera, CameraFrame, Drive
 from robot_agent.protocol import (
     AppliedCommand,
@@ -34,6 +36,7 @@ from robot_agent.zenoh_config import ZenohSettings
 log = logging.getLogger("steerlab.agent")
 
 MAX_RATE_HZ = 90.0
+ENCODERS = ("threads", "inline")
 WATCHDOG_PERIOD_S = 0.01
 
 
@@ -62,6 +65,9 @@ class AgentConfig:
     autodrive: bool = False
     autopilot_quantize: bool = True
     expert: dict[str, Any] = field(default_factory=dict)
+    # "threads": JPEG / PNG encoding and publishing on two threads of their own (robot_agent.frame_encoder),
+    # so the loop thread only ticks; "inline": all on the loop thread (the baseline of bench_agent.py).
+    encoder: str = "threads"
 
     def validate(self) -> None:
         Keys(self.robot_id)
@@ -73,6 +79,8 @@ class AgentConfig:
             raise ValueError("cmd_timeout must be positive")
         if self.speed < 0:
             raise ValueError("speed must be >= 0")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"encoder must be one of {ENCODERS}, not {self.encoder!r}")
 
 
 class _Counters:
@@ -126,6 +134,8 @@ class Agent:
         self._decl: list[Any] = []
         self._sim_ns = 0
         self._wall0_ns = 0
+        self._frames_issued = 0  # framesets given a seq (published, or queued in the encoder)
+        self._encoder: FrameEncoder | None = None
         self.started = threading.Event()
 
     @property
@@ -160,6 +170,8 @@ class Agent:
         self._state_pub = s.declare_publisher(
             self.keys.state, priority=zenoh.Priority.DATA_HIGH, congestion_control=zenoh.CongestionControl.DROP
         )
+        if self.config.encoder == "threads":
+            self._encoder = FrameEncoder(self._frames_pub.put, self.config.jpeg_quality, self._frame_sent)
         self._decl = [
             self._frames_pub,
             self._state_pub,
@@ -178,6 +190,9 @@ class Agent:
         for t in (self._thread, getattr(self, "_watchdog_thread", None)):
             if t is not None and t is not threading.current_thread():
                 t.join(timeout=10)
+        if self._encoder is not None:
+            self._encoder.close()  # frames captured before the stop are still published
+            self._encoder = None
         with self._lock:
             self._stop_reason = "shutdown"
             self._applied = AppliedCommand(self._applied.seq, 0.0, 0.0, Mode.STOP)
@@ -364,16 +379,25 @@ class Agent:
             self._apply(self.gate.decide(now))
 
     def _publish_frame(self, frame: CameraFrame, applied: AppliedCommand) -> None:
-        seq = self.counters.frames_sent + self.counters.frames_dropped + 1
+        self._frames_issued += 1
+        seq = self._frames_issued + self.counters.frames_dropped
         fs = Frameset(
             seq=seq,
             capture_ns=frame.capture_ns if self.config.realtime else self.now_ns(),
             intrinsics=frame.intrinsics,
             applied=applied,
-            color_jpeg=codec.encode_color(frame.color, self.config.jpeg_quality),
-            depth_png=codec.encode_depth(frame.depth_mm),
+            color_jpeg=b"",
+            depth_png=b"",
         )
+        if self._encoder is not None:
+            self._encoder.submit(fs, frame.color, frame.depth_mm)
+            return
+        fs = dataclasses.replace(fs, color_jpeg=codec.encode_color(frame.color, self.config.jpeg_quality),
+                                 depth_png=codec.encode_depth(frame.depth_mm))
         self._frames_pub.put(fs.encode())
+        self._frame_sent()
+
+    def _frame_sent(self) -> None:
         self.counters.frames_sent += 1
 
     def _autopilot_status(self) -> dict[str, Any] | None:

@@ -214,3 +214,36 @@ def test_agent_cli_shuts_down_cleanly_on_sigterm() -> None:
             proc.kill()
         tok.undeclare()
         client.close()
+
+
+def _collect(encoder: str, n: int) -> tuple[list[Frameset], int]:
+    """``n``+ framesets from an agent faster than real time (BLOCK, so none is dropped), then stop it."""
+    ep = free_tcp_endpoint()
+    client = Client(ep, "enc")
+    cam, drive, world = build_sim("empty_room", seed=3, realtime=False, noise=True, camera_hz=RATE)
+    agent = Agent(AgentConfig(robot_id="enc", rate_hz=RATE, realtime=False, speed=0, encoder=encoder), cam, drive,
+                  connector(ep), world=world)
+    agent.start()
+    try:
+        client.wait_for(lambda: len(client.frames) >= n, timeout=30)
+    finally:
+        agent.stop()
+    try:
+        sent = agent.counters.frames_sent
+        client.wait_for(lambda: len(client.frames) >= sent)  # everything captured before the stop is published
+        return [fs for _, fs in client.frames], sent
+    finally:
+        client.close()
+
+
+def test_threaded_encoder_sends_the_same_framesets_in_order_as_inline_encoding() -> None:
+    threaded, sent = _collect("threads", 40)
+    inline, _ = _collect("inline", 40)
+    assert len(threaded) == sent and [fs.seq for fs in threaded] == list(range(1, sent + 1))
+    for a, b in zip(threaded[:40], inline[:40], strict=True):
+        assert (a.seq, a.applied, a.intrinsics) == (b.seq, b.applied, b.intrinsics)
+        assert a.color_jpeg == b.color_jpeg and a.depth_png == b.depth_png  # same sim, same noise, same codec
+    steps = {b.capture_ns - a.capture_ns for a, b in zip(threaded[:40], threaded[1:40])}
+    assert steps == {round(1e9 / RATE)}
+    with pytest.raises(ValueError, match="encoder"):
+        AgentConfig(encoder="gpu").validate()

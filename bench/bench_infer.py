@@ -1,0 +1,171 @@
+"""Inference of the full-size nets on ONNX Runtime: precision variants against fp32, and a roofline.
+
+Each net is exported exactly as ``steerlab export`` does (uint8 / mm inputs, normalization in
+the graph; random weights, which do not change the arithmetic), then ``server.learn.quantize``
+writes the int8 fully-connected variant. Variants, timed in turns (A, B, C, ...) in this process
+so that other load hits them alike; medians reported:
+
+- ``fp32``            the deployed fp32 ``model.onnx`` (the baseline);
+- ``int8-fc``         ``model_int8fc.onnx``;
+- ``*-par``           the same file with the two branches run concurrently (ONNX Runtime's
+                      parallel executor, 2 inter-op threads x 1 intra-op thread).
+
+Roofline: per net, the FLOPs and the bytes a forward must move (weights once per batch, plus
+each layer's input and output activations in fp32), the machine's memory bandwidth (numpy copy of
+256 MB, read + write counted) and fp32 matmul throughput (torch 2048^3 on ``--threads`` threads),
+and per variant the roofline bound max(FLOPs / throughput, bytes / bandwidth) over the measured
+time, i.e. the fraction of the machine's limit reached. Prints one JSON object, load average included.
+
+    python bench/bench_infer.py                       # both nets, batch 1 and 5, about 2 minutes
+    python bench/bench_infer.py --nets netgated --runs 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from server.learn import quantize as Q  # noqa: E402
+from server.learn.models import build_model, count_params  # noqa: E402
+
+PAPER_BATCH5_MS = {"netconemb": 34.5, "netgated": 41.5}
+GOAL_BATCH5_MS = {"netconemb": 34.5, "netgated": 20.0}
+STATS = {"rgb_mean": [100.0, 100.0, 100.0], "rgb_std": [50.0, 50.0, 50.0], "depth_mean": 2000.0, "depth_std": 1000.0}
+
+
+def forward_cost(model: torch.nn.Module, batch: int, fc_weight_bytes: int = 4) -> dict[str, float]:
+    """FLOPs and bytes of one forward on ``batch`` frames (multiply-add = 2 FLOPs; activations fp32).
+
+    Found with forward hooks on every Conv2d / Linear / MaxPool2d, so it follows the model's real shapes.
+    """
+    flops, act_bytes, conv_w, fc_w = 0.0, 0.0, 0.0, 0.0
+
+    def hook(mod: torch.nn.Module, inp: tuple[torch.Tensor, ...], out: torch.Tensor) -> None:
+        nonlocal flops, act_bytes, conv_w, fc_w
+        x = inp[0]
+        act_bytes += 4 * (x.numel() + out.numel())
+        if isinstance(mod, torch.nn.Conv2d):
+            k = mod.kernel_size[0] * mod.kernel_size[1] * mod.in_channels // mod.groups
+            flops += 2.0 * out.numel() * k
+            conv_w += 4 * mod.weight.numel()
+        elif isinstance(mod, torch.nn.Linear):
+            flops += 2.0 * x.shape[0] * mod.in_features * mod.out_features
+            fc_w += fc_weight_bytes * mod.weight.numel() + 4 * mod.bias.numel()
+
+    handles = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear, torch.nn.MaxPool2d))]
+    with torch.inference_mode():
+        model(torch.zeros(batch, 3, 240, 240), torch.zeros(batch, 1, 240, 240))
+    for h in handles:
+        h.remove()
+    return {"gflop": flops / 1e9, "weight_mb": (conv_w + fc_w) / 1e6, "fc_weight_mb": fc_w / 1e6,
+            "activation_mb": act_bytes / 1e6, "bytes_mb": (conv_w + fc_w + act_bytes) / 1e6}
+
+
+def memory_bandwidth_gbs(mb: int = 256, runs: int = 5) -> float:
+    """Best of ``runs`` numpy copies of ``mb`` MB (read + write), GB/s."""
+    src = np.ones(mb * 1024 * 1024 // 8)
+    dst = np.empty_like(src)
+    best = min(_timed(lambda: np.copyto(dst, src)) for _ in range(runs))
+    return 2 * src.nbytes / best / 1e9
+
+
+def matmul_gflops(threads: int, n: int = 2048, runs: int = 3) -> float:
+    """Best of ``runs`` fp32 ``n x n`` matmuls on ``threads`` torch threads, GFLOP/s."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    best = min(_timed(lambda: torch.mm(a, b)) for _ in range(runs))
+    return 2 * n ** 3 / best / 1e9
+
+
+def _timed(fn: Any) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def export_variants(arch: str, folder: Path) -> dict[str, Path]:
+    """fp32 and int8-FC ONNX files of a fresh full-size ``arch``, as the export step writes them."""
+    from server.learn.export import OPSET, Deployable, example_inputs
+
+    torch.manual_seed(0)
+    wrapper = Deployable(build_model(arch), STATS).eval()
+    names = ["omega", "gates"] if arch == "netgated" else ["omega"]
+    fp32 = folder / f"{arch}.onnx"
+    with torch.no_grad():
+        torch.onnx.export(wrapper, example_inputs(2), str(fp32), input_names=["rgb", "depth"], output_names=names,
+                          dynamic_axes={k: {0: "n"} for k in ["rgb", "depth", *names]}, opset_version=OPSET, dynamo=False)
+    int8 = folder / f"{arch}_int8fc.onnx"
+    Q.quantize_fc(fp32, int8)
+    return {"fp32": fp32, "int8-fc": int8}
+
+
+def parallel_session(path: Path) -> Any:
+    """The two branches concurrently: ONNX Runtime's parallel executor, 2 inter-op x 1 intra-op thread."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.execution_mode = ort.ExecutionMode.ORT_PARALLEL
+    opts.inter_op_num_threads, opts.intra_op_num_threads = 2, 1
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def bench_net(arch: str, runs: int, threads: int, bw_gbs: float, gflops: float, batches: list[int]) -> dict[str, Any]:
+    model = build_model(arch).eval()
+    out: dict[str, Any] = {"params": count_params(model), "paper_batch5_ms": PAPER_BATCH5_MS[arch],
+                           "goal_batch5_ms": GOAL_BATCH5_MS[arch]}
+    with tempfile.TemporaryDirectory() as tmp:
+        files = export_variants(arch, Path(tmp))
+        sessions = {"fp32": Q.session(files["fp32"], threads), "int8-fc": Q.session(files["int8-fc"], threads),
+                    "fp32-par": parallel_session(files["fp32"]), "int8-fc-par": parallel_session(files["int8-fc"])}
+        out["files_mb"] = {k: round(p.stat().st_size / 1e6, 1) for k, p in files.items()}
+        for n in batches:
+            times = Q.batch_ms(sessions, 240, batch=n, runs=runs, warmup=3)
+            cost = {"fp32": forward_cost(model, n, 4), "int8-fc": forward_cost(model, n, 1)}
+            entry: dict[str, Any] = {"cost": cost, "variants": {}}
+            for name, ms in times.items():
+                c = cost["int8-fc" if name.startswith("int8") else "fp32"]
+                bound_ms = 1000 * max(c["gflop"] / gflops, c["bytes_mb"] / 1e3 / bw_gbs)
+                entry["variants"][name] = {"median_ms": round(ms, 2), "speedup_vs_fp32": round(times["fp32"] / ms, 2),
+                                           "roofline_bound_ms": round(bound_ms, 2),
+                                           "fraction_of_roofline": round(bound_ms / ms, 3),
+                                           "achieved_gflops": round(c["gflop"] / ms * 1e3, 1)}
+            out[f"batch{n}"] = entry
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--nets", default="netconemb,netgated")
+    ap.add_argument("--runs", type=int, default=20, help="timed runs per variant and batch size")
+    ap.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (and torch's for the matmul probe)")
+    ap.add_argument("--batches", default="1,5")
+    a = ap.parse_args()
+    load_before = os.getloadavg()
+    bw, gf = memory_bandwidth_gbs(), matmul_gflops(a.threads)
+    result: dict[str, Any] = {"date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "loadavg_before": load_before,
+                              "cpus": os.cpu_count(), "threads": a.threads,
+                              "machine": {"memory_bandwidth_gbs": round(bw, 1), "fp32_matmul_gflops": round(gf, 1)},
+                              "baseline": "fp32 model.onnx, sequential executor", "nets": {}}
+    t0 = time.perf_counter()
+    for arch in a.nets.split(","):
+        result["nets"][arch] = bench_net(arch, a.runs, a.threads, bw, gf, [int(b) for b in a.batches.split(",")])
+    result["wall_s"] = round(time.perf_counter() - t0, 1)
+    result["loadavg_after"] = os.getloadavg()
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

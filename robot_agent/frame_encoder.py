@@ -1,0 +1,81 @@
+"""Encoding and publishing framesets off the agent's loop thread, in capture order.
+
+A tick of the agent loop used to render, add noise, JPEG-encode the color image, PNG-encode the
+depth image and publish, all on the loop thread: on a busy CPU the ~3 ms of encoding made the
+loop miss ticks. Here the loop only hands over the raw frame with its metadata (seq, capture
+time, the command applied at capture), already fixed; the encoding runs on two threads of its
+own, one JPEG and one PNG at the same time (OpenCV releases the GIL while it encodes), and one
+of them publishes. Framesets leave in exactly the order they were submitted, with the seq and
+label the loop gave them, so the wire is the same as with inline encoding.
+
+Back-pressure: at most ``depth`` frames wait. When the encoder falls that far behind,
+:meth:`FrameEncoder.submit` blocks the loop, which then counts missed ticks exactly as a slow
+inline encode did; nothing is dropped silently. :meth:`close` publishes every frame still
+queued before it returns, so stopping the agent never loses a captured frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import threading
+from concurrent.futures import Future
+from typing import Callable
+
+import numpy as np
+
+from robot_agent import codec
+from robot_agent.protocol import Frameset
+
+log = logging.getLogger("steerlab.agent.encoder")
+
+DEFAULT_DEPTH = 8
+_END = None
+
+
+class FrameEncoder:
+    """Two encoder threads: ``frame-jpeg`` encodes color and publishes, ``frame-png`` encodes depth."""
+
+    def __init__(self, publish: Callable[[bytes], None], jpeg_quality: int, on_sent: Callable[[], None],
+                 depth: int = DEFAULT_DEPTH) -> None:
+        self._publish, self._on_sent, self._quality = publish, on_sent, jpeg_quality
+        self._jobs: queue.Queue[tuple[Frameset, np.ndarray, Future[bytes]] | None] = queue.Queue(depth)
+        self._png_jobs: queue.Queue[tuple[np.ndarray, Future[bytes]] | None] = queue.Queue()
+        self._threads = [threading.Thread(target=self._color_and_publish, name="frame-jpeg", daemon=True),
+                         threading.Thread(target=self._depth, name="frame-png", daemon=True)]
+        self.errors = 0
+        for t in self._threads:
+            t.start()
+
+    def submit(self, frame: Frameset, color: np.ndarray, depth_mm: np.ndarray) -> None:
+        """Queue ``frame`` (its image fields empty) for encoding with ``color`` (RGB uint8) and ``depth_mm``."""
+        png: Future[bytes] = Future()
+        self._png_jobs.put((depth_mm, png))
+        self._jobs.put((frame, color, png))  # blocks while ``depth`` frames wait
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Encode and publish what is queued, then end both threads."""
+        self._jobs.put(_END)
+        self._threads[0].join(timeout)
+        self._png_jobs.put(_END)
+        self._threads[1].join(timeout)
+
+    def _depth(self) -> None:
+        while (job := self._png_jobs.get()) is not _END:
+            depth_mm, fut = job
+            try:
+                fut.set_result(codec.encode_depth(depth_mm))
+            except Exception as exc:  # noqa: BLE001 - handed to the publishing thread
+                fut.set_exception(exc)
+
+    def _color_and_publish(self) -> None:
+        while (job := self._jobs.get()) is not _END:
+            frame, color, png = job
+            try:
+                jpeg = codec.encode_color(color, self._quality)
+                self._publish(dataclasses.replace(frame, color_jpeg=jpeg, depth_png=png.result()).encode())
+                self._on_sent()
+            except Exception:  # noqa: BLE001 - one bad frame must not end the stream
+                self.errors += 1
+                log.exception("frame %d not published", frame.seq)
