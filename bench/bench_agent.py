@@ -6,11 +6,18 @@ shared memory off, so the figures stand for a network link rather than same-proc
 
     python bench/bench_agent.py [--commands 1000] [--seconds 20]
     python bench/bench_agent.py --tx-queue-ab 3 --burn 2 --seconds 15
+    python bench/bench_agent.py --encoder-ab 3 --burn 1 --rate 30 --seconds 20
 
 ``--tx-queue-ab N`` instead compares, in the same run, 90 Hz streaming with Zenoh's default
 transmit queue for the ``data`` priority (2 batches) against steerlab's
 (``DATA_TX_QUEUE_BATCHES``), N rounds each, alternating; ``--burn K`` runs K busy-looping
 processes meanwhile, as another user's work would on a shared machine.
+
+``--encoder-ab N`` compares, in the same run, the agent encoding JPEG / PNG on its loop thread
+(``encoder="inline"``, the old path) against its encoder threads (``"threads"``), N rounds each,
+alternating, at ``--rate`` Hz, with commands sent at 100 Hz throughout (their publish -> applied
+latency is measured in the same window), under ``--burn K`` busy processes. CPU per frame is the
+whole process's CPU time (agent + client) over the frames the agent sent.
 """
 
 from __future__ import annotations
@@ -39,9 +46,10 @@ def pct(values: list[float], q: float) -> float:
     return round(float(np.percentile(values, q)), 3) if values else float("nan")
 
 
-def start_agent(ep: str, rate: float, on_applied=None) -> Agent:
+def start_agent(ep: str, rate: float, on_applied=None, encoder: str = "threads") -> Agent:
     cam, drive, world = build_sim("empty_room", seed=0, realtime=True, camera_hz=rate)
-    agent = Agent(AgentConfig(robot_id="bench", rate_hz=rate), cam, drive, connector(ep), world=world, on_applied=on_applied)
+    agent = Agent(AgentConfig(robot_id="bench", rate_hz=rate, encoder=encoder), cam, drive, connector(ep), world=world,
+                  on_applied=on_applied)
     agent.start()
     return agent
 
@@ -94,8 +102,10 @@ def bench_command_latency(n: int) -> dict:
         server.close()
 
 
-def bench_streaming(rate: float, seconds: float) -> dict:
-    """Frames sustained, lost and latency at ``rate`` Hz for ``seconds``."""
+def bench_streaming(rate: float, seconds: float, encoder: str = "threads", commands: bool = False) -> dict:
+    """Frames sustained, lost and latency at ``rate`` Hz for ``seconds``; with ``commands``, command latency too."""
+    import zenoh
+
     ep = free_tcp_endpoint()
     server = listener(ep).open()
     lat: list[float] = []
@@ -107,24 +117,48 @@ def bench_streaming(rate: float, seconds: float) -> dict:
         lat.append((t - fs.capture_ns) / 1e6)
         seqs.append(fs.seq)
 
+    cmd_lat: dict[int, float] = {}
+
+    def on_applied(cmd: Command, t_ns: int) -> None:
+        if cmd.sender == "bench":
+            cmd_lat[cmd.seq] = (t_ns - cmd.stamp_ns) / 1e6
+
     sub = server.declare_subscriber(Keys("bench").frames, on_frame)
-    agent = start_agent(ep, rate)
+    agent = start_agent(ep, rate, on_applied, encoder)
+    sending = threading.Event()
+    cmd_thread = None
+    if commands:
+        pub = server.declare_publisher(Keys("bench").cmd, priority=zenoh.Priority.REAL_TIME,
+                                       congestion_control=zenoh.CongestionControl.DROP, express=True)
+
+        def send() -> None:
+            seq = 0
+            while not sending.is_set():
+                seq += 1
+                pub.put(Command(seq, time.time_ns(), 0.1, (seq % 7 - 3) / 10, Mode.TELEOP, "bench").encode())
+                sending.wait(0.01)
+
+        cmd_thread = threading.Thread(target=send, daemon=True)
+        cmd_thread.start()
     try:
         agent.started.wait(10)
         t_end = time.time() + 2.0
         while time.time() < t_end and not seqs:
             time.sleep(0.01)
-        lat.clear(), seqs.clear()
+        lat.clear(), seqs.clear(), cmd_lat.clear()
         sent0, dropped0 = agent.counters.frames_sent, agent.counters.frames_dropped
         cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
         time.sleep(seconds)
         sent1, dropped1 = agent.counters.frames_sent, agent.counters.frames_dropped
         cpu1, wall1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        window_cmds = list(cmd_lat.values())
         time.sleep(0.5)  # let frames in flight arrive before counting
         lo, hi = sent0 + dropped0 + 1, sent1 + dropped1  # frame seq = sent + dropped + 1
         got = [q for q in seqs if lo <= q <= hi]
-        cpu = (cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime) / (wall1 - wall0)
-        return {
+        cpu_s = cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime
+        cpu = cpu_s / (wall1 - wall0)
+        out = {
+            "encoder": encoder,
             "rate_hz": rate,
             "seconds": seconds,
             "fps_received": round(len(got) / (wall1 - wall0), 2),  # frames of the window, arrived
@@ -135,8 +169,16 @@ def bench_streaming(rate: float, seconds: float) -> dict:
             "latency_p50_ms": pct(lat, 50),
             "latency_p99_ms": pct(lat, 99),
             "process_cpu_percent": round(100 * cpu, 1),
+            "cpu_ms_per_frame": round(1000 * cpu_s / max(sent1 - sent0, 1), 3),
         }
+        if commands:
+            out["command_latency"] = {"applied": len(window_cmds), "p50_ms": pct(window_cmds, 50), "p99_ms": pct(window_cmds, 99),
+                                      "max_ms": round(max(window_cmds), 3) if window_cmds else None}
+        return out
     finally:
+        sending.set()
+        if cmd_thread is not None:
+            cmd_thread.join(2)
         agent.stop()
         sub.undeclare()
         server.close()
@@ -147,6 +189,45 @@ def _burn(stop: "mp.synchronize.Event") -> None:
         sum(i * i for i in range(10_000))
 
 
+class Burners:
+    """``k`` busy-looping processes, as another user's work on the same cores (a context manager)."""
+
+    def __init__(self, k: int) -> None:
+        self.stop = mp.Event()
+        self.procs = [mp.Process(target=_burn, args=(self.stop,), daemon=True) for _ in range(k)]
+
+    def __enter__(self) -> "Burners":
+        for pr in self.procs:
+            pr.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        for pr in self.procs:
+            pr.join(5)
+
+
+def encoder_ab(rounds: int, rate: float, seconds: float, burners: int) -> dict:
+    """Inline vs threaded frame encoding, alternating rounds, commands at 100 Hz throughout."""
+    runs: dict[str, list[dict]] = {"inline": [], "threads": []}
+    with Burners(burners):
+        for _ in range(rounds):
+            for name in runs:
+                runs[name].append(bench_streaming(rate, seconds, name, commands=True))
+    summary = {}
+    for name, rs in runs.items():
+        summary[name] = {
+            "frames_sent": sum(r["frames_sent"] for r in rs),
+            "ticks_missed": sum(r["frames_dropped_by_agent"] for r in rs),
+            "frames_lost_in_transit": sum(r["frames_lost_in_transit"] for r in rs),
+            "cpu_ms_per_frame": [r["cpu_ms_per_frame"] for r in rs],
+            "command_p99_ms": [r["command_latency"]["p99_ms"] for r in rs],
+            "capture_to_received_p99_ms": [r["latency_p99_ms"] for r in rs],
+        }
+    return {"rate_hz": rate, "rounds": rounds, "seconds": seconds, "burners": burners, "baseline": "inline",
+            "summary": summary, "runs": runs}
+
+
 def tx_queue_ab(rounds: int, seconds: float, burners: int) -> dict:
     """90 Hz streaming with Zenoh's default data queue vs ours (and a longer wait before a
     drop), alternating, under ``burners`` busy processes."""
@@ -155,21 +236,15 @@ def tx_queue_ab(rounds: int, seconds: float, burners: int) -> dict:
     ours = (zc.DATA_TX_QUEUE_BATCHES, zc.WAIT_BEFORE_DROP_US)
     variants = {"zenoh_default_q2_wait1ms": (2, 1000), f"steerlab_q{ours[0]}_wait{ours[1] // 1000}ms": ours,
                 "q16_wait5ms": (16, 5000)}
-    stop = mp.Event()
-    procs = [mp.Process(target=_burn, args=(stop,), daemon=True) for _ in range(burners)]
-    for pr in procs:
-        pr.start()
     runs: dict[str, list[dict]] = {name: [] for name in variants}
     try:
-        for _ in range(rounds):
-            for name, (size, wait_us) in variants.items():
-                zc.DATA_TX_QUEUE_BATCHES, zc.WAIT_BEFORE_DROP_US = size, wait_us
-                runs[name].append(bench_streaming(90.0, seconds))
+        with Burners(burners):
+            for _ in range(rounds):
+                for name, (size, wait_us) in variants.items():
+                    zc.DATA_TX_QUEUE_BATCHES, zc.WAIT_BEFORE_DROP_US = size, wait_us
+                    runs[name].append(bench_streaming(90.0, seconds))
     finally:
         zc.DATA_TX_QUEUE_BATCHES, zc.WAIT_BEFORE_DROP_US = ours
-        stop.set()
-        for pr in procs:
-            pr.join(5)
     summary = {name: {"frames_sent": sum(r["frames_sent"] for r in rs),
                       "frames_lost_in_transit": sum(r["frames_lost_in_transit"] for r in rs),
                       "frames_dropped_by_agent": sum(r["frames_dropped_by_agent"] for r in rs),
@@ -182,9 +257,17 @@ def main() -> None:
     ap.add_argument("--commands", type=int, default=1000)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--tx-queue-ab", type=int, default=0, metavar="N", help="Compare data tx queue sizes, N rounds each.")
-    ap.add_argument("--burn", type=int, default=0, metavar="K", help="Busy processes beside the --tx-queue-ab runs.")
+    ap.add_argument("--burn", type=int, default=0, metavar="K", help="Busy processes beside the --tx-queue-ab / --encoder-ab runs.")
+    ap.add_argument("--encoder-ab", type=int, default=0, metavar="N", help="Compare inline vs threaded encoding, N rounds each.")
+    ap.add_argument("--rate", type=float, default=30.0, help="Frame rate of the --encoder-ab runs.")
     a = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
+    if a.encoder_ab:
+        load = os.getloadavg()
+        res = encoder_ab(a.encoder_ab, a.rate, a.seconds, a.burn)
+        print(json.dumps({"machine": f"{os.cpu_count()} cores, CPU only", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                          "loadavg_before": load, "loadavg_after": os.getloadavg(), "encoder_ab": res}, indent=2))
+        return
     if a.tx_queue_ab:
         print(json.dumps({"machine": f"{os.cpu_count()} cores, CPU only", "tx_queue_ab": tx_queue_ab(a.tx_queue_ab, a.seconds, a.burn)},
                          indent=2))

@@ -30,7 +30,7 @@ from robot_agent.protocol import Frameset
 
 log = logging.getLogger("steerlab.agent.encoder")
 
-DEFAULT_DEPTH = 8
+DEFAULT_DEPTH = 3  # frames: ~100 ms at 30 Hz, so a starved encoder adds bounded latency
 _END = None
 
 
