@@ -234,3 +234,50 @@ def test_build_from_more_sessions_than_the_library_keeps_open(tmp_path: Path) ->
     assert row.frames == 200
     for sid in ids:  # the viewer keeps working alongside
         lib.reader(lib.session(sid))
+
+
+def test_hash_equals_an_independent_rebuild_from_the_mcap_files(built: tuple[Library, list[str], D.DatasetRow]) -> None:
+    """The content hash, recomputed from the recordings with the mcap library's reader and plain
+    OpenCV decoding, in the hash's documented layout (v1: 128-row blocks of color then depth
+    bytes, then labels and splits): a faster builder must give exactly this hash."""
+    import hashlib
+
+    import cv2
+    from mcap.reader import make_reader
+
+    from server.curate.frames import TOPIC_COLOR, TOPIC_DEPTH
+    from server.curate.mcapio import compressed_image, raw_image
+
+    lib, sids, row = built
+    folder = lib.paths.root / row.path
+    frames = np.load(folder / "frames.npz")
+    images: dict[str, tuple[list[bytes], list[np.ndarray]]] = {}
+    for sid in sids:
+        color, depth = [], []
+        with open(lib.recording_path(lib.session(sid)), "rb") as f:
+            for _s, ch, msg in make_reader(f).iter_messages(topics=[TOPIC_COLOR, TOPIC_DEPTH], log_time_order=True):
+                if ch.topic == TOPIC_COLOR:
+                    color.append(bytes(compressed_image(memoryview(msg.data))[2]))
+                else:
+                    _, h, w, enc, big, _step, px = raw_image(memoryview(msg.data))
+                    assert enc == "16UC1"
+                    depth.append(np.frombuffer(px, ">u2" if big else "<u2", count=h * w).reshape(h, w).astype(np.uint16))
+        images[sid] = (color, depth)
+    ids = [str(s) for s in frames["session_ids"]]
+    n = len(frames["frame"])
+    h = hashlib.sha256(f"steerlab-dataset-v1 n={n} size=240 block=128\n".encode())
+    for lo in range(0, n, 128):
+        block = hashlib.sha256()
+        rows = range(lo, min(lo + 128, n))
+        rgb = [cv2.cvtColor(cv2.imdecode(np.frombuffer(images[ids[frames["session"][r]]][0][frames["frame"][r]], np.uint8),
+                                         cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) for r in rows]
+        dep = [images[ids[frames["session"][r]]][1][frames["frame"][r]] for r in rows]
+        block.update(np.ascontiguousarray(np.stack(rgb)).tobytes())
+        block.update(np.ascontiguousarray(np.stack(dep)).tobytes())
+        h.update(block.digest())
+    h.update(np.load(folder / "labels.npy").astype("<f4").tobytes())
+    splits = np.load(folder / "splits.npz")
+    for k in ("train", "val", "test"):
+        h.update(k.encode())
+        h.update(splits[k].astype("<i8").tobytes())
+    assert h.hexdigest() == row.hash
