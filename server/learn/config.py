@@ -30,6 +30,7 @@ class TrainConfig:
     num_workers: int = 0  # DataLoader worker processes for prefetch; 0 = in the training loop
     log_every: int = 1  # steps between step events
     max_steps: int = 0  # stop (resumably) after this many global steps; 0 = no limit
+    compile: bool = False  # torch.compile the training step's model (opt-in: kernels may round differently)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:

@@ -99,6 +99,40 @@ def _prepare(dev: DeviceChoice, norm: D.Normalizer, batch: tuple[torch.Tensor, .
     return rgb, depth, y
 
 
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig, dev: DeviceChoice) -> torch.optim.Optimizer:
+    """Adam over all parameters, with the fused kernel where the device has one.
+
+    The fused Adam kernel updates all parameters in one pass: NetConEmb's update touches 84M
+    parameters (x4 tensors) per step, which on CPU is a large share of the step time.
+    """
+    return torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=dev.device.type in ("cpu", "cuda"))
+
+
+def compiled(net: torch.nn.Module, cfg: TrainConfig) -> torch.nn.Module:
+    """``net`` through ``torch.compile`` when the run asks for it (``cfg.compile``), else ``net`` itself.
+
+    Opt-in because compiled kernels may round differently from eager ones. Only the module that
+    runs the step is compiled; checkpoints always hold the plain model's state_dict, so a run can
+    be resumed with or without compile.
+    """
+    return torch.compile(net) if cfg.compile else net
+
+
+def train_step(net: torch.nn.Module, opt: torch.optim.Optimizer, dev: DeviceChoice, cfg: TrainConfig, rgb: torch.Tensor,
+               depth: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """One optimizer step on a prepared batch; returns the (unsynchronized) Huber loss.
+
+    This is the step ``train`` runs and ``bench/bench_train.py`` times.
+    """
+    with dev.autocast():
+        pred, _ = forward(net, rgb, depth)
+    loss = F.huber_loss(pred.float(), y, delta=cfg.huber_delta)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return loss
+
+
 @torch.no_grad()
 def validate(model: torch.nn.Module, ds: D.DatasetFiles, norm: D.Normalizer, dev: DeviceChoice, cfg: TrainConfig,
              rank: int = 0, world: int = 1) -> tuple[float, list[float] | None]:
@@ -155,9 +189,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
     if dev.channels_last:
         model = model.to(memory_format=torch.channels_last)
     norm = D.Normalizer(ds.stats).to(dev.device)
-    # The fused Adam kernel updates all parameters in one pass: NetConEmb's update touches 84M
-    # parameters (x4 tensors) per step, which on CPU is a large share of the step time.
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, fused=dev.device.type in ("cpu", "cuda"))
+    opt = make_optimizer(model, cfg, dev)
 
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": []}
     last = run_dir / "last.pt"
@@ -166,7 +198,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         model.load_state_dict(ckpt["state_dict"])
         opt.load_state_dict(ckpt["optimizer"])
         state.update(ckpt["state"])
-    net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
+    net = compiled(torch.nn.parallel.DistributedDataParallel(model) if distributed else model, cfg)
 
     # batch_train is the global batch: each of the world ranks takes batch_train / world of it, so
     # N processes step through the same samples per step as one process does.
@@ -199,13 +231,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         for batch in D.iterate(ds, batches[state["step_in_epoch"]:], cfg.num_workers):
             t1 = time.perf_counter()
             rgb, depth, y = _prepare(dev, norm, batch)
-            with dev.autocast():
-                pred, _ = forward(net, rgb, depth)
-            loss = F.huber_loss(pred.float(), y, delta=cfg.huber_delta)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            lv = loss.item()  # synchronizes, so the timing below is real
+            lv = train_step(net, opt, dev, cfg, rgb, depth, y).item()  # synchronizes, so the timing below is real
             t2 = time.perf_counter()
             data_s += t1 - t0
             comp_s += t2 - t1
