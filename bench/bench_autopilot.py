@@ -3,8 +3,8 @@
 Two measurements per model:
 
 1. ``inference``: one frame per call, median / p90 ms over ``--runs`` calls after warm-up, for
-   ONNX Runtime fp32, ONNX Runtime int8 (dynamic quantization of Conv/MatMul/Gemm weights), and
-   TorchScript fp32, at 1 and 2 threads.
+   ONNX Runtime fp32, ONNX Runtime int8-FC (``model_int8fc.onnx``, the export's int8 fully
+   connected variant, see server/learn/quantize.py), and TorchScript fp32, at 1 and 2 threads.
 2. ``loop``: the real agent at 30 Hz in real time on the MuJoCo sim with the threaded
    :class:`~robot_agent.autopilot.AutopilotSource`, driven by an autopilot-mode heartbeat over
    loopback Zenoh for ``--seconds``: the agent's frame rate, the autopilot rate and the latency
@@ -34,13 +34,6 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-
-def quantize_int8(src: Path, dst: Path) -> Path:
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
-    quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, op_types_to_quantize=["Conv", "MatMul", "Gemm"])
-    return dst
 
 
 def time_predictor(predictor: Any, runs: int) -> dict[str, float]:
@@ -171,13 +164,15 @@ def main() -> None:
         else:
             card, export_s = json.loads((run / "export" / "model_card.json").read_text()), None
         onnx, ts = run / "export" / "model.onnx", run / "export" / "model.ts"
-        int8 = run / "export" / "model.int8.onnx"
-        if not int8.exists():
-            quantize_int8(onnx, int8)
+        int8 = run / "export" / "model_int8fc.onnx"
+        if not int8.exists():  # an export from before the variant existed
+            from server.learn.quantize import quantize_fc
+
+            quantize_fc(onnx, int8)
         res: dict[str, Any] = {"params": card["params"], "export_s": export_s,
                                "bytes": {"onnx": onnx.stat().st_size, "onnx_int8": int8.stat().st_size, "ts": ts.stat().st_size},
                                "inference": {}}
-        variants = {"onnx_fp32": lambda th, f=onnx: OnnxPredictor(f, th), "onnx_int8": lambda th, f=int8: OnnxPredictor(f, th),
+        variants = {"onnx_fp32": lambda th, f=onnx: OnnxPredictor(f, th), "onnx_int8fc": lambda th, f=int8: OnnxPredictor(f, th),
                     "torchscript_fp32": lambda th, f=ts: TorchScriptPredictor(f, th)}
         if "push" in parts:
             res["push"] = push(onnx, 1 << 20)

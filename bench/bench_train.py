@@ -1,159 +1,188 @@
-"""Training throughput and inference latency of the full-size nets, optimized vs a naive baseline.
+"""Training throughput of the full-size nets in the product's training path, and a convergence check.
 
-Baseline: fp32, eager, NCHW, ``torch.optim.Adam`` defaults. Optimized (what steerlab uses):
-bf16 autocast on the convolutions where the CPU has native bf16 (AVX-512 BF16 / AMX; the memory-bound
-FC layers stay fp32, see models.fc_region), channels_last, fused Adam;
-for inference also ONNX Runtime (fp32) on the exported graph. Baseline and optimized
-iterations are interleaved (A, B, A, B, ...) so that load from other processes hits both alike;
-medians are reported. Prints one JSON object.
+Throughput (default): every variant runs ``server.learn.train.train_step`` (the step ``steerlab
+train`` runs) on batches of 10 gathered from a memory-mapped dataset and normalized by
+``train._prepare``, so the data pipeline is in the figure. Variants take turns (A, B, C, ...) in
+this process so that other load hits them alike; medians reported:
 
-    python bench/bench_train.py                 # both nets, a few minutes on 2 cores
-    python bench/bench_train.py --nets netgated --train-steps 4 --infer-runs 10
+- ``naive``         fp32, NCHW, ``torch.optim.Adam`` defaults (the reference point of earlier figures);
+- ``fp32``          the product with ``--amp off``: channels_last, fused Adam;
+- ``bf16``          the product's default on a CPU with AVX-512 BF16 / AMX (bf16 autocast on the
+                    convolutions, FC layers fp32, see models.fc_region), channels_last, fused Adam;
+- ``bf16+compile``  the same with ``compile=True`` (torch.compile; its one-off compile time is
+                    reported apart). Only with ``--compile``: compiling takes minutes on 2 cores.
+
+    python bench/bench_train.py                                  # both nets, 6 timed steps each
+    python bench/bench_train.py --nets netgated --steps 4 --compile
+
+Convergence (``--converge DATASET``): short real runs through ``server.learn.train.train`` on the
+first ``--subset`` train and ``--subset // 4`` val frames of a built dataset (copied to a temporary
+dataset), fp32 against bf16 (and bf16+compile with ``--compile``), each for ``--seeds`` seeds; the
+fp32 seed-to-seed spread of the best validation loss is the noise the others are judged against.
+
+    python bench/bench_train.py --converge <data>/datasets/<id> --nets netgated --subset 300 --epochs 2
+
+Prints one JSON object with the load average before and after.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any, Callable
 
+import numpy as np
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from server.learn.device import choose_device  # noqa: E402
-from server.learn.models import build_model, count_params, forward  # noqa: E402
+from server.learn import data as D  # noqa: E402
+from server.learn.config import TrainConfig  # noqa: E402
+from server.learn.device import DeviceChoice, choose_device  # noqa: E402
+from server.learn.fixtures import make_synthetic_dataset  # noqa: E402
+from server.learn.models import build_model, count_params  # noqa: E402
+from server.learn.train import _prepare, compiled, make_optimizer, train, train_step  # noqa: E402
+
+BATCH = 10
 
 
-def batch(n: int, channels_last: bool, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    rgb, depth = torch.randn(n, 3, 240, 240, generator=g), torch.randn(n, 1, 240, 240, generator=g)
-    y = (torch.rand(n, generator=g) - 0.5) * 0.6
-    if channels_last:
-        rgb, depth = rgb.contiguous(memory_format=torch.channels_last), depth.contiguous(memory_format=torch.channels_last)
-    return rgb, depth, y
+class Variant:
+    """One training configuration of the product path: model, optimizer, device choice, config."""
 
-
-class Trainer:
-    """One configuration of a training step (model, optimizer, precision, layout)."""
-
-    def __init__(self, arch: str, amp: torch.dtype | None, channels_last: bool, fused: bool) -> None:
+    def __init__(self, arch: str, ds: D.DatasetFiles, dev: DeviceChoice, cfg: TrainConfig, naive: bool = False) -> None:
         torch.manual_seed(0)
         self.model = build_model(arch)
-        if channels_last:
+        if dev.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=1e-4, **({"fused": True} if fused else {}))
-        self.amp, self.data = amp, batch(10, channels_last)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr) if naive else make_optimizer(self.model, cfg, dev)
+        self.net = compiled(self.model, cfg)
+        self.ds, self.dev, self.cfg = ds, dev, cfg
+        self.norm = D.Normalizer(ds.stats)
+        self.batches = D.epoch_batches(ds.splits["train"], BATCH, 0, 0, shuffle=True)
+        self.i = 0
 
     def step(self) -> float:
-        rgb, depth, y = self.data
+        b = self.batches[self.i % len(self.batches)]
+        self.i += 1
         t0 = time.perf_counter()
-        with torch.autocast("cpu", dtype=self.amp or torch.float32, enabled=self.amp is not None):
-            pred, _ = forward(self.model, rgb, depth)
-        loss = F.huber_loss(pred.float(), y)
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
+        rgb, depth, y = _prepare(self.dev, self.norm, D.gather(self.ds, b))
+        train_step(self.net, self.opt, self.dev, self.cfg, rgb, depth, y).item()
         return time.perf_counter() - t0
 
 
-def interleaved(fns: dict[str, callable], runs: int, warmup: int) -> dict[str, float]:
-    """Median seconds per call of each fn, calling them round-robin."""
+def variants_for(arch: str, ds: D.DatasetFiles, with_compile: bool) -> dict[str, Variant]:
+    base = TrainConfig(dataset=str(ds.path), model=arch, lr=1e-4, amp="off")
+    cpu_fp32 = choose_device("cpu", "off")
+    cpu_bf16 = choose_device("cpu", "bf16")
+    out = {"naive": Variant(arch, ds, dataclasses.replace(cpu_fp32, channels_last=False), base, naive=True),
+           "fp32": Variant(arch, ds, cpu_fp32, base),
+           "bf16": Variant(arch, ds, cpu_bf16, dataclasses.replace(base, amp="bf16"))}
+    if with_compile:
+        out["bf16+compile"] = Variant(arch, ds, cpu_bf16, dataclasses.replace(base, amp="bf16", compile=True))
+    return out
+
+
+def interleaved(fns: dict[str, Callable[[], float]], runs: int, warmup: int) -> tuple[dict[str, float], dict[str, float]]:
+    """(median seconds per call, seconds of the warm-up calls) of each fn, calling them round-robin."""
     times: dict[str, list[float]] = {k: [] for k in fns}
+    warm: dict[str, float] = {k: 0.0 for k in fns}
     for i in range(warmup + runs):
         for k, fn in fns.items():
             dt = fn()
             if i >= warmup:
                 times[k].append(dt)
-    return {k: statistics.median(v) for k, v in times.items()}
+            else:
+                warm[k] += dt
+    return {k: statistics.median(v) for k, v in times.items()}, warm
 
 
-def timed(fn: callable) -> callable:
-    def run() -> float:
-        t0 = time.perf_counter()
-        fn()
-        return time.perf_counter() - t0
-    return run
+def bench_throughput(arch: str, ds: D.DatasetFiles, steps: int, with_compile: bool) -> dict[str, Any]:
+    vs = variants_for(arch, ds, with_compile)
+    med, warm = interleaved({k: v.step for k, v in vs.items()}, steps, warmup=1)
+    base = med["naive"]
+    return {"params": count_params(vs["fp32"].model), "steps": steps, "batch": BATCH,
+            "samples_per_s": {k: round(BATCH / t, 2) for k, t in med.items()},
+            "speedup_vs_naive": {k: round(base / t, 2) for k, t in med.items()},
+            "speedup_vs_fp32": {k: round(med["fp32"] / t, 2) for k, t in med.items()},
+            "first_step_s": {k: round(t, 1) for k, t in warm.items()}}
 
 
-def bench_train(arch: str, steps: int, amp: torch.dtype | None) -> dict[str, object]:
-    base = Trainer(arch, None, False, False)
-    opt = Trainer(arch, amp, True, True)
-    med = interleaved({"baseline": base.step, "optimized": opt.step}, steps, warmup=1)
-    del base, opt
-    return {"baseline_samples_per_s": 10 / med["baseline"], "optimized_samples_per_s": 10 / med["optimized"],
-            "speedup": med["baseline"] / med["optimized"], "steps": steps}
+def subset_dataset(src: Path, dst: Path, n_train: int, n_val: int) -> Path:
+    """A dataset of ``src``'s first ``n_train`` train and ``n_val`` val frames (same stats), in ``dst``."""
+    ds = D.open_dataset(src)
+    tr, va = np.sort(ds.splits["train"][:n_train]), np.sort(ds.splits["val"][:n_val])
+    rows = np.concatenate([tr, va])
+    dst.mkdir(parents=True)
+    np.save(dst / "color.npy", np.ascontiguousarray(ds.color[rows]))
+    np.save(dst / "depth.npy", np.ascontiguousarray(ds.depth[rows]))
+    np.save(dst / "labels.npy", np.ascontiguousarray(ds.labels[rows]))
+    np.savez(dst / "splits.npz", train=np.arange(len(tr)), val=np.arange(len(tr), len(rows)), test=np.zeros(0, np.int64))
+    (dst / "stats.json").write_text(json.dumps(ds.stats))
+    (dst / "card.json").write_text(json.dumps({"id": f"{ds.id}-subset{n_train}", "hash": ""}))
+    return dst
 
 
-def bench_infer(arch: str, runs: int, amp: torch.dtype | None, onnx: bool) -> dict[str, object]:
-    torch.manual_seed(0)
-    model = build_model(arch).eval()
-    model_cl = build_model(arch).eval().to(memory_format=torch.channels_last)
-    model_cl.load_state_dict(model.state_dict())
-    out: dict[str, object] = {}
-    sess = None
-    if onnx:
-        import onnxruntime as ort
-
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / "m.onnx"
-            r, d, _ = batch(1, False)
-            names = ["omega", "gates"] if arch == "netgated" else ["omega"]
-            torch.onnx.export(model, (r, d), str(path), input_names=["rgb", "depth"], output_names=names, opset_version=17,
-                              dynamic_axes={k: {0: "n"} for k in ["rgb", "depth", *names]}, dynamo=False)
-            opts = ort.SessionOptions()
-            opts.intra_op_num_threads = torch.get_num_threads()
-            sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-    for n in (1, 5):
-        r, d, _ = batch(n, False)
-        rc, dc, _ = batch(n, True)
-        fns = {}
-        with torch.inference_mode():
-            fns["baseline"] = timed(lambda r=r, d=d: model(r, d))
-
-            def optimized(rc: torch.Tensor = rc, dc: torch.Tensor = dc) -> None:
-                with torch.autocast("cpu", dtype=amp or torch.float32, enabled=amp is not None):
-                    model_cl(rc, dc)
-
-            fns["optimized_torch"] = timed(optimized)
-            if sess is not None:
-                feed = {"rgb": r.numpy(), "depth": d.numpy()}
-                fns["onnxruntime"] = timed(lambda feed=feed: sess.run(None, feed))
-            med = interleaved(fns, runs, warmup=3)
-        out[f"batch{n}"] = {f"{k}_ms": 1000 * v for k, v in med.items()}
-        best = min(v for k, v in med.items() if k != "baseline")
-        out[f"batch{n}"]["speedup_best"] = med["baseline"] / best
+def bench_converge(arch: str, src: Path, subset: int, epochs: int, seeds: int, with_compile: bool) -> dict[str, Any]:
+    amps = {"fp32": ("off", False), "bf16": ("bf16", False)}
+    if with_compile:
+        amps["bf16+compile"] = ("bf16", True)
+    with tempfile.TemporaryDirectory(prefix="bench-converge-") as tmp:
+        ds_path = subset_dataset(src, Path(tmp) / "ds", subset, max(1, subset // 4))
+        runs: dict[str, list[dict[str, Any]]] = {k: [] for k in amps}
+        for seed in range(seeds):
+            for name, (amp, comp) in amps.items():
+                cfg = TrainConfig(dataset=str(ds_path), model=arch, epochs=epochs, lr=1e-4, seed=seed, amp=amp, compile=comp,
+                                  device="cpu", log_every=1000)
+                t0 = time.perf_counter()
+                summary = train(cfg, Path(tmp) / f"{name}-{seed}", resume=False)
+                ck = torch.load(Path(tmp) / f"{name}-{seed}" / "last.pt", map_location="cpu", weights_only=False)
+                runs[name].append({"seed": seed, "best_val_loss": summary["best_val_loss"], "wall_s": round(time.perf_counter() - t0, 1),
+                                   "val_loss_per_epoch": [round(h["val_loss"], 6) for h in ck["state"]["history"]]})
+    best = {k: [r["best_val_loss"] for r in v] for k, v in runs.items()}
+    fp32 = best["fp32"]
+    noise = (max(fp32) - min(fp32)) if len(fp32) > 1 else None
+    out: dict[str, Any] = {"dataset": str(src), "train_frames": subset, "val_frames": max(1, subset // 4), "epochs": epochs,
+                           "seeds": seeds, "runs": runs, "fp32_seed_spread": noise}
+    out["mean_best_val_loss"] = {k: statistics.fmean(v) for k, v in best.items()}
+    out["delta_vs_fp32"] = {k: statistics.fmean(v) - statistics.fmean(fp32) for k, v in best.items() if k != "fp32"}
+    if noise is not None:
+        out["within_noise"] = {k: abs(d) <= noise for k, d in out["delta_vs_fp32"].items()}
     return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nets", default="netconemb,netgated")
-    ap.add_argument("--train-steps", type=int, default=6)
-    ap.add_argument("--infer-runs", type=int, default=20)
-    ap.add_argument("--no-onnx", action="store_true")
+    ap.add_argument("--steps", type=int, default=6, help="timed steps per variant")
+    ap.add_argument("--compile", action="store_true", help="add the torch.compile variant")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
+    ap.add_argument("--converge", type=Path, default=None, metavar="DATASET", help="short real runs on this dataset instead")
+    ap.add_argument("--subset", type=int, default=300)
+    ap.add_argument("--epochs", type=int, default=2)
+    ap.add_argument("--seeds", type=int, default=2)
     a = ap.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
-    dev = choose_device("cpu")
-    result: dict[str, object] = {"device": dev.describe(), "threads": torch.get_num_threads(), "torch": torch.__version__,
-                                 "baseline": "fp32 eager NCHW, Adam default",
-                                 "optimized": f"{dev.describe()['amp']} autocast on the convolutions (FC layers fp32), channels_last, "
-                                              "fused Adam; ONNX Runtime fp32 for inference",
-                                 "nets": {}}
+    result: dict[str, Any] = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "loadavg_before": os.getloadavg(),
+                              "device": choose_device("cpu").describe(), "threads": torch.get_num_threads(),
+                              "torch": torch.__version__, "nets": {}}
     t0 = time.perf_counter()
-    for arch in a.nets.split(","):
-        entry: dict[str, object] = {"params": count_params(build_model(arch))}
-        entry["train"] = bench_train(arch, a.train_steps, dev.amp_dtype)
-        entry["inference"] = bench_infer(arch, a.infer_runs, dev.amp_dtype, not a.no_onnx)
-        result["nets"][arch] = entry  # type: ignore[index]
-    result["wall_s"] = time.perf_counter() - t0
+    with tempfile.TemporaryDirectory(prefix="bench-train-") as tmp:
+        ds = None if a.converge else D.open_dataset(make_synthetic_dataset(Path(tmp) / "ds", n=60, seed=0))
+        for arch in a.nets.split(","):
+            if a.converge:
+                result["nets"][arch] = bench_converge(arch, a.converge, a.subset, a.epochs, a.seeds, a.compile)
+            else:
+                result["nets"][arch] = bench_throughput(arch, ds, a.steps, a.compile)
+    result["wall_s"] = round(time.perf_counter() - t0, 1)
+    result["loadavg_after"] = os.getloadavg()
     print(json.dumps(result, indent=2))
 
 

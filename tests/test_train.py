@@ -92,3 +92,48 @@ def test_early_stopping(dataset: Path, tmp_path: Path) -> None:
     s = train(cfg(dataset, model="netconemb", epochs=50, lr=0.0, patience=2), tmp_path / "run")
     # lr 0: val loss never improves after epoch 0, so it stops after 1 + patience epochs
     assert s["status"] == "early_stopped" and s["epochs_done"] == 3 and s["best_epoch"] == 0
+
+
+def test_fp32_train_step_is_the_inline_step_of_earlier_versions(dataset: Path) -> None:
+    """compile off, amp off: train_step does exactly the operations the loop used to inline."""
+    from server.learn.device import choose_device
+    from server.learn.train import _prepare, make_optimizer, train_step
+
+    c = cfg(dataset)
+    dev = choose_device("cpu", "off")
+    ds = D.open_dataset(dataset)
+    norm = D.Normalizer(ds.stats)
+    models = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        models.append(build_model("netgated", make_config("netgated", "tiny")).to(memory_format=torch.channels_last))
+    opts = [make_optimizer(m, c, dev) for m in models]
+    for b in D.epoch_batches(ds.splits["train"], 4, 0, 0, shuffle=True)[:3]:
+        rgb, depth, y = _prepare(dev, norm, D.gather(ds, b))
+        train_step(models[0], opts[0], dev, c, rgb, depth, y)
+        pred, _ = forward(models[1], rgb, depth)  # the loop body before train_step existed
+        loss = F.huber_loss(pred.float(), y, delta=c.huber_delta)
+        opts[1].zero_grad(set_to_none=True)
+        loss.backward()
+        opts[1].step()
+    for (k, a), b in zip(models[0].state_dict().items(), models[1].state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+
+
+def test_a_run_from_before_the_compile_option_resumes(dataset: Path, tmp_path: Path) -> None:
+    run = tmp_path / "old"
+    first = train(cfg(dataset, max_steps=2), run)
+    assert first["status"] == "stopped"
+    # as an older version wrote them: no "compile" key in the run's config or the checkpoint
+    conf = json.loads((run / "config.json").read_text())
+    conf.pop("compile")
+    conf["max_steps"] = 0  # carry on to the end this time
+    (run / "config.json").write_text(json.dumps(conf))
+    ck = torch.load(run / "last.pt", weights_only=False)
+    ck["train_config"].pop("compile")
+    torch.save(ck, run / "last.pt")
+    old_cfg = TrainConfig.from_dict(json.loads((run / "config.json").read_text()))
+    assert old_cfg.compile is False
+    done = train(old_cfg, run, resume=True)
+    assert done["status"] == "done" and done["global_step"] > 2
+    assert [e["resumed_at"] for e in events(run) if e["type"] == "start"] == [0, 2]
