@@ -11,7 +11,8 @@ label the loop gave them, so the wire is the same as with inline encoding.
 Back-pressure: at most ``depth`` frames wait. When the encoder falls that far behind,
 :meth:`FrameEncoder.submit` blocks the loop, which then counts missed ticks exactly as a slow
 inline encode did; nothing is dropped silently. :meth:`close` publishes every frame still
-queued before it returns, so stopping the agent never loses a captured frame.
+queued before it returns, so stopping the agent never loses a captured frame; :meth:`flush`
+waits for the frames submitted so far (the agent does before it reports its loop finished).
 """
 
 from __future__ import annotations
@@ -45,14 +46,24 @@ class FrameEncoder:
         self._threads = [threading.Thread(target=self._color_and_publish, name="frame-jpeg", daemon=True),
                          threading.Thread(target=self._depth, name="frame-png", daemon=True)]
         self.errors = 0
+        self._submitted = 0
+        self._done = 0
+        self._cond = threading.Condition()
         for t in self._threads:
             t.start()
 
     def submit(self, frame: Frameset, color: np.ndarray, depth_mm: np.ndarray) -> None:
         """Queue ``frame`` (its image fields empty) for encoding with ``color`` (RGB uint8) and ``depth_mm``."""
         png: Future[bytes] = Future()
+        with self._cond:
+            self._submitted += 1
         self._png_jobs.put((depth_mm, png))
         self._jobs.put((frame, color, png))  # blocks while ``depth`` frames wait
+
+    def flush(self, timeout: float = 10.0) -> bool:
+        """Wait until every frame submitted so far is published (or failed); False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._done >= self._submitted, timeout)
 
     def close(self, timeout: float = 10.0) -> None:
         """Encode and publish what is queued, then end both threads."""
@@ -79,3 +90,6 @@ class FrameEncoder:
             except Exception:  # noqa: BLE001 - one bad frame must not end the stream
                 self.errors += 1
                 log.exception("frame %d not published", frame.seq)
+            with self._cond:
+                self._done += 1
+                self._cond.notify_all()
