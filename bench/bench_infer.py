@@ -8,7 +8,10 @@ so that other load hits them alike; medians reported:
 - ``fp32``            the deployed fp32 ``model.onnx`` (the baseline);
 - ``int8-fc``         ``model_int8fc.onnx``;
 - ``*-par``           the same file with the two branches run concurrently (ONNX Runtime's
-                      parallel executor, 2 inter-op threads x 1 intra-op thread).
+                      parallel executor, 2 inter-op threads x 1 intra-op thread);
+- ``torch-bf16conv-int8fc``  a candidate, not exported: eager torch with the convolutions in bf16
+                      (oneDNN's AMX kernels where the CPU has them; ONNX Runtime has no bf16
+                      convolution on x86) and torch's dynamic int8 FC layers (fbgemm).
 
 Roofline: per net, the FLOPs and the bytes a forward must move (weights once per batch, plus
 each layer's input and output activations in fp32), the machine's memory bandwidth (numpy copy of
@@ -112,6 +115,33 @@ def export_variants(arch: str, folder: Path) -> dict[str, Path]:
     return {"fp32": fp32, "int8-fc": int8}
 
 
+class TorchRunner:
+    """Eager torch with bf16 convolutions (channels_last) and dynamic int8 FC layers, behind ``run(None, feed)``."""
+
+    def __init__(self, arch: str, threads: int) -> None:
+        import warnings
+
+        from server.learn.export import Deployable
+
+        torch.set_num_threads(threads)
+        torch.manual_seed(0)
+        model = build_model(arch).eval().to(memory_format=torch.channels_last)
+        model.rgb_branch.bfloat16()
+        model.depth_branch.bfloat16()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            model = torch.ao.quantization.quantize_dynamic(model, {torch.nn.Linear}, dtype=torch.qint8)
+        self.wrapper = Deployable(model, STATS).eval()
+
+    def run(self, _names: Any, feed: dict[str, np.ndarray]) -> Any:
+        w = self.wrapper
+        with torch.inference_mode():
+            rgb, depth = torch.from_numpy(feed["rgb"]), torch.from_numpy(feed["depth"])
+            x_rgb = ((rgb.permute(0, 3, 1, 2).float() - w.norm.rgb_mean) / w.norm.rgb_std).contiguous(memory_format=torch.channels_last)
+            x_depth = ((depth.unsqueeze(1) - w.norm.depth_mean) / w.norm.depth_std).contiguous(memory_format=torch.channels_last)
+            return w.model(x_rgb.bfloat16(), x_depth.bfloat16())
+
+
 def parallel_session(path: Path) -> Any:
     """The two branches concurrently: ONNX Runtime's parallel executor, 2 inter-op x 1 intra-op thread."""
     import onnxruntime as ort
@@ -129,14 +159,15 @@ def bench_net(arch: str, runs: int, threads: int, bw_gbs: float, gflops: float, 
     with tempfile.TemporaryDirectory() as tmp:
         files = export_variants(arch, Path(tmp))
         sessions = {"fp32": Q.session(files["fp32"], threads), "int8-fc": Q.session(files["int8-fc"], threads),
-                    "fp32-par": parallel_session(files["fp32"]), "int8-fc-par": parallel_session(files["int8-fc"])}
+                    "fp32-par": parallel_session(files["fp32"]), "int8-fc-par": parallel_session(files["int8-fc"]),
+                    "torch-bf16conv-int8fc": TorchRunner(arch, threads)}
         out["files_mb"] = {k: round(p.stat().st_size / 1e6, 1) for k, p in files.items()}
         for n in batches:
             times = Q.batch_ms(sessions, 240, batch=n, runs=runs, warmup=3)
             cost = {"fp32": forward_cost(model, n, 4), "int8-fc": forward_cost(model, n, 1)}
             entry: dict[str, Any] = {"cost": cost, "variants": {}}
             for name, ms in times.items():
-                c = cost["int8-fc" if name.startswith("int8") else "fp32"]
+                c = cost["fp32" if name.startswith("fp32") else "int8-fc"]
                 bound_ms = 1000 * max(c["gflop"] / gflops, c["bytes_mb"] / 1e3 / bw_gbs)
                 entry["variants"][name] = {"median_ms": round(ms, 2), "speedup_vs_fp32": round(times["fp32"] / ms, 2),
                                            "roofline_bound_ms": round(bound_ms, 2),
