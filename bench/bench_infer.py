@@ -16,6 +16,7 @@ so that other load hits them alike; medians reported:
 Roofline: per net, the FLOPs and the bytes a forward must move (weights once per batch, plus
 each layer's input and output activations in fp32), the machine's memory bandwidth (numpy copy of
 256 MB, read + write counted) and fp32 matmul throughput (torch 2048^3 on ``--threads`` threads),
+each the best of probes taken before every net and at the end,
 and per variant the roofline bound max(FLOPs / throughput, bytes / bandwidth) over the measured
 time, i.e. the fraction of the machine's limit reached. Prints one JSON object, load average included.
 
@@ -152,7 +153,7 @@ def parallel_session(path: Path) -> Any:
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
-def bench_net(arch: str, runs: int, threads: int, bw_gbs: float, gflops: float, batches: list[int]) -> dict[str, Any]:
+def bench_net(arch: str, runs: int, threads: int, batches: list[int]) -> dict[str, Any]:
     model = build_model(arch).eval()
     out: dict[str, Any] = {"params": count_params(model), "paper_batch5_ms": PAPER_BATCH5_MS[arch],
                            "goal_batch5_ms": GOAL_BATCH5_MS[arch]}
@@ -167,14 +168,22 @@ def bench_net(arch: str, runs: int, threads: int, bw_gbs: float, gflops: float, 
             cost = {"fp32": forward_cost(model, n, 4), "int8-fc": forward_cost(model, n, 1)}
             entry: dict[str, Any] = {"cost": cost, "variants": {}}
             for name, ms in times.items():
-                c = cost["fp32" if name.startswith("fp32") else "int8-fc"]
-                bound_ms = 1000 * max(c["gflop"] / gflops, c["bytes_mb"] / 1e3 / bw_gbs)
-                entry["variants"][name] = {"median_ms": round(ms, 2), "speedup_vs_fp32": round(times["fp32"] / ms, 2),
-                                           "roofline_bound_ms": round(bound_ms, 2),
-                                           "fraction_of_roofline": round(bound_ms / ms, 3),
-                                           "achieved_gflops": round(c["gflop"] / ms * 1e3, 1)}
+                entry["variants"][name] = {"median_ms": round(ms, 2), "speedup_vs_fp32": round(times["fp32"] / ms, 2)}
             out[f"batch{n}"] = entry
     return out
+
+
+def add_roofline(net: dict[str, Any], bw_gbs: float, gflops: float) -> None:
+    """Per variant: the roofline bound max(FLOPs / throughput, bytes / bandwidth) and the fraction of it reached."""
+    for key, entry in net.items():
+        if not key.startswith("batch"):
+            continue
+        for name, v in entry["variants"].items():
+            c = entry["cost"]["fp32" if name.startswith("fp32") else "int8-fc"]
+            bound_ms = 1000 * max(c["gflop"] / gflops, c["bytes_mb"] / 1e3 / bw_gbs)
+            v.update(roofline_bound_ms=round(bound_ms, 2), fraction_of_roofline=round(bound_ms / v["median_ms"], 3),
+                     achieved_gflops=round(c["gflop"] / v["median_ms"] * 1e3, 1),
+                     achieved_gbs=round(c["bytes_mb"] / v["median_ms"], 2))
 
 
 def main() -> None:
@@ -185,14 +194,21 @@ def main() -> None:
     ap.add_argument("--batches", default="1,5")
     a = ap.parse_args()
     load_before = os.getloadavg()
-    bw, gf = memory_bandwidth_gbs(), matmul_gflops(a.threads)
+    # The machine's limits are probed before each net and at the end, and the best probe counts:
+    # on a shared machine one probe may land in a busy moment and understate the limit.
+    probes = [(memory_bandwidth_gbs(), matmul_gflops(a.threads))]
     result: dict[str, Any] = {"date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "loadavg_before": load_before,
                               "cpus": os.cpu_count(), "threads": a.threads,
-                              "machine": {"memory_bandwidth_gbs": round(bw, 1), "fp32_matmul_gflops": round(gf, 1)},
                               "baseline": "fp32 model.onnx, sequential executor", "nets": {}}
     t0 = time.perf_counter()
     for arch in a.nets.split(","):
-        result["nets"][arch] = bench_net(arch, a.runs, a.threads, bw, gf, [int(b) for b in a.batches.split(",")])
+        result["nets"][arch] = bench_net(arch, a.runs, a.threads, [int(b) for b in a.batches.split(",")])
+        probes.append((memory_bandwidth_gbs(), matmul_gflops(a.threads)))
+    bw, gf = max(p[0] for p in probes), max(p[1] for p in probes)
+    result["machine"] = {"memory_bandwidth_gbs": round(bw, 1), "fp32_matmul_gflops": round(gf, 1),
+                         "probes": [[round(b, 1), round(g, 1)] for b, g in probes]}
+    for net in result["nets"].values():
+        add_roofline(net, bw, gf)
     result["wall_s"] = round(time.perf_counter() - t0, 1)
     result["loadavg_after"] = os.getloadavg()
     print(json.dumps(result, indent=2))
