@@ -22,6 +22,13 @@ time, i.e. the fraction of the machine's limit reached. Prints one JSON object, 
 
     python bench/bench_infer.py                       # both nets, batch 1 and 5, about 2 minutes
     python bench/bench_infer.py --nets netgated --runs 10
+
+Accuracy (``--accuracy DATASET``): for each net, a short real fp32 run (``server.learn.train.train``)
+on the first ``--subset`` train, ``--subset // 4`` val and ``--subset // 2`` test frames of a built
+dataset, then the real export step; prints the model card's ``variants`` (precision, test MAE of
+each ONNX file, the int8 variant's MAE delta and whether it is deployable).
+
+    python bench/bench_infer.py --accuracy <data>/datasets/<id> --subset 300 --epochs 2
 """
 
 from __future__ import annotations
@@ -186,13 +193,38 @@ def add_roofline(net: dict[str, Any], bw_gbs: float, gflops: float) -> None:
                      achieved_gbs=round(c["bytes_mb"] / v["median_ms"], 2))
 
 
+def accuracy(arch: str, src: Path, subset: int, epochs: int) -> dict[str, Any]:
+    """Train ``arch`` briefly in fp32 on a subset of ``src``, export it, return the card's variants."""
+    from server.learn.config import TrainConfig
+    from server.learn.export import export_run
+    from server.learn.fixtures import subset_dataset
+    from server.learn.train import train
+
+    with tempfile.TemporaryDirectory(prefix="bench-infer-acc-") as tmp:
+        ds = subset_dataset(src, Path(tmp) / "ds", subset, max(1, subset // 4), max(1, subset // 2))
+        cfg = TrainConfig(dataset=str(ds), model=arch, epochs=epochs, lr=1e-4, amp="off", device="cpu", log_every=1000)
+        summary = train(cfg, Path(tmp) / "run", resume=False)
+        card = export_run(Path(tmp) / "run", metrics={}, timing_runs=5)
+    return {"train_frames": subset, "test_frames": max(1, subset // 2), "epochs": epochs,
+            "best_val_loss": summary["best_val_loss"], "variants": card["variants"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nets", default="netconemb,netgated")
     ap.add_argument("--runs", type=int, default=20, help="timed runs per variant and batch size")
     ap.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads (and torch's for the matmul probe)")
     ap.add_argument("--batches", default="1,5")
+    ap.add_argument("--accuracy", type=Path, default=None, metavar="DATASET", help="train briefly, export, report the variants' MAE")
+    ap.add_argument("--subset", type=int, default=300)
+    ap.add_argument("--epochs", type=int, default=2)
     a = ap.parse_args()
+    if a.accuracy:
+        res = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "loadavg_before": os.getloadavg(), "dataset": str(a.accuracy),
+               "nets": {arch: accuracy(arch, a.accuracy, a.subset, a.epochs) for arch in a.nets.split(",")}}
+        res["loadavg_after"] = os.getloadavg()
+        print(json.dumps(res, indent=2))
+        return
     load_before = os.getloadavg()
     # The machine's limits are probed before each net and at the end, and the best probe counts:
     # on a shared machine one probe may land in a busy moment and understate the limit.

@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from server.learn import data as D  # noqa: E402
 from server.learn.config import TrainConfig  # noqa: E402
 from server.learn.device import DeviceChoice, choose_device  # noqa: E402
-from server.learn.fixtures import make_synthetic_dataset  # noqa: E402
+from server.learn.fixtures import make_synthetic_dataset, subset_dataset  # noqa: E402
 from server.learn.models import build_model, count_params  # noqa: E402
 from server.learn.train import _prepare, compiled, make_optimizer, train, train_step  # noqa: E402
 
@@ -112,21 +112,6 @@ def bench_throughput(arch: str, ds: D.DatasetFiles, steps: int, with_compile: bo
             "speedup_vs_naive": {k: round(base / t, 2) for k, t in med.items()},
             "speedup_vs_fp32": {k: round(med["fp32"] / t, 2) for k, t in med.items()},
             "first_step_s": {k: round(t, 1) for k, t in warm.items()}}
-
-
-def subset_dataset(src: Path, dst: Path, n_train: int, n_val: int) -> Path:
-    """A dataset of ``src``'s first ``n_train`` train and ``n_val`` val frames (same stats), in ``dst``."""
-    ds = D.open_dataset(src)
-    tr, va = np.sort(ds.splits["train"][:n_train]), np.sort(ds.splits["val"][:n_val])
-    rows = np.concatenate([tr, va])
-    dst.mkdir(parents=True)
-    np.save(dst / "color.npy", np.ascontiguousarray(ds.color[rows]))
-    np.save(dst / "depth.npy", np.ascontiguousarray(ds.depth[rows]))
-    np.save(dst / "labels.npy", np.ascontiguousarray(ds.labels[rows]))
-    np.savez(dst / "splits.npz", train=np.arange(len(tr)), val=np.arange(len(tr), len(rows)), test=np.zeros(0, np.int64))
-    (dst / "stats.json").write_text(json.dumps(ds.stats))
-    (dst / "card.json").write_text(json.dumps({"id": f"{ds.id}-subset{n_train}", "hash": ""}))
-    return dst
 
 
 def bench_converge(arch: str, src: Path, subset: int, epochs: int, seeds: int, with_compile: bool) -> dict[str, Any]:

@@ -79,3 +79,17 @@ def test_variant_without_a_dataset_is_not_deployable(exported: Path) -> None:
     v = Q.measure_variants(exported, None, 240, timing_runs=1)
     assert v["fp32"]["deployable"] and not v["int8-fc"]["deployable"]
     assert "not measured" in v["int8-fc"]["not_deployable_because"]
+
+
+def test_subset_dataset_keeps_the_first_frames_of_each_split(tmp_path: Path) -> None:
+    from server.learn import data as D
+    from server.learn.fixtures import make_synthetic_dataset, subset_dataset
+
+    src = D.open_dataset(make_synthetic_dataset(tmp_path / "full", n=30, seed=2))
+    sub = D.open_dataset(subset_dataset(src.path, tmp_path / "sub", 5, 2, 3))
+    assert [len(sub.splits[k]) for k in ("train", "val", "test")] == [5, 2, 3] and len(sub.labels) == 10
+    for k, n in (("train", 5), ("val", 2), ("test", 3)):
+        want = np.sort(src.splits[k][:n])
+        np.testing.assert_array_equal(sub.color[sub.splits[k]], src.color[want])
+        np.testing.assert_array_equal(sub.labels[sub.splits[k]], src.labels[want])
+    assert sub.stats == src.stats

@@ -71,3 +71,26 @@ def make_synthetic_dataset(path: str | Path, n: int = 40, seed: int = 0, size: i
     }
     (path / "card.json").write_text(json.dumps(card))
     return path
+
+
+def subset_dataset(src: str | Path, dst: str | Path, n_train: int, n_val: int, n_test: int = 0) -> Path:
+    """A dataset in ``dst`` of ``src``'s first ``n_train`` train, ``n_val`` val and ``n_test`` test frames.
+
+    The statistics are ``src``'s (so the normalization is the full dataset's); the card's id names
+    the subset and its hash is empty (it is not a built dataset). For short real runs in benchmarks.
+    """
+    from server.learn import data as D
+
+    ds = D.open_dataset(src)
+    parts = [np.sort(ds.splits[k][:n]) for k, n in (("train", n_train), ("val", n_val), ("test", n_test))]
+    rows = np.concatenate(parts)
+    dst = Path(dst)
+    dst.mkdir(parents=True)
+    np.save(dst / "color.npy", np.ascontiguousarray(ds.color[rows]))
+    np.save(dst / "depth.npy", np.ascontiguousarray(ds.depth[rows]))
+    np.save(dst / "labels.npy", np.ascontiguousarray(ds.labels[rows]))
+    bounds = np.cumsum([0] + [len(p) for p in parts])
+    np.savez(dst / "splits.npz", **{k: np.arange(bounds[i], bounds[i + 1]) for i, k in enumerate(("train", "val", "test"))})
+    (dst / "stats.json").write_text(json.dumps(ds.stats))
+    (dst / "card.json").write_text(json.dumps({"id": f"{ds.id}-subset-{n_train}-{n_val}-{n_test}", "hash": ""}))
+    return dst
