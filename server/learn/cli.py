@@ -73,7 +73,9 @@ class Bar:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--patience", type=int, default=0, show_default=True, help="early stopping patience in epochs (0 = off).")
 @click.option("--device", default="auto", show_default=True, help="auto | cpu | cuda | cuda:N")
-@click.option("--amp", type=click.Choice(["auto", "bf16", "fp16", "off"]), default="auto", show_default=True)
+@click.option("--amp", type=click.Choice(["auto", "bf16", "fp16", "off"]), default="off", show_default=True,
+              help="training precision: off = fp32 (what reproducing the paper uses); bf16 / fp16 autocast (fp16 with a "
+                   "gradient scaler) or auto (the device's fast type) only when asked. The run's config and card record it.")
 @click.option("--num-workers", type=int, default=0, show_default=True, help="DataLoader prefetch processes.")
 @click.option("--run-id", help="name of the run (default: <model>-<time>-<hex>); required under torchrun.")
 @click.option("--resume", "resume_id", help="continue an existing run from its last checkpoint.")
@@ -148,9 +150,9 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
         if step == "eval":
             worker.do_eval(catalog, paths, run_id, {})
         elif step == "report":
-            worker.do_report(paths, run_id)
+            worker.do_report(paths, run_id, catalog)
         else:
-            worker.do_export(paths, run_id)
+            worker.do_export(paths, run_id, catalog)
     click.echo(run_id)
 
 
@@ -181,23 +183,38 @@ def _wait_for_config(path: Path, timeout: float = 60.0) -> None:
 @click.command("eval")
 @click.argument("run_ids", nargs=-1, required=True)
 @click.option("--device", default="auto", show_default=True)
-@click.option("--amp", type=click.Choice(["auto", "bf16", "fp16", "off"]), default="auto", show_default=True)
-@click.option("--timing-runs", type=int, default=50, show_default=True, help="timed forward passes (batch 5) after warm-up.")
+@click.option("--amp", type=click.Choice(["off", "bf16", "fp16", "auto"]), default="off", show_default=True,
+              help="precision of Tables 2 and 3: off = fp32 from the checkpoint's weights (TF32 off on CUDA); bf16 / fp16 / auto autocast.")
+@click.option("--timing-amp", type=click.Choice(["off", "bf16", "fp16", "auto"]), default="off", show_default=True,
+              help="precision the inference time is measured in (named in Table 2).")
+@click.option("--timing-runs", type=click.IntRange(1, 100_000), default=100, show_default=True,
+              help="timed batch-5 inferences after warm-up (mean and median reported).")
+@click.option("--warmup", type=click.IntRange(0, 10_000), default=10, show_default=True, help="untimed inferences before timing.")
+@click.option("--ablation-space", type=click.Choice(["normalized", "raw", "all"]), default="normalized", show_default=True,
+              help="Table 3: zero the missing modality in normalized input space (= the train-split mean), in raw space "
+                   "(black image, depth 0 = invalid), or both (all).")
 @click.option("--json", "as_json", is_flag=True, help="print metrics.json instead of tables.")
 @click.option("--closed-loop", is_flag=True, help="drive the exported models in held-out sim worlds instead (RUN... may be several).")
 @click.option("--episodes", type=click.IntRange(1, 1000), default=5, show_default=True, help="closed loop: episodes per model.")
 @click.option("--seconds", type=click.FloatRange(1, 3600), default=60.0, show_default=True, help="closed loop: sim seconds per episode.")
 @click.option("--worlds", default="", help="closed loop: comma list of sim presets (default: the training worlds).")
 @data_dir_option
-def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_runs: int, as_json: bool, closed_loop: bool,
-          episodes: int, seconds: float, worlds: str, data_dir: Path) -> None:
-    """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator."""
+def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_amp: str, timing_runs: int, warmup: int, ablation_space: str,
+          as_json: bool, closed_loop: bool, episodes: int, seconds: float, worlds: str, data_dir: Path) -> None:
+    """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator.
+
+    Also the way to rescore a run evaluated by an older steerlab: it rewrites metrics.json,
+    metrics.csv, predictions.npz, the catalog's numbers, and report.html and the model card where
+    they exist.
+    """
     if closed_loop:
         _closed_loop(list(run_ids), episodes, seconds, worlds, data_dir, as_json)
         return
     if len(run_ids) != 1:
         raise click.UsageError("offline evaluation takes one RUN; use --closed-loop to compare several")
-    _evaluate(run_ids[0], device, amp, timing_runs, as_json, data_dir)
+    spaces = ["normalized", "raw"] if ablation_space == "all" else [ablation_space]
+    _evaluate(run_ids[0], {"device": device, "amp": amp, "timing_amp": timing_amp, "timing_runs": timing_runs, "warmup": warmup,
+                           "ablation_spaces": spaces}, as_json, data_dir)
 
 
 def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str, data_dir: Path, as_json: bool) -> None:
@@ -208,7 +225,7 @@ def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str,
     def progress(ev: dict[str, Any]) -> None:
         nonlocal bar
         if ev["type"] == "start":
-            bar = click.progressbar(length=ev["total"], label="episodes", show_pos=True, width=30, file=sys.stderr)
+            bar = click.progressbar(length=ev["total"], label="episodes", show_pos=True, show_eta=True, width=30, file=sys.stderr)
             bar.__enter__()
         elif ev["type"] == "episode" and bar is not None:
             bar.label = f"{ev['driver']} {ev['preset']}#{ev['seed']}"
@@ -228,42 +245,74 @@ def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str,
         agg = d["aggregate"]
         click.echo(f"{name:<24} " + "  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
                                             for k, v in agg.items() if not isinstance(v, (dict, list))))
-    click.echo(f"report: {summary['report']}")
+    n = sum(len(d.get("episodes", [])) for d in summary["drivers"].values())
+    click.echo(f"{len(summary['drivers'])} drivers, {n} episodes; report: {summary['report']}")
 
 
-def _evaluate(run_id: str, device: str, amp: str, timing_runs: int, as_json: bool, data_dir: Path) -> None:
+def _evaluate(run_id: str, args: dict[str, Any], as_json: bool, data_dir: Path) -> None:
     from server.catalog import Catalog
     from server.catalog import runs as R
-    from server.learn import service
-    from server.learn.evaluate import evaluate
-    from server.learn.report import T2, T3, table2_rows, table3_rows
+    from server.learn import service, worker
+    from server.learn.report import run_tables
 
     paths = DataDir(data_dir)
     folder = service.run_dir(paths, run_id)
     if not folder.exists():
         raise click.ClickException(f"no run {run_id!r} in {paths.runs}")
-    m = evaluate(folder, device=device, amp=amp, timing_runs=timing_runs)
+    t0 = time.monotonic()
+    # One step per phase evaluate announces: both inputs, colour and depth per ablation space, timing.
+    steps = 2 + 2 * len(args.get("ablation_spaces", ["normalized"]))
+    with click.progressbar(length=steps, label=f"evaluating {run_id}", show_pos=True, show_eta=True, width=30, file=sys.stderr,
+                           item_show_func=lambda ph: ph) as bar:
+        try:
+            m = worker.evaluate_and_refresh(folder, args, on_phase=lambda ph: bar.update(1, ph.split(",")[0]))
+        except FileNotFoundError as exc:
+            raise click.ClickException(str(exc)) from None
     catalog = Catalog(paths.catalog)
-    if R.get_run(catalog, run_id):
-        R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(m))
+    try:
+        if R.get_run(catalog, run_id):  # a run folder copied in without its catalog row is evaluated all the same
+            R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(m))
+    finally:
+        catalog.close()
     if as_json:
         click.echo(json.dumps(m, indent=2))
         return
-    for headers, rows in ((T2, table2_rows(m, m["arch"])), (T3, table3_rows(m, m["arch"]))):
-        click.echo(" | ".join(headers))
-        for r in rows:
+    t = run_tables(m)
+    for table in (t["table2"], t["table3"]):
+        click.echo(" | ".join(table["headers"]))
+        for r in table["rows"]:
             click.echo(" | ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in r))
         click.echo("")
-    click.echo(f"wrote {folder / 'metrics.json'} and metrics.csv")
+    for note in t["notes"] + [f"{k}: {v}" for k, v in t["ablation_notes"].items()]:
+        click.echo(note)
+    b = m["modes"]["both"]
+    click.echo(f"{run_id}: test MAE {b['mae']:.4g} rad/s, RMSE {b['rmse']:.4g} rad/s on {m['dataset']['test_n']} frames, "
+               f"in {time.monotonic() - t0:.1f} s; wrote {folder / 'metrics.json'} "
+               "and metrics.csv")
+
+
+def _formats(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
+    from server.learn.figures import parse_formats
+
+    try:
+        return parse_formats(value)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
 
 
 @click.command()
 @click.argument("run_ids", nargs=-1, required=True)
-@click.option("--compare", is_flag=True, help="one report with the runs side by side (Tables 2 and 3).")
+@click.option("--compare", is_flag=True, help="one report with the runs side by side (Tables 2 and 3, overlaid figures).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="folder for the comparison (default <data>/runs/).")
+@click.option("--figures", "figures_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="also copy the paper figures here (one subfolder per run when several).")
+@click.option("--format", "formats", default="svg,pdf,png", show_default=True, callback=_formats,
+              help="figure formats for --figures: a comma list of svg, pdf, png (PNG at 300 dpi).")
 @data_dir_option
-def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, data_dir: Path) -> None:
-    """Write a self-contained HTML report per run (or one comparison with --compare)."""
+def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, figures_dir: Path | None, formats: tuple[str, ...],
+           data_dir: Path) -> None:
+    """Write a self-contained HTML report per run (or one comparison with --compare), with its
+    figures as SVG, PDF and 300 dpi PNG."""
     from server.learn import report as rep
     from server.learn import service
 
@@ -271,13 +320,31 @@ def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, data_dir: 
     folders = [service.run_dir(paths, r) for r in run_ids]
     for f in folders:
         if not f.exists():
-            raise click.ClickException(f"no run {f.name!r} in {paths.runs}")
+            raise click.ClickException(f"no run {f.name!r} in {paths.runs} (the Runs page lists them)")
+    written: list[Path] = []
     if compare:
         res = rep.compare(folders, out or paths.runs, name="compare-" + "-vs-".join(run_ids) if len(run_ids) <= 3 else "compare")
+        if figures_dir:
+            written += _copy_figures(Path(res["figures_dir"]), figures_dir, formats)
         click.echo(res["html"])
-        return
-    for f in folders:
-        click.echo(rep.write_report(f))
+    else:
+        with click.progressbar(folders, label="reports", show_pos=True, file=sys.stderr,
+                               item_show_func=lambda f: f.name if f else None) as bar:
+            for f in bar:
+                html = rep.write_report(f)
+                if figures_dir:
+                    written += _copy_figures(f / "plots", figures_dir / f.name if len(folders) > 1 else figures_dir, formats)
+                click.echo(html)
+    where = f"; {len(written)} figure files in {figures_dir}" if figures_dir else ""
+    click.echo(f"wrote {1 if compare else len(folders)} report(s){where}", err=True)
+
+
+def _copy_figures(src: Path, dst: Path, formats: tuple[str, ...]) -> list[Path]:
+    """Copy the figure files of the given formats from a plots folder to ``dst``."""
+    import shutil
+
+    dst.mkdir(parents=True, exist_ok=True)
+    return [Path(shutil.copy2(p, dst / p.name)) for p in sorted(src.iterdir()) if p.suffix.lstrip(".") in formats]
 
 
 @click.command()

@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Iterator, Sequence
 
 import numpy as np
+
+from server.datasets.files import require_files
 import torch
 from torch import nn
 
@@ -45,9 +47,7 @@ class DatasetFiles:
 def open_dataset(path: str | Path) -> DatasetFiles:
     """Open ``<data>/datasets/<id>/``; raise FileNotFoundError naming the missing file."""
     path = Path(path)
-    for name in ("color.npy", "depth.npy", "labels.npy", "splits.npz", "stats.json"):
-        if not (path / name).exists():
-            raise FileNotFoundError(f"dataset {path} has no {name}")
+    require_files(path, ("color.npy", "depth.npy", "labels.npy", "splits.npz", "stats.json"))
     with np.load(path / "splits.npz") as z:
         splits = {k: np.asarray(z[k], dtype=np.int64) for k in ("train", "val", "test")}
     card_path = path / "card.json"
@@ -148,9 +148,14 @@ def iterate(ds: DatasetFiles, batches: list[np.ndarray], num_workers: int = 0) -
     yield from loader
 
 
-def ablate(rgb: torch.Tensor, depth: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """Zero one modality *in normalized space* (= feeding the dataset mean) for Table 3.
+ABLATION_SPACES = ("normalized", "raw")
 
+
+def ablate(rgb: torch.Tensor, depth: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Zero one modality for Table 3, on whatever tensors it is given.
+
+    On normalized inputs (the default, after :class:`Normalizer`) zero is the train-split mean;
+    on raw inputs (before it) zero is a black image (RGB 0) or invalid depth everywhere (0 mm).
     mode: "both" (no change), "color" (colour only: depth zeroed), "depth" (depth only: rgb zeroed).
     """
     if mode == "both":

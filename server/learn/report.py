@@ -1,9 +1,10 @@
 """Run reports: one self-contained HTML file per run, and a side-by-side comparison of runs.
 
-Torch-free (numpy only): it reads what training and evaluation wrote into the run folder
-(config.json, progress.jsonl, train_summary.json, metrics.json, predictions.npz, export card).
-Outputs: ``report.html`` and ``plots/*.svg`` in the run folder; compare writes
-``compare.html``, ``compare.json`` and ``compare.csv`` where it is told.
+Torch-free (numpy and matplotlib): it reads what training and evaluation wrote into the run
+folder (config.json, progress.jsonl, train_summary.json, metrics.json, predictions.npz, export
+card). Outputs: ``report.html`` and ``plots/<figure>.{svg,pdf,png}`` with ``plots/figures.json``
+(titles and captions) in the run folder; compare writes ``<name>.html``, ``.json``, ``.csv`` and
+the overlaid figures in ``<name>-figures/`` where it is told.
 """
 
 from __future__ import annotations
@@ -16,11 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from server.learn import plots
+from server.learn import figures as F
+from server.learn import metrics as M
 
 CSS = """body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}
 td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}th{background:#f4f4f4}td:first-child,th:first-child{text-align:left}
-.fig{margin:1em 0}code{background:#f4f4f4;padding:1px 4px}.muted{color:#777}"""
+figure{margin:1.5em 0}figure svg{max-width:100%;height:auto}figcaption{color:#444;font-size:.9em;max-width:46em}
+code{background:#f4f4f4;padding:1px 4px}.muted{color:#595959}"""
 
 
 def _json(path: Path) -> Any:
@@ -55,36 +58,6 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
             "epochs": [epochs[k] for k in sorted(epochs)], "steps": steps, "start": start, "predictions": preds}
 
 
-def figures(d: dict[str, Any]) -> dict[str, str]:
-    """name -> SVG: loss (paper Fig. 7), gates (Fig. 6), scatter (Fig. 8), residuals (Fig. 9), confusion."""
-    out: dict[str, str] = {}
-    ep = d["epochs"]
-    if ep:
-        x = [e["epoch"] + 1 for e in ep]
-        out["loss"] = plots.line_chart([{"name": "train", "x": x, "y": [e["train_loss"] for e in ep]},
-                                        {"name": "validation", "x": x, "y": [e["val_loss"] for e in ep], "dash": True}],
-                                       "Huber loss per epoch", "epoch", "loss")
-        if any(e.get("gates") for e in ep):
-            g = [e.get("gates") or [None, None] for e in ep]
-            out["gates"] = plots.line_chart([{"name": "w_rgb", "x": x, "y": [v[0] for v in g]},
-                                             {"name": "w_depth", "x": x, "y": [v[1] for v in g]}],
-                                            "NetGated gate weights (mean over val set)", "epoch", "weight")
-    elif d["steps"]:
-        s = d["steps"][:: max(1, len(d["steps"]) // 500)]
-        out["loss"] = plots.line_chart([{"name": "train (step)", "x": [e["step"] for e in s], "y": [e["loss"] for e in s]}],
-                                       "Huber loss per step", "step", "loss")
-    p = d["predictions"]
-    if p is not None:
-        y, yhat = p["y_true"].tolist(), p["pred_both"].tolist()
-        out["scatter"] = plots.scatter(y, yhat, "True vs predicted angular velocity (test)", "true (rad/s)", "predicted (rad/s)", identity=True)
-        out["residuals"] = plots.scatter(y, [a - b for a, b in zip(y, yhat)], "Residuals vs true (test)", "true (rad/s)",
-                                         "true - predicted (rad/s)", zero_line=True, color=plots.PALETTE[1])
-    m = d["metrics"]
-    if m and m.get("confusion"):
-        out["confusion"] = plots.heatmap(m["confusion"]["counts"], m["confusion"]["levels"], "Quantized predictions (test)")
-    return out
-
-
 def _table(headers: list[str], rows: list[list[Any]]) -> str:
     def cell(v: Any) -> str:
         if isinstance(v, float):
@@ -96,22 +69,81 @@ def _table(headers: list[str], rows: list[list[Any]]) -> str:
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
+def _scores(m: dict[str, Any], row: dict[str, Any]) -> list[Any]:
+    """MAE, RMSE, MedAE (x10^3), VS (R^2), explained variance and precision of one Table 2/3 row.
+
+    A metrics.json of scoring version 1 has no R^2 (its "variance_score" was explained variance,
+    computed under autocast): VS stays empty and the precision cell says to rescore.
+    """
+    errors = [1e3 * row["mae"], 1e3 * row["rmse"], 1e3 * row["medae"]]
+    if M.scoring_version(m) < 2:
+        amp = (m.get("inference") or {}).get("amp", "?")
+        return [*errors, None, row.get("variance_score"), f"{amp}, old scoring: rescore with steerlab eval"]
+    return [*errors, row["vs_r2"], row["explained_variance"], row["precision"]]
+
+
+def _timing(m: dict[str, Any]) -> list[Any]:
+    """Forward mean / median, end-to-end mean / median (ms) and where and how they were timed."""
+    inf = m["inference"]
+    if "forward" not in inf:  # scoring version 1: the forward median only
+        return [None, inf["median_ms"], None, None, f"{inf['name']} ({inf['amp']}, {inf['runs']} runs)"]
+    return [inf["forward"]["mean_ms"], inf["forward"]["median_ms"], inf["end_to_end"]["mean_ms"], inf["end_to_end"]["median_ms"],
+            f"{inf['name']} ({inf['precision']}, {inf['runs']} runs)"]
+
+
+def ablation_blocks(m: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Ablation results per zeroing space ({"normalized": {"color": ..., "depth": ...}, ...})."""
+    if m.get("ablation"):
+        return m["ablation"]
+    return {"normalized": {"note": m.get("ablation_note", ""), "color": m["modes"]["color"], "depth": m["modes"]["depth"]}}
+
+
 def table2_rows(m: dict[str, Any], label: str) -> list[list[Any]]:
-    b, inf = m["modes"]["both"], m["inference"]
-    return [[label, 1e3 * b["mae"], 1e3 * b["rmse"], 1e3 * b["medae"], b["variance_score"], inf["median_ms"], f"{inf['name']} ({inf['amp']})"]]
+    return [[label, *_scores(m, m["modes"]["both"]), *_timing(m)]]
 
 
 def table3_rows(m: dict[str, Any], label: str) -> list[list[Any]]:
     names = {"color": "Color images", "depth": "Depth images"}
-    return [[label, names[k], 1e3 * m["modes"][k]["mae"], 1e3 * m["modes"][k]["rmse"], 1e3 * m["modes"][k]["medae"],
-             m["modes"][k]["variance_score"]] for k in ("color", "depth")]
+    return [[label, names[k], space, *_scores(m, block[k])] for space, block in ablation_blocks(m).items() for k in ("color", "depth")]
 
 
-T2 = ["Net", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS", "Inference ms (batch 5)", "device"]
-T3 = ["Net", "Test type", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS"]
+T2 = ["Net", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS (R²)", "explained var.", "precision", "inference ms mean (forward)",
+      "inference ms median (forward)", "end-to-end ms mean", "end-to-end ms median", "timed on (batch 5)"]
+T3 = ["Net", "Test type", "zeroed in", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS (R²)", "explained var.", "precision"]
 
 
-def render(d: dict[str, Any], figs: dict[str, str]) -> str:
+def scoring_notes(m: dict[str, Any]) -> list[str]:
+    """Sentences saying exactly what the tables of one metrics.json hold."""
+    if M.scoring_version(m) < 2:
+        return ["Scored by an older steerlab: its variance score was explained variance, not R², and it was computed under "
+                f"autocast ({(m.get('inference') or {}).get('amp', '?')}). Rescore with steerlab eval RUN."]
+    inf = m["inference"]
+    return [m["precision_note"] + ".", m["scoring"]["vs"] + "; explained variance = " + m["scoring"]["explained_variance"] + ".",
+            f"Inference, batch {inf['batch']}, {inf['runs']} timed runs after {inf['warmup']} warm-up runs, in {inf['precision']}: "
+            f"forward = {inf['forward']['includes']}; end-to-end = {inf['end_to_end']['includes']}."]
+
+
+def run_tables(m: dict[str, Any], label: str | None = None) -> dict[str, Any]:
+    """Tables 2 and 3 of one metrics.json as headers + rows, with the notes saying what they hold (for the UI)."""
+    label = label or m["arch"]
+    return {"table2": {"headers": T2, "rows": table2_rows(m, label)}, "table3": {"headers": T3, "rows": table3_rows(m, label)},
+            "notes": scoring_notes(m), "ablation_notes": {space: b.get("note", "") for space, b in ablation_blocks(m).items()},
+            "scoring_version": M.scoring_version(m)}
+
+
+def _svg_inline(fig: F.Fig) -> str:
+    """The figure's SVG without its XML prologue, to inline in HTML."""
+    text = F.encode(fig, "svg").decode("utf-8")
+    return text[text.index("<svg"):]
+
+
+def figure_html(figs: list[F.Fig]) -> str:
+    """Each figure inlined as SVG, headed by its title, with its caption."""
+    return "".join(f"<figure><h2>{escape(f.title)}</h2>{_svg_inline(f)}<figcaption>{escape(f.caption)}</figcaption></figure>"
+                   for f in figs)
+
+
+def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
     cfg, m, s = d["config"], d["metrics"], d["summary"]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab run {escape(d['run'])}</title><style>{CSS}</style></head><body>",
              f"<h1>Run <code>{escape(d['run'])}</code>: {escape(str(cfg.get('model', '?')))}</h1>"]
@@ -119,19 +151,21 @@ def render(d: dict[str, Any], figs: dict[str, str]) -> str:
     if s:
         parts.append(_table(["training", "value"], [[k, json.dumps(v) if isinstance(v, dict) else v] for k, v in s.items()]))
     if m:
-        parts.append("<h2>Test metrics (paper Table 2)</h2>" + _table(T2, table2_rows(m, m["arch"])))
-        parts.append("<h2>Ablation (paper Table 3)</h2><p class='muted'>" + escape(m.get("ablation_note", "")) + "</p>"
-                     + _table(T3, table3_rows(m, m["arch"])))
+        t = run_tables(m)
+        parts.append("<h2>Test metrics (paper Table 2)</h2>" + "".join(f"<p class='muted'>{escape(n)}</p>" for n in t["notes"])
+                     + _table(t["table2"]["headers"], t["table2"]["rows"]))
+        parts.append("<h2>Ablation (paper Table 3)</h2>" + "".join(f"<p class='muted'>{escape(space)}: {escape(note)}</p>"
+                                                                     for space, note in t["ablation_notes"].items())
+                     + _table(t["table3"]["headers"], t["table3"]["rows"]))
+        if "quantized_accuracy" in m["modes"]["both"]:
+            parts.append(f"<p>Quantized accuracy (prediction rounded to the nearest level): {m['modes']['both']['quantized_accuracy']:.3f}</p>")
         rows = [[f"{r['level']:+.1f}", r["n"], r["mae"], r["rmse"], r["bias"], r["accuracy"]] for r in m.get("per_level", [])]
         parts.append("<h2>Error per steering level</h2>" + _table(["level", "n", "MAE", "RMSE", "bias", "quantized acc."], rows))
         if m.get("test_gates"):
             parts.append(f"<p>Mean gates on the test set: w_rgb {m['test_gates']['w_rgb']:.3f}, w_depth {m['test_gates']['w_depth']:.3f}</p>")
     else:
         parts.append("<p class='muted'>Not evaluated yet: run <code>steerlab eval RUN</code>.</p>")
-    titles = {"loss": "Loss curves (Fig. 7)", "gates": "Gate weights (Fig. 6)", "scatter": "True vs predicted (Fig. 8)",
-              "residuals": "Residuals (Fig. 9)", "confusion": "Confusion matrix of quantized predictions"}
-    for name, svg in figs.items():
-        parts.append(f"<div class='fig'><h2>{titles.get(name, name)}</h2>{svg}</div>")
+    parts.append(figure_html(figs))
     if d["card"]:
         c = d["card"]
         parts.append("<h2>Export</h2>" + _table(["file", "value"], [["onnx", "export/model.onnx"], ["torchscript", "export/model.ts"],
@@ -140,40 +174,48 @@ def render(d: dict[str, Any], figs: dict[str, str]) -> str:
     return "".join(parts)
 
 
+def write_figures(figs: list[F.Fig], out_dir: Path, formats: tuple[str, ...] = F.FORMATS) -> list[Path]:
+    """Save the figures and a ``figures.json`` manifest (name, title, caption, files) to ``out_dir``."""
+    paths = F.save(figs, out_dir, formats)
+    manifest = [{"name": f.name, "title": f.title, "caption": f.caption, "files": [f"{f.name}.{x}" for x in formats]} for f in figs]
+    (out_dir / "figures.json").write_text(json.dumps(manifest, indent=2))
+    return paths
+
+
 def write_report(run_dir: str | Path) -> Path:
-    """Write ``report.html`` (self-contained) and ``plots/*.svg``; return the HTML path."""
+    """Write ``report.html`` (self-contained) and ``plots/*.{svg,pdf,png}``; return the HTML path."""
     run_dir = Path(run_dir)
     d = collect(run_dir)
-    figs = figures(d)
-    (run_dir / "plots").mkdir(exist_ok=True)
-    for name, svg in figs.items():
-        (run_dir / "plots" / f"{name}.svg").write_text(svg)
+    figs = F.run_figures(d)
+    for old in (run_dir / "plots").glob("*") if (run_dir / "plots").is_dir() else ():
+        old.unlink()  # figures the run no longer has (e.g. the step curve once epochs exist)
+    write_figures(figs, run_dir / "plots")
     out = run_dir / "report.html"
     out.write_text(render(d, figs), encoding="utf-8")
     return out
 
 
 def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[str, Any]:
-    """Tables 2 and 3 for several runs side by side, plus overlaid loss curves; writes html/json/csv."""
+    """Tables 2 and 3 for several runs side by side, plus the overlaid figures; writes html/json/csv/figures."""
     data = [collect(r) for r in run_dirs]
-    t2, t3, series = [], [], []
-    for i, d in enumerate(data):
-        label = f"{d['config'].get('model', '?')} ({d['run']})"
+    t2, t3, notes = [], [], {}
+    for d in data:
         if d["metrics"]:
-            t2 += table2_rows(d["metrics"], label)
-            t3 += table3_rows(d["metrics"], label)
-        if d["epochs"]:
-            x = [e["epoch"] + 1 for e in d["epochs"]]
-            color = plots.PALETTE[i % len(plots.PALETTE)]
-            series += [{"name": f"{d['run']} train", "x": x, "y": [e["train_loss"] for e in d["epochs"]], "color": color},
-                       {"name": f"{d['run']} val", "x": x, "y": [e["val_loss"] for e in d["epochs"]], "color": color, "dash": True}]
-    result = {"runs": [d["run"] for d in data], "table2": {"headers": T2, "rows": t2}, "table3": {"headers": T3, "rows": t3}}
-    html = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab comparison</title><style>{CSS}</style></head><body>",
-            "<h1>Run comparison</h1><h2>Test metrics (Table 2)</h2>", _table(T2, t2), "<h2>Ablation (Table 3)</h2>", _table(T3, t3)]
-    if series:
-        html.append("<div class='fig'>" + plots.line_chart(series, "Loss per epoch", "epoch", "Huber loss") + "</div>")
-    html.append("</body></html>")
+            t2 += table2_rows(d["metrics"], F.run_label(d))
+            t3 += table3_rows(d["metrics"], F.run_label(d))
+            notes[d["run"]] = scoring_notes(d["metrics"])
+    figs = F.compare_figures(data)
     out_dir.mkdir(parents=True, exist_ok=True)
+    fig_dir = out_dir / f"{name}-figures"
+    for old in fig_dir.glob("*") if fig_dir.is_dir() else ():
+        old.unlink()
+    write_figures(figs, fig_dir)
+    result = {"runs": [d["run"] for d in data], "table2": {"headers": T2, "rows": t2}, "table3": {"headers": T3, "rows": t3},
+              "notes": notes, "figures": json.loads((fig_dir / "figures.json").read_text()), "figures_dir": str(fig_dir)}
+    html = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab comparison</title><style>{CSS}</style></head><body>",
+            "<h1>Run comparison</h1><h2>Test metrics (Table 2)</h2>", _table(T2, t2), "<h2>Ablation (Table 3)</h2>", _table(T3, t3),
+            "".join(f"<p class='muted'>{escape(run)}: {escape(' '.join(n))}</p>" for run, n in notes.items()),
+            figure_html(figs), "</body></html>"]
     (out_dir / f"{name}.html").write_text("".join(html), encoding="utf-8")
     (out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
     with open(out_dir / f"{name}.csv", "w", newline="", encoding="utf-8") as f:

@@ -84,6 +84,15 @@ def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, dict[str, Any]]:
     return model, ckpt
 
 
+def grad_scaler(dev: DeviceChoice) -> torch.amp.GradScaler:
+    """A gradient scaler, enabled only when autocast computes in fp16 (whose gradients underflow
+    without loss scaling); with fp32 or bf16 it is disabled and passes everything through unchanged."""
+    enabled = dev.amp_dtype == torch.float16
+    if not hasattr(torch.amp, "GradScaler"):  # torch < 2.3: the CUDA-only class
+        return torch.cuda.amp.GradScaler(enabled=enabled and dev.device.type == "cuda")
+    return torch.amp.GradScaler(dev.device.type, enabled=enabled)
+
+
 def _dist_info() -> tuple[int, int]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -119,17 +128,23 @@ def compiled(net: torch.nn.Module, cfg: TrainConfig) -> torch.nn.Module:
 
 
 def train_step(net: torch.nn.Module, opt: torch.optim.Optimizer, dev: DeviceChoice, cfg: TrainConfig, rgb: torch.Tensor,
-               depth: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+               depth: torch.Tensor, y: torch.Tensor, scaler: torch.amp.GradScaler | None = None) -> torch.Tensor:
     """One optimizer step on a prepared batch; returns the (unsynchronized) Huber loss.
 
-    This is the step ``train`` runs and ``bench/bench_train.py`` times.
+    This is the step ``train`` runs and ``bench/bench_train.py`` times. ``scaler`` (see
+    :func:`grad_scaler`) scales the loss under fp16 autocast; disabled or None, it changes nothing.
     """
     with dev.autocast():
         pred, _ = forward(net, rgb, depth)
     loss = F.huber_loss(pred.float(), y, delta=cfg.huber_delta)
     opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
+    if scaler is None:
+        loss.backward()
+        opt.step()
+        return loss
+    scaler.scale(loss).backward()  # a pass-through unless autocast runs in fp16
+    scaler.step(opt)
+    scaler.update()
     return loss
 
 
@@ -190,6 +205,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         model = model.to(memory_format=torch.channels_last)
     norm = D.Normalizer(ds.stats).to(dev.device)
     opt = make_optimizer(model, cfg, dev)
+    scaler = grad_scaler(dev)
 
     state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": []}
     last = run_dir / "last.pt"
@@ -197,6 +213,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         ckpt = torch.load(last, map_location="cpu", weights_only=False)
         model.load_state_dict(ckpt["state_dict"])
         opt.load_state_dict(ckpt["optimizer"])
+        if scaler.is_enabled() and ckpt.get("scaler"):
+            scaler.load_state_dict(ckpt["scaler"])
         state.update(ckpt["state"])
     net = compiled(torch.nn.parallel.DistributedDataParallel(model) if distributed else model, cfg)
 
@@ -213,6 +231,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         if is_main:
             ck = model_checkpoint(model, cfg, ds, {"state": state})
             ck["optimizer"] = opt.state_dict()
+            if scaler.is_enabled():
+                ck["scaler"] = scaler.state_dict()
             _atomic_save(ck, last)
 
     status = "done"
@@ -231,7 +251,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
         for batch in D.iterate(ds, batches[state["step_in_epoch"]:], cfg.num_workers):
             t1 = time.perf_counter()
             rgb, depth, y = _prepare(dev, norm, batch)
-            lv = train_step(net, opt, dev, cfg, rgb, depth, y).item()  # synchronizes, so the timing below is real
+            lv = train_step(net, opt, dev, cfg, rgb, depth, y, scaler).item()  # synchronizes, so the timing below is real
             t2 = time.perf_counter()
             data_s += t1 - t0
             comp_s += t2 - t1

@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from server.catalog import Catalog
 from server.catalog import runs as R
@@ -51,26 +51,77 @@ def do_train(catalog: Catalog, paths: DataDir, run_id: str, stop: threading.Even
     return summary["status"]
 
 
-def do_eval(catalog: Catalog, paths: DataDir, run_id: str, args: dict[str, Any]) -> None:
+# The run's status while each later stage works; the Run page shows it as it happens.
+STAGE_STATUS = {"eval": "evaluating", "report": "writing report", "export": "exporting"}
+
+
+def _stage(catalog: Catalog | None, paths: DataDir, run_id: str, phase: str) -> str | None:
+    """Announce a stage on the job's progress, in progress.jsonl and in the run's status;
+    return the status the run had before, to restore when the stage does not change it."""
+    P.emit({"type": "phase", "phase": phase})
+    service.append_progress(service.run_dir(paths, run_id), {"type": "phase", "phase": phase})
+    if catalog is None:
+        return None
+    before = (R.get_run(catalog, run_id) or {}).get("status")
+    R.update_run(catalog, run_id, status=STAGE_STATUS[phase])
+    return before
+
+
+def _stage_done(catalog: Catalog | None, paths: DataDir, run_id: str, phase: str, status: str | None) -> None:
+    service.append_progress(service.run_dir(paths, run_id), {"type": "phase_end", "phase": phase})
+    if catalog is not None and status is not None:
+        R.update_run(catalog, run_id, status=status)
+
+
+def do_eval(catalog: Catalog, paths: DataDir, run_id: str, args: dict[str, Any]) -> dict[str, Any]:
+    """Evaluate (or rescore) the run's best checkpoint, store its numbers in the catalog, refresh report and card."""
+    _stage(catalog, paths, run_id, "eval")
+    metrics = evaluate_and_refresh(service.run_dir(paths, run_id), args, on_phase=lambda ph: P.emit({"type": "phase", "phase": ph}))
+    R.update_run(catalog, run_id, metrics=service.metrics_summary(metrics))
+    _stage_done(catalog, paths, run_id, "eval", "evaluated")
+    return metrics
+
+
+def evaluate_and_refresh(folder: Path, args: dict[str, Any], on_phase: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """``evaluate`` with a job's ``args``, then :func:`refresh_after_eval`.
+
+    ``args`` may set ``device``, ``amp`` / ``timing_amp`` ("off" = fp32, the default),
+    ``timing_runs`` (default 100), ``warmup`` (10) and ``ablation_spaces`` (["normalized"]).
+    """
     from server.learn.evaluate import evaluate
 
-    P.emit({"type": "phase", "phase": "eval"})
-    metrics = evaluate(service.run_dir(paths, run_id), timing_runs=int(args.get("timing_runs", 50)))
-    R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(metrics))
+    metrics = evaluate(folder, device=str(args.get("device", "auto")), amp=str(args.get("amp", "off")),
+                       timing_amp=str(args.get("timing_amp", "off")), timing_runs=int(args.get("timing_runs", 100)),
+                       warmup=int(args.get("warmup", 10)), ablation_spaces=tuple(args.get("ablation_spaces", ["normalized"])),
+                       on_phase=on_phase)
+    refresh_after_eval(folder, metrics)
+    return metrics
 
 
-def do_report(paths: DataDir, run_id: str) -> None:
+def refresh_after_eval(folder: Path, metrics: dict[str, Any]) -> None:
+    """Rewrite the report and the model card where they exist, so none quotes metrics from an older scoring."""
+    from server.learn.export import refresh_card
     from server.learn.report import write_report
 
-    P.emit({"type": "phase", "phase": "report"})
+    if (folder / "report.html").exists():
+        write_report(folder)
+    refresh_card(folder, metrics)
+
+
+def do_report(paths: DataDir, run_id: str, catalog: Catalog | None = None) -> None:
+    from server.learn.report import write_report
+
+    before = _stage(catalog, paths, run_id, "report")
     write_report(service.run_dir(paths, run_id))
+    _stage_done(catalog, paths, run_id, "report", before)
 
 
-def do_export(paths: DataDir, run_id: str) -> None:
+def do_export(paths: DataDir, run_id: str, catalog: Catalog | None = None) -> None:
     from server.learn.export import export_run
 
-    P.emit({"type": "phase", "phase": "export"})
+    before = _stage(catalog, paths, run_id, "export")
     export_run(service.run_dir(paths, run_id))
+    _stage_done(catalog, paths, run_id, "export", before)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -98,15 +149,15 @@ def main(argv: list[str] | None = None) -> int:
             elif step == "eval":
                 do_eval(catalog, paths, run_id, args)
             elif step == "report":
-                do_report(paths, run_id)
+                do_report(paths, run_id, catalog)
             elif step == "export":
-                do_export(paths, run_id)
+                do_export(paths, run_id, catalog)
             else:
                 raise ValueError(f"unknown step {step!r}")
         P.emit({"type": "done", "steps": steps})
         return P.EXIT_DONE
     except Exception as exc:  # the queue records the log tail; mark the run too
-        if ns.kind == "train":
+        if ns.kind == "train" or (R.get_run(catalog, run_id) or {}).get("status") in STAGE_STATUS.values():
             R.update_run(catalog, run_id, status="failed", note=f"{type(exc).__name__}: {exc}")
         raise
     finally:
