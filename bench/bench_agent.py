@@ -196,7 +196,7 @@ class Burners:
         self.stop = mp.Event()
         self.procs = [mp.Process(target=_burn, args=(self.stop,), daemon=True) for _ in range(k)]
 
-    def __enter__(self) -> "Burners":
+    def __enter__(self) -> Burners:
         for pr in self.procs:
             pr.start()
         return self
@@ -212,8 +212,8 @@ def encoder_ab(rounds: int, rate: float, seconds: float, burners: int) -> dict:
     runs: dict[str, list[dict]] = {"inline": [], "threads": []}
     with Burners(burners):
         for _ in range(rounds):
-            for name in runs:
-                runs[name].append(bench_streaming(rate, seconds, name, commands=True))
+            for name, rs in runs.items():
+                rs.append(bench_streaming(rate, seconds, name, commands=True))
     summary = {}
     for name, rs in runs.items():
         summary[name] = {

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import os
 import signal
 import subprocess
@@ -243,7 +244,7 @@ def test_threaded_encoder_sends_the_same_framesets_in_order_as_inline_encoding()
     for a, b in zip(threaded[:40], inline[:40], strict=True):
         assert (a.seq, a.applied, a.intrinsics) == (b.seq, b.applied, b.intrinsics)
         assert a.color_jpeg == b.color_jpeg and a.depth_png == b.depth_png  # same sim, same noise, same codec
-    steps = {b.capture_ns - a.capture_ns for a, b in zip(threaded[:40], threaded[1:40])}
+    steps = {b.capture_ns - a.capture_ns for a, b in itertools.pairwise(threaded[:40])}
     assert steps == {round(1e9 / RATE)}
     with pytest.raises(ValueError, match="encoder"):
         AgentConfig(encoder="gpu").validate()

@@ -28,8 +28,8 @@ import numpy as np
 # name -> (file in export/, what the model card says about its arithmetic)
 VARIANTS: dict[str, tuple[str, str]] = {
     "fp32": ("model.onnx", "fp32 everywhere"),
-    "int8-fc": ("model_int8fc.onnx", "fully connected weights int8 (per output channel, symmetric), activations "
-                                     "quantized per call to uint8; convolutions, pooling and normalization fp32"),
+    "int8-fc": ("model_int8fc.onnx", ("fully connected weights int8 (per output channel, symmetric), activations "
+                                      "quantized per call to uint8; convolutions, pooling and normalization fp32")),
 }
 MAX_MAE_DELTA_PCT = 1.0  # a variant may be at most this much worse (relative test MAE) to be deployable
 
