@@ -6,8 +6,8 @@ train`` runs) on batches of 10 gathered from a memory-mapped dataset and normali
 this process so that other load hits them alike; medians reported:
 
 - ``naive``         fp32, NCHW, ``torch.optim.Adam`` defaults (the reference point of earlier figures);
-- ``fp32``          the product with ``--amp off``: channels_last, fused Adam;
-- ``bf16``          the product's default on a CPU with AVX-512 BF16 / AMX (bf16 autocast on the
+- ``fp32``          the product's default (``--amp off``): channels_last, fused Adam;
+- ``bf16``          the product with ``--amp bf16`` (``auto`` picks it on a CPU with AVX-512 BF16 / AMX; bf16 autocast on the
                     convolutions, FC layers fp32, see models.fc_region), channels_last, fused Adam;
 - ``bf16+compile``  the same with ``compile=True`` (torch.compile; its one-off compile time is
                     reported apart). Only with ``--compile``: compiling takes minutes on 2 cores.
