@@ -31,6 +31,7 @@ class TrainConfig:
     log_every: int = 1  # steps between step events
     max_steps: int = 0  # stop (resumably) after this many global steps; 0 = no limit
     init_from: str = ""  # warm start: a checkpoint (e.g. a parent run's best.pt) whose weights start training
+    compile: bool = False  # torch.compile the training step's model (opt-in: kernels may round differently)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
