@@ -136,10 +136,10 @@ class SafetyOperator:
 
     def __init__(self, world: Any, drive: Any, expert: Any, result: EpisodeResult, *, model: SyncAutopilot | None,
                  seconds: float, takeover_s: float = TAKEOVER_S, mixing: Mixing | None = None,
-                 on_event: EventSink | None = None) -> None:
+                 on_event: EventSink | None = None, on_end: Callable[[int], None] | None = None) -> None:
         self.world, self.drive, self.expert, self.model = world, drive, expert, model
         self.result, self.seconds, self.takeover_s = result, seconds, takeover_s
-        self.mixing, self.on_event = mixing, on_event
+        self.mixing, self.on_event, self.on_end = mixing, on_event, on_end
         self.done = threading.Event()
         self._t0: int | None = None
         self._phase: str | None = None  # None (driver in control) | "turn" | "drive"
@@ -160,7 +160,10 @@ class SafetyOperator:
         # this decision read the same plan, so labelling does not change how the expert drives.
         expert_w = float(self.expert.decide(float(getattr(self.world, "sim_time", t))))
         if t >= self.seconds:
-            self.done.set()
+            if not self.done.is_set():
+                if self.on_end is not None:
+                    self.on_end(now_ns)  # the episode's last tick: its frame is the recording's last
+                self.done.set()
             return 0.0, 0.0, Mode.STOP
         if self._phase is None and (new_hit or stuck):
             self._phase, self._phase_until = "turn", t + MAX_TURN_S
@@ -225,7 +228,8 @@ def run_episode(preset: str, seed: int, seconds: float, *, predictor: Any = None
     result = EpisodeResult("model" if predictor is not None else "expert", preset, seed, seconds)
     model = SyncAutopilot(predictor, info, delay_ticks) if predictor is not None else None
     operator = SafetyOperator(world, drive, expert, result, model=model, seconds=seconds, takeover_s=takeover_s,
-                              mixing=mixing, on_event=recording.on_event if recording is not None else None)
+                              mixing=mixing, on_event=recording.on_event if recording is not None else None,
+                              on_end=recording.cut if recording is not None else None)
     # A lonely Zenoh peer (no endpoints, no scouting): the agent is complete, nothing leaves the process.
     zenoh: Any = ZenohSettings() if recording is None else recording.zenoh(ZenohSettings())
     rid = robot_id or f"eval-{preset}-{seed}".replace("_", "-")[:64]

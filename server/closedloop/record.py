@@ -43,6 +43,7 @@ class EpisodeRecording:
         # agent's tick waits for room in the recorder's queue (the callback runs on its thread).
         self.subscriber = RobotSubscriber(ZenohSettings(), robot_id, recorder, backpressure=True)
         self.session_id: str | None = None
+        self.end_ns: int | None = None
 
     def zenoh(self, base: ZenohSettings) -> TappedZenoh:
         """The settings to give the episode's agent."""
@@ -55,9 +56,19 @@ class EpisodeRecording:
     def on_event(self, event: dict[str, Any], stamp_ns: int) -> None:
         self.recorder.mark(self.robot_id, event, stamp_ns)
 
+    def cut(self, end_ns: int) -> None:
+        """The episode's last tick (called on the agent's thread, before its next frame): frames
+        and states stamped after ``end_ns`` are not recorded."""
+        self.end_ns = end_ns
+        self.subscriber.until_ns = end_ns
+
     def end(self) -> None:
-        """Stop feeding (the episode is over, the agent may still tick) and close the session."""
-        self.subscriber.accepting = False
+        """Close the session, once the frame of the last tick has reached the recorder (bounded
+        wait), so that it holds exactly the episode's frames."""
+        if self.end_ns is None:
+            self.subscriber.until_ns = -1  # the episode did not finish: record nothing more
+        elif not self.subscriber.wait_for_capture(self.end_ns):
+            log.warning("episode %s: the last frame did not reach the recorder", self.session_id)
         if self.session_id is not None:
             try:
                 self.recorder.stop(self.robot_id)

@@ -57,7 +57,11 @@ class RobotSubscriber:
         self.backpressure = backpressure
         self.zenoh_settings = zenoh_settings
         self.recorder = recorder
-        self.accepting = True  # cleared to stop feeding the recorder while the agent still runs
+        # Frames and states stamped after this (the agent's clock) are not fed to the recorder:
+        # an episode ends at a tick while the agent may tick on until it is stopped.
+        self.until_ns: int | None = None
+        self.last_capture_ns = -1
+        self._seen = threading.Condition()
         self.frames = 0
         self.decode_errors = 0
         self.first_frame = threading.Event()
@@ -77,8 +81,6 @@ class RobotSubscriber:
         ]
 
     def _on_frames(self, sample: Any) -> None:
-        if not self.accepting:
-            return
         received_ns = time.time_ns()
         try:
             fs = Frameset.decode(sample.payload.to_bytes())
@@ -86,20 +88,30 @@ class RobotSubscriber:
             self.decode_errors += 1
             log.warning("undecodable frameset: %s", exc)
             return
+        if self.until_ns is not None and fs.capture_ns > self.until_ns:
+            return
         self.frames += 1
         if self.backpressure and not self.recorder.wait_for_room(self.keys.robot_id):
             log.warning("recorder queue still full after 10 s; frame %d may overflow", fs.seq)
         self.recorder.on_frameset(self.keys.robot_id, fs, received_ns)
         self.first_frame.set()
+        with self._seen:
+            self.last_capture_ns = max(self.last_capture_ns, fs.capture_ns)
+            self._seen.notify_all()
+
+    def wait_for_capture(self, capture_ns: int, timeout_s: float = 10.0) -> bool:
+        """Block until a frame captured at or after ``capture_ns`` has been handed to the recorder."""
+        with self._seen:
+            return self._seen.wait_for(lambda: self.last_capture_ns >= capture_ns, timeout_s)
 
     def _on_state(self, sample: Any) -> None:
-        if not self.accepting:
-            return
         try:
             st = State.decode(sample.payload.to_bytes())
         except ProtocolError as exc:
             self.decode_errors += 1
             log.warning("undecodable state: %s", exc)
+            return
+        if self.until_ns is not None and st.stamp_ns > self.until_ns:
             return
         self.recorder.on_state(self.keys.robot_id, st)
 
