@@ -41,7 +41,9 @@ class SpaceReserve:
         """Hold the reserve (allocating real blocks, not a sparse file); False if there is no room."""
         if self.held:
             return True
-        tmp = self.path.with_name(self.path.name + ".tmp")
+        # A name of this process's own: recorders in several processes (parallel closed-loop
+        # episodes) may make the reserve at the same moment; the rename is atomic either way.
+        tmp = self.path.with_name(f"{self.path.name}.{os.getpid()}.tmp")
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
             try:
