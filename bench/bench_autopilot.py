@@ -108,10 +108,10 @@ def loop(source: Any, seconds: float) -> dict[str, Any]:
 
 def push(file: Path, chunk_size: int) -> dict[str, Any]:
     """Push ``file`` over loopback Zenoh (shared memory off) to a DeployService; install, no load."""
-    from robot_agent.deploy import DeployService
+    from robot_agent.model_receiver import DeployService
     from robot_agent.model_store import ModelStore
     from robot_agent.zenoh_config import connector, free_tcp_endpoint, listener
-    from server.deploy import agent_models, push_model
+    from server.link.model_push import agent_models, push_model
 
     ep = free_tcp_endpoint()
     server = listener(ep).open()
@@ -152,7 +152,7 @@ def main() -> None:
     ns = ap.parse_args()
 
     from robot_agent.autopilot import AutopilotSource, ModelInfo, OnnxPredictor, TorchScriptPredictor, file_sha256
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
 
     work = Path(ns.workdir or tempfile.mkdtemp(prefix="bench-autopilot-"))
     out: dict[str, Any] = {"bench": "autopilot", "host": {"cpu": platform.processor() or platform.machine(),

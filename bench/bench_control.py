@@ -99,7 +99,7 @@ def _viewers_child(url: str, n: int, counts: Any, stop: Any, skipped: Any = None
     """
     from websockets.sync.client import connect
 
-    from server.live import unpack_frame
+    from server.link.live import unpack_frame
 
     headers = {"Authorization": f"Bearer {token}"} if token else None
 
@@ -155,7 +155,7 @@ class Rig:
         import httpx
 
         from robot_agent.zenoh_config import free_tcp_endpoint
-        from server.cli_serve import free_port
+        from server.cli.serve import free_port
 
         self.tmp = tempfile.TemporaryDirectory(prefix="steerlab-bench-")
         ep, port = free_tcp_endpoint(), free_port()

@@ -57,7 +57,7 @@ def main() -> None:
     from server.catalog.db import Catalog
     from server.curate.frames import FrameReader, build_index
     from server.curate.library import Library
-    from server.curate.sample import record_session
+    from server.synthetic.session import record_session
     from server.datasets.build import BuildConfig, build_dataset
     from server.settings import DataDir
 
@@ -135,7 +135,7 @@ def http_fetches(paths: object, cat: object, sid: str, n: int, fetches: int) -> 
 
     import server.app as app_module
     from robot_agent.zenoh_config import free_tcp_endpoint, listener
-    from server.cli_serve import BackgroundServer, free_port
+    from server.cli.serve import BackgroundServer, free_port
     from server.settings import Settings
 
     for m in ("sessions", "datasets"):

@@ -54,7 +54,7 @@ class Load:
         import httpx
 
         from robot_agent.zenoh_config import free_tcp_endpoint
-        from server.cli_serve import free_port
+        from server.cli.serve import free_port
 
         self.tmp = tempfile.TemporaryDirectory(prefix="steerlab-load-")
         self.token = f"stl_bench_{secrets.token_urlsafe(16)}"

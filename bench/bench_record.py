@@ -1,7 +1,7 @@
 """Benchmark the recorder at 30 and 90 fps: frames lost, CPU, MB/s written.
 
 Feeds realistic framesets (240x240 JPEG of ~19 KB and a 16-bit depth PNG, see
-``server.recording.synthetic``) to a real :class:`RecordingManager` at a fixed rate, as the
+``server.synthetic.framesets``) to a real :class:`RecordingManager` at a fixed rate, as the
 Zenoh callback would, plus sent commands at 20 Hz and states at 10 Hz, for ``--seconds``
 per rate (default 300, the issue's 5 minutes). Prints one JSON object.
 
@@ -26,7 +26,7 @@ from robot_agent.codec import decode_depth  # noqa: E402
 from robot_agent.protocol import Command, Mode, State  # noqa: E402
 from server.catalog import Catalog  # noqa: E402
 from server.recording import RecordingManager  # noqa: E402
-from server.recording.synthetic import framesets, renumber  # noqa: E402
+from server.synthetic.framesets import framesets, renumber  # noqa: E402
 from server.settings import DataDir  # noqa: E402
 
 

@@ -135,7 +135,7 @@ def child_server(data_dir: str, port: int, endpoint: str) -> None:
 
     from robot_agent.zenoh_config import listener
     from server.app import create_app
-    from server.cli_serve import _uvicorn_server
+    from server.cli.serve import _uvicorn_server
     from server.settings import Settings
 
     logging.basicConfig(level="WARNING")
@@ -158,7 +158,7 @@ class Soak:
         import httpx
 
         from robot_agent.zenoh_config import free_tcp_endpoint
-        from server.cli_serve import free_port
+        from server.cli.serve import free_port
 
         tmp = tempfile.TemporaryDirectory(prefix="steerlab-soak-")
         ep, port = free_tcp_endpoint(), free_port()
@@ -293,7 +293,7 @@ class Soak:
     async def _viewer(self, end: float) -> None:
         import websockets
 
-        from server.live import unpack_frame
+        from server.link.live import unpack_frame
 
         url = self.url.replace("http://", "ws://") + f"/ws/live/{ROBOT}"
         try:

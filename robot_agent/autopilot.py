@@ -1,6 +1,6 @@
 """The autopilot: an exported steering model that drives the agent in autopilot mode.
 
-:func:`load_model` opens an export of ``server/learn/export.py`` (``model.onnx`` with ONNX
+:func:`load_model` opens an export of ``server/learn/model_export.py`` (``model.onnx`` with ONNX
 Runtime, the optional extra ``autopilot``, or ``model.ts`` with TorchScript, which needs torch)
 as a :class:`Predictor`: raw camera arrays in (RGB uint8, depth in millimetres), angular
 velocity (and NetGated's two gates) out; the normalization is inside the model.

@@ -1,6 +1,6 @@
 """The robot's local model store: verified models by SHA-256, and which one is current.
 
-Used by the agent's :class:`~robot_agent.deploy.DeployService` (which installs pushed models)
+Used by the agent's :class:`~robot_agent.model_receiver.DeployService` (which installs pushed models)
 and by ``steerlab agent --model-store`` (which loads the current one at start).
 """
 

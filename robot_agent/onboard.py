@@ -28,7 +28,7 @@ def attach_autopilot(
     stopping the agent), or None without a store.
     """
     from robot_agent.autopilot import activator, autopilot_from_path
-    from robot_agent.deploy import DeployService
+    from robot_agent.model_receiver import DeployService
     from robot_agent.model_store import ModelStore
 
     activate = activator(agent, backend, threads)

@@ -14,12 +14,12 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from server.bridge import ZenohBridge
+from server.link.bridge import ZenohBridge
 from server.catalog.db import Catalog
-from server.control import ControlHub
-from server.live import DepthCache
+from server.link.control import ControlHub
+from server.link.live import DepthCache
 from server.settings import DataDir, Settings
-from server.topology import Topology
+from server.link.topology import Topology
 
 log = logging.getLogger(__name__)
 

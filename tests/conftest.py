@@ -46,7 +46,7 @@ def server_settings(data_dir: Path, zenoh_endpoint: str) -> Any:
     Login is off here (the tests call the API directly); tests of access control set
     ``auth = True`` themselves (tests/test_auth.py)."""
     from robot_agent.zenoh_config import listener
-    from server.cli_serve import free_port
+    from server.cli.serve import free_port
     from server.settings import Settings
 
     return Settings(data_dir=data_dir, host="127.0.0.1", port=free_port(), zenoh=listener(zenoh_endpoint), auth=False)
@@ -55,7 +55,7 @@ def server_settings(data_dir: Path, zenoh_endpoint: str) -> Any:
 @pytest.fixture
 def live_server(server_settings: Any) -> Iterator[Any]:
     """The real app under uvicorn on a thread (``.url``, ``.app``, ``.services``)."""
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
 
     with BackgroundServer(server_settings) as srv:
         yield srv

@@ -52,7 +52,7 @@ def _fuzz(op: Any, mode: Any, n: int, base_url: str, headers: dict[str, str], fa
 def test_no_request_makes_a_server_error(server_settings: Any) -> None:
     from schemathesis import GenerationMode
 
-    from server.cli_serve import BackgroundServer, announce_login
+    from server.cli.serve import BackgroundServer, announce_login
 
     server_settings.auth = True
     with BackgroundServer(server_settings) as srv:

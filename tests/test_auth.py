@@ -23,7 +23,7 @@ from server.auth import COOKIE, MAX_FAILURES_PER_MIN
 @pytest.fixture
 def auth_server(server_settings: Any) -> Iterator[Any]:
     """The real app with login required, and its one-time operator token captured."""
-    from server.cli_serve import BackgroundServer, announce_login
+    from server.cli.serve import BackgroundServer, announce_login
 
     server_settings.auth = True
     with BackgroundServer(server_settings) as srv:

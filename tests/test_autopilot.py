@@ -18,7 +18,7 @@ from robot_agent.zenoh_config import connector, listener
 
 @pytest.fixture(scope="module")
 def export_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
 
     d = tmp_path_factory.mktemp("runs") / "left"
     make_run(d, "netgated", "tiny", omega=0.2)  # always steers left at 0.2 rad/s
@@ -33,7 +33,7 @@ def frame(seed: int = 0) -> CameraFrame:
 
 
 def test_onnx_and_torchscript_agree(tmp_path: Path) -> None:
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
 
     make_run(tmp_path / "rand", "netconemb", "tiny", seed=4)  # random weights: a real function of the image
     onnx, ts = load_model(tmp_path / "rand" / "export", "onnx"), load_model(tmp_path / "rand" / "export", "torchscript")

@@ -17,7 +17,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from server.cli_serve import WS_MAX_SIZE
+from server.cli.serve import WS_MAX_SIZE
 
 
 def _alive(srv: Any) -> None:
@@ -170,7 +170,7 @@ def _recording(dir_: Path, n: int = 60) -> Path:
     """A real, complete steerlab MCAP of ``n`` synthetic frames."""
     from server.catalog.db import Catalog
     from server.recording import RecordingManager
-    from server.recording.synthetic import framesets
+    from server.synthetic.framesets import framesets
     from server.settings import DataDir
 
     paths = DataDir(dir_).ensure()

@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 
 from server.catalog.db import Catalog
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.settings import DataDir
 
 pytestmark = pytest.mark.browser
@@ -21,7 +21,7 @@ PAGES = {"sessions": "Sessions", "session": "Session", "datasets": "Datasets"}
 @pytest.fixture
 def served(server_settings: Any, monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
     import server.app as app_module
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
 
     mods = list(app_module.ROUTER_MODULES) + [m for m in ("sessions", "datasets") if m not in app_module.ROUTER_MODULES]
     monkeypatch.setattr(app_module, "ROUTER_MODULES", mods)

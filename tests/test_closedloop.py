@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from server.closedloop.cli import episode_plan, run_closed_loop
+from server.closedloop.runner import episode_plan, run_closed_loop
 from server.closedloop.episodes import EpisodeResult, Tick
 from server.closedloop.metrics import aggregate, episode_metrics
 
@@ -38,7 +38,7 @@ def test_plan_skips_training_pairs() -> None:
 
 
 def test_straight_model_and_expert_on_two_episodes(tmp_path: Path) -> None:
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
 
     make_run(tmp_path / "runs" / "straight", "netgated", "tiny", omega=0.0)  # never steers: it must hit something
     # office seed 1018 spawns the robot 1.55 m in front of an obstacle: a collision at about 14 s.
@@ -70,7 +70,7 @@ def test_straight_model_and_expert_on_two_episodes(tmp_path: Path) -> None:
 def test_an_episode_is_reproducible(tmp_path: Path) -> None:
     from robot_agent.autopilot import load_model
     from server.closedloop.episodes import run_episode
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
 
     make_run(tmp_path / "r", "netconemb", "tiny", seed=2)  # random weights: steering depends on the images
     predictor = load_model(tmp_path / "r" / "export")
@@ -84,7 +84,7 @@ def test_eval_cli_closed_loop(tmp_path: Path) -> None:
     from click.testing import CliRunner
 
     from server.cli import main
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
 
     make_run(tmp_path / "runs" / "straight", "netgated", "tiny", omega=0.0)
     res = CliRunner().invoke(main, ["eval", "straight", "--closed-loop", "--episodes", "1", "--seconds", "3",

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from server.catalog.db import Catalog
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.settings import DataDir
 
 CURATE_ROUTERS = ["sessions", "datasets"]
@@ -22,7 +22,7 @@ def curate_server(server_settings: Any, monkeypatch: pytest.MonkeyPatch) -> Iter
     """The real app with the curation routers mounted (until the lead lists them in ROUTER_MODULES),
     on a data directory holding two recorded sessions."""
     import server.app as app_module
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
 
     mods = list(app_module.ROUTER_MODULES) + [m for m in CURATE_ROUTERS if m not in app_module.ROUTER_MODULES]
     monkeypatch.setattr(app_module, "ROUTER_MODULES", mods)

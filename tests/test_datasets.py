@@ -10,10 +10,10 @@ import pytest
 
 from server.catalog import datasets as D
 from server.catalog.db import Catalog
-from server.curate.edits import Edit
+from server.curate.edit_rules import Edit
 from server.curate.frames import FrameReader, RecordingCorrupt
 from server.curate.library import Library
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.datasets.build import (
     BuildConfig,
     BuildError,
@@ -189,7 +189,7 @@ def test_exports(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path)
 def test_dataset_cli(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path) -> None:
     from click.testing import CliRunner
 
-    from server.cli_dataset import dataset
+    from server.cli.dataset import dataset
 
     lib, _, row = built
     run = lambda *a: CliRunner().invoke(dataset, [*a, "--data-dir", str(lib.paths.root)])

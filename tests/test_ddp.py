@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 
 from server.learn.config import TrainConfig
-from server.learn.fixtures import make_synthetic_dataset
+from server.synthetic.dataset import make_synthetic_dataset
 from server.learn.train import load_checkpoint, train
 from server.settings import DataDir
 

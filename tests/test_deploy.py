@@ -9,19 +9,19 @@ from typing import Any, Iterator
 
 import pytest
 
-from robot_agent.deploy import DeployService
-from robot_agent.deploy_wire import Begin, Chunk, Code, Commit, Reply, StatusQuery, decode_request, sha256_bytes
+from robot_agent.model_receiver import DeployService
+from robot_agent.model_wire import Begin, Chunk, Code, Commit, Reply, StatusQuery, decode_request, sha256_bytes
 from robot_agent.model_store import ModelStore
 from robot_agent.protocol import BadMagic, MalformedField, ProtocolError, TruncatedMessage, UnsupportedVersion
 from robot_agent.zenoh_config import connector, listener
-from server.deploy import DeployManager, DeployRejected, agent_models, push_model, request
+from server.link.model_push import DeployManager, DeployRejected, agent_models, push_model, request
 
 CHUNK = 16 * 1024
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
 
     d = tmp_path_factory.mktemp("runs") / "run-tiny"
     make_run(d, "netgated", "tiny", omega=0.1)
@@ -213,7 +213,7 @@ def test_routes_and_pages_push_a_run_to_a_live_agent_and_show_the_driving_model(
 
     import server.app
     from robot_agent.autopilot import activator
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
 
     if "deploy" not in server.app.ROUTER_MODULES:  # until the lead lists it in server/routes/__init__.py
         monkeypatch.setattr(server.app, "ROUTER_MODULES", [*server.app.ROUTER_MODULES, "deploy"])

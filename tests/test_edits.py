@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from server.catalog import edits as E
 from server.catalog import sessions as S
 from server.catalog.db import Catalog
-from server.curate import edits as ed
+from server.curate import edit_rules as ed
 from server.curate.labels import histogram, shift_effect, shift_labels
 
 LEVELS = ed.LEVELS

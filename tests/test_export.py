@@ -11,11 +11,11 @@ import pytest
 from server.catalog import edits as E
 from server.catalog import sessions as S
 from server.catalog.db import Catalog
-from server.curate.edits import Edit
-from server.curate.export import ExportError, export_session
+from server.curate.edit_rules import Edit
+from server.curate.session_export import ExportError, export_session
 from server.curate.frames import PER_FRAME_TOPICS
 from server.curate.library import Library
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.settings import DataDir
 
 
@@ -107,7 +107,7 @@ def test_sessions_cli_edit_export_trash(lib: Library) -> None:
     import click
     from click.testing import CliRunner
 
-    from server.cli_sessions_curate import COMMANDS
+    from server.cli.sessions_curate import COMMANDS
 
     group = click.Group("sessions", commands={c.name: c for c in COMMANDS})
     sid = record_session(lib.paths, lib.catalog, 30)

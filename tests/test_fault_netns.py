@@ -37,7 +37,7 @@ from pathlib import Path
 import httpx
 from websockets.sync.client import connect
 from robot_agent.zenoh_config import listener
-from server.cli_serve import BackgroundServer, free_port
+from server.cli.serve import BackgroundServer, free_port
 from server.settings import Settings
 from server.recording.summary import decoded
 

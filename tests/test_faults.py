@@ -49,7 +49,7 @@ def _agent_proc(endpoint: str, robot_id: str) -> subprocess.Popen:
 @pytest.fixture
 def fast_server(server_settings: Any) -> Iterator[Any]:
     """The real app, declaring a robot lost after 1 s and ending its recording 2 s later."""
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
 
     server_settings.robot_lost_s = 1.0
     server_settings.recording_lost_timeout_s = 2.0
@@ -143,7 +143,7 @@ def test_server_killed_with_9_stops_the_robot_in_cmd_timeout_and_recovers_the_re
 
     from robot_agent.agent import Agent, AgentConfig
     from robot_agent.zenoh_config import connector
-    from server.cli_serve import free_port
+    from server.cli.serve import free_port
     from tests.conftest import build_test_sim
 
     data, port = tmp_path / "data", free_port()
@@ -208,7 +208,7 @@ def small_disk(data_dir: Path) -> Iterator[Path]:
 
 def test_disk_full_stops_the_recording_with_a_message_and_keeps_a_valid_file(
         small_disk: Path, server_settings: Any, start_agent: Any) -> None:
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
     from server.recording.summary import scan
 
     with BackgroundServer(server_settings) as srv:
@@ -237,7 +237,7 @@ def test_killed_training_job_is_marked_failed_and_resumes(tmp_path: Path) -> Non
     from server.catalog import runs as R
     from server.jobs import JobQueue
     from server.learn import service
-    from server.learn.fixtures import make_synthetic_dataset
+    from server.synthetic.dataset import make_synthetic_dataset
     from server.settings import DataDir
 
     paths = DataDir(tmp_path / "data").ensure()
@@ -300,7 +300,7 @@ def _crash_at_a_record_boundary(paths: Any, catalog: Any, n: int) -> tuple[str, 
     """A session whose process "died" right after a chunk was written: whole records, no
     footer, nothing partial to cut off (the worst case for finishing a file on a full disk)."""
     from server.recording import RecordingManager
-    from server.recording.synthetic import framesets
+    from server.synthetic.framesets import framesets
 
     rec = RecordingManager(paths, catalog, chunk_bytes=64 * 1024)
     sid = rec.start("r1", {"operator": "t"})

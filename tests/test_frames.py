@@ -20,7 +20,7 @@ from server.curate.frames import (
     build_index,  # fmt: skip
     load_index,
 )
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.settings import DataDir
 
 

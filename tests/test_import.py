@@ -11,7 +11,7 @@ from server.catalog import sessions as S
 from server.catalog.db import Catalog
 from server.curate.frames import FrameReader, build_index
 from server.curate.importer import ImportError_, TopicMap, import_mcap
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.settings import DataDir
 
 T0 = 1_700_000_000_000_000_000

@@ -14,13 +14,13 @@ from server.catalog import runs as R
 from server.jobs import JobQueue
 from server.jobs import progress as P
 from server.learn import service
-from server.learn.fixtures import make_synthetic_dataset
+from server.synthetic.dataset import make_synthetic_dataset
 from server.settings import DataDir
 
 
 def test_web_side_modules_do_not_import_torch() -> None:
     code = ("import sys; import server.routes.runs, server.routes.jobs, server.jobs, server.catalog.runs, server.catalog.jobs, "
-            "server.learn.service, server.learn.report, server.learn.worker, server.learn.cli; "
+            "server.learn.service, server.learn.report, server.learn.worker, server.cli.learn; "
             "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx', 'onnxruntime'))))")
     out = subprocess.run([sys.executable, "-c", "import json; " + code], capture_output=True, text=True, check=True, cwd=Path(__file__).parent.parent)
     assert json.loads(out.stdout) == []

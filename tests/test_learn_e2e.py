@@ -16,8 +16,8 @@ from fastapi.testclient import TestClient
 from server.catalog import Catalog
 from server.catalog import runs as R
 from server.jobs import JobQueue
-from server.learn import cli
-from server.learn.fixtures import make_synthetic_dataset
+from server.cli import learn as cli
+from server.synthetic.dataset import make_synthetic_dataset
 from server.settings import DataDir, Settings
 
 
@@ -226,7 +226,7 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
 def test_reads_a_dataset_from_the_real_builder(tmp_path: Path) -> None:
     """Contract with `steerlab dataset build`: its output opens, normalizes and trains here."""
     from server.curate.library import Library
-    from server.curate.sample import record_session
+    from server.synthetic.session import record_session
     from server.datasets.build import BuildConfig, build_dataset
     from server.learn import data as D
     from server.learn.config import TrainConfig

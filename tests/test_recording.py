@@ -17,7 +17,7 @@ from server.catalog import Catalog
 from server.catalog import sessions as db
 from server.recording import AlreadyRecording, NotRecording, RecordingManager
 from server.recording import ros2msgs as m
-from server.recording.synthetic import framesets
+from server.synthetic.framesets import framesets
 from server.settings import DataDir
 
 N = 24

@@ -21,7 +21,7 @@ from server.catalog import sessions as db
 from server.recording import RecordingManager
 from server.recording import ros2msgs as m
 from server.recording.recover import is_complete
-from server.recording.synthetic import framesets
+from server.synthetic.framesets import framesets
 from server.settings import DataDir
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,7 +33,7 @@ from pathlib import Path
 from server.catalog import Catalog
 from server.recording import RecordingManager
 from server.recording.signals import stop_on_signals
-from server.recording.synthetic import framesets, renumber
+from server.synthetic.framesets import framesets, renumber
 from server.settings import DataDir
 
 paths = DataDir(Path(sys.argv[1])).ensure()

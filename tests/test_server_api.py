@@ -11,7 +11,7 @@ import pytest
 from websockets.sync.client import connect
 
 from robot_agent.codec import decode_color
-from server.live import unpack_frame
+from server.link.live import unpack_frame
 
 
 def test_health_robots_and_openapi(sim_server: Any) -> None:

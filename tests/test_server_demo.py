@@ -11,7 +11,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from server.cli_serve import free_port
+from server.cli.serve import free_port
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])

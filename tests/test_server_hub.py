@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 
 from robot_agent.protocol import Command, Mode
-from server.control import ControlHub, clamp_level, level_to_twist
+from server.link.control import ControlHub, clamp_level, level_to_twist
 
 
 def test_levels_quantize_to_the_paper_steering_set() -> None:

@@ -18,7 +18,7 @@ from server.recording import RecordingManager
 from server.recording import ros2msgs as m
 from server.recording.collect import CollectConfig, collect
 from server.recording.summary import scan
-from server.recording.synthetic import framesets
+from server.synthetic.framesets import framesets
 from server.settings import DataDir
 
 
@@ -119,7 +119,7 @@ def test_record_command_with_the_expert(data_dir: Path) -> None:
 
 
 def test_the_group_includes_the_curation_commands(data_dir: Path) -> None:
-    pytest.importorskip("server.cli_sessions_curate")
+    pytest.importorskip("server.cli.sessions_curate")
     res = CliRunner().invoke(main, ["sessions", "--help"])
     assert res.exit_code == 0
     listed = {ln.split()[0] for ln in res.output.split("Commands:")[1].splitlines() if ln.strip()}

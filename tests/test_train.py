@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from server.learn import data as D
-from server.learn.fixtures import make_synthetic_dataset
+from server.synthetic.dataset import make_synthetic_dataset
 from server.learn.models import build_model, forward, make_config
 from server.learn.train import TrainConfig, load_checkpoint, train
 

@@ -310,7 +310,7 @@ def test_compose_commands_use_real_cli_options() -> None:
     from robot_agent.hardware.base import CAMERAS, DRIVES
 
     pytest.importorskip("uvicorn")
-    from server.cli_serve import serve
+    from server.cli.serve import serve
 
     import robot_agent.backends.realsense  # noqa: F401  (registers "realsense")
     import robot_agent.backends.serial_drive  # noqa: F401  (registers "serial")

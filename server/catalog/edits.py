@@ -1,6 +1,6 @@
 """SQL of the ``edits`` table (migration 002): a session's edits with a linear undo/redo history.
 
-Validation (ranges, overlaps, levels) is :func:`server.curate.edits.check_new`; it runs inside
+Validation (ranges, overlaps, levels) is :func:`server.curate.edit_rules.check_new`; it runs inside
 the same write transaction as the insert, so two browsers editing one session cannot both add
 overlapping edits.
 """
@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from server.catalog.db import Catalog
-from server.curate.edits import Edit, check_new
+from server.curate.edit_rules import Edit, check_new
 
 
 @dataclass
@@ -62,7 +62,7 @@ def active_edits(catalog: Catalog, session_id: str) -> list[Edit]:
 def add(catalog: Catalog, session_id: str, edit: Edit, n_frames: int) -> EditRow:
     """Validate and store a new edit on top of the active ones; the redo history is dropped.
 
-    Raises :class:`server.curate.edits.EditError` (nothing is stored then).
+    Raises :class:`server.curate.edit_rules.EditError` (nothing is stored then).
     """
     with catalog.transaction() as tx:
         active = [_row(r).edit() for r in tx.execute(

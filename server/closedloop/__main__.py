@@ -1,7 +1,7 @@
-"""``python -m server.closedloop``: see :func:`server.closedloop.cli.main`."""
+"""``python -m server.closedloop``: see :func:`server.closedloop.runner.main`."""
 
 import sys
 
-from server.closedloop.cli import main
+from server.closedloop.runner import main
 
 sys.exit(main())

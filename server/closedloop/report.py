@@ -121,7 +121,7 @@ ROWS = [
 
 
 def render_report(summary: dict[str, Any], episodes: dict[str, list[EpisodeResult]]) -> str:
-    """The HTML page for a :func:`server.closedloop.cli.run_closed_loop` summary."""
+    """The HTML page for a :func:`server.closedloop.runner.run_closed_loop` summary."""
     names = list(summary["drivers"])
     head = "".join(f"<th>{html.escape(n)}</th>" for n in names)
     body = []

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.curate.edits import LEVELS
+from server.curate.edit_rules import LEVELS
 
 MAX_SHIFT_MS = 2000.0
 

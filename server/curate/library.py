@@ -20,7 +20,7 @@ import numpy as np
 from server.catalog import edits as E
 from server.catalog import sessions as S
 from server.catalog.db import Catalog
-from server.curate import edits as ed
+from server.curate import edit_rules as ed
 from server.curate import labels as lab
 from server.curate.frames import FrameIndex, FrameReader, load_index
 from server.settings import DataDir

@@ -33,7 +33,7 @@ import numpy as np
 
 from server.catalog import datasets as D
 from server.catalog import edits as E
-from server.curate import edits as ed
+from server.curate import edit_rules as ed
 from server.curate.frames import MODES, FrameReader
 from server.curate.labels import check_shift, shift_labels
 from server.curate.library import Library

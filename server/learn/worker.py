@@ -67,7 +67,7 @@ def do_report(paths: DataDir, run_id: str) -> None:
 
 
 def do_export(paths: DataDir, run_id: str) -> None:
-    from server.learn.export import export_run
+    from server.learn.model_export import export_run
 
     P.emit({"type": "phase", "phase": "export"})
     export_run(service.run_dir(paths, run_id))

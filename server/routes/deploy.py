@@ -1,8 +1,8 @@
 """Deploy: push a run's exported model to a robot, switch its mode, see which model drives,
 and run closed-loop evaluations in the sim. See docs/deploy.md.
 
-Pushes run on threads over the server's Zenoh session (:class:`server.deploy.DeployManager`);
-closed-loop evaluations run in their own processes (:class:`server.deploy.ClosedLoopJobs`).
+Pushes run on threads over the server's Zenoh session (:class:`server.link.model_push.DeployManager`);
+closed-loop evaluations run in their own processes (:class:`server.link.model_push.ClosedLoopJobs`).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ class ClosedLoopRequest(BaseModel):
 
 def _parts(request: Request) -> tuple[Any, Any, Any]:
     """(services, DeployManager, ClosedLoopJobs), made on first use and kept on app.state."""
-    from server.deploy import ClosedLoopJobs, DeployManager
+    from server.link.model_push import ClosedLoopJobs, DeployManager
 
     s = services_of(request)
     state = request.app.state
@@ -83,7 +83,7 @@ def deployable_runs(request: Request) -> list[dict[str, Any]]:
 @router.get("/robots/{robot_id}")
 async def robot_model(robot_id: str, request: Request, store: bool = True) -> dict[str, Any]:
     """Which model drives the robot now (from its state) and, if asked, the models it has installed."""
-    from server.deploy import DeployError, agent_models
+    from server.link.model_push import DeployError, agent_models
 
     s, _, _ = _parts(request)
     robot_id = check_robot_id(robot_id)

@@ -1,6 +1,6 @@
 """Live frames: ``/ws/live/{robot_id}`` (one per viewer) and the newest frame over REST.
 
-The socket sends only the newest frame each time (see :mod:`server.live` for the binary
+The socket sends only the newest frame each time (see :mod:`server.link.live` for the binary
 format); query ``depth=0`` to receive color only.
 """
 
@@ -11,7 +11,7 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request, Response, WebSocket, WebSocketDisconnect
 
-from server.live import IN_FLIGHT, stream_latest
+from server.link.live import IN_FLIGHT, stream_latest
 from server.routes import admit_robot_socket, check_robot_id, services_of
 
 router = APIRouter(prefix="/api/live", tags=["live"])

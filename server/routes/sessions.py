@@ -37,8 +37,8 @@ def library(request: Request) -> Any:
 
 def http_errors(fn: Callable[[], T]) -> T:
     """Run ``fn`` and turn curation errors into HTTP errors with their message."""
-    from server.curate.edits import EditError
-    from server.curate.export import ExportError
+    from server.curate.edit_rules import EditError
+    from server.curate.session_export import ExportError
     from server.curate.frames import MissingTopics, RecordingCorrupt, RecordingMissing
     from server.curate.importer import ImportError_
     from server.curate.library import SessionNotFound, SessionStateError
@@ -167,7 +167,7 @@ def get_edits(sid: str, request: Request) -> dict[str, Any]:
 @router.post("/{sid}/edits")
 def add_edit(sid: str, body: EditBody, request: Request) -> dict[str, Any]:
     """Add an edit; 422 with the reason if its range is invalid or it overlaps another."""
-    from server.curate.edits import Edit
+    from server.curate.edit_rules import Edit
 
     lib = library(request)
 
@@ -213,7 +213,7 @@ class ExportBody(BaseModel):
 
 def _export(lib: Any, sid: str, overwrite: bool, version: str) -> dict[str, Any]:
     from server.catalog import edits as E
-    from server.curate.export import export_session
+    from server.curate.session_export import export_session
 
     row = lib.session(sid)
     idx, eff = lib.effective(row)

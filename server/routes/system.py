@@ -8,7 +8,7 @@ from typing import Any
 from fastapi import APIRouter, Request
 
 from server.routes import services_of
-from server.topology import SERVER_NODE
+from server.link.topology import SERVER_NODE
 
 router = APIRouter(prefix="/api/system", tags=["system"])
 

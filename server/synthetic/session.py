@@ -1,6 +1,6 @@
 """Record a synthetic session through the real recorder, for curation tests and benchmarks.
 
-Frames come from :mod:`server.recording.synthetic` (realistic JPEG/PNG sizes); commands sent at
+Frames come from :mod:`server.synthetic.framesets` (realistic JPEG/PNG sizes); commands sent at
 20 Hz and states at 10 Hz are interleaved as the live server would, with a collision and a
 watchdog stop in the middle, so that the viewer has something to mark.
 """
@@ -32,7 +32,7 @@ def record_session(
     """Record ``n_frames`` framesets (labels cycling through the levels, or ``labels``; drive modes
     ``modes``, teleop by default); return the session id."""
     from server.recording import RecordingManager
-    from server.recording.synthetic import framesets
+    from server.synthetic.framesets import framesets
 
     rec = RecordingManager(paths, catalog, queue_size=n_frames * 4 + 64)
     sid = rec.start(robot_id, {"operator": "test", "world": world, "seed": seed})

@@ -69,7 +69,7 @@ def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: 
     """Start the server and a simulated robot; open the printed URL to drive it."""
     from robot_agent.sim import WORLD_PRESETS
     from robot_agent.zenoh_config import listener
-    from server.cli_serve import NO_AUTH_WARNING, BackgroundServer, announce_login
+    from server.cli.serve import NO_AUTH_WARNING, BackgroundServer, announce_login
     from server.settings import Settings
 
     if world not in WORLD_PRESETS:

@@ -1,6 +1,6 @@
 """Model deployment, server side: push a run's exported model to an agent over Zenoh.
 
-:func:`push_model` speaks the request/acknowledge protocol of :mod:`robot_agent.deploy_wire`
+:func:`push_model` speaks the request/acknowledge protocol of :mod:`robot_agent.model_wire`
 (BEGIN, CHUNK x n, COMMIT; one query per request, the next only after the ack). A chunk the
 agent refuses as corrupted, or whose ack does not come in time, is resent up to ``retries``
 times; any other refusal ends the push with :class:`DeployRejected`. :class:`DeployManager`
@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from robot_agent.deploy_wire import (
+from robot_agent.model_wire import (
     DEFAULT_CHUNK,
     Abort,
     Begin,
@@ -41,7 +41,7 @@ class DeployError(RuntimeError):
 
 
 class DeployRejected(DeployError):
-    """The agent answered with a refusal ``code`` (see :class:`robot_agent.deploy_wire.Code`)."""
+    """The agent answered with a refusal ``code`` (see :class:`robot_agent.model_wire.Code`)."""
 
     def __init__(self, code: Code, body: dict[str, Any]) -> None:
         self.code, self.body = code, body

@@ -15,15 +15,15 @@ import click
 
 # name -> "module:attribute". Keep names stable: they are the product's interface.
 COMMANDS: dict[str, str] = {
-    "demo": "server.cli_demo:demo",
-    "serve": "server.cli_serve:serve",
+    "demo": "server.cli.demo:demo",
+    "serve": "server.cli.serve:serve",
     "agent": "robot_agent.cli:agent",
-    "sessions": "server.cli_sessions:sessions",
-    "dataset": "server.cli_dataset:dataset",
-    "train": "server.learn.cli:train",
-    "eval": "server.learn.cli:eval_",
-    "report": "server.learn.cli:report",
-    "export": "server.learn.cli:export",
+    "sessions": "server.cli.sessions:sessions",
+    "dataset": "server.cli.dataset:dataset",
+    "train": "server.cli.learn:train",
+    "eval": "server.cli.learn:eval_",
+    "report": "server.cli.learn:report",
+    "export": "server.cli.learn:export",
 }
 
 

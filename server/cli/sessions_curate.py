@@ -1,6 +1,6 @@
 """Curation commands of ``steerlab sessions``: export, import, delete, restore, edit, undo, redo.
 
-The group itself (with ``list`` and ``show``) is :mod:`server.cli_sessions`; these commands
+The group itself (with ``list`` and ``show``) is :mod:`server.cli.sessions`; these commands
 are added to it with ``sessions.add_command(...)`` (see :data:`COMMANDS`). Every failure is a
 one-line ``click.ClickException`` naming the session and the reason.
 """
@@ -15,14 +15,14 @@ from typing import Any
 
 import click
 
-from server.cli_sessions import data_dir_option, open_data_dir
+from server.cli.sessions import data_dir_option, open_data_dir
 
 
 @contextmanager
 def _library(data_dir: Path | None) -> Iterator[Any]:
     """A curation Library on the data directory; curation errors become ClickExceptions."""
-    from server.curate.edits import EditError
-    from server.curate.export import ExportError
+    from server.curate.edit_rules import EditError
+    from server.curate.session_export import ExportError
     from server.curate.frames import RecordingError
     from server.curate.importer import ImportError_
     from server.curate.library import Library, SessionNotFound, SessionStateError
@@ -58,7 +58,7 @@ def _print_edits(view: dict[str, Any]) -> None:
 def export_cmd(data_dir: Path | None, session_id: str, output: Path | None, force: bool) -> None:
     """Write a new MCAP with the session's edits applied (the recording is never changed)."""
     from server.catalog import edits as E
-    from server.curate.export import export_session
+    from server.curate.session_export import export_session
 
     with _library(data_dir) as lib:
         row = lib.session(session_id)
@@ -123,7 +123,7 @@ def restore_cmd(data_dir: Path | None, session_id: str) -> None:
 def edit_cmd(data_dir: Path | None, session_id: str, kind: str, start: int | None, end: int | None, angular: float | None,
              note: str, as_json: bool) -> None:  # fmt: skip
     """Add an edit on frames [START, END) (indices in the recording), or `list` them."""
-    from server.curate.edits import Edit
+    from server.curate.edit_rules import Edit
 
     with _library(data_dir) as lib:
         if kind != "list":
@@ -156,5 +156,5 @@ def redo_cmd(data_dir: Path | None, session_id: str) -> None:
         _print_edits(lib.edits_view(lib.session(session_id)))
 
 
-# For server/cli_sessions.py: ``for cmd in COMMANDS: sessions.add_command(cmd)``.
+# For server/cli/sessions.py: ``for cmd in COMMANDS: sessions.add_command(cmd)``.
 COMMANDS = [export_cmd, import_cmd, delete_cmd, restore_cmd, edit_cmd, undo_cmd, redo_cmd]

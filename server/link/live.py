@@ -1,6 +1,6 @@
 """Live frames for browser viewers: the newest frame only, never a queue.
 
-Each viewer's socket loop waits for the robot's :class:`~server.bridge.LatestFrame` slot to
+Each viewer's socket loop waits for the robot's :class:`~server.link.bridge.LatestFrame` slot to
 change, takes whatever is newest, and sends it. While a send is in flight newer frames simply
 replace older ones in the slot, so a slow browser sees a lower frame rate, never a growing
 delay.

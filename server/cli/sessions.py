@@ -118,7 +118,7 @@ def format_detail(row: db.SessionRow, paths: DataDir) -> str:
 
 # Other areas' commands for this group: "module:attribute" naming a list of click commands.
 # Imported on first use (they import this module for its helpers).
-EXTENSIONS: list[str] = ["server.cli_sessions_curate:COMMANDS"]
+EXTENSIONS: list[str] = ["server.cli.sessions_curate:COMMANDS"]
 
 
 class SessionsGroup(click.Group):

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from server.curate import mcapio
-from server.curate.edits import Edit, Effective
+from server.curate.edit_rules import Edit, Effective
 from server.curate.frames import (
     PER_FRAME_TOPICS,
     TOPIC_APPLIED,

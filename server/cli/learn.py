@@ -201,7 +201,7 @@ def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_runs: int, as_
 
 
 def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str, data_dir: Path, as_json: bool) -> None:
-    from server.closedloop.cli import run_closed_loop
+    from server.closedloop.runner import run_closed_loop
 
     bar: Any = None
 
@@ -286,7 +286,7 @@ def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, data_dir: 
 def export(run_id: str, data_dir: Path) -> None:
     """Export a run's best checkpoint to TorchScript and ONNX (normalization inside) with a model card."""
     from server.learn import service
-    from server.learn.export import export_run
+    from server.learn.model_export import export_run
 
     card = export_run(service.run_dir(DataDir(data_dir), run_id))
     click.echo(json.dumps({"files": card["interface"]["files"], "parity": card["parity"]}, indent=2))

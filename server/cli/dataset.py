@@ -13,7 +13,7 @@ from typing import Any
 
 import click
 
-from server.cli_sessions import data_dir_option, open_data_dir
+from server.cli.sessions import data_dir_option, open_data_dir
 
 
 def _resolve(catalog: Any, ident: str) -> Any:

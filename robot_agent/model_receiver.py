@@ -1,8 +1,8 @@
 """Model deployment, agent side: the queryable that receives, verifies and installs pushed models.
 
-The protocol (messages, byte layout, decoding) is :mod:`robot_agent.deploy_wire`, the store
+The protocol (messages, byte layout, decoding) is :mod:`robot_agent.model_wire`, the store
 of verified models :mod:`robot_agent.model_store`. A push is BEGIN, CHUNK x total, COMMIT,
-one query each, each answered by one :class:`~robot_agent.deploy_wire.Reply`; see docs/deploy.md.
+one query each, each answered by one :class:`~robot_agent.model_wire.Reply`; see docs/deploy.md.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import hashlib
 from dataclasses import dataclass
 from typing import Any
 
-from robot_agent.deploy_wire import (
+from robot_agent.model_wire import (
     DEPLOY_VERSION,
     MAX_MODEL_BYTES,
     Abort,

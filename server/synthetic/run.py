@@ -2,7 +2,7 @@
 
 :func:`make_run` writes a run folder whose ``best.pt`` is in the learn stage's checkpoint format
 (random weights, or a steering rule baked in) and exports it with the real
-``server.learn.export.export_run``, so what the autopilot loads here is exactly what a trained
+``server.learn.model_export.export_run``, so what the autopilot loads here is exactly what a trained
 run exports: ``export/model.onnx``, ``model.ts`` and ``model_card.json``.
 """
 
@@ -51,6 +51,6 @@ def make_run(run_dir: str | Path, arch: str = "netgated", preset: str = "tiny", 
     (run_dir / "config.json").write_text(json.dumps({"dataset": "", "model": arch, "preset": preset, "seed": seed}))
     if not export:
         return {}
-    from server.learn.export import export_run
+    from server.learn.model_export import export_run
 
     return export_run(run_dir, metrics={}, check_n=1)

@@ -34,7 +34,7 @@ from robot_agent.protocol import (
     State,
     robot_id_from_key,
 )
-from server.topology import Topology
+from server.link.topology import Topology
 
 log = logging.getLogger(__name__)
 
