@@ -70,11 +70,20 @@ def _env(name: str, default: str) -> str:
     return os.environ.get(f"STEERLAB_{name}", default)
 
 
+DEFAULT_DATA_DIR = Path("./steerlab-data")
+"""Where data lives when neither ``--data-dir`` nor ``STEERLAB_DATA_DIR`` says otherwise."""
+
+
+def default_data_dir() -> Path:
+    """``$STEERLAB_DATA_DIR``, else :data:`DEFAULT_DATA_DIR`: the one place either is read."""
+    return Path(_env("DATA_DIR", str(DEFAULT_DATA_DIR)))
+
+
 @dataclass
 class Settings:
     """Everything the server process is configured with."""
 
-    data_dir: Path = field(default_factory=lambda: Path(_env("DATA_DIR", "./steerlab-data")))
+    data_dir: Path = field(default_factory=default_data_dir)
     host: str = field(default_factory=lambda: _env("HOST", "127.0.0.1"))
     port: int = field(default_factory=lambda: int(_env("PORT", "8000")))
     zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings(listen=[_env("ZENOH_LISTEN", DEFAULT_ENDPOINT)]))

@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "dataset": "server.cli.dataset:dataset",
     "train": "server.cli.learn:train",
     "eval": "server.cli.learn:eval_",
+    "closedloop": "server.cli.closedloop:closedloop",
     "report": "server.cli.learn:report",
     "export": "server.cli.learn:export",
 }

@@ -13,7 +13,7 @@ from typing import Any
 
 import click
 
-from server.cli.sessions import data_dir_option, open_data_dir
+from server.cli.options import data_dir_option, open_data_dir
 
 
 def _resolve(catalog: Any, ident: str) -> Any:
@@ -51,7 +51,7 @@ def dataset() -> None:
 @click.option("--mode", "modes", multiple=True, type=click.Choice(["teleop", "autopilot", "stop"]),
               help="Keep only frames labelled in this drive mode (repeatable); e.g. --mode teleop keeps an "
                    "operator's take-overs of autopilot sessions (DAgger).")
-def build_cmd(data_dir: Path | None, sessions: tuple[str, ...], name: str, split_mode: str, seed: int, block_s: float,
+def build_cmd(data_dir: Path, sessions: tuple[str, ...], name: str, split_mode: str, seed: int, block_s: float,
               latency: float, workers: int, from_card: str | None, all_sessions: bool,
               modes: tuple[str, ...]) -> None:  # fmt: skip
     """Build a dataset from SESSIONS (ids or unique prefixes), with their edits applied."""
@@ -107,7 +107,7 @@ def build_cmd(data_dir: Path | None, sessions: tuple[str, ...], name: str, split
 @dataset.command("list")
 @data_dir_option
 @click.option("--json", "as_json", is_flag=True)
-def list_cmd(data_dir: Path | None, as_json: bool) -> None:
+def list_cmd(data_dir: Path, as_json: bool) -> None:
     """Datasets, newest first."""
     from server.catalog import datasets as D
 
@@ -128,7 +128,7 @@ def list_cmd(data_dir: Path | None, as_json: bool) -> None:
 @data_dir_option
 @click.argument("dataset_id")
 @click.option("--json", "as_json", is_flag=True, help="Print the whole card.")
-def show_cmd(data_dir: Path | None, dataset_id: str, as_json: bool) -> None:
+def show_cmd(data_dir: Path, dataset_id: str, as_json: bool) -> None:
     """A dataset's card: counts, label distribution, sessions and edits, split, stats."""
     paths, catalog = open_data_dir(data_dir)
     row = _resolve(catalog, dataset_id)
@@ -157,7 +157,7 @@ def show_cmd(data_dir: Path | None, dataset_id: str, as_json: bool) -> None:
 @click.option("--format", "fmt", type=click.Choice(["lerobot", "numpy"]), default="lerobot", show_default=True)
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
               help="Output folder [default: <data>/exports/<id>-<format>].")
-def export_cmd(data_dir: Path | None, dataset_id: str, fmt: str, output: Path | None) -> None:
+def export_cmd(data_dir: Path, dataset_id: str, fmt: str, output: Path | None) -> None:
     """Export as a LeRobot v3.0 dataset (needs pyarrow) or plain NumPy + PNG files."""
     from server.datasets.export_lerobot import ExportUnavailable, export_lerobot
     from server.datasets.export_numpy import export_numpy

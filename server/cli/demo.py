@@ -17,6 +17,7 @@ from typing import Any
 import click
 
 from robot_agent.zenoh_config import DEFAULT_ENDPOINT
+from server.cli.options import data_dir_option
 
 log = logging.getLogger("steerlab.demo")
 
@@ -56,7 +57,7 @@ def attach_demo_autopilot(agent: Any, data_dir: Path) -> Any:
 @click.option("--world", default="office", show_default=True, help="Sim world preset (empty_room, office, corridor, ...).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Sim world seed.")
 @click.option("--robot-id", default="sim1", show_default=True)
-@click.option("--data-dir", default=Path("./steerlab-data"), show_default=True, type=click.Path(path_type=Path))
+@data_dir_option
 @click.option("--host", default="127.0.0.1", show_default=True, help="HTTP host of the web UI.")
 @click.option("--port", default=8000, show_default=True, type=int, help="HTTP port of the web UI.")
 @click.option("--listen", "endpoint", default=DEFAULT_ENDPOINT, show_default=True,

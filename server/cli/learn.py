@@ -19,11 +19,9 @@ from typing import Any
 
 import click
 
+from server.cli.options import data_dir_option
 from server.settings import DataDir
 
-data_dir_option = click.option("--data-dir", type=click.Path(file_okay=False, path_type=Path),
-                               default=lambda: os.environ.get("STEERLAB_DATA_DIR", "./steerlab-data"), show_default="./steerlab-data",
-                               help="steerlab data directory (env STEERLAB_DATA_DIR).")
 
 
 def _fmt_eta(s: float) -> str:
@@ -193,42 +191,13 @@ def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_runs: int, as_
           episodes: int, seconds: float, worlds: str, data_dir: Path) -> None:
     """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator."""
     if closed_loop:
-        _closed_loop(list(run_ids), episodes, seconds, worlds, data_dir, as_json)
+        from server.cli.closedloop import closed_loop_cli
+
+        closed_loop_cli(list(run_ids), data_dir, episodes=episodes, seconds=seconds, worlds=worlds, as_json=as_json)
         return
     if len(run_ids) != 1:
         raise click.UsageError("offline evaluation takes one RUN; use --closed-loop to compare several")
     _evaluate(run_ids[0], device, amp, timing_runs, as_json, data_dir)
-
-
-def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str, data_dir: Path, as_json: bool) -> None:
-    from server.closedloop.runner import run_closed_loop
-
-    bar: Any = None
-
-    def progress(ev: dict[str, Any]) -> None:
-        nonlocal bar
-        if ev["type"] == "start":
-            bar = click.progressbar(length=ev["total"], label="episodes", show_pos=True, width=30, file=sys.stderr)
-            bar.__enter__()
-        elif ev["type"] == "episode" and bar is not None:
-            bar.label = f"{ev['driver']} {ev['preset']}#{ev['seed']}"
-            bar.update(1)
-        elif ev["type"] == "end" and bar is not None:
-            bar.__exit__(None, None, None)
-
-    try:
-        summary = run_closed_loop(run_ids, episodes, seconds, data_dir=data_dir,
-                                  worlds=[w for w in worlds.split(",") if w] or None, progress=progress)
-    except FileNotFoundError as exc:
-        raise click.ClickException(str(exc)) from None
-    if as_json:
-        click.echo(json.dumps(summary, indent=2, default=lambda _: None))
-        return
-    for name, d in summary["drivers"].items():
-        agg = d["aggregate"]
-        click.echo(f"{name:<24} " + "  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
-                                            for k, v in agg.items() if not isinstance(v, (dict, list))))
-    click.echo(f"report: {summary['report']}")
 
 
 def _evaluate(run_id: str, device: str, amp: str, timing_runs: int, as_json: bool, data_dir: Path) -> None:

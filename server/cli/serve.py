@@ -15,6 +15,8 @@ from typing import Any
 
 import click
 
+from server.cli.options import data_dir_option
+
 WS_MAX_SIZE = 64 * 1024
 NO_AUTH_WARNING = ("WARNING: --no-auth: anyone who can reach this port can drive the robot and delete "
                    "recordings. Use it only on a machine nobody else can reach.")
@@ -154,7 +156,7 @@ def build_settings(data_dir: Path | None, host: str | None, port: int | None, li
 
 
 @click.command()
-@click.option("--data-dir", type=click.Path(path_type=Path), help="Data directory [env STEERLAB_DATA_DIR, ./steerlab-data].")
+@data_dir_option
 @click.option("--host", help="HTTP host [env STEERLAB_HOST, 127.0.0.1].")
 @click.option("--port", type=int, help="HTTP port [env STEERLAB_PORT, 8000].")
 @click.option("--listen", multiple=True, help="Zenoh endpoint to listen on [env STEERLAB_ZENOH_LISTEN, tcp/127.0.0.1:7447].")
@@ -162,7 +164,7 @@ def build_settings(data_dir: Path | None, host: str | None, port: int | None, li
 @click.option("--zenoh-config", type=click.Path(exists=True, path_type=Path), help="A Zenoh JSON5 config file.")
 @click.option("--log-level", default="info", type=click.Choice(["debug", "info", "warning", "error"]))
 @click.option("--no-auth", is_flag=True, help="Serve without login (anyone who reaches the port can drive). Not for shared networks.")
-def serve(data_dir: Path | None, host: str | None, port: int | None, listen: tuple[str, ...],
+def serve(data_dir: Path, host: str | None, port: int | None, listen: tuple[str, ...],
           connect: tuple[str, ...], zenoh_config: Path | None, log_level: str, no_auth: bool) -> None:
     """Run the steerlab server: web UI, JSON API (/docs) and the Zenoh side."""
     from server.app import create_app

@@ -1,9 +1,9 @@
 """``steerlab sessions``: record unattended sessions, list and show recorded ones.
 
 The group is meant to grow (export, import, delete...): each command is a thin wrapper
-around functions here (:func:`open_data_dir`, :func:`resolve_session`, :func:`format_table`,
-:func:`format_detail`) that other commands and modules can reuse, and every command takes
-the same :func:`data_dir_option`.
+around functions here (:func:`resolve_session`, :func:`format_table`, :func:`format_detail`)
+that other commands and modules can reuse, and every command takes the same
+:func:`server.cli.options.data_dir_option`.
 """
 
 from __future__ import annotations
@@ -19,26 +19,8 @@ import click
 
 from server.catalog import Catalog
 from server.catalog import sessions as db
-from server.settings import DataDir, Settings
-
-F = Callable[..., Any]
-
-
-def data_dir_option(fn: F) -> F:
-    """``--data-dir DIR`` (default ``$STEERLAB_DATA_DIR`` or ``./steerlab-data``)."""
-    return click.option(
-        "--data-dir",
-        type=click.Path(file_okay=False, path_type=Path),
-        default=None,
-        help="steerlab data directory [default: $STEERLAB_DATA_DIR or ./steerlab-data].",
-    )(fn)
-
-
-def open_data_dir(data_dir: Path | None) -> tuple[DataDir, Catalog]:
-    """The data directory (created if missing) and its migrated catalog."""
-    paths = DataDir(Path(data_dir) if data_dir is not None else Path(Settings().data_dir)).ensure()
-    return paths, Catalog(paths.catalog)
-
+from server.cli.options import data_dir_option, open_data_dir
+from server.settings import DataDir
 
 def resolve_session(catalog: Catalog, ident: str) -> db.SessionRow:
     """The session whose id is ``ident`` or starts with it; a ClickException otherwise."""
@@ -166,7 +148,7 @@ def sessions() -> None:
 @click.option("--all", "include_deleted", is_flag=True, help="Include sessions in the trash.")
 @click.option("--limit", type=click.IntRange(1), default=None, help="At most this many (newest first).")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
-def list_cmd(data_dir: Path | None, status: str | None, robot_id: str | None, include_deleted: bool,
+def list_cmd(data_dir: Path, status: str | None, robot_id: str | None, include_deleted: bool,
              limit: int | None, as_json: bool) -> None:  # fmt: skip
     """List sessions, newest first."""
     _, catalog = open_data_dir(data_dir)
@@ -183,7 +165,7 @@ def list_cmd(data_dir: Path | None, status: str | None, robot_id: str | None, in
 @data_dir_option
 @click.argument("session_id")
 @click.option("--json", "as_json", is_flag=True, help="Print the catalog row as JSON.")
-def show_cmd(data_dir: Path | None, session_id: str, as_json: bool) -> None:
+def show_cmd(data_dir: Path, session_id: str, as_json: bool) -> None:
     """Show one session (SESSION_ID may be a unique prefix)."""
     paths, catalog = open_data_dir(data_dir)
     row = resolve_session(catalog, session_id)
@@ -202,7 +184,7 @@ def show_cmd(data_dir: Path | None, session_id: str, as_json: bool) -> None:
 @click.option("--expert-noise", default=0.1, show_default=True, type=float, help="Expert steering noise (0..1).")
 @click.option("--reaction-delay", default=0.25, show_default=True, type=float, help="Expert reaction delay (s).")
 @click.option("--queue", "queue_size", default=512, show_default=True, type=click.IntRange(1), help="Recorder queue size.")
-def record_cmd(data_dir: Path | None, minutes: float, world: str, seed: int, robot_id: str, speed: float,
+def record_cmd(data_dir: Path, minutes: float, world: str, seed: int, robot_id: str, speed: float,
                rate_hz: float, expert_noise: float, reaction_delay: float, queue_size: int) -> None:  # fmt: skip
     """Record a session unattended: the simulator's expert drives.
 

@@ -15,11 +15,11 @@ from typing import Any
 
 import click
 
-from server.cli.sessions import data_dir_option, open_data_dir
+from server.cli.options import data_dir_option, open_data_dir
 
 
 @contextmanager
-def _library(data_dir: Path | None) -> Iterator[Any]:
+def _library(data_dir: Path) -> Iterator[Any]:
     """A curation Library on the data directory; curation errors become ClickExceptions."""
     from server.curate.edit_rules import EditError
     from server.curate.session_export import ExportError
@@ -55,7 +55,7 @@ def _print_edits(view: dict[str, Any]) -> None:
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="Output file [default: <data>/exports/<id>.edited.mcap].")
 @click.option("--force", is_flag=True, help="Overwrite the output if it exists.")
-def export_cmd(data_dir: Path | None, session_id: str, output: Path | None, force: bool) -> None:
+def export_cmd(data_dir: Path, session_id: str, output: Path | None, force: bool) -> None:
     """Write a new MCAP with the session's edits applied (the recording is never changed)."""
     from server.catalog import edits as E
     from server.curate.session_export import export_session
@@ -79,7 +79,7 @@ def export_cmd(data_dir: Path | None, session_id: str, output: Path | None, forc
 @click.option("--robot-id", default="imported", show_default=True)
 @click.option("--max-skew-ms", default=20.0, show_default=True, type=click.FloatRange(0, 1000, min_open=True),
               help="Largest color/depth time difference that still pairs them.")
-def import_cmd(data_dir: Path | None, path: Path, color_topic: str | None, depth_topic: str | None, cmd_topic: str | None,
+def import_cmd(data_dir: Path, path: Path, color_topic: str | None, depth_topic: str | None, cmd_topic: str | None,
                camera_info_topic: str | None, robot_id: str, max_skew_ms: float) -> None:  # fmt: skip
     """Import an MCAP (ours, or a ROS 2 bag with a topic mapping) as a new session."""
     from server.curate.importer import TopicMap, import_mcap
@@ -94,7 +94,7 @@ def import_cmd(data_dir: Path | None, path: Path, color_topic: str | None, depth
 @click.command("delete")
 @data_dir_option
 @click.argument("session_id")
-def delete_cmd(data_dir: Path | None, session_id: str) -> None:
+def delete_cmd(data_dir: Path, session_id: str) -> None:
     """Move a session to the trash (<data>/trash/); `restore` brings it back."""
     with _library(data_dir) as lib:
         row = lib.trash(session_id)
@@ -104,7 +104,7 @@ def delete_cmd(data_dir: Path | None, session_id: str) -> None:
 @click.command("restore")
 @data_dir_option
 @click.argument("session_id")
-def restore_cmd(data_dir: Path | None, session_id: str) -> None:
+def restore_cmd(data_dir: Path, session_id: str) -> None:
     """Bring a session back from the trash."""
     with _library(data_dir) as lib:
         row = lib.restore(session_id)
@@ -120,7 +120,7 @@ def restore_cmd(data_dir: Path | None, session_id: str) -> None:
 @click.option("--angular", type=float, default=None, help="relabel: the steering level (rad/s).")
 @click.option("--note", default="", help="Why (kept with the edit).")
 @click.option("--json", "as_json", is_flag=True)
-def edit_cmd(data_dir: Path | None, session_id: str, kind: str, start: int | None, end: int | None, angular: float | None,
+def edit_cmd(data_dir: Path, session_id: str, kind: str, start: int | None, end: int | None, angular: float | None,
              note: str, as_json: bool) -> None:  # fmt: skip
     """Add an edit on frames [START, END) (indices in the recording), or `list` them."""
     from server.curate.edit_rules import Edit
@@ -137,7 +137,7 @@ def edit_cmd(data_dir: Path | None, session_id: str, kind: str, start: int | Non
 @click.command("undo")
 @data_dir_option
 @click.argument("session_id")
-def undo_cmd(data_dir: Path | None, session_id: str) -> None:
+def undo_cmd(data_dir: Path, session_id: str) -> None:
     """Undo the session's latest edit."""
     with _library(data_dir) as lib:
         row = lib.undo(session_id)
@@ -148,7 +148,7 @@ def undo_cmd(data_dir: Path | None, session_id: str) -> None:
 @click.command("redo")
 @data_dir_option
 @click.argument("session_id")
-def redo_cmd(data_dir: Path | None, session_id: str) -> None:
+def redo_cmd(data_dir: Path, session_id: str) -> None:
     """Redo the edit undone last."""
     with _library(data_dir) as lib:
         row = lib.redo(session_id)

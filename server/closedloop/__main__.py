@@ -1,7 +1,5 @@
-"""``python -m server.closedloop``: see :func:`server.closedloop.runner.main`."""
+"""``python -m server.closedloop RUN...``: ``steerlab closedloop`` with JSON-line progress (the UI's job process)."""
 
-import sys
+from server.cli.closedloop import closedloop
 
-from server.closedloop.runner import main
-
-sys.exit(main())
+closedloop.main(prog_name="python -m server.closedloop")

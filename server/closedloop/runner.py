@@ -1,7 +1,8 @@
 """``run_closed_loop``: N seeded episodes per model in held-out sim worlds, the expert as reference.
 
-Called by ``steerlab eval RUN... --closed-loop`` (learn CLI), by the deploy page (as a
-subprocess, ``python -m server.closedloop``), or directly. Writes ``<out>/summary.json``,
+Called by ``steerlab closedloop`` and ``steerlab eval RUN... --closed-loop``
+(:mod:`server.cli.closedloop`), by the deploy page (as a subprocess, ``python -m server.closedloop``),
+or directly. Writes ``<out>/summary.json``,
 ``<out>/report.html`` and ``<out>/progress.jsonl``; default ``<out>`` is
 ``<data>/closedloop/<timestamp>/``. Each run also gets ``runs/<id>/closedloop.json``.
 """
@@ -16,6 +17,7 @@ from typing import Any, Callable
 from server.closedloop.episodes import RATE_HZ, TAKEOVER_S, EpisodeResult, run_episode
 from server.closedloop.metrics import aggregate, episode_metrics
 from server.closedloop.report import render_report
+from server.settings import default_data_dir
 
 HELD_OUT_SEED0 = 1000
 """Evaluation seeds start here; recording seeds (the sim's default 0 and small numbers) stay below."""
@@ -59,7 +61,7 @@ def episode_plan(worlds: list[str], episodes: int, seed0: int, exclude: set[tupl
     return plan
 
 
-def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0, *, data_dir: str | Path = "./steerlab-data",
+def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0, *, data_dir: str | Path | None = None,
                     worlds: list[str] | None = None, seed0: int = HELD_OUT_SEED0, backend: str = "onnx",
                     threads: int | None = None, expert: bool = True, delay_ticks: int = 1, takeover_s: float = TAKEOVER_S,
                     out: str | Path | None = None, noise: bool = True, rate_hz: float = RATE_HZ,
@@ -72,7 +74,7 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
     """
     from robot_agent.autopilot import describe, load_model
 
-    data = Path(data_dir)
+    data = Path(data_dir) if data_dir is not None else default_data_dir()
     run_dirs = {r: data / "runs" / r for r in run_ids}
     for r, d in run_dirs.items():
         if not (d / "export").is_dir():
@@ -135,27 +137,3 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
 
 def _nan_safe(v: Any) -> Any:
     return None
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m server.closedloop RUN... [--episodes N] [--seconds S] ...`` (the UI's job process)."""
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m server.closedloop", description=main.__doc__)
-    ap.add_argument("runs", nargs="+")
-    ap.add_argument("--data-dir", default="./steerlab-data")
-    ap.add_argument("--episodes", type=int, default=5)
-    ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--worlds", default="", help="comma list of sim presets (default: the training worlds)")
-    ap.add_argument("--seed0", type=int, default=HELD_OUT_SEED0)
-    ap.add_argument("--backend", choices=["onnx", "torchscript"], default="onnx")
-    ap.add_argument("--rate", type=float, default=RATE_HZ, help="agent loop rate in Hz (sim time)")
-    ap.add_argument("--no-expert", action="store_true")
-    ap.add_argument("--out", default=None)
-    ns = ap.parse_args(argv)
-    summary = run_closed_loop(ns.runs, ns.episodes, ns.seconds, data_dir=ns.data_dir,
-                              worlds=[w for w in ns.worlds.split(",") if w] or None, seed0=ns.seed0, backend=ns.backend,
-                              expert=not ns.no_expert, out=ns.out, rate_hz=ns.rate,
-                              progress=lambda ev: print(json.dumps(ev), flush=True))
-    print(json.dumps({"report": summary["report"]}), flush=True)
-    return 0

@@ -264,7 +264,7 @@ class ClosedLoopJobs:
         out = self.root / job_id
         out.mkdir(parents=True)
         cmd = [sys.executable, "-m", "server.closedloop", *run_ids, "--data-dir", str(self.data_dir), "--episodes",
-               str(episodes), "--seconds", str(seconds), "--out", str(out)]
+               str(episodes), "--seconds", str(seconds), "--out", str(out), "--progress-json"]
         if worlds:
             cmd += ["--worlds", ",".join(worlds)]
         (out / "request.json").write_text(json.dumps({"runs": run_ids, "episodes": episodes, "seconds": seconds,

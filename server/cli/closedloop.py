@@ -1,0 +1,90 @@
+"""``steerlab closedloop RUN...``: drive exported models in held-out sim worlds, the expert as reference.
+
+``steerlab eval RUN... --closed-loop`` is the same evaluation with the common options; this
+command has them all. Progress is a bar on stderr, or JSON lines on stdout with
+``--progress-json`` (how a job process reports). The episodes and the report are
+:func:`server.closedloop.runner.run_closed_loop`.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import click
+
+from server.cli.options import data_dir_option
+from server.closedloop.episodes import RATE_HZ
+from server.closedloop.runner import HELD_OUT_SEED0
+
+
+def _bar() -> Callable[[dict[str, Any]], None]:
+    """A progress callback that draws one bar over all episodes on stderr."""
+    bar: Any = None
+
+    def progress(ev: dict[str, Any]) -> None:
+        nonlocal bar
+        if ev["type"] == "start":
+            bar = click.progressbar(length=ev["total"], label="episodes", show_pos=True, width=30, file=sys.stderr)
+            bar.__enter__()
+        elif ev["type"] == "episode" and bar is not None:
+            bar.label = f"{ev['driver']} {ev['preset']}#{ev['seed']}"
+            bar.update(1)
+        elif ev["type"] == "end" and bar is not None:
+            bar.__exit__(None, None, None)
+
+    return progress
+
+
+def _json_lines(ev: dict[str, Any]) -> None:
+    click.echo(json.dumps(ev))
+
+
+def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, seconds: float = 60.0, worlds: str = "",
+                    as_json: bool = False, progress_json: bool = False, **options: Any) -> dict[str, Any]:
+    """Run the evaluation with a bar (or JSON-line progress), then print the aggregates (or the summary)."""
+    from server.closedloop.runner import run_closed_loop
+
+    try:
+        summary = run_closed_loop(run_ids, episodes, seconds, data_dir=data_dir,
+                                  worlds=[w for w in worlds.split(",") if w] or None,
+                                  progress=_json_lines if progress_json else _bar(), **options)
+    except FileNotFoundError as exc:
+        raise click.ClickException(str(exc)) from None
+    if progress_json:
+        click.echo(json.dumps({"report": summary["report"]}))
+    elif as_json:
+        click.echo(json.dumps(summary, indent=2, default=lambda _: None))
+    else:
+        for name, d in summary["drivers"].items():
+            agg = d["aggregate"]
+            click.echo(f"{name:<24} " + "  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                                                for k, v in agg.items() if not isinstance(v, (dict, list))))
+        click.echo(f"report: {summary['report']}")
+    return summary
+
+
+@click.command("closedloop")
+@click.argument("run_ids", nargs=-1, required=True)
+@click.option("--episodes", type=click.IntRange(1, 1000), default=5, show_default=True, help="episodes per model.")
+@click.option("--seconds", type=click.FloatRange(1, 3600), default=60.0, show_default=True, help="sim seconds per episode.")
+@click.option("--worlds", default="", help="comma list of sim presets (default: the training worlds).")
+@click.option("--seed0", type=int, default=HELD_OUT_SEED0, show_default=True, help="first evaluation seed.")
+@click.option("--backend", type=click.Choice(["onnx", "torchscript"]), default="onnx", show_default=True)
+@click.option("--rate", "rate_hz", type=click.FloatRange(1, 90), default=RATE_HZ, show_default=True,
+              help="agent loop rate in Hz (sim time).")
+@click.option("--no-expert", is_flag=True, help="leave out the expert's reference episodes.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="output folder [default: <data-dir>/closedloop/<timestamp>].")
+@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON.")
+@click.option("--progress-json", is_flag=True, help="progress as JSON lines on stdout (for job processes).")
+@data_dir_option
+def closedloop(run_ids: tuple[str, ...], episodes: int, seconds: float, worlds: str, seed0: int, backend: str,
+               rate_hz: float, no_expert: bool, out: Path | None, as_json: bool, progress_json: bool,
+               data_dir: Path) -> None:
+    """Evaluate exported models closed-loop in held-out sim worlds (summary.json, report.html)."""
+    closed_loop_cli(list(run_ids), data_dir, episodes=episodes, seconds=seconds, worlds=worlds, as_json=as_json,
+                    progress_json=progress_json, seed0=seed0, backend=backend, rate_hz=rate_hz,
+                    expert=not no_expert, out=out)
