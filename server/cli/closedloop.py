@@ -2,7 +2,7 @@
 
 ``steerlab eval RUN... --closed-loop`` is the same evaluation with the common options; this
 command has them all. Progress is a bar on stderr, or JSON lines on stdout with
-``--progress-json`` (how a job process reports). The episodes and the report are
+``--progress-json`` (how the deploy page's job process reports). The episodes and the report are
 :func:`server.closedloop.runner.run_closed_loop`.
 """
 

@@ -242,7 +242,7 @@ class DeployManager:
 class ClosedLoopJobs:
     """Closed-loop evaluations started from the UI, each in its own process (never the web process).
 
-    ``python -m server.closedloop`` writes into ``<data>/closedloop/<id>/``: progress.jsonl while
+    ``steerlab closedloop`` (``python -m server.cli closedloop``) writes into ``<data>/closedloop/<id>/``: progress.jsonl while
     it runs, summary.json and report.html at the end; that folder is the state, so evaluations
     survive a server restart (only the live process handle does not).
     """
@@ -263,7 +263,7 @@ class ClosedLoopJobs:
         job_id = time.strftime("%Y%m%d-%H%M%S") + f"-{os.urandom(2).hex()}"
         out = self.root / job_id
         out.mkdir(parents=True)
-        cmd = [sys.executable, "-m", "server.closedloop", *run_ids, "--data-dir", str(self.data_dir), "--episodes",
+        cmd = [sys.executable, "-m", "server.cli", "closedloop", *run_ids, "--data-dir", str(self.data_dir), "--episodes",
                str(episodes), "--seconds", str(seconds), "--out", str(out), "--progress-json"]
         if worlds:
             cmd += ["--worlds", ",".join(worlds)]

@@ -4,14 +4,18 @@ Each module named in :data:`ROUTER_MODULES` exposes ``router`` (prefix ``/api/<r
 and may expose ``ws_router`` for WebSocket endpoints under ``/ws/`` (and ``page_router`` for
 top-level pages such as ``/login``). Keep endpoints under ``/api/`` and ``/ws/``: the auth
 middleware treats every other path as a public static file. Add a module here to
-mount it; :func:`server.app.create_app` includes them in this order.
+mount it; :func:`server.app.create_app` includes them in this order. Routers never import each
+other: what several of them share (the services, the curation library, error mapping) is here.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 from fastapi import HTTPException, Request, WebSocket
+
+T = TypeVar("T")
 
 ROUTER_MODULES: list[str] = [
     "health", "auth", "robots", "control", "live", "recording", "system",  # server engineer, hardening
@@ -74,3 +78,38 @@ def check_robot_id(robot_id: str) -> str:
         return validate_robot_id(robot_id)
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
+
+
+def library(request: Request) -> Any:
+    """The app's curation :class:`~server.curate.library.Library` (made on first use)."""
+    from server.curate.library import Library
+
+    s = services_of(request)
+    lib = getattr(request.app.state, "curate_library", None)
+    if lib is None or lib.catalog is not s.catalog:
+        lib = request.app.state.curate_library = Library(s.paths, s.catalog)
+    return lib
+
+
+def http_errors(fn: Callable[[], T]) -> T:
+    """Run ``fn`` and turn curation errors into HTTP errors with their message."""
+    from server.curate.edit_rules import EditError
+    from server.curate.session_export import ExportError
+    from server.curate.frames import MissingTopics, RecordingCorrupt, RecordingMissing
+    from server.curate.importer import ImportError_
+    from server.curate.library import SessionNotFound, SessionStateError
+
+    try:
+        return fn()
+    except SessionNotFound as exc:
+        raise HTTPException(404, str(exc)) from None
+    except RecordingMissing as exc:
+        raise HTTPException(404, f"recording file missing: {exc}") from None
+    except (RecordingCorrupt, MissingTopics, EditError, ImportError_) as exc:
+        raise HTTPException(422, str(exc)) from None
+    except (SessionStateError, ExportError) as exc:
+        raise HTTPException(409, str(exc)) from None
+    except IndexError as exc:
+        raise HTTPException(404, str(exc)) from None
+    except ValueError as exc:
+        raise HTTPException(400, str(exc)) from None

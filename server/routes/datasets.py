@@ -15,8 +15,7 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request
 from pydantic import BaseModel, Field
 
-from server.routes import services_of
-from server.routes.sessions import http_errors, library
+from server.routes import http_errors, library, services_of
 
 router = APIRouter(prefix="/api/datasets", tags=["datasets"])
 _thread_ids = itertools.count(1)

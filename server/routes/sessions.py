@@ -9,54 +9,17 @@ answer 422 with the reason.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response
 from pydantic import BaseModel, Field
 
-from server.routes import services_of
+from server.routes import http_errors, library
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
-T = TypeVar("T")
 _IMMUTABLE = {"Cache-Control": "public, max-age=86400, immutable"}
-
-
-def library(request: Request) -> Any:
-    """The app's curation :class:`~server.curate.library.Library` (made on first use)."""
-    from server.curate.library import Library
-
-    s = services_of(request)
-    lib = getattr(request.app.state, "curate_library", None)
-    if lib is None or lib.catalog is not s.catalog:
-        lib = request.app.state.curate_library = Library(s.paths, s.catalog)
-    return lib
-
-
-def http_errors(fn: Callable[[], T]) -> T:
-    """Run ``fn`` and turn curation errors into HTTP errors with their message."""
-    from server.curate.edit_rules import EditError
-    from server.curate.session_export import ExportError
-    from server.curate.frames import MissingTopics, RecordingCorrupt, RecordingMissing
-    from server.curate.importer import ImportError_
-    from server.curate.library import SessionNotFound, SessionStateError
-
-    try:
-        return fn()
-    except SessionNotFound as exc:
-        raise HTTPException(404, str(exc)) from None
-    except RecordingMissing as exc:
-        raise HTTPException(404, f"recording file missing: {exc}") from None
-    except (RecordingCorrupt, MissingTopics, EditError, ImportError_) as exc:
-        raise HTTPException(422, str(exc)) from None
-    except (SessionStateError, ExportError) as exc:
-        raise HTTPException(409, str(exc)) from None
-    except IndexError as exc:
-        raise HTTPException(404, str(exc)) from None
-    except ValueError as exc:
-        raise HTTPException(400, str(exc)) from None
 
 
 @router.get("")
