@@ -251,7 +251,7 @@ def bench_ws(rig: Rig, n: int) -> tuple[dict[str, Any], dict[str, Any]]:
             sent_at[cid] = time.time_ns()
             ws.send(json.dumps({"type": "intent", "intent": "level", "level": level, "cid": cid}))
             with ack_cv:
-                ack_cv.wait_for(lambda: cid in sent_seq, 2)
+                ack_cv.wait_for(lambda cid=cid: cid in sent_seq, 2)
             seq = sent_seq.get(cid)
             t_applied = rig.wait_applied(seq) if seq is not None else None
             if t_applied is None:
@@ -262,7 +262,7 @@ def bench_ws(rig: Rig, n: int) -> tuple[dict[str, Any], dict[str, Any]]:
                 zenoh.append((t_applied - rig.stamped[seq]) / 1e6)
             ws.send(json.dumps({"type": "ping"}))
             with ack_cv:
-                ack_cv.wait_for(lambda: cid in ack_rtt, 0.05)
+                ack_cv.wait_for(lambda cid=cid: cid in ack_rtt, 0.05)
         with ack_cv:
             ack_cv.wait_for(lambda: len(ack_rtt) >= n, 2)
         acks = [ack_rtt[c] for c in sorted(ack_rtt)]

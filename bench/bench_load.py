@@ -162,10 +162,10 @@ class Load:
                 t_send = time.time_ns()
                 ws.send(json.dumps({"type": "intent", "intent": "level", "level": (cid % 7) - 3, "cid": cid}))
                 with cv:
-                    cv.wait_for(lambda: cid in sent_seq, 2)
+                    cv.wait_for(lambda cid=cid: cid in sent_seq, 2)
                 seq = sent_seq.get(cid)
                 with self.cv:
-                    self.cv.wait_for(lambda: seq in self.applied, 2)
+                    self.cv.wait_for(lambda seq=seq: seq in self.applied, 2)
                     t_applied = self.applied.get(seq) if seq is not None else None
                 if t_applied is not None:
                     lat.append((t_applied - t_send) / 1e6)

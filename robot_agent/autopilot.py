@@ -89,7 +89,7 @@ class TorchScriptPredictor:
         if threads:
             torch.set_num_threads(int(threads))
         self._torch = torch
-        self.module = torch.jit.load(str(self.path), map_location="cpu").eval()
+        self.module = torch.jit.load(str(self.path), map_location="cpu").eval()  # type: ignore[no-untyped-call]
 
     def predict(self, rgb: np.ndarray, depth_mm: np.ndarray) -> tuple[float, tuple[float, float] | None]:
         torch = self._torch
@@ -206,7 +206,7 @@ class AutopilotSource:
         self.info = info or describe(predictor)
         self._cv = threading.Condition()
         self._frame: CameraFrame | None = None
-        self._frame_t = (0, 0.0)
+        self._frame_t: tuple[int, float | None] = (0, 0.0)
         self._latest: _Prediction | None = None
         self._closed = False
         self.predictions = 0

@@ -68,8 +68,10 @@ def agent(**o: Any) -> None:
     """Run the robot agent: stream RGB-D framesets and obey (safe) commands over Zenoh."""
     logging.basicConfig(level=o["log_level"].upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     from robot_agent.agent import Agent, AgentConfig
-    from robot_agent.hardware.base import UnknownBackend, make_camera, make_drive
+    from robot_agent.hardware.base import Camera, Drive, UnknownBackend, make_camera, make_drive
 
+    camera: Camera
+    drive: Drive
     world = source = labeler = None
     if o["sim"]:
         from robot_agent.sim import build_sim

@@ -58,4 +58,5 @@ def colorize_depth(depth_mm: np.ndarray, max_mm: int = 5000) -> np.ndarray:
     d = np.clip(depth_mm.astype(np.float32) * (255.0 / max_mm), 0, 255).astype(np.uint8)
     color = cv2.applyColorMap(255 - d, cv2.COLORMAP_TURBO)
     color[depth_mm == 0] = 0
-    return cv2.cvtColor(color, cv2.COLOR_BGR2RGB)
+    rgb: np.ndarray = cv2.cvtColor(color, cv2.COLOR_BGR2RGB)
+    return rgb

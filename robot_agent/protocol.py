@@ -18,6 +18,7 @@ import math
 import re
 import struct
 from dataclasses import asdict, dataclass, field
+from collections.abc import Callable
 from typing import Any
 
 PROTOCOL_VERSION = 1
@@ -445,5 +446,6 @@ class State:
 
 def decode_any(payload: bytes) -> Command | Frameset | State:
     """Decode whichever steerlab message ``payload`` holds."""
-    kind = peek_type(payload)
-    return {MsgType.COMMAND: Command, MsgType.FRAMESET: Frameset, MsgType.STATE: State}[kind].decode(payload)
+    decoders: dict[MsgType, Callable[[bytes], Command | Frameset | State]] = {
+        MsgType.COMMAND: Command.decode, MsgType.FRAMESET: Frameset.decode, MsgType.STATE: State.decode}
+    return decoders[peek_type(payload)](payload)

@@ -14,7 +14,7 @@ from typing import Any
 
 import httpx
 import pytest
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from server.cli.serve import WS_MAX_SIZE
@@ -115,9 +115,10 @@ def test_live_socket_ignores_garbage_and_bad_robot_ids_are_refused(live_server: 
             ws.send(msg)
         ws.ping().wait(5)  # still open and served
     for bad in ("..%2F..%2Fetc", "a" * 65, "x%00y", "%20"):
-        with pytest.raises(Exception):
-            with _ws(live_server, f"/ws/live/{bad}") as ws:
-                ws.recv(timeout=5)
+        # Refused at the handshake: the app closes before accepting, which the client sees as HTTP 403.
+        with pytest.raises(InvalidStatus) as refused:
+            _ws(live_server, f"/ws/live/{bad}")
+        assert refused.value.response.status_code == 403, bad
     _alive(live_server)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -192,7 +193,10 @@ def test_dataset_cli(built: tuple[Library, list[str], D.DatasetRow], tmp_path: P
     from server.cli.dataset import dataset
 
     lib, _, row = built
-    run = lambda *a: CliRunner().invoke(dataset, [*a, "--data-dir", str(lib.paths.root)])
+
+    def run(*a: str) -> Any:
+        return CliRunner().invoke(dataset, [*a, "--data-dir", str(lib.paths.root)])
+
     r = run("show", row.id)
     assert r.exit_code == 0 and row.hash in r.output and "latency shift 70 ms" in r.output
     r = run("build", "--from-card", row.id, "--workers", "1")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -111,7 +112,10 @@ def test_sessions_cli_edit_export_trash(lib: Library) -> None:
 
     group = click.Group("sessions", commands={c.name: c for c in COMMANDS})
     sid = record_session(lib.paths, lib.catalog, 30)
-    run = lambda *a: CliRunner().invoke(group, [*a, "--data-dir", str(lib.paths.root)])
+
+    def run(*a: str) -> Any:
+        return CliRunner().invoke(group, [*a, "--data-dir", str(lib.paths.root)])
+
     r = run("edit", sid[:18], "exclude", "5", "10")
     assert r.exit_code == 0 and "removes 5" in r.output and "25 effective" in r.output
     r = run("edit", sid, "exclude", "8", "12")

@@ -181,7 +181,7 @@ def test_server_killed_with_9_stops_the_robot_in_cmd_timeout_and_recovers_the_re
         assert row["id"] == sid and row["status"] == "recovered" and row["frames"] > 30, row
         assert (data / row["path"]).exists() and (data / row["crashed_path"]).exists()
         # The agent, which kept running, reconnects to the new server by itself.
-        assert _wait(lambda: ((h := _health(url)) or {}).get("robots") == 1, 30), "the agent never reconnected"
+        assert _wait(lambda: (_health(url) or {}).get("robots") == 1, 30), "the agent never reconnected"
     finally:
         agent.stop()
         if server.poll() is None:

@@ -49,9 +49,9 @@ class FakeArduino(threading.Thread):
 
     def wait_line(self, pred, timeout: float = 2.0) -> str:
         with self.got:
-            ok = self.got.wait_for(lambda: any(pred(l) for l in self.lines), timeout)
+            ok = self.got.wait_for(lambda: any(pred(ln) for ln in self.lines), timeout)
             assert ok, f"no matching line; got {self.lines[-5:]}"
-            return next(l for l in self.lines if pred(l))
+            return next(ln for ln in self.lines if pred(ln))
 
     def run(self) -> None:
         buf = b""
@@ -151,12 +151,12 @@ def test_parse_reply_rejects_garbage() -> None:
 def test_handshake_speeds_ack_and_odometry(arduino: FakeArduino) -> None:
     drive = _drive(arduino.path)
     drive.start()
-    conf = arduino.wait_line(lambda l: l.startswith("C "))
+    conf = arduino.wait_line(lambda ln: ln.startswith("C "))
     assert int(conf.split()[1]) == round(3200 / (2 * math.pi * 0.05))
     assert int(conf.split()[4]) == 150
     for _ in range(10):
         drive.apply(0.1, 0.3)
-    assert arduino.wait_line(lambda l: l.startswith("V ")).split()[1:3] == ["70", "130"]
+    assert arduino.wait_line(lambda ln: ln.startswith("V ")).split()[1:3] == ["70", "130"]
     assert drive.wait_for(lambda s: s["acks"] >= 12, 2.0)  # ping + config + 10 V
     st = drive.status()
     assert st.extra["ack_timeouts"] == 0 and st.extra["errors"] == 0 and st.extra["rtt_ms"] is not None
@@ -166,7 +166,7 @@ def test_handshake_speeds_ack_and_odometry(arduino: FakeArduino) -> None:
     # 9 intervals of 50 ms at w = 0.3 rad/s, to within the step rounding.
     assert yaw == pytest.approx(9 * 0.05 * 0.3, rel=0.02)
     drive.close()
-    assert arduino.wait_line(lambda l: l.startswith("S "))
+    assert arduino.wait_line(lambda ln: ln.startswith("S "))
 
 
 def test_missing_acks_are_counted(arduino: FakeArduino) -> None:
@@ -202,7 +202,7 @@ def test_controller_reset_triggers_reconfiguration(arduino: FakeArduino) -> None
     assert drive.wait_for(lambda s: s["resets"] == 1, 2.0)
     arduino.steps_per_m = 0  # a rebooted board has forgotten its configuration
     drive.apply(0.1, 0.0)
-    assert len([l for l in arduino.lines if l.startswith("C ")]) == 2
+    assert len([ln for ln in arduino.lines if ln.startswith("C ")]) == 2
     drive.apply(0.1, 0.0)
     assert drive.wait_for(lambda s: s["errors"] == 0 and s["acks"] >= 5, 2.0)
     drive.close()
@@ -223,7 +223,7 @@ def test_unplug_and_replug_reconnects(arduino: FakeArduino, tmp_path: Path) -> N
         link.symlink_to(second.path)
         drive.apply(0.1, 0.0)  # reconnects (ping + configure) ...
         drive.apply(0.1, 0.0)  # ... and drives again
-        assert second.wait_line(lambda l: l.startswith("V "))
+        assert second.wait_line(lambda ln: ln.startswith("V "))
         assert drive.status().extra["reconnects"] == 1
         drive.close()
     finally:

@@ -93,7 +93,8 @@ def test_system_graph_counts_rates_and_decode_errors(sim_server: Any, zenoh_endp
     assert frames["source"] == "sim1" and frames["target"] == "server"
     assert frames["rate_hz"] > 5 and frames["bandwidth_bps"] > 1e5 and frames["decode_errors"] == 1
     assert edges["steerlab/sim1/state"]["decode_errors"] == 1
-    assert frames["drops"] == topo.drops("steerlab/sim1/frames", "sim1")
+    # The sim keeps streaming (and, on a loaded machine, dropping), so the count read later is no smaller.
+    assert 0 <= frames["drops"] <= topo.drops("steerlab/sim1/frames", "sim1")
     # The robot still streams after the garbage.
     n = bridge.robot("sim1").frames
     assert bridge.wait_for(lambda: bridge.robot("sim1").frames > n + 2, 5)

@@ -90,7 +90,8 @@ class CdrReader:
     def prim(self, fmt: str) -> float | int:
         size = struct.calcsize(fmt)
         self._align(size)
-        return struct.unpack("<" + fmt, self._take(size))[0]
+        value: float | int = struct.unpack("<" + fmt, self._take(size))[0]
+        return value
 
     def string(self) -> str:
         n = int(self.prim("I"))

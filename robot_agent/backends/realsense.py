@@ -200,7 +200,10 @@ class RealSenseCamera(Camera):
         if self._thread is None:
             self.start()
         with self._cond:
-            fresh = lambda: self._seq > self._returned  # noqa: E731
+
+            def fresh() -> bool:
+                return self._seq > self._returned
+
             if not fresh() and not self.stats["connected"] and self.stats["frames"]:
                 raise DeviceUnavailable(f"realsense disconnected: {self.stats['last_error']}")
             if not self._cond.wait_for(fresh, self.timeout_s):

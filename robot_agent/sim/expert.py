@@ -121,7 +121,8 @@ class ExpertDriver:
         px = pos[None, None, :, 0] + vel[None, None, :, 0] * tp
         py = pos[None, None, :, 1] + vel[None, None, :, 1] * tp
         d = np.hypot(ax[..., None] - px, ay[..., None] - py) - PERSON_RADIUS - CHASSIS_RADIUS
-        return d.min(axis=2)
+        nearest: np.ndarray = d.min(axis=2)
+        return nearest
 
     # --- human imperfection ----------------------------------------------------------
     def _humanize(self, t: float, dt: float, target: float) -> float:

@@ -97,4 +97,5 @@ class SensorNoise:
         if not self.params.enabled or self.params.color_sigma <= 0:
             return rgb
         noisy = rgb.astype(np.int16) + self._window(self._color)
-        return np.clip(noisy, 0, 255).astype(np.uint8)
+        out: np.ndarray = np.clip(noisy, 0, 255).astype(np.uint8)
+        return out

@@ -11,6 +11,7 @@ RealSense reports. ``tests/test_sim.py`` checks the depth against
 
 from __future__ import annotations
 
+import importlib
 import os
 from types import ModuleType
 from typing import Any
@@ -30,9 +31,7 @@ def load_mujoco() -> ModuleType:
     # now and then takes 50-100 ms. Rendering 240x240 on the calling thread keeps the p99
     # near the median. GPU drivers ignore the variable.
     os.environ.setdefault("LP_NUM_THREADS", "0")
-    import mujoco
-
-    return mujoco
+    return importlib.import_module("mujoco")
 
 
 def _gl_context_class(mj: ModuleType) -> Any:

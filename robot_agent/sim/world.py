@@ -101,7 +101,7 @@ class SimWorld:
     @property
     def in_collision(self) -> bool:
         """True while the chassis touches something (held for COLLISION_GAP_S)."""
-        return self.data.time - self._last_contact_t <= COLLISION_GAP_S
+        return bool(self.data.time - self._last_contact_t <= COLLISION_GAP_S)
 
     def _every_period(self) -> None:
         """Bookkeeping every PLAN_PERIOD_S of sim time: people's plans, odometer, stuck."""

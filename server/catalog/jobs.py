@@ -27,7 +27,8 @@ def _row(row: Any) -> dict[str, Any] | None:
 
 def enqueue(catalog: Catalog, kind: str, args: dict[str, Any] | None = None, run_id: str | None = None) -> dict[str, Any]:
     cur = catalog.conn.execute("INSERT INTO jobs (kind, args, run_id) VALUES (?, ?, ?)", (kind, json.dumps(args or {}), run_id))
-    job = get_job(catalog, int(cur.lastrowid))
+    assert cur.lastrowid is not None
+    job = get_job(catalog, cur.lastrowid)
     assert job is not None
     return job
 

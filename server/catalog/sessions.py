@@ -142,7 +142,8 @@ def list_sessions(
     limit: int | None = None,
 ) -> list[SessionRow]:
     """Sessions, filtered; the trash (``deleted_at`` set) is left out unless asked for."""
-    where, args = [], []
+    where: list[str] = []
+    args: list[Any] = []
     if status is not None:
         wanted = [status] if isinstance(status, str) else list(status)
         where.append(f"status IN ({', '.join('?' for _ in wanted)})")

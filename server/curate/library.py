@@ -213,8 +213,13 @@ class Library:
         """What the viewer draws: per-frame times and labels, sent commands, markers, edits."""
         idx, eff = self.effective(row)
         t0 = int(idx.capture_ns[0])
-        rel = lambda ns: np.round((np.asarray(ns, np.int64) - t0) / 1e9, 4).tolist()
-        frame_of = lambda ns: int(np.clip(np.searchsorted(idx.capture_ns, ns), 0, idx.n - 1))
+
+        def rel(ns: Any) -> Any:
+            return np.round((np.asarray(ns, np.int64) - t0) / 1e9, 4).tolist()
+
+        def frame_of(ns: int) -> int:
+            return int(np.clip(np.searchsorted(idx.capture_ns, ns), 0, idx.n - 1))
+
         markers: list[dict[str, Any]] = []
         prev_col, prev_stop = 0, None
         for k, ns in enumerate(idx.state_ns.tolist()):

@@ -48,7 +48,10 @@ def _pyarrow() -> Any:
 def _img_stats(arr: np.ndarray, rows: np.ndarray, scale: float) -> dict[str, Any]:
     x = arr[rows].astype(np.float64) / scale
     axes = tuple(range(x.ndim - 1)) if x.ndim == 4 else tuple(range(x.ndim))
-    ch = (lambda v: [[[float(a)]] for a in np.atleast_1d(v)])  # LeRobot's (C, 1, 1) image stats
+
+    def ch(v: Any) -> list[list[list[float]]]:  # LeRobot's (C, 1, 1) image stats
+        return [[[float(a)]] for a in np.atleast_1d(v)]
+
     return {"min": ch(x.min(axis=axes)), "max": ch(x.max(axis=axes)), "mean": ch(x.mean(axis=axes)),
             "std": ch(x.std(axis=axes)), "count": [len(rows)]}
 
@@ -116,7 +119,10 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int = 30, robot_type: str 
     pq.write_table(ep_table, tmp / "meta/episodes/chunk-000/file-000.parquet")
     pq.write_table(pa.table({"task_index": pa.array([0], type=pa.int64()), "task": pa.array([TASK])}),
                    tmp / "meta/tasks.parquet")
-    img = lambda c: {"dtype": "image", "shape": [size, size, c], "names": ["height", "width", "channels"]}
+
+    def img(c: int) -> dict[str, Any]:
+        return {"dtype": "image", "shape": [size, size, c], "names": ["height", "width", "channels"]}
+
     features = {
         "observation.images.color": img(3),
         "observation.images.depth": {**img(1), "info": {"unit": "mm", "bit_depth": 16, "invalid": 0}},

@@ -132,12 +132,19 @@ def model_card(run_id: str, ckpt: dict[str, Any], params: int, size: int, output
     }
 
 
+def _train_summary(config: dict[str, Any] | None) -> str:
+    """The training settings a reader of the card wants first, as JSON (or ``n/a``)."""
+    if not config:
+        return "n/a"
+    return json.dumps({k: config.get(k) for k in ("epochs", "lr", "seed", "batch_train", "preset")})
+
+
 def card_markdown(card: dict[str, Any]) -> str:
     lines = [f"# Model card: {card['arch']} (run {card['run']})", "",
              f"- Parameters: {card['params']:,}",
              f"- Dataset: `{card['dataset'].get('id')}`, hash `{card['dataset'].get('hash')}`",
              f"- Best validation Huber loss: {card['best_val_loss']} (epoch {card['checkpoint_epoch']})",
-             f"- Training: {json.dumps({k: card['train_config'].get(k) for k in ('epochs', 'lr', 'seed', 'batch_train', 'preset')}) if card['train_config'] else 'n/a'}",
+             f"- Training: {_train_summary(card['train_config'])}",
              "", "## Interface", "",
              "| name | dtype | shape | meaning |", "|---|---|---|---|"]
     for name, spec in card["interface"]["inputs"].items():

@@ -62,7 +62,7 @@ def is_complete(path: Path) -> bool:
                 return False
             f.seek(0)
             return make_reader(f).get_summary() is not None
-    except Exception:
+    except Exception:  # noqa: BLE001 - any failure to read a summary means "not cleanly finished"
         return False
 
 
