@@ -50,7 +50,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.auth = AuthStore.open(settings.data_dir, settings.token)
         services = await open_services(settings)
         app.state.services = services
-        hook = getattr(app.state, "on_ready", None)
+        hook = app.state.on_ready
         if hook is not None:
             hook(app)
         try:
@@ -66,6 +66,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.auth = None
+    app.state.services = None  # set while the lifespan runs; routes answer 503 before
+    app.state.on_ready = None
     # Wraps everything, the static files and every router included: login, roles and the
     # Origin check of every WebSocket (server/auth.py).
     app.add_middleware(AuthMiddleware, enabled=settings.auth, store_of=lambda scope: scope["app"].state.auth)

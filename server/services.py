@@ -2,8 +2,11 @@
 
 :func:`open_services` builds everything from a :class:`~server.settings.Settings`: the data
 directory, the catalog, the recorder (recovering files a crash left unfinished), the Zenoh
-bridge and the control loop. :func:`close_services` undoes it in the order that keeps the
-robot safe: stop every robot first, then close recordings, then Zenoh.
+bridge, the control loop, the job queue (every background process: training, evaluation,
+reports, exports, dataset builds, closed-loop evaluations), the model pushes, the curation
+library and the allocator trim thread. Nothing else creates a long-lived part: routes reach
+them through :class:`Services`. :func:`close_services` undoes it all in the order that keeps
+the robot safe: stop every robot first, then pushes, recordings and jobs, then Zenoh.
 """
 
 from __future__ import annotations
@@ -11,78 +14,58 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from server.link.bridge import ZenohBridge
 from server.catalog.db import Catalog
+from server.curate.library import Library
+from server.jobs import JobQueue
+from server.link.bridge import ZenohBridge
 from server.link.control import ControlHub
 from server.link.live import DepthCache
-from server.settings import DataDir, Settings
+from server.link.model_push import DeployManager
 from server.link.topology import Topology
+from server.memory import Trimmer, tune_allocator
+from server.recording import RecordingManager
+from server.settings import DataDir, Settings
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class Services:
-    """What routes reach through ``request.app.state.services``."""
+    """What routes reach through ``request.app.state.services``; :func:`close_services` closes all of it."""
 
     settings: Settings
     paths: DataDir
     catalog: Catalog
-    recorder: Any
+    recorder: RecordingManager
     bridge: ZenohBridge
     topology: Topology
     control: ControlHub
     depth: DepthCache
-    jobs: Any = None
+    jobs: JobQueue
+    deploys: DeployManager
+    library: Library
+    trimmer: Trimmer
     recovered: list[str] = field(default_factory=list)
     started_at: float = field(default_factory=time.time)
     live_viewers: dict[str, int] = field(default_factory=dict)
-    watch: Any = None
+    watch: asyncio.Task[None] | None = None
     # robot id -> the last recording the server ended by itself (robot lost, disk full...)
     recording_ended: dict[str, dict[str, Any]] = field(default_factory=dict)
-    trimmer: Any = None
-
-
-def _make_recorder(paths: DataDir, catalog: Catalog, settings: Settings) -> Any:
-    """The RecordingManager, or None (logged) while the recording package lacks one."""
-    try:
-        from server.recording import RecordingManager
-    except ImportError as exc:
-        log.warning("recording is unavailable: %s", exc)
-        return None
-    return RecordingManager(paths, catalog, queue_size=settings.recorder_queue)
-
-
-def _make_jobs(services: Services) -> Any:
-    """The job queue (training, evaluation...: each job its own process), started; or None,
-    logged, if it fails: driving and recording must come up regardless."""
-    try:
-        from server.jobs import DEFAULT_KINDS, JobQueue
-
-        jobs = JobQueue(services.catalog, services.paths, kinds={**DEFAULT_KINDS, "dataset_build": "server.datasets.worker"})
-        jobs.start()
-        return jobs
-    except Exception:  # noqa: BLE001
-        log.exception("job queue failed to start")
-        return None
 
 
 async def open_services(settings: Settings) -> Services:
     """Build and start everything; call on the event loop (from the app's lifespan)."""
-    from server.memory import Trimmer, tune_allocator
-
     tune_allocator(settings.malloc_arena_max)  # before Zenoh's and the recorder's threads
     paths = settings.paths.ensure()
     catalog = Catalog(paths.catalog)
-    recorder = _make_recorder(paths, catalog, settings)
-    recovered: list[str] = []
-    if recorder is not None:
-        recovered = list(recorder.recover_unfinished())
-        if recovered:
-            log.warning("recovered %d unfinished recording(s): %s", len(recovered), recovered)
+    recorder = RecordingManager(paths, catalog, queue_size=settings.recorder_queue)
+    recovered = list(recorder.recover_unfinished())
+    if recovered:
+        log.warning("recovered %d unfinished recording(s): %s", len(recovered), recovered)
     topology = Topology()
     bridge = ZenohBridge(settings.zenoh, topology, recorder)
     control = ControlHub(bridge.send_command, settings.command_rate_hz, settings.operator_timeout_s)
@@ -92,41 +75,52 @@ async def open_services(settings: Settings) -> Services:
     try:
         bridge.start(loop)
     except Exception:
-        if recorder is not None:
-            recorder.close()
+        recorder.close()
         catalog.close()
         raise
     control.start()
-    services = Services(settings, paths, catalog, recorder, bridge, topology, control, DepthCache(), recovered=recovered)
-    services.jobs = _make_jobs(services)
-    services.trimmer = Trimmer().start()
+    jobs = JobQueue(catalog, paths, max_parallel=settings.max_parallel_jobs)
+    jobs.start()
+    services = Services(settings, paths, catalog, recorder, bridge, topology, control, DepthCache(), jobs,
+                        DeployManager(lambda: bridge.session, paths.runs), Library(paths, catalog), Trimmer().start(),
+                        recovered=recovered)
     services.watch = asyncio.create_task(_watch(services), name="robot-watch")
     log.info("server up: data in %s, zenoh %s", paths.root, settings.zenoh.listen or settings.zenoh.connect)
     return services
 
 
 async def close_services(services: Services) -> None:
-    """Stop robots, close recordings and jobs, then close Zenoh and the catalog."""
-    if services.trimmer is not None:
-        services.trimmer.stop()
-    if services.watch is not None:
-        services.watch.cancel()
-        await asyncio.gather(services.watch, return_exceptions=True)
-    try:
-        await services.control.close()
-    finally:
+    """Stop robots, then pushes, recordings and jobs, then close Zenoh and the catalog.
+
+    Every step runs even if an earlier one fails (each failure is logged); the first failure is
+    raised at the end.
+    """
+    errors: list[BaseException] = []
+
+    async def step(name: str, fn: Callable[[], Any], *, blocking: bool = False) -> None:
         try:
-            if services.recorder is not None:
-                await asyncio.to_thread(services.recorder.close)
-        finally:
-            if services.jobs is not None:
-                try:
-                    await asyncio.to_thread(services.jobs.stop)
-                except Exception:  # noqa: BLE001
-                    log.exception("closing the job queue failed")
-            # Zenoh's close blocks while it flushes; keep it off the loop.
-            await asyncio.to_thread(services.bridge.close)
-            services.catalog.close()
+            result = await asyncio.to_thread(fn) if blocking else fn()
+            if asyncio.iscoroutine(result):
+                await result
+        except Exception as exc:  # noqa: BLE001 - shut down the rest, raise the first at the end
+            log.exception("closing %s failed", name)
+            errors.append(exc)
+
+    s = services
+    await step("trim thread", s.trimmer.stop)
+    if s.watch is not None:
+        s.watch.cancel()
+        await asyncio.gather(s.watch, return_exceptions=True)
+    await step("control", s.control.close)
+    await step("model pushes", s.deploys.close, blocking=True)
+    await step("recorder", s.recorder.close, blocking=True)
+    await step("job queue", s.jobs.stop, blocking=True)
+    await step("curation library", s.library.close)
+    # Zenoh's close blocks while it flushes; keep it off the loop.
+    await step("zenoh", s.bridge.close, blocking=True)
+    await step("catalog", s.catalog.close)
+    if errors:
+        raise errors[0]
 
 
 WATCH_PERIOD_S = 0.1
@@ -168,16 +162,12 @@ async def _watch_tick(services: Services, lost_since: dict[str, float], now: flo
             ch = services.control.channels.get(rid)
             if ch is not None and ch.going:
                 services.control.estop(rid, reason="robot_lost")
-            if rec is not None:
-                _, fs, _ = robot.latest.get()
-                rec.mark(rid, {"type": "robot_lost", "reason": reason, "last_seq": None if fs is None else fs.seq})
+            _, fs, _ = robot.latest.get()
+            rec.mark(rid, {"type": "robot_lost", "reason": reason, "last_seq": None if fs is None else fs.seq})
         elif not lost and rid in lost_since:
             gone = now - lost_since.pop(rid)
             log.warning("robot %s back after %.1f s", rid, gone)
-            if rec is not None:
-                rec.mark(rid, {"type": "robot_back", "lost_s": round(gone, 3)})
-        if rec is None:
-            continue
+            rec.mark(rid, {"type": "robot_back", "lost_s": round(gone, 3)})
         status = rec.status(rid)
         if status is None:
             continue

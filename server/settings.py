@@ -90,6 +90,8 @@ class Settings:
     operator_timeout_s: float = 0.5
     command_rate_hz: float = 20.0
     recorder_queue: int = 512
+    # Job processes run at once (training, evaluation, dataset builds...); the rest wait in the queue.
+    max_parallel_jobs: int = 1
     # Login required (server/auth.py): on unless STEERLAB_AUTH=0 or ``auth=False`` (``--no-auth``),
     # so an app built without thinking about it is never open to the whole network.
     auth: bool = field(default_factory=lambda: _env("AUTH", "1") != "0")

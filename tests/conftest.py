@@ -6,9 +6,10 @@ Everything runs on 127.0.0.1 with multicast scouting off. Fixtures close what th
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, NoReturn
 
 import pytest
 
@@ -21,6 +22,20 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--no-first-run",
 ]
+
+
+def skip_unless_ci(reason: str) -> NoReturn:
+    """Skip for a part of the machine that is missing here (Chromium, root for namespaces or a
+    tmpfs); under CI (``$CI`` set, as ``.ci/run`` does) fail instead, since CI provides all of it."""
+    if os.environ.get("CI"):
+        pytest.fail(f"CI must provide this: {reason}")
+    pytest.skip(reason)
+
+
+@pytest.fixture
+def skip_or_fail() -> Callable[[str], NoReturn]:
+    """:func:`skip_unless_ci` for tests and fixtures."""
+    return skip_unless_ci
 
 
 @pytest.fixture
@@ -109,7 +124,7 @@ def chromium() -> Iterator[Any]:
     while it is open, which would break ``asyncio.run`` in later, unrelated test modules.
     """
     if not Path(CHROMIUM).exists() or shutil.which(CHROMIUM) is None:
-        pytest.skip(f"{CHROMIUM} not installed")
+        skip_unless_ci(f"{CHROMIUM} not installed")
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:

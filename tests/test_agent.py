@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import signal
 import subprocess
@@ -17,9 +16,7 @@ from robot_agent.agent import Agent, AgentConfig
 from robot_agent.protocol import Command, Frameset, Keys, Mode, State
 from robot_agent.zenoh_config import connector, free_tcp_endpoint, listener
 
-if importlib.util.find_spec("mujoco") is None:  # find, not import: the sim picks MuJoCo's GL backend
-    pytest.skip("mujoco is not installed", allow_module_level=True)
-from robot_agent.sim import build_sim  # noqa: E402
+from robot_agent.sim import build_sim
 
 RATE = 30.0
 TIMEOUT = 0.3

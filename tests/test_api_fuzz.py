@@ -12,9 +12,8 @@ from __future__ import annotations
 import time
 from typing import Any
 
-import pytest
 
-schemathesis = pytest.importorskip("schemathesis", reason="pip install schemathesis")
+import schemathesis
 
 POSITIVE_EXAMPLES = 8
 NEGATIVE_EXAMPLES = 4

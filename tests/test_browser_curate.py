@@ -19,12 +19,9 @@ PAGES = {"sessions": "Sessions", "session": "Session", "datasets": "Datasets"}
 
 
 @pytest.fixture
-def served(server_settings: Any, monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
-    import server.app as app_module
+def served(server_settings: Any) -> Iterator[Any]:
     from server.cli.serve import BackgroundServer
 
-    mods = list(app_module.ROUTER_MODULES) + [m for m in ("sessions", "datasets") if m not in app_module.ROUTER_MODULES]
-    monkeypatch.setattr(app_module, "ROUTER_MODULES", mods)
     paths = DataDir(Path(server_settings.data_dir)).ensure()
     cat = Catalog(paths.catalog)
     sid = record_session(paths, cat, 120, world="office")

@@ -14,18 +14,11 @@ from server.catalog.db import Catalog
 from server.synthetic.session import record_session
 from server.settings import DataDir
 
-CURATE_ROUTERS = ["sessions", "datasets"]
-
-
 @pytest.fixture
-def curate_server(server_settings: Any, monkeypatch: pytest.MonkeyPatch) -> Iterator[Any]:
-    """The real app with the curation routers mounted (until the lead lists them in ROUTER_MODULES),
-    on a data directory holding two recorded sessions."""
-    import server.app as app_module
+def curate_server(server_settings: Any) -> Iterator[Any]:
+    """The real app on a data directory holding two recorded sessions."""
     from server.cli.serve import BackgroundServer
 
-    mods = list(app_module.ROUTER_MODULES) + [m for m in CURATE_ROUTERS if m not in app_module.ROUTER_MODULES]
-    monkeypatch.setattr(app_module, "ROUTER_MODULES", mods)
     paths = DataDir(Path(server_settings.data_dir)).ensure()
     cat = Catalog(paths.catalog)
     a = record_session(paths, cat, 90, world="office", labels=[0.1] * 90)
@@ -155,9 +148,7 @@ def test_import_and_dataset_build_job(curate_server: Any, tmp_path: Path) -> Non
         job = c.post("/api/datasets", json={"sessions": [a, b, imported], "name": "api", "split": "random", "seed": 2})
         assert job.status_code == 200, job.text
         jid = job.json()["id"]
-        jobs = curate_server.services.jobs
-        if jobs is not None and str(jid).isdigit():
-            jobs.wait(int(jid), timeout=60)
+        assert curate_server.services.jobs.wait(jid, timeout=60)["kind"] == "dataset_build"
         st = c.get(f"/api/datasets/jobs/{jid}").json()
         assert st["status"] == "done", st
         ds = c.get(f"/api/datasets/{st['dataset_id']}").json()

@@ -168,7 +168,6 @@ def test_exports(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path)
     lines = (tmp_path / "np/frames.csv").read_text().splitlines()
     assert lines[0].startswith("row,split,session") and len(lines) == row.frames + 1
 
-    pytest.importorskip("pyarrow", reason="LeRobot export needs pyarrow (pip install pyarrow)")
     import pyarrow.parquet as pq
 
     from server.datasets.export_lerobot import export_lerobot

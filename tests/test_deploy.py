@@ -204,19 +204,16 @@ def test_manager_pushes_a_run_with_progress(link: Link, run_dir: Path) -> None:
 
 @pytest.mark.browser
 def test_routes_and_pages_push_a_run_to_a_live_agent_and_show_the_driving_model(
-        monkeypatch: pytest.MonkeyPatch, server_settings: Any, zenoh_endpoint: str, start_agent: Any, run_dir: Path,
+        server_settings: Any, zenoh_endpoint: str, start_agent: Any, run_dir: Path,
         tmp_path: Path, chromium: Any) -> None:
     import shutil
     import time
 
     import httpx
 
-    import server.app
     from robot_agent.autopilot import activator
     from server.cli.serve import BackgroundServer
 
-    if "deploy" not in server.app.ROUTER_MODULES:  # until the lead lists it in server/routes/__init__.py
-        monkeypatch.setattr(server.app, "ROUTER_MODULES", [*server.app.ROUTER_MODULES, "deploy"])
     runs = Path(server_settings.data_dir) / "runs"
     runs.mkdir(parents=True, exist_ok=True)
     shutil.copytree(run_dir, runs / "run-tiny")

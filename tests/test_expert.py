@@ -2,15 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
-
 import pytest
 
-if importlib.util.find_spec("mujoco") is None:
-    pytest.skip("mujoco is not installed", allow_module_level=True)
-
-from robot_agent.sim.expert import LEVELS, LINEAR, ExpertDriver  # noqa: E402
-from robot_agent.sim.world import SimWorld  # noqa: E402
+from robot_agent.sim.expert import LEVELS, LINEAR, ExpertDriver
+from robot_agent.sim.world import SimWorld
 
 RATE = 30.0
 

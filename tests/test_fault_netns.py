@@ -23,7 +23,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, NoReturn
 
 import pytest
 
@@ -120,13 +120,13 @@ def _ip(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture
-def netns() -> Iterator[dict[str, str]]:
+def netns(skip_or_fail: Callable[[str], NoReturn]) -> Iterator[dict[str, str]]:
     """Two namespaces joined by a veth pair; removed afterwards (which removes the veths)."""
     tag = secrets.token_hex(3)
     srv, agt = f"stl-srv-{tag}", f"stl-agt-{tag}"
     r = _ip("netns", "add", srv)
     if r.returncode != 0:
-        pytest.skip(f"network namespaces not permitted here: {r.stderr.strip()}")
+        skip_or_fail(f"network namespaces not permitted here: {r.stderr.strip()}")
     try:
         steps = [("netns", "add", agt),
                  ("link", "add", f"vs{tag}", "type", "veth", "peer", "name", f"va{tag}"),
@@ -138,7 +138,7 @@ def netns() -> Iterator[dict[str, str]]:
         for step in steps:
             r = _ip(*step)
             if r.returncode != 0:
-                pytest.skip(f"cannot set up the veth pair ({' '.join(step)}): {r.stderr.strip()}")
+                skip_or_fail(f"cannot set up the veth pair ({' '.join(step)}): {r.stderr.strip()}")
         yield {"srv": srv, "agt": agt, "agent_link": f"va{tag}"}
     finally:
         for ns in (srv, agt):

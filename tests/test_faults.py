@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, NoReturn
 
 import httpx
 import pytest
@@ -193,13 +193,13 @@ def test_server_killed_with_9_stops_the_robot_in_cmd_timeout_and_recovers_the_re
 
 
 @pytest.fixture
-def small_disk(data_dir: Path) -> Iterator[Path]:
+def small_disk(data_dir: Path, skip_or_fail: Callable[[str], NoReturn]) -> Iterator[Path]:
     """``<data>/recordings`` on an 8 MiB tmpfs of its own."""
     rec = data_dir / "recordings"
     rec.mkdir()
     r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(rec)], capture_output=True, text=True)
     if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here (needs root/CAP_SYS_ADMIN): {r.stderr.strip()}")
+        skip_or_fail(f"cannot mount a tmpfs here (needs root/CAP_SYS_ADMIN): {r.stderr.strip()}")
     try:
         yield rec
     finally:
@@ -231,7 +231,6 @@ def test_disk_full_stops_the_recording_with_a_message_and_keeps_a_valid_file(
 
 
 def test_killed_training_job_is_marked_failed_and_resumes(tmp_path: Path) -> None:
-    pytest.importorskip("torch")
     from server.catalog import Catalog
     from server.catalog import jobs as J
     from server.catalog import runs as R

@@ -4,18 +4,15 @@
 import json
 import re
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from server.catalog import Catalog
 from server.catalog import runs as R
-from server.jobs import JobQueue
 from server.cli import learn as cli
 from server.synthetic.dataset import make_synthetic_dataset
 from server.settings import DataDir, Settings
@@ -107,106 +104,75 @@ def check_parity(data: DataDir, run_id: str) -> None:
     assert "## Interface" in (folder / "export" / "model_card.md").read_text()
 
 
-def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
-    from server.routes import jobs as jobs_routes
-    from server.routes import runs as runs_routes
+def _settings(data: DataDir) -> Settings:
+    """The real app's settings on ``data``, Zenoh on a free loopback port, no login."""
+    from robot_agent.zenoh_config import free_tcp_endpoint, listener
+    from server.cli.serve import free_port
 
-    catalog = Catalog(data.catalog)
-    queue = JobQueue(catalog, data, poll_s=0.2)
-    app = FastAPI()
-    for mod in (runs_routes, jobs_routes):
-        app.include_router(mod.router)
-    app.include_router(runs_routes.ws_router)
-    app.state.services = SimpleNamespace(settings=Settings(data_dir=data.root, auth=False), paths=data, catalog=catalog, jobs=queue)
-    queue.start()
-    try:
-        with TestClient(app) as client:
-            assert client.post("/api/runs", json={"dataset_id": "nope"}).status_code == 404
-            assert client.post("/api/runs", json={"dataset_id": "tiny", "model": "resnet"}).status_code == 422
-            r = client.post("/api/runs", json={"dataset_id": "tiny", "model": "netgated", "preset": "tiny", "epochs": 2, "lr": 1e-3,
-                                               "amp": "off", "after": ["eval", "report"], "timing_runs": 3})
-            assert r.status_code == 201, r.text
-            run_id, job_id = r.json()["run"]["id"], r.json()["job"]["id"]
-            assert client.post(f"/api/runs/{run_id}/eval").status_code == 409  # busy
-            with client.websocket_connect(f"/ws/runs/{run_id}/progress") as ws:
-                first = ws.receive_json()
-                assert first["events"][0]["type"] == "start"
-            job = queue.wait(job_id, timeout=60)
-            assert job["status"] == "done", job["error"]
-            p = client.get(f"/api/runs/{run_id}/progress").json()
-            kinds = [e["type"] for e in p["events"]]
-            assert kinds[0] == "start" and kinds.count("epoch") == 2 and kinds[-1] == "end"
-            assert client.get(f"/api/runs/{run_id}/progress", params={"offset": p["offset"]}).json()["events"] == []
-            run = client.get(f"/api/runs/{run_id}").json()
-            assert run["status"] == "evaluated" and run["metrics_full"]["modes"]["both"]["n"] == 4
-            assert "plots/scatter.svg" in run["files"] and run["jobs"][0]["id"] == job_id
-            svg = client.get(f"/api/runs/{run_id}/files/plots/scatter.svg")
-            assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
-            assert client.get(f"/api/runs/{run_id}/files/../../catalog.db").status_code == 404
-            assert "<svg" in client.get(f"/api/runs/{run_id}/report.html").text
-            assert client.get("/api/runs").json()[0]["id"] == run_id
-            cmp = client.get("/api/runs/compare", params={"ids": run_id}).json()
-            assert cmp["table2"]["rows"][0][0].startswith("netgated")
-            assert "Table 3" in client.get("/api/runs/compare.html", params={"ids": run_id}).text
-            assert client.get(f"/api/jobs/{job_id}").json()["status"] == "done"
-            assert isinstance(client.get(f"/api/jobs/{job_id}/log").text, str)
-            assert client.get("/api/runs/nope").status_code == 404
-            assert client.post(f"/api/runs/{run_id}/cancel").json() == {"cancelled": []}
-    finally:
-        queue.stop()
-        catalog.close()
+    return Settings(data_dir=data.root, host="127.0.0.1", port=free_port(), zenoh=listener(free_tcp_endpoint()), auth=False)
+
+
+def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
+    from server.app import create_app
+
+    with TestClient(create_app(_settings(data))) as client:
+        queue = client.app.state.services.jobs
+        assert client.post("/api/runs", json={"dataset_id": "nope"}).status_code == 404
+        assert client.post("/api/runs", json={"dataset_id": "tiny", "model": "resnet"}).status_code == 422
+        r = client.post("/api/runs", json={"dataset_id": "tiny", "model": "netgated", "preset": "tiny", "epochs": 2, "lr": 1e-3,
+                                           "amp": "off", "after": ["eval", "report"], "timing_runs": 3})
+        assert r.status_code == 201, r.text
+        run_id, job_id = r.json()["run"]["id"], r.json()["job"]["id"]
+        assert client.post(f"/api/runs/{run_id}/eval").status_code == 409  # busy
+        with client.websocket_connect(f"/ws/runs/{run_id}/progress") as ws:
+            first = ws.receive_json()
+            assert first["events"][0]["type"] == "start"
+        job = queue.wait(job_id, timeout=60)
+        assert job["status"] == "done", job["error"]
+        p = client.get(f"/api/runs/{run_id}/progress").json()
+        kinds = [e["type"] for e in p["events"]]
+        assert kinds[0] == "start" and kinds.count("epoch") == 2 and kinds[-1] == "end"
+        assert client.get(f"/api/runs/{run_id}/progress", params={"offset": p["offset"]}).json()["events"] == []
+        run = client.get(f"/api/runs/{run_id}").json()
+        assert run["status"] == "evaluated" and run["metrics_full"]["modes"]["both"]["n"] == 4
+        assert "plots/scatter.svg" in run["files"] and run["jobs"][0]["id"] == job_id
+        svg = client.get(f"/api/runs/{run_id}/files/plots/scatter.svg")
+        assert svg.status_code == 200 and svg.headers["content-type"].startswith("image/svg+xml")
+        assert client.get(f"/api/runs/{run_id}/files/../../catalog.db").status_code == 404
+        assert "<svg" in client.get(f"/api/runs/{run_id}/report.html").text
+        assert client.get("/api/runs").json()[0]["id"] == run_id
+        cmp = client.get("/api/runs/compare", params={"ids": run_id}).json()
+        assert cmp["table2"]["rows"][0][0].startswith("netgated")
+        assert "Table 3" in client.get("/api/runs/compare.html", params={"ids": run_id}).text
+        assert client.get(f"/api/jobs/{job_id}").json()["status"] == "done"
+        log = client.get(f"/api/jobs/{job_id}/log")
+        assert log.status_code == 200 and log.headers["content-type"].startswith("text/plain")
+        assert log.text.splitlines() == Path(job["log_path"]).read_text(encoding="utf-8").splitlines()[-200:]
+        assert client.get("/api/runs/nope").status_code == 404
+        assert client.post(f"/api/runs/{run_id}/cancel").json() == {"cancelled": []}
 
 
 @pytest.mark.browser
 def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any) -> None:
     """The Runs and Run pages against the real API: charts drawn, Tables 2/3 shown, compare works."""
-    import socket
-    import threading
-
-    import uvicorn
-    from fastapi.responses import HTMLResponse
-    from fastapi.staticfiles import StaticFiles
+    from server.cli.serve import BackgroundServer
     from server.learn.evaluate import evaluate
-    from server.routes import jobs as jobs_routes
-    from server.routes import runs as runs_routes
-
     from server.learn.report import write_report
 
     for r in cli_runs:
         if not (data.runs / r / "metrics.json").exists():
             evaluate(data.runs / r, timing_runs=2, warmup=1)
         write_report(data.runs / r)
-    catalog = Catalog(data.catalog)
-    app = FastAPI()
-    for mod in (runs_routes, jobs_routes):
-        app.include_router(mod.router)
-    app.include_router(runs_routes.ws_router)
-    app.state.services = SimpleNamespace(settings=Settings(data_dir=data.root, auth=False), paths=data, catalog=catalog, jobs=None)
-
-    @app.get("/harness.html", response_class=HTMLResponse)
-    def harness() -> str:  # mounts one page module the way web/js/app.js does
-        return ("<!doctype html><html><body><main id=root></main><script type=module>"
-                "const q = new URLSearchParams(location.search); const page = await import(`/js/pages/${q.get('page')}.js`);"
-                "await page.mount(document.getElementById('root'), {params: q, navigate: (n, p) => { window.nav = [n, p]; }});"
-                "</script></body></html>")
-
-    app.mount("/", StaticFiles(directory=Path(__file__).resolve().parent.parent / "web"), name="web")
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    sock.close()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
+    srv = BackgroundServer(_settings(data)).start()
     errors: list[str] = []
     try:
         page = chromium.new_page()
         page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(f"http://127.0.0.1:{port}/harness.html?page=run&id={cli_runs[1]}")
+        page.goto(f"{srv.url}/#/run?id={cli_runs[1]}")
         page.wait_for_selector("text=Test metrics (Table 2)", timeout=20000)
         page.wait_for_function("document.querySelectorAll('svg.chart polyline').length >= 5", timeout=20000)  # step, 2 epoch, 2 gates
         assert page.locator(".plots img").count() >= 4
-        page.goto(f"http://127.0.0.1:{port}/harness.html?page=runs")
+        page.goto(f"{srv.url}/#/runs")
         page.wait_for_selector(f"text={cli_runs[0]}", timeout=20000)
         boxes = page.locator("table input[type=checkbox]").all()
         assert len(boxes) >= 2  # every run in the data dir is listed, all of them evaluated
@@ -217,9 +183,7 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
         assert page.locator("text=Depth images").count() == len(boxes)
         page.close()
     finally:
-        server.should_exit = True
-        thread.join(10)
-        catalog.close()
+        srv.stop()
     assert errors == []
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -79,7 +80,8 @@ except ImportError:  # no wheel for this platform (PyPI has x86_64 and macOS one
     rs = None
 from robot_agent.backends.realsense import RealSenseCamera  # noqa: E402  (imports pyrealsense2 lazily)
 
-needs_sdk = pytest.mark.skipif(rs is None, reason="pyrealsense2 is not installed (pip install pyrealsense2)")
+# A platform without a wheel skips; CI (x86_64 Linux, where the test extra installs it) never does.
+needs_sdk = pytest.mark.skipif(rs is None and not os.environ.get("CI"), reason="pyrealsense2 is not installed (pip install pyrealsense2)")
 
 W, H, FPS = 640, 480, 30
 GAP_MS = 1000 / FPS

@@ -16,7 +16,6 @@ import pytest
 from robot_agent.backends.serial_drive import SerialDrive
 from robot_agent.backends.serial_protocol import LineError, Odometry, parse_reply, steps_per_metre, wheel_speeds
 
-pytest.importorskip("serial")
 
 
 class FakeArduino(threading.Thread):

@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import pytest
 from click.testing import CliRunner
 from mcap.reader import make_reader
 
@@ -103,7 +102,6 @@ def test_collect_over_zenoh_with_the_sim(data_dir: Path) -> None:
 
 
 def test_record_command_with_the_expert(data_dir: Path) -> None:
-    pytest.importorskip("robot_agent.sim.expert", reason="the sim's expert driver has not landed yet")
     res = CliRunner().invoke(
         main,
         ["sessions", "record", "--data-dir", str(data_dir), "--minutes", "0.02", "--world", "empty_room",
@@ -120,7 +118,6 @@ def test_record_command_with_the_expert(data_dir: Path) -> None:
 
 
 def test_the_group_includes_the_curation_commands(data_dir: Path) -> None:
-    pytest.importorskip("server.cli.sessions_curate")
     res = CliRunner().invoke(main, ["sessions", "--help"])
     assert res.exit_code == 0
     listed = {ln.split()[0] for ln in res.output.split("Commands:")[1].splitlines() if ln.strip()}

@@ -26,7 +26,6 @@ CMD, FRAMES = "steerlab/r1/cmd", "steerlab/r1/frames"
 
 def make_test_pki(out: Path) -> dict[str, Path]:
     """A throw-away CA and a router certificate for localhost/127.0.0.1/zenohd (test only)."""
-    pytest.importorskip("cryptography")
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -256,7 +255,8 @@ ROOT = CONF.parent.parent
 
 
 def _compose() -> dict:
-    yaml = pytest.importorskip("yaml")
+    import yaml
+
     return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 
 
@@ -309,7 +309,6 @@ def test_compose_commands_use_real_cli_options() -> None:
     from robot_agent.cli import agent
     from robot_agent.hardware.base import CAMERAS, DRIVES
 
-    pytest.importorskip("uvicorn")
     from server.cli.serve import serve
 
     import robot_agent.backends.realsense  # noqa: F401  (registers "realsense")

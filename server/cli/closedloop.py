@@ -1,9 +1,9 @@
 """``steerlab closedloop RUN...``: drive exported models in held-out sim worlds, the expert as reference.
 
 ``steerlab eval RUN... --closed-loop`` is the same evaluation with the common options; this
-command has them all. Progress is a bar on stderr, or JSON lines on stdout with
-``--progress-json`` (how the deploy page's job process reports). The episodes and the report are
-:func:`server.closedloop.runner.run_closed_loop`.
+command has them all. Progress is a bar on stderr. The episodes and the report are
+:func:`server.closedloop.runner.run_closed_loop`; the deploy page runs the same as a job of the
+server's queue (:mod:`server.closedloop.worker`).
 """
 
 from __future__ import annotations
@@ -38,24 +38,18 @@ def _bar() -> Callable[[dict[str, Any]], None]:
     return progress
 
 
-def _json_lines(ev: dict[str, Any]) -> None:
-    click.echo(json.dumps(ev))
-
-
 def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, seconds: float = 60.0, worlds: str = "",
-                    as_json: bool = False, progress_json: bool = False, **options: Any) -> dict[str, Any]:
-    """Run the evaluation with a bar (or JSON-line progress), then print the aggregates (or the summary)."""
+                    as_json: bool = False, **options: Any) -> dict[str, Any]:
+    """Run the evaluation with a progress bar, then print the aggregates (or the whole summary as JSON)."""
     from server.closedloop.runner import run_closed_loop
 
     try:
         summary = run_closed_loop(run_ids, episodes, seconds, data_dir=data_dir,
                                   worlds=[w for w in worlds.split(",") if w] or None,
-                                  progress=_json_lines if progress_json else _bar(), **options)
+                                  progress=_bar(), **options)
     except FileNotFoundError as exc:
         raise click.ClickException(str(exc)) from None
-    if progress_json:
-        click.echo(json.dumps({"report": summary["report"]}))
-    elif as_json:
+    if as_json:
         click.echo(json.dumps(summary, indent=2, default=lambda _: None))
     else:
         for name, d in summary["drivers"].items():
@@ -79,12 +73,10 @@ def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, se
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="output folder [default: <data-dir>/closedloop/<timestamp>].")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON.")
-@click.option("--progress-json", is_flag=True, help="progress as JSON lines on stdout (for job processes).")
 @data_dir_option
 def closedloop(run_ids: tuple[str, ...], episodes: int, seconds: float, worlds: str, seed0: int, backend: str,
-               rate_hz: float, no_expert: bool, out: Path | None, as_json: bool, progress_json: bool,
-               data_dir: Path) -> None:
+               rate_hz: float, no_expert: bool, out: Path | None, as_json: bool, data_dir: Path) -> None:
     """Evaluate exported models closed-loop in held-out sim worlds (summary.json, report.html)."""
     closed_loop_cli(list(run_ids), data_dir, episodes=episodes, seconds=seconds, worlds=worlds, as_json=as_json,
-                    progress_json=progress_json, seed0=seed0, backend=backend, rate_hz=rate_hz,
+                    seed0=seed0, backend=backend, rate_hz=rate_hz,
                     expert=not no_expert, out=out)

@@ -1,8 +1,8 @@
 """``run_closed_loop``: N seeded episodes per model in held-out sim worlds, the expert as reference.
 
 Called by ``steerlab closedloop`` and ``steerlab eval RUN... --closed-loop``
-(:mod:`server.cli.closedloop`), by the deploy page (as a subprocess, ``python -m server.cli closedloop``),
-or directly. Writes ``<out>/summary.json``,
+(:mod:`server.cli.closedloop`), by the deploy page (a job of the server's queue,
+:mod:`server.closedloop.worker`), or directly. Writes ``<out>/summary.json``,
 ``<out>/report.html`` and ``<out>/progress.jsonl``; default ``<out>`` is
 ``<data>/closedloop/<timestamp>/``. Each run also gets ``runs/<id>/closedloop.json``.
 """

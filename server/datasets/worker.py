@@ -8,13 +8,10 @@ block (its temporary folder is removed) and exits with status 3.
 
 from __future__ import annotations
 
-import argparse
-import json
 import signal
 import sys
 import threading
 import time
-from pathlib import Path
 
 from server.catalog import Catalog
 from server.curate.library import Library
@@ -30,14 +27,9 @@ class Cancelled(Exception):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m server.datasets.worker")
-    ap.add_argument("kind", choices=[KIND])
-    ap.add_argument("--data-dir", required=True)
-    ap.add_argument("--job-id", type=int, default=0)
-    ap.add_argument("--args", default="{}")
-    ns = ap.parse_args(argv)
-    cfg = BuildConfig.from_dict(json.loads(ns.args))
-    paths = DataDir(Path(ns.data_dir)).ensure()
+    job = P.parse_job_args("python -m server.datasets.worker", [KIND], argv)
+    cfg = BuildConfig.from_dict(job.args)
+    paths = DataDir(job.data_dir).ensure()
     catalog = Catalog(paths.catalog)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())

@@ -1,7 +1,8 @@
 """A generic job queue: jobs are rows in the catalog, each runs in its own process.
 
 ``JobQueue(catalog, paths).start()`` runs queued jobs one at a time (``max_parallel``), as
-``python -m <module> <kind> --data-dir D --job-id N --args JSON``. Jobs may be queued by any
+``python -m <module> <kind> --data-dir D --job-id N --args JSON``; the kinds and their modules
+are :data:`server.jobs.kinds.JOB_KINDS`. Jobs may be queued by any
 process (web, CLI): the queue polls the catalog and is woken at once by :meth:`submit`.
 Cancelling sends SIGTERM (then SIGKILL after a grace period). On :meth:`stop` running jobs are
 terminated and put back in the queue so that a training job resumes from its checkpoint at the
@@ -13,6 +14,7 @@ This package must never import torch: the web process imports it.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -25,12 +27,11 @@ from typing import Any, Callable
 
 from server.catalog import Catalog
 from server.catalog import jobs as J
-from server.catalog import runs as R
 from server.jobs import progress as P
+from server.jobs.kinds import JOB_KINDS, JobKind
 from server.settings import DataDir
 
-# kind -> module run with ``python -m``; other areas may add their own kinds.
-DEFAULT_KINDS: dict[str, str] = {k: "server.learn.worker" for k in ("train", "eval", "report", "export")}
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -58,10 +59,10 @@ def _alive(pid: int | None) -> bool:
 class JobQueue:
     """Runs catalog jobs in subprocesses; see the module docstring."""
 
-    def __init__(self, catalog: Catalog, paths: DataDir, kinds: dict[str, str] | None = None, max_parallel: int = 1,
+    def __init__(self, catalog: Catalog, paths: DataDir, kinds: dict[str, JobKind] | None = None, max_parallel: int = 1,
                  poll_s: float = 0.5, kill_after_s: float = 30.0, env: dict[str, str] | None = None) -> None:
         self.catalog, self.paths = catalog, paths
-        self.kinds = dict(DEFAULT_KINDS if kinds is None else kinds)
+        self.kinds = dict(JOB_KINDS if kinds is None else kinds)
         self.max_parallel, self.poll_s, self.kill_after_s = max_parallel, poll_s, kill_after_s
         self.env = env
         self._wake = threading.Event()
@@ -116,6 +117,11 @@ class JobQueue:
                     raise TimeoutError(f"job {job_id} still {job['status']} after {timeout} s")
                 self._changed.wait(min(left, self.poll_s))
 
+    def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Block until ``predicate()`` holds, checked whenever a job starts or ends; False on timeout."""
+        with self._changed:
+            return self._changed.wait_for(predicate, timeout)
+
     # -- internals ------------------------------------------------------------------------
     def _notify(self) -> None:
         with self._changed:
@@ -147,15 +153,15 @@ class JobQueue:
             self.catalog.close()
 
     def _launch(self, job: dict[str, Any]) -> None:
-        module = self.kinds.get(job["kind"])
-        if module is None:
+        kind = self.kinds.get(job["kind"])
+        if kind is None:
             J.finish(self.catalog, job["id"], "failed", None, f"unknown job kind {job['kind']!r}")
             self._notify()
             return
         log_dir = self.paths.root / "jobs"
         log_dir.mkdir(parents=True, exist_ok=True)
         log_path = log_dir / f"{job['id']}.log"
-        cmd = [sys.executable, "-u", "-m", module, job["kind"], "--data-dir", str(self.paths.root), "--job-id", str(job["id"]),
+        cmd = [sys.executable, "-u", "-m", kind.module, job["kind"], "--data-dir", str(self.paths.root), "--job-id", str(job["id"]),
                "--args", json.dumps(job["args"])]
         env = {**os.environ, **(self.env or {})}
         # The job imports the same steerlab as this process, installed or from a checkout.
@@ -168,6 +174,7 @@ class JobQueue:
         entry.reader = threading.Thread(target=self._read, args=(entry,), name=f"job-{job['id']}-out", daemon=True)
         self._running[job["id"]] = entry
         entry.reader.start()
+        self._notify()
 
     def _read(self, entry: _Running) -> None:
         last_write = 0.0
@@ -205,21 +212,19 @@ class JobQueue:
                 J.finish(self.catalog, job_id, "cancelled", rc)
             else:
                 J.finish(self.catalog, job_id, "failed", rc, _tail(entry.log_path))
-                self._fail_run(entry.job, rc)
+                self._on_failure(entry.job, rc)
             del self._running[job_id]
             self._notify()
 
-    def _fail_run(self, job: dict[str, Any], rc: int) -> None:
-        """A worker killed outright (kill -9, out of memory) cannot mark its own run: do it here.
-
-        Its last checkpoint stays, so the run can be resumed.
-        """
-        run_id = job.get("run_id")
-        if not run_id or job.get("kind") != "train":
-            return
-        run = R.get_run(self.catalog, run_id)
-        if run is not None and run["status"] not in ("done", "evaluated", "failed"):
-            R.update_run(self.catalog, run_id, status="failed", note=f"training job {job['id']} ended with code {rc}")
+    def _on_failure(self, job: dict[str, Any], rc: int) -> None:
+        """Run the kind's failure hook: a process killed outright cannot clean up after itself."""
+        kind = self.kinds.get(job["kind"])
+        try:
+            hook = kind.failure_hook() if kind is not None else None
+            if hook is not None:
+                hook(self.catalog, job, rc)
+        except Exception:  # noqa: BLE001 - the queue keeps running whatever a hook does
+            log.exception("failure hook of job %s (%s) failed", job["id"], job["kind"])
 
     def _terminate(self, entry: _Running) -> None:
         now = time.monotonic()

@@ -8,13 +8,11 @@ SIGTERM stops training at the next step with a resumable checkpoint and exit sta
 
 from __future__ import annotations
 
-import argparse
 import json
 import signal
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Any
 
 from server.catalog import Catalog
@@ -73,15 +71,21 @@ def do_export(paths: DataDir, run_id: str) -> None:
     export_run(service.run_dir(paths, run_id))
 
 
+def on_job_failed(catalog: Catalog, job: dict[str, Any], rc: int) -> None:
+    """The queue's hook for a ``train`` process that died without marking its run (kill -9, out
+    of memory): mark the run failed. Its last checkpoint stays, so the run can be resumed."""
+    run_id = job.get("run_id")
+    if not run_id:
+        return
+    run = R.get_run(catalog, run_id)
+    if run is not None and run["status"] not in ("done", "evaluated", "failed"):
+        R.update_run(catalog, run_id, status="failed", note=f"training job {job['id']} ended with code {rc}")
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m server.learn.worker")
-    ap.add_argument("kind", choices=["train", "eval", "report", "export"])
-    ap.add_argument("--data-dir", required=True)
-    ap.add_argument("--job-id", type=int, default=0)
-    ap.add_argument("--args", default="{}")
-    ns = ap.parse_args(argv)
-    args = json.loads(ns.args)
-    paths = DataDir(Path(ns.data_dir))
+    ns = P.parse_job_args("python -m server.learn.worker", ["train", "eval", "report", "export"], argv)
+    args = ns.args
+    paths = DataDir(ns.data_dir)
     catalog = Catalog(paths.catalog)
     run_id = args["run_id"]
     stop = threading.Event()

@@ -4,7 +4,8 @@
 (BEGIN, CHUNK x n, COMMIT; one query per request, the next only after the ack). A chunk the
 agent refuses as corrupted, or whose ack does not come in time, is resent up to ``retries``
 times; any other refusal ends the push with :class:`DeployRejected`. :class:`DeployManager`
-runs pushes on threads for the web UI and keeps their progress.
+runs pushes on threads for the web UI and keeps their progress; :class:`server.services.Services`
+owns it and closes it (cancelling pushes in flight) when the server stops.
 """
 
 from __future__ import annotations
@@ -189,6 +190,7 @@ class DeployManager:
         self._ids = itertools.count(1)
         self.pushes: dict[int, Push] = {}
         self._cancel: dict[int, threading.Event] = {}
+        self._threads: list[threading.Thread] = []
 
     def start(self, robot_id: str, run_id: str, backend: str = "onnx", activate: bool = True) -> Push:
         """Begin pushing ``run_id``'s export to ``robot_id`` in the background."""
@@ -219,7 +221,10 @@ class DeployManager:
             finally:
                 push.finished_at = time.time()
 
-        threading.Thread(target=run, name=f"deploy-{robot_id}", daemon=True).start()
+        thread = threading.Thread(target=run, name=f"deploy-{robot_id}", daemon=True)
+        with self._lock:
+            self._threads = [th for th in self._threads if th.is_alive()] + [thread]
+        thread.start()
         return push
 
     def cancel(self, push_id: int) -> bool:
@@ -229,87 +234,17 @@ class DeployManager:
         ev.set()
         return True
 
-    def close(self) -> None:
-        for ev in self._cancel.values():
+    def close(self, timeout: float = 10.0) -> None:
+        """Cancel every push and wait (bounded) for their threads: a push ends at its next chunk."""
+        with self._lock:
+            events, threads = list(self._cancel.values()), list(self._threads)
+        for ev in events:
             ev.set()
+        deadline = time.monotonic() + timeout
+        for th in threads:
+            th.join(max(0.0, deadline - time.monotonic()))
 
     def list(self, robot_id: str | None = None) -> list[dict[str, Any]]:
         with self._lock:
             items = [p for p in self.pushes.values() if robot_id is None or p.robot_id == robot_id]
         return [p.to_dict() for p in sorted(items, key=lambda p: -p.id)]
-
-
-class ClosedLoopJobs:
-    """Closed-loop evaluations started from the UI, each in its own process (never the web process).
-
-    ``steerlab closedloop`` (``python -m server.cli closedloop``) writes into ``<data>/closedloop/<id>/``: progress.jsonl while
-    it runs, summary.json and report.html at the end; that folder is the state, so evaluations
-    survive a server restart (only the live process handle does not).
-    """
-
-    def __init__(self, data_dir: Path) -> None:
-        self.data_dir = Path(data_dir)
-        self.root = self.data_dir / "closedloop"
-        self.procs: dict[str, Any] = {}
-
-    def start(self, run_ids: list[str], episodes: int, seconds: float, worlds: list[str] | None = None) -> dict[str, Any]:
-        import subprocess
-        import sys
-
-        for r in run_ids:
-            d = (self.data_dir / "runs" / r).resolve()
-            if d.parent != (self.data_dir / "runs").resolve() or not (d / "export").is_dir():
-                raise FileNotFoundError(f"run {r!r} has no exported model")
-        job_id = time.strftime("%Y%m%d-%H%M%S") + f"-{os.urandom(2).hex()}"
-        out = self.root / job_id
-        out.mkdir(parents=True)
-        cmd = [sys.executable, "-m", "server.cli", "closedloop", *run_ids, "--data-dir", str(self.data_dir), "--episodes",
-               str(episodes), "--seconds", str(seconds), "--out", str(out), "--progress-json"]
-        if worlds:
-            cmd += ["--worlds", ",".join(worlds)]
-        (out / "request.json").write_text(json.dumps({"runs": run_ids, "episodes": episodes, "seconds": seconds,
-                                                      "worlds": worlds}))
-        with open(out / "log.txt", "wb") as logf:
-            self.procs[job_id] = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
-                                                  cwd=str(Path(__file__).resolve().parent.parent))
-        return self.get(job_id)
-
-    def get(self, job_id: str) -> dict[str, Any]:
-        out = (self.root / job_id).resolve()
-        if out.parent != self.root.resolve() or not out.is_dir():
-            raise FileNotFoundError(f"no closed-loop evaluation {job_id!r}")
-        req = json.loads((out / "request.json").read_text()) if (out / "request.json").exists() else {}
-        events = []
-        if (out / "progress.jsonl").exists():
-            events = [json.loads(x) for x in (out / "progress.jsonl").read_text().splitlines() if x.strip()]
-        last = next((e for e in reversed(events) if e["type"] in ("episode", "start")), None)
-        proc = self.procs.get(job_id)
-        code = None if proc is None else proc.poll()
-        if (out / "report.html").exists():
-            state = "done"
-        elif proc is not None and code is None:
-            state = "running"
-        else:
-            state = "failed"
-        summary = None
-        if state == "done":
-            s = json.loads((out / "summary.json").read_text())
-            summary = {n: d["aggregate"] for n, d in s["drivers"].items()}
-        return {"id": job_id, "state": state, "request": req, "done": (last or {}).get("done", 0),
-                "total": (last or {}).get("total"), "summary": summary,
-                "log_tail": (out / "log.txt").read_text(errors="replace")[-2000:] if state == "failed" and
-                (out / "log.txt").exists() else None}
-
-    def list(self) -> list[dict[str, Any]]:
-        if not self.root.exists():
-            return []
-        return [self.get(p.name) for p in sorted(self.root.iterdir(), reverse=True) if p.is_dir()]
-
-    def report(self, job_id: str) -> Path:
-        self.get(job_id)
-        return self.root / job_id / "report.html"
-
-    def close(self) -> None:
-        for p in self.procs.values():
-            if p.poll() is None:
-                p.terminate()

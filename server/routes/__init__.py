@@ -11,23 +11,26 @@ other: what several of them share (the services, the curation library, error map
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 from fastapi import HTTPException, Request, WebSocket
+from fastapi import Path as PathParam
 
 T = TypeVar("T")
 
+JobId = Annotated[int, PathParam(ge=1, le=2**63 - 1, description="a job id (SQLite INTEGER range)")]
+
 ROUTER_MODULES: list[str] = [
-    "health", "auth", "robots", "control", "live", "recording", "system",  # server engineer, hardening
-    "sessions", "datasets",  # curate engineer
-    "runs", "jobs",  # learn engineer
-    "deploy",  # deploy engineer
+    "health", "auth", "robots", "control", "live", "recording", "system",  # the server, driving, recording
+    "sessions", "datasets",  # curate
+    "runs", "jobs",  # learn
+    "deploy",  # deploy
 ]
 
 
 def services_of(conn: Request | WebSocket) -> Any:
     """The app's :class:`~server.services.Services`, or 503 while the server starts."""
-    services = getattr(conn.app.state, "services", None)
+    services = conn.app.state.services
     if services is None:
         raise HTTPException(503, "server is starting")
     return services
@@ -62,7 +65,7 @@ async def admit_robot_socket(ws: WebSocket, robot_id: str) -> Any:
     if not same_origin(ws):
         await ws.close(code=1008)
         return None
-    services = getattr(ws.app.state, "services", None)
+    services = ws.app.state.services
     if services is None:
         await ws.close(code=1013)
         return None
@@ -81,14 +84,8 @@ def check_robot_id(robot_id: str) -> str:
 
 
 def library(request: Request) -> Any:
-    """The app's curation :class:`~server.curate.library.Library` (made on first use)."""
-    from server.curate.library import Library
-
-    s = services_of(request)
-    lib = getattr(request.app.state, "curate_library", None)
-    if lib is None or lib.catalog is not s.catalog:
-        lib = request.app.state.curate_library = Library(s.paths, s.catalog)
-    return lib
+    """The app's curation :class:`~server.curate.library.Library` (owned by the services)."""
+    return services_of(request).library
 
 
 def http_errors(fn: Callable[[], T]) -> T:

@@ -32,7 +32,7 @@ class TokenRequest(BaseModel):
 
 
 def _store(request: Request) -> AuthStore:
-    store = getattr(request.app.state, "auth", None)
+    store = request.app.state.auth
     if store is None:
         raise HTTPException(404, "authentication is off on this server")
     return store
@@ -73,7 +73,7 @@ def logout(request: Request, response: Response) -> dict[str, Any]:
 @router.get("/me")
 def me(request: Request) -> dict[str, Any]:
     """Public: whether auth is on and who the caller is (null when not signed in)."""
-    store = getattr(request.app.state, "auth", None)
+    store = request.app.state.auth
     if store is None:
         return {"auth": False, "role": "operator", "name": None}
     from server.auth import principal_of
@@ -117,7 +117,7 @@ def _operator(request: Request) -> Principal:
 def login_link(request: Request, token: str = "") -> RedirectResponse:
     """The one-time link: a valid code sets the session cookie and opens the app; a used or
     expired one opens the login page with a message."""
-    store = getattr(request.app.state, "auth", None)
+    store = request.app.state.auth
     if store is None:
         return RedirectResponse("/#/drive", status_code=303)
     principal = store.redeem_link(token) if len(token) <= 256 else None

@@ -1,15 +1,12 @@
 """``/api/datasets``: build (as a background job), list, show, preview and export datasets.
 
 A build runs as a ``dataset_build`` job of the server's JobQueue (its own process, progress in
-the job row); without a queue it runs on a thread of the server. Either way ``POST`` answers at
-once with a job id to poll at ``/api/datasets/jobs/{id}``.
+the job row); ``POST`` answers at once with a job id to poll at ``/api/datasets/jobs/{id}``.
 """
 
 from __future__ import annotations
 
 import asyncio
-import itertools
-import threading
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request
@@ -18,7 +15,6 @@ from pydantic import BaseModel, Field
 from server.routes import http_errors, library, services_of
 
 router = APIRouter(prefix="/api/datasets", tags=["datasets"])
-_thread_ids = itertools.count(1)
 
 
 class BuildBody(BaseModel):
@@ -49,32 +45,6 @@ def _check(lib: Any, body: BuildBody) -> list[str]:
     return ids
 
 
-def _threads(request: Request) -> dict[str, dict[str, Any]]:
-    reg = getattr(request.app.state, "curate_builds", None)
-    if reg is None:
-        reg = request.app.state.curate_builds = {}
-    return reg
-
-
-def _thread_build(request: Request, lib: Any, cfg: Any) -> dict[str, Any]:
-    from server.datasets.build import build_dataset
-
-    job_id = f"t{next(_thread_ids)}"
-    state: dict[str, Any] = {"id": job_id, "kind": "dataset_build", "status": "running", "progress": None, "error": None}
-    _threads(request)[job_id] = state
-
-    def run() -> None:
-        try:
-            row = build_dataset(lib, cfg, lambda d, t: state.update(progress={"type": "build", "done": d, "total": t}))
-            state.update(status="done", progress={"type": "end", "dataset_id": row.id, "hash": row.hash,
-                                                  "frames": row.frames})  # fmt: skip
-        except Exception as exc:  # noqa: BLE001 - reported through the job, like a failed job process
-            state.update(status="failed", error=f"{type(exc).__name__}: {exc}")
-
-    threading.Thread(target=run, name=f"dataset-build-{job_id}", daemon=True).start()
-    return state
-
-
 def _job_view(job: dict[str, Any]) -> dict[str, Any]:
     p = job.get("progress") or {}
     return {
@@ -102,13 +72,7 @@ def build(body: BuildBody, request: Request) -> dict[str, Any]:
     ids = _check(lib, body)
     cfg = BuildConfig(sessions=ids, name=body.name, split=body.split, seed=body.seed, block_s=body.block_s,
                       latency_shift_ms=body.latency_shift_ms, image_size=body.image_size)  # fmt: skip
-    jobs = getattr(s, "jobs", None)
-    if jobs is not None and hasattr(jobs, "submit"):
-        kinds = getattr(jobs, "kinds", None)
-        if isinstance(kinds, dict):
-            kinds.setdefault(KIND, "server.datasets.worker")
-        return _job_view(jobs.submit(KIND, cfg.to_dict()))
-    return _job_view(_thread_build(request, lib, cfg))
+    return _job_view(s.jobs.submit(KIND, cfg.to_dict()))
 
 
 @router.get("/jobs")
@@ -117,20 +81,16 @@ def build_jobs(request: Request) -> list[dict[str, Any]]:
     from server.catalog import jobs as J
     from server.datasets.worker import KIND
 
-    s = services_of(request)
-    out = [_job_view(j) for j in J.list_jobs(s.catalog, limit=50) if j["kind"] == KIND] if s.jobs is not None else []
-    return out + [_job_view(j) for j in _threads(request).values()]
+    return [_job_view(j) for j in J.list_jobs(services_of(request).catalog, limit=50) if j["kind"] == KIND]
 
 
 @router.get("/jobs/{job_id}")
 def build_job(job_id: str, request: Request) -> dict[str, Any]:
-    s = services_of(request)
-    if job_id in _threads(request):
-        return _job_view(_threads(request)[job_id])
     from server.catalog import jobs as J
+    from server.datasets.worker import KIND
 
-    job = J.get_job(s.catalog, int(job_id)) if job_id.isdigit() else None
-    if job is None:
+    job = J.get_job(services_of(request).catalog, int(job_id)) if job_id.isdigit() and len(job_id) < 19 else None
+    if job is None or job["kind"] != KIND:
         raise HTTPException(404, f"no build job {job_id}")
     return _job_view(job)
 

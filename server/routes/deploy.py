@@ -1,8 +1,10 @@
 """Deploy: push a run's exported model to a robot, switch its mode, see which model drives,
 and run closed-loop evaluations in the sim. See docs/deploy.md.
 
-Pushes run on threads over the server's Zenoh session (:class:`server.link.model_push.DeployManager`);
-closed-loop evaluations run in their own processes (:class:`server.link.model_push.ClosedLoopJobs`).
+Pushes run on threads over the server's Zenoh session (``services.deploys``, a
+:class:`server.link.model_push.DeployManager`); closed-loop evaluations are ``closedloop`` jobs of
+the server's queue (:mod:`server.closedloop.worker`, each in its own process), written to
+``<data>/closedloop/job-<id>/``.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
-from server.routes import check_robot_id, services_of
+from server.routes import JobId, check_robot_id, services_of
 
 router = APIRouter(prefix="/api/deploy", tags=["deploy"])
 
@@ -38,16 +40,38 @@ class ClosedLoopRequest(BaseModel):
     worlds: list[str] | None = None
 
 
-def _parts(request: Request) -> tuple[Any, Any, Any]:
-    """(services, DeployManager, ClosedLoopJobs), made on first use and kept on app.state."""
-    from server.link.model_push import ClosedLoopJobs, DeployManager
+def _runs_with_exports(s: Any, run_ids: list[str]) -> None:
+    """404 unless every run is a folder under ``runs/`` with an exported model."""
+    root = s.paths.runs.resolve()
+    for r in run_ids:
+        d = (s.paths.runs / r).resolve()
+        if d.parent != root or not (d / "export").is_dir():
+            raise HTTPException(404, f"run {r!r} has no exported model")
 
-    s = services_of(request)
-    state = request.app.state
-    if getattr(state, "deploy_manager", None) is None:
-        state.deploy_manager = DeployManager(lambda: s.bridge.session, s.paths.runs)
-        state.closedloop_jobs = ClosedLoopJobs(s.paths.root)
-    return s, state.deploy_manager, state.closedloop_jobs
+
+def _closed_loop_view(s: Any, job: dict[str, Any]) -> dict[str, Any]:
+    """A closed-loop job as the deploy page shows it: request, progress, aggregates when done."""
+    from server.closedloop.worker import out_dir
+
+    args, p = job["args"], job.get("progress") or {}
+    summary = None
+    if job["status"] == "done":
+        data = _read(out_dir(s.paths.root, job["id"]) / "summary.json") or {}
+        summary = {n: d["aggregate"] for n, d in (data.get("drivers") or {}).items()}
+    return {"id": job["id"], "state": job["status"], "done": p.get("done", 0), "total": p.get("total"), "summary": summary,
+            "request": {"runs": args.get("run_ids", []), "episodes": args.get("episodes"), "seconds": args.get("seconds"),
+                        "worlds": args.get("worlds")},
+            "log_tail": job.get("error") if job["status"] == "failed" else None}
+
+
+def _closed_loop_job(s: Any, job_id: int) -> dict[str, Any]:
+    from server.catalog import jobs as J
+    from server.closedloop.worker import KIND
+
+    job = J.get_job(s.catalog, job_id)
+    if job is None or job["kind"] != KIND:
+        raise HTTPException(404, f"no closed-loop evaluation {job_id}")
+    return job
 
 
 def _read(path: Path) -> dict[str, Any] | None:
@@ -60,7 +84,7 @@ def _read(path: Path) -> dict[str, Any] | None:
 @router.get("/runs")
 def deployable_runs(request: Request) -> list[dict[str, Any]]:
     """Runs with an exported model: model card summary, file sizes, last closed-loop figures."""
-    s, _, _ = _parts(request)
+    s = services_of(request)
     out = []
     root = s.paths.runs
     for d in sorted(root.iterdir() if root.exists() else [], key=lambda p: p.stat().st_mtime, reverse=True):
@@ -85,7 +109,7 @@ async def robot_model(robot_id: str, request: Request, store: bool = True) -> di
     """Which model drives the robot now (from its state) and, if asked, the models it has installed."""
     from server.link.model_push import DeployError, agent_models
 
-    s, _, _ = _parts(request)
+    s = services_of(request)
     robot_id = check_robot_id(robot_id)
     robot = s.bridge.robot(robot_id, create=False)
     st = None if robot is None or robot.state is None else robot.state
@@ -106,7 +130,7 @@ async def robot_model(robot_id: str, request: Request, store: bool = True) -> di
 @router.post("/robots/{robot_id}/push", status_code=202)
 def push(robot_id: str, body: PushRequest, request: Request) -> dict[str, Any]:
     """Start pushing a run's model to the robot; poll ``GET /api/deploy/pushes`` for progress."""
-    _, mgr, _ = _parts(request)
+    mgr = services_of(request).deploys
     try:
         return mgr.start(check_robot_id(robot_id), body.run_id, body.backend, body.activate).to_dict()
     except FileNotFoundError as exc:
@@ -117,13 +141,13 @@ def push(robot_id: str, body: PushRequest, request: Request) -> dict[str, Any]:
 
 @router.get("/pushes")
 def pushes(request: Request, robot_id: str | None = None) -> list[dict[str, Any]]:
-    _, mgr, _ = _parts(request)
+    mgr = services_of(request).deploys
     return mgr.list(robot_id)
 
 
 @router.post("/pushes/{push_id}/cancel")
 def cancel_push(push_id: int, request: Request) -> dict[str, Any]:
-    _, mgr, _ = _parts(request)
+    mgr = services_of(request).deploys
     if not mgr.cancel(push_id):
         raise HTTPException(404, f"no push {push_id}")
     return {"cancelled": push_id}
@@ -136,7 +160,7 @@ def set_mode(robot_id: str, body: ModeRequest, request: Request) -> dict[str, An
     Autopilot needs the operator's browser as its dead-man switch (the server's 20 Hz command
     stream runs only while an operator holds the lease), so this is refused with no operator.
     """
-    s, _, _ = _parts(request)
+    s = services_of(request)
     robot_id = check_robot_id(robot_id)
     hub = s.control
     ch = hub.channel(robot_id)
@@ -153,36 +177,38 @@ def set_mode(robot_id: str, body: ModeRequest, request: Request) -> dict[str, An
 
 @router.post("/closedloop", status_code=202)
 def start_closed_loop(body: ClosedLoopRequest, request: Request) -> dict[str, Any]:
-    """Evaluate models closed-loop in held-out sim worlds, in a separate process."""
-    _, _, jobs = _parts(request)
-    try:
-        return jobs.start(body.run_ids, body.episodes, body.seconds, body.worlds)
-    except FileNotFoundError as exc:
-        raise HTTPException(404, str(exc)) from None
+    """Evaluate models closed-loop in held-out sim worlds: a ``closedloop`` job of the queue."""
+    from server.closedloop.worker import KIND
+
+    s = services_of(request)
+    _runs_with_exports(s, body.run_ids)
+    job = s.jobs.submit(KIND, {"run_ids": body.run_ids, "episodes": body.episodes, "seconds": body.seconds,
+                               "worlds": body.worlds})
+    return _closed_loop_view(s, job)
 
 
 @router.get("/closedloop")
 def list_closed_loop(request: Request) -> list[dict[str, Any]]:
-    _, _, jobs = _parts(request)
-    return jobs.list()
+    from server.catalog import jobs as J
+    from server.closedloop.worker import KIND
+
+    s = services_of(request)
+    return [_closed_loop_view(s, j) for j in J.list_jobs(s.catalog, limit=100) if j["kind"] == KIND]
 
 
 @router.get("/closedloop/{job_id}")
-def get_closed_loop(job_id: str, request: Request) -> dict[str, Any]:
-    _, _, jobs = _parts(request)
-    try:
-        return jobs.get(job_id)
-    except FileNotFoundError as exc:
-        raise HTTPException(404, str(exc)) from None
+def get_closed_loop(job_id: JobId, request: Request) -> dict[str, Any]:
+    s = services_of(request)
+    return _closed_loop_view(s, _closed_loop_job(s, job_id))
 
 
 @router.get("/closedloop/{job_id}/report")
-def closed_loop_report(job_id: str, request: Request) -> FileResponse:
-    _, _, jobs = _parts(request)
-    try:
-        path = jobs.report(job_id)
-    except FileNotFoundError as exc:
-        raise HTTPException(404, str(exc)) from None
+def closed_loop_report(job_id: JobId, request: Request) -> FileResponse:
+    from server.closedloop.worker import out_dir
+
+    s = services_of(request)
+    _closed_loop_job(s, job_id)
+    path = out_dir(s.paths.root, job_id) / "report.html"
     if not path.exists():
         raise HTTPException(404, "the evaluation has not finished")
     return FileResponse(path, media_type="text/html")

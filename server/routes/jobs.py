@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
-from fastapi import Path as PathParam
 from fastapi.responses import PlainTextResponse
 
 from server.catalog import jobs as J
-from server.routes import services_of
+from server.routes import JobId, services_of
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"])
 
@@ -20,9 +19,6 @@ def _job_or_404(request: Request, job_id: int) -> dict[str, Any]:
     if job is None:
         raise HTTPException(404, f"no job {job_id}")
     return job
-
-
-JobId = Annotated[int, PathParam(ge=1, le=2**63 - 1, description="a job id (SQLite INTEGER range)")]
 
 
 @router.get("")
@@ -49,6 +45,6 @@ def job_log(request: Request, job_id: JobId, tail: int = Query(200, ge=1, le=100
 def cancel_job(request: Request, job_id: JobId) -> dict[str, Any]:
     _job_or_404(request, job_id)
     s = services_of(request)
-    job = s.jobs.cancel(job_id) if getattr(s, "jobs", None) is not None else J.request_cancel(s.catalog, job_id)
+    job = s.jobs.cancel(job_id)
     assert job is not None
     return job

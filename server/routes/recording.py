@@ -21,24 +21,17 @@ class StartRequest(BaseModel):
     notes: str = Field(default="", max_length=2000)
 
 
-def _recorder(request: Request) -> Any:
-    s = services_of(request)
-    if s.recorder is None:
-        raise HTTPException(503, "recording is not available on this server")
-    return s
-
-
 @router.get("")
 def all_status(request: Request) -> dict[str, Any]:
     """Recording status of every known robot (``null`` when not recording)."""
-    s = _recorder(request)
+    s = services_of(request)
     return {r.robot_id: s.recorder.status(r.robot_id) for r in s.bridge.list_robots()}
 
 
 @router.get("/{robot_id}")
 def status(robot_id: str, request: Request) -> dict[str, Any] | None:
     """Elapsed time, frames, bytes and frames lost of the running recording, or null."""
-    s = _recorder(request)
+    s = services_of(request)
     return s.recorder.status(check_robot_id(robot_id))
 
 
@@ -55,7 +48,7 @@ def recent_sessions(robot_id: str, request: Request, limit: int = 10) -> list[di
 @router.post("/{robot_id}/start")
 async def start(robot_id: str, body: StartRequest, request: Request) -> dict[str, Any]:
     """Start recording ``robot_id``; 409 if it already records."""
-    s = _recorder(request)
+    s = services_of(request)
     robot_id = check_robot_id(robot_id)
     if s.recorder.status(robot_id) is not None:
         raise HTTPException(409, f"{robot_id} is already recording")
@@ -79,7 +72,7 @@ async def start(robot_id: str, body: StartRequest, request: Request) -> dict[str
 @router.post("/{robot_id}/stop")
 async def stop(robot_id: str, request: Request) -> dict[str, Any]:
     """Stop recording ``robot_id`` and return the final summary; 404 if it was not recording."""
-    s = _recorder(request)
+    s = services_of(request)
     robot_id = check_robot_id(robot_id)
     from server.recording import NotRecording
 

@@ -16,17 +16,11 @@ def robot_summary(s: Any, robot: Any) -> dict[str, Any]:
     out = robot.to_dict()
     ch = s.control.channels.get(robot.robot_id)
     out["control"] = None if ch is None else ch.snapshot()
-    out["recording"] = _rec_status(s, robot.robot_id)
+    out["recording"] = s.recorder.status(robot.robot_id)
     out["viewers"] = s.live_viewers.get(robot.robot_id, 0)
     # The last recording the server ended by itself (robot lost, disk full): why, and its row.
-    out["recording_ended"] = getattr(s, "recording_ended", {}).get(robot.robot_id)
+    out["recording_ended"] = s.recording_ended.get(robot.robot_id)
     return out
-
-
-def _rec_status(s: Any, robot_id: str) -> dict[str, Any] | None:
-    if s.recorder is None:
-        return None
-    return s.recorder.status(robot_id)
 
 
 @router.get("")

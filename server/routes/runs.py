@@ -44,10 +44,7 @@ class NewRun(BaseModel):
 
 
 def _submit(request: Request, kind: str, args: dict[str, Any], run_id: str) -> dict[str, Any]:
-    s = services_of(request)
-    if getattr(s, "jobs", None) is not None:
-        return s.jobs.submit(kind, args, run_id)
-    return J.enqueue(s.catalog, kind, args, run_id)
+    return services_of(request).jobs.submit(kind, args, run_id)
 
 
 def _run_or_404(request: Request, run_id: str) -> tuple[dict[str, Any], Path]:
@@ -131,7 +128,7 @@ def cancel(request: Request, run_id: str) -> dict[str, Any]:
     s = services_of(request)
     active = [j for j in J.list_jobs(s.catalog, run_id=run_id) if j["status"] in ACTIVE]
     for j in active:
-        s.jobs.cancel(j["id"]) if getattr(s, "jobs", None) is not None else J.request_cancel(s.catalog, j["id"])
+        s.jobs.cancel(j["id"])
     return {"cancelled": [j["id"] for j in active]}
 
 

@@ -126,7 +126,7 @@ export async function mount(root, ctx) {
           : (j.log_tail ? j.log_tail.split('\n').slice(-2).join(' ') : ''),
         j.state === 'done' ? el('a', { href: `/api/deploy/closedloop/${j.id}/report`, target: '_blank' }, 'report') : '']))
       : el('p', { class: 'muted' }, 'No evaluations yet. Tick runs above, then evaluate.'));
-    return list.some((j) => j.state === 'running');
+    return list.some((j) => j.state === 'queued' || j.state === 'running');
   }
 
   robotSel.addEventListener('change', loadRobotInfo);

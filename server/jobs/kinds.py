@@ -1,0 +1,46 @@
+"""Every kind of job the queue runs, in one place.
+
+A kind names the module its process runs (``python -m <module> <kind> --data-dir D --job-id N
+--args JSON``, speaking :mod:`server.jobs.progress`) and, optionally, what to do when that
+process dies without saying why (killed outright, out of memory): a ``"module:function"``
+called in the queue's process with ``(catalog, job, returncode)``. The names are strings, so
+the queue stays generic and the web process imports no worker until a job of its kind fails.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any, Callable
+
+
+@dataclass(frozen=True)
+class JobKind:
+    """How to run one kind of job."""
+
+    module: str
+    """Run as ``python -m module``."""
+    on_failure: str | None = None
+    """``"module:function"``, called with (catalog, job, returncode) when the process fails."""
+
+    def failure_hook(self) -> Callable[..., Any] | None:
+        """The imported ``on_failure`` function, or None."""
+        if self.on_failure is None:
+            return None
+        module, attr = self.on_failure.split(":", 1)
+        hook: Callable[..., Any] = getattr(importlib.import_module(module), attr)
+        return hook
+
+
+_LEARN = "server.learn.worker"
+
+JOB_KINDS: dict[str, JobKind] = {
+    "train": JobKind(_LEARN, on_failure=f"{_LEARN}:on_job_failed"),
+    "eval": JobKind(_LEARN),
+    "report": JobKind(_LEARN),
+    "export": JobKind(_LEARN),
+    "dataset_build": JobKind("server.datasets.worker"),
+    "closedloop": JobKind("server.closedloop.worker"),
+}
+"""kind -> :class:`JobKind`: what the server's queue runs (train, eval, report and export are the
+learn worker's, dataset builds the datasets worker's, closed-loop evaluations the closed-loop one's)."""
