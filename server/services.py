@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -52,6 +53,8 @@ class Services:
     recovered: list[str] = field(default_factory=list)
     started_at: float = field(default_factory=time.time)
     live_viewers: dict[str, int] = field(default_factory=dict)
+    # live and control sockets open per user (server.routes.admit_robot_socket)
+    user_sockets: dict[str, int] = field(default_factory=dict)
     watch: asyncio.Task[None] | None = None
     # robot id -> the last recording the server ended by itself (robot lost, disk full...)
     recording_ended: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -60,6 +63,8 @@ class Services:
 async def open_services(settings: Settings) -> Services:
     """Build and start everything; call on the event loop (from the app's lifespan)."""
     tune_allocator(settings.malloc_arena_max)  # before Zenoh's and the recorder's threads
+    # Recordings hold camera video: what the server (and its jobs) write is the owner's only.
+    os.umask(0o077)
     paths = settings.paths.ensure()
     catalog = Catalog(paths.catalog)
     recorder = RecordingManager(paths, catalog, queue_size=settings.recorder_queue)
@@ -68,7 +73,8 @@ async def open_services(settings: Settings) -> Services:
         log.warning("recovered %d unfinished recording(s): %s", len(recovered), recovered)
     topology = Topology()
     bridge = ZenohBridge(settings.zenoh, topology, recorder)
-    control = ControlHub(bridge.send_command, settings.command_rate_hz, settings.operator_timeout_s)
+    control = ControlHub(bridge.send_command, settings.command_rate_hz, settings.operator_timeout_s,
+                         known=lambda rid: any(r.robot_id == rid for r in bridge.list_robots()))
     bridge.add_frame_listener(lambda rid, fs, _ns: control.on_applied(rid, fs.applied.seq, "frame"))
     bridge.add_state_listener(control.on_state)
     loop = asyncio.get_running_loop()
@@ -111,16 +117,23 @@ async def close_services(services: Services) -> None:
     if s.watch is not None:
         s.watch.cancel()
         await asyncio.gather(s.watch, return_exceptions=True)
+    # Jobs get SHUTDOWN_JOB_GRACE_S to checkpoint while recordings close (both on threads, at
+    # once), so Ctrl-C ends within a few seconds whatever runs; a job is requeued either way.
+    jobs = asyncio.ensure_future(step("job queue", lambda: s.jobs.stop(SHUTDOWN_JOB_GRACE_S + 1.0, SHUTDOWN_JOB_GRACE_S),
+                                      blocking=True))
     await step("control", s.control.close)
     await step("model pushes", s.deploys.close, blocking=True)
     await step("recorder", s.recorder.close, blocking=True)
-    await step("job queue", s.jobs.stop, blocking=True)
+    await jobs
     await step("curation library", s.library.close)
     # Zenoh's close blocks while it flushes; keep it off the loop.
     await step("zenoh", s.bridge.close, blocking=True)
     await step("catalog", s.catalog.close)
     if errors:
         raise errors[0]
+
+
+SHUTDOWN_JOB_GRACE_S = 1.5
 
 
 WATCH_PERIOD_S = 0.1

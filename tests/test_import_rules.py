@@ -44,7 +44,10 @@ def test_the_agent_never_imports_the_server() -> None:
 
 
 def test_routes_do_not_import_each_other() -> None:
-    routes = {p.stem for p in _modules("server/routes")} - {"__init__"}
+    from server.routes import ROUTER_MODULES
+
+    routes = set(ROUTER_MODULES)
+    assert routes <= {p.stem for p in _modules("server/routes")}
 
     def bad(p: Path, m: str) -> bool:
         parts = m.split(".")
@@ -69,7 +72,7 @@ def test_product_code_does_not_import_synthetic_data() -> None:
     assert _offenders(product, lambda p, m: m.startswith("server.synthetic")) == []
 
 
-LAYERS = ["cli", "app", "services", "routes", "synthetic", "datasets", "curate", "learn", "closedloop", "jobs",
+LAYERS = ["cli", "app", "errors", "connections", "services", "routes", "synthetic", "datasets", "curate", "learn", "closedloop", "jobs",
           "recording", "link", "catalog", "auth", "memory", "settings"]
 """``server``'s parts from the top down, as docs/architecture.md lists them."""
 ALLOWED_UPWARD = {("server/catalog/edits.py", "curate")}

@@ -52,7 +52,8 @@ def test_cli_train_eval_report_export_and_parity(data: DataDir, cli_runs: list[s
     assert res.exit_code == 0, res.output
     assert "Color images" in res.output and "Depth images" in res.output
     m = json.loads((data.runs / runs[1] / "metrics.json").read_text())
-    assert m["inference"]["runs"] == 3 and m["inference"]["median_ms"] > 0 and m["test_gates"]
+    assert m["inference"]["runs"] == 3 and m["inference"]["forward"]["median_ms"] > 0 and m["test_gates"]
+    assert m["precision"] == "fp32" and "vs_r2" in m["modes"]["both"] and "explained_variance" in m["modes"]["both"]
     assert sum(map(sum, m["confusion"]["counts"])) == m["dataset"]["test_n"]
     catalog = Catalog(data.catalog)
     assert R.get_run(catalog, runs[1])["status"] == "evaluated"
@@ -170,6 +171,9 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.goto(f"{srv.url}/#/run?id={cli_runs[1]}")
         page.wait_for_selector("text=Test metrics (Table 2)", timeout=20000)
+        for header, tables in (("VS (R²)", 2), ("explained var.", 2), ("end-to-end ms mean", 1), ("zeroed in", 1)):
+            assert page.locator(f"th:text-is('{header}')").count() == tables, header
+        assert page.locator("text=computed in fp32").count() == 1
         page.wait_for_function("document.querySelectorAll('svg.chart polyline').length >= 5", timeout=20000)  # step, 2 epoch, 2 gates
         assert page.locator(".plots img").count() >= 4
         page.goto(f"{srv.url}/#/runs")
@@ -181,6 +185,7 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
         page.click("text=Compare selected")
         page.wait_for_selector("text=Ablation (Table 3)", timeout=20000)
         assert page.locator("text=Depth images").count() == len(boxes)
+        assert page.locator("th:text-is('VS (R²)')").count() == 3  # the runs list, Tables 2 and 3 of the comparison
         page.close()
     finally:
         srv.stop()
@@ -200,7 +205,8 @@ def test_reads_a_dataset_from_the_real_builder(tmp_path: Path) -> None:
     catalog = Catalog(paths.catalog)
     try:
         session = record_session(paths, catalog, 30, seed=1)
-        row = build_dataset(Library(paths, catalog), BuildConfig(sessions=[session], split="random", seed=0))
+        row = build_dataset(Library(paths, catalog), BuildConfig(sessions=[session], split="random", seed=0,
+                                                                 latency_shift_ms=0.0))
     finally:
         catalog.close()
     ds = D.open_dataset(paths.datasets / row.id)
