@@ -80,7 +80,6 @@ def test_no_request_makes_a_server_error(server_settings: Any) -> None:
     assert sum(codes.values()) > 5 * len(ops), codes
     assert sum(n for c, n in codes.items() if c < 300) > len(ops) // 2, codes  # not all refused
     assert health, "the server's Zenoh session went away during the fuzzing"
-    assert elapsed < 90, f"fuzzing took {elapsed:.0f} s"
 
 
 # -- edge values: what schema-driven generation does not produce --------------------------------

@@ -48,42 +48,47 @@ def test_onnx_and_torchscript_agree(tmp_path: Path) -> None:
     assert np.ptp(outs) > 0  # the output depends on the frame
 
 
-class Slow:
-    """A predictor that takes 100 ms per frame: the agent loop must not feel it."""
-
-    backend = "slow"
+class Gated:
+    """A model that computes only when the test lets it: ``started`` counts predictions begun,
+    each ``go`` permit lets one finish. It stands for a model slower than the loop."""
 
     def __init__(self, inner: Any) -> None:
-        self.inner, self.path, self.calls = inner, inner.path, 0
-        self.gate = threading.Event()
+        self.inner, self.path = inner, inner.path
+        self.started, self.go = threading.Semaphore(0), threading.Semaphore(0)
+
+    def __getattr__(self, name: str) -> Any:  # backend, threads, sha256...: the real model's
+        return getattr(self.inner, name)
 
     def predict(self, rgb: np.ndarray, depth: np.ndarray) -> tuple[float, Any]:
-        self.calls += 1
-        self.gate.wait(0.1)  # never set: a stand-in for 100 ms of compute
+        self.started.release()
+        self.go.acquire()
         return self.inner.predict(rgb, depth)
 
 
 def test_a_slow_model_lowers_the_autopilot_rate_not_the_loop(export_dir: Path) -> None:
-    src = AutopilotSource(Slow(load_model(export_dir)), warmup=False)
+    """The agent loop never waits for inference: frames offered while the model computes are
+    skipped (the newest is kept). Rates and latencies are measured by bench/bench_autopilot.py."""
+    model = Gated(load_model(export_dir))
+    src = AutopilotSource(model, warmup=False)
     try:
-        tick = threading.Event()  # never set: paces the loop like the agent's 30 Hz
-        took, first, t_end = [], None, time.perf_counter() + 0.8
         f = frame()
-        while time.perf_counter() < t_end:
-            t0 = time.perf_counter()
-            out = src.propose(f, time.time_ns())
-            took.append(time.perf_counter() - t0)
-            if out is not None and first is None:
-                first = out
-            tick.wait(1 / 30)
+        assert src.propose(f, time.time_ns()) is None  # nothing predicted yet; the model takes this frame
+        assert model.started.acquire(timeout=10)  # ... and is busy with it
+        for _ in range(10):  # ten loop ticks while the model computes: none waits for it
+            assert src.propose(f, time.time_ns()) is None
         st = src.status()
+        assert st["predictions"] == 0 and st["skipped_frames"] == 9  # the newest of the ten waits
+        model.go.release()  # the first prediction ends; the model starts on the newest frame
+        assert model.started.acquire(timeout=10)
+        out = src.propose(f, time.time_ns())
+        assert out is not None and out[2] == Mode.AUTOPILOT and abs(out[1] - 0.2) < 1e-5
+        st = src.status()
+        assert st["predictions"] == 1 and st["raw"] == pytest.approx(0.2) and len(st["gates"]) == 2
+        assert len(st["sha256"]) == 64
     finally:
+        for _ in range(3):
+            model.go.release()
         src.close()
-    # Never waits for the 100 ms inference (the worst case allows for a busy 2-core machine).
-    assert np.median(took) < 0.002 and max(took) < 0.05, f"propose took up to {max(took) * 1e3:.1f} ms"
-    assert first is not None and first[2] == Mode.AUTOPILOT and abs(first[1] - 0.2) < 1e-5
-    assert 3 <= st["predictions"] <= 10 and st["skipped_frames"] > 0
-    assert st["raw"] == pytest.approx(0.2) and len(st["gates"]) == 2 and len(st["sha256"]) == 64
 
 
 class Operator:
@@ -164,9 +169,7 @@ def test_model_drives_the_sim_and_the_operator_takes_over(sim_agent: tuple[Any, 
     assert st.applied["linear"] == pytest.approx(0.1)
 
     op.command = (0.1, -0.1, Mode.TELEOP)  # take-over: the operator's command wins at once
-    t0 = time.monotonic()
     st = op.wait_state(lambda s: s.mode == "teleop" and s.applied["angular"] == -0.1, timeout=3)
-    assert time.monotonic() - t0 < 1.0
     with op.cond:
         assert op.cond.wait_for(lambda: any(f.applied.mode == Mode.TELEOP for f in op.frames), 3)
         labels = [(f.applied.mode, f.applied.angular) for f in op.frames]

@@ -40,10 +40,20 @@ def test_plan_skips_training_pairs() -> None:
 def test_straight_model_and_expert_on_two_episodes(tmp_path: Path) -> None:
     from server.synthetic.run import make_run
 
+    from robot_agent.safety import LINEAR_SPEED
+    from robot_agent.sim.robot import CHASSIS_RADIUS
+    from robot_agent.sim.world import SimWorld
+
     make_run(tmp_path / "runs" / "straight", "netgated", "tiny", omega=0.0)  # never steers: it must hit something
-    # office seed 1018 spawns the robot 1.55 m in front of an obstacle: a collision at about 14 s.
-    s = run_closed_loop(["straight"], episodes=2, seconds=16.0, data_dir=tmp_path, worlds=["office"], seed0=1018,
-                        out=tmp_path / "cl", noise=False, rate_hz=10)
+    # How far the chassis gets straight ahead from office seed 1018's spawn before it touches something.
+    world = SimWorld("office", 1018)
+    try:
+        free = world.layout.ray_free_length(*world.pose(), CHASSIS_RADIUS)
+    finally:
+        world.close()
+    assert free < 4.0  # an obstacle ahead, reached within the episode below
+    s = run_closed_loop(["straight"], episodes=2, seconds=free / LINEAR_SPEED + 2.0, data_dir=tmp_path, worlds=["office"],
+                        seed0=1018, out=tmp_path / "cl", noise=False, rate_hz=10)
     assert s["settings"]["plan"] == [("office", 1018), ("office", 1019)]
     model, expert = s["drivers"]["straight"], s["drivers"]["expert"]
     assert [e["seed"] for e in model["episodes"]] == [e["seed"] for e in expert["episodes"]] == [1018, 1019]
@@ -52,7 +62,7 @@ def test_straight_model_and_expert_on_two_episodes(tmp_path: Path) -> None:
     assert first["level_share"]["+0.0"] == pytest.approx(1.0)
     a = model["aggregate"]
     assert a["collisions_per_100m"] > 0 and not a["mean_distance_between_collisions_m"]["lower_bound"]
-    assert 1.5 < first["driving_distance_m"] < 1.7  # drove straight into it: 1.55 m minus chassis radius, plus a bit
+    assert first["driving_distance_m"] == pytest.approx(free, abs=0.1)  # drove straight into it (0.05 m ray steps)
     e = expert["aggregate"]  # the expert on the same episodes avoids it
     assert e["collisions"] == 0 and e["interventions"] == 0 and e["driving_distance_m"] > 3.0
     assert e["level_share"]["+0.0"] < 1.0

@@ -14,7 +14,8 @@ from click.testing import CliRunner
 
 from server.catalog import Catalog
 from server.catalog import runs as R
-from server.learn import cli, service
+from server.cli import learn as cli
+from server.learn import service
 from server.learn import data as D
 from server.learn import metrics as M
 from server.learn import report as rep

@@ -25,7 +25,14 @@ def _run(coro: Any) -> Any:
 def test_intents_lease_and_stream() -> None:
     async def scenario() -> tuple[list[Command], list[dict[str, Any]], list[dict[str, Any]], list[Command]]:
         sent: list[Command] = []
-        hub = ControlHub(lambda _rid, cmd: sent.append(cmd), rate_hz=50, operator_timeout_s=10)
+        want, resends = [0], asyncio.Event()
+
+        def send(_rid: str, cmd: Command) -> None:  # on the loop, from the hub's resend task
+            sent.append(cmd)
+            if want[0] and len(sent) >= want[0]:
+                resends.set()
+
+        hub = ControlHub(send, rate_hz=50, operator_timeout_s=10)
         hub.start()
         a_msgs: list[dict[str, Any]] = []
         b_msgs: list[dict[str, Any]] = []
@@ -38,7 +45,8 @@ def test_intents_lease_and_stream() -> None:
         hub.handle("r", a, {"type": "intent", "intent": "sideways", "cid": 3})  # unknown: refused
         hub.handle("r", a, {"type": "intent", "intent": "level", "level": "x", "cid": 4})
         n = len(sent)
-        await asyncio.sleep(0.1)  # a few 50 Hz resend periods
+        want[0] = n + 3  # three 50 Hz resend periods
+        await asyncio.wait_for(resends.wait(), 5)
         resent = sent[n:]
         hub.handle("r", b, {"type": "estop"})
         await hub.close()
@@ -65,12 +73,19 @@ def test_ack_reports_round_trip_when_agent_applies() -> None:
         hub = ControlHub(lambda _rid, cmd: sent.append(cmd), rate_hz=1, operator_timeout_s=10)
         hub.start()
         msgs: list[dict[str, Any]] = []
-        c = hub.join("r", "alice", msgs.append)
+        acked = asyncio.Event()
+
+        def receive(m: dict[str, Any]) -> None:
+            msgs.append(m)
+            if m["type"] == "ack":
+                acked.set()
+
+        c = hub.join("r", "alice", receive)
         hub.handle("r", c, {"type": "intent", "intent": "go", "cid": 5})
         seq = sent[-1].seq
         hub.on_applied("r", seq - 1, "frame")  # an older command: no ack yet
         hub.on_applied("r", seq, "frame")
-        await asyncio.sleep(0.01)
+        await asyncio.wait_for(acked.wait(), 5)  # acks are posted to the loop
         await hub.close()
         return msgs
 
