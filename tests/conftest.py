@@ -24,6 +24,41 @@ CHROMIUM_ARGS = [
 ]
 
 
+SLOW: set[str] = {
+    # Whole files: training, job processes, torchrun, fault injection, fuzzing, recordings made twice.
+    "test_api_fuzz.py", "test_autopilot.py", "test_collect_determinism.py", "test_ddp.py", "test_fault_netns.py",
+    "test_faults.py", "test_jobs.py", "test_learn_e2e.py", "test_lerobot_export.py", "test_reproduction_recipe.py",
+    "test_scoring.py",
+    # Single tests (several seconds each on a quiet 2-core machine).
+    "test_closedloop.py::test_straight_model_and_expert_on_two_episodes",
+    "test_closedloop.py::test_eval_cli_closed_loop",
+    "test_closedloop.py::test_an_episode_is_reproducible",
+    "test_curate_api.py::test_import_and_dataset_build_job",
+    "test_datasets.py::test_exports",
+    "test_datasets.py::test_build_from_more_sessions_than_the_library_keeps_open",
+    "test_datasets.py::test_layout_matches_the_contract",
+}
+"""Tests marked ``slow`` here, in one place (files may also mark themselves, as test_job_kinds.py
+does); ``pytest -m "not slow and not browser"`` is the fast tier. A name that no longer exists is
+an error, so a renamed test cannot drop out of the tier unnoticed."""
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    here = Path(__file__).parent
+    for entry in SLOW:
+        file, _, name = entry.partition("::")
+        path = here / file
+        if not path.exists() or (name and f"def {name}(" not in path.read_text(encoding="utf-8")):
+            raise pytest.UsageError(f"tests/conftest.py SLOW names {entry!r}, which does not exist")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        file = item.path.name
+        if file in SLOW or f"{file}::{item.originalname if isinstance(item, pytest.Function) else item.name}" in SLOW:
+            item.add_marker(pytest.mark.slow)
+
+
 def skip_unless_ci(reason: str) -> NoReturn:
     """Skip for a part of the machine that is missing here (Chromium, root for namespaces or a
     tmpfs); under CI (``$CI`` set, as ``.ci/run`` does) fail instead, since CI provides all of it."""

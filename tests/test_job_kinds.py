@@ -74,7 +74,7 @@ def client(tmp_path: Path) -> Iterator[TestClient]:
 
     paths = DataDir(tmp_path / "data").ensure()
     make_run(paths.runs / "exported", "netgated", "tiny", omega=0.1)
-    with TestClient(create_app(_settings(paths))) as c:
+    with TestClient(create_app(_settings(paths)), base_url="http://localhost") as c:
         yield c
 
 
@@ -84,7 +84,7 @@ def test_closing_the_app_ends_every_job_process_and_push(data: DataDir) -> None:
 
     assert set(JOB_KINDS) == {"train", "eval", "report", "export", "dataset_build", "closedloop"}
     app = create_app(_settings(data, max_parallel_jobs=len(JOB_KINDS)))
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://localhost") as c:
         s = app.state.services
         run = c.post("/api/runs", json={"dataset_id": "tiny", "preset": "tiny", "epochs": 100_000, "amp": "off", "after": []})
         assert run.status_code == 201, run.text

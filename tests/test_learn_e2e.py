@@ -116,7 +116,7 @@ def _settings(data: DataDir) -> Settings:
 def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
     from server.app import create_app
 
-    with TestClient(create_app(_settings(data))) as client:
+    with TestClient(create_app(_settings(data)), base_url="http://localhost") as client:
         queue = client.app.state.services.jobs
         assert client.post("/api/runs", json={"dataset_id": "nope"}).status_code == 404
         assert client.post("/api/runs", json={"dataset_id": "tiny", "model": "resnet"}).status_code == 422
@@ -125,7 +125,7 @@ def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
         assert r.status_code == 201, r.text
         run_id, job_id = r.json()["run"]["id"], r.json()["job"]["id"]
         assert client.post(f"/api/runs/{run_id}/eval").status_code == 409  # busy
-        with client.websocket_connect(f"/ws/runs/{run_id}/progress") as ws:
+        with client.websocket_connect(f"ws://localhost/ws/runs/{run_id}/progress") as ws:
             first = ws.receive_json()
             assert first["events"][0]["type"] == "start"
         job = queue.wait(job_id, timeout=60)

@@ -244,7 +244,7 @@ def test_run_api_serves_old_scoring_tables_and_reports_an_unknown_layout(tmp_pat
     finally:
         catalog.close()
     settings = Settings(data_dir=data.root, zenoh=listener(free_tcp_endpoint()), auth=False)
-    with TestClient(create_app(settings)) as client:
+    with TestClient(create_app(settings), base_url="http://localhost") as client:
         (data.runs / run_id / "metrics.json").write_text(json.dumps({**OLD_METRICS, "run": run_id}))
         t = client.get(f"/api/runs/{run_id}").json()["tables"]
         assert t["scoring_version"] == 1 and t["table2"]["rows"][0][rep.T2.index("VS (R²)")] is None

@@ -13,8 +13,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Annotated, Any, TypeVar
 
-from fastapi import HTTPException, Request, WebSocket
+from fastapi import Depends, HTTPException, Request, WebSocket
+from fastapi.requests import HTTPConnection
 from fastapi import Path as PathParam
+
+from server.services import Services
 
 T = TypeVar("T")
 
@@ -28,12 +31,16 @@ ROUTER_MODULES: list[str] = [
 ]
 
 
-def services_of(conn: Request | WebSocket) -> Any:
+def services_of(conn: HTTPConnection) -> Services:
     """The app's :class:`~server.services.Services`, or 503 while the server starts."""
-    services = conn.app.state.services
+    services: Services | None = conn.app.state.services
     if services is None:
         raise HTTPException(503, "server is starting")
     return services
+
+
+ServicesDep = Annotated[Services, Depends(services_of)]
+"""A route's ``s: ServicesDep`` parameter: the app's services (503 while the server starts)."""
 
 
 def same_origin(ws: WebSocket) -> bool:

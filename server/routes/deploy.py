@@ -16,9 +16,11 @@ from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse
-from pydantic import Field
+from pydantic import BaseModel, Field
 
-from server.routes import JobId, check_robot_id, services_of
+from server.routes import JobId, ServicesDep, check_robot_id, services_of
+from server.routes.models import JobStatus
+from server.services import Services
 from server.routes.body import Body
 
 router = APIRouter(prefix="/api/deploy", tags=["deploy"])
@@ -41,7 +43,7 @@ class ClosedLoopRequest(Body):
     worlds: list[str] | None = None
 
 
-def _runs_with_exports(s: Any, run_ids: list[str]) -> None:
+def _runs_with_exports(s: Services, run_ids: list[str]) -> None:
     """404 unless every run is a folder under ``runs/`` with an exported model."""
     root = s.paths.runs.resolve()
     for r in run_ids:
@@ -50,7 +52,30 @@ def _runs_with_exports(s: Any, run_ids: list[str]) -> None:
             raise HTTPException(404, f"run {r!r} has no exported model")
 
 
-def _closed_loop_view(s: Any, job: dict[str, Any]) -> dict[str, Any]:
+class ClosedLoopAsked(BaseModel):
+    runs: list[str]
+    episodes: int | None = None
+    seconds: float | None = None
+    worlds: list[str] | None = None
+
+
+class ClosedLoopView(BaseModel):
+    """A closed-loop evaluation as the deploy page shows it."""
+
+    id: int
+    """The job id (``/api/jobs/{id}`` has the job itself)."""
+    state: JobStatus
+    request: ClosedLoopAsked
+    done: int
+    """Episodes driven so far, of ``total`` (every model and the expert drive each one)."""
+    total: int | None = None
+    summary: dict[str, dict[str, Any]] | None = None
+    """Driver -> aggregate figures, once done."""
+    log_tail: str | None = None
+    """The end of the job's log, if it failed."""
+
+
+def _closed_loop_view(s: Services, job: dict[str, Any]) -> ClosedLoopView:
     """A closed-loop job as the deploy page shows it: request, progress, aggregates when done."""
     from server.closedloop.worker import out_dir
 
@@ -59,13 +84,13 @@ def _closed_loop_view(s: Any, job: dict[str, Any]) -> dict[str, Any]:
     if job["status"] == "done":
         data = _read(out_dir(s.paths.root, job["id"]) / "summary.json") or {}
         summary = {n: d["aggregate"] for n, d in (data.get("drivers") or {}).items()}
-    return {"id": job["id"], "state": job["status"], "done": p.get("done", 0), "total": p.get("total"), "summary": summary,
-            "request": {"runs": args.get("run_ids", []), "episodes": args.get("episodes"), "seconds": args.get("seconds"),
-                        "worlds": args.get("worlds")},
-            "log_tail": job.get("error") if job["status"] == "failed" else None}
+    asked = ClosedLoopAsked(runs=args.get("run_ids", []), episodes=args.get("episodes"), seconds=args.get("seconds"),
+                            worlds=args.get("worlds"))
+    return ClosedLoopView(id=job["id"], state=job["status"], request=asked, done=p.get("done", 0), total=p.get("total"),
+                          summary=summary, log_tail=job.get("error") if job["status"] == "failed" else None)
 
 
-def _closed_loop_job(s: Any, job_id: int) -> dict[str, Any]:
+def _closed_loop_job(s: Services, job_id: int) -> dict[str, Any]:
     from server.catalog import jobs as J
     from server.closedloop.worker import KIND
 
@@ -177,11 +202,10 @@ def set_mode(robot_id: str, body: ModeRequest, request: Request) -> dict[str, An
 
 
 @router.post("/closedloop", status_code=202)
-def start_closed_loop(body: ClosedLoopRequest, request: Request) -> dict[str, Any]:
+def start_closed_loop(body: ClosedLoopRequest, s: ServicesDep) -> ClosedLoopView:
     """Evaluate models closed-loop in held-out sim worlds: a ``closedloop`` job of the queue."""
     from server.closedloop.worker import KIND
 
-    s = services_of(request)
     _runs_with_exports(s, body.run_ids)
     job = s.jobs.submit(KIND, {"run_ids": body.run_ids, "episodes": body.episodes, "seconds": body.seconds,
                                "worlds": body.worlds})
@@ -189,25 +213,22 @@ def start_closed_loop(body: ClosedLoopRequest, request: Request) -> dict[str, An
 
 
 @router.get("/closedloop")
-def list_closed_loop(request: Request) -> list[dict[str, Any]]:
+def list_closed_loop(s: ServicesDep) -> list[ClosedLoopView]:
     from server.catalog import jobs as J
     from server.closedloop.worker import KIND
 
-    s = services_of(request)
     return [_closed_loop_view(s, j) for j in J.list_jobs(s.catalog, limit=100) if j["kind"] == KIND]
 
 
 @router.get("/closedloop/{job_id}")
-def get_closed_loop(job_id: JobId, request: Request) -> dict[str, Any]:
-    s = services_of(request)
+def get_closed_loop(job_id: JobId, s: ServicesDep) -> ClosedLoopView:
     return _closed_loop_view(s, _closed_loop_job(s, job_id))
 
 
 @router.get("/closedloop/{job_id}/report")
-def closed_loop_report(job_id: JobId, request: Request) -> FileResponse:
+def closed_loop_report(job_id: JobId, s: ServicesDep) -> FileResponse:
     from server.closedloop.worker import out_dir
 
-    s = services_of(request)
     _closed_loop_job(s, job_id)
     path = out_dir(s.paths.root, job_id) / "report.html"
     if not path.exists():

@@ -5,36 +5,40 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import PlainTextResponse
 
 from server.catalog import jobs as J
-from server.routes import JobId, services_of
+from server.routes import JobId, ServicesDep
+from server.routes.models import JobStatus, JobView
+from server.services import Services
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"])
 
 
-def _job_or_404(request: Request, job_id: int) -> dict[str, Any]:
-    job = J.get_job(services_of(request).catalog, job_id)
+def _job_or_404(s: Services, job_id: int) -> dict[str, Any]:
+    job = J.get_job(s.catalog, job_id)
     if job is None:
         raise HTTPException(404, f"no job {job_id}")
     return job
 
 
 @router.get("")
-def list_jobs(request: Request, status: str | None = None, run_id: str | None = None,
-              limit: int = Query(100, ge=1, le=1000)) -> list[dict[str, Any]]:
-    return J.list_jobs(services_of(request).catalog, status=status, run_id=run_id, limit=limit)
+def list_jobs(s: ServicesDep, status: JobStatus | None = None, run_id: str | None = None,
+              limit: int = Query(100, ge=1, le=1000)) -> list[JobView]:
+    """Jobs, newest first, optionally of one status or one run."""
+    return [JobView(**j) for j in J.list_jobs(s.catalog, status=status, run_id=run_id, limit=limit)]
 
 
 @router.get("/{job_id}")
-def get_job(request: Request, job_id: JobId) -> dict[str, Any]:
-    return _job_or_404(request, job_id)
+def get_job(s: ServicesDep, job_id: JobId) -> JobView:
+    return JobView(**_job_or_404(s, job_id))
 
 
 @router.get("/{job_id}/log", response_class=PlainTextResponse)
-def job_log(request: Request, job_id: JobId, tail: int = Query(200, ge=1, le=100_000)) -> str:
-    job = _job_or_404(request, job_id)
+def job_log(s: ServicesDep, job_id: JobId, tail: int = Query(200, ge=1, le=100_000)) -> str:
+    """The last ``tail`` lines of what the job's process printed (progress lines excluded)."""
+    job = _job_or_404(s, job_id)
     path = Path(job["log_path"]) if job.get("log_path") else None
     if path is None or not path.exists():
         return ""
@@ -42,9 +46,9 @@ def job_log(request: Request, job_id: JobId, tail: int = Query(200, ge=1, le=100
 
 
 @router.post("/{job_id}/cancel")
-def cancel_job(request: Request, job_id: JobId) -> dict[str, Any]:
-    _job_or_404(request, job_id)
-    s = services_of(request)
+def cancel_job(s: ServicesDep, job_id: JobId) -> JobView:
+    """Ask the job to stop (SIGTERM, then SIGKILL after a grace period); queued jobs never start."""
+    _job_or_404(s, job_id)
     job = s.jobs.cancel(job_id)
     assert job is not None
-    return job
+    return JobView(**job)
