@@ -17,7 +17,7 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from server.catalog.db import Catalog
 from server.curate.library import Library
@@ -30,6 +30,9 @@ from server.link.topology import Topology
 from server.memory import Trimmer, tune_allocator
 from server.recording import RecordingManager
 from server.settings import DataDir, Settings
+
+if TYPE_CHECKING:
+    from server.foxglove_live import FoxgloveLive
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +61,24 @@ class Services:
     watch: asyncio.Task[None] | None = None
     # robot id -> the last recording the server ended by itself (robot lost, disk full...)
     recording_ended: dict[str, dict[str, Any]] = field(default_factory=dict)
+    foxglove: FoxgloveLive | None = None  # while settings.foxglove_port asks for it
+
+
+def _make_foxglove(settings: Settings, bridge: ZenohBridge) -> FoxgloveLive | None:
+    """The Foxglove live server fed from the bridge, when ``settings.foxglove_port`` asks for it."""
+    if settings.foxglove_port is None:
+        return None
+    from server.foxglove_live import FoxgloveLive
+
+    try:
+        live = FoxgloveLive(settings.foxglove_port).start()
+    except Exception:  # noqa: BLE001 - e.g. the port is taken: driving and recording come up regardless
+        log.exception("Foxglove live failed to start on 127.0.0.1:%s", settings.foxglove_port)
+        return None
+    bridge.add_frame_listener(live.on_frameset)
+    bridge.add_state_listener(live.on_state)
+    bridge.add_command_listener(live.on_command)
+    return live
 
 
 async def open_services(settings: Settings) -> Services:
@@ -89,7 +110,7 @@ async def open_services(settings: Settings) -> Services:
     jobs.start()
     services = Services(settings, paths, catalog, recorder, bridge, topology, control, DepthCache(), jobs,
                         DeployManager(lambda: bridge.session, paths.runs), Library(paths, catalog), Trimmer().start(),
-                        recovered=recovered)
+                        recovered=recovered, foxglove=_make_foxglove(settings, bridge))
     services.watch = asyncio.create_task(_watch(services), name="robot-watch")
     log.info("server up: data in %s, zenoh %s", paths.root, settings.zenoh.listen or settings.zenoh.connect)
     return services
@@ -114,6 +135,8 @@ async def close_services(services: Services) -> None:
 
     s = services
     await step("trim thread", s.trimmer.stop)
+    if s.foxglove is not None:
+        await step("Foxglove live", s.foxglove.close, blocking=True)
     if s.watch is not None:
         s.watch.cancel()
         await asyncio.gather(s.watch, return_exceptions=True)
