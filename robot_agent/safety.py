@@ -16,7 +16,16 @@ from robot_agent.protocol import AppliedCommand, Command, Mode
 ANGULAR_LIMIT = 0.3
 ANGULAR_STEP = 0.1
 LINEAR_SPEED = 0.1
-STEERING_LEVELS: tuple[float, ...] = tuple(round(i * ANGULAR_STEP, 1) for i in range(-3, 4))
+MAX_LEVEL = 3
+STEERING_LEVELS: tuple[float, ...] = tuple(round(i * ANGULAR_STEP, 1) for i in range(-MAX_LEVEL, MAX_LEVEL + 1))
+"""The steering levels, rad/s (the paper's -0.3..0.3 in 0.1 steps): the one definition, used by the
+agent, the sim's expert, the recorder, curation, datasets and learning."""
+
+
+def level_key(angular: float) -> str:
+    """The histogram key of an angular velocity: its nearest steering level as "-0.3".."0.3"."""
+    nearest = min(STEERING_LEVELS, key=lambda lv: abs(lv - angular))
+    return f"{nearest + 0.0:.1f}"
 
 
 def quantize_angular(value: float) -> float:

@@ -16,13 +16,14 @@ from collections import deque
 
 import numpy as np
 
+from robot_agent.safety import STEERING_LEVELS
 from robot_agent.sim.mjcf import PERSON_RADIUS
 from robot_agent.sim.robot import CHASSIS_RADIUS
 from robot_agent.sim.world import SimWorld
 
 LINEAR = 0.1
 """Forward speed (m/s): always the same, as in the paper's data collection."""
-LEVELS = tuple(round(0.1 * k, 1) for k in range(-3, 4))
+LEVELS = STEERING_LEVELS
 """The quantized angular velocities (rad/s)."""
 
 HORIZON_S = 10.0

@@ -24,8 +24,9 @@ from typing import Any
 
 import numpy as np
 
+from robot_agent.safety import STEERING_LEVELS as LEVELS
+
 KINDS = ("trim", "exclude", "relabel")
-LEVELS = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
 _LEVEL_TOL = 1e-6
 
 

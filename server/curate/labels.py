@@ -13,15 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from server.curate.edit_rules import LEVELS
+from robot_agent.safety import STEERING_LEVELS as LEVELS
+from robot_agent.safety import level_key
 
 MAX_SHIFT_MS = 2000.0
-
-
-def level_key(angular: float) -> str:
-    """Histogram bin of an angular velocity: the nearest steering level, as "-0.3".."0.3"."""
-    nearest = min(LEVELS, key=lambda lv: abs(lv - angular))
-    return f"{nearest + 0.0:.1f}"
 
 
 def histogram(labels: np.ndarray) -> dict[str, int]:
@@ -29,7 +24,7 @@ def histogram(labels: np.ndarray) -> dict[str, int]:
     levels = np.asarray(LEVELS)
     idx = np.abs(np.asarray(labels, np.float64)[:, None] - levels[None, :]).argmin(axis=1) if len(labels) else []
     counts = np.bincount(np.asarray(idx, np.int64), minlength=len(LEVELS))
-    return {f"{lv + 0.0:.1f}": int(c) for lv, c in zip(LEVELS, counts)}
+    return {level_key(lv): int(c) for lv, c in zip(LEVELS, counts)}
 
 
 @dataclass

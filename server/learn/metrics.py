@@ -7,8 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# The expert's steering levels, rad/s (the paper's -0.3..0.3 in steps of 0.1).
-LEVELS: tuple[float, ...] = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
+from robot_agent.safety import STEERING_LEVELS as LEVELS  # the expert's steering levels, rad/s
 
 
 def _pair(y_true: np.ndarray, y_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -26,12 +26,11 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from robot_agent.protocol import Command, Mode
+from robot_agent.safety import ANGULAR_STEP, LINEAR_SPEED, MAX_LEVEL
 
 log = logging.getLogger(__name__)
 
-LEVELS = (-3, -2, -1, 0, 1, 2, 3)
-ANGULAR_STEP = 0.1  # rad/s per steering level; positive turns left (counter-clockwise)
-LINEAR_SPEED = 0.1  # m/s, constant while going
+LEVELS = tuple(range(-MAX_LEVEL, MAX_LEVEL + 1))  # steering level indices; positive turns left (counter-clockwise)
 STOP_TAIL_S = 1.0  # keep sending STOP this long after the last operator left
 MAX_PENDING = 64
 

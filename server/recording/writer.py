@@ -18,6 +18,8 @@ from typing import Any
 
 from robot_agent.codec import decode_depth
 from robot_agent.protocol import Command, Frameset, State
+from robot_agent.safety import STEERING_LEVELS as LEVELS
+from robot_agent.safety import level_key
 from server.recording import ros2msgs as m
 
 CHUNK_BYTES = 1024 * 1024
@@ -25,13 +27,6 @@ CHUNK_BYTES = 1024 * 1024
 _NEVER = 1 << 62
 _MSG_OVERHEAD = 64  # record header, times, CDR header: enough for chunk-size accounting
 
-LEVELS = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
-
-
-def level_key(angular: float) -> str:
-    """Histogram bin of an applied angular velocity: the nearest steering level, as "-0.3".."0.3"."""
-    nearest = min(LEVELS, key=lambda lv: abs(lv - angular))
-    return f"{nearest + 0.0:.1f}"
 
 
 def empty_histogram() -> dict[str, int]:

@@ -13,7 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-LEVELS = np.round(np.arange(-0.3, 0.31, 0.1), 1).astype(np.float32)
+from robot_agent.safety import STEERING_LEVELS
+
+LEVELS = np.asarray(STEERING_LEVELS, np.float32)
 
 
 def make_synthetic_dataset(path: str | Path, n: int = 40, seed: int = 0, size: int = 240, dataset_id: str | None = None) -> Path:

@@ -13,8 +13,7 @@ import numpy as np
 
 from robot_agent.codec import encode_color, encode_depth
 from robot_agent.protocol import AppliedCommand, Frameset, Intrinsics, Mode
-
-LEVELS = (-0.3, -0.2, -0.1, 0.0, 0.1, 0.2, 0.3)
+from robot_agent.safety import STEERING_LEVELS as LEVELS
 
 
 def intrinsics(size: int = 240) -> Intrinsics:
