@@ -106,10 +106,14 @@ class CdrReader:
             raise CdrError(f"string is not UTF-8: {exc}") from None
 
     def bytes_seq(self) -> bytes:
+        return bytes(self.bytes_view())
+
+    def bytes_view(self) -> memoryview:
+        """A byte sequence as a view into the payload (no copy: image pixels stay where they are)."""
         n = int(self.prim("I"))
         if n > MAX_SEQUENCE_BYTES:
             raise CdrError(f"sequence of {n} bytes is too large")
-        return bytes(self._take(n))
+        return self._take(n)
 
     def f64_array(self, fixed: int | None = None) -> np.ndarray:
         n = int(self.prim("I")) if fixed is None else fixed

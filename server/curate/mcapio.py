@@ -7,8 +7,8 @@ content) and uses mcap's record classes to parse schema, channel and metadata re
 works on a file without a summary or footer (a recording still being written, or cut short).
 
 It also holds the two CDR layouts on the hot path, ``sensor_msgs/Image`` and
-``sensor_msgs/CompressedImage``, parsed with :mod:`struct` into a view of the pixel bytes, so
-that a frame fetch never builds Python objects for 100 KB of pixels.
+``sensor_msgs/CompressedImage``, read with the one CDR reader (:mod:`robot_agent.backends.cdr`)
+into a view of the pixel bytes, so that a frame fetch never copies 100 KB of pixels.
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Metadata, Schema
+
+from robot_agent.backends.cdr import CdrError, CdrReader, Header
 
 MAGIC = b"\x89MCAP0\r\n"
 _HEAD = struct.Struct("<BQ")
@@ -172,66 +174,24 @@ def chunk_records(buf: bytes) -> Iterator[tuple[int, object]]:
 # -- CDR of images ---------------------------------------------------------------------------
 
 
-class _Cdr:
-    """Little-endian CDR cursor; offsets are aligned relative to the end of the 4-byte header."""
-
-    def __init__(self, buf: memoryview) -> None:
-        if len(buf) < 4 or buf[1] != 1:
-            raise McapFormatError("not little-endian CDR")
-        self.buf, self.pos = buf, 4
-
-    def _align(self, n: int) -> None:
-        self.pos += (-(self.pos - 4)) % n
-
-    def u32(self) -> int:
-        self._align(4)
-        (v,) = struct.unpack_from("<I", self.buf, self.pos)
-        self.pos += 4
-        return v
-
-    def u8(self) -> int:
-        v = self.buf[self.pos]
-        self.pos += 1
-        return v
-
-    def string(self) -> str:
-        n = self.u32()
-        s = bytes(self.buf[self.pos : self.pos + n]).rstrip(b"\x00").decode("utf-8", "replace")
-        self.pos += n
-        return s
-
-    def blob(self) -> memoryview:
-        n = self.u32()
-        if self.pos + n > len(self.buf):
-            raise McapFormatError("CDR byte sequence overruns the message")
-        out = self.buf[self.pos : self.pos + n]
-        self.pos += n
-        return out
-
-    def header(self) -> int:
-        """A std_msgs/Header: returns its stamp in ns (the frame_id is skipped)."""
-        self._align(4)
-        (sec,) = struct.unpack_from("<i", self.buf, self.pos)
-        self.pos += 4
-        nanosec = self.u32()
-        self.string()
-        return sec * 1_000_000_000 + nanosec
-
-
 def compressed_image(data: memoryview) -> tuple[int, str, memoryview]:
     """(stamp ns, format, image bytes) of a CDR ``sensor_msgs/msg/CompressedImage``."""
-    c = _Cdr(data)
-    stamp = c.header()
-    fmt = c.string()
-    return stamp, fmt, c.blob()
+    try:
+        c = CdrReader(data)
+        stamp = Header.read(c).stamp_ns
+        return stamp, c.string(), c.bytes_view()
+    except CdrError as exc:
+        raise McapFormatError(f"bad CompressedImage: {exc}") from None
 
 
 def raw_image(data: memoryview) -> tuple[int, int, int, str, int, int, memoryview]:
     """(stamp ns, height, width, encoding, is_bigendian, step, pixels) of a CDR ``sensor_msgs/msg/Image``."""
-    c = _Cdr(data)
-    stamp = c.header()
-    height, width = c.u32(), c.u32()
-    encoding = c.string()
-    big = c.u8()
-    step = c.u32()
-    return stamp, height, width, encoding, big, step, c.blob()
+    try:
+        c = CdrReader(data)
+        stamp = Header.read(c).stamp_ns
+        height, width = int(c.prim("I")), int(c.prim("I"))
+        encoding = c.string()
+        big, step = int(c.prim("B")), int(c.prim("I"))
+        return stamp, height, width, encoding, big, step, c.bytes_view()
+    except CdrError as exc:
+        raise McapFormatError(f"bad Image: {exc}") from None

@@ -47,14 +47,11 @@ ServicesDep = Annotated[Services, Depends(services_of)]
 def same_origin(ws: WebSocket) -> bool:
     """Whether a WebSocket may be accepted: no ``Origin`` (a script, not a browser) or the
     page's own origin. Browsers let any web page open a WebSocket to 127.0.0.1; without this
-    check a page on another site could drive the robot (cross-site WebSocket hijacking)."""
-    from urllib.parse import urlsplit
+    check a page on another site could drive the robot (cross-site WebSocket hijacking). The
+    check is the auth middleware's own (:func:`server.auth.origin_ok`), so there is one."""
+    from server.auth import origin_ok
 
-    origin = ws.headers.get("origin")
-    if not origin:
-        return True
-    host = ws.headers.get("host", "")
-    return urlsplit(origin).netloc.lower() == host.lower()
+    return origin_ok({"origin": ws.headers.get("origin", ""), "host": ws.headers.get("host", "")})
 
 
 SLOT_KEY = "steerlab.socket_slot"
