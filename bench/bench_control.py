@@ -99,7 +99,7 @@ def _viewers_child(url: str, n: int, counts: Any, stop: Any, skipped: Any = None
     """
     from websockets.sync.client import connect
 
-    from server.live import unpack_frame
+    from server.link.live import unpack_frame
 
     headers = {"Authorization": f"Bearer {token}"} if token else None
 
@@ -155,7 +155,7 @@ class Rig:
         import httpx
 
         from robot_agent.zenoh_config import free_tcp_endpoint
-        from server.cli_serve import free_port
+        from server.cli.serve import free_port
 
         self.tmp = tempfile.TemporaryDirectory(prefix="steerlab-bench-")
         ep, port = free_tcp_endpoint(), free_port()
@@ -251,7 +251,7 @@ def bench_ws(rig: Rig, n: int) -> tuple[dict[str, Any], dict[str, Any]]:
             sent_at[cid] = time.time_ns()
             ws.send(json.dumps({"type": "intent", "intent": "level", "level": level, "cid": cid}))
             with ack_cv:
-                ack_cv.wait_for(lambda: cid in sent_seq, 2)
+                ack_cv.wait_for(lambda cid=cid: cid in sent_seq, 2)
             seq = sent_seq.get(cid)
             t_applied = rig.wait_applied(seq) if seq is not None else None
             if t_applied is None:
@@ -262,7 +262,7 @@ def bench_ws(rig: Rig, n: int) -> tuple[dict[str, Any], dict[str, Any]]:
                 zenoh.append((t_applied - rig.stamped[seq]) / 1e6)
             ws.send(json.dumps({"type": "ping"}))
             with ack_cv:
-                ack_cv.wait_for(lambda: cid in ack_rtt, 0.05)
+                ack_cv.wait_for(lambda cid=cid: cid in ack_rtt, 0.05)
         with ack_cv:
             ack_cv.wait_for(lambda: len(ack_rtt) >= n, 2)
         acks = [ack_rtt[c] for c in sorted(ack_rtt)]

@@ -108,7 +108,7 @@ def _timed(fn: Any) -> float:
 
 def export_variants(arch: str, folder: Path) -> dict[str, Path]:
     """fp32 and int8-FC ONNX files of a fresh full-size ``arch``, as the export step writes them."""
-    from server.learn.export import OPSET, Deployable, example_inputs
+    from server.learn.model_export import OPSET, Deployable, example_inputs
 
     torch.manual_seed(0)
     wrapper = Deployable(build_model(arch), STATS).eval()
@@ -128,7 +128,7 @@ class TorchRunner:
     def __init__(self, arch: str, threads: int) -> None:
         import warnings
 
-        from server.learn.export import Deployable
+        from server.learn.model_export import Deployable
 
         torch.set_num_threads(threads)
         torch.manual_seed(0)
@@ -195,8 +195,8 @@ def add_roofline(net: dict[str, Any], bw_gbs: float, gflops: float) -> None:
 def accuracy(arch: str, src: Path, subset: int, epochs: int) -> dict[str, Any]:
     """Train ``arch`` briefly in fp32 on a subset of ``src``, export it, return the card's variants."""
     from server.learn.config import TrainConfig
-    from server.learn.export import export_run
-    from server.learn.fixtures import subset_dataset
+    from server.learn.model_export import export_run
+    from server.synthetic.dataset import subset_dataset
     from server.learn.train import train
 
     with tempfile.TemporaryDirectory(prefix="bench-infer-acc-") as tmp:

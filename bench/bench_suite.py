@@ -31,7 +31,7 @@ def main() -> None:
     if ns.episode_ab:
         print(json.dumps(episode_ab(ns.episode_ab), indent=1))
         return
-    from server.closedloop.cli import run_closed_loop
+    from server.closedloop.runner import run_closed_loop
     from server.closedloop.fixtures import make_run
     from server.closedloop.suite import get_suite
 

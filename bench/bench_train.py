@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from server.learn import data as D  # noqa: E402
 from server.learn.config import TrainConfig  # noqa: E402
 from server.learn.device import DeviceChoice, choose_device  # noqa: E402
-from server.learn.fixtures import make_synthetic_dataset, subset_dataset  # noqa: E402
+from server.synthetic.dataset import make_synthetic_dataset, subset_dataset  # noqa: E402
 from server.learn.models import build_model, count_params  # noqa: E402
 from server.learn.train import _prepare, compiled, make_optimizer, train, train_step  # noqa: E402
 

@@ -1,6 +1,6 @@
 """The autopilot: an exported steering model that drives the agent in autopilot mode.
 
-:func:`load_model` opens an export of ``server/learn/export.py`` (``model.onnx`` with ONNX
+:func:`load_model` opens an export of ``server/learn/model_export.py`` (``model.onnx`` with ONNX
 Runtime, the optional extra ``autopilot``, or ``model.ts`` with TorchScript, which needs torch)
 as a :class:`Predictor`: raw camera arrays in (RGB uint8, depth in millimetres), angular
 velocity (and NetGated's two gates) out; the normalization is inside the model.
@@ -89,7 +89,7 @@ class TorchScriptPredictor:
         if threads:
             torch.set_num_threads(int(threads))
         self._torch = torch
-        self.module = torch.jit.load(str(self.path), map_location="cpu").eval()
+        self.module = torch.jit.load(str(self.path), map_location="cpu").eval()  # type: ignore[no-untyped-call]
 
     def predict(self, rgb: np.ndarray, depth_mm: np.ndarray) -> tuple[float, tuple[float, float] | None]:
         torch = self._torch
@@ -206,7 +206,7 @@ class AutopilotSource:
         self.info = info or describe(predictor)
         self._cv = threading.Condition()
         self._frame: CameraFrame | None = None
-        self._frame_t = (0, 0.0)
+        self._frame_t: tuple[int, float | None] = (0, 0.0)
         self._latest: _Prediction | None = None
         self._closed = False
         self.predictions = 0

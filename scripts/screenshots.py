@@ -23,8 +23,8 @@ ARGS = ["--no-sandbox", "--disable-gpu"]
 def shoot_drive(out: Path, browser: object) -> None:
     """The Drive page with live frames from a sim robot, at 1280x900."""
     from robot_agent.zenoh_config import free_tcp_endpoint, listener
-    from server.cli_demo import start_sim_agent
-    from server.cli_serve import BackgroundServer, free_port
+    from server.cli.demo import start_sim_agent
+    from server.cli.serve import BackgroundServer, free_port
     from server.settings import Settings
 
     endpoint = free_tcp_endpoint()

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Set up everything the tests need on this machine, then run them (the README's test command).
 #
-#   bash scripts/test.sh              all tests; installs what is missing first:
+#   bash scripts/test.sh              lint, type check, all tests; installs what is missing first:
 #                                     Debian packages (chromium, EGL for MuJoCo, node/npm),
-#                                     a virtual environment with the `test` extra, and the npm
+#                                     a virtual environment with the `dev` extra, and the npm
 #                                     test tools (axe-core) from package-lock.json
 #   bash scripts/test.sh --fast       the fast tier (no browser, no slow tests), same setup
 #   bash scripts/test.sh -- ARGS...   pass ARGS to pytest (e.g. -- tests/test_figures.py)
@@ -41,10 +41,16 @@ if ! "$py" -m pip show -q torch >/dev/null 2>&1; then
   # The CPU build of torch first: a bare range would pull a multi-GB CUDA build.
   "$py" -m pip install -q torch==2.13.0
 fi
-"$py" -m pip install -q -e '.[test]'
+"$py" -m pip install -q -e '.[dev]'
 
 # Browser-test tools from npm (axe-core), exactly as package-lock.json pins them; never committed.
 npm ci --no-audit --no-fund --silent
+
+# The whole suite (CI) is linted and type-checked first (pyproject.toml's [tool.ruff], [tool.mypy]).
+if [ ${#marks[@]} -eq 0 ] && [ $# -eq 0 ]; then
+  "$venv/bin/ruff" check .
+  "$venv/bin/mypy"
+fi
 
 export MUJOCO_GL="${MUJOCO_GL:-egl}"
 exec "$py" -m pytest -q "${marks[@]}" "$@"

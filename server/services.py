@@ -2,8 +2,11 @@
 
 :func:`open_services` builds everything from a :class:`~server.settings.Settings`: the data
 directory, the catalog, the recorder (recovering files a crash left unfinished), the Zenoh
-bridge and the control loop. :func:`close_services` undoes it in the order that keeps the
-robot safe: stop every robot first, then close recordings, then Zenoh.
+bridge, the control loop, the job queue (every background process: training, evaluation,
+reports, exports, dataset builds, closed-loop evaluations), the model pushes, the curation
+library and the allocator trim thread. Nothing else creates a long-lived part: routes reach
+them through :class:`Services`. :func:`close_services` undoes it all in the order that keeps
+the robot safe: stop every robot first, then pushes, recordings and jobs, then Zenoh.
 """
 
 from __future__ import annotations
@@ -12,70 +15,56 @@ import asyncio
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from server.bridge import ZenohBridge
 from server.catalog.db import Catalog
-from server.control import ControlHub
-from server.live import DepthCache
+from server.curate.library import Library
+from server.jobs import JobQueue
+from server.link.bridge import ZenohBridge
+from server.link.control import ControlHub
+from server.link.live import DepthCache
+from server.link.model_push import DeployManager
+from server.link.topology import Topology
+from server.memory import Trimmer, tune_allocator
+from server.recording import RecordingManager
 from server.settings import DataDir, Settings
-from server.topology import Topology
+
+if TYPE_CHECKING:
+    from server.foxglove_live import FoxgloveLive
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
 class Services:
-    """What routes reach through ``request.app.state.services``."""
+    """What routes reach through ``request.app.state.services``; :func:`close_services` closes all of it."""
 
     settings: Settings
     paths: DataDir
     catalog: Catalog
-    recorder: Any
+    recorder: RecordingManager
     bridge: ZenohBridge
     topology: Topology
     control: ControlHub
     depth: DepthCache
-    jobs: Any = None
+    jobs: JobQueue
+    deploys: DeployManager
+    library: Library
+    trimmer: Trimmer
     recovered: list[str] = field(default_factory=list)
     started_at: float = field(default_factory=time.time)
     live_viewers: dict[str, int] = field(default_factory=dict)
     # live and control sockets open per user (server.routes.admit_robot_socket)
     user_sockets: dict[str, int] = field(default_factory=dict)
-    watch: Any = None
+    watch: asyncio.Task[None] | None = None
     # robot id -> the last recording the server ended by itself (robot lost, disk full...)
     recording_ended: dict[str, dict[str, Any]] = field(default_factory=dict)
-    trimmer: Any = None
-    foxglove: Any = None  # server.foxglove_live.FoxgloveLive while --foxglove is on
+    foxglove: FoxgloveLive | None = None  # while settings.foxglove_port asks for it
 
 
-def _make_recorder(paths: DataDir, catalog: Catalog, settings: Settings) -> Any:
-    """The RecordingManager, or None (logged) while the recording package lacks one."""
-    try:
-        from server.recording import RecordingManager
-    except ImportError as exc:
-        log.warning("recording is unavailable: %s", exc)
-        return None
-    return RecordingManager(paths, catalog, queue_size=settings.recorder_queue)
-
-
-def _make_jobs(services: Services) -> Any:
-    """The job queue (training, evaluation...: each job its own process), started; or None,
-    logged, if it fails: driving and recording must come up regardless."""
-    try:
-        from server.jobs import DEFAULT_KINDS, JobQueue
-
-        jobs = JobQueue(services.catalog, services.paths, kinds={**DEFAULT_KINDS, "dataset_build": "server.datasets.worker",
-                                                                       "dagger": "server.closedloop.worker"})
-        jobs.start()
-        return jobs
-    except Exception:  # noqa: BLE001
-        log.exception("job queue failed to start")
-        return None
-
-
-def _make_foxglove(settings: Settings, bridge: ZenohBridge) -> Any:
+def _make_foxglove(settings: Settings, bridge: ZenohBridge) -> FoxgloveLive | None:
     """The Foxglove live server fed from the bridge, when ``settings.foxglove_port`` asks for it."""
     if settings.foxglove_port is None:
         return None
@@ -94,19 +83,15 @@ def _make_foxglove(settings: Settings, bridge: ZenohBridge) -> Any:
 
 async def open_services(settings: Settings) -> Services:
     """Build and start everything; call on the event loop (from the app's lifespan)."""
-    from server.memory import Trimmer, tune_allocator
-
     tune_allocator(settings.malloc_arena_max)  # before Zenoh's and the recorder's threads
     # Recordings hold camera video: what the server (and its jobs) write is the owner's only.
     os.umask(0o077)
     paths = settings.paths.ensure()
     catalog = Catalog(paths.catalog)
-    recorder = _make_recorder(paths, catalog, settings)
-    recovered: list[str] = []
-    if recorder is not None:
-        recovered = list(recorder.recover_unfinished())
-        if recovered:
-            log.warning("recovered %d unfinished recording(s): %s", len(recovered), recovered)
+    recorder = RecordingManager(paths, catalog, queue_size=settings.recorder_queue)
+    recovered = list(recorder.recover_unfinished())
+    if recovered:
+        log.warning("recovered %d unfinished recording(s): %s", len(recovered), recovered)
     topology = Topology()
     bridge = ZenohBridge(settings.zenoh, topology, recorder)
     control = ControlHub(bridge.send_command, settings.command_rate_hz, settings.operator_timeout_s,
@@ -117,50 +102,58 @@ async def open_services(settings: Settings) -> Services:
     try:
         bridge.start(loop)
     except Exception:
-        if recorder is not None:
-            recorder.close()
+        recorder.close()
         catalog.close()
         raise
     control.start()
-    services = Services(settings, paths, catalog, recorder, bridge, topology, control, DepthCache(), recovered=recovered)
-    services.jobs = _make_jobs(services)
-    services.foxglove = _make_foxglove(settings, bridge)
-    services.trimmer = Trimmer().start()
+    jobs = JobQueue(catalog, paths, max_parallel=settings.max_parallel_jobs)
+    jobs.start()
+    services = Services(settings, paths, catalog, recorder, bridge, topology, control, DepthCache(), jobs,
+                        DeployManager(lambda: bridge.session, paths.runs), Library(paths, catalog), Trimmer().start(),
+                        recovered=recovered, foxglove=_make_foxglove(settings, bridge))
     services.watch = asyncio.create_task(_watch(services), name="robot-watch")
     log.info("server up: data in %s, zenoh %s", paths.root, settings.zenoh.listen or settings.zenoh.connect)
     return services
 
 
 async def close_services(services: Services) -> None:
-    """Stop robots, close recordings and jobs, then close Zenoh and the catalog."""
-    if services.trimmer is not None:
-        services.trimmer.stop()
-    if services.foxglove is not None:
-        await asyncio.to_thread(services.foxglove.close)
-    if services.watch is not None:
-        services.watch.cancel()
-        await asyncio.gather(services.watch, return_exceptions=True)
+    """Stop robots, then pushes, recordings and jobs, then close Zenoh and the catalog.
+
+    Every step runs even if an earlier one fails (each failure is logged); the first failure is
+    raised at the end.
+    """
+    errors: list[BaseException] = []
+
+    async def step(name: str, fn: Callable[[], Any], *, blocking: bool = False) -> None:
+        try:
+            result = await asyncio.to_thread(fn) if blocking else fn()
+            if asyncio.iscoroutine(result):
+                await result
+        except Exception as exc:  # noqa: BLE001 - shut down the rest, raise the first at the end
+            log.exception("closing %s failed", name)
+            errors.append(exc)
+
+    s = services
+    await step("trim thread", s.trimmer.stop)
+    if s.foxglove is not None:
+        await step("Foxglove live", s.foxglove.close, blocking=True)
+    if s.watch is not None:
+        s.watch.cancel()
+        await asyncio.gather(s.watch, return_exceptions=True)
     # Jobs get SHUTDOWN_JOB_GRACE_S to checkpoint while recordings close (both on threads, at
     # once), so Ctrl-C ends within a few seconds whatever runs; a job is requeued either way.
-    jobs = None
-    if services.jobs is not None:
-        jobs = asyncio.ensure_future(asyncio.to_thread(services.jobs.stop, SHUTDOWN_JOB_GRACE_S + 1.0,
-                                                       SHUTDOWN_JOB_GRACE_S))
-    try:
-        await services.control.close()
-    finally:
-        try:
-            if services.recorder is not None:
-                await asyncio.to_thread(services.recorder.close)
-        finally:
-            if jobs is not None:
-                try:
-                    await jobs
-                except Exception:  # noqa: BLE001
-                    log.exception("closing the job queue failed")
-            # Zenoh's close blocks while it flushes; keep it off the loop.
-            await asyncio.to_thread(services.bridge.close)
-            services.catalog.close()
+    jobs = asyncio.ensure_future(step("job queue", lambda: s.jobs.stop(SHUTDOWN_JOB_GRACE_S + 1.0, SHUTDOWN_JOB_GRACE_S),
+                                      blocking=True))
+    await step("control", s.control.close)
+    await step("model pushes", s.deploys.close, blocking=True)
+    await step("recorder", s.recorder.close, blocking=True)
+    await jobs
+    await step("curation library", s.library.close)
+    # Zenoh's close blocks while it flushes; keep it off the loop.
+    await step("zenoh", s.bridge.close, blocking=True)
+    await step("catalog", s.catalog.close)
+    if errors:
+        raise errors[0]
 
 
 SHUTDOWN_JOB_GRACE_S = 1.5
@@ -205,16 +198,12 @@ async def _watch_tick(services: Services, lost_since: dict[str, float], now: flo
             ch = services.control.channels.get(rid)
             if ch is not None and ch.going:
                 services.control.estop(rid, reason="robot_lost")
-            if rec is not None:
-                _, fs, _ = robot.latest.get()
-                rec.mark(rid, {"type": "robot_lost", "reason": reason, "last_seq": None if fs is None else fs.seq})
+            _, fs, _ = robot.latest.get()
+            rec.mark(rid, {"type": "robot_lost", "reason": reason, "last_seq": None if fs is None else fs.seq})
         elif not lost and rid in lost_since:
             gone = now - lost_since.pop(rid)
             log.warning("robot %s back after %.1f s", rid, gone)
-            if rec is not None:
-                rec.mark(rid, {"type": "robot_back", "lost_s": round(gone, 3)})
-        if rec is None:
-            continue
+            rec.mark(rid, {"type": "robot_back", "lost_s": round(gone, 3)})
         status = rec.status(rid)
         if status is None:
             continue

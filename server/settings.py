@@ -74,6 +74,15 @@ def _env(name: str, default: str) -> str:
     return os.environ.get(f"STEERLAB_{name}", default)
 
 
+DEFAULT_DATA_DIR = Path("./steerlab-data")
+"""Where data lives when neither ``--data-dir`` nor ``STEERLAB_DATA_DIR`` says otherwise."""
+
+
+def default_data_dir() -> Path:
+    """``$STEERLAB_DATA_DIR``, else :data:`DEFAULT_DATA_DIR`: the one place either is read."""
+    return Path(_env("DATA_DIR", str(DEFAULT_DATA_DIR)))
+
+
 def _opt_int(value: str) -> int | None:
     return int(value) if value.strip() else None
 
@@ -86,13 +95,15 @@ def _list(value: str) -> list[str]:
 class Settings:
     """Everything the server process is configured with."""
 
-    data_dir: Path = field(default_factory=lambda: Path(_env("DATA_DIR", "./steerlab-data")))
+    data_dir: Path = field(default_factory=default_data_dir)
     host: str = field(default_factory=lambda: _env("HOST", "127.0.0.1"))
     port: int = field(default_factory=lambda: int(_env("PORT", "8000")))
     zenoh: ZenohSettings = field(default_factory=lambda: ZenohSettings(listen=[_env("ZENOH_LISTEN", DEFAULT_ENDPOINT)]))
     operator_timeout_s: float = 0.5
     command_rate_hz: float = 20.0
     recorder_queue: int = 512
+    # Job processes run at once (training, evaluation, dataset builds...); the rest wait in the queue.
+    max_parallel_jobs: int = 1
     # Login required (server/auth.py): on unless STEERLAB_AUTH=0 or ``auth=False`` (``--no-auth``),
     # so an app built without thinking about it is never open to the whole network.
     auth: bool = field(default_factory=lambda: _env("AUTH", "1") != "0")

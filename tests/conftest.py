@@ -6,9 +6,10 @@ Everything runs on 127.0.0.1 with multicast scouting off. Fixtures close what th
 
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, NoReturn
 
 import pytest
 
@@ -21,6 +22,55 @@ CHROMIUM_ARGS = [
     "--disable-sync",
     "--no-first-run",
 ]
+
+
+SLOW: set[str] = {
+    # Whole files: training, job processes, torchrun, fault injection, fuzzing, recordings made twice.
+    "test_api_fuzz.py", "test_autopilot.py", "test_collect_determinism.py", "test_ddp.py", "test_fault_netns.py",
+    "test_faults.py", "test_jobs.py", "test_learn_e2e.py", "test_lerobot_export.py", "test_reproduction_recipe.py",
+    "test_scoring.py",
+    # Single tests (several seconds each on a quiet 2-core machine).
+    "test_closedloop.py::test_straight_model_and_expert_on_two_episodes",
+    "test_closedloop.py::test_eval_cli_closed_loop",
+    "test_closedloop.py::test_an_episode_is_reproducible",
+    "test_curate_api.py::test_import_and_dataset_build_job",
+    "test_datasets.py::test_exports",
+    "test_datasets.py::test_build_from_more_sessions_than_the_library_keeps_open",
+    "test_datasets.py::test_layout_matches_the_contract",
+}
+"""Tests marked ``slow`` here, in one place (files may also mark themselves, as test_job_kinds.py
+does); ``pytest -m "not slow and not browser"`` is the fast tier. A name that no longer exists is
+an error, so a renamed test cannot drop out of the tier unnoticed."""
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    here = Path(__file__).parent
+    for entry in SLOW:
+        file, _, name = entry.partition("::")
+        path = here / file
+        if not path.exists() or (name and f"def {name}(" not in path.read_text(encoding="utf-8")):
+            raise pytest.UsageError(f"tests/conftest.py SLOW names {entry!r}, which does not exist")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        file = item.path.name
+        if file in SLOW or f"{file}::{item.originalname if isinstance(item, pytest.Function) else item.name}" in SLOW:
+            item.add_marker(pytest.mark.slow)
+
+
+def skip_unless_ci(reason: str) -> NoReturn:
+    """Skip for a part of the machine that is missing here (Chromium, root for namespaces or a
+    tmpfs); under CI (``$CI`` set, as ``.ci/run`` does) fail instead, since CI provides all of it."""
+    if os.environ.get("CI"):
+        pytest.fail(f"CI must provide this: {reason}")
+    pytest.skip(reason)
+
+
+@pytest.fixture
+def skip_or_fail() -> Callable[[str], NoReturn]:
+    """:func:`skip_unless_ci` for tests and fixtures."""
+    return skip_unless_ci
 
 
 @pytest.fixture
@@ -46,7 +96,7 @@ def server_settings(data_dir: Path, zenoh_endpoint: str) -> Any:
     Login is off here (the tests call the API directly); tests of access control set
     ``auth = True`` themselves (tests/test_auth.py)."""
     from robot_agent.zenoh_config import listener
-    from server.cli_serve import free_port
+    from server.cli.serve import free_port
     from server.settings import Settings
 
     return Settings(data_dir=data_dir, host="127.0.0.1", port=free_port(), zenoh=listener(zenoh_endpoint), auth=False)
@@ -55,7 +105,7 @@ def server_settings(data_dir: Path, zenoh_endpoint: str) -> Any:
 @pytest.fixture
 def live_server(server_settings: Any) -> Iterator[Any]:
     """The real app under uvicorn on a thread (``.url``, ``.app``, ``.services``)."""
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
 
     with BackgroundServer(server_settings) as srv:
         yield srv
@@ -109,7 +159,7 @@ def chromium() -> Iterator[Any]:
     while it is open, which would break ``asyncio.run`` in later, unrelated test modules.
     """
     if not Path(CHROMIUM).exists() or shutil.which(CHROMIUM) is None:
-        pytest.skip(f"{CHROMIUM} not installed")
+        skip_unless_ci(f"{CHROMIUM} not installed")
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as pw:

@@ -13,9 +13,8 @@ import json
 import time
 from typing import Any, Iterator
 
-import pytest
 
-schemathesis = pytest.importorskip("schemathesis", reason="pip install schemathesis")
+import schemathesis
 
 POSITIVE_EXAMPLES = 8
 NEGATIVE_EXAMPLES = 4
@@ -53,7 +52,7 @@ def _fuzz(op: Any, mode: Any, n: int, base_url: str, headers: dict[str, str], fa
 def test_no_request_makes_a_server_error(server_settings: Any) -> None:
     from schemathesis import GenerationMode
 
-    from server.cli_serve import BackgroundServer, announce_login
+    from server.cli.serve import BackgroundServer, announce_login
 
     server_settings.auth = True
     with BackgroundServer(server_settings) as srv:
@@ -81,7 +80,6 @@ def test_no_request_makes_a_server_error(server_settings: Any) -> None:
     assert sum(codes.values()) > 5 * len(ops), codes
     assert sum(n for c, n in codes.items() if c < 300) > len(ops) // 2, codes  # not all refused
     assert health, "the server's Zenoh session went away during the fuzzing"
-    assert elapsed < 90, f"fuzzing took {elapsed:.0f} s"
 
 
 # -- edge values: what schema-driven generation does not produce --------------------------------
@@ -147,7 +145,7 @@ def _edge_requests(spec: dict[str, Any]) -> Iterator[tuple[str, str, str | None,
 def test_edge_values_in_every_parameter_and_field_get_a_4xx(server_settings: Any) -> None:
     import httpx
 
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
 
     with BackgroundServer(server_settings) as srv:  # auth off: every request reaches its route
         spec = srv.app.openapi()

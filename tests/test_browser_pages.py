@@ -17,9 +17,9 @@ import pytest
 
 from server.catalog import Catalog
 from server.catalog import runs as R
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.learn import service, worker
-from server.learn.fixtures import make_evaluated_run
+from server.synthetic.dataset import make_evaluated_run
 from server.learn.report import write_report
 from server.settings import DataDir
 
@@ -42,7 +42,7 @@ def axe_path() -> Path:
 @pytest.fixture
 def site(server_settings: Any, start_agent: Callable[..., Any]) -> Iterator[Any]:
     """The real app with login required, a sim agent, a recorded session and two evaluated runs."""
-    from server.cli_serve import BackgroundServer, announce_login
+    from server.cli.serve import BackgroundServer, announce_login
 
     paths = DataDir(Path(server_settings.data_dir)).ensure()
     cat = Catalog(paths.catalog)

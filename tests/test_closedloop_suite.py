@@ -48,7 +48,7 @@ def test_exact_poisson_and_wilson_intervals() -> None:
 @pytest.mark.timeout(600)
 def test_the_expert_drives_the_same_episodes_every_time(tmp_path: Path) -> None:
     """Determinism: the quick suite's expert, recorded in two processes, then inline unrecorded."""
-    from server.closedloop.cli import run_closed_loop
+    from server.closedloop.runner import run_closed_loop
 
     a = run_closed_loop([], data_dir=tmp_path / "a", suite="quick", workers=2, out=tmp_path / "a" / "cl")
     b = run_closed_loop([], data_dir=tmp_path / "b", suite="quick", workers=1, record=False, out=tmp_path / "b" / "cl")
@@ -65,7 +65,7 @@ def test_episodes_are_sessions_with_expert_labels_and_take_over_markers(tmp_path
     """A model that never steers hits an obstacle; its episode is a session the viewer and the builder use."""
     from server.catalog import Catalog
     from server.catalog import sessions as S
-    from server.closedloop.cli import run_closed_loop
+    from server.closedloop.runner import run_closed_loop
     from server.closedloop.fixtures import make_run
     from server.curate.library import Library
     from server.curate.sample import record_session

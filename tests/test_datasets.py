@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from server.catalog import datasets as D
 from server.catalog.db import Catalog
-from server.curate.edits import Edit
+from server.curate.edit_rules import Edit
 from server.curate.frames import FrameReader, RecordingCorrupt
 from server.curate.library import Library
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.datasets.build import (
     BuildConfig,
     BuildError,
@@ -167,7 +168,6 @@ def test_exports(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path)
     lines = (tmp_path / "np/frames.csv").read_text().splitlines()
     assert lines[0].startswith("row,split,session") and len(lines) == row.frames + 1
 
-    pytest.importorskip("pyarrow", reason="LeRobot export needs pyarrow (pip install pyarrow)")
     import pyarrow.parquet as pq
 
     from server.datasets.export_lerobot import export_lerobot
@@ -189,10 +189,13 @@ def test_exports(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path)
 def test_dataset_cli(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path) -> None:
     from click.testing import CliRunner
 
-    from server.cli_dataset import dataset
+    from server.cli.dataset import dataset
 
     lib, _, row = built
-    run = lambda *a: CliRunner().invoke(dataset, [*a, "--data-dir", str(lib.paths.root)])
+
+    def run(*a: str) -> Any:
+        return CliRunner().invoke(dataset, [*a, "--data-dir", str(lib.paths.root)])
+
     r = run("show", row.id)
     assert r.exit_code == 0 and row.hash in r.output and "latency shift 70 ms" in r.output
     r = run("build", "--from-card", row.id, "--workers", "1")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -11,11 +12,11 @@ import pytest
 from server.catalog import edits as E
 from server.catalog import sessions as S
 from server.catalog.db import Catalog
-from server.curate.edits import Edit
-from server.curate.export import ExportError, export_session
+from server.curate.edit_rules import Edit
+from server.curate.session_export import ExportError, export_session
 from server.curate.frames import PER_FRAME_TOPICS
 from server.curate.library import Library
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.settings import DataDir
 
 
@@ -107,11 +108,14 @@ def test_sessions_cli_edit_export_trash(lib: Library) -> None:
     import click
     from click.testing import CliRunner
 
-    from server.cli_sessions_curate import COMMANDS
+    from server.cli.sessions_curate import COMMANDS
 
     group = click.Group("sessions", commands={c.name: c for c in COMMANDS})
     sid = record_session(lib.paths, lib.catalog, 30)
-    run = lambda *a: CliRunner().invoke(group, [*a, "--data-dir", str(lib.paths.root)])
+
+    def run(*a: str) -> Any:
+        return CliRunner().invoke(group, [*a, "--data-dir", str(lib.paths.root)])
+
     r = run("edit", sid[:18], "exclude", "5", "10")
     assert r.exit_code == 0 and "removes 5" in r.output and "25 effective" in r.output
     r = run("edit", sid, "exclude", "8", "12")

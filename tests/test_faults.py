@@ -15,7 +15,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, NoReturn
 
 import httpx
 import pytest
@@ -49,7 +49,7 @@ def _agent_proc(endpoint: str, robot_id: str) -> subprocess.Popen:
 @pytest.fixture
 def fast_server(server_settings: Any) -> Iterator[Any]:
     """The real app, declaring a robot lost after 1 s and ending its recording 2 s later."""
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
 
     server_settings.robot_lost_s = 1.0
     server_settings.recording_lost_timeout_s = 2.0
@@ -143,7 +143,7 @@ def test_server_killed_with_9_stops_the_robot_in_cmd_timeout_and_recovers_the_re
 
     from robot_agent.agent import Agent, AgentConfig
     from robot_agent.zenoh_config import connector
-    from server.cli_serve import free_port
+    from server.cli.serve import free_port
     from tests.conftest import build_test_sim
 
     data, port = tmp_path / "data", free_port()
@@ -181,7 +181,7 @@ def test_server_killed_with_9_stops_the_robot_in_cmd_timeout_and_recovers_the_re
         assert row["id"] == sid and row["status"] == "recovered" and row["frames"] > 30, row
         assert (data / row["path"]).exists() and (data / row["crashed_path"]).exists()
         # The agent, which kept running, reconnects to the new server by itself.
-        assert _wait(lambda: ((h := _health(url)) or {}).get("robots") == 1, 30), "the agent never reconnected"
+        assert _wait(lambda: (_health(url) or {}).get("robots") == 1, 30), "the agent never reconnected"
     finally:
         agent.stop()
         if server.poll() is None:
@@ -193,13 +193,13 @@ def test_server_killed_with_9_stops_the_robot_in_cmd_timeout_and_recovers_the_re
 
 
 @pytest.fixture
-def small_disk(data_dir: Path) -> Iterator[Path]:
+def small_disk(data_dir: Path, skip_or_fail: Callable[[str], NoReturn]) -> Iterator[Path]:
     """``<data>/recordings`` on an 8 MiB tmpfs of its own."""
     rec = data_dir / "recordings"
     rec.mkdir()
     r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(rec)], capture_output=True, text=True)
     if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here (needs root/CAP_SYS_ADMIN): {r.stderr.strip()}")
+        skip_or_fail(f"cannot mount a tmpfs here (needs root/CAP_SYS_ADMIN): {r.stderr.strip()}")
     try:
         yield rec
     finally:
@@ -208,7 +208,7 @@ def small_disk(data_dir: Path) -> Iterator[Path]:
 
 def test_disk_full_stops_the_recording_with_a_message_and_keeps_a_valid_file(
         small_disk: Path, server_settings: Any, start_agent: Any) -> None:
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
     from server.recording.summary import scan
 
     with BackgroundServer(server_settings) as srv:
@@ -231,13 +231,12 @@ def test_disk_full_stops_the_recording_with_a_message_and_keeps_a_valid_file(
 
 
 def test_killed_training_job_is_marked_failed_and_resumes(tmp_path: Path) -> None:
-    pytest.importorskip("torch")
     from server.catalog import Catalog
     from server.catalog import jobs as J
     from server.catalog import runs as R
     from server.jobs import JobQueue
     from server.learn import service
-    from server.learn.fixtures import make_synthetic_dataset
+    from server.synthetic.dataset import make_synthetic_dataset
     from server.settings import DataDir
 
     paths = DataDir(tmp_path / "data").ensure()
@@ -300,7 +299,7 @@ def _crash_at_a_record_boundary(paths: Any, catalog: Any, n: int) -> tuple[str, 
     """A session whose process "died" right after a chunk was written: whole records, no
     footer, nothing partial to cut off (the worst case for finishing a file on a full disk)."""
     from server.recording import RecordingManager
-    from server.recording.synthetic import framesets
+    from server.synthetic.framesets import framesets
 
     rec = RecordingManager(paths, catalog, chunk_bytes=64 * 1024)
     sid = rec.start("r1", {"operator": "t"})

@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from server.learn import figures as F
 from server.learn import report
-from server.learn.fixtures import make_evaluated_run
+from server.synthetic.dataset import make_evaluated_run
 
 
 @pytest.fixture
@@ -70,7 +70,7 @@ def test_compare_overlays_loss_and_puts_scatter_side_by_side_on_shared_axes(runs
 
 
 def test_report_cli_writes_figures_in_the_asked_formats(runs: list[Path], tmp_path: Path) -> None:
-    from server.learn import cli
+    from server.cli import learn as cli
 
     data = runs[0].parent.parent
     out = tmp_path / "figs"

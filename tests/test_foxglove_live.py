@@ -33,7 +33,7 @@ MESSAGE_DATA = struct.Struct("<BIQ")
 def fox_server(server_settings: Any, start_agent: Any) -> Iterator[Any]:
     """The real app with login on and ``--foxglove`` (any free port), a sim robot ``sim1``,
     and a viewer token (``.token``) and an operator token (``.operator``)."""
-    from server.cli_serve import BackgroundServer
+    from server.cli.serve import BackgroundServer
 
     server_settings.auth = True
     server_settings.foxglove_port = 0
@@ -218,8 +218,8 @@ def test_each_client_sees_only_its_robot_and_subscribes_only_to_what_it_was_show
 
 
 def test_cli_option_and_the_printed_url(fox_server: Any) -> None:
-    from server.cli_demo import demo
-    from server.cli_serve import announce_foxglove, serve
+    from server.cli.demo import demo
+    from server.cli.serve import announce_foxglove, serve
 
     for cmd in (serve, demo):
         assert cmd.make_context(cmd.name, []).params["foxglove"] is None

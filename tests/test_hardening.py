@@ -28,7 +28,7 @@ from server.auth import MAX_FAILURES_PER_MIN, REVOKED_CLOSE, AuthStore, WeakToke
 @pytest.fixture
 def auth_server(server_settings: Any) -> Iterator[Any]:
     """Login on, small limits (so the tests reach them quickly), the operator token captured."""
-    from server.cli_serve import BackgroundServer, announce_login
+    from server.cli.serve import BackgroundServer, announce_login
 
     server_settings.auth = True
     server_settings.header_timeout_s = 0.5

@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 
 from server.catalog.db import Catalog
-from server.curate.edits import Edit
+from server.curate.edit_rules import Edit
 from server.curate.library import Library
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.datasets.build import BuildConfig, build_dataset
 from server.settings import DataDir
 

@@ -11,7 +11,7 @@ import pytest
 
 from robot_agent import software_version
 from server.catalog.db import Catalog
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.recording import ros2msgs as m
 from server.settings import DataDir
 

@@ -16,8 +16,8 @@ from server.learn import quantize as Q
 def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny NetConEmb trained on a synthetic dataset, exported (all variants, MAE measured)."""
     from server.learn.config import TrainConfig
-    from server.learn.export import export_run
-    from server.learn.fixtures import make_synthetic_dataset
+    from server.learn.model_export import export_run
+    from server.synthetic.dataset import make_synthetic_dataset
     from server.learn.train import train
 
     root = tmp_path_factory.mktemp("quant")
@@ -83,7 +83,7 @@ def test_variant_without_a_dataset_is_not_deployable(exported: Path) -> None:
 
 def test_subset_dataset_keeps_the_first_frames_of_each_split(tmp_path: Path) -> None:
     from server.learn import data as D
-    from server.learn.fixtures import make_synthetic_dataset, subset_dataset
+    from server.synthetic.dataset import make_synthetic_dataset, subset_dataset
 
     src = D.open_dataset(make_synthetic_dataset(tmp_path / "full", n=30, seed=2))
     sub = D.open_dataset(subset_dataset(src.path, tmp_path / "sub", 5, 2, 3))

@@ -9,9 +9,9 @@ import pytest
 from click.testing import CliRunner
 
 from server.catalog.db import Catalog
-from server.curate.edits import Edit
+from server.curate.edit_rules import Edit
 from server.curate.library import Library
-from server.curate.sample import record_session
+from server.synthetic.session import record_session
 from server.recording import ros2msgs as m
 from server.settings import DataDir
 from tests.test_import import write_ros2_bag
@@ -26,7 +26,7 @@ def lab(tmp_path: Path) -> tuple[DataDir, Catalog]:
 
 
 def sessions_cli(paths: DataDir, *args: str) -> object:
-    from server.cli_sessions import sessions
+    from server.cli.sessions import sessions
 
     return CliRunner().invoke(sessions, [*args, "--data-dir", str(paths.root)])
 

@@ -14,14 +14,15 @@ from click.testing import CliRunner
 
 from server.catalog import Catalog
 from server.catalog import runs as R
-from server.learn import cli, service
+from server.cli import learn as cli
+from server.learn import service
 from server.learn import data as D
 from server.learn import metrics as M
 from server.learn import report as rep
 from server.learn.device import choose_device
 from server.learn.evaluate import evaluate, predict
-from server.learn.export import Deployable, export_run
-from server.learn.fixtures import make_synthetic_dataset
+from server.learn.model_export import Deployable, export_run
+from server.synthetic.dataset import make_synthetic_dataset
 from server.learn.train import TrainConfig, grad_scaler, load_checkpoint, train
 from server.settings import DataDir
 
@@ -229,28 +230,24 @@ def test_strict_fp32_turns_tf32_off_and_restores_it() -> None:
 
 
 def test_run_api_serves_old_scoring_tables_and_reports_an_unknown_layout(tmp_path: Path) -> None:
-    from types import SimpleNamespace
-
-    from fastapi import FastAPI
     from fastapi.testclient import TestClient
 
-    from server.routes import runs as runs_routes
+    from robot_agent.zenoh_config import free_tcp_endpoint, listener
+    from server.app import create_app
     from server.settings import Settings
 
     data = DataDir(tmp_path / "data").ensure()
     make_synthetic_dataset(data.datasets / "tiny", n=10, seed=0)
     catalog = Catalog(data.catalog)
-    app = FastAPI()
-    app.include_router(runs_routes.router)
-    app.state.services = SimpleNamespace(settings=Settings(data_dir=data.root, auth=False), paths=data, catalog=catalog, jobs=None)
     try:
         run_id = service.create_run(catalog, data, "tiny", "r", model="netgated", preset="tiny")["id"]
-        with TestClient(app) as client:
-            (data.runs / run_id / "metrics.json").write_text(json.dumps({**OLD_METRICS, "run": run_id}))
-            t = client.get(f"/api/runs/{run_id}").json()["tables"]
-            assert t["scoring_version"] == 1 and t["table2"]["rows"][0][rep.T2.index("VS (R²)")] is None
-            (data.runs / run_id / "metrics.json").write_text(json.dumps({"modes": {}}))
-            r = client.get(f"/api/runs/{run_id}")
-            assert r.status_code == 200 and r.json()["tables"] is None and "rescore" in r.json()["tables_error"]
     finally:
         catalog.close()
+    settings = Settings(data_dir=data.root, zenoh=listener(free_tcp_endpoint()), auth=False)
+    with TestClient(create_app(settings), base_url="http://localhost") as client:
+        (data.runs / run_id / "metrics.json").write_text(json.dumps({**OLD_METRICS, "run": run_id}))
+        t = client.get(f"/api/runs/{run_id}").json()["tables"]
+        assert t["scoring_version"] == 1 and t["table2"]["rows"][0][rep.T2.index("VS (R²)")] is None
+        (data.runs / run_id / "metrics.json").write_text(json.dumps({"modes": {}}))
+        r = client.get(f"/api/runs/{run_id}")
+        assert r.status_code == 200 and r.json()["tables"] is None and "rescore" in r.json()["tables_error"]

@@ -13,7 +13,7 @@ from typing import Any
 import httpx
 import pytest
 
-from server.cli_serve import free_port
+from server.cli.serve import free_port
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])

@@ -27,7 +27,6 @@ CMD, FRAMES = "steerlab/r1/cmd", "steerlab/r1/frames"
 
 def make_test_pki(out: Path) -> dict[str, Path]:
     """A throw-away CA and a router certificate for localhost/127.0.0.1/zenohd (test only)."""
-    pytest.importorskip("cryptography")
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
@@ -317,7 +316,8 @@ ROOT = CONF.parent.parent
 
 
 def _compose() -> dict:
-    yaml = pytest.importorskip("yaml")
+    import yaml
+
     return yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 
 
@@ -370,8 +370,7 @@ def test_compose_commands_use_real_cli_options() -> None:
     from robot_agent.cli import agent
     from robot_agent.hardware.base import CAMERAS, DRIVES
 
-    pytest.importorskip("uvicorn")
-    from server.cli_serve import serve
+    from server.cli.serve import serve
 
     import robot_agent.backends.realsense  # noqa: F401  (registers "realsense")
     import robot_agent.backends.serial_drive  # noqa: F401  (registers "serial")

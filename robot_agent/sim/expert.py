@@ -16,13 +16,14 @@ from collections import deque
 
 import numpy as np
 
+from robot_agent.safety import STEERING_LEVELS
 from robot_agent.sim.mjcf import PERSON_RADIUS
 from robot_agent.sim.robot import CHASSIS_RADIUS
 from robot_agent.sim.world import SimWorld
 
 LINEAR = 0.1
 """Forward speed (m/s): always the same, as in the paper's data collection."""
-LEVELS = tuple(round(0.1 * k, 1) for k in range(-3, 4))
+LEVELS = STEERING_LEVELS
 """The quantized angular velocities (rad/s)."""
 
 HORIZON_S = 10.0
@@ -121,7 +122,8 @@ class ExpertDriver:
         px = pos[None, None, :, 0] + vel[None, None, :, 0] * tp
         py = pos[None, None, :, 1] + vel[None, None, :, 1] * tp
         d = np.hypot(ax[..., None] - px, ay[..., None] - py) - PERSON_RADIUS - CHASSIS_RADIUS
-        return d.min(axis=2)
+        nearest: np.ndarray = d.min(axis=2)
+        return nearest
 
     # --- human imperfection ----------------------------------------------------------
     def _humanize(self, t: float, dt: float, target: float) -> float:

@@ -1,7 +1,7 @@
 """Automated DAgger in the simulator: roll out, label with the expert, aggregate, retrain, measure.
 
 ``run_dagger(DaggerConfig(from_run=R, iterations=N), data_dir)``; the CLI is ``steerlab dagger``
-and the server runs it as the job kind ``dagger`` (:mod:`server.closedloop.worker`).
+and the server runs it as the job kind ``dagger`` (:mod:`server.closedloop.dagger_worker`).
 
 Iteration 0 measures the starting run and the expert on the closed-loop suite. Each iteration
 i = 1..N then does five things, every product an ordinary steerlab object:
@@ -149,7 +149,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
     """Run the chain; return the final ``dagger.json`` content (see the module docstring)."""
     from server.catalog import Catalog
     from server.catalog import runs as R
-    from server.closedloop.cli import run_closed_loop
+    from server.closedloop.runner import run_closed_loop
     from server.closedloop.curve import write_curve_report
     from server.closedloop.pool import EpisodeTask, run_tasks
     from server.curate.library import Library

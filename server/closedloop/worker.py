@@ -1,45 +1,54 @@
-"""The job process for DAgger: ``python -m server.closedloop.worker dagger --data-dir D --job-id N --args JSON``.
+"""The job process of a closed-loop evaluation: ``python -m server.closedloop.worker closedloop --data-dir D --job-id N --args JSON``.
 
-``args`` are :class:`server.closedloop.dagger.DaggerConfig` fields (``from_run`` required).
-Progress goes to stdout as ``@progress`` lines (see server.jobs.progress); SIGTERM stops the
-chain after the current step (training stops at its next step) with exit status 3.
+``args``: ``run_ids`` (runs with an exported model), ``episodes``, ``seconds`` and optionally
+``worlds``, or ``suite`` (``standard`` | ``quick``, which overrides those three); optionally
+``workers`` (episode processes) and ``record`` (default true: episodes become sessions). Everything goes to :func:`out_dir` (``<data>/closedloop/job-<N>/``): progress.jsonl
+while it runs, summary.json and report.html at the end (see
+:func:`server.closedloop.runner.run_closed_loop`). Progress goes to stdout as ``@progress``
+lines: the runner's ``start``, ``episode`` (with ``done`` and ``total``) and ``end`` events.
+SIGTERM stops it between two simulation steps; the progress file is closed and it exits with status 3.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import signal
 import sys
-import threading
 from pathlib import Path
+from types import FrameType
+from typing import Any
 
 from server.jobs import progress as P
 
-KIND = "dagger"
+KIND = "closedloop"
+
+
+def out_dir(data_dir: Path, job_id: int) -> Path:
+    """Where closed-loop job ``job_id`` writes its files."""
+    return Path(data_dir) / "closedloop" / f"job-{int(job_id)}"
+
+
+class Cancelled(Exception):
+    """SIGTERM arrived during the evaluation."""
+
+
+def _cancel(signum: int, frame: FrameType | None) -> None:
+    raise Cancelled()
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m server.closedloop.worker")
-    ap.add_argument("kind", choices=[KIND])
-    ap.add_argument("--data-dir", required=True)
-    ap.add_argument("--job-id", type=int, default=0)
-    ap.add_argument("--args", default="{}")
-    ns = ap.parse_args(argv)
-    from server.closedloop.dagger import DaggerConfig, run_dagger
+    job = P.parse_job_args("python -m server.closedloop.worker", [KIND], argv)
+    signal.signal(signal.SIGTERM, _cancel)
+    from server.closedloop.runner import default_workers, run_closed_loop
 
-    cfg = DaggerConfig(**json.loads(ns.args))
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    a: dict[str, Any] = job.args
     try:
-        state = run_dagger(cfg, Path(ns.data_dir), progress=P.emit, should_stop=stop.is_set)
-    except Exception:
-        if stop.is_set():  # cancelled mid-step: the queue's SIGTERM also ended the episode processes
-            return P.EXIT_CANCELLED
-        raise
-    P.emit({"type": "done", "dagger": state["id"], "status": state["status"]})
-    return P.EXIT_CANCELLED if state["status"] == "stopped" else P.EXIT_DONE
+        run_closed_loop(list(a["run_ids"]), int(a.get("episodes", 5)), float(a.get("seconds", 60.0)), data_dir=job.data_dir,
+                        worlds=a.get("worlds") or None, out=out_dir(job.data_dir, job.job_id), progress=P.emit,
+                        suite=a.get("suite") or None, workers=int(a.get("workers") or default_workers()),
+                        record=bool(a.get("record", True)))
+    except Cancelled:
+        return P.EXIT_CANCELLED
+    return P.EXIT_DONE
 
 
 if __name__ == "__main__":

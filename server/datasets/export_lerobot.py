@@ -139,8 +139,10 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int | None = None, robot_t
             progress(done[0], 2 * n)
         return _png(np.asarray(arr[i]), rgb)
 
-    images = lambda arr, rgb: pa.array([{"bytes": encoded(arr, i, rgb), "path": None} for i in range(n)],
-                                       type=image_type)  # fmt: skip
+
+    def images(arr: Any, rgb: bool) -> Any:
+        return pa.array([{"bytes": encoded(arr, i, rgb), "path": None} for i in range(n)], type=image_type)
+
     columns = {
         "observation.images.color": images(color, True),
         "observation.images.depth": images(depth, False),
@@ -187,8 +189,13 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int | None = None, robot_t
         ep_columns[key] = pa.array([s[key] for s in ep_stats])
     pq.write_table(pa.table(ep_columns), tmp / "meta/episodes/chunk-000/file-000.parquet")
     _write_tasks(tmp / "meta/tasks.parquet")
-    img = lambda c: {"dtype": "image", "shape": [size, size, c], "names": ["height", "width", "channels"]}
-    scalar = lambda dt: {"dtype": dt, "shape": [1], "names": None}
+
+    def img(c: int) -> dict[str, Any]:
+        return {"dtype": "image", "shape": [size, size, c], "names": ["height", "width", "channels"]}
+
+    def scalar(dt: str) -> dict[str, Any]:
+        return {"dtype": dt, "shape": [1], "names": None}
+
     features = {
         "observation.images.color": img(3),
         "observation.images.depth": {**img(1), "info": {"is_depth_map": True, "unit": "mm", "bit_depth": 16,

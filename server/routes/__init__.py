@@ -4,43 +4,54 @@ Each module named in :data:`ROUTER_MODULES` exposes ``router`` (prefix ``/api/<r
 and may expose ``ws_router`` for WebSocket endpoints under ``/ws/`` (and ``page_router`` for
 top-level pages such as ``/login``). Keep endpoints under ``/api/`` and ``/ws/``: the auth
 middleware treats every other path as a public static file. Add a module here to
-mount it; :func:`server.app.create_app` includes them in this order.
+mount it; :func:`server.app.create_app` includes them in this order. Routers never import each
+other: what several of them share (the services, the curation library, error mapping) is here.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import Annotated, Any, TypeVar
 
-from fastapi import HTTPException, Request, WebSocket
+from fastapi import Depends, HTTPException, Request, WebSocket
+from fastapi.requests import HTTPConnection
+from fastapi import Path as PathParam
+
+from server.services import Services
+
+T = TypeVar("T")
+
+JobId = Annotated[int, PathParam(ge=1, le=2**63 - 1, description="a job id (SQLite INTEGER range)")]
 
 ROUTER_MODULES: list[str] = [
-    "health", "auth", "robots", "control", "live", "recording", "system",  # server engineer, hardening
-    "sessions", "datasets",  # curate engineer
-    "runs", "jobs",  # learn engineer
-    "deploy",  # deploy engineer
+    "health", "auth", "robots", "control", "live", "recording", "system",  # the server, driving, recording
+    "sessions", "datasets",  # curate
+    "runs", "jobs",  # learn
+    "deploy",  # deploy
     "foxglove_relay",  # Foxglove live
 ]
 
 
-def services_of(conn: Request | WebSocket) -> Any:
+def services_of(conn: HTTPConnection) -> Services:
     """The app's :class:`~server.services.Services`, or 503 while the server starts."""
-    services = getattr(conn.app.state, "services", None)
+    services: Services | None = conn.app.state.services
     if services is None:
         raise HTTPException(503, "server is starting")
     return services
 
 
+ServicesDep = Annotated[Services, Depends(services_of)]
+"""A route's ``s: ServicesDep`` parameter: the app's services (503 while the server starts)."""
+
+
 def same_origin(ws: WebSocket) -> bool:
     """Whether a WebSocket may be accepted: no ``Origin`` (a script, not a browser) or the
     page's own origin. Browsers let any web page open a WebSocket to 127.0.0.1; without this
-    check a page on another site could drive the robot (cross-site WebSocket hijacking)."""
-    from urllib.parse import urlsplit
+    check a page on another site could drive the robot (cross-site WebSocket hijacking). The
+    check is the auth middleware's own (:func:`server.auth.origin_ok`), so there is one."""
+    from server.auth import origin_ok
 
-    origin = ws.headers.get("origin")
-    if not origin:
-        return True
-    host = ws.headers.get("host", "")
-    return urlsplit(origin).netloc.lower() == host.lower()
+    return origin_ok({"origin": ws.headers.get("origin", ""), "host": ws.headers.get("host", "")})
 
 
 SLOT_KEY = "steerlab.socket_slot"
@@ -81,7 +92,7 @@ async def admit_robot_socket(ws: WebSocket, robot_id: str, subprotocol: str | No
     if not same_origin(ws) and not ws.scope.get(QUERY_TOKEN_KEY):
         await ws.close(code=1008)
         return None
-    services = getattr(ws.app.state, "services", None)
+    services = ws.app.state.services
     if services is None:
         await ws.close(code=1013)
         return None
@@ -126,3 +137,32 @@ def check_path_params(request: Request) -> None:
     for name, value in request.path_params.items():
         if isinstance(value, str) and (len(value) > MAX_PATH_PARAM or any(ord(c) < 32 or ord(c) == 127 for c in value)):
             raise HTTPException(422, f"{name}: at most {MAX_PATH_PARAM} characters, no control characters")
+
+
+def library(request: Request) -> Any:
+    """The app's curation :class:`~server.curate.library.Library` (owned by the services)."""
+    return services_of(request).library
+
+
+def http_errors(fn: Callable[[], T]) -> T:
+    """Run ``fn`` and turn curation errors into HTTP errors with their message."""
+    from server.curate.edit_rules import EditError
+    from server.curate.session_export import ExportError
+    from server.curate.frames import MissingTopics, RecordingCorrupt, RecordingMissing
+    from server.curate.importer import ImportError_
+    from server.curate.library import SessionNotFound, SessionStateError
+
+    try:
+        return fn()
+    except SessionNotFound as exc:
+        raise HTTPException(404, str(exc)) from None
+    except RecordingMissing as exc:
+        raise HTTPException(404, f"recording file missing: {exc}") from None
+    except (RecordingCorrupt, MissingTopics, EditError, ImportError_) as exc:
+        raise HTTPException(422, str(exc)) from None
+    except (SessionStateError, ExportError) as exc:
+        raise HTTPException(409, str(exc)) from None
+    except IndexError as exc:
+        raise HTTPException(404, str(exc)) from None
+    except ValueError as exc:
+        raise HTTPException(400, str(exc)) from None

@@ -1,8 +1,10 @@
 """Deploy: push a run's exported model to a robot, switch its mode, see which model drives,
 and run closed-loop evaluations in the sim. See docs/deploy.md.
 
-Pushes run on threads over the server's Zenoh session (:class:`server.deploy.DeployManager`);
-closed-loop evaluations run in their own processes (:class:`server.deploy.ClosedLoopJobs`).
+Pushes run on threads over the server's Zenoh session (``services.deploys``, a
+:class:`server.link.model_push.DeployManager`); closed-loop evaluations are ``closedloop`` jobs of
+the server's queue (:mod:`server.closedloop.worker`, each in its own process), written to
+``<data>/closedloop/job-<id>/``.
 """
 
 from __future__ import annotations
@@ -14,9 +16,11 @@ from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse
-from pydantic import Field
+from pydantic import BaseModel, Field
 
-from server.routes import check_robot_id, services_of
+from server.routes import JobId, ServicesDep, check_robot_id, services_of
+from server.routes.models import JobStatus
+from server.services import Services
 from server.routes.body import Body
 
 router = APIRouter(prefix="/api/deploy", tags=["deploy"])
@@ -40,16 +44,61 @@ class ClosedLoopRequest(Body):
     suite: Literal["standard", "quick"] | None = None  # a named suite overrides episodes, seconds and worlds
 
 
-def _parts(request: Request) -> tuple[Any, Any, Any]:
-    """(services, DeployManager, ClosedLoopJobs), made on first use and kept on app.state."""
-    from server.deploy import ClosedLoopJobs, DeployManager
+def _runs_with_exports(s: Services, run_ids: list[str]) -> None:
+    """404 unless every run is a folder under ``runs/`` with an exported model."""
+    root = s.paths.runs.resolve()
+    for r in run_ids:
+        d = (s.paths.runs / r).resolve()
+        if d.parent != root or not (d / "export").is_dir():
+            raise HTTPException(404, f"run {r!r} has no exported model")
 
-    s = services_of(request)
-    state = request.app.state
-    if getattr(state, "deploy_manager", None) is None:
-        state.deploy_manager = DeployManager(lambda: s.bridge.session, s.paths.runs)
-        state.closedloop_jobs = ClosedLoopJobs(s.paths.root)
-    return s, state.deploy_manager, state.closedloop_jobs
+
+class ClosedLoopAsked(BaseModel):
+    runs: list[str]
+    episodes: int | None = None
+    seconds: float | None = None
+    worlds: list[str] | None = None
+
+
+class ClosedLoopView(BaseModel):
+    """A closed-loop evaluation as the deploy page shows it."""
+
+    id: int
+    """The job id (``/api/jobs/{id}`` has the job itself)."""
+    state: JobStatus
+    request: ClosedLoopAsked
+    done: int
+    """Episodes driven so far, of ``total`` (every model and the expert drive each one)."""
+    total: int | None = None
+    summary: dict[str, dict[str, Any]] | None = None
+    """Driver -> aggregate figures, once done."""
+    log_tail: str | None = None
+    """The end of the job's log, if it failed."""
+
+
+def _closed_loop_view(s: Services, job: dict[str, Any]) -> ClosedLoopView:
+    """A closed-loop job as the deploy page shows it: request, progress, aggregates when done."""
+    from server.closedloop.worker import out_dir
+
+    args, p = job["args"], job.get("progress") or {}
+    summary = None
+    if job["status"] == "done":
+        data = _read(out_dir(s.paths.root, job["id"]) / "summary.json") or {}
+        summary = {n: d["aggregate"] for n, d in (data.get("drivers") or {}).items()}
+    asked = ClosedLoopAsked(runs=args.get("run_ids", []), episodes=args.get("episodes"), seconds=args.get("seconds"),
+                            worlds=args.get("worlds"))
+    return ClosedLoopView(id=job["id"], state=job["status"], request=asked, done=p.get("done", 0), total=p.get("total"),
+                          summary=summary, log_tail=job.get("error") if job["status"] == "failed" else None)
+
+
+def _closed_loop_job(s: Services, job_id: int) -> dict[str, Any]:
+    from server.catalog import jobs as J
+    from server.closedloop.worker import KIND
+
+    job = J.get_job(s.catalog, job_id)
+    if job is None or job["kind"] != KIND:
+        raise HTTPException(404, f"no closed-loop evaluation {job_id}")
+    return job
 
 
 def _read(path: Path) -> dict[str, Any] | None:
@@ -62,7 +111,7 @@ def _read(path: Path) -> dict[str, Any] | None:
 @router.get("/runs")
 def deployable_runs(request: Request) -> list[dict[str, Any]]:
     """Runs with an exported model: model card summary, file sizes, last closed-loop figures."""
-    s, _, _ = _parts(request)
+    s = services_of(request)
     out = []
     root = s.paths.runs
     for d in sorted(root.iterdir() if root.exists() else [], key=lambda p: p.stat().st_mtime, reverse=True):
@@ -88,9 +137,9 @@ def deployable_runs(request: Request) -> list[dict[str, Any]]:
 @router.get("/robots/{robot_id}")
 async def robot_model(robot_id: str, request: Request, store: bool = True) -> dict[str, Any]:
     """Which model drives the robot now (from its state) and, if asked, the models it has installed."""
-    from server.deploy import DeployError, agent_models
+    from server.link.model_push import DeployError, agent_models
 
-    s, _, _ = _parts(request)
+    s = services_of(request)
     robot_id = check_robot_id(robot_id)
     robot = s.bridge.robot(robot_id, create=False)
     st = None if robot is None or robot.state is None else robot.state
@@ -111,9 +160,9 @@ async def robot_model(robot_id: str, request: Request, store: bool = True) -> di
 @router.post("/robots/{robot_id}/push", status_code=202)
 def push(robot_id: str, body: PushRequest, request: Request) -> dict[str, Any]:
     """Start pushing a run's model to the robot; poll ``GET /api/deploy/pushes`` for progress."""
-    from server.deploy import NotDeployable
+    from server.link.model_push import NotDeployable
 
-    _, mgr, _ = _parts(request)
+    mgr = services_of(request).deploys
     try:
         return mgr.start(check_robot_id(robot_id), body.run_id, body.backend, body.activate).to_dict()
     except FileNotFoundError as exc:
@@ -124,13 +173,13 @@ def push(robot_id: str, body: PushRequest, request: Request) -> dict[str, Any]:
 
 @router.get("/pushes")
 def pushes(request: Request, robot_id: str | None = None) -> list[dict[str, Any]]:
-    _, mgr, _ = _parts(request)
+    mgr = services_of(request).deploys
     return mgr.list(robot_id)
 
 
 @router.post("/pushes/{push_id}/cancel")
 def cancel_push(push_id: int, request: Request) -> dict[str, Any]:
-    _, mgr, _ = _parts(request)
+    mgr = services_of(request).deploys
     if not mgr.cancel(push_id):
         raise HTTPException(404, f"no push {push_id}")
     return {"cancelled": push_id}
@@ -143,7 +192,7 @@ def set_mode(robot_id: str, body: ModeRequest, request: Request) -> dict[str, An
     Autopilot needs the operator's browser as its dead-man switch (the server's 20 Hz command
     stream runs only while an operator holds the lease), so this is refused with no operator.
     """
-    s, _, _ = _parts(request)
+    s = services_of(request)
     robot_id = check_robot_id(robot_id)
     hub = s.control
     if body.mode == "stop":
@@ -159,37 +208,35 @@ def set_mode(robot_id: str, body: ModeRequest, request: Request) -> dict[str, An
 
 
 @router.post("/closedloop", status_code=202)
-def start_closed_loop(body: ClosedLoopRequest, request: Request) -> dict[str, Any]:
-    """Evaluate models closed-loop in held-out sim worlds, in a separate process."""
-    _, _, jobs = _parts(request)
-    try:
-        return jobs.start(body.run_ids, body.episodes, body.seconds, body.worlds, body.suite)
-    except FileNotFoundError as exc:
-        raise HTTPException(404, str(exc)) from None
+def start_closed_loop(body: ClosedLoopRequest, s: ServicesDep) -> ClosedLoopView:
+    """Evaluate models closed-loop in held-out sim worlds: a ``closedloop`` job of the queue."""
+    from server.closedloop.worker import KIND
+
+    _runs_with_exports(s, body.run_ids)
+    job = s.jobs.submit(KIND, {"run_ids": body.run_ids, "episodes": body.episodes, "seconds": body.seconds,
+                               "worlds": body.worlds, "suite": body.suite})
+    return _closed_loop_view(s, job)
 
 
 @router.get("/closedloop")
-def list_closed_loop(request: Request) -> list[dict[str, Any]]:
-    _, _, jobs = _parts(request)
-    return jobs.list()
+def list_closed_loop(s: ServicesDep) -> list[ClosedLoopView]:
+    from server.catalog import jobs as J
+    from server.closedloop.worker import KIND
+
+    return [_closed_loop_view(s, j) for j in J.list_jobs(s.catalog, limit=100) if j["kind"] == KIND]
 
 
 @router.get("/closedloop/{job_id}")
-def get_closed_loop(job_id: str, request: Request) -> dict[str, Any]:
-    _, _, jobs = _parts(request)
-    try:
-        return jobs.get(job_id)
-    except FileNotFoundError as exc:
-        raise HTTPException(404, str(exc)) from None
+def get_closed_loop(job_id: JobId, s: ServicesDep) -> ClosedLoopView:
+    return _closed_loop_view(s, _closed_loop_job(s, job_id))
 
 
 @router.get("/closedloop/{job_id}/report")
-def closed_loop_report(job_id: str, request: Request) -> FileResponse:
-    _, _, jobs = _parts(request)
-    try:
-        path = jobs.report(job_id)
-    except FileNotFoundError as exc:
-        raise HTTPException(404, str(exc)) from None
+def closed_loop_report(job_id: JobId, s: ServicesDep) -> FileResponse:
+    from server.closedloop.worker import out_dir
+
+    _closed_loop_job(s, job_id)
+    path = out_dir(s.paths.root, job_id) / "report.html"
     if not path.exists():
         raise HTTPException(404, "the evaluation has not finished")
     return FileResponse(path, media_type="text/html")

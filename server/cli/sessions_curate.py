@@ -1,6 +1,6 @@
 """Curation commands of ``steerlab sessions``: export, import, delete, restore, edit, undo, redo.
 
-The group itself (with ``list`` and ``show``) is :mod:`server.cli_sessions`; these commands
+The group itself (with ``list`` and ``show``) is :mod:`server.cli.sessions`; these commands
 are added to it with ``sessions.add_command(...)`` (see :data:`COMMANDS`). Every failure is a
 one-line ``click.ClickException`` naming the session and the reason.
 """
@@ -15,14 +15,14 @@ from typing import Any
 
 import click
 
-from server.cli_sessions import data_dir_option, open_data_dir
+from server.cli.options import data_dir_option, open_data_dir
 
 
 @contextmanager
-def _library(data_dir: Path | None) -> Iterator[Any]:
+def _library(data_dir: Path) -> Iterator[Any]:
     """A curation Library on the data directory; curation errors become ClickExceptions."""
-    from server.curate.edits import EditError
-    from server.curate.export import ExportError
+    from server.curate.edit_rules import EditError
+    from server.curate.session_export import ExportError
     from server.curate.frames import RecordingError
     from server.curate.importer import ImportError_
     from server.curate.library import Library, SessionNotFound, SessionStateError
@@ -57,10 +57,10 @@ def _print_edits(view: dict[str, Any]) -> None:
 @click.option("--force", is_flag=True, help="Overwrite the output if it exists.")
 @click.option("--rosbag2", "bag_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Write a rosbag2 folder (metadata.yaml + MCAP storage) here instead of one MCAP file.")
-def export_cmd(data_dir: Path | None, session_id: str, output: Path | None, force: bool, bag_dir: Path | None) -> None:
+def export_cmd(data_dir: Path, session_id: str, output: Path | None, force: bool, bag_dir: Path | None) -> None:
     """Write a new MCAP (or rosbag2 folder) with the session's edits applied (the recording is never changed)."""
     from server.catalog import edits as E
-    from server.curate.export import export_session
+    from server.curate.session_export import export_session
     from server.curate.rosbag2 import write_bag
 
     if bag_dir is not None and output is not None:
@@ -89,7 +89,7 @@ def export_cmd(data_dir: Path | None, session_id: str, output: Path | None, forc
 @click.option("--robot-id", default="imported", show_default=True)
 @click.option("--max-skew-ms", default=20.0, show_default=True, type=click.FloatRange(0, 1000, min_open=True),
               help="Largest color/depth time difference that still pairs them.")
-def import_cmd(data_dir: Path | None, path: Path, color_topic: str | None, depth_topic: str | None, cmd_topic: str | None,
+def import_cmd(data_dir: Path, path: Path, color_topic: str | None, depth_topic: str | None, cmd_topic: str | None,
                camera_info_topic: str | None, robot_id: str, max_skew_ms: float) -> None:  # fmt: skip
     """Import an MCAP file or a rosbag2 folder (ours, or any ROS 2 bag, topics guessed or given) as a new session."""
     from server.curate.importer import TopicMap, import_mcap
@@ -104,7 +104,7 @@ def import_cmd(data_dir: Path | None, path: Path, color_topic: str | None, depth
 @click.command("delete")
 @data_dir_option
 @click.argument("session_id")
-def delete_cmd(data_dir: Path | None, session_id: str) -> None:
+def delete_cmd(data_dir: Path, session_id: str) -> None:
     """Move a session to the trash (<data>/trash/); `restore` brings it back."""
     with _library(data_dir) as lib:
         row = lib.trash(session_id)
@@ -114,7 +114,7 @@ def delete_cmd(data_dir: Path | None, session_id: str) -> None:
 @click.command("restore")
 @data_dir_option
 @click.argument("session_id")
-def restore_cmd(data_dir: Path | None, session_id: str) -> None:
+def restore_cmd(data_dir: Path, session_id: str) -> None:
     """Bring a session back from the trash."""
     with _library(data_dir) as lib:
         row = lib.restore(session_id)
@@ -130,10 +130,10 @@ def restore_cmd(data_dir: Path | None, session_id: str) -> None:
 @click.option("--angular", type=float, default=None, help="relabel: the steering level (rad/s).")
 @click.option("--note", default="", help="Why (kept with the edit).")
 @click.option("--json", "as_json", is_flag=True)
-def edit_cmd(data_dir: Path | None, session_id: str, kind: str, start: int | None, end: int | None, angular: float | None,
+def edit_cmd(data_dir: Path, session_id: str, kind: str, start: int | None, end: int | None, angular: float | None,
              note: str, as_json: bool) -> None:  # fmt: skip
     """Add an edit on frames [START, END) (indices in the recording), or `list` them."""
-    from server.curate.edits import Edit
+    from server.curate.edit_rules import Edit
 
     with _library(data_dir) as lib:
         if kind != "list":
@@ -147,7 +147,7 @@ def edit_cmd(data_dir: Path | None, session_id: str, kind: str, start: int | Non
 @click.command("undo")
 @data_dir_option
 @click.argument("session_id")
-def undo_cmd(data_dir: Path | None, session_id: str) -> None:
+def undo_cmd(data_dir: Path, session_id: str) -> None:
     """Undo the session's latest edit."""
     with _library(data_dir) as lib:
         row = lib.undo(session_id)
@@ -158,7 +158,7 @@ def undo_cmd(data_dir: Path | None, session_id: str) -> None:
 @click.command("redo")
 @data_dir_option
 @click.argument("session_id")
-def redo_cmd(data_dir: Path | None, session_id: str) -> None:
+def redo_cmd(data_dir: Path, session_id: str) -> None:
     """Redo the edit undone last."""
     with _library(data_dir) as lib:
         row = lib.redo(session_id)
@@ -166,5 +166,5 @@ def redo_cmd(data_dir: Path | None, session_id: str) -> None:
         _print_edits(lib.edits_view(lib.session(session_id)))
 
 
-# For server/cli_sessions.py: ``for cmd in COMMANDS: sessions.add_command(cmd)``.
+# For server/cli/sessions.py: ``for cmd in COMMANDS: sessions.add_command(cmd)``.
 COMMANDS = [export_cmd, import_cmd, delete_cmd, restore_cmd, edit_cmd, undo_cmd, redo_cmd]

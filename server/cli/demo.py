@@ -17,7 +17,8 @@ from typing import Any
 import click
 
 from robot_agent.zenoh_config import DEFAULT_ENDPOINT
-from server.cli_serve import foxglove_option
+from server.cli.options import data_dir_option
+from server.cli.serve import foxglove_option
 
 log = logging.getLogger("steerlab.demo")
 
@@ -57,7 +58,7 @@ def attach_demo_autopilot(agent: Any, data_dir: Path) -> Any:
 @click.option("--world", default="office", show_default=True, help="Sim world preset (empty_room, office, corridor, ...).")
 @click.option("--seed", default=0, show_default=True, type=int, help="Sim world seed.")
 @click.option("--robot-id", default="sim1", show_default=True)
-@click.option("--data-dir", default=Path("./steerlab-data"), show_default=True, type=click.Path(path_type=Path))
+@data_dir_option
 @click.option("--host", default="127.0.0.1", show_default=True, help="HTTP host of the web UI.")
 @click.option("--port", default=8000, show_default=True, type=int, help="HTTP port of the web UI.")
 @click.option("--listen", "endpoint", default=DEFAULT_ENDPOINT, show_default=True,
@@ -71,7 +72,7 @@ def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: 
     """Start the server and a simulated robot; open the printed URL to drive it."""
     from robot_agent.sim import WORLD_PRESETS
     from robot_agent.zenoh_config import listener
-    from server.cli_serve import NO_AUTH_WARNING, BackgroundServer, announce_foxglove, announce_login
+    from server.cli.serve import NO_AUTH_WARNING, BackgroundServer, announce_foxglove, announce_login
     from server.settings import Settings
 
     if world not in WORLD_PRESETS:

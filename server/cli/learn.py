@@ -19,11 +19,9 @@ from typing import Any
 
 import click
 
+from server.cli.options import data_dir_option
 from server.settings import DataDir
 
-data_dir_option = click.option("--data-dir", type=click.Path(file_okay=False, path_type=Path),
-                               default=lambda: os.environ.get("STEERLAB_DATA_DIR", "./steerlab-data"), show_default="./steerlab-data",
-                               help="steerlab data directory (env STEERLAB_DATA_DIR).")
 
 
 def _fmt_eta(s: float) -> str:
@@ -232,47 +230,16 @@ def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_amp: str, timi
     they exist. Closed loop, RUN may be `expert` alone to drive only the reference.
     """
     if closed_loop:
-        _closed_loop([r for r in run_ids if r != "expert"], episodes, seconds, worlds, data_dir, as_json, suite, workers,
-                     not no_record)
+        from server.cli.closedloop import closed_loop_cli
+
+        closed_loop_cli([r for r in run_ids if r != "expert"], data_dir, episodes=episodes, seconds=seconds, worlds=worlds,
+                        as_json=as_json, suite=suite, workers=workers, record=not no_record)
         return
     if len(run_ids) != 1:
         raise click.UsageError("offline evaluation takes one RUN; use --closed-loop to compare several")
     spaces = ["normalized", "raw"] if ablation_space == "all" else [ablation_space]
     _evaluate(run_ids[0], {"device": device, "amp": amp, "timing_amp": timing_amp, "timing_runs": timing_runs, "warmup": warmup,
                            "ablation_spaces": spaces}, as_json, data_dir)
-
-
-def _closed_loop(run_ids: list[str], episodes: int, seconds: float, worlds: str, data_dir: Path, as_json: bool,
-                 suite: str | None = None, workers: int | None = None, record: bool = True) -> None:
-    from server.closedloop.cli import default_workers, run_closed_loop
-    from server.closedloop.report import summary_lines
-
-    bar: Any = None
-
-    def progress(ev: dict[str, Any]) -> None:
-        nonlocal bar
-        if ev["type"] == "start":
-            bar = click.progressbar(length=ev["total"], label="episodes", show_pos=True, show_eta=True, width=30, file=sys.stderr)
-            bar.__enter__()
-        elif ev["type"] == "episode" and bar is not None:
-            bar.label = f"{ev['driver']} {ev['preset']}#{ev['seed']}"
-            bar.update(1)
-        elif ev["type"] == "end" and bar is not None:
-            bar.__exit__(None, None, None)
-
-    try:
-        summary = run_closed_loop(run_ids, episodes, seconds, data_dir=data_dir,
-                                  worlds=[w for w in worlds.split(",") if w] or None, progress=progress, suite=suite,
-                                  workers=workers or default_workers(), record=record)
-    except (FileNotFoundError, ValueError) as exc:
-        raise click.ClickException(str(exc)) from None
-    if as_json:
-        click.echo(json.dumps(summary, indent=2, default=lambda _: None))
-        return
-    for line in summary_lines(summary):
-        click.echo(line)
-    n = sum(len(d.get("episodes", [])) for d in summary["drivers"].values())
-    click.echo(f"{len(summary['drivers'])} drivers, {n} episodes; report: {summary['report']}")
 
 
 def _evaluate(run_id: str, args: dict[str, Any], as_json: bool, data_dir: Path) -> None:
@@ -379,7 +346,7 @@ def _copy_figures(src: Path, dst: Path, formats: tuple[str, ...]) -> list[Path]:
 def export(run_id: str, data_dir: Path) -> None:
     """Export a run's best checkpoint to TorchScript and ONNX (normalization inside) with a model card."""
     from server.learn import service
-    from server.learn.export import export_run
+    from server.learn.model_export import export_run
 
     card = export_run(service.run_dir(DataDir(data_dir), run_id))
     click.echo(json.dumps({"files": card["interface"]["files"], "parity": card["parity"]}, indent=2))

@@ -15,6 +15,8 @@ from typing import Any
 
 import click
 
+from server.cli.options import data_dir_option
+
 WS_MAX_SIZE = 64 * 1024
 NO_AUTH_WARNING = ("WARNING: --no-auth: anyone who can reach this port can drive the robot and delete "
                    "recordings. Use it only on a machine nobody else can reach.")
@@ -203,7 +205,7 @@ def foxglove_option(fn: Any) -> Any:
 
 
 @click.command()
-@click.option("--data-dir", type=click.Path(path_type=Path), help="Data directory [env STEERLAB_DATA_DIR, ./steerlab-data].")
+@data_dir_option
 @click.option("--host", help="HTTP host [env STEERLAB_HOST, 127.0.0.1].")
 @click.option("--port", type=int, help="HTTP port [env STEERLAB_PORT, 8000].")
 @click.option("--listen", multiple=True, help="Zenoh endpoint to listen on [env STEERLAB_ZENOH_LISTEN, tcp/127.0.0.1:7447].")
@@ -216,7 +218,7 @@ def foxglove_option(fn: Any) -> Any:
 @click.option("--allowed-host", "allowed_hosts", multiple=True,
               help="A host name the server is reached by, besides IP addresses and localhost [env STEERLAB_ALLOWED_HOSTS].")
 @foxglove_option
-def serve(data_dir: Path | None, host: str | None, port: int | None, listen: tuple[str, ...],
+def serve(data_dir: Path, host: str | None, port: int | None, listen: tuple[str, ...],
           connect: tuple[str, ...], zenoh_config: Path | None, log_level: str, no_auth: bool,
           trusted_proxies: tuple[str, ...], allowed_hosts: tuple[str, ...], foxglove: int | None) -> None:
     """Run the steerlab server: web UI, JSON API (/docs) and the Zenoh side."""

@@ -1,7 +1,8 @@
 """``run_closed_loop``: N seeded episodes per model in held-out sim worlds, the expert as reference.
 
-Called by ``steerlab eval RUN... --closed-loop`` (learn CLI), by the deploy page (as a
-subprocess, ``python -m server.closedloop``), or directly. Writes ``<out>/summary.json``,
+Called by ``steerlab closedloop`` and ``steerlab eval RUN... --closed-loop``
+(:mod:`server.cli.closedloop`), by the deploy page (a job of the server's queue,
+:mod:`server.closedloop.worker`), or directly. Writes ``<out>/summary.json``,
 ``<out>/report.html`` and ``<out>/progress.jsonl``; default ``<out>`` is
 ``<data>/closedloop/<timestamp>/``. Each run also gets ``runs/<id>/closedloop.json``.
 """
@@ -24,6 +25,7 @@ from server.closedloop.metrics import (
 from server.closedloop.pool import EpisodeTask, run_tasks
 from server.closedloop.report import render_report
 from server.closedloop.suite import HELD_OUT_SEED0, Suite, check_held_out, get_suite
+from server.settings import default_data_dir
 
 
 def training_worlds(run_dir: Path) -> list[str]:
@@ -72,7 +74,7 @@ def custom_suite(worlds: list[str], episodes: int, seconds: float, seed0: int, e
                  noise=noise, description=f"{episodes} episodes in {', '.join(worlds)} from seed {seed0}")
 
 
-def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0, *, data_dir: str | Path = "./steerlab-data",
+def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0, *, data_dir: str | Path | None = None,
                     worlds: list[str] | None = None, seed0: int = HELD_OUT_SEED0, backend: str = "onnx",
                     threads: int | None = 1, expert: bool = True, delay_ticks: int = 1, takeover_s: float = TAKEOVER_S,
                     out: str | Path | None = None, noise: bool = True, rate_hz: float = RATE_HZ,
@@ -88,7 +90,7 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
     the suite, driver and episode, plus ``tags``); ``workers`` > 1 drives episodes in that many
     processes.
     """
-    data = Path(data_dir)
+    data = Path(data_dir) if data_dir is not None else default_data_dir()
     run_dirs = {r: data / "runs" / r for r in run_ids}
     for r, d in run_dirs.items():
         if not (d / "export").is_dir():
@@ -183,31 +185,3 @@ def default_workers() -> int:
 
 def _nan_safe(v: Any) -> Any:
     return None
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m server.closedloop RUN... [--episodes N] [--seconds S] ...`` (the UI's job process)."""
-    import argparse
-
-    ap = argparse.ArgumentParser(prog="python -m server.closedloop", description=main.__doc__)
-    ap.add_argument("runs", nargs="*", help="run ids (none: the expert alone)")
-    ap.add_argument("--data-dir", default="./steerlab-data")
-    ap.add_argument("--episodes", type=int, default=5)
-    ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--worlds", default="", help="comma list of sim presets (default: the training worlds)")
-    ap.add_argument("--seed0", type=int, default=HELD_OUT_SEED0)
-    ap.add_argument("--backend", choices=["onnx", "torchscript"], default="onnx")
-    ap.add_argument("--rate", type=float, default=RATE_HZ, help="agent loop rate in Hz (sim time)")
-    ap.add_argument("--no-expert", action="store_true")
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--suite", default=None, help="a named suite (standard | quick); overrides episodes/seconds/worlds")
-    ap.add_argument("--workers", type=int, default=default_workers(), help="episodes driven in parallel processes")
-    ap.add_argument("--no-record", action="store_true", help="do not record the episodes as sessions")
-    ns = ap.parse_args(argv)
-    summary = run_closed_loop(ns.runs, ns.episodes, ns.seconds, data_dir=ns.data_dir,
-                              worlds=[w for w in ns.worlds.split(",") if w] or None, seed0=ns.seed0, backend=ns.backend,
-                              expert=not ns.no_expert, out=ns.out, rate_hz=ns.rate, suite=ns.suite, workers=ns.workers,
-                              record=not ns.no_record,
-                              progress=lambda ev: print(json.dumps(ev), flush=True))
-    print(json.dumps({"report": summary["report"]}), flush=True)
-    return 0

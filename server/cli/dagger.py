@@ -7,7 +7,6 @@ button does). See :mod:`server.closedloop.dagger` and docs/deploy.md.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import threading
 from dataclasses import asdict
@@ -15,6 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import click
+
+from server.cli.options import data_dir_option
 
 
 @click.command()
@@ -33,12 +34,12 @@ import click
 @click.option("--device", default="auto", show_default=True)
 @click.option("--workers", type=click.IntRange(1, 64), default=None, help="episode processes (default: cores, at most 2).")
 @click.option("--queue", is_flag=True, help="add a job for the server's queue instead of running here.")
-@click.option("--data-dir", type=click.Path(file_okay=False, path_type=Path),
-              default=lambda: os.environ.get("STEERLAB_DATA_DIR", "./steerlab-data"), show_default="./steerlab-data")
-def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: str, rollouts: int, seconds: float, worlds: str, beta0: float, decay: float,
+@data_dir_option
+def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: str, rollouts: int, seconds: float, worlds: str,
+           beta0: float, decay: float,
            epochs: int, lr: float | None, device: str, workers: int | None, queue: bool, data_dir: Path) -> None:
     """Roll out, label with the expert, aggregate, retrain warm-started, measure on the suite; N times."""
-    from server.closedloop.cli import default_workers
+    from server.closedloop.runner import default_workers
     from server.closedloop.dagger import (
         DaggerConfig,
         config_of,

@@ -1,0 +1,92 @@
+"""``steerlab closedloop RUN...``: drive exported models in held-out sim worlds, the expert as reference.
+
+``steerlab eval RUN... --closed-loop`` is the same evaluation with the common options; this
+command has them all. Progress is a bar on stderr. The episodes and the report are
+:func:`server.closedloop.runner.run_closed_loop`; the deploy page runs the same as a job of the
+server's queue (:mod:`server.closedloop.worker`).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import click
+
+from server.cli.options import data_dir_option
+from server.closedloop.episodes import RATE_HZ
+from server.closedloop.runner import HELD_OUT_SEED0
+
+
+def _bar() -> Callable[[dict[str, Any]], None]:
+    """A progress callback that draws one bar over all episodes on stderr."""
+    bar: Any = None
+
+    def progress(ev: dict[str, Any]) -> None:
+        nonlocal bar
+        if ev["type"] == "start":
+            bar = click.progressbar(length=ev["total"], label="episodes", show_pos=True, width=30, file=sys.stderr)
+            bar.__enter__()
+        elif ev["type"] == "episode" and bar is not None:
+            bar.label = f"{ev['driver']} {ev['preset']}#{ev['seed']}"
+            bar.update(1)
+        elif ev["type"] == "end" and bar is not None:
+            bar.__exit__(None, None, None)
+
+    return progress
+
+
+def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, seconds: float = 60.0, worlds: str = "",
+                    as_json: bool = False, **options: Any) -> dict[str, Any]:
+    """Run the evaluation with a progress bar, then print the rates with their intervals and which
+    drivers differ from the expert (or the whole summary as JSON). ``workers`` None: the cores, at most 2."""
+    from server.closedloop.report import summary_lines
+    from server.closedloop.runner import default_workers, run_closed_loop
+
+    if options.get("workers") is None:
+        options["workers"] = default_workers()
+    try:
+        summary = run_closed_loop(run_ids, episodes, seconds, data_dir=data_dir,
+                                  worlds=[w for w in worlds.split(",") if w] or None,
+                                  progress=_bar(), **options)
+    except (FileNotFoundError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    if as_json:
+        click.echo(json.dumps(summary, indent=2, default=lambda _: None))
+    else:
+        for line in summary_lines(summary):
+            click.echo(line)
+        click.echo(f"report: {summary['report']}")
+    return summary
+
+
+@click.command("closedloop")
+@click.argument("run_ids", nargs=-1)
+@click.option("--episodes", type=click.IntRange(1, 1000), default=5, show_default=True, help="episodes per model.")
+@click.option("--seconds", type=click.FloatRange(1, 3600), default=60.0, show_default=True, help="sim seconds per episode.")
+@click.option("--worlds", default="", help="comma list of sim presets (default: the training worlds).")
+@click.option("--seed0", type=int, default=HELD_OUT_SEED0, show_default=True, help="first evaluation seed.")
+@click.option("--backend", type=click.Choice(["onnx", "torchscript"]), default="onnx", show_default=True)
+@click.option("--rate", "rate_hz", type=click.FloatRange(1, 90), default=RATE_HZ, show_default=True,
+              help="agent loop rate in Hz (sim time).")
+@click.option("--no-expert", is_flag=True, help="leave out the expert's reference episodes.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="output folder [default: <data-dir>/closedloop/<timestamp>].")
+@click.option("--json", "as_json", is_flag=True, help="print the summary as JSON.")
+@click.option("--suite", type=click.Choice(["standard", "quick"]), default=None,
+              help="a named, versioned suite of held-out episodes (overrides --episodes/--seconds/--worlds/--seed0/--rate).")
+@click.option("--workers", type=click.IntRange(1, 64), default=None, help="episode processes [default: the cores, at most 2].")
+@click.option("--no-record", is_flag=True, help="do not record the episodes as sessions.")
+@data_dir_option
+def closedloop(run_ids: tuple[str, ...], episodes: int, seconds: float, worlds: str, seed0: int, backend: str,
+               rate_hz: float, no_expert: bool, out: Path | None, as_json: bool, suite: str | None, workers: int | None,
+               no_record: bool, data_dir: Path) -> None:
+    """Evaluate exported models closed-loop in held-out sim worlds (summary.json, report.html).
+
+    No RUN (or `expert`): the expert alone, e.g. `steerlab closedloop --suite quick`.
+    """
+    closed_loop_cli([r for r in run_ids if r != "expert"], data_dir, episodes=episodes, seconds=seconds, worlds=worlds,
+                    as_json=as_json, seed0=seed0, backend=backend, rate_hz=rate_hz, expert=not no_expert, out=out,
+                    suite=suite, workers=workers, record=not no_record)
