@@ -32,7 +32,7 @@ def main() -> None:
         print(json.dumps(episode_ab(ns.episode_ab), indent=1))
         return
     from server.closedloop.runner import run_closed_loop
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
     from server.closedloop.suite import get_suite
 
     suite, std = get_suite(ns.suite), get_suite("standard")

@@ -66,9 +66,9 @@ def test_episodes_are_sessions_with_expert_labels_and_take_over_markers(tmp_path
     from server.catalog import Catalog
     from server.catalog import sessions as S
     from server.closedloop.runner import run_closed_loop
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
     from server.curate.library import Library
-    from server.curate.sample import record_session
+    from server.synthetic.session import record_session
     from server.datasets.build import BuildConfig, BuildError, build_dataset
     from server.settings import DataDir
 

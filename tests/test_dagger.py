@@ -33,7 +33,7 @@ def test_beta_schedule_and_roll_out_seeds() -> None:
 def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> None:
     from server.catalog import runs as R
     from server.catalog import sessions as S
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
 
     s = live_server.services
     make_run(s.paths.runs / "base", "netgated", "tiny")
@@ -110,9 +110,9 @@ def test_warm_start_and_a_start_without_expert_labels_is_refused(tmp_path: Path)
     import torch
 
     from server.catalog import Catalog
-    from server.closedloop.fixtures import make_run
+    from server.synthetic.run import make_run
     from server.curate.library import Library
-    from server.curate.sample import record_session
+    from server.synthetic.session import record_session
     from server.datasets.build import BuildConfig, build_dataset
     from server.learn.config import TrainConfig
     from server.learn.train import train

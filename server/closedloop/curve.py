@@ -32,8 +32,13 @@ def curve_svg(points: list[dict[str, Any]], expert: dict[str, Any] | None, key: 
     ymax = max(tops + [1.0]) * 1.1
     n = max(len(points), 2)
     pw, ph = W - PAD_L - PAD_R, H - PAD_T - PAD_B
-    x_of = lambda i: PAD_L + pw * (i + 0.5) / n
-    y_of = lambda v: PAD_T + ph * (1 - v / ymax)
+
+    def x_of(i: int) -> float:
+        return PAD_L + pw * (i + 0.5) / n
+
+    def y_of(v: float) -> float:
+        return PAD_T + ph * (1 - v / ymax)
+
     parts = [(f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}" role="img" '
               f'class="dagger-curve"><title>{html.escape(label)} per DAgger iteration, 95% intervals</title>'),
              f'<rect x="0" y="0" width="{W}" height="{H}" fill="#fff"/>']

@@ -149,14 +149,15 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
     """Run the chain; return the final ``dagger.json`` content (see the module docstring)."""
     from server.catalog import Catalog
     from server.catalog import runs as R
-    from server.closedloop.runner import run_closed_loop
     from server.closedloop.curve import write_curve_report
     from server.closedloop.pool import EpisodeTask, run_tasks
+    from server.closedloop.runner import run_closed_loop
     from server.curate.library import Library
     from server.datasets.build import BuildConfig, build_dataset
     from server.learn import service
     from server.learn.config import TrainConfig
-    from server.learn.export import best_checkpoint, export_run
+    from server.learn.evaluate import best_checkpoint
+    from server.learn.model_export import export_run
     from server.learn.train import train
     from server.settings import DataDir
 
