@@ -88,11 +88,14 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         page.fill("#dagger-iterations", "0")
         page.click("#dagger-start")
         page.wait_for_function("() => document.querySelector('#dagger-status').textContent.length > 0", timeout=10000)
-        assert "queued" not in page.inner_text("#dagger-status")  # refused: 0 iterations
+        refused = page.inner_text("#dagger-status")
+        assert "queued" not in refused  # refused: 0 iterations
         page.fill("#dagger-iterations", "1")
         page.select_option("#dagger-suite", "quick")
         page.click("#dagger-start")
-        page.wait_for_function("() => document.querySelector('#dagger-status').textContent.startsWith('queued')", timeout=10000)
+        page.wait_for_function(f"() => !['', {json.dumps(refused)}].includes(document.querySelector('#dagger-status')?.textContent)",
+                               timeout=10000)
+        assert page.inner_text("#dagger-status").startswith("queued"), page.inner_text("#dagger-status")
         assert errors == [], errors
     finally:
         ctx.close()

@@ -23,7 +23,7 @@ const ci = (v, scale = 1) => (v && v.value !== null && Number.isFinite(v.value)
   ? `${(scale * v.value).toFixed(2)} [${(scale * v.lo).toFixed(2)}, ${(scale * v.hi).toFixed(2)}]` : '–');
 
 // "DAgger…": queue automated DAgger from this run (job kind "dagger"); the chain's runs appear on the Runs page.
-function daggerForm(id, onQueued) {
+function daggerForm(id) {
   const iterations = el('input', { id: 'dagger-iterations', type: 'number', value: 3, min: 1, max: 50, style: 'width:4rem' });
   const suite = el('select', { id: 'dagger-suite' }, el('option', { value: 'standard' }, 'standard suite'),
     el('option', { value: 'quick' }, 'quick suite'));
@@ -35,8 +35,7 @@ function daggerForm(id, onQueued) {
     try {
       const job = await postJSON(`/api/runs/${encodeURIComponent(id)}/dagger`, { iterations: Number(iterations.value),
         suite: suite.value, rollouts: Number(rollouts.value), seconds: Number(seconds.value), epochs: Number(epochs.value) });
-      status.textContent = `queued as job ${job.id}`;
-      onQueued();
+      status.textContent = `queued as job ${job.id}`;  // the chain's runs appear on the Runs page as it goes
     } catch (e) { status.textContent = e.message; }
   } }, 'Start DAgger');
   return el('details', { class: 'dagger-form' }, el('summary', {}, 'DAgger (automated, in the sim)'),
@@ -178,7 +177,7 @@ export async function mount(root, ctx) {
           'figures (SVG, PDF, PNG 300 dpi)') : null,
         ...['metrics.json', 'metrics.csv', 'export/model.onnx', 'export/model.ts', 'export/model_card.md']
           .filter((f) => run.files.includes(f)).map((f) => el('a', { href: `${base}/files/${f}` }, f))),
-      daggerForm(id, () => { lastRunJSON = ''; refresh(); }));
+      daggerForm(id));
     const m = run.metrics_full;
     const t = run.tables;
     const parts = [];
