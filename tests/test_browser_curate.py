@@ -137,7 +137,8 @@ def test_datasets_page_builds(served: Any, chromium: Any) -> None:
     with _page(chromium) as page:
         page.goto(f"{served.url}/#/datasets?sessions={served.sid}")
         page.wait_for_selector("#ds-preview svg", timeout=15000)
-        assert "120 frames" in page.inner_text("#ds-preview-text")
+        text = page.inner_text("#ds-preview-text")  # 120 frames; the automatic shift (300 ms at 30 Hz) drops 10
+        assert "110 frames" in text and "automatic per-session shift" in text
         page.fill("#ds-shift", "100")
         page.dispatch_event("#ds-shift", "change")
         page.wait_for_function("() => document.querySelector('#ds-preview-text')?.textContent.includes('100 ms')", timeout=5000)

@@ -57,7 +57,10 @@ def test_the_recipe_on_tiny_data_is_deterministic_and_scores_both_nets(tmp_path:
 
     again = tmp_path / "again"
     _record(again)
-    assert _datasets(again)["paper-random"].hash == random_ds.hash  # same commands, same dataset
+    rebuilt = _datasets(again)["paper-random"]
+    assert rebuilt.frames == random_ds.frames
+    assert rebuilt.card["label_distribution"] == random_ds.card["label_distribution"]
+    assert rebuilt.hash == random_ds.hash  # same commands, same dataset
 
     for model in ("netconemb", "netgated"):
         _run("train", "--data-dir", str(data), "--dataset", random_ds.id, "--model", model, "--preset", "tiny",
@@ -68,5 +71,6 @@ def test_the_recipe_on_tiny_data_is_deterministic_and_scores_both_nets(tmp_path:
         assert metrics["dataset"]["test_n"] > 0
     out = _run("report", "--data-dir", str(data), "netconemb-random", "netgated-random", "--compare",
                "--out", str(tmp_path / "tables"))
-    table = json.loads(Path(out.strip().splitlines()[-1].replace(".html", ".json")).read_text())
+    html = next(line for line in out.splitlines() if line.strip().endswith(".html"))
+    table = json.loads(Path(html.strip().replace(".html", ".json")).read_text())
     assert len(table["table2"]["rows"]) == 2 and len(table["table3"]["rows"]) == 4

@@ -37,7 +37,8 @@ export async function mount(root, ctx) {
       const r = await postJSON('/api/datasets/preview', { sessions: ids, latency_shift_ms: shiftValue() });
       preview.append(labelBars(r.before, { after: r.after, width: 280, height: 60, labels: true }),
         el('p', { class: 'muted', id: 'ds-preview-text' }, `${r.frames_after} frames after edits`
-          + `${r.shift_ms ? ` and a ${shiftText(r.shift_ms)} shift (${r.changed} labels change, ${r.dropped} dropped at the ends)` : ''}`
+          + `${r.shift_ms ? ` and ${r.shift_ms === 'auto' ? 'the automatic per-session' : `a ${shiftText(r.shift_ms)}`} shift`
+            + ` (${r.changed} labels change, ${r.dropped} dropped at the ends)` : ''}`
           + ' · blue: at capture, green: shifted'));
     } catch (e) { preview.append(el('p', { class: 'error' }, e.message)); }
   }
