@@ -2,8 +2,8 @@
 
 ``args``: ``run_ids`` (runs with an exported model), ``episodes``, ``seconds`` and optionally
 ``worlds``, or ``suite`` (``standard`` | ``quick``, which overrides those three); optionally
-``workers`` (episode processes) and ``record`` (default true: episodes become sessions). Everything goes to :func:`out_dir` (``<data>/closedloop/job-<N>/``): progress.jsonl
-while it runs, summary.json and report.html at the end (see
+``workers`` (episode processes) and ``record`` (default true: episodes become sessions).
+Everything goes to :func:`out_dir` (``<data>/closedloop/job-<N>/``): progress.jsonl while it runs, summary.json and report.html at the end (see
 :func:`server.closedloop.runner.run_closed_loop`). Progress goes to stdout as ``@progress``
 lines: the runner's ``start``, ``episode`` (with ``done`` and ``total``) and ``end`` events.
 SIGTERM stops it between two simulation steps; the progress file is closed and it exits with status 3.

@@ -170,7 +170,10 @@ def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
     cl = d.get("closedloop")
     if cl and cl.get("aggregate", {}).get("collisions_per_100m_ci"):
         a, ex = cl["aggregate"], cl.get("expert") or {}
-        ci = lambda v: "n/a" if not v else f"{v['value']:.2f} [{v['lo']:.2f}, {v['hi']:.2f}]"
+
+        def ci(v: dict[str, float] | None) -> str:
+            return "n/a" if not v else f"{v['value']:.2f} [{v['lo']:.2f}, {v['hi']:.2f}]"
+
         suite = (cl.get("suite") or {}).get("tag", "custom")
         parts.append(f"<h2>Closed loop (suite {escape(suite)})</h2>" + _table(
             ["figure (95% CI)", "this run", "expert"],
