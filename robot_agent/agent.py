@@ -72,9 +72,11 @@ class AgentConfig:
     autodrive: bool = False
     autopilot_quantize: bool = True
     expert: dict[str, Any] = field(default_factory=dict)
-    # "threads": JPEG / PNG encoding and publishing on two threads of their own (robot_agent.frame_encoder),
-    # so the loop thread only ticks; "inline": all on the loop thread (the baseline of bench_agent.py).
-    encoder: str = "threads"
+    # "inline": encoding and publishing on the loop thread (the default: on a quiet 2-core machine it
+    # cost less CPU per frame and gave a lower command p99 than "threads", docs/benchmarks.md);
+    # "threads": JPEG / PNG encoding and publishing on two threads of their own
+    # (robot_agent.frame_encoder), so the loop thread only ticks.
+    encoder: str = "inline"
     max_ticks: int | None = None
     """Stop capturing after this many ticks (offline collection of an exact length); None runs on."""
     wait_for_subscriber_s: float = 0.0
