@@ -90,6 +90,18 @@ PAGES = {
 }
 
 
+def _settle(page: Any) -> None:
+    """Let the page's first requests finish before axe looks at it. Pages that poll (the live
+    ones) may never go network-idle, and their ready selector has already appeared, so the
+    wait is bounded instead of fatal."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        page.wait_for_load_state("networkidle", timeout=5000)
+    except PlaywrightTimeout:
+        pass
+
+
 def test_all_pages_without_page_errors_or_serious_accessibility_violations(site: Any, chromium: Any, axe_path: Path) -> None:
     ctx = chromium.new_context(viewport={"width": 1280, "height": 900})
     page = ctx.new_page()
@@ -106,7 +118,7 @@ def test_all_pages_without_page_errors_or_serious_accessibility_violations(site:
         for name, (route, ready) in PAGES.items():
             page.evaluate("(h) => { location.hash = h; }", route.format(sid=site.sid))
             page.wait_for_selector(ready, timeout=20000)
-            page.wait_for_load_state("networkidle")
+            _settle(page)
             problems += _axe(page, axe_path, name)
         page.evaluate("() => { location.hash = '#/drive'; }")  # and leave Drive once more
         page.wait_for_selector("#st-fps:not(:text('–'))", timeout=15000)

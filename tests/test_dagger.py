@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 
-from server.closedloop.dagger import DaggerConfig, new_dagger_id, run_dagger
+from server.dagger.loop import DaggerConfig, new_dagger_id, run_dagger
 from server.closedloop.episodes import Mixing
 
 

@@ -72,7 +72,7 @@ def test_product_code_does_not_import_synthetic_data() -> None:
     assert _offenders(product, lambda p, m: m.startswith("server.synthetic")) == []
 
 
-LAYERS = ["cli", "app", "errors", "connections", "routes", "services", "foxglove_live", "synthetic", "learn", "datasets", "curate", "closedloop", "jobs",
+LAYERS = ["cli", "app", "errors", "connections", "routes", "services", "foxglove_live", "synthetic", "dagger", "learn", "datasets", "curate", "closedloop", "jobs",
           "recording", "link", "catalog", "auth", "memory", "settings"]
 """``server``'s parts from the top down, as docs/architecture.md lists them."""
 ALLOWED_UPWARD = {("server/catalog/edits.py", "curate")}

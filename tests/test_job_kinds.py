@@ -82,7 +82,7 @@ def test_closing_the_app_ends_every_job_process_and_push(data: DataDir) -> None:
     from server.app import create_app
     from server.catalog import jobs as J
 
-    assert set(JOB_KINDS) == {"train", "eval", "report", "export", "dataset_build", "closedloop"}
+    assert set(JOB_KINDS) == {"train", "eval", "report", "export", "dataset_build", "closedloop", "dagger"}
     app = create_app(_settings(data, max_parallel_jobs=len(JOB_KINDS)))
     with TestClient(app, base_url="http://localhost") as c:
         s = app.state.services
@@ -96,6 +96,9 @@ def test_closing_the_app_ends_every_job_process_and_push(data: DataDir) -> None:
         cl = c.post("/api/deploy/closedloop", json={"run_ids": ["exported"], "episodes": 100, "seconds": 600})
         assert cl.status_code == 202, cl.text
         jobs["closedloop"] = cl.json()["id"]
+        # The dagger worker starts and refuses this run (no expert labels): a short-lived process.
+        jobs["dagger"] = s.jobs.submit("dagger", {"from_run": "exported", "dagger_id": "dg-close", "iterations": 1,
+                                                  "suite": "quick"})["id"]
         for kind in ("eval", "report", "export"):
             jobs[kind] = s.jobs.submit(kind, {"run_id": "exported", "timing_runs": 3})["id"]
         assert set(jobs) == set(JOB_KINDS)

@@ -1,7 +1,7 @@
 """``steerlab dagger --from RUN --iterations N``: automated DAgger in the simulator, in the foreground.
 
 With ``--queue`` it adds a ``dagger`` job for the server's queue instead (as the Runs page's
-button does). See :mod:`server.closedloop.dagger` and docs/deploy.md.
+button does). See :mod:`server.dagger.loop` and docs/deploy.md.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: 
            epochs: int, lr: float | None, device: str, workers: int | None, queue: bool, data_dir: Path) -> None:
     """Roll out, label with the expert, aggregate, retrain warm-started, measure on the suite; N times."""
     from server.closedloop.runner import default_workers
-    from server.closedloop.dagger import (
+    from server.dagger.loop import (
         DaggerConfig,
         config_of,
         new_dagger_id,

@@ -198,7 +198,7 @@ def cancel(request: Request, run_id: str) -> dict[str, Any]:
 
 
 class DaggerRequest(Body):
-    """``steerlab dagger`` from the Runs page; fields as in :class:`server.closedloop.dagger.DaggerConfig`."""
+    """``steerlab dagger`` from the Runs page; fields as in :class:`server.dagger.loop.DaggerConfig`."""
 
     iterations: int = Field(3, ge=1, le=50)
     suite: Literal["standard", "quick"] = "standard"
@@ -212,7 +212,7 @@ class DaggerRequest(Body):
 @router.post("/{run_id}/dagger", status_code=202)
 def start_dagger(request: Request, run_id: str, body: DaggerRequest) -> dict[str, Any]:
     """Queue automated DAgger from this run (job kind ``dagger``): roll-outs, expert labels, retraining, suite."""
-    from server.closedloop.dagger import DaggerConfig, new_dagger_id
+    from server.dagger.loop import DaggerConfig, new_dagger_id
 
     _, folder = _run_or_404(request, run_id)
     if not ((folder / "best.pt").exists() or (folder / "last.pt").exists()):

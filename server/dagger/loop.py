@@ -1,7 +1,7 @@
 """Automated DAgger in the simulator: roll out, label with the expert, aggregate, retrain, measure.
 
 ``run_dagger(DaggerConfig(from_run=R, iterations=N), data_dir)``; the CLI is ``steerlab dagger``
-and the server runs it as the job kind ``dagger`` (:mod:`server.closedloop.dagger_worker`).
+and the server runs it as the job kind ``dagger`` (:mod:`server.dagger.worker`).
 
 Iteration 0 measures the starting run and the expert on the closed-loop suite. Each iteration
 i = 1..N then does five things, every product an ordinary steerlab object:

@@ -1,6 +1,6 @@
-"""The job process for DAgger: ``python -m server.closedloop.dagger_worker dagger --data-dir D --job-id N --args JSON``.
+"""The job process for DAgger: ``python -m server.dagger.worker dagger --data-dir D --job-id N --args JSON``.
 
-``args`` are :class:`server.closedloop.dagger.DaggerConfig` fields (``from_run`` required; the
+``args`` are :class:`server.dagger.loop.DaggerConfig` fields (``from_run`` required; the
 queue's job carries its ``dagger_id``, so a requeued job resumes its chain). Progress goes to
 stdout as ``@progress`` lines (see server.jobs.progress); SIGTERM stops the chain after the
 current step (training stops at its next step) with exit status 3.
@@ -18,8 +18,8 @@ KIND = "dagger"
 
 
 def main(argv: list[str] | None = None) -> int:
-    job = P.parse_job_args("python -m server.closedloop.dagger_worker", [KIND], argv)
-    from server.closedloop.dagger import DaggerConfig, run_dagger
+    job = P.parse_job_args("python -m server.dagger.worker", [KIND], argv)
+    from server.dagger.loop import DaggerConfig, run_dagger
 
     cfg = DaggerConfig(**job.args)
     stop = threading.Event()
