@@ -168,3 +168,36 @@ def chromium() -> Iterator[Any]:
             yield browser
         finally:
             browser.close()
+
+
+@pytest.fixture
+def lab(tmp_path: Path) -> Iterator[tuple[Any, Any]]:
+    """A fresh data directory and its real SQLite catalog (closed afterwards)."""
+    from server.catalog import Catalog
+    from server.settings import DataDir
+
+    paths = DataDir(tmp_path / "data").ensure()
+    cat = Catalog(paths.catalog)
+    yield paths, cat
+    cat.close()
+
+
+def signed_in_server(settings: Any) -> Any:
+    """The real app with login on, as a context manager whose server carries ``link`` (the
+    one-time sign-in link) and ``token`` (the operator token) that start-up announced."""
+    from contextlib import contextmanager
+
+    from server.cli.serve import BackgroundServer, announce_login
+
+    @contextmanager
+    def run() -> Iterator[Any]:
+        settings.auth = True
+        with BackgroundServer(settings) as srv:
+            lines: list[str] = []
+            announce_login(srv.app, srv.url, lines.append)
+            srv.link = lines[0].split(": ", 1)[1]
+            srv.token = lines[1].rsplit(" ", 1)[1]
+            yield srv
+
+    return run()
+

@@ -18,19 +18,13 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from server.auth import COOKIE, MAX_FAILURES_PER_MIN
+from tests.conftest import signed_in_server
 
 
 @pytest.fixture
 def auth_server(server_settings: Any) -> Iterator[Any]:
     """The real app with login required, and its one-time operator token captured."""
-    from server.cli.serve import BackgroundServer, announce_login
-
-    server_settings.auth = True
-    with BackgroundServer(server_settings) as srv:
-        lines: list[str] = []
-        announce_login(srv.app, srv.url, lines.append)
-        srv.link = lines[0].split(": ", 1)[1]
-        srv.token = lines[1].rsplit(" ", 1)[1]
+    with signed_in_server(server_settings) as srv:
         yield srv
 
 

@@ -24,21 +24,16 @@ from websockets.sync.client import connect
 
 from server.auth import MAX_FAILURES_PER_MIN, REVOKED_CLOSE, AuthStore, WeakTokenError
 
+from tests.conftest import signed_in_server
+
 
 @pytest.fixture
 def auth_server(server_settings: Any) -> Iterator[Any]:
     """Login on, small limits (so the tests reach them quickly), the operator token captured."""
-    from server.cli.serve import BackgroundServer, announce_login
-
-    server_settings.auth = True
     server_settings.header_timeout_s = 0.5
     server_settings.max_connections = 24
     server_settings.max_sockets_per_user = 3
-    with BackgroundServer(server_settings) as srv:
-        lines: list[str] = []
-        announce_login(srv.app, srv.url, lines.append)
-        srv.link = lines[0].split(": ", 1)[1]
-        srv.token = lines[1].rsplit(" ", 1)[1]
+    with signed_in_server(server_settings) as srv:
         yield srv
 
 

@@ -72,14 +72,6 @@ def write_ros2_bag(folder: Path, n: int = 30, *, width: int = 320, height: int =
     return next(bag.glob("*.mcap"))
 
 
-@pytest.fixture
-def lab(tmp_path: Path) -> tuple[DataDir, Catalog]:
-    paths = DataDir(tmp_path / "data").ensure()
-    cat = Catalog(paths.catalog)
-    yield paths, cat
-    cat.close()
-
-
 def test_import_ros2_bag_pairs_by_time_and_converts(lab: tuple[DataDir, Catalog], tmp_path: Path) -> None:
     paths, cat = lab
     src = write_ros2_bag(tmp_path, n=30)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
 from click.testing import CliRunner
 
 from server.catalog.db import Catalog
@@ -15,14 +14,6 @@ from server.synthetic.session import record_session
 from server.recording import ros2msgs as m
 from server.settings import DataDir
 from tests.test_import import write_ros2_bag
-
-
-@pytest.fixture
-def lab(tmp_path: Path) -> tuple[DataDir, Catalog]:
-    paths = DataDir(tmp_path / "data").ensure()
-    cat = Catalog(paths.catalog)
-    yield paths, cat
-    cat.close()
 
 
 def sessions_cli(paths: DataDir, *args: str) -> object:
