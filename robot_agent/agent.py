@@ -74,8 +74,8 @@ class AgentConfig:
     expert: dict[str, Any] = field(default_factory=dict)
     # "inline": encoding and publishing on the loop thread (the default: on a quiet 2-core machine it
     # cost less CPU per frame and gave a lower command p99 than "threads", docs/benchmarks.md);
-    # "threads": JPEG / PNG encoding and publishing on two threads of their own
-    # (robot_agent.frame_encoder), so the loop thread only ticks.
+    # "threads": the camera's noise model, JPEG / PNG encoding and publishing on two threads of
+    # their own (robot_agent.frame_encoder), so the loop thread only renders and ticks.
     encoder: str = "inline"
     max_ticks: int | None = None
     """Stop capturing after this many ticks (offline collection of an exact length); None runs on."""
@@ -397,7 +397,9 @@ class Agent:
         with self._lock:
             applied = self._applied
         try:
-            frame = self.camera.capture()
+            # With encoder threads the camera's own finishing work (the sim's noise model) runs
+            # there too, on first read of the images; the loop only renders and ticks.
+            frame = self.camera.capture_deferred() if self._encoder is not None else self.camera.capture()
         except (CameraTimeout, DeviceUnavailable) as exc:
             # No frame this tick (late, or the camera is reconnecting): safety still runs.
             self.counters.frames_dropped += 1
@@ -448,7 +450,7 @@ class Agent:
             expert_angular=expert,
         )
         if self._encoder is not None:
-            self._encoder.submit(fs, frame.color, frame.depth_mm)
+            self._encoder.submit(fs, frame)
             return
         fs = dataclasses.replace(fs, color_jpeg=codec.encode_color(frame.color, self.config.jpeg_quality),
                                  depth_png=codec.encode_depth(frame.depth_mm))

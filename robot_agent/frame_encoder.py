@@ -8,6 +8,11 @@ own, one JPEG and one PNG at the same time (OpenCV releases the GIL while it enc
 of them publishes. Framesets leave in exactly the order they were submitted, with the seq and
 label the loop gave them, so the wire is the same as with inline encoding.
 
+The loop hands over a :class:`~robot_agent.hardware.base.CameraFrame` that may still be unfinished
+(:meth:`Camera.capture_deferred`): the sim's noise model then runs here as well, the color noise on
+the JPEG thread and the depth noise on the PNG thread, and the loop is left with the render alone.
+The frame's random draw was taken at capture, so the images do not depend on which thread runs it.
+
 Back-pressure: at most ``depth`` frames wait. When the encoder falls that far behind,
 :meth:`FrameEncoder.submit` blocks the loop, which then counts missed ticks exactly as a slow
 inline encode did; nothing is dropped silently. :meth:`close` publishes every frame still
@@ -24,9 +29,8 @@ import threading
 from collections.abc import Callable
 from concurrent.futures import Future
 
-import numpy as np
-
 from robot_agent import codec
+from robot_agent.hardware.base import CameraFrame
 from robot_agent.protocol import Frameset
 
 log = logging.getLogger("steerlab.agent.encoder")
@@ -41,8 +45,8 @@ class FrameEncoder:
     def __init__(self, publish: Callable[[bytes], None], jpeg_quality: int, on_sent: Callable[[], None],
                  depth: int = DEFAULT_DEPTH) -> None:
         self._publish, self._on_sent, self._quality = publish, on_sent, jpeg_quality
-        self._jobs: queue.Queue[tuple[Frameset, np.ndarray, Future[bytes]] | None] = queue.Queue(depth)
-        self._png_jobs: queue.Queue[tuple[np.ndarray, Future[bytes]] | None] = queue.Queue()
+        self._jobs: queue.Queue[tuple[Frameset, CameraFrame, Future[bytes]] | None] = queue.Queue(depth)
+        self._png_jobs: queue.Queue[tuple[CameraFrame, Future[bytes]] | None] = queue.Queue()
         self._threads = [threading.Thread(target=self._color_and_publish, name="frame-jpeg", daemon=True),
                          threading.Thread(target=self._depth, name="frame-png", daemon=True)]
         self.errors = 0
@@ -52,13 +56,13 @@ class FrameEncoder:
         for t in self._threads:
             t.start()
 
-    def submit(self, frame: Frameset, color: np.ndarray, depth_mm: np.ndarray) -> None:
-        """Queue ``frame`` (its image fields empty) for encoding with ``color`` (RGB uint8) and ``depth_mm``."""
+    def submit(self, frame: Frameset, images: CameraFrame) -> None:
+        """Queue ``frame`` (its image fields empty) for encoding with the images of ``images``."""
         png: Future[bytes] = Future()
         with self._cond:
             self._submitted += 1
-        self._png_jobs.put((depth_mm, png))
-        self._jobs.put((frame, color, png))  # blocks while ``depth`` frames wait
+        self._png_jobs.put((images, png))
+        self._jobs.put((frame, images, png))  # blocks while ``depth`` frames wait
 
     def flush(self, timeout: float = 10.0) -> bool:
         """Wait until every frame submitted so far is published (or failed); False on timeout."""
@@ -74,17 +78,17 @@ class FrameEncoder:
 
     def _depth(self) -> None:
         while (job := self._png_jobs.get()) is not _END:
-            depth_mm, fut = job
+            images, fut = job
             try:
-                fut.set_result(codec.encode_depth(depth_mm))
+                fut.set_result(codec.encode_depth(images.depth_mm))
             except Exception as exc:  # noqa: BLE001 - handed to the publishing thread
                 fut.set_exception(exc)
 
     def _color_and_publish(self) -> None:
         while (job := self._jobs.get()) is not _END:
-            frame, color, png = job
+            frame, images, png = job
             try:
-                jpeg = codec.encode_color(color, self._quality)
+                jpeg = codec.encode_color(images.color, self._quality)
                 self._publish(dataclasses.replace(frame, color_jpeg=jpeg, depth_png=png.result()).encode())
                 self._on_sent()
             except Exception:  # noqa: BLE001 - one bad frame must not end the stream

@@ -305,3 +305,41 @@ def test_registry_builds_camera_and_drive_on_one_world():
     finally:
         camera.close()
         drive.close()
+
+
+def _frames(deferred: bool, n: int = 4) -> list:
+    camera, drive, world = build_sim("crowd", seed=5, realtime=False, noise=True)
+    frames = []
+    for _ in range(n):
+        frames.append(camera.capture_deferred() if deferred else camera.capture())
+        drive.apply(0.2, 0.3)
+        drive.advance(1 / 30)
+    return frames, camera
+
+
+def test_deferred_noise_gives_the_same_frames_whichever_thread_finishes_them():
+    from concurrent.futures import ThreadPoolExecutor
+
+    now, cam_a = _frames(False)
+    later, cam_b = _frames(True)
+    # The old order: noise drawn and applied on the capturing thread, color first, then depth.
+    camera, drive, world = build_sim("crowd", seed=5, realtime=False, noise=True)
+    old = []
+    for _ in range(4):
+        rgb, z = world.render()
+        old.append((camera.noise.color(rgb), camera.noise.depth_mm(z)))
+        drive.apply(0.2, 0.3)
+        drive.advance(1 / 30)
+    # Finished on other threads, newest first and depth before color.
+    with ThreadPoolExecutor(3) as pool:
+        depth = list(pool.map(lambda f: f.depth_mm, later[::-1]))[::-1]
+        color = list(pool.map(lambda f: f.color, later[::-1]))[::-1]
+    for f, c, d, (oc, od) in zip(now, color, depth, old):
+        np.testing.assert_array_equal(f.color, c)
+        np.testing.assert_array_equal(f.depth_mm, d)
+        np.testing.assert_array_equal(oc, c)
+        np.testing.assert_array_equal(od, d)
+    assert later[0].color is later[0].color  # finished once
+    assert not np.array_equal(color[0], color[1]) and (depth[0] == 0).any()  # noisy, and moving
+    for c in (cam_a, cam_b, camera):
+        c.close()

@@ -8,6 +8,7 @@ implementations registered under a type name, so the loop has no special cases.
 from __future__ import annotations
 
 import abc
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Callable, TypeVar
 
@@ -16,19 +17,75 @@ import numpy as np
 from robot_agent.protocol import Intrinsics
 
 
-@dataclass
 class CameraFrame:
     """One synchronized RGB-D capture.
 
     ``color`` is HxWx3 uint8 RGB, ``depth_mm`` is HxW uint16 millimetres with 0 meaning
     invalid, and ``capture_ns`` is the capture time on the wall clock (the camera's own
     clock already mapped to wall time by the backend).
+
+    A camera with work left to do on a capture (the sim's sensor noise model) may hand out a
+    frame whose images are still to be finished: :meth:`deferred` takes a function per image,
+    and the first thread that reads ``color`` (or ``depth_mm``) runs it, once; others wait for
+    its result. The agent's encoder threads are then where that work runs, not its loop.
     """
 
-    color: np.ndarray
-    depth_mm: np.ndarray
-    capture_ns: int
-    intrinsics: Intrinsics
+    __slots__ = ("capture_ns", "intrinsics", "_color", "_depth")
+
+    def __init__(self, color: np.ndarray, depth_mm: np.ndarray, capture_ns: int, intrinsics: Intrinsics) -> None:
+        self.capture_ns = capture_ns
+        self.intrinsics = intrinsics
+        self._color: _Once = _Once.done(color)
+        self._depth: _Once = _Once.done(depth_mm)
+
+    @classmethod
+    def deferred(cls, color: Callable[[], np.ndarray], depth_mm: Callable[[], np.ndarray], capture_ns: int,
+                 intrinsics: Intrinsics) -> "CameraFrame":
+        """A frame whose images are made by ``color()`` and ``depth_mm()`` on first read."""
+        frame = cls.__new__(cls)
+        frame.capture_ns, frame.intrinsics = capture_ns, intrinsics
+        frame._color, frame._depth = _Once(color), _Once(depth_mm)
+        return frame
+
+    @property
+    def color(self) -> np.ndarray:
+        return self._color.get()
+
+    @property
+    def depth_mm(self) -> np.ndarray:
+        return self._depth.get()
+
+    def __repr__(self) -> str:
+        return f"CameraFrame(capture_ns={self.capture_ns}, intrinsics={self.intrinsics})"
+
+
+class _Once:
+    """A value made by a function on first use, by exactly one thread, then kept."""
+
+    __slots__ = ("_fn", "_value", "_lock")
+
+    def __init__(self, fn: Callable[[], np.ndarray] | None) -> None:
+        self._fn = fn
+        self._value: np.ndarray | None = None
+        self._lock = threading.Lock()
+
+    @classmethod
+    def done(cls, value: np.ndarray) -> "_Once":
+        once = cls(None)
+        once._value = value
+        return once
+
+    def get(self) -> np.ndarray:
+        value = self._value
+        if value is not None:
+            return value
+        with self._lock:
+            value = self._value
+            if value is None:
+                assert self._fn is not None, "a deferred image without a function"
+                value = self._value = self._fn()
+                self._fn = None
+            return value
 
 
 @dataclass
@@ -60,6 +117,12 @@ class Camera(abc.ABC):
     @abc.abstractmethod
     def capture(self) -> CameraFrame:
         """Return the newest synchronized frame, blocking at most about one frame period."""
+
+    def capture_deferred(self) -> CameraFrame:
+        """As :meth:`capture`, but the frame's images may be finished later, on whichever thread
+        first reads them (:meth:`CameraFrame.deferred`). Same images as :meth:`capture` would
+        give; a camera with no work to defer (the default) just captures."""
+        return self.capture()
 
     def close(self) -> None:
         """Release the device. Must be safe to call twice."""

@@ -52,6 +52,17 @@ class SimCamera(Camera):
 
     def capture(self) -> CameraFrame:
         """Render the world now (or return the current frame if one is less than a period old)."""
+        return self._capture(deferred=False)
+
+    def capture_deferred(self) -> CameraFrame:
+        """As :meth:`capture`, with the noise model run by the first thread that reads an image.
+
+        Rendering and the frame's random draw happen here, in capture order, so the frame is
+        the one :meth:`capture` would have given for the same seed, whichever thread finishes it.
+        """
+        return self._capture(deferred=True)
+
+    def _capture(self, deferred: bool) -> CameraFrame:
         t = self.world.sim_time
         if self._last is not None and t - self._last_t < self.period_s - 1e-6:
             return self._last
@@ -60,8 +71,12 @@ class SimCamera(Camera):
         # real time, sim time (mapped to wall time at world start) is the only honest clock.
         stamp = time.time_ns() if self.world.realtime else self.world.sim_time_ns()
         rgb, z = self.world.render()
-        frame = CameraFrame(color=self.noise.color(rgb), depth_mm=self.noise.depth_mm(z),
-                            capture_ns=stamp, intrinsics=self._intrinsics)
+        noise, draw = self.noise, self.noise.draw()
+        if deferred:
+            frame = CameraFrame.deferred(lambda: noise.apply_color(rgb, draw), lambda: noise.apply_depth(z, draw),
+                                         stamp, self._intrinsics)
+        else:
+            frame = CameraFrame(noise.apply_color(rgb, draw), noise.apply_depth(z, draw), stamp, self._intrinsics)
         self._last, self._last_t = frame, t
         self.frames_rendered += 1
         return frame

@@ -14,6 +14,11 @@ Depth, per pixel, in this order:
 Color gets a little Gaussian sensor noise. All randomness is drawn from banks made once
 from the seed and sampled at a random offset each frame: seeded, reproducible, and about
 ten times cheaper than drawing fresh normals per pixel.
+
+A frame's randomness is only those offsets: :meth:`SensorNoise.draw` takes them from the seeded
+stream (on the capturing thread, in capture order), and :meth:`SensorNoise.apply_color` and
+:meth:`SensorNoise.apply_depth` are pure functions of the images and the draw, so they may run
+on any thread, in any order, and still give the same frame for the same seed.
 """
 
 from __future__ import annotations
@@ -24,6 +29,19 @@ import numpy as np
 
 MIN_DEPTH_M = 0.16
 MAX_DEPTH_M = 10.0
+
+
+Offset = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class NoiseDraw:
+    """One frame's random offsets into the banks: color, depth range noise, depth dropouts
+    (None where that part of the model is off)."""
+
+    color: Offset | None
+    normal: Offset | None
+    uniform: Offset | None
 
 
 @dataclass(frozen=True)
@@ -57,17 +75,40 @@ class SensorNoise:
                                    ).astype(np.int16)
         self._cols = np.arange(width, dtype=np.float32)[None, :]
 
-    def _window(self, bank: np.ndarray) -> np.ndarray:
-        oy, ox = self.rng.integers(0, self.h), self.rng.integers(0, self.w)
+    def _offset(self) -> Offset:
+        return int(self.rng.integers(0, self.h)), int(self.rng.integers(0, self.w))
+
+    def _window(self, bank: np.ndarray, at: Offset) -> np.ndarray:
+        oy, ox = at
         return bank[oy:oy + self.h, ox:ox + self.w]
 
+    @property
+    def _color_on(self) -> bool:
+        return self.params.enabled and self.params.color_sigma > 0
+
+    def draw(self) -> NoiseDraw:
+        """The next frame's offsets, in the stream's fixed order: color, then depth's two."""
+        color = self._offset() if self._color_on else None
+        if not self.params.enabled:
+            return NoiseDraw(color, None, None)
+        normal = self._offset()
+        return NoiseDraw(color, normal, self._offset())
+
     def depth_mm(self, z: np.ndarray) -> np.ndarray:
-        """uint16 millimetres from ideal z-depth in metres (beyond 10 m = no return)."""
+        """uint16 millimetres from ideal z-depth in metres (beyond 10 m = no return); draws now."""
+        if not self.params.enabled:
+            return self.apply_depth(z, NoiseDraw(None, None, None))
+        normal = self._offset()
+        return self.apply_depth(z, NoiseDraw(None, normal, self._offset()))
+
+    def apply_depth(self, z: np.ndarray, draw: NoiseDraw) -> np.ndarray:
+        """:meth:`depth_mm` with the offsets of ``draw``: a pure function, safe on any thread."""
         if self.params.enabled:
+            assert draw.normal is not None and draw.uniform is not None, "depth noise needs a full draw"
             z2 = z * z
-            noisy = z + (z2 * np.float32(self._k)) * self._window(self._normal)
+            noisy = z + (z2 * np.float32(self._k)) * self._window(self._normal, draw.normal)
             p = z2 * np.float32(self.params.far_dropout / MAX_DEPTH_M**2) + np.float32(self.params.dropout)
-            valid = self._window(self._uniform) >= p
+            valid = self._window(self._uniform, draw.uniform) >= p
             if self.params.occlusion:
                 valid &= ~self._occluded(z)
             z = noisy
@@ -93,9 +134,14 @@ class SensorNoise:
         return hidden
 
     def color(self, rgb: np.ndarray) -> np.ndarray:
-        """uint8 RGB with sensor noise (or unchanged when noise is off)."""
-        if not self.params.enabled or self.params.color_sigma <= 0:
+        """uint8 RGB with sensor noise (or unchanged when noise is off); draws now."""
+        return self.apply_color(rgb, NoiseDraw(self._offset() if self._color_on else None, None, None))
+
+    def apply_color(self, rgb: np.ndarray, draw: NoiseDraw) -> np.ndarray:
+        """:meth:`color` with the offset of ``draw``: a pure function, safe on any thread."""
+        if not self._color_on:
             return rgb
-        noisy = rgb.astype(np.int16) + self._window(self._color)
+        assert draw.color is not None, "color noise needs a draw"
+        noisy = rgb.astype(np.int16) + self._window(self._color, draw.color)
         out: np.ndarray = np.clip(noisy, 0, 255).astype(np.uint8)
         return out
