@@ -1,18 +1,23 @@
 """Curation benchmark: dataset build from MCAP (frames/s) and viewer frame fetch latency (p50/p99).
 
     python bench/bench_curate.py [--frames 3000] [--sessions 3] [--fetches 300]
+    python bench/bench_curate.py --frames 1500 --baseline-rev main --rounds 2 --no-fetch
 
 Prints one JSON object. Sessions are recorded first with the real recorder (synthetic 240x240
 frames of realistic JPEG/PNG size). Figures:
 
 - ``index``: building the frame index of one recording (first open; later opens use the cache).
-- ``build``: dataset build with 1 and 2 decoding threads (the goal: >= 1000 frames/s on 2 cores),
+- ``build``: dataset build with 1 decoding thread and 2 workers (forked processes, see the builder) (the goal: >= 1000 frames/s on 2 cores),
   from recordings whose index is cached; ``build_cold`` includes indexing. Each also gives the
   CPU time per frame (all threads) and the rate that implies on two otherwise idle cores, since
   wall-clock figures on a shared machine say more about the neighbours than about the code.
 - ``fetch_reader``: one color JPEG + one depth frame by index through :class:`FrameReader`,
   random order; ``fetch_http``: the same through the real server (``/frames/{i}/color.jpg`` +
   ``depth.jpg``, the viewer's requests), random order and a sequential scrub.
+- ``build_vs_baseline`` (with ``--baseline-rev REV``): the builder of git revision ``REV``
+  (``server/datasets/build.py`` as it was there, loaded beside this one) and this builder, in
+  alternating rounds on the same recordings, 2 threads each: frames/s, CPU per frame, and that
+  both give the same dataset hash and statistics (the bench fails otherwise).
 - ``baseline_fetch_scan``: the naive way, mcap's reader scanning to frame ``i`` (the baseline the
   index is measured against), on fewer samples.
 """
@@ -23,7 +28,9 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
+import types
 import tempfile
 import time
 from pathlib import Path
@@ -34,11 +41,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def _cpu() -> float:
-    """CPU seconds used by this process so far (user + system, all threads)."""
+    """CPU seconds used by this process so far (user + system, all threads), and by its children
+    that have ended (the builder's decoding processes end with each build)."""
     import resource
 
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
+    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)))
 
 
 def pct(xs: list[float]) -> dict[str, float]:
@@ -47,11 +54,49 @@ def pct(xs: list[float]) -> dict[str, float]:
             "mean_ms": round(float(a.mean()), 2), "n": len(xs)}
 
 
+def baseline_builder(rev: str) -> types.ModuleType:
+    """``server.datasets.build`` as it is at git revision ``rev``, as a module of its own."""
+    root = Path(__file__).resolve().parent.parent
+    src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:server/datasets/build.py"], check=True,
+                         capture_output=True, text=True).stdout
+    mod = types.ModuleType("build_baseline")
+    mod.__file__ = f"{rev}:server/datasets/build.py"
+    sys.modules[mod.__name__] = mod  # dataclasses look their module up
+    exec(compile(src, mod.__file__, "exec"), mod.__dict__)
+    return mod
+
+
+def build_vs_baseline(lib: object, sids: list[str], rev: str, rounds: int, workers: int) -> dict[str, object]:
+    """The builder at ``rev`` against this one, alternating ``rounds`` times; same hash required."""
+    from server.datasets import build as new
+
+    old = baseline_builder(rev)
+    res: dict[str, list[dict[str, float]]] = {"baseline": [], "this": []}
+    hashes, stats = set(), set()
+    for _ in range(rounds):
+        for name, mod in (("baseline", old), ("this", new)):
+            c0 = _cpu()
+            row = mod.build_dataset(lib, mod.BuildConfig(sessions=sids, workers=workers))
+            cpu_s = _cpu() - c0
+            hashes.add(row.hash)
+            stats.add((lib.paths.root / row.path / "stats.json").read_text())  # type: ignore[attr-defined]
+            res[name].append({"frames_per_s": row.card["build"]["frames_per_s"],
+                              "decode_frames_per_s": row.card["build"]["decode_frames_per_s"],
+                              "cpu_ms_per_frame": round(cpu_s / row.frames * 1e3, 3)})
+    assert len(hashes) == 1 and len(stats) == 1, f"the builders disagree: {hashes}"
+    best = {k: max(r["frames_per_s"] for r in v) for k, v in res.items()}
+    return {"baseline_rev": rev, "workers": workers, "rounds": rounds, "same_hash": True, "hash": hashes.pop(),
+            "best_frames_per_s": best, "speedup_best": round(best["this"] / best["baseline"], 3), "runs": res}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=3000, help="frames in total, over all sessions")
     ap.add_argument("--sessions", type=int, default=3)
     ap.add_argument("--fetches", type=int, default=300)
+    ap.add_argument("--baseline-rev", default=None, metavar="REV", help="also compare with the builder at this git revision")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of each builder for --baseline-rev")
+    ap.add_argument("--no-fetch", action="store_true", help="skip the frame fetch figures (build only)")
     args = ap.parse_args()
 
     from server.catalog.db import Catalog
@@ -94,6 +139,14 @@ def main() -> None:
                                "implied_frames_per_s_on_2_idle_cores": round(2 * row.frames / cpu_s, 1)}
         out["build"] = builds
         out["build_goal_frames_per_s"] = 1000
+        if args.baseline_rev:
+            out["build_vs_baseline"] = build_vs_baseline(lib, sids, args.baseline_rev, args.rounds, 2)
+        if args.no_fetch:
+            lib.close()
+            cat.close()
+            out["loadavg_at_end"] = os.getloadavg()
+            print(json.dumps(out, indent=1))
+            return
 
         rng = np.random.default_rng(0)
         r = FrameReader(rec0, idx)

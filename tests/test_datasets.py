@@ -113,6 +113,28 @@ def test_rebuild_from_card_gives_the_same_hash(built: tuple[Library, list[str], 
     assert {r.id for r in D.by_hash(lib.catalog, row.hash)} == {row.id, again.id}
 
 
+def test_decoding_processes_and_threads_build_the_same_dataset(built: tuple[Library, list[str], D.DatasetRow]) -> None:
+    """Forked decoding processes where the builder runs alone, threads beside another thread: one hash."""
+    import threading
+
+    lib, _sids, row = built
+    cfg = config_from_card(row.card, workers=2)
+    forked = build_dataset(lib, cfg)
+    busy, done = threading.Event(), threading.Event()
+    other = threading.Thread(target=lambda: (busy.set(), done.wait(60)), daemon=True)
+    other.start()
+    assert busy.wait(10)
+    try:
+        threaded = build_dataset(lib, cfg)
+    finally:
+        done.set()
+        other.join(10)
+    assert forked.card["build"]["pool"] == "processes" and threaded.card["build"]["pool"] == "threads"
+    assert forked.hash == threaded.hash == row.hash
+    for name in ("color.npy", "depth.npy", "stats.json"):
+        assert (lib.paths.root / forked.path / name).read_bytes() == (lib.paths.root / threaded.path / name).read_bytes()
+
+
 def test_block_split_keeps_blocks_together() -> None:
     sess = np.repeat([0, 1], [300, 200])
     t = np.concatenate([np.arange(300), np.arange(200)]) * 33_333_333

@@ -6,7 +6,10 @@ when rebuilding), so the same config gives the same content hash. Work happens i
 ``<data>/tmp/<id>.building/``, renamed to ``<data>/datasets/<id>/`` only when every file is
 complete and synced; the catalog row is written after the rename. Nothing is half-written.
 
-Speed: rows are decoded in blocks of :data:`BLOCK_ROWS` by a thread pool. One block reads and
+Speed: rows are decoded in blocks of :data:`BLOCK_ROWS` by a pool of ``workers``: processes forked
+from this one where that is safe (see :func:`_pool`; the build job's own process), else threads.
+Processes do not share the GIL, which two threads spent about a fifth of their time waiting on.
+One block reads and
 decompresses the chunks it needs once, decodes JPEG with OpenCV straight to RGB (cv2 and zstd
 release the GIL), copies raw 16UC1 depth, computes the block's hash and (for training rows)
 exact integer statistics while the data is in cache, and writes the rows into the ``.npy``
@@ -17,13 +20,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import os
 import secrets
 import shutil
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -338,6 +342,64 @@ def _decode_block(plan: _Plan, rows: np.ndarray, out: _Out, train: np.ndarray) -
     return h.digest(), acc
 
 
+_FORKED: tuple[_Plan, _Out, np.ndarray] | None = None
+"""What a forked decoding process works on: set before the pool forks, inherited by its processes."""
+
+
+def _decode_forked(rows: np.ndarray) -> tuple[bytes, StatsAccumulator]:
+    assert _FORKED is not None, "not a forked decoding process"
+    plan, out, train = _FORKED
+    return _decode_block(plan, rows, out, train)
+
+
+class _Pool:
+    """The pool that decodes blocks: :func:`_decode_block` on threads, or forked processes."""
+
+    def __init__(self, plan: _Plan, out: _Out, train: np.ndarray, workers: int) -> None:
+        global _FORKED
+        self.args = (plan, out, train)
+        self.kind = "processes" if workers > 1 and _fork_is_safe() else "threads"
+        self.executor: Executor
+        if self.kind == "processes":
+            _FORKED = self.args
+            self.executor = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+            self._fork_all()
+        else:
+            self.executor = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ds-build")
+
+    def _fork_all(self) -> None:
+        """Fork every process now, with OpenCV on one thread while it forks.
+
+        A child inherits OpenCV's thread pool as a copy of its state with none of its threads:
+        any call that used it would wait forever. With one thread set, OpenCV runs serially and
+        never touches the pool in a child; the parent gets its setting back once all have forked.
+        """
+        import cv2
+
+        threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            self.executor.submit(int).result()  # a fork-context pool forks all its processes at the first submit
+        finally:
+            cv2.setNumThreads(threads)
+
+    def submit(self, rows: np.ndarray) -> Future[tuple[bytes, StatsAccumulator]]:
+        if self.kind == "processes":
+            return self.executor.submit(_decode_forked, rows)
+        return self.executor.submit(_decode_block, *self.args[:1], rows, *self.args[1:])
+
+    def close(self) -> None:
+        global _FORKED
+        self.executor.shutdown(wait=True, cancel_futures=True)
+        _FORKED = None
+
+
+def _fork_is_safe() -> bool:
+    """Forking copies only the calling thread: safe where that is the only one (no lock can be
+    left held by a thread that does not exist in the child), on a platform that forks."""
+    return "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1
+
+
 def content_hash(block_digests: list[bytes], labels: np.ndarray, splits: dict[str, np.ndarray], n: int, size: int) -> str:
     """The dataset's hash: over the color+depth of every row block, the labels and the splits."""
     h = hashlib.new(HASH_NAME)
@@ -386,8 +448,9 @@ def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = No
             done = 0
             t_decode = time.perf_counter()
             try:
-                with ThreadPoolExecutor(max_workers=max(1, int(cfg.workers)), thread_name_prefix="ds-build") as pool:
-                    futures = [pool.submit(_decode_block, plan, b, out, train) for b in blocks]
+                pool = _Pool(plan, out, train, max(1, int(cfg.workers)))
+                try:
+                    futures = [pool.submit(b) for b in blocks]
                     try:
                         for k, fut in enumerate(futures):
                             digests[k], acc = fut.result()
@@ -399,6 +462,8 @@ def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = No
                         for fut in futures:  # a failure or a cancel: do not decode the rest
                             fut.cancel()
                         raise
+                finally:
+                    pool.close()
                 t_sync = time.perf_counter()
             finally:
                 out.close(sync=True)
@@ -415,7 +480,7 @@ def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = No
             (tmp / "stats.json").write_text(json.dumps(st, indent=1))
             card = C.make_card(ds_id, digest, cfg, plan.sessions_card, plan.edits, plan.labels, splits, st,
                                {"elapsed_s": round(elapsed, 3), "frames_per_s": round(n / elapsed, 1) if elapsed else None,
-                                "workers": int(cfg.workers), **timing},
+                                "workers": int(cfg.workers), "pool": pool.kind, **timing},
                                software_version)
             C.write_card(tmp / "card.json", card)
             _fsync_dir(tmp)
