@@ -14,10 +14,12 @@ transmit queue for the ``data`` priority (2 batches) against steerlab's
 processes meanwhile, as another user's work would on a shared machine.
 
 ``--encoder-ab N`` compares, in the same run, the agent encoding JPEG / PNG on its loop thread
-(``encoder="inline"``, the old path) against its encoder threads (``"threads"``), N rounds each,
-alternating, at ``--rate`` Hz, with commands sent at 100 Hz throughout (their publish -> applied
+(``encoder="inline"``) against its encoder threads with the camera's noise model still on the loop
+(``threads-noise-on-loop``, the threaded path before the noise moved) and with it on the encoder
+threads (``"threads"``), N rounds each, alternating, at ``--rate`` Hz, with commands sent at 100 Hz throughout (their publish -> applied
 latency is measured in the same window), under ``--burn K`` busy processes. CPU per frame is the
-whole process's CPU time (agent + client) over the frames the agent sent.
+whole process's CPU time (agent + client) over the frames the agent sent; the loop thread's own
+CPU per frame is given beside it (``loop_thread_cpu_ms_per_frame``, from /proc).
 """
 
 from __future__ import annotations
@@ -47,7 +49,12 @@ def pct(values: list[float], q: float) -> float:
 
 
 def start_agent(ep: str, rate: float, on_applied=None, encoder: str = "threads") -> Agent:
+    """The agent on the sim. ``encoder`` is an AgentConfig encoder, or ``threads-noise-on-loop``:
+    encoder threads with the camera's noise model kept on the loop thread (as before it moved)."""
     cam, drive, world = build_sim("empty_room", seed=0, realtime=True, camera_hz=rate)
+    if encoder == "threads-noise-on-loop":
+        cam.capture_deferred = cam.capture  # type: ignore[method-assign]
+        encoder = "threads"
     agent = Agent(AgentConfig(robot_id="bench", rate_hz=rate, encoder=encoder), cam, drive, connector(ep), world=world,
                   on_applied=on_applied)
     agent.start()
@@ -102,6 +109,15 @@ def bench_command_latency(n: int) -> dict:
         server.close()
 
 
+def thread_cpu_s(native_id: int | None) -> float:
+    """CPU seconds (user + system) of one thread of this process, from /proc (Linux); nan elsewhere."""
+    try:
+        fields = Path(f"/proc/self/task/{native_id}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def bench_streaming(rate: float, seconds: float, encoder: str = "threads", commands: bool = False) -> dict:
     """Frames sustained, lost and latency at ``rate`` Hz for ``seconds``; with ``commands``, command latency too."""
     import zenoh
@@ -147,10 +163,11 @@ def bench_streaming(rate: float, seconds: float, encoder: str = "threads", comma
             time.sleep(0.01)
         lat.clear(), seqs.clear(), cmd_lat.clear()
         sent0, dropped0 = agent.counters.frames_sent, agent.counters.frames_dropped
-        cpu0, wall0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        loop_id = agent._thread.native_id if agent._thread is not None else None
+        cpu0, wall0, loop0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), thread_cpu_s(loop_id)
         time.sleep(seconds)
         sent1, dropped1 = agent.counters.frames_sent, agent.counters.frames_dropped
-        cpu1, wall1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        cpu1, wall1, loop1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), thread_cpu_s(loop_id)
         window_cmds = list(cmd_lat.values())
         time.sleep(0.5)  # let frames in flight arrive before counting
         lo, hi = sent0 + dropped0 + 1, sent1 + dropped1  # frame seq = sent + dropped + 1
@@ -170,6 +187,7 @@ def bench_streaming(rate: float, seconds: float, encoder: str = "threads", comma
             "latency_p99_ms": pct(lat, 99),
             "process_cpu_percent": round(100 * cpu, 1),
             "cpu_ms_per_frame": round(1000 * cpu_s / max(sent1 - sent0, 1), 3),
+            "loop_thread_cpu_ms_per_frame": round(1000 * (loop1 - loop0) / max(sent1 - sent0, 1), 3),
         }
         if commands:
             out["command_latency"] = {"applied": len(window_cmds), "p50_ms": pct(window_cmds, 50), "p99_ms": pct(window_cmds, 99),
@@ -207,9 +225,13 @@ class Burners:
             pr.join(5)
 
 
+ENCODER_VARIANTS = ("inline", "threads-noise-on-loop", "threads")
+
+
 def encoder_ab(rounds: int, rate: float, seconds: float, burners: int) -> dict:
-    """Inline vs threaded frame encoding, alternating rounds, commands at 100 Hz throughout."""
-    runs: dict[str, list[dict]] = {"inline": [], "threads": []}
+    """Inline vs threaded frame encoding (with the noise model on the loop, as before, and off
+    it, as now), alternating rounds, commands at 100 Hz throughout."""
+    runs: dict[str, list[dict]] = {name: [] for name in ENCODER_VARIANTS}
     with Burners(burners):
         for _ in range(rounds):
             for name, rs in runs.items():
@@ -221,6 +243,7 @@ def encoder_ab(rounds: int, rate: float, seconds: float, burners: int) -> dict:
             "ticks_missed": sum(r["frames_dropped_by_agent"] for r in rs),
             "frames_lost_in_transit": sum(r["frames_lost_in_transit"] for r in rs),
             "cpu_ms_per_frame": [r["cpu_ms_per_frame"] for r in rs],
+            "loop_thread_cpu_ms_per_frame": [r["loop_thread_cpu_ms_per_frame"] for r in rs],
             "command_p99_ms": [r["command_latency"]["p99_ms"] for r in rs],
             "capture_to_received_p99_ms": [r["latency_p99_ms"] for r in rs],
         }

@@ -21,6 +21,10 @@ dataset), fp32 against bf16 (and bf16+compile with ``--compile``), each for ``--
 fp32 seed-to-seed spread of the best validation loss is the noise the others are judged against.
 
     python bench/bench_train.py --converge <data>/datasets/<id> --nets netgated --subset 300 --epochs 2
+    python bench/bench_train.py --converge <dataset> --preset tiny --subset 300 --epochs 10 --seeds 3   # minutes, not hours
+
+``--preset tiny`` runs the nets' small preset (the same topology with narrow layers) instead of the
+full size: a check that a path trains and compiles, in seconds, not a throughput figure.
 
 Prints one JSON object with the load average before and after.
 """
@@ -47,7 +51,7 @@ from server.learn import data as D  # noqa: E402
 from server.learn.config import TrainConfig  # noqa: E402
 from server.learn.device import DeviceChoice, choose_device  # noqa: E402
 from server.synthetic.dataset import make_synthetic_dataset, subset_dataset  # noqa: E402
-from server.learn.models import build_model, count_params  # noqa: E402
+from server.learn.models import build_model, count_params, make_config  # noqa: E402
 from server.learn.train import _prepare, compiled, make_optimizer, train, train_step  # noqa: E402
 
 BATCH = 10
@@ -58,7 +62,7 @@ class Variant:
 
     def __init__(self, arch: str, ds: D.DatasetFiles, dev: DeviceChoice, cfg: TrainConfig, naive: bool = False) -> None:
         torch.manual_seed(0)
-        self.model = build_model(arch)
+        self.model = build_model(arch, make_config(arch, cfg.preset, image_size=ds.image_size))
         if dev.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.lr) if naive else make_optimizer(self.model, cfg, dev)
@@ -77,8 +81,8 @@ class Variant:
         return time.perf_counter() - t0
 
 
-def variants_for(arch: str, ds: D.DatasetFiles, with_compile: bool) -> dict[str, Variant]:
-    base = TrainConfig(dataset=str(ds.path), model=arch, lr=1e-4, amp="off")
+def variants_for(arch: str, ds: D.DatasetFiles, with_compile: bool, preset: str = "paper") -> dict[str, Variant]:
+    base = TrainConfig(dataset=str(ds.path), model=arch, preset=preset, lr=1e-4, amp="off")
     cpu_fp32 = choose_device("cpu", "off")
     cpu_bf16 = choose_device("cpu", "bf16")
     out = {"naive": Variant(arch, ds, dataclasses.replace(cpu_fp32, channels_last=False), base, naive=True),
@@ -103,8 +107,8 @@ def interleaved(fns: dict[str, Callable[[], float]], runs: int, warmup: int) -> 
     return {k: statistics.median(v) for k, v in times.items()}, warm
 
 
-def bench_throughput(arch: str, ds: D.DatasetFiles, steps: int, with_compile: bool) -> dict[str, Any]:
-    vs = variants_for(arch, ds, with_compile)
+def bench_throughput(arch: str, ds: D.DatasetFiles, steps: int, with_compile: bool, preset: str = "paper") -> dict[str, Any]:
+    vs = variants_for(arch, ds, with_compile, preset)
     med, warm = interleaved({k: v.step for k, v in vs.items()}, steps, warmup=1)
     base = med["naive"]
     return {"params": count_params(vs["fp32"].model), "steps": steps, "batch": BATCH,
@@ -114,7 +118,8 @@ def bench_throughput(arch: str, ds: D.DatasetFiles, steps: int, with_compile: bo
             "first_step_s": {k: round(t, 1) for k, t in warm.items()}}
 
 
-def bench_converge(arch: str, src: Path, subset: int, epochs: int, seeds: int, with_compile: bool) -> dict[str, Any]:
+def bench_converge(arch: str, src: Path, subset: int, epochs: int, seeds: int, with_compile: bool,
+                   preset: str = "paper") -> dict[str, Any]:
     amps = {"fp32": ("off", False), "bf16": ("bf16", False)}
     if with_compile:
         amps["bf16+compile"] = ("bf16", True)
@@ -123,17 +128,18 @@ def bench_converge(arch: str, src: Path, subset: int, epochs: int, seeds: int, w
         runs: dict[str, list[dict[str, Any]]] = {k: [] for k in amps}
         for seed in range(seeds):
             for name, (amp, comp) in amps.items():
-                cfg = TrainConfig(dataset=str(ds_path), model=arch, epochs=epochs, lr=1e-4, seed=seed, amp=amp, compile=comp,
-                                  device="cpu", log_every=1000)
+                cfg = TrainConfig(dataset=str(ds_path), model=arch, preset=preset, epochs=epochs, lr=1e-4, seed=seed, amp=amp,
+                                  compile=comp, device="cpu", log_every=1000)
                 t0 = time.perf_counter()
                 summary = train(cfg, Path(tmp) / f"{name}-{seed}", resume=False)
                 ck = torch.load(Path(tmp) / f"{name}-{seed}" / "last.pt", map_location="cpu", weights_only=False)
                 runs[name].append({"seed": seed, "best_val_loss": summary["best_val_loss"], "wall_s": round(time.perf_counter() - t0, 1),
+                                   "steps": summary["global_step"],
                                    "val_loss_per_epoch": [round(h["val_loss"], 6) for h in ck["state"]["history"]]})
     best = {k: [r["best_val_loss"] for r in v] for k, v in runs.items()}
     fp32 = best["fp32"]
     noise = (max(fp32) - min(fp32)) if len(fp32) > 1 else None
-    out: dict[str, Any] = {"dataset": str(src), "train_frames": subset, "val_frames": max(1, subset // 4), "epochs": epochs,
+    out: dict[str, Any] = {"dataset": str(src), "preset": preset, "train_frames": subset, "val_frames": max(1, subset // 4), "epochs": epochs,
                            "seeds": seeds, "runs": runs, "fp32_seed_spread": noise}
     out["mean_best_val_loss"] = {k: statistics.fmean(v) for k, v in best.items()}
     out["delta_vs_fp32"] = {k: statistics.fmean(v) - statistics.fmean(fp32) for k, v in best.items() if k != "fp32"}
@@ -152,6 +158,7 @@ def main() -> None:
     ap.add_argument("--subset", type=int, default=300)
     ap.add_argument("--epochs", type=int, default=2)
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--preset", default="paper", choices=["paper", "tiny"], help="model size (tiny: a quick check, not a figure)")
     a = ap.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -163,9 +170,9 @@ def main() -> None:
         ds = None if a.converge else D.open_dataset(make_synthetic_dataset(Path(tmp) / "ds", n=60, seed=0))
         for arch in a.nets.split(","):
             if a.converge:
-                result["nets"][arch] = bench_converge(arch, a.converge, a.subset, a.epochs, a.seeds, a.compile)
+                result["nets"][arch] = bench_converge(arch, a.converge, a.subset, a.epochs, a.seeds, a.compile, a.preset)
             else:
-                result["nets"][arch] = bench_throughput(arch, ds, a.steps, a.compile)
+                result["nets"][arch] = bench_throughput(arch, ds, a.steps, a.compile, a.preset)
     result["wall_s"] = round(time.perf_counter() - t0, 1)
     result["loadavg_after"] = os.getloadavg()
     print(json.dumps(result, indent=2))
