@@ -118,3 +118,38 @@ def test_gamepad_stick_steers_and_buttons_go_stop(sim_server: Any, chromium: Any
         assert bridge.wait_for(lambda: _state(sim_server).stop_reason == "stop_command", 5)
     finally:
         page.close()
+
+
+def test_drive_page_draws_the_levels_and_keys_the_api_gives(sim_server: Any, chromium: Any) -> None:
+    """The steering scale and the keyboard are the API's: the real answer gives the seven
+    Python levels; an answer with five levels and other keys gives five buttons and those keys."""
+    import httpx
+
+    from robot_agent.safety import STEERING_LEVELS, level_key
+
+    page = chromium.new_page()
+    try:
+        page.goto(f"{sim_server.url}/#/drive?robot=sim1")
+        page.wait_for_selector('#role[data-state="operator"]', timeout=10000)
+        buttons = page.locator("#steering-scale .lvl")
+        assert buttons.count() == len(STEERING_LEVELS)
+        shown = [(int(b.get_attribute("data-level")), b.locator(".lvl-val").text_content()) for b in buttons.all()]
+        assert shown == sorted(((round(a * 10), level_key(a)) for a in STEERING_LEVELS), reverse=True)
+    finally:
+        page.close()
+
+    answer = httpx.get(f"{sim_server.url}/api/steering", timeout=5).json()
+    answer["levels"] = [lv for lv in answer["levels"] if abs(lv["index"]) <= 2]
+    answer["keyboard"] = [{**b, "codes": ["KeyJ"]} if b["intent"] == "left" else b for b in answer["keyboard"]]
+    page = chromium.new_page()
+    try:
+        page.route("**/api/steering", lambda route: route.fulfill(json=answer))
+        page.goto(f"{sim_server.url}/#/drive?robot=sim1")
+        page.wait_for_selector('#role[data-state="operator"]', timeout=10000)
+        assert [b.get_attribute("data-level") for b in page.locator("#steering-scale .lvl").all()] == ["2", "1", "0", "-1", "-2"]
+        assert "J step steering left" in page.locator(".help").text_content()
+        for key in ("KeyJ", "KeyJ", "KeyJ", "ArrowLeft"):  # stops at the API's highest level; ArrowLeft is unbound
+            page.keyboard.press(key)
+        assert page.locator(".lvl.active").get_attribute("data-level") == "2"
+    finally:
+        page.close()

@@ -34,6 +34,17 @@ LEVELS = tuple(range(-MAX_LEVEL, MAX_LEVEL + 1))  # steering level indices; posi
 STOP_TAIL_S = 1.0  # keep sending STOP this long after the last operator left
 MAX_PENDING = 64
 
+KEY_BINDINGS: tuple[tuple[str, tuple[str, ...], str], ...] = (
+    ("left", ("ArrowLeft", "KeyA"), "step steering left"),
+    ("right", ("ArrowRight", "KeyD"), "step steering right"),
+    ("go", ("ArrowUp", "KeyW"), "go"),
+    ("stop", ("ArrowDown", "KeyS"), "stop"),
+    ("straight", ("KeyX",), "straight"),
+    ("estop", ("Space",), "emergency stop"),
+)
+"""The operator's keyboard: (intent, ``KeyboardEvent.code`` values, what it does). The Drive page
+reads it from ``/api/steering``; ``left`` and ``right`` repeat while held, the others do not."""
+
 Send = Callable[[dict[str, Any]], None]  # non-blocking: the socket's writer task drains it
 
 

@@ -24,7 +24,7 @@ T = TypeVar("T")
 JobId = Annotated[int, PathParam(ge=1, le=2**63 - 1, description="a job id (SQLite INTEGER range)")]
 
 ROUTER_MODULES: list[str] = [
-    "health", "auth", "robots", "control", "live", "recording", "system",  # the server, driving, recording
+    "health", "auth", "steering", "robots", "control", "live", "recording", "system",  # the server, driving, recording
     "sessions", "datasets",  # curate
     "runs", "jobs",  # learn
     "deploy",  # deploy

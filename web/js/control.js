@@ -2,9 +2,6 @@
 // and command round-trip times from the server's acks.
 import { wsURL, nowMs } from './api.js';
 
-export const LEVELS = [3, 2, 1, 0, -1, -2, -3]; // left to right on screen; +3 turns hardest left
-export const ANGULAR_STEP = 0.1;
-
 export class ControlSocket {
   /** handlers: {onRole, onControl, onState, onAck, onError, onStatus} */
   constructor(robotId, name, handlers) {

@@ -1,7 +1,7 @@
 // A small SVG bar chart of a steering-label histogram ({"-0.3": n, ..., "0.3": n}), optionally
-// with a second histogram drawn beside each bar (before/after a latency shift).
+// with a second histogram drawn beside each bar (before/after a latency shift). The bars are the
+// steering levels' keys as the server defines them (levelKeys() in steering.js).
 const NS = 'http://www.w3.org/2000/svg';
-export const LEVELS = ['-0.3', '-0.2', '-0.1', '0.0', '0.1', '0.2', '0.3'];
 
 function node(tag, attrs = {}) {
   const e = document.createElementNS(NS, tag);
@@ -9,18 +9,19 @@ function node(tag, attrs = {}) {
   return e;
 }
 
-/** Bars for `hist` (and `after`, if given). Labels under the bars when `labels` is true. */
-export function labelBars(hist, { after = null, width = 110, height = 34, labels = false, title = '' } = {}) {
+/** Bars for `hist` (and `after`, if given), one per key of `keys` in that order. Labels under
+ * the bars when `labels` is true. */
+export function labelBars(keys, hist, { after = null, width = 110, height = 34, labels = false, title = '' } = {}) {
   const h = hist || {};
-  const counts = LEVELS.map((k) => h[k] || 0);
-  const counts2 = after ? LEVELS.map((k) => after[k] || 0) : null;
+  const counts = keys.map((k) => h[k] || 0);
+  const counts2 = after ? keys.map((k) => after[k] || 0) : null;
   const max = Math.max(1, ...counts, ...(counts2 || []));
   const foot = labels ? 11 : 0;
   const svg = node('svg', { class: 'hist', width, height: height + foot, viewBox: `0 0 ${width} ${height + foot}`, role: 'img' });
-  svg.setAttribute('aria-label', title || `labels ${LEVELS.map((k, i) => `${k}:${counts[i]}`).join(' ')}`);
-  const slot = width / LEVELS.length;
+  svg.setAttribute('aria-label', title || `labels ${keys.map((k, i) => `${k}:${counts[i]}`).join(' ')}`);
+  const slot = width / keys.length;
   const bw = after ? slot * 0.4 : slot * 0.75;
-  LEVELS.forEach((k, i) => {
+  keys.forEach((k, i) => {
     const x = i * slot + (slot - (after ? 2 * bw : bw)) / 2;
     const bh = (counts[i] / max) * (height - 2);
     const r = node('rect', { class: 'bar', x, y: height - bh, width: bw, height: bh });

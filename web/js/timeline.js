@@ -3,9 +3,9 @@
 // excludes, relabelled ranges, collision / watchdog / gap / take-over markers, the selection and the
 // playhead. Drag to scrub; shift-drag (or the In/Out buttons of the viewer) to select a range.
 //
-//   const tl = createTimeline(canvas, data, { onSeek: (i) => ..., onSelect: (a, b) => ... });
+//   const tl = createTimeline(canvas, data, { levels, onSeek: (i) => ..., onSelect: (a, b) => ... });
 //   tl.setFrame(i); tl.setData(data); tl.setSelection(a, b); tl.destroy();
-// `data` is GET /api/sessions/{id}/timeline.
+// `data` is GET /api/sessions/{id}/timeline; `levels` the steering levels in rad/s (GET /api/steering).
 
 const PAD = 8;
 const COLORS = {
@@ -25,7 +25,9 @@ function lowerBound(arr, v) {
   return lo;
 }
 
-export function createTimeline(canvas, data, { onSeek = () => {}, onSelect = () => {} } = {}) {
+export function createTimeline(canvas, data, { levels, onSeek = () => {}, onSelect = () => {} }) {
+  const hardest = Math.max(...levels.map(Math.abs));
+  const yRange = hardest * 7 / 6; // rad/s at the plot's edge: the hardest turn with a margin
   let d = data;
   let frame = 0;
   let sel = null;
@@ -55,7 +57,7 @@ export function createTimeline(canvas, data, { onSeek = () => {}, onSelect = () 
     ctx.clearRect(0, 0, w, h);
     const top = 16;
     const plotH = h - top - 34;
-    const yOf = (a) => top + plotH / 2 - (a / 0.35) * (plotH / 2);
+    const yOf = (a) => top + plotH / 2 - (a / yRange) * (plotH / 2);
     const frameW = Math.max(1, (w - 2 * PAD) / Math.max(1, d.n));
     // removed frames
     ctx.fillStyle = COLORS.removed;
@@ -63,7 +65,7 @@ export function createTimeline(canvas, data, { onSeek = () => {}, onSelect = () 
     // grid at the steering levels
     ctx.strokeStyle = COLORS.grid;
     ctx.lineWidth = 1;
-    for (const a of [-0.3, 0, 0.3]) { ctx.beginPath(); ctx.moveTo(PAD, yOf(a)); ctx.lineTo(w - PAD, yOf(a)); ctx.stroke(); }
+    for (const a of [-hardest, 0, hardest]) { ctx.beginPath(); ctx.moveTo(PAD, yOf(a)); ctx.lineTo(w - PAD, yOf(a)); ctx.stroke(); }
     const step = (xs, ys, color, lw) => {
       ctx.strokeStyle = color;
       ctx.lineWidth = lw;

@@ -4,10 +4,12 @@
 import { getJSON, postJSON } from '../api.js';
 import { el } from '../format.js';
 import { labelBars } from '../labelbars.js';
+import { levelKeys } from '../steering.js';
 import { useCurateStyle } from '../curate_style.js';
 
 export async function mount(root, ctx) {
   useCurateStyle();
+  const keys = await levelKeys();
   const preselected = new Set((ctx.params.get('sessions') || '').split(',').filter(Boolean));
   const error = el('p', { class: 'cur-error', role: 'alert', id: 'dataset-error' });
   const pick = el('div', { class: 'sessions-pick', id: 'dataset-sessions' });
@@ -37,7 +39,7 @@ export async function mount(root, ctx) {
     if (!ids.length) { preview.append(el('p', { class: 'muted' }, 'Pick sessions to see the labels.')); return; }
     try {
       const r = await postJSON('/api/datasets/preview', { sessions: ids, latency_shift_ms: shiftValue() });
-      preview.append(labelBars(r.before, { after: r.after, width: 280, height: 60, labels: true }),
+      preview.append(labelBars(keys, r.before, { after: r.after, width: 280, height: 60, labels: true }),
         el('p', { class: 'muted', id: 'ds-preview-text' }, `${r.frames_after} frames after edits`
           + `${r.shift_ms ? ` and ${r.shift_ms === 'auto' ? 'the automatic per-session' : `a ${shiftText(r.shift_ms)}`} shift`
             + ` (${r.changed} labels change, ${r.dropped} dropped at the ends)` : ''}`
@@ -66,7 +68,7 @@ export async function mount(root, ctx) {
         + (c.build && c.build.frames_per_s ? ` at ${c.build.frames_per_s} frames/s` : '')),
       el('div', { style: 'display:flex;gap:1rem;flex-wrap:wrap' },
         ...['train', 'val', 'test'].map((k) => el('div', {}, el('div', { class: 'muted' }, k),
-          labelBars(dist[k], { width: 160, height: 40, labels: true })))),
+          labelBars(keys, dist[k], { width: 160, height: 40, labels: true })))),
       el('p', { class: 'muted' }, `rgb mean ${c.stats.rgb_mean.map((x) => x.toFixed(1)).join(', ')} · std `
         + `${c.stats.rgb_std.map((x) => x.toFixed(1)).join(', ')} · depth ${c.stats.depth_mean.toFixed(0)} ± ${c.stats.depth_std.toFixed(0)} mm`),
       el('ul', {}, ...c.sessions.map((s) => el('li', {}, el('a', { href: `#/session?id=${s.id}` }, s.id),

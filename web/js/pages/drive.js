@@ -1,10 +1,11 @@
-// The Drive page: live color + depth, the 7-level steering scale, robot and watchdog state,
+// The Drive page: live color + depth, the steering scale (levels from the server), robot and watchdog state,
 // latency figures, recording, and every way to drive (keyboard, gamepad, touch buttons).
 // Steering changes show at once (optimistic); the server's `control` messages confirm them.
 import { getJSON, postJSON } from '../api.js';
-import { ControlSocket, LEVELS, ANGULAR_STEP } from '../control.js';
+import { ControlSocket } from '../control.js';
 import { LiveView } from '../live.js';
-import { bindKeyboard, bindGamepad } from '../input.js';
+import { bindKeyboard, bindGamepad, keyboardHelp } from '../input.js';
+import { steering } from '../steering.js';
 import { el, bytes, duration, ms } from '../format.js';
 import { mountAutopilot } from '../autopilot_widget.js';
 
@@ -17,7 +18,11 @@ function operatorName() {
 }
 
 export async function mount(root, ctx) {
-  const robots = await getJSON('/api/robots').catch(() => []);
+  const [robots, steer] = await Promise.all([getJSON('/api/robots').catch(() => []), steering()]);
+  // Left to right on screen: the hardest left turn (the highest index) first.
+  const levels = [...steer.levels].sort((a, b) => b.index - a.index);
+  const maxLevel = Math.max(...levels.map((lv) => lv.index));
+  const minLevel = Math.min(...levels.map((lv) => lv.index));
   const alive = robots.filter((r) => r.alive);
   const wanted = ctx.params.get('robot');
   const robotId = wanted || (alive[0] || robots[0] || {}).robot_id;
@@ -50,10 +55,10 @@ export async function mount(root, ctx) {
   const colorCv = el('canvas', { id: 'live-color', width: 240, height: 240, 'aria-label': 'color camera' });
   const depthCv = el('canvas', { id: 'live-depth', width: 240, height: 240, 'aria-label': 'depth camera' });
   const scale = el('div', { class: 'scale', id: 'steering-scale', role: 'group', 'aria-label': 'steering level' },
-    LEVELS.map((lv) => el('button', { class: 'lvl', 'data-level': lv, title: `${(lv * ANGULAR_STEP).toFixed(1)} rad/s`,
+    levels.map(({ index: lv, key }) => el('button', { class: 'lvl', 'data-level': lv, title: `${key} rad/s`,
       onclick: () => act('level', { level: lv }) },
     el('span', { class: 'lvl-arrow' }, lv > 0 ? '◀'.repeat(lv) : lv < 0 ? '▶'.repeat(-lv) : '▲'),
-    el('span', { class: 'lvl-val' }, (lv * ANGULAR_STEP).toFixed(1)))));
+    el('span', { class: 'lvl-val' }, key))));
   const field = (id, label) => el('div', { class: 'stat' }, el('span', { class: 'k' }, label), el('span', { class: 'v', id }, '–'));
   const roleBadge = el('span', { class: 'badge', id: 'role' }, 'connecting');
   const takeoverBtn = el('button', { id: 'takeover', class: 'secondary', onclick: () => control.takeover() }, 'Take over');
@@ -84,7 +89,7 @@ export async function mount(root, ctx) {
       field('rec-elapsed', 'elapsed'), field('rec-frames', 'frames'), field('rec-size', 'size'), field('rec-lost', 'dropped')),
     sessionsList,
     el('p', { class: 'help muted' },
-      '←/A, →/D step steering · ↑/W go · ↓/S stop · X straight · Space emergency stop · gamepad: stick steers, A go, B stop',
+      `${keyboardHelp(steer.keyboard)} · gamepad: stick steers, A go, B stop`,
       el('span', { id: 'gamepad' })));
   root.append(page);
 
@@ -121,8 +126,8 @@ export async function mount(root, ctx) {
     }
     if (ui.role !== 'operator') { flash('You are viewing: take over to drive.'); return; }
     // Optimistic: show the new level / motion at once, before the server confirms.
-    if (intent === 'left') ui.level = Math.min(3, ui.level + 1);
-    else if (intent === 'right') ui.level = Math.max(-3, ui.level - 1);
+    if (intent === 'left') ui.level = Math.min(maxLevel, ui.level + 1);
+    else if (intent === 'right') ui.level = Math.max(minLevel, ui.level - 1);
     else if (intent === 'straight') ui.level = 0;
     else if (intent === 'level') ui.level = extra.level;
     else if (intent === 'go' || intent === 'autopilot') ui.going = true;
@@ -230,8 +235,8 @@ export async function mount(root, ctx) {
     renderState();
   }
 
-  const unbindKeys = bindKeyboard((intent, t0) => act(intent, {}, t0));
-  const unbindPad = bindGamepad(
+  const unbindKeys = bindKeyboard(steer.keyboard, (intent, t0) => act(intent, {}, t0));
+  const unbindPad = bindGamepad(maxLevel,
     (level) => act('level', { level }),
     (b) => act(b),
     (id) => set('gamepad', id ? ` · gamepad: ${id}` : ''));

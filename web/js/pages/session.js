@@ -5,7 +5,8 @@
 import { getJSON, postJSON, deleteJSON } from '../api.js';
 import { el, bytes } from '../format.js';
 import { createTimeline } from '../timeline.js';
-import { labelBars, LEVELS } from '../labelbars.js';
+import { labelBars } from '../labelbars.js';
+import { steering } from '../steering.js';
 import { useCurateStyle } from '../curate_style.js';
 
 const SPEEDS = [0.25, 0.5, 1, 2, 4];
@@ -40,8 +41,9 @@ export async function mount(root, ctx) {
   const base = `/api/sessions/${encodeURIComponent(sid)}`;
   let info;
   let data;
+  let steer;
   try {
-    [info, data] = await Promise.all([getJSON(base), getJSON(`${base}/timeline`)]);
+    [info, data, steer] = await Promise.all([getJSON(base), getJSON(`${base}/timeline`), steering()]);
   } catch (e) {
     root.append(el('h1', {}, 'Session'), el('p', { class: 'error', id: 'session-error' }, e.message));
     return undefined;
@@ -60,7 +62,7 @@ export async function mount(root, ctx) {
   const canvas = el('canvas', { class: 'timeline', id: 'timeline', 'aria-label': 'timeline' });
   const selText = el('span', { class: 'sel', id: 'selection' }, 'no selection');
   const levelSel = el('select', { id: 'relabel-level', 'aria-label': 'relabel level' },
-    ...LEVELS.map((k) => el('option', { value: k, selected: k === '0.0' }, `${k} rad/s`)));
+    ...steer.levels.map(({ key, index }) => el('option', { value: key, selected: index === 0 }, `${key} rad/s`)));
   const undoBtn = el('button', { id: 'undo', title: 'Ctrl+Z' }, 'Undo');
   const redoBtn = el('button', { id: 'redo', title: 'Ctrl+Shift+Z' }, 'Redo');
   const editList = el('ul', { class: 'edits', id: 'edit-list' });
@@ -73,6 +75,7 @@ export async function mount(root, ctx) {
   let playing = false;
   let raf = 0;
   const timeline = createTimeline(canvas, data, {
+    levels: steer.levels.map((lv) => lv.angular),
     onSeek: (i) => show(i),
     onSelect: (a, b) => setSel(a, b),
   });
@@ -173,7 +176,7 @@ export async function mount(root, ctx) {
     try {
       const r = await getJSON(`${base}/labels?shift_ms=${Number(shiftIn.value) || 0}`);
       shiftOut.append(
-        labelBars(r.before, { after: r.after, width: 280, height: 60, labels: true, title: 'labels before and after the shift' }),
+        labelBars(steer.levels.map((lv) => lv.key), r.before, { after: r.after, width: 280, height: 60, labels: true, title: 'labels before and after the shift' }),
         el('p', { class: 'muted', id: 'shift-text' },
           `blue: as applied at capture · green: ${r.shift_ms} ms later — ${r.changed} of ${r.frames_before} labels change,`
           + ` ${r.dropped} frames at the end have no later command`),

@@ -5,6 +5,7 @@
 import { getJSON, postJSON, deleteJSON } from '../api.js';
 import { el, bytes, duration } from '../format.js';
 import { labelBars } from '../labelbars.js';
+import { levelKeys } from '../steering.js';
 import { useCurateStyle } from '../curate_style.js';
 import { importPanel } from '../import_panel.js';
 
@@ -15,6 +16,7 @@ const COLUMNS = [
 
 export async function mount(root, ctx) {
   useCurateStyle();
+  const keys = await levelKeys();
   const state = {
     q: ctx.params.get('q') || '', sort: ctx.params.get('sort') || 'started_at', desc: ctx.params.get('desc') !== '0',
     trash: ctx.params.get('trash') === '1', picked: new Set(),
@@ -63,7 +65,7 @@ export async function mount(root, ctx) {
       el('td', {}, s.robot_id), el('td', {}, s.world || '–'),
       el('td', { class: 'num' }, duration(s.duration_s)), el('td', { class: 'num' }, String(s.frames)),
       el('td', { class: 'num' }, bytes(s.bytes)),
-      el('td', {}, labelBars(s.label_histogram)),
+      el('td', {}, labelBars(keys, s.label_histogram)),
       el('td', {}, action));
     if (!state.trash) tr.addEventListener('click', open);
     return tr;
