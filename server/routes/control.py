@@ -15,6 +15,7 @@ from typing import Any
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 
 from server.routes import admit_robot_socket, check_robot_id, release_robot_socket, services_of
+from server.routes.models import ControlView
 
 log = logging.getLogger(__name__)
 
@@ -25,13 +26,13 @@ OUTBOX = 256
 MAX_MESSAGE = 4096  # characters; control messages are ~100 (uvicorn caps frames at ws_max_size too)
 
 
-@router.get("/{robot_id}")
+@router.get("/{robot_id}", response_model=ControlView)
 def control_status(robot_id: str, request: Request) -> dict[str, Any]:
     """Steering level, going/stopped, the last command seq and who holds the lease."""
     return services_of(request).control.status(check_robot_id(robot_id))
 
 
-@router.post("/{robot_id}/estop")
+@router.post("/{robot_id}/estop", response_model=ControlView)
 def estop(robot_id: str, request: Request) -> dict[str, Any]:
     """Emergency stop: works whoever holds the lease, and without one."""
     return services_of(request).control.estop(check_robot_id(robot_id))

@@ -10,12 +10,84 @@ import asyncio
 from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import Field
+from pydantic import BaseModel, Field
 
 from server.routes import http_errors, library, services_of
 from server.routes.body import Body
+from server.routes.models import JobStatus, Open
 
 router = APIRouter(prefix="/api/datasets", tags=["datasets"])
+
+Shift = float | Literal["auto"]
+"""A latency shift in ms, or ``"auto"``: each session's measured response lag."""
+
+
+class DatasetBase(BaseModel):
+    """A row of the datasets (``server/catalog/datasets.py``)."""
+
+    id: str
+    name: str
+    hash: str
+    """The content hash a rebuild from the card reproduces."""
+    frames: int
+    path: str
+    """The folder, relative to the data directory."""
+    created_at: str | None
+    sessions: list[str]
+
+
+class DatasetItem(DatasetBase):
+    """A dataset in the list: its card's counts, split and shift."""
+
+    counts: dict[str, Any]
+    split: dict[str, Any]
+    latency_shift_ms: Shift
+
+
+class DatasetView(DatasetBase):
+    card: dict[str, Any]
+    """The dataset card (``card.json``): sources, split, counts, label distribution, stats."""
+
+
+class BuildJob(BaseModel):
+    """A dataset build job: status and progress."""
+
+    id: int
+    status: JobStatus
+    error: str | None
+    done: int | None
+    total: int | None
+    dataset_id: str | None
+    """Once built."""
+    hash: str | None
+    created_at: str | None
+
+
+class PreviewSession(BaseModel):
+    id: str
+    frames_before: int
+    frames_after: int
+
+
+class Preview(BaseModel):
+    """What a build would hold, before and after the latency shift."""
+
+    frames_before: int
+    frames_after: int
+    dropped: int
+    changed: int
+    sessions: list[PreviewSession]
+    before: dict[str, int]
+    after: dict[str, int]
+    shift_ms: Shift
+
+
+class DatasetExport(Open):
+    """An export's summary (the LeRobot one adds episodes, fps and codebase version)."""
+
+    format: str
+    path: str
+    frames: int
 
 
 class BuildBody(Body):
@@ -66,14 +138,14 @@ def _job_view(job: dict[str, Any]) -> dict[str, Any]:
     }  # fmt: skip
 
 
-@router.get("")
+@router.get("", response_model=list[DatasetItem])
 def list_datasets(request: Request) -> list[dict[str, Any]]:
     from server.catalog import datasets as D
 
     return [r.to_dict(with_card=False) for r in D.list_datasets(services_of(request).catalog)]
 
 
-@router.post("")
+@router.post("", response_model=BuildJob)
 def build(body: BuildBody, request: Request) -> dict[str, Any]:
     """Start a build; returns the job to poll."""
     from server.datasets.build import BuildConfig
@@ -89,7 +161,7 @@ def build(body: BuildBody, request: Request) -> dict[str, Any]:
     return _job_view(s.jobs.submit(KIND, cfg.to_dict()))
 
 
-@router.get("/jobs")
+@router.get("/jobs", response_model=list[BuildJob])
 def build_jobs(request: Request) -> list[dict[str, Any]]:
     """Recent dataset builds (queued, running, finished)."""
     from server.catalog import jobs as J
@@ -98,7 +170,7 @@ def build_jobs(request: Request) -> list[dict[str, Any]]:
     return [_job_view(j) for j in J.list_jobs(services_of(request).catalog, limit=50) if j["kind"] == KIND]
 
 
-@router.get("/jobs/{job_id}")
+@router.get("/jobs/{job_id}", response_model=BuildJob)
 def build_job(job_id: str, request: Request) -> dict[str, Any]:
     from server.catalog import jobs as J
     from server.datasets.worker import KIND
@@ -116,7 +188,7 @@ class PreviewBody(Body):
                                            description="null: each session's measured response lag (auto)")
 
 
-@router.post("/preview")
+@router.post("/preview", response_model=Preview)
 def preview(body: PreviewBody, request: Request) -> dict[str, Any]:
     """Frames and label distribution a build would have, before and after the latency shift."""
     lib = library(request)
@@ -144,7 +216,7 @@ def preview(body: PreviewBody, request: Request) -> dict[str, Any]:
     return {**total, "before": before, "after": after, "shift_ms": body.latency_shift_ms if body.latency_shift_ms is not None else "auto"}
 
 
-@router.get("/{dataset_id}")
+@router.get("/{dataset_id}", response_model=DatasetView)
 def show(dataset_id: str, request: Request) -> dict[str, Any]:
     from server.catalog import datasets as D
 
@@ -162,7 +234,7 @@ class ExportBody(Body):
     format: str = Field(default="lerobot", description="lerobot | numpy")
 
 
-@router.post("/{dataset_id}/export")
+@router.post("/{dataset_id}/export", response_model=DatasetExport)
 async def export(dataset_id: str, body: ExportBody, request: Request) -> dict[str, Any]:
     """Write ``<data>/exports/<id>-<format>/`` (LeRobot v3.0 or NumPy/PNG)."""
     from server.datasets.export_lerobot import ExportUnavailable, export_lerobot

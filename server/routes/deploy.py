@@ -19,7 +19,7 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
 from server.routes import JobId, ServicesDep, check_robot_id, services_of
-from server.routes.models import JobStatus
+from server.routes.models import ControlView, JobStatus
 from server.services import Services
 from server.routes.body import Body
 
@@ -51,6 +51,60 @@ def _runs_with_exports(s: Services, run_ids: list[str]) -> None:
         d = (s.paths.runs / r).resolve()
         if d.parent != root or not (d / "export").is_dir():
             raise HTTPException(404, f"run {r!r} has no exported model")
+
+
+class DeployableRun(BaseModel):
+    """A run with an exported model: its card's summary, file sizes, the last closed-loop figures."""
+
+    run_id: str
+    arch: str | None
+    params: int | None
+    dataset: str | None
+    test_mae: float | None
+    files: dict[str, int]
+    """Exported file -> bytes."""
+    variants: dict[str, dict[str, Any]]
+    """Precision variant -> file, test MAE, its change, batch-5 time, deployable or why not."""
+    closed_loop: dict[str, Any] | None
+
+
+class RobotModel(BaseModel):
+    """Which model drives a robot now and, if asked, what its model store holds."""
+
+    robot_id: str
+    alive: bool
+    mode: str | None
+    stop_reason: str | None
+    autopilot: dict[str, Any] | None
+    """The autopilot's part of the robot's state."""
+    control: ControlView
+    store: dict[str, Any] | None
+    """The agent's answer: current model, installed models, an open transfer."""
+    store_error: str | None
+
+
+class PushView(BaseModel):
+    """A model push (``server/link/model_push.py``)."""
+
+    id: int
+    robot_id: str
+    run_id: str
+    backend: str
+    state: Literal["running", "done", "failed", "cancelled"]
+    sent: int
+    """Bytes sent, of ``size``."""
+    size: int
+    started_at: float
+    finished_at: float | None
+    error: str | None
+    code: str | None
+    result: dict[str, Any] | None
+    fraction: float
+    mb_per_s: float | None
+
+
+class PushCancelled(BaseModel):
+    cancelled: int
 
 
 class ClosedLoopAsked(BaseModel):
@@ -108,7 +162,7 @@ def _read(path: Path) -> dict[str, Any] | None:
         return None
 
 
-@router.get("/runs")
+@router.get("/runs", response_model=list[DeployableRun])
 def deployable_runs(request: Request) -> list[dict[str, Any]]:
     """Runs with an exported model: model card summary, file sizes, last closed-loop figures."""
     s = services_of(request)
@@ -134,7 +188,7 @@ def deployable_runs(request: Request) -> list[dict[str, Any]]:
     return out
 
 
-@router.get("/robots/{robot_id}")
+@router.get("/robots/{robot_id}", response_model=RobotModel)
 async def robot_model(robot_id: str, request: Request, store: bool = True) -> dict[str, Any]:
     """Which model drives the robot now (from its state) and, if asked, the models it has installed."""
     from server.link.model_push import DeployError, agent_models
@@ -157,7 +211,7 @@ async def robot_model(robot_id: str, request: Request, store: bool = True) -> di
     return out
 
 
-@router.post("/robots/{robot_id}/push", status_code=202)
+@router.post("/robots/{robot_id}/push", status_code=202, response_model=PushView)
 def push(robot_id: str, body: PushRequest, request: Request) -> dict[str, Any]:
     """Start pushing a run's model to the robot; poll ``GET /api/deploy/pushes`` for progress."""
     from server.link.model_push import NotDeployable
@@ -171,13 +225,13 @@ def push(robot_id: str, body: PushRequest, request: Request) -> dict[str, Any]:
         raise HTTPException(409, str(exc)) from None
 
 
-@router.get("/pushes")
+@router.get("/pushes", response_model=list[PushView])
 def pushes(request: Request, robot_id: str | None = None) -> list[dict[str, Any]]:
     mgr = services_of(request).deploys
     return mgr.list(robot_id)
 
 
-@router.post("/pushes/{push_id}/cancel")
+@router.post("/pushes/{push_id}/cancel", response_model=PushCancelled)
 def cancel_push(push_id: int, request: Request) -> dict[str, Any]:
     mgr = services_of(request).deploys
     if not mgr.cancel(push_id):
@@ -185,7 +239,7 @@ def cancel_push(push_id: int, request: Request) -> dict[str, Any]:
     return {"cancelled": push_id}
 
 
-@router.post("/robots/{robot_id}/mode")
+@router.post("/robots/{robot_id}/mode", response_model=ControlView)
 def set_mode(robot_id: str, body: ModeRequest, request: Request) -> dict[str, Any]:
     """Switch between autopilot and teleop on behalf of the robot's operator.
 

@@ -27,6 +27,7 @@ from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 
 from server.foxglove_live import HOST, ROBOT_KEY, SUBPROTOCOLS, UPSTREAM_SUBPROTOCOL
 from server.routes import admit_robot_socket, release_robot_socket, services_of
+from server.routes.models import Open
 
 log = logging.getLogger(__name__)
 
@@ -39,7 +40,17 @@ CLIENT_OPS = {"subscribe", "unsubscribe"}
 UPSTREAM_MAX_SIZE = 16 * 1024 * 1024  # one message: a frame's depth image is ~115 kB
 
 
-@router.get("")
+class FoxgloveStatus(Open):
+    """Whether the relay is on and how to connect; when on, the live server's counters too."""
+
+    enabled: bool
+    path: str
+    """The socket to open, ``/ws/foxglove/{robot_id}``."""
+    query: str
+    """How to pass a token (Foxglove clients cannot set headers)."""
+
+
+@router.get("", response_model=FoxgloveStatus)
 def foxglove_status(request: Request) -> dict[str, Any]:
     """Whether Foxglove live is on, the socket path to open, and its counters."""
     live = services_of(request).foxglove

@@ -7,10 +7,11 @@ import platform
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request
-from pydantic import Field
+from pydantic import BaseModel, Field
 
 from server.routes import check_robot_id, services_of
 from server.routes.body import Body
+from server.routes.models import RecordingStatus, SessionView
 
 router = APIRouter(prefix="/api/recording", tags=["recording"])
 
@@ -22,21 +23,26 @@ class StartRequest(Body):
     notes: str = Field(default="", max_length=2000)
 
 
-@router.get("")
+class Started(BaseModel):
+    session_id: str
+    status: RecordingStatus | None
+
+
+@router.get("", response_model=dict[str, RecordingStatus | None])
 def all_status(request: Request) -> dict[str, Any]:
     """Recording status of every known robot (``null`` when not recording)."""
     s = services_of(request)
     return {r.robot_id: s.recorder.status(r.robot_id) for r in s.bridge.list_robots()}
 
 
-@router.get("/{robot_id}")
+@router.get("/{robot_id}", response_model=RecordingStatus | None)
 def status(robot_id: str, request: Request) -> dict[str, Any] | None:
     """Elapsed time, frames, bytes and frames lost of the running recording, or null."""
     s = services_of(request)
     return s.recorder.status(check_robot_id(robot_id))
 
 
-@router.get("/{robot_id}/sessions")
+@router.get("/{robot_id}/sessions", response_model=list[SessionView])
 def recent_sessions(robot_id: str, request: Request, limit: int = 10) -> list[dict[str, Any]]:
     """The robot's latest sessions from the catalog, newest first (the Drive page's list)."""
     from server.catalog import sessions as catalog_sessions
@@ -46,7 +52,7 @@ def recent_sessions(robot_id: str, request: Request, limit: int = 10) -> list[di
     return [r.to_dict() for r in rows]
 
 
-@router.post("/{robot_id}/start")
+@router.post("/{robot_id}/start", response_model=Started)
 async def start(robot_id: str, body: StartRequest, request: Request) -> dict[str, Any]:
     """Start recording ``robot_id``; 409 if it already records."""
     s = services_of(request)
@@ -70,7 +76,7 @@ async def start(robot_id: str, body: StartRequest, request: Request) -> dict[str
     return {"session_id": sid, "status": s.recorder.status(robot_id)}
 
 
-@router.post("/{robot_id}/stop")
+@router.post("/{robot_id}/stop", response_model=SessionView)
 async def stop(robot_id: str, request: Request) -> dict[str, Any]:
     """Stop recording ``robot_id`` and return the final summary; 404 if it was not recording."""
     s = services_of(request)

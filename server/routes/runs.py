@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import FileResponse, HTMLResponse, Response
-from pydantic import Field
+from pydantic import BaseModel, Field
 
 from server.routes.body import Body
 from server.auth import principal_from
@@ -23,6 +23,7 @@ from server.catalog import jobs as J
 from server.catalog import runs as R
 from server.learn import service
 from server.routes import services_of
+from server.routes.models import JobView, Open, RunView
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 ws_router = APIRouter(tags=["runs"])
@@ -32,6 +33,66 @@ PLOT_TYPES = {"svg": "image/svg+xml", "pdf": "application/pdf", "png": "image/pn
 FILES = {"report.html", "metrics.json", "metrics.csv", "config.json", "train_summary.json", "progress.jsonl", "best.pt",
          "closedloop.json", "dagger.json", "lineage.json",
          "export/model.onnx", "export/model.ts", "export/model_card.json", "export/model_card.md"}
+
+
+class Table(BaseModel):
+    headers: list[str]
+    rows: list[list[Any]]
+
+
+class RunTables(Open):
+    """The paper's Tables 2 and 3 of a run (and notes on what they hold)."""
+
+    table2: Table
+    table3: Table
+
+
+class RunDetail(RunView, Open):
+    """The run's row and what its folder holds (free-form JSON files as they are); with a
+    ``metrics.json`` in no known layout, ``tables_error`` says so."""
+
+    train_summary: dict[str, Any] | None
+    metrics_full: dict[str, Any] | None
+    """``metrics.json``: the evaluation's full metrics."""
+    model_card: dict[str, Any] | None
+    closedloop: dict[str, Any] | None
+    dagger: dict[str, Any] | None
+    lineage: dict[str, Any] | None
+    tables: RunTables | None
+    files: list[str]
+    """Files to download from ``/api/runs/{id}/files/``."""
+    figures: list[dict[str, Any]]
+    """The figure manifest (``plots/figures.json``)."""
+    jobs: list[JobView]
+
+
+class RunCreated(BaseModel):
+    run: RunView
+    job: JobView
+
+
+class Comparison(BaseModel):
+    """Tables 2 and 3 of several runs side by side, and where the comparison was written."""
+
+    runs: list[str]
+    table2: Table
+    table3: Table
+    notes: dict[str, list[str]]
+    figures: list[dict[str, Any]]
+    figures_dir: str
+    html: str
+
+
+class Progress(BaseModel):
+    events: list[dict[str, Any]]
+    """New lines of ``progress.jsonl``, as training wrote them."""
+    offset: int
+    """The byte offset to ask from next time."""
+
+
+class Cancelled(BaseModel):
+    cancelled: list[int]
+    """The jobs asked to stop."""
 
 
 class NewRun(Body):
@@ -69,12 +130,12 @@ def _run_or_404(request: Request, run_id: str) -> tuple[dict[str, Any], Path]:
     return run, folder
 
 
-@router.get("")
+@router.get("", response_model=list[RunView])
 def list_runs(request: Request) -> list[dict[str, Any]]:
     return R.list_runs(services_of(request).catalog)
 
 
-@router.post("", status_code=201)
+@router.post("", status_code=201, response_model=RunCreated)
 def create_run(request: Request, body: NewRun) -> dict[str, Any]:
     s = services_of(request)
     cfg = body.model_dump(exclude={"dataset_id", "after", "timing_runs"})
@@ -107,7 +168,7 @@ def _compare(request: Request, ids: str) -> dict[str, Any]:
     return report.compare(folders, out, name=name)
 
 
-@router.get("/compare")
+@router.get("/compare", response_model=Comparison)
 def compare(request: Request, ids: str = Query(..., max_length=4096, description="comma-separated run ids")) -> dict[str, Any]:
     """Tables 2 and 3 of several runs side by side (writes the comparison: operators only)."""
     _operator(request, "comparing runs writes a report")
@@ -154,7 +215,7 @@ def compare_html(request: Request, ids: str = Query(..., max_length=4096)) -> HT
     return HTMLResponse(Path(res["html"]).read_text(encoding="utf-8"))
 
 
-@router.get("/{run_id}")
+@router.get("/{run_id}", response_model=RunDetail)
 def get_run(request: Request, run_id: str) -> dict[str, Any]:
     from server.learn import report
 
@@ -180,14 +241,14 @@ def get_run(request: Request, run_id: str) -> dict[str, Any]:
     return out
 
 
-@router.get("/{run_id}/progress")
+@router.get("/{run_id}/progress", response_model=Progress)
 def progress(request: Request, run_id: str, offset: int = Query(0, ge=0)) -> dict[str, Any]:
     _, folder = _run_or_404(request, run_id)
     events, nxt = service.read_progress(folder, offset)
     return {"events": events, "offset": nxt}
 
 
-@router.post("/{run_id}/cancel")
+@router.post("/{run_id}/cancel", response_model=Cancelled)
 def cancel(request: Request, run_id: str) -> dict[str, Any]:
     _run_or_404(request, run_id)
     s = services_of(request)
@@ -209,7 +270,7 @@ class DaggerRequest(Body):
     decay: float = Field(0.5, ge=0, le=1)
 
 
-@router.post("/{run_id}/dagger", status_code=202)
+@router.post("/{run_id}/dagger", status_code=202, response_model=JobView)
 def start_dagger(request: Request, run_id: str, body: DaggerRequest) -> dict[str, Any]:
     """Queue automated DAgger from this run (job kind ``dagger``): roll-outs, expert labels, retraining, suite."""
     from server.dagger.loop import DaggerConfig, new_dagger_id
@@ -241,7 +302,7 @@ def dagger_svg(request: Request, run_id: str) -> Any:
     return Response(curve_svg(d["curve"], d.get("expert")), media_type="image/svg+xml")
 
 
-@router.post("/{run_id}/{action}", status_code=202)
+@router.post("/{run_id}/{action}", status_code=202, response_model=JobView)
 def act(request: Request, run_id: str, action: Literal["resume", "eval", "report", "export"]) -> dict[str, Any]:
     """Queue a job for the run: resume training, evaluate, write the report, or export."""
     run, folder = _run_or_404(request, run_id)

@@ -10,27 +10,141 @@ from __future__ import annotations
 
 import asyncio
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response
-from pydantic import Field
+from pydantic import BaseModel, Field
 
 from server.routes import http_errors, library
 from server.routes.body import Body
+from server.routes.models import Open, SessionView
 
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
 _IMMUTABLE = {"Cache-Control": "public, max-age=86400, immutable"}
 
 
-@router.get("")
+class SessionListItem(SessionView):
+    edits: int
+    """Active edits."""
+    file_exists: bool
+
+
+class ImportFile(BaseModel):
+    name: str
+    """Relative to the ``imports/`` folder."""
+    bytes: int
+    modified: float
+    kind: Literal["file", "rosbag2"]
+
+
+class ImportsFolder(BaseModel):
+    folder: str
+    files: list[ImportFile]
+
+
+class EditView(BaseModel):
+    """A stored edit (``server/catalog/edits.py``)."""
+
+    id: int
+    session_id: str
+    pos: int
+    kind: str
+    start: int
+    end: int
+    angular: float | None
+    note: str
+    state: str
+    created_at: str
+
+
+class EditsView(BaseModel):
+    """The effective frames after the active edits, each edit's effect, and undo/redo."""
+
+    recorded: int
+    effective: int
+    removed: int
+    relabeled: int
+    trim: list[int] | None
+    """The kept range ``[start, end)`` of the trim, if any."""
+    edits: list[dict[str, Any]]
+    """Each active edit with the frames it removes or changes."""
+    can_undo: int
+    can_redo: int
+    redo_stack: list[EditView]
+
+
+class SessionDetail(SessionView, Open):
+    """The catalog row; with the recording readable, also every field of :class:`EditsView`."""
+
+    file_exists: bool
+
+
+class Timeline(Open):
+    """Per-frame arrays (times, labels, keep flags), sent commands, markers, and the edits view."""
+
+    session_id: str
+    n: int
+    t0_ns: int
+    duration_s: float
+    t_s: list[float]
+    applied: list[float]
+    label: list[float]
+    keep: list[int]
+    markers: list[dict[str, Any]]
+
+
+class LabelShift(BaseModel):
+    """The label histogram of the kept frames before and after a latency shift."""
+
+    shift_ms: float
+    before: dict[str, int]
+    after: dict[str, int]
+    frames_before: int
+    frames_after: int
+    dropped: int
+    changed: int
+
+
+class EditAdded(EditsView):
+    added: EditView
+
+
+class EditUndone(EditsView):
+    undone: EditView | None
+
+
+class EditRedone(EditsView):
+    redone: EditView | None
+
+
+class SessionExported(BaseModel):
+    path: str
+    frames: int
+    messages: int
+    bytes: int
+    url: str
+    """Where to download it."""
+
+
+class Imported(BaseModel):
+    session_id: str
+    frames: int
+    source: str
+    kind: str
+    topics: dict[str, str | None]
+    """Role (color, depth, cmd, camera_info) -> the topic imported."""
+    skipped: dict[str, int]
+
+
+@router.get("", response_model=list[SessionListItem])
 def list_sessions(request: Request, q: str = "", sort: str = "started_at", desc: bool = True,
                   deleted: bool = False) -> list[dict[str, Any]]:  # fmt: skip
     """Sessions (or the trash, ``deleted=true``), searched by words in id/robot/world/operator/notes."""
     return http_errors(lambda: library(request).list_view(q, sort, desc, deleted))
 
 
-@router.get("/imports")
+@router.get("/imports", response_model=ImportsFolder)
 def list_imports(request: Request) -> dict[str, Any]:
     """What waits in the ``imports/`` folder: files, and rosbag2 folders (a directory with a
     ``metadata.yaml``) as one entry each, ``kind: "rosbag2"``; names are relative to it."""
@@ -54,7 +168,7 @@ def list_imports(request: Request) -> dict[str, Any]:
     return {"folder": str(root), "files": files}
 
 
-@router.get("/{sid}")
+@router.get("/{sid}", response_model=SessionDetail)
 def get_session(sid: str, request: Request) -> dict[str, Any]:
     """The catalog row, plus the effective frames and edits when the recording is readable."""
     lib = library(request)
@@ -70,7 +184,7 @@ def get_session(sid: str, request: Request) -> dict[str, Any]:
     return http_errors(go)
 
 
-@router.get("/{sid}/timeline")
+@router.get("/{sid}/timeline", response_model=Timeline)
 def timeline(sid: str, request: Request) -> dict[str, Any]:
     """Per-frame times, labels and keep flags; sent commands; collision/watchdog/gap markers; edits."""
     lib = library(request)
@@ -133,14 +247,14 @@ class EditBody(Body):
     note: str = Field(default="", max_length=500)
 
 
-@router.get("/{sid}/edits")
+@router.get("/{sid}/edits", response_model=EditsView)
 def get_edits(sid: str, request: Request) -> dict[str, Any]:
     """Active edits with the frames each removes or changes, and what can be undone/redone."""
     lib = library(request)
     return http_errors(lambda: lib.edits_view(lib.session(sid)))
 
 
-@router.post("/{sid}/edits")
+@router.post("/{sid}/edits", response_model=EditAdded)
 def add_edit(sid: str, body: EditBody, request: Request) -> dict[str, Any]:
     """Add an edit; 422 with the reason if its range is invalid or it overlaps another."""
     from server.curate.edit_rules import Edit
@@ -154,7 +268,7 @@ def add_edit(sid: str, body: EditBody, request: Request) -> dict[str, Any]:
     return http_errors(go)
 
 
-@router.post("/{sid}/edits/undo")
+@router.post("/{sid}/edits/undo", response_model=EditUndone)
 def undo(sid: str, request: Request) -> dict[str, Any]:
     lib = library(request)
 
@@ -165,7 +279,7 @@ def undo(sid: str, request: Request) -> dict[str, Any]:
     return http_errors(go)
 
 
-@router.post("/{sid}/edits/redo")
+@router.post("/{sid}/edits/redo", response_model=EditRedone)
 def redo(sid: str, request: Request) -> dict[str, Any]:
     lib = library(request)
 
@@ -176,7 +290,7 @@ def redo(sid: str, request: Request) -> dict[str, Any]:
     return http_errors(go)
 
 
-@router.get("/{sid}/labels")
+@router.get("/{sid}/labels", response_model=LabelShift)
 def labels(sid: str, request: Request, shift_ms: float = 0.0) -> dict[str, Any]:
     """The label histogram of the effective frames before and after a latency shift."""
     lib = library(request)
@@ -199,7 +313,7 @@ def _export(lib: Any, sid: str, overwrite: bool, version: str) -> dict[str, Any]
     return {**res.to_dict(), "url": f"/api/sessions/{row.id}/export.mcap"}
 
 
-@router.post("/{sid}/export")
+@router.post("/{sid}/export", response_model=SessionExported)
 async def export(sid: str, request: Request, body: ExportBody | None = None) -> dict[str, Any]:
     """Write ``<data>/exports/<id>.edited.mcap`` with the edits applied (the original is untouched)."""
     lib = library(request)
@@ -218,14 +332,14 @@ def download_export(sid: str, request: Request) -> FileResponse:
     return FileResponse(path, media_type="application/octet-stream", filename=path.name)
 
 
-@router.delete("/{sid}")
+@router.delete("/{sid}", response_model=SessionView)
 def delete(sid: str, request: Request) -> dict[str, Any]:
     """Move the session to the trash (``<data>/trash/``); restorable."""
     lib = library(request)
     return http_errors(lambda: lib.trash(sid).to_dict())
 
 
-@router.post("/{sid}/restore")
+@router.post("/{sid}/restore", response_model=SessionView)
 def restore(sid: str, request: Request) -> dict[str, Any]:
     lib = library(request)
     return http_errors(lambda: lib.restore(sid).to_dict())
@@ -269,7 +383,7 @@ def import_source(imports: Path, name: str) -> Path:
     return path
 
 
-@router.post("/import")
+@router.post("/import", response_model=Imported)
 async def import_session(body: ImportBody, request: Request) -> dict[str, Any]:
     """Import a file from ``imports/`` into a new session; 422 with the reason if it is damaged
     or its topics don't fit. The source file is only read."""

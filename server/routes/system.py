@@ -9,11 +9,27 @@ from fastapi import APIRouter, Request
 
 from server.routes import services_of
 from server.link.topology import SERVER_NODE
+from server.routes.models import Open
 
 router = APIRouter(prefix="/api/system", tags=["system"])
 
 
-@router.get("")
+class SystemGraph(Open):
+    """The graph the System page draws (nodes and edges are free-form objects)."""
+
+    nodes: list[dict[str, Any]]
+    """The server, then one per agent: id, kind, label and its figures."""
+    edges: list[dict[str, Any]]
+    """One per key expression and source: rates, totals, drops, decode errors."""
+    viewers: dict[str, int]
+    """robot id -> live viewers."""
+    operators: dict[str, str]
+    """robot id -> who holds its lease."""
+    unattributed_decode_errors: int
+    stamp: float
+
+
+@router.get("", response_model=SystemGraph)
 def system(request: Request) -> dict[str, Any]:
     """Nodes (server, agents, browsers) and edges (one per key expression and direction).
 
