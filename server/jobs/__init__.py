@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 @dataclass
 class _Running:
     job: dict[str, Any]
-    proc: subprocess.Popen
+    proc: subprocess.Popen[str]
     reader: threading.Thread
     log_path: Path
     term_sent_at: float | None = None
@@ -209,7 +209,8 @@ class JobQueue:
             if rc is None:
                 continue
             entry.reader.join(5.0)
-            if self._stopping.is_set() and entry.term_sent_at is not None and not J.get_job(self.catalog, job_id)["cancel_requested"]:
+            row = J.get_job(self.catalog, job_id)
+            if self._stopping.is_set() and entry.term_sent_at is not None and row is not None and not row["cancel_requested"]:
                 J.requeue(self.catalog, job_id)
             elif rc == P.EXIT_DONE:
                 J.finish(self.catalog, job_id, "done", rc)

@@ -7,6 +7,7 @@ the job row); ``POST`` answers at once with a job id to poll at ``/api/datasets/
 from __future__ import annotations
 
 import asyncio
+from functools import partial
 from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
@@ -112,10 +113,10 @@ def _check(lib: Any, body: BuildBody) -> list[str]:
         raise HTTPException(422, f"unknown split mode {body.split!r}; use one of {list(MODES)}")
     ids = []
     for sid in body.sessions:
-        row = http_errors(lambda sid=sid: lib.session(sid))
+        row = http_errors(partial(lib.session, sid))
         if row.status == "recording":
             raise HTTPException(409, f"session {row.id} is still recording")
-        idx = http_errors(lambda row=row: lib.index(row))  # missing/corrupt file -> 404/422 now
+        idx = http_errors(partial(lib.index, row))  # missing/corrupt file -> 404/422 now
         if getattr(body, "label", "applied") == "expert":
             from server.datasets.build import BuildError, expert_labels
 
@@ -205,8 +206,11 @@ def preview(body: PreviewBody, request: Request) -> dict[str, Any]:
         row = lib.session(sid)
         return auto_shift_ms(row, lib.index(row))
 
+    def shifted(sid: str) -> dict[str, Any]:
+        return lib.label_shift(lib.session(sid), shift_of(sid))  # type: ignore[no-any-return]
+
     for sid in body.sessions:
-        eff = http_errors(lambda sid=sid: lib.label_shift(lib.session(sid), shift_of(sid)))
+        eff = http_errors(partial(shifted, sid))
         for k in ("frames_before", "frames_after", "dropped", "changed"):
             total[k] += eff[k]
         for k in before:

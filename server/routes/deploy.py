@@ -157,9 +157,10 @@ def _closed_loop_job(s: Services, job_id: int) -> dict[str, Any]:
 
 def _read(path: Path) -> dict[str, Any] | None:
     try:
-        return json.loads(path.read_text())
+        data = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+    return data if isinstance(data, dict) else None
 
 
 @router.get("/runs", response_model=list[DeployableRun])

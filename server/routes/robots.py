@@ -45,7 +45,7 @@ class RobotView(BaseModel):
 
 def robot_summary(s: Any, robot: Any) -> dict[str, Any]:
     """A robot's entry: what the bridge knows plus who drives it and whether it records."""
-    out = robot.to_dict()
+    out: dict[str, Any] = robot.to_dict()
     ch = s.control.channels.get(robot.robot_id)
     out["control"] = None if ch is None else ch.snapshot()
     out["recording"] = s.recorder.status(robot.robot_id)

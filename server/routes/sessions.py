@@ -175,7 +175,7 @@ def get_session(sid: str, request: Request) -> dict[str, Any]:
 
     def go() -> dict[str, Any]:
         row = lib.session(sid)
-        out = row.to_dict()
+        out: dict[str, Any] = row.to_dict()
         out["file_exists"] = lib.recording_path(row).exists()
         if out["file_exists"]:
             out.update(lib.edits_view(row))
