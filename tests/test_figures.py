@@ -67,6 +67,8 @@ def test_compare_overlays_loss_and_puts_scatter_side_by_side_on_shared_axes(runs
     html = Path(res["html"]).read_text()
     assert html.count("<svg") == 3 and "shared axes" in html
     assert (tmp_path / "cmp" / "cmp-figures" / "scatter.pdf").exists()
+    md = Path(res["markdown"]).read_text()
+    assert md.startswith("### Table 2") and "| NetGated | paper | 6.11 |" in md
 
 
 def test_report_cli_writes_figures_in_the_asked_formats(runs: list[Path], tmp_path: Path) -> None:

@@ -3,8 +3,8 @@
 Torch-free (numpy and matplotlib): it reads what training and evaluation wrote into the run
 folder (config.json, progress.jsonl, train_summary.json, metrics.json, predictions.npz, export
 card). Outputs: ``report.html`` and ``plots/<figure>.{svg,pdf,png}`` with ``plots/figures.json``
-(titles and captions) in the run folder; compare writes ``<name>.html``, ``.json``, ``.csv`` and
-the overlaid figures in ``<name>-figures/`` where it is told.
+(titles and captions) in the run folder; compare writes ``<name>.html``, ``.json``, ``.csv``, ``.md`` (Tables 2 and 3
+beside the paper's) and the overlaid figures in ``<name>-figures/`` where it is told.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import numpy as np
 
 from server.learn import figures as F
 from server.learn import metrics as M
+from server.learn import paper_tables as P
 
 CSS = """body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}
 td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}th{background:#f4f4f4}td:first-child,th:first-child{text-align:left}
@@ -238,6 +239,8 @@ def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[
             figure_html(figs), "</body></html>"]
     (out_dir / f"{name}.html").write_text("".join(html), encoding="utf-8")
     (out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
+    paper = P.side_by_side_markdown([(F.run_label(d), d["metrics"]) for d in data if d["metrics"]])
+    (out_dir / f"{name}.md").write_text(paper, encoding="utf-8")
     with open(out_dir / f"{name}.csv", "w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
         w.writerow(["table", *T2])
@@ -247,4 +250,5 @@ def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[
         for r in t3:
             w.writerow(["3", *r])
     result["html"] = str(out_dir / f"{name}.html")
+    result["markdown"] = str(out_dir / f"{name}.md")
     return result
