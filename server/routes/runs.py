@@ -71,8 +71,9 @@ class RunCreated(BaseModel):
     job: JobView
 
 
-class Comparison(BaseModel):
-    """Tables 2 and 3 of several runs side by side, and where the comparison was written."""
+class Comparison(Open):
+    """Tables 2 and 3 of several runs side by side, and where the comparison was written (the
+    learn layer's answer, :func:`server.learn.report.compare`, passed through whole)."""
 
     runs: list[str]
     table2: Table
@@ -81,6 +82,8 @@ class Comparison(BaseModel):
     figures: list[dict[str, Any]]
     figures_dir: str
     html: str
+    markdown: str
+    """Tables 2 and 3 beside the paper's."""
 
 
 class Progress(BaseModel):
