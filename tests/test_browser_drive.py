@@ -148,8 +148,9 @@ def test_drive_page_draws_the_levels_and_keys_the_api_gives(sim_server: Any, chr
         page.wait_for_selector('#role[data-state="operator"]', timeout=10000)
         assert [b.get_attribute("data-level") for b in page.locator("#steering-scale .lvl").all()] == ["2", "1", "0", "-1", "-2"]
         assert "J step steering left" in page.locator(".help").text_content()
-        for key in ("KeyJ", "KeyJ", "KeyJ", "ArrowLeft"):  # stops at the API's highest level; ArrowLeft is unbound
+        for key in ("KeyJ", "KeyJ", "ArrowLeft"):  # the API's left key steps left; ArrowLeft is unbound now
             page.keyboard.press(key)
         assert page.locator(".lvl.active").get_attribute("data-level") == "2"
+        page.wait_for_function("window.__steerlabIntents.filter((r) => r.intent === 'left').length === 2", timeout=5000)
     finally:
         page.close()
