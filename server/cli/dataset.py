@@ -8,14 +8,14 @@ matches: datasets are reproducible.
 from __future__ import annotations
 
 import json
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import click
 
 from server.cli.options import data_dir_option, open_data_dir
+from server.cli.progress import Progress
+from server.cli.sessions import resolve_session
 
 
 def _resolve(catalog: Any, ident: str) -> Any:
@@ -89,20 +89,17 @@ def build_cmd(data_dir: Path, sessions: tuple[str, ...], name: str, split_mode: 
                 ids += [r.id for r in S.list_sessions(catalog, status=("complete", "recovered"), newest_first=False)]
             if not ids:
                 raise click.UsageError("name at least one session (or --all-sessions)")
+            ids = [resolve_session(catalog, i).id for i in ids]  # a unique prefix -> the id; else one line with the fix
             cfg = BuildConfig(sessions=list(dict.fromkeys(ids)), name=name, split=split_mode, seed=seed, block_s=block_s,
                               latency_shift_ms=latency, workers=workers, modes=list(modes) or None,
                               include_stopped=include_stopped, label=label)  # fmt: skip
-        with click.progressbar(length=1, label="decoding", show_pos=True, show_eta=True, width=30, file=sys.stderr) as bar:
-            def progress(done: int, total: int) -> None:
-                bar.length = total
-                bar.update(done - bar.pos)
-
-            row = build_dataset(lib, cfg, progress)
-        b = row.card.get("build", {})
-        c = row.card["counts"]
-        click.echo(f"{row.id}: {row.frames} frames (train {c['train']}, val {c['val']}, test {c['test']}) in "
-                   f"{b.get('elapsed_s')} s, {b.get('frames_per_s')} frames/s")  # fmt: skip
-        click.echo(f"hash {row.hash}")
+        with Progress("building", 0, "frames") as bar:
+            row = build_dataset(lib, cfg, lambda done, total: bar.update(done, total))
+            b = row.card.get("build", {})
+            c = row.card["counts"]
+            bar.finish(f"built {row.id}: {row.frames} frames (train {c['train']}, val {c['val']}, test {c['test']}) in "
+                       f"{b.get('elapsed_s')} s, {b.get('frames_per_s')} frames/s, hash {row.hash[:12]}")  # fmt: skip
+        click.echo(row.id)
         if expect is not None:
             click.echo("reproduces the card's hash" if expect == row.hash else f"DIFFERS from the card's hash {expect}")
             if expect != row.hash:
@@ -176,18 +173,14 @@ def export_cmd(data_dir: Path, dataset_id: str, fmt: str, output: Path | None) -
     row = _resolve(catalog, dataset_id)
     catalog.close()
     out = output or paths.exports / f"{row.id}-{fmt}"
-    t0 = time.monotonic()
+    folder = paths.root / row.path
     try:
-        with click.progressbar(length=max(row.frames, 1), label=f"exporting {row.id} ({fmt})", show_pos=True, show_eta=True,
-                               width=30, file=sys.stderr) as bar:
-            def progress(done: int, total: int) -> None:
-                bar.length = total
-                bar.update(done - bar.pos)
-
-            res = (export_lerobot if fmt == "lerobot" else export_numpy)(paths.root / row.path, out, progress=progress)
+        with Progress(f"exporting {row.id} ({fmt})", max(row.frames, 1), "frames") as bar:
+            res = (export_lerobot if fmt == "lerobot" else export_numpy)(folder, out, progress=lambda d, t: bar.update(d, t))
+            bar.finish(f"exported {row.id}: {res['frames']} frames ({fmt}) in {bar.elapsed():.1f} s to {res['path']}")
     except (ExportUnavailable, FileExistsError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None
-    click.echo(f"{res['path']}: {res['frames']} frames ({fmt}) in {time.monotonic() - t0:.1f} s")
+    click.echo(res["path"])
 
 
 def _shift_text(shift: object) -> str:

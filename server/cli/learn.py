@@ -20,13 +20,9 @@ from typing import Any
 import click
 
 from server.cli.options import data_dir_option
+from server.cli.progress import Progress, fmt_duration
 from server.settings import DataDir
 
-
-
-def _fmt_eta(s: float) -> str:
-    s = int(max(s, 0))
-    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
 class Bar:
@@ -50,13 +46,13 @@ class Bar:
             frac = min(ev["step"] / self.total, 1.0)
             bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
             self.stream.write(f"\repoch {ev['epoch'] + 1}/{self.epochs} [{bar}] {100 * frac:5.1f}% loss {ev['loss']:.4f} "
-                              f"{ev['samples_per_s']:6.1f} samples/s ETA {_fmt_eta(ev['eta_s'])} ")
+                              f"{ev['samples_per_s']:6.1f} samples/s ETA {fmt_duration(ev['eta_s'])} ")
             self.stream.flush()
         elif t == "epoch":
             gates = f" gates rgb {ev['gates'][0]:.3f} depth {ev['gates'][1]:.3f}" if ev.get("gates") else ""
             star = " *" if ev["best"] else ""
             click.echo(("\r" if self.tty else "") + f"epoch {ev['epoch'] + 1}: train {ev['train_loss']:.5f} val {ev['val_loss']:.5f}"
-                       f"{gates} data {100 * ev['data_fraction']:.1f}% of step time ETA {_fmt_eta(ev['eta_s'])}{star}" + " " * 10, err=True)
+                       f"{gates} data {100 * ev['data_fraction']:.1f}% of step time ETA {fmt_duration(ev['eta_s'])}{star}" + " " * 10, err=True)
         elif t == "end":
             click.echo(("\n" if self.tty else "") + f"{ev['status']}: best val {ev['best_val_loss']} at epoch {ev['best_epoch'] + 1}", err=True)
 
@@ -111,6 +107,9 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
                    num_workers=num_workers, init_from=_checkpoint_of(paths, init_from) if init_from else "")
         if rank == 0:
             try:
+                from server.learn.data import open_dataset
+
+                open_dataset(service.dataset_dir(paths, dataset_id))  # a dataset missing its files: one line, no run made
                 service.create_run(catalog, paths, dataset_id, run_id, **cfg)
             except (FileNotFoundError, ValueError, FileExistsError) as exc:
                 raise click.ClickException(str(exc)) from None
@@ -138,6 +137,8 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
     except Exception as exc:
         if catalog is not None:
             R.update_run(catalog, run_id, status="failed", note=f"{type(exc).__name__}: {exc}")
+        if isinstance(exc, FileNotFoundError):  # e.g. its dataset lost files since: the message names the fix
+            raise click.ClickException(str(exc)) from None
         raise
     finally:
         _restore_handlers(previous)
@@ -249,17 +250,12 @@ def _evaluate(run_id: str, args: dict[str, Any], as_json: bool, data_dir: Path) 
     from server.learn.report import run_tables
 
     paths = DataDir(data_dir)
-    folder = service.run_dir(paths, run_id)
-    if not folder.exists():
-        raise click.ClickException(f"no run {run_id!r} in {paths.runs}")
-    t0 = time.monotonic()
-    # One step per phase evaluate announces: both inputs, colour and depth per ablation space, timing.
-    steps = 2 + 2 * len(args.get("ablation_spaces", ["normalized"]))
-    with click.progressbar(length=steps, label=f"evaluating {run_id}", show_pos=True, show_eta=True, width=30, file=sys.stderr,
-                           item_show_func=lambda ph: ph) as bar:
+    folder = run_folder(paths, run_id)
+    with Progress(f"evaluating {run_id}", 0, "frames") as bar:
         try:
-            m = worker.evaluate_and_refresh(folder, args, on_phase=lambda ph: bar.update(1, ph.split(",")[0]))
-        except FileNotFoundError as exc:
+            m = worker.evaluate_and_refresh(folder, args, on_phase=lambda ph: bar.set_note(ph.split(",")[0]),
+                                            on_frames=lambda done, total: bar.update(done, total))
+        except (FileNotFoundError, ValueError) as exc:
             raise click.ClickException(str(exc)) from None
     catalog = Catalog(paths.catalog)
     try:
@@ -267,8 +263,12 @@ def _evaluate(run_id: str, args: dict[str, Any], as_json: bool, data_dir: Path) 
             R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(m))
     finally:
         catalog.close()
+    b = m["modes"]["both"]
+    summary = (f"evaluated {run_id}: test MAE {b['mae']:.4g} rad/s, RMSE {b['rmse']:.4g} rad/s on {m['dataset']['test_n']} frames "
+               f"in {bar.elapsed():.1f} s; wrote {folder / 'metrics.json'} and metrics.csv")
     if as_json:
         click.echo(json.dumps(m, indent=2))
+        bar.finish(summary)
         return
     t = run_tables(m)
     for table in (t["table2"], t["table3"]):
@@ -278,10 +278,22 @@ def _evaluate(run_id: str, args: dict[str, Any], as_json: bool, data_dir: Path) 
         click.echo("")
     for note in t["notes"] + [f"{k}: {v}" for k, v in t["ablation_notes"].items()]:
         click.echo(note)
-    b = m["modes"]["both"]
-    click.echo(f"{run_id}: test MAE {b['mae']:.4g} rad/s, RMSE {b['rmse']:.4g} rad/s on {m['dataset']['test_n']} frames, "
-               f"in {time.monotonic() - t0:.1f} s; wrote {folder / 'metrics.json'} "
-               "and metrics.csv")
+    bar.finish(summary)
+
+
+def run_folder(paths: DataDir, run_id: str) -> Path:
+    """The run's folder; a one-line error naming where runs are and how to list them otherwise."""
+    from server.learn import service
+
+    try:
+        folder = service.run_dir(paths, run_id)
+    except ValueError as exc:
+        raise click.ClickException(f"{exc}: a run id is a folder name under {paths.runs}") from None
+    if not (folder / "config.json").exists() and not (folder / "best.pt").exists():
+        known = sorted(p.name for p in paths.runs.iterdir() if p.is_dir()) if paths.runs.is_dir() else []
+        hint = f"known runs: {', '.join(known[:5])}{' ...' if len(known) > 5 else ''}" if known else "train one with: steerlab train"
+        raise click.ClickException(f"no run {run_id!r} in {paths.runs}; {hint} (the Runs page lists them too)")
+    return folder
 
 
 def _formats(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
@@ -307,29 +319,27 @@ def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, figures_di
     """Write a self-contained HTML report per run (or one comparison with --compare), with its
     figures as SVG, PDF and 300 dpi PNG."""
     from server.learn import report as rep
-    from server.learn import service
 
     paths = DataDir(data_dir)
-    folders = [service.run_dir(paths, r) for r in run_ids]
-    for f in folders:
-        if not f.exists():
-            raise click.ClickException(f"no run {f.name!r} in {paths.runs} (the Runs page lists them)")
+    folders = [run_folder(paths, r) for r in run_ids]
     written: list[Path] = []
-    if compare:
-        res = rep.compare(folders, out or paths.runs, name="compare-" + "-vs-".join(run_ids) if len(run_ids) <= 3 else "compare")
-        if figures_dir:
-            written += _copy_figures(Path(res["figures_dir"]), figures_dir, formats)
-        click.echo(res["html"])
-    else:
-        with click.progressbar(folders, label="reports", show_pos=True, file=sys.stderr,
-                               item_show_func=lambda f: f.name if f else None) as bar:
-            for f in bar:
+    with Progress("reports", 1 if compare else len(folders), "runs" if not compare else "comparisons") as bar:
+        if compare:
+            res = rep.compare(folders, out or paths.runs, name="compare-" + "-vs-".join(run_ids) if len(run_ids) <= 3 else "compare")
+            if figures_dir:
+                written += _copy_figures(Path(res["figures_dir"]), figures_dir, formats)
+            bar.advance(note=Path(res["html"]).name)
+            click.echo(res["html"])
+        else:
+            for f in folders:
                 html = rep.write_report(f)
                 if figures_dir:
                     written += _copy_figures(f / "plots", figures_dir / f.name if len(folders) > 1 else figures_dir, formats)
+                bar.advance(note=f.name)
                 click.echo(html)
-    where = f"; {len(written)} figure files in {figures_dir}" if figures_dir else ""
-    click.echo(f"wrote {1 if compare else len(folders)} report(s){where}", err=True)
+        where = f"; {len(written)} figure files in {figures_dir}" if figures_dir else ""
+        what = f"a comparison of {len(folders)} runs" if compare else f"{len(folders)} report(s)"
+        bar.finish(f"wrote {what} in {bar.elapsed():.1f} s{where}")
 
 
 def _copy_figures(src: Path, dst: Path, formats: tuple[str, ...]) -> list[Path]:

@@ -20,6 +20,7 @@ import click
 from server.catalog import Catalog
 from server.catalog import sessions as db
 from server.cli.options import data_dir_option, open_data_dir
+from server.cli.progress import Progress
 from server.settings import DataDir
 
 def resolve_session(catalog: Catalog, ident: str) -> db.SessionRow:
@@ -206,26 +207,21 @@ def record_cmd(data_dir: Path, minutes: float, world: str, seed: int, robot_id: 
     cfg = CollectConfig(seconds=minutes * 60, world=world, seed=seed, robot_id=robot_id, speed=speed,
                         rate_hz=rate_hz, expert_noise=expert_noise, reaction_delay_s=reaction_delay)  # fmt: skip
     stop = threading.Event()
-    total = int(cfg.seconds * 10)
-    with stop_on_signals(stop), click.progressbar(length=total, label=f"recording {world}", show_eta=True,
-                                                   item_show_func=lambda s: s) as bar:  # fmt: skip
-        done = [0]
-
+    planned = max(1, round(cfg.seconds * cfg.rate_hz))
+    with stop_on_signals(stop), Progress(f"recording {world}", planned, "frames") as bar:
         def progress(st: dict[str, Any]) -> None:
-            tenths = min(total, int(st.get("duration_s", 0.0) * 10))
             lost = st.get("lost_gap", 0) + st.get("lost_overflow", 0)
-            bar.update(tenths - done[0], f"{st.get('frames', 0)} frames, {st.get('duration_s', 0.0) / 60:.2f} min, {lost} lost")
-            done[0] = tenths
+            bar.update(st.get("frames", 0), note=f"{st.get('duration_s', 0.0):.1f} s of sim time, {lost} lost")
 
         try:
             summary = collect(rec, cfg, stop=stop, progress=progress)
         finally:
             rec.close()
     if summary is None:
-        click.echo("stopped before the first frame; nothing recorded")
+        click.echo("stopped before the first frame; nothing recorded", err=True)
         return
     row = db.get(catalog, summary["id"])
     assert row is not None
     click.echo(format_detail(row, paths))
-    click.echo(f"recorded {row.id}: {row.frames} frames, {_duration(row.duration_s)} min, {row.lost} lost, {_size(row.bytes)}"
+    bar.finish(f"recorded {row.id}: {row.frames} frames, {_duration(row.duration_s)} min, {row.lost} lost, {_size(row.bytes)}"
                + (" (stopped early by a signal)" if stop.is_set() else ""))

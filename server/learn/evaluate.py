@@ -36,6 +36,7 @@ from server.learn.models import count_params, forward
 from server.learn.train import _prepare, load_checkpoint
 
 MODES = ("both", "color", "depth")
+TIMING_BATCH = 5  # Table 2's inference time: one batch of 5 test frames
 ABLATION_NOTES = {
     "normalized": "the missing modality is zeroed in normalized input space (= the train-split mean image)",
     "raw": "the missing modality is zeroed in raw input space (black RGB image; depth 0 mm = invalid everywhere)",
@@ -56,11 +57,13 @@ def best_checkpoint(run_dir: Path) -> Path:
 
 @torch.no_grad()
 def predict(model: torch.nn.Module, ds: D.DatasetFiles, idx: np.ndarray, dev: DeviceChoice, batch: int = 5,
-            mode: str = "both", space: str = "normalized") -> tuple[np.ndarray, np.ndarray | None]:
+            mode: str = "both", space: str = "normalized",
+            on_batch: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Predictions (float64) for the given indices and the gates (N, 2) if the net has them.
 
     ``mode`` zeroes a modality (see data.ablate) in ``space``: "normalized" (after the
-    Normalizer) or "raw" (the camera values before it).
+    Normalizer) or "raw" (the camera values before it). ``on_batch(n)`` is told the frames of
+    each batch once they are predicted.
     """
     if space not in D.ABLATION_SPACES:
         raise ValueError(f"ablation space must be one of {D.ABLATION_SPACES}, not {space!r}")
@@ -79,11 +82,15 @@ def predict(model: torch.nn.Module, ds: D.DatasetFiles, idx: np.ndarray, dev: De
             preds.append(p.float().cpu().numpy())
             if g is not None:
                 gates.append(g.float().cpu().numpy())
+            if on_batch is not None:
+                on_batch(len(b))
     return np.concatenate(preds).astype(np.float64), (np.concatenate(gates) if gates else None)
 
 
-def _timed(fn: Callable[[], None], dev: DeviceChoice, runs: int, warmup: int) -> dict[str, float]:
-    """Mean / median / p90 wall time (ms) of ``fn`` over ``runs`` calls after ``warmup`` untimed ones."""
+def _timed(fn: Callable[[], None], dev: DeviceChoice, runs: int, warmup: int,
+           on_call: Callable[[], None] | None = None) -> dict[str, float]:
+    """Mean / median / p90 wall time (ms) of ``fn`` over ``runs`` calls after ``warmup`` untimed ones
+    (``on_call`` after each call, outside the timing)."""
     sync = torch.cuda.synchronize if dev.device.type == "cuda" else (lambda: None)
     times = []
     for i in range(warmup + runs):
@@ -93,17 +100,20 @@ def _timed(fn: Callable[[], None], dev: DeviceChoice, runs: int, warmup: int) ->
         sync()
         if i >= warmup:
             times.append(1000 * (time.perf_counter() - t0))
+        if on_call is not None:
+            on_call()
     times.sort()
     return {"mean_ms": statistics.fmean(times), "median_ms": statistics.median(times), "p90_ms": times[int(0.9 * (len(times) - 1))]}
 
 
 @torch.inference_mode()
 def time_inference(model: torch.nn.Module, dev: DeviceChoice, frames: tuple[np.ndarray, np.ndarray], stats: dict[str, Any],
-                   runs: int = 100, warmup: int = 10) -> dict[str, Any]:
+                   runs: int = 100, warmup: int = 10, on_batch: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Wall time of one batch (``frames``: raw uint8 RGB (B,H,W,3), uint16 depth mm (B,H,W)), two variants.
 
     ``forward``: the model alone on inputs normalized and moved to the device beforehand.
     ``end_to_end``: from the raw host arrays to omega on the host (see TIMING_INCLUDES).
+    ``on_batch(B)`` is told after every call, warm-up included.
     """
     if runs < 1 or warmup < 0:
         raise ValueError("timing needs runs >= 1 and warmup >= 0")
@@ -130,9 +140,10 @@ def time_inference(model: torch.nn.Module, dev: DeviceChoice, frames: tuple[np.n
             pred, _ = forward(model, rgb, depth)
         pred.float().cpu().numpy()
 
+    call = None if on_batch is None else (lambda: on_batch(int(rgb_np.shape[0])))
     with strict_fp32():
-        fwd = _timed(forward_only, dev, runs, warmup)
-        e2e = _timed(end_to_end, dev, runs, warmup)
+        fwd = _timed(forward_only, dev, runs, warmup, call)
+        e2e = _timed(end_to_end, dev, runs, warmup, call)
     return {"batch": int(rgb_np.shape[0]), "runs": runs, "warmup": warmup, "precision": dev.precision,
             "forward": {**fwd, "includes": TIMING_INCLUDES["forward"]},
             "end_to_end": {**e2e, "includes": TIMING_INCLUDES["end_to_end"]},
@@ -154,20 +165,27 @@ def _spaces(ablation_spaces: Sequence[str]) -> tuple[str, ...]:
 
 def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: str = "auto", amp: str = "off",
              timing_amp: str = "off", timing_runs: int = 100, warmup: int = 10,
-             ablation_spaces: Sequence[str] = ("normalized",), on_phase: Callable[[str], None] | None = None) -> dict[str, Any]:
+             ablation_spaces: Sequence[str] = ("normalized",), on_phase: Callable[[str], None] | None = None,
+             on_frames: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Evaluate the run's best checkpoint on its dataset's test split; write and return metrics.
 
     ``amp`` is the precision of Tables 2 and 3 ("off" = fp32, the default; "bf16" / "fp16" /
     "auto" autocast on request); ``timing_amp`` that of the inference timing. The first of
     ``ablation_spaces`` fills ``modes`` (color / depth); every space is in ``ablation``.
-    ``on_phase`` is told each step ("test: both", "test: color, normalized", ..., "timing").
+    ``on_phase`` is told each step ("test: both", "test: color, normalized", ..., "timing");
+    ``on_frames(done, total)`` counts frames through the model over all of them: the test split
+    once per input mode and ablation space, then the timing's batches (warm-up included).
     """
     spaces = _spaces(ablation_spaces)
     phase = on_phase or (lambda _: None)
     run_dir = Path(run_dir)
     ckpt_path = best_checkpoint(run_dir)
     model, ckpt = load_checkpoint(ckpt_path)
-    ds = D.open_dataset(dataset or ckpt["dataset"]["path"])
+    ds_path = dataset or ckpt["dataset"].get("path")
+    if not ds_path:
+        raise FileNotFoundError(f"run {run_dir.name}'s checkpoint names no dataset (it was not trained on one), so it has no test "
+                                f"split; drive it in the simulator instead: steerlab eval {run_dir.name} --closed-loop")
+    ds = D.open_dataset(ds_path)
     dev = choose_device(device, amp)
     timing_dev = choose_device(str(dev.device), timing_amp)
     model = model.to(dev.device)
@@ -175,6 +193,14 @@ def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: 
         model = model.to(memory_format=torch.channels_last)
     idx = ds.splits["test"]
     y = np.asarray(ds.labels[idx], dtype=np.float64)
+    total = len(idx) * (1 + 2 * len(spaces)) + 2 * (warmup + timing_runs) * TIMING_BATCH
+    done = [0]
+
+    def count(n: int) -> None:
+        done[0] += n
+        if on_frames is not None:
+            on_frames(done[0], total)
+
     result: dict[str, Any] = {
         "run": run_dir.name, "arch": ckpt["arch"], "params": count_params(model),
         "checkpoint": ckpt_path.name, "checkpoint_epoch": ckpt.get("epoch"),
@@ -194,7 +220,7 @@ def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: 
         return {**M.regression_metrics(y, pred), "precision": dev.precision}
 
     phase(f"test: both inputs, {len(idx)} frames, {dev.precision} on {dev.name}")
-    pred, gates = predict(model, ds, idx, dev, batch=5, mode="both")
+    pred, gates = predict(model, ds, idx, dev, batch=5, mode="both", on_batch=count)
     store["pred_both"] = pred
     modes: dict[str, Any] = {"both": {**scored(pred), "quantized_accuracy": M.quantized_accuracy(y, pred)}}
     result["per_level"] = M.per_level(y, pred)
@@ -207,7 +233,7 @@ def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: 
         ablation[space] = {"note": ABLATION_NOTES[space]}
         for mode in ("color", "depth"):
             phase(f"test: {mode} only, zeroed in {space} space")
-            p, _ = predict(model, ds, idx, dev, batch=5, mode=mode, space=space)
+            p, _ = predict(model, ds, idx, dev, batch=5, mode=mode, space=space, on_batch=count)
             store[f"pred_{mode}_{space}"] = p
             ablation[space][mode] = scored(p)
             if space == spaces[0]:
@@ -216,7 +242,8 @@ def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: 
     result["modes"] = modes
     result["ablation"] = ablation
     phase(f"timing: {timing_runs} batch-5 runs after {warmup} warm-up, {timing_dev.precision}, forward and end-to-end")
-    result["inference"] = time_inference(model, timing_dev, timing_frames(ds, idx), ds.stats, runs=timing_runs, warmup=warmup)
+    result["inference"] = time_inference(model, timing_dev, timing_frames(ds, idx, TIMING_BATCH), ds.stats, runs=timing_runs,
+                                         warmup=warmup, on_batch=count)
     np.savez(run_dir / "predictions.npz", **store)
     (run_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     write_csv(result, run_dir / "metrics.csv")

@@ -81,7 +81,8 @@ def do_eval(catalog: Catalog, paths: DataDir, run_id: str, args: dict[str, Any])
     return metrics
 
 
-def evaluate_and_refresh(folder: Path, args: dict[str, Any], on_phase: Callable[[str], None] | None = None) -> dict[str, Any]:
+def evaluate_and_refresh(folder: Path, args: dict[str, Any], on_phase: Callable[[str], None] | None = None,
+                         on_frames: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """``evaluate`` with a job's ``args``, then :func:`refresh_after_eval`.
 
     ``args`` may set ``device``, ``amp`` / ``timing_amp`` ("off" = fp32, the default),
@@ -92,7 +93,7 @@ def evaluate_and_refresh(folder: Path, args: dict[str, Any], on_phase: Callable[
     metrics = evaluate(folder, device=str(args.get("device", "auto")), amp=str(args.get("amp", "off")),
                        timing_amp=str(args.get("timing_amp", "off")), timing_runs=int(args.get("timing_runs", 100)),
                        warmup=int(args.get("warmup", 10)), ablation_spaces=tuple(args.get("ablation_spaces", ["normalized"])),
-                       on_phase=on_phase)
+                       on_phase=on_phase, on_frames=on_frames)
     refresh_after_eval(folder, metrics)
     return metrics
 
