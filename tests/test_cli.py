@@ -58,4 +58,8 @@ def test_data_dir_env_and_default(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
 def test_closedloop_command_reports_a_missing_export(tmp_path: Path) -> None:
     res = CliRunner().invoke(main, ["closedloop", "nope", "--data-dir", str(tmp_path), "--episodes", "1"])
     assert res.exit_code == 1
-    assert "run 'nope' has no export/" in res.output
+    assert "no run 'nope'" in res.output
+    (tmp_path / "runs" / "trained").mkdir(parents=True)
+    res = CliRunner().invoke(main, ["closedloop", "trained", "--data-dir", str(tmp_path), "--episodes", "1"])
+    assert res.exit_code == 1
+    assert "run 'trained' has no export/; export the model first: steerlab export trained" in res.output

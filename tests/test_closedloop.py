@@ -100,10 +100,12 @@ def test_eval_cli_closed_loop(tmp_path: Path) -> None:
     res = CliRunner().invoke(main, ["eval", "straight", "--closed-loop", "--episodes", "1", "--seconds", "3",
                                     "--worlds", "office", "--json", "--data-dir", str(tmp_path)])
     assert res.exit_code == 0, res.output
-    summary = json.loads(res.output[res.output.index("{"):])
+    summary = json.loads(res.stdout)  # progress and the summary line are on stderr
     assert set(summary["drivers"]) == {"straight", "expert"}
+    assert "episodes [" in res.stderr and "episodes/s  ETA" in res.stderr
+    assert res.stderr.splitlines()[-1].startswith("drove 2 episodes (2 driver(s)) in ")
     assert Path(summary["report"]).exists()
     missing = CliRunner().invoke(main, ["eval", "nope", "--closed-loop", "--data-dir", str(tmp_path)])
-    assert missing.exit_code != 0 and "has no export" in missing.output
+    assert missing.exit_code != 0 and "no run 'nope'" in missing.output
     two = CliRunner().invoke(main, ["eval", "a", "b", "--data-dir", str(tmp_path)])
     assert two.exit_code != 0 and "one RUN" in two.output

@@ -50,6 +50,11 @@ def test_cli_train_eval_report_export_and_parity(data: DataDir, cli_runs: list[s
     runs = cli_runs
     res = runner.invoke(cli.eval_, [runs[1], "--timing-runs", "3", *args])
     assert res.exit_code == 0, res.output
+    # progress counts frames through the model: the test split per input mode, then the timing's batches
+    test_n = json.loads((data.runs / runs[1] / "metrics.json").read_text())["dataset"]["test_n"]
+    total = 3 * test_n + 2 * (10 + 3) * 5
+    assert f"{total}/{total} frames 100%" in res.stderr and "frames/s  ETA" in res.stderr
+    assert res.stderr.splitlines()[-1].startswith(f"evaluated {runs[1]}: test MAE ")
     assert "Color images" in res.output and "Depth images" in res.output
     m = json.loads((data.runs / runs[1] / "metrics.json").read_text())
     assert m["inference"]["runs"] == 3 and m["inference"]["forward"]["median_ms"] > 0 and m["test_gates"]
@@ -62,13 +67,14 @@ def test_cli_train_eval_report_export_and_parity(data: DataDir, cli_runs: list[s
 
     res = runner.invoke(cli.report, [runs[1], *args])
     assert res.exit_code == 0, res.output
+    assert "reports [" in res.stderr and re.fullmatch(r"wrote 1 report\(s\) in [\d.]+ s", res.stderr.splitlines()[-1])
     html = (data.runs / runs[1] / "report.html").read_text()
     assert html.count("<svg") >= 5  # loss, gates, scatter, residuals, confusion
     assert not re.search(r'(src|href)\s*=\s*["\']?(https?:|//)', html)  # self-contained
     res = runner.invoke(cli.report, [*runs, "--compare", *args])
     assert res.exit_code == 0, res.output
     cmp = json.loads(Path(res.stdout.strip().replace(".html", ".json")).read_text())
-    assert res.stderr.strip().splitlines()[-1] == "wrote 1 report(s)"
+    assert re.fullmatch(r"wrote a comparison of 2 runs in [\d.]+ s", res.stderr.strip().splitlines()[-1])
     assert len(cmp["table2"]["rows"]) == 2 and len(cmp["table3"]["rows"]) == 4
 
     res = runner.invoke(cli.export, [runs[1], *args])

@@ -109,6 +109,8 @@ def test_record_command_with_the_expert(data_dir: Path) -> None:
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     assert "status       complete" in res.output and "labels       -0.3:" in res.output
+    assert "recording empty_room [" in res.stderr and "36/36 frames 100%" in res.stderr
+    assert res.stderr.splitlines()[-1].startswith("recorded ") and ": 36 frames, " in res.stderr.splitlines()[-1]
     catalog = Catalog(data_dir / "catalog.db")
     (row,) = db.list_sessions(catalog)
     assert row.world == "empty_room" and row.metadata["speed"] == 0.0

@@ -1,7 +1,7 @@
 """``steerlab closedloop RUN...``: drive exported models in held-out sim worlds, the expert as reference.
 
 ``steerlab eval RUN... --closed-loop`` is the same evaluation with the common options; this
-command has them all. Progress is a bar on stderr. The episodes and the report are
+command has them all. Progress is a line on stderr (episodes done, rate, ETA). The episodes and the report are
 :func:`server.closedloop.runner.run_closed_loop`; the deploy page runs the same as a job of the
 server's queue (:mod:`server.closedloop.worker`).
 """
@@ -9,33 +9,28 @@ server's queue (:mod:`server.closedloop.worker`).
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Any, Callable
 
 import click
 
 from server.cli.options import data_dir_option
+from server.cli.progress import Progress
 from server.closedloop.episodes import RATE_HZ
 from server.closedloop.runner import HELD_OUT_SEED0
 
 
-def _bar() -> Callable[[dict[str, Any]], None]:
-    """A progress callback that draws one bar over all episodes on stderr."""
-    bar: Any = None
+def _bar() -> tuple[Progress, Callable[[dict[str, Any]], None]]:
+    """A progress line over all episodes on stderr, and the callback that moves it."""
+    bar = Progress("episodes", 0, "episodes")
 
     def progress(ev: dict[str, Any]) -> None:
-        nonlocal bar
         if ev["type"] == "start":
-            bar = click.progressbar(length=ev["total"], label="episodes", show_pos=True, width=30, file=sys.stderr)
-            bar.__enter__()
-        elif ev["type"] == "episode" and bar is not None:
-            bar.label = f"{ev['driver']} {ev['preset']}#{ev['seed']}"
-            bar.update(1)
-        elif ev["type"] == "end" and bar is not None:
-            bar.__exit__(None, None, None)
+            bar.update(0, ev["total"], note=f"{len(ev['drivers'])} driver(s), {ev['seconds']:g} s of sim time each")
+        elif ev["type"] == "episode":
+            bar.update(ev["done"], note=f"{ev['driver']} {ev['preset']}#{ev['seed']}: {ev['driving_collisions']} collision(s)")
 
-    return progress
+    return bar, progress
 
 
 def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, seconds: float = 60.0, worlds: str = "",
@@ -47,18 +42,22 @@ def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, se
 
     if options.get("workers") is None:
         options["workers"] = default_workers()
-    try:
-        summary = run_closed_loop(run_ids, episodes, seconds, data_dir=data_dir,
-                                  worlds=[w for w in worlds.split(",") if w] or None,
-                                  progress=_bar(), **options)
-    except (FileNotFoundError, ValueError) as exc:
-        raise click.ClickException(str(exc)) from None
-    if as_json:
-        click.echo(json.dumps(summary, indent=2, default=lambda _: None))
-    else:
-        for line in summary_lines(summary):
-            click.echo(line)
-        click.echo(f"report: {summary['report']}")
+    bar, progress = _bar()
+    with bar:
+        try:
+            summary = run_closed_loop(run_ids, episodes, seconds, data_dir=data_dir,
+                                      worlds=[w for w in worlds.split(",") if w] or None,
+                                      progress=progress, **options)
+        except (FileNotFoundError, ValueError) as exc:
+            raise click.ClickException(str(exc)) from None
+        if as_json:
+            click.echo(json.dumps(summary, indent=2, default=lambda _: None))
+        else:
+            for line in summary_lines(summary):
+                click.echo(line)
+            click.echo(f"report: {summary['report']}")
+        n = sum(len(d["episodes"]) for d in summary["drivers"].values())
+        bar.finish(f"drove {n} episodes ({len(summary['drivers'])} driver(s)) in {bar.elapsed():.1f} s; report {summary['report']}")
     return summary
 
 

@@ -93,8 +93,10 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
     data = Path(data_dir) if data_dir is not None else default_data_dir()
     run_dirs = {r: data / "runs" / r for r in run_ids}
     for r, d in run_dirs.items():
+        if not d.is_dir():
+            raise FileNotFoundError(f"no run {r!r} in {data / 'runs'}; name a trained, exported run (the Runs page lists them)")
         if not (d / "export").is_dir():
-            raise FileNotFoundError(f"run {r!r} has no export/ (export the model first)")
+            raise FileNotFoundError(f"run {r!r} has no export/; export the model first: steerlab export {r}")
     exclude = set().union(*(training_pairs(d) for d in run_dirs.values())) if run_dirs else set()
     if suite is not None:
         sv = get_suite(suite) if isinstance(suite, str) else suite
