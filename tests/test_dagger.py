@@ -61,7 +61,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         assert run["config"]["init_from"].endswith("base/best.pt")  # warm-started from the previous iteration
         assert run["closedloop"]["suite"]["tag"] == "quick@v1" and run["closedloop"]["expert"] is not None
         svg = http.get(f"/api/runs/{it1}/dagger.svg")
-        assert svg.status_code == 200 and "<svg" in svg.text and "iteration 1" in svg.text
+        assert svg.status_code == 200 and "<svg" in svg.text and "DAgger iteration" in svg.text and "Matplotlib" in svg.text
         assert http.get("/api/runs/base/nope.svg").status_code in (404, 405)
     # The roll-out is an ordinary session with its lineage, and the iteration's dataset holds it, expert-labelled.
     (sid,) = lineage["sessions"]

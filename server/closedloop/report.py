@@ -1,23 +1,25 @@
-"""The closed-loop report: one self-contained HTML page comparing models, with inline SVG.
+"""The closed-loop report: one self-contained HTML page comparing models, its figures inlined as SVG.
 
-A table of the headline figures per model (and the expert on the same episodes), a bar chart of
-the share of driving time at each steering level, and per episode a top-down plot: the
-world's walls and obstacles as outlines, the path (blue while the driver under test drives,
-orange while the safety operator has taken over) and a red cross at each collision.
+A table of the headline figures per model (and the expert on the same episodes) with their
+intervals and verdicts, then the figures of :mod:`server.closedloop.figures` (matplotlib): the
+share of driving time at each steering level, and per episode a top-down plot with every
+driver's run side by side. :func:`write_report` also saves the figures as SVG, PDF and 300 dpi
+PNG in ``figures/`` and zips them as ``figures.zip``, which the page links to.
 """
 
 from __future__ import annotations
 
 import html
 import math
+from pathlib import Path
 from typing import Any
 
-from robot_agent.sim.presets import make_layout
 from server.closedloop.episodes import EpisodeResult
-from server.closedloop.metrics import LEVEL_KEYS
+from server.closedloop.figures import closedloop_figures
+from server.plots import Fig, figure_html, write_figures, zip_files
 
-PLOT_PX = 300
-COLORS = {"model": "#1f77b4", "expert": "#2ca02c", "safety": "#ff7f0e", "mix": "#9467bd"}
+FIGURES_DIR = "figures"
+FIGURES_ZIP = "figures.zip"
 
 
 def _fmt(v: Any, digits: int = 2) -> str:
@@ -32,84 +34,6 @@ def _fmt(v: Any, digits: int = 2) -> str:
     if isinstance(v, float):
         return "n/a" if math.isnan(v) else f"{v:.{digits}f}"
     return html.escape(str(v))
-
-
-def trajectory_svg(ep: EpisodeResult, title: str = "") -> str:
-    """Top-down plot of one episode in world metres (y up)."""
-    layout = make_layout(ep.preset, ep.seed)
-    x0, x1, y0, y1 = layout.bounds
-    pad = 0.3
-    w, h = x1 - x0 + 2 * pad, y1 - y0 + 2 * pad
-    scale = PLOT_PX / max(w, h)
-
-    def px(x: float, y: float) -> str:
-        return f"{(x - x0 + pad) * scale:.1f},{(y1 + pad - y) * scale:.1f}"
-
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{w * scale:.0f}" height="{h * scale:.0f}" '
-             f'viewBox="0 0 {w * scale:.0f} {h * scale:.0f}" role="img"><title>{html.escape(title)}</title>',
-             f'<rect x="0" y="0" width="{w * scale:.0f}" height="{h * scale:.0f}" fill="#fafafa"/>']
-    for s in layout.shapes:
-        fill = "#bbb" if s.wall else "#ddd"
-        if s.kind == "box":
-            hx, hy = s.size[0], s.size[1]
-            c, si = math.cos(s.yaw), math.sin(s.yaw)
-            corners = [(s.x + c * a - si * b, s.y + si * a + c * b) for a, b in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy))]
-            parts.append(f'<polygon points="{" ".join(px(*p) for p in corners)}" fill="{fill}" stroke="#555" stroke-width="1"/>')
-        else:
-            cx, cy = px(s.x, s.y).split(",")
-            parts.append(f'<circle cx="{cx}" cy="{cy}" r="{s.size[0] * scale:.1f}" fill="{fill}" stroke="#555" stroke-width="1"/>')
-    # The path as runs of the same driver, so take-overs show in their own colour.
-    run: list[str] = []
-    driver = None
-    for t in ep.ticks:
-        if t.driver != driver and run:
-            parts.append(_polyline(run, COLORS.get(driver or "", "#000")))
-            run = run[-1:]
-        driver = t.driver
-        run.append(px(t.x, t.y))
-    if run:
-        parts.append(_polyline(run, COLORS.get(driver or "", "#000")))
-    if ep.ticks:
-        sx, sy = px(ep.ticks[0].x, ep.ticks[0].y).split(",")
-        parts.append(f'<circle cx="{sx}" cy="{sy}" r="4" fill="none" stroke="#000" stroke-width="1.5"><title>start</title></circle>')
-    prev = ep.ticks[0].collisions if ep.ticks else 0
-    for t in ep.ticks:
-        if t.collisions > prev:
-            cx, cy = (float(v) for v in px(t.x, t.y).split(","))
-            parts.append(f'<path d="M{cx - 5:.1f},{cy - 5:.1f}L{cx + 5:.1f},{cy + 5:.1f}M{cx - 5:.1f},{cy + 5:.1f}L{cx + 5:.1f},{cy - 5:.1f}" '
-                         f'stroke="#d62728" stroke-width="2.5"><title>collision at {t.t:.1f} s</title></path>')
-        prev = t.collisions
-    parts.append("</svg>")
-    return "".join(parts)
-
-
-def _polyline(points: list[str], color: str) -> str:
-    return f'<polyline points="{" ".join(points)}" fill="none" stroke="{color}" stroke-width="2" stroke-linejoin="round"/>'
-
-
-def levels_svg(shares: dict[str, dict[str, float]]) -> str:
-    """Grouped bars: share of driving time at each steering level, one colour per model."""
-    names = list(shares)
-    bw, gap, hpx = 10, 14, 120
-    group = bw * max(len(names), 1) + gap
-    width = 40 + group * len(LEVEL_KEYS)
-    palette = ["#1f77b4", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22"]
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{hpx + 40}" role="img">'
-             f'<title>share of driving time per steering level</title>']
-    for gi, key in enumerate(LEVEL_KEYS):
-        gx = 40 + gi * group
-        parts.append(f'<text x="{gx + group / 2 - gap / 2:.0f}" y="{hpx + 15}" font-size="10" text-anchor="middle">{key}</text>')
-        for ni, name in enumerate(names):
-            v = shares[name].get(key, 0.0)
-            bh = v * hpx
-            parts.append(f'<rect x="{gx + ni * bw}" y="{hpx - bh:.1f}" width="{bw - 1}" height="{bh:.1f}" '
-                         f'fill="{palette[ni % len(palette)]}"><title>{html.escape(name)} {key} rad/s: {100 * v:.1f}%</title></rect>')
-    for ni, name in enumerate(names):
-        parts.append(f'<rect x="{40 + ni * 120}" y="{hpx + 24}" width="10" height="10" fill="{palette[ni % len(palette)]}"/>'
-                     f'<text x="{54 + ni * 120}" y="{hpx + 33}" font-size="10">{html.escape(name)}</text>')
-    parts.append(f'<line x1="38" y1="{hpx}" x2="{width}" y2="{hpx}" stroke="#333"/>'
-                 f'<text x="2" y="10" font-size="10">100%</text><text x="2" y="{hpx}" font-size="10">0</text></svg>')
-    return "".join(parts)
 
 
 ROWS = [
@@ -128,15 +52,25 @@ ROWS = [
 ]
 
 
-def render_report(summary: dict[str, Any], episodes: dict[str, list[EpisodeResult]]) -> str:
-    """The HTML page for a :func:`server.closedloop.runner.run_closed_loop` summary."""
+def write_report(out_dir: Path, summary: dict[str, Any], episodes: dict[str, list[EpisodeResult]]) -> Path:
+    """Write ``report.html``, ``figures/*.{svg,pdf,png}`` (with ``figures.json``) and ``figures.zip``
+    into ``out_dir``; return the report's path."""
+    figs = closedloop_figures(summary, episodes)
+    files = write_figures(figs, out_dir / FIGURES_DIR)
+    (out_dir / FIGURES_ZIP).write_bytes(zip_files(files, f"{out_dir.name}-figures"))
+    path = out_dir / "report.html"
+    path.write_text(render_report(summary, figs), encoding="utf-8")
+    return path
+
+
+def render_report(summary: dict[str, Any], figs: list[Fig]) -> str:
+    """The HTML page for a :func:`server.closedloop.runner.run_closed_loop` summary and its figures."""
     names = list(summary["drivers"])
     head = "".join(f"<th>{html.escape(n)}</th>" for n in names)
     body = []
     for key, label, digits in ROWS:
         cells = "".join(f"<td>{_fmt(summary['drivers'][n]['aggregate'].get(key), digits)}</td>" for n in names)
         body.append(f"<tr><th>{label}</th>{cells}</tr>")
-    shares = {n: summary["drivers"][n]["aggregate"]["level_share"] for n in names}
     s = summary["settings"]
     suite = summary.get("suite") or {}
     methods = summary.get("intervals") or {}
@@ -150,29 +84,22 @@ def render_report(summary: dict[str, Any], episodes: dict[str, list[EpisodeResul
                f"{html.escape(methods.get('share', ''))}; two drivers differ only where their intervals do not overlap. "
                f"Wall time {summary.get('wall_s', 0):g} s with {s.get('workers', 1)} process(es).</p>"
                f"<ul>{''.join(verdicts)}</ul>") if suite else ""
-    sections = []
-    for n in names:
-        plots = []
-        for ep, m in zip(episodes.get(n, []), summary["drivers"][n]["episodes"]):
-            cap = (f"{ep.preset} seed {ep.seed}: {m['driving_distance_m']:.1f} m, {m['driving_collisions']} collisions, "
-                   f"{m['interventions']} interventions" + (f", session {ep.session_id}" if ep.session_id else ""))
-            plots.append(f"<figure>{trajectory_svg(ep, cap)}<figcaption>{html.escape(cap)}</figcaption></figure>")
-        sections.append(f"<h2>{html.escape(n)}</h2><div class='grid'>{''.join(plots)}</div>")
+    by_episode = [f for f in figs if f.name.startswith("episode-")]
+    others = [f for f in figs if not f.name.startswith("episode-")]
     return f"""<!doctype html><html lang="en"><head><meta charset="utf-8"><title>steerlab closed-loop evaluation</title>
-<style>body{{font-family:system-ui,sans-serif;margin:2em;color:#222}}table{{border-collapse:collapse}}
+<style>body{{font-family:system-ui,sans-serif;margin:2em;color:#222;max-width:1200px}}table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}th:first-child{{text-align:left}}
-.grid{{display:flex;flex-wrap:wrap;gap:12px}}figure{{margin:0}}figcaption{{font-size:12px;max-width:300px}}
-.legend span{{display:inline-block;width:12px;height:4px;margin:0 4px 2px 12px}}</style></head><body>
+figure{{margin:1.5em 0}}figure svg{{max-width:100%;height:auto}}figcaption{{color:#444;font-size:.9em;max-width:60em}}</style></head><body>
 <h1>Closed-loop evaluation</h1>
 <p>{s['episodes']} episodes of {s['seconds']:g} s sim time per driver in {html.escape(', '.join(s['worlds']))}, seeds from
 {s['seed0']} (held out from training), autopilot latency {s['delay_ticks']} tick(s) at {s['rate_hz']:g} Hz; after a collision or 1 s stuck the safety
 operator turns in place until clear, drives {s['takeover_s']:g} s, and hands back. Definitions: docs/deploy.md.</p>
 {suite_p}
 <table><tr><th></th>{head}</tr>{''.join(body)}</table>
-<h2>Steering levels (share of driving time)</h2>{levels_svg(shares)}
-<p class="legend">Paths:<span style="background:{COLORS['model']}"></span>model<span style="background:{COLORS['expert']}"></span>expert
-<span style="background:{COLORS['safety']}"></span>safety operator (take-over); red cross: collision.</p>
-{''.join(sections)}</body></html>"""
+<p><a href="{FIGURES_ZIP}" download>Download the figures</a> (SVG, PDF and 300 dpi PNG, {len(figs)} figures).</p>
+{figure_html(others)}
+<h2>Episodes</h2>
+{figure_html(by_episode, heading="h3")}</body></html>"""
 
 
 def summary_lines(summary: dict[str, Any]) -> list[str]:

@@ -4,7 +4,8 @@ Called by ``steerlab closedloop`` and ``steerlab eval RUN... --closed-loop``
 (:mod:`server.cli.closedloop`), by the deploy page (a job of the server's queue,
 :mod:`server.closedloop.worker`), or directly. Writes ``<out>/summary.json``,
 ``<out>/report.html`` and ``<out>/progress.jsonl``; default ``<out>`` is
-``<data>/closedloop/<timestamp>/``. Each run also gets ``runs/<id>/closedloop.json``.
+``<data>/closedloop/<timestamp>/``, with the report's figures in ``figures/`` and ``figures.zip``.
+Each run also gets ``runs/<id>/closedloop.json``.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from server.closedloop.metrics import (
     episode_metrics,
 )
 from server.closedloop.pool import EpisodeTask, run_tasks
-from server.closedloop.report import render_report
+from server.closedloop.report import write_report
 from server.closedloop.suite import HELD_OUT_SEED0, Suite, check_held_out, get_suite
 from server.settings import default_data_dir
 
@@ -167,7 +168,7 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
         summary["drivers"][name] = {"model": info, "aggregate": aggregate(per), "episodes": per}
     summary["differ_from_expert"] = comparisons(summary["drivers"])
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=_nan_safe))
-    (out_dir / "report.html").write_text(render_report(summary, results), encoding="utf-8")
+    write_report(out_dir, summary, results)
     for r, d in run_dirs.items():
         (d / "closedloop.json").write_text(json.dumps({"report": str(out_dir / "report.html"), **summary["drivers"][r],
                                                        "settings": summary["settings"], "suite": summary["suite"],

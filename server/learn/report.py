@@ -19,6 +19,7 @@ import numpy as np
 
 from server.learn import figures as F
 from server.learn import metrics as M
+from server.plots import figure_html, write_figures
 
 CSS = """body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}
 td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}th{background:#f4f4f4}td:first-child,th:first-child{text-align:left}
@@ -132,18 +133,6 @@ def run_tables(m: dict[str, Any], label: str | None = None) -> dict[str, Any]:
             "scoring_version": M.scoring_version(m)}
 
 
-def _svg_inline(fig: F.Fig) -> str:
-    """The figure's SVG without its XML prologue, to inline in HTML."""
-    text = F.encode(fig, "svg").decode("utf-8")
-    return text[text.index("<svg"):]
-
-
-def figure_html(figs: list[F.Fig]) -> str:
-    """Each figure inlined as SVG, headed by its title, with its caption."""
-    return "".join(f"<figure><h2>{escape(f.title)}</h2>{_svg_inline(f)}<figcaption>{escape(f.caption)}</figcaption></figure>"
-                   for f in figs)
-
-
 def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
     cfg, m, s = d["config"], d["metrics"], d["summary"]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab run {escape(d['run'])}</title><style>{CSS}</style></head><body>",
@@ -181,11 +170,6 @@ def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
              ["collisions per 100 m", ci(a["collisions_per_100m_ci"]), ci(ex.get("collisions_per_100m_ci"))],
              ["interventions per 100 m", ci(a["interventions_per_100m_ci"]), ci(ex.get("interventions_per_100m_ci"))],
              ["collision-free share", ci(a["collision_free_share_ci"]), ci(ex.get("collision_free_share_ci"))]]))
-    if d.get("dagger"):
-        from server.closedloop.curve import curve_svg
-
-        parts.append("<div class='fig'><h2>DAgger: collisions per 100 m per iteration (95% exact Poisson intervals), "
-                     "expert in green</h2>" + curve_svg(d["dagger"]["curve"], d["dagger"].get("expert")) + "</div>")
     if d["card"]:
         c = d["card"]
         parts.append("<h2>Export</h2>" + _table(["file", "value"], [["onnx", "export/model.onnx"], ["torchscript", "export/model.ts"],
@@ -194,22 +178,12 @@ def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
     return "".join(parts)
 
 
-def write_figures(figs: list[F.Fig], out_dir: Path, formats: tuple[str, ...] = F.FORMATS) -> list[Path]:
-    """Save the figures and a ``figures.json`` manifest (name, title, caption, files) to ``out_dir``."""
-    paths = F.save(figs, out_dir, formats)
-    manifest = [{"name": f.name, "title": f.title, "caption": f.caption, "files": [f"{f.name}.{x}" for x in formats]} for f in figs]
-    (out_dir / "figures.json").write_text(json.dumps(manifest, indent=2))
-    return paths
-
-
 def write_report(run_dir: str | Path) -> Path:
     """Write ``report.html`` (self-contained) and ``plots/*.{svg,pdf,png}``; return the HTML path."""
     run_dir = Path(run_dir)
     d = collect(run_dir)
     figs = F.run_figures(d)
-    for old in (run_dir / "plots").glob("*") if (run_dir / "plots").is_dir() else ():
-        old.unlink()  # figures the run no longer has (e.g. the step curve once epochs exist)
-    write_figures(figs, run_dir / "plots")
+    write_figures(figs, run_dir / "plots")  # also removes figures the run no longer has (the step curve once epochs exist)
     out = run_dir / "report.html"
     out.write_text(render(d, figs), encoding="utf-8")
     return out
@@ -227,8 +201,6 @@ def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[
     figs = F.compare_figures(data)
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / f"{name}-figures"
-    for old in fig_dir.glob("*") if fig_dir.is_dir() else ():
-        old.unlink()
     write_figures(figs, fig_dir)
     result = {"runs": [d["run"] for d in data], "table2": {"headers": T2, "rows": t2}, "table3": {"headers": T3, "rows": t3},
               "notes": notes, "figures": json.loads((fig_dir / "figures.json").read_text()), "figures_dir": str(fig_dir)}

@@ -240,3 +240,16 @@ def closed_loop_report(job_id: JobId, s: ServicesDep) -> FileResponse:
     if not path.exists():
         raise HTTPException(404, "the evaluation has not finished")
     return FileResponse(path, media_type="text/html")
+
+
+@router.get("/closedloop/{job_id}/figures.zip")
+def closed_loop_figures(job_id: JobId, s: ServicesDep) -> FileResponse:
+    """The report's figures (SVG, PDF, 300 dpi PNG) as one zip; the report links to it."""
+    from server.closedloop.report import FIGURES_ZIP
+    from server.closedloop.worker import out_dir
+
+    _closed_loop_job(s, job_id)
+    path = out_dir(s.paths.root, job_id) / FIGURES_ZIP
+    if not path.exists():
+        raise HTTPException(404, "the evaluation has not finished")
+    return FileResponse(path, media_type="application/zip", filename=f"closedloop-{job_id}-figures.zip")

@@ -196,8 +196,10 @@ export async function mount(root, ctx) {
       parts.push(el('p', { class: 'error' }, run.tables_error));
     }
     parts.push(...closedLoopSection(run, base));
-    if (run.figures.length) {
-      parts.push(el('h2', {}, 'Figures'), figureGallery(run.figures, (name) => `${base}/files/plots/${name}?v=${encodeURIComponent(run.updated_at)}`));
+    // The DAgger section above shows the chain's live curve; the report's copy stays in the figures zip.
+    const gallery = run.figures.filter((f) => !(run.dagger && f.name === 'dagger-curve'));
+    if (gallery.length) {
+      parts.push(el('h2', {}, 'Figures'), figureGallery(gallery, (name) => `${base}/files/plots/${name}?v=${encodeURIComponent(run.updated_at)}`));
     }
     results.replaceChildren(...parts);
   }

@@ -1,0 +1,180 @@
+"""Closed-loop figures, drawn with matplotlib on the light theme of :mod:`server.plots`.
+
+- per episode, a top-down plot of the world in metres with one panel per driver on shared axes:
+  walls and obstacles as outlines, the path coloured by who drove (the driver under test, the
+  expert by β-mixing, the safety operator during a take-over), the start, each take-over and
+  each collision marked;
+- the share of driving time at each steering level, grouped bars per driver;
+- the DAgger curve: collisions per 100 m per iteration with 95 % exact Poisson intervals as
+  error bars, the expert's rate and interval as a line and band.
+
+Each is a :class:`server.plots.Fig`, so the reports inline them as SVG and save them as SVG,
+PDF and 300 dpi PNG.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+from robot_agent.sim.presets import make_layout
+from server.closedloop.episodes import EpisodeResult
+from server.closedloop.metrics import LEVEL_KEYS
+from server.plots import PALETTE, Fig, new_figure, styled
+
+DRIVER_COLORS = {"model": PALETTE[0], "expert": "#2ca02c", "mix": "#9467bd", "safety": "#ff7f0e"}
+DRIVER_LABELS = {"model": "driver under test", "expert": "expert", "mix": "expert (β-mixing)",
+                 "safety": "safety operator (take-over)"}
+COLLISION = "#d62728"
+WALL, OBSTACLE, EDGE = "#9e9e9e", "#d9d9d9", "#555555"
+PAD_M = 0.3
+PANEL_IN = 3.4
+
+
+def _outline(ax: Any, preset: str, seed: int) -> tuple[float, float, float, float]:
+    """Draw the world's walls and obstacles; return its bounds (x0, x1, y0, y1) in metres."""
+    from matplotlib.patches import Circle, Polygon
+
+    layout = make_layout(preset, seed)
+    for s in layout.shapes:
+        face = WALL if s.wall else OBSTACLE
+        if s.kind == "box":
+            hx, hy = s.size[0], s.size[1]
+            c, si = math.cos(s.yaw), math.sin(s.yaw)
+            corners = [(s.x + c * a - si * b, s.y + si * a + c * b) for a, b in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy))]
+            ax.add_patch(Polygon(corners, closed=True, facecolor=face, edgecolor=EDGE, lw=0.6, zorder=1))
+        else:  # cylinders, spheres and capsules seen from above
+            ax.add_patch(Circle((s.x, s.y), s.size[0], facecolor=face, edgecolor=EDGE, lw=0.6, zorder=1))
+    return layout.bounds
+
+
+def _path(ax: Any, ep: EpisodeResult) -> tuple[set[str], int, int]:
+    """Draw the path in runs of the same driver, the start, take-overs and collisions;
+    return the drivers seen, the collisions and the take-overs drawn."""
+    kinds: set[str] = set()
+    run: list[tuple[float, float]] = []
+    driver = None
+    for t in ep.ticks:
+        if t.driver != driver and run:
+            _line(ax, run, driver or "")
+            kinds.add(driver or "")
+            run = run[-1:]
+        driver = t.driver
+        run.append((t.x, t.y))
+    if run:
+        _line(ax, run, driver or "")
+        kinds.add(driver or "")
+    if not ep.ticks:
+        return kinds, 0, 0
+    ax.plot([ep.ticks[0].x], [ep.ticks[0].y], "o", ms=6, mfc="none", mec="#111111", mew=1.3, zorder=4)
+    takeovers = [(iv["x"], iv["y"]) for iv in ep.interventions]
+    hits = [t for prev, t in zip([None, *ep.ticks], ep.ticks) if t.collisions > (prev.collisions if prev else 0)]
+    if takeovers:
+        ax.plot([x for x, _ in takeovers], [y for _, y in takeovers], "^", ms=6, color=DRIVER_COLORS["safety"], mec="#111111",
+                mew=0.6, zorder=5)
+    if hits:
+        ax.plot([t.x for t in hits], [t.y for t in hits], "x", ms=7, mew=2.0, color=COLLISION, zorder=6)
+    return kinds, len(hits), len(takeovers)
+
+
+def _line(ax: Any, pts: list[tuple[float, float]], driver: str) -> None:
+    ax.plot([p[0] for p in pts], [p[1] for p in pts], color=DRIVER_COLORS.get(driver, "#000000"), lw=1.4,
+            solid_joinstyle="round", zorder=3)
+
+
+def _legend(fig: Any, kinds: set[str]) -> None:
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=DRIVER_COLORS[k], lw=1.6, label=DRIVER_LABELS[k]) for k in DRIVER_COLORS if k in kinds]
+    handles += [Line2D([], [], ls="none", marker="o", mfc="none", mec="#111111", label="start"),
+                Line2D([], [], ls="none", marker="^", color=DRIVER_COLORS["safety"], mec="#111111", mew=0.6, label="take-over"),
+                Line2D([], [], ls="none", marker="x", color=COLLISION, mew=2.0, label="collision")]
+    fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 4))
+
+
+def episode_figure(preset: str, seed: int, runs: Sequence[tuple[str, EpisodeResult, dict[str, Any]]], index: int = 0) -> Fig:
+    """One episode (world ``preset``, ``seed``) driven by each of ``runs`` (driver name, result,
+    its episode metrics), one panel per driver on shared axes."""
+    fig, axes = new_figure(ncols=max(len(runs), 1), size=(PANEL_IN, PANEL_IN + 0.5), sharex=True, sharey=True)
+    kinds: set[str] = set()
+    for ax, (name, ep, m) in zip(axes, runs):
+        x0, x1, y0, y1 = _outline(ax, preset, seed)
+        seen, hits, takeovers = _path(ax, ep)
+        kinds |= seen
+        ax.set_xlim(x0 - PAD_M, x1 + PAD_M)
+        ax.set_ylim(y0 - PAD_M, y1 + PAD_M)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_title(f"{name}\n{m['driving_distance_m']:.1f} m, {hits} collision(s), {takeovers} take-over(s)", fontsize=8)
+    axes[0].set_ylabel("y (m)")
+    _legend(fig, kinds)
+    names = ", ".join(n for n, _, _ in runs)
+    return Fig(f"episode-{index:02d}-{preset}-{seed}", f"Episode {index + 1}: {preset}, seed {seed}",
+               f"Top-down view of {preset} (seed {seed}) in metres, driven by {names} on the same start: walls dark grey, "
+               "obstacles light grey; the path is coloured by who drove; triangles mark the safety operator's take-overs "
+               "and red crosses collisions.", fig)
+
+
+def levels_figure(shares: dict[str, dict[str, float]]) -> Fig:
+    """Grouped bars: the share of driving time at each steering level, one colour per driver."""
+    names = list(shares)
+    fig, (ax,) = new_figure(size=(6.0, 3.2))
+    width = 0.8 / max(len(names), 1)
+    for i, name in enumerate(names):
+        color = DRIVER_COLORS["expert"] if name == "expert" else PALETTE[(i if i < 2 else i + 2) % len(PALETTE)]
+        xs = [k + (i - (len(names) - 1) / 2) * width for k in range(len(LEVEL_KEYS))]
+        ax.bar(xs, [100 * shares[name].get(key, 0.0) for key in LEVEL_KEYS], width=width * 0.95, color=color, label=name)
+    ax.set_xticks(range(len(LEVEL_KEYS)), [f"{float(k):+.1f}" for k in LEVEL_KEYS])
+    ax.set_xlabel("steering level, angular velocity (rad/s)")
+    ax.set_ylabel("share of driving time (%)")
+    ax.legend(loc="upper right")
+    return Fig("steering-levels", "Steering levels (share of driving time)",
+               "Share of the time each driver was in control at each steering level (positive = left).", fig)
+
+
+@styled
+def closedloop_figures(summary: dict[str, Any], episodes: dict[str, list[EpisodeResult]]) -> list[Fig]:
+    """The closed-loop report's figures: the steering-level shares, then one figure per episode
+    with every driver's run of it side by side (all drivers drive the same planned episodes)."""
+    names = list(summary["drivers"])
+    out = [levels_figure({n: summary["drivers"][n]["aggregate"]["level_share"] for n in names})]
+    count = max((len(episodes.get(n, [])) for n in names), default=0)
+    for i in range(count):
+        runs = [(n, episodes[n][i], summary["drivers"][n]["episodes"][i]) for n in names if i < len(episodes.get(n, []))]
+        ep = runs[0][1]
+        out.append(episode_figure(ep.preset, ep.seed, runs, index=i))
+    return out
+
+
+def finite(v: Any) -> bool:
+    """A real, finite number (intervals of nothing driven are NaN)."""
+    return isinstance(v, (int, float)) and math.isfinite(v)
+
+
+@styled
+def curve_figure(points: list[dict[str, Any]], expert: dict[str, Any] | None, key: str = "collisions_per_100m",
+                 label: str = "collisions per 100 m") -> Fig:
+    """The DAgger curve: ``points[i][key]`` ({value, lo, hi}) per iteration as points with error
+    bars for their intervals, and the expert's value and interval as a line and band."""
+    fig, (ax,) = new_figure(size=(5.2, 3.2))
+    pts = [(p["iteration"], p[key]) for p in points if p.get(key) and finite(p[key].get("value"))]
+    ex = (expert or {}).get(key)
+    if ex and finite(ex.get("value")):
+        ax.axhspan(ex["lo"], ex["hi"], color=DRIVER_COLORS["expert"], alpha=0.15, lw=0, label="expert, 95% interval")
+        ax.axhline(ex["value"], color=DRIVER_COLORS["expert"], lw=1.6, label=f"expert ({ex['value']:.2f})")
+    if pts:
+        xs = [i for i, _ in pts]
+        ys = [v["value"] for _, v in pts]
+        err = [[max(v["value"] - v["lo"], 0.0) for _, v in pts], [max(v["hi"] - v["value"], 0.0) for _, v in pts]]
+        ax.errorbar(xs, ys, yerr=err, color=PALETTE[0], marker="o", ms=5, lw=1.4, capsize=4, label="policy, 95% interval")
+        for x, (_, v) in zip(xs, pts):
+            ax.annotate(f"{v['value']:.2f}", (x, v["value"]), textcoords="offset points", xytext=(6, 4), fontsize=7,
+                        color=PALETTE[0])
+        ax.set_xticks(xs)
+    ax.set_ylim(bottom=0)
+    ax.set_xlabel("DAgger iteration (0 = the starting run)")
+    ax.set_ylabel(label)
+    ax.legend(loc="upper right")
+    return Fig("dagger-curve", f"DAgger: {label} per iteration",
+               f"{label[0].upper() + label[1:]} on the suite after each DAgger iteration (points, with 95% exact Poisson "
+               "intervals as error bars) and the expert on the same episodes (line, with its interval as a band).", fig)
