@@ -14,7 +14,7 @@ import functools
 import io
 import json
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from html import escape
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence, TypeVar
@@ -41,6 +41,8 @@ class Fig:
     title: str
     caption: str
     figure: Any
+    encoded: dict[str, bytes] = field(default_factory=dict, repr=False, compare=False)
+    """Bytes already drawn per format, so the inlined SVG and the saved file are drawn once."""
 
 
 def new_figure(ncols: int = 1, size: tuple[float, float] = (5.0, 3.2), **subplot_kw: Any) -> tuple[Any, list[Any]]:
@@ -80,11 +82,13 @@ def encode(fig: Fig, fmt: str) -> bytes:
     """The figure as bytes in ``fmt`` (svg, pdf, or png at 300 dpi), without timestamps."""
     import matplotlib
 
-    buf = io.BytesIO()
-    meta = {"Date": None} if fmt in ("svg", "pdf") else {}
-    with matplotlib.rc_context(STYLE):
-        fig.figure.savefig(buf, format=fmt, dpi=DPI, metadata=meta)
-    return buf.getvalue()
+    if fmt not in fig.encoded:
+        buf = io.BytesIO()
+        meta = {"Date": None} if fmt in ("svg", "pdf") else {}
+        with matplotlib.rc_context(STYLE):
+            fig.figure.savefig(buf, format=fmt, dpi=DPI, metadata=meta)
+        fig.encoded[fmt] = buf.getvalue()
+    return fig.encoded[fmt]
 
 
 def svg_inline(fig: Fig) -> str:

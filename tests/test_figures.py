@@ -96,3 +96,20 @@ def test_parse_formats() -> None:
     assert F.parse_formats(" PDF,png,pdf ") == ("pdf", "png")
     with pytest.raises(ValueError, match="svg, pdf, png"):
         F.parse_formats("eps")
+
+
+def test_compare_reads_back_an_unchanged_comparison_and_redraws_a_changed_one(runs: list[Path], tmp_path: Path) -> None:
+    out = tmp_path / "cmp"
+    svg = report.compare(runs, out, name="c", formats=("svg",))
+    assert [f["files"] for f in svg["figures"]][0] == ["loss.svg"] and not list((out / "c-figures").glob("*.pdf"))
+    written = (out / "c.json").stat().st_mtime_ns
+    assert report.compare(runs, out, name="c", formats=("svg",)) == svg and (out / "c.json").stat().st_mtime_ns == written
+    full = report.compare(runs, out, name="c")  # more formats than were drawn: drawn again
+    assert (out / "c-figures" / "scatter.pdf").exists() and full["figures"][0]["files"] == ["loss.svg", "loss.pdf", "loss.png"]
+    assert report.compare(runs, out, name="c", formats=("svg",)) == full  # a subset of what exists: read back
+    metrics = runs[0] / "metrics.json"
+    m = json.loads(metrics.read_text())
+    m["modes"]["both"]["mae"] = 0.5
+    metrics.write_text(json.dumps(m))
+    again = report.compare(runs, out, name="c", formats=("svg",))
+    assert again["table2"]["rows"][0][1] == 500.0 and (out / "c.json").stat().st_mtime_ns != written

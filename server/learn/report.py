@@ -10,6 +10,7 @@ beside the paper's) and the overlaid figures in ``<name>-figures/`` where it is 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 from html import escape
 from pathlib import Path
@@ -190,8 +191,39 @@ def write_report(run_dir: str | Path) -> Path:
     return out
 
 
-def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[str, Any]:
-    """Tables 2 and 3 for several runs side by side, plus the overlaid figures; writes html/json/csv/figures."""
+def inputs_key(run_dirs: list[Path]) -> str:
+    """A digest of what a comparison is drawn from: each run folder's files and export card, by
+    name, size and modification time."""
+    h = hashlib.sha256()
+    for r in run_dirs:
+        for p in sorted([*Path(r).glob("*"), Path(r) / "export" / "model_card.json"]):
+            if p.is_file():
+                st = p.stat()
+                h.update(f"{p}:{st.st_size}:{st.st_mtime_ns};".encode())
+    return h.hexdigest()
+
+
+def _cached(out_dir: Path, name: str, key: str, formats: tuple[str, ...]) -> dict[str, Any] | None:
+    """The comparison already written for ``key`` in at least ``formats``, if all its files are still there."""
+    try:
+        res: dict[str, Any] = json.loads((out_dir / f"{name}.json").read_text())
+    except (OSError, ValueError):
+        return None
+    files = [Path(res.get("html", "")), Path(res.get("markdown", "")),
+             *(Path(res.get("figures_dir", "")) / f for fig in res.get("figures", []) for f in fig.get("files", []))]
+    fresh = res.get("inputs_key") == key and set(formats) <= set(res.get("formats", ()))
+    return res if fresh and all(f.is_file() for f in files) else None
+
+
+def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare", formats: tuple[str, ...] = F.FORMATS) -> dict[str, Any]:
+    """Tables 2 and 3 for several runs side by side, plus the overlaid figures in ``formats``;
+    writes html/json/csv/md/figures. A comparison whose runs have not changed since it was last
+    written for the same formats is read back instead of drawn again (drawing takes seconds)."""
+    key = inputs_key(run_dirs)
+    if (done := _cached(out_dir, name, key, formats)) is not None:
+        done.pop("inputs_key")
+        done.pop("formats")
+        return done
     data = [collect(r) for r in run_dirs]
     t2, t3, notes = [], [], {}
     for d in data:
@@ -202,7 +234,7 @@ def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[
     figs = F.compare_figures(data)
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / f"{name}-figures"
-    write_figures(figs, fig_dir)
+    write_figures(figs, fig_dir, formats)
     result = {"runs": [d["run"] for d in data], "table2": {"headers": T2, "rows": t2}, "table3": {"headers": T3, "rows": t3},
               "notes": notes, "figures": json.loads((fig_dir / "figures.json").read_text()), "figures_dir": str(fig_dir)}
     html = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab comparison</title><style>{CSS}</style></head><body>",
@@ -210,7 +242,6 @@ def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[
             "".join(f"<p class='muted'>{escape(run)}: {escape(' '.join(n))}</p>" for run, n in notes.items()),
             figure_html(figs), "</body></html>"]
     (out_dir / f"{name}.html").write_text("".join(html), encoding="utf-8")
-    (out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
     paper = P.side_by_side_markdown([(F.run_label(d), d["metrics"]) for d in data if d["metrics"]])
     (out_dir / f"{name}.md").write_text(paper, encoding="utf-8")
     with open(out_dir / f"{name}.csv", "w", newline="", encoding="utf-8") as f:
@@ -223,4 +254,5 @@ def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare") -> dict[
             w.writerow(["3", *r])
     result["html"] = str(out_dir / f"{name}.html")
     result["markdown"] = str(out_dir / f"{name}.md")
+    (out_dir / f"{name}.json").write_text(json.dumps({**result, "inputs_key": key, "formats": list(formats)}, indent=2))  # last: it marks the write complete
     return result

@@ -164,11 +164,13 @@ def _compare_name(request: Request, ids: str) -> tuple[list[Path], Path, str]:
     return folders, services_of(request).paths.tmp / "compare", f"compare-{key}"
 
 
-def _compare(request: Request, ids: str) -> dict[str, Any]:
+def _compare(request: Request, ids: str, formats: tuple[str, ...] = ("svg",)) -> dict[str, Any]:
+    """The comparison of ``ids``, its figures drawn in ``formats`` only (the page shows SVG; PDF
+    and 300 dpi PNG take most of the drawing time, so they are drawn when a download asks)."""
     from server.learn import report
 
     folders, out, name = _compare_name(request, ids)
-    return report.compare(folders, out, name=name)
+    return report.compare(folders, out, name=name, formats=formats)
 
 
 @router.get("/compare", response_model=Comparison)
@@ -197,7 +199,13 @@ def _figure_zip(folder: Path, formats: str, prefix: str) -> Response:
 def compare_figures_zip(request: Request, ids: str = Query(..., description="comma-separated run ids"),
                         formats: str = "svg,pdf,png") -> Response:
     """The comparison's overlaid figures (loss, scatter, residuals) as a zip."""
-    res = _compare(request, ids)
+    from server.learn import figures as F
+
+    try:
+        fmts = F.parse_formats(formats)
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
+    res = _compare(request, ids, fmts)
     return _figure_zip(Path(res["figures_dir"]), formats, "compare-figures")
 
 
