@@ -149,7 +149,7 @@ def test_import_and_dataset_build_job(curate_server: Any, tmp_path: Path) -> Non
                                             "latency_shift_ms": 0})
         assert job.status_code == 200, job.text
         jid = job.json()["id"]
-        assert curate_server.services.jobs.wait(jid, timeout=60)["kind"] == "dataset_build"
+        assert curate_server.services.jobs.wait(jid, timeout=60).kind == "dataset_build"
         st = c.get(f"/api/datasets/jobs/{jid}").json()
         assert st["status"] == "done", st
         ds = c.get(f"/api/datasets/{st['dataset_id']}").json()

@@ -48,8 +48,8 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         assert http.post("/api/runs/nope/dagger", json={}).status_code == 404
         assert http.post("/api/runs/base/dagger", json={"iterations": 1, "typo": 1}).status_code == 422
         job = s.jobs.submit("dagger", asdict(cfg), "base")
-        done = s.jobs.wait(job["id"], timeout=1200)
-        assert done["status"] == "done", (done.get("error"), Path(done["log_path"]).read_text()[-3000:])
+        done = s.jobs.wait(job.id, timeout=1200)
+        assert done.status == "done", (done.error, Path(done.log_path).read_text()[-3000:])
         base = http.get("/api/runs/base").json()
         chain = base["dagger"]
         assert [p["iteration"] for p in chain["curve"]] == [0, 1] and chain["suite"]["tag"] == "quick@v1"
@@ -101,10 +101,10 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         ctx.close()
     from server.catalog import jobs as J
 
-    queued = sorted((j for j in J.list_jobs(s.catalog) if j["kind"] == "dagger"), key=lambda j: j["id"])
-    assert len(queued) == 2 and queued[-1]["args"]["from_run"] == it1 and queued[-1]["args"]["suite"] == "quick"
-    assert queued[-1]["args"]["dagger_id"].startswith("dagger-")  # a requeued job resumes its own chain
-    s.jobs.cancel(queued[-1]["id"])
+    queued = sorted((j for j in J.list_jobs(s.catalog) if j.kind == "dagger"), key=lambda j: j.id)
+    assert len(queued) == 2 and queued[-1].args["from_run"] == it1 and queued[-1].args["suite"] == "quick"
+    assert queued[-1].args["dagger_id"].startswith("dagger-")  # a requeued job resumes its own chain
+    s.jobs.cancel(queued[-1].id)
 
 
 def test_warm_start_and_a_start_without_expert_labels_is_refused(tmp_path: Path) -> None:

@@ -243,7 +243,7 @@ def test_killed_training_job_is_marked_failed_and_resumes(tmp_path: Path) -> Non
     make_synthetic_dataset(paths.datasets / "tiny", n=20, seed=2)
     catalog = Catalog(paths.catalog)
     run_id = service.create_run(catalog, paths, "tiny", model="netgated", preset="tiny", epochs=10_000, lr=1e-3,
-                                amp="off")["id"]
+                                amp="off").id
     epochs = threading.Event()
     resumed: dict[str, Any] = {}
     q = JobQueue(catalog, paths, poll_s=0.2)
@@ -253,21 +253,21 @@ def test_killed_training_job_is_marked_failed_and_resumes(tmp_path: Path) -> Non
     try:
         job = q.submit("train", {"run_id": run_id}, run_id)
         assert epochs.wait(90), "training never finished an epoch"
-        pid = J.get_job(catalog, job["id"])["pid"]
+        pid = J.get_job(catalog, job.id).pid
         os.kill(pid, signal.SIGKILL)
-        done = q.wait(job["id"], timeout=30)
-        assert done["status"] == "failed" and done["returncode"] == -signal.SIGKILL, done
+        done = q.wait(job.id, timeout=30)
+        assert done.status == "failed" and done.returncode == -signal.SIGKILL, done
         run = R.get_run(catalog, run_id)
         assert (paths.runs / run_id / "last.pt").exists()  # resumable
         again = q.submit("train", {"run_id": run_id}, run_id)
-        assert _wait(lambda: again["id"] in resumed, 60), "the resumed job never started"
-        assert resumed[again["id"]] > 0, "training started from scratch instead of resuming"
-        q.cancel(again["id"])
-        assert q.wait(again["id"], timeout=30)["status"] == "cancelled"
+        assert _wait(lambda: again.id in resumed, 60), "the resumed job never started"
+        assert resumed[again.id] > 0, "training started from scratch instead of resuming"
+        q.cancel(again.id)
+        assert q.wait(again.id, timeout=30).status == "cancelled"
     finally:
         q.stop()
         catalog.close()
-    assert run is not None and run["status"] == "failed", run  # the queue marks what the dead worker could not
+    assert run is not None and run.status == "failed", run  # the queue marks what the dead worker could not
 
 
 def test_recovery_without_room_for_a_copy_finishes_the_file_in_place(tmp_path: Path, monkeypatch: Any) -> None:

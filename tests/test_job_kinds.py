@@ -98,19 +98,19 @@ def test_closing_the_app_ends_every_job_process_and_push(data: DataDir) -> None:
         jobs["closedloop"] = cl.json()["id"]
         # The dagger worker starts and refuses this run (no expert labels): a short-lived process.
         jobs["dagger"] = s.jobs.submit("dagger", {"from_run": "exported", "dagger_id": "dg-close", "iterations": 1,
-                                                  "suite": "quick"})["id"]
+                                                  "suite": "quick"}).id
         for kind in ("eval", "report", "export"):
-            jobs[kind] = s.jobs.submit(kind, {"run_id": "exported", "timing_runs": 3})["id"]
+            jobs[kind] = s.jobs.submit(kind, {"run_id": "exported", "timing_runs": 3}).id
         assert set(jobs) == set(JOB_KINDS)
         push = c.post("/api/deploy/robots/ghost/push", json={"run_id": "exported"})  # a push thread; no such robot
         assert push.status_code == 202, push.text
 
         def all_launched() -> bool:
             rows = [J.get_job(s.catalog, j) for j in jobs.values()]
-            return all(r is not None and r["pid"] for r in rows)
+            return all(r is not None and r.pid for r in rows)
 
         assert s.jobs.wait_for(all_launched, 120), [J.get_job(s.catalog, j) for j in jobs.values()]
-        pids = {kind: J.get_job(s.catalog, j)["pid"] for kind, j in jobs.items()}
+        pids = {kind: J.get_job(s.catalog, j).pid for kind, j in jobs.items()}
         # Long by construction: these two are certainly still running when the app closes.
         assert _alive(pids["train"]) and _alive(pids["closedloop"]), pids
     # The app is closed: no job process, nothing in their process groups, no push thread.
@@ -122,7 +122,7 @@ def test_closing_the_app_ends_every_job_process_and_push(data: DataDir) -> None:
 
     catalog = Catalog(data.catalog)
     try:
-        statuses = {kind: J.get_job(catalog, j)["status"] for kind, j in jobs.items()}
+        statuses = {kind: J.get_job(catalog, j).status for kind, j in jobs.items()}
     finally:
         catalog.close()
     assert "running" not in statuses.values(), statuses
@@ -139,7 +139,7 @@ def test_a_closed_loop_evaluation_runs_as_a_queue_job(client: TestClient) -> Non
     view = r.json()
     assert view["state"] == "queued" and view["request"]["runs"] == ["exported"]
     job = s.jobs.wait(view["id"], timeout=300)
-    assert job["status"] == "done", job["error"]
+    assert job.status == "done", job.error
     done = client.get(f"/api/deploy/closedloop/{view['id']}").json()
     assert done["state"] == "done" and done["done"] == done["total"] == 2  # the model and the expert, one episode each
     assert set(done["summary"]) == {"exported", "expert"}

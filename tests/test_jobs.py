@@ -1,5 +1,6 @@
 """The job queue with real subprocesses and a real SQLite catalog: run, progress, cancel, requeue."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -42,7 +43,27 @@ def env(tmp_path: Path):
 
 def new_run(catalog: Catalog, paths: DataDir, **kw) -> str:
     cfg = {**dict(model="netgated", preset="tiny", epochs=1, lr=1e-3, amp="off"), **kw}
-    return service.create_run(catalog, paths, "tiny", **cfg)["id"]
+    return service.create_run(catalog, paths, "tiny", **cfg).id
+
+
+def test_job_and_run_rows_hold_every_column_and_answer_json(env) -> None:
+    paths, catalog = env
+    for table, row_class in (("jobs", J.JobRow), ("runs", R.RunRow)):
+        columns = [c["name"] for c in catalog.conn.execute(f"PRAGMA table_info({table})").fetchall()]
+        assert columns == [f.name for f in dataclasses.fields(row_class)]  # in column order, as the API answered before
+    run = service.create_run(catalog, paths, "tiny", "r1", model="netgated", preset="tiny", epochs=1)
+    job = J.enqueue(catalog, "train", {"run_id": run.id}, run.id)
+    assert job.status == "queued" and not job.finished and job.args == {"run_id": "r1"} and job.progress is None
+    answer = json.loads(json.dumps(job.to_dict()))
+    assert answer["cancel_requested"] is False and answer["args"] == {"run_id": "r1"} and answer["run_id"] == "r1"
+    R.update_run(catalog, run.id, status="evaluated", metrics={"both": {"mae": 0.1}})
+    stored = R.get_run(catalog, run.id)
+    assert stored is not None and stored.metrics == {"both": {"mae": 0.1}} and stored.config["model"] == "netgated"
+    assert json.loads(json.dumps(stored.to_dict()))["metrics"] == {"both": {"mae": 0.1}}
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        stored.status = "failed"  # a row is what the catalog held; change it with update_run
+    cancelled = J.request_cancel(catalog, job.id)
+    assert cancelled is not None and cancelled.finished and cancelled.cancel_requested
 
 
 def test_job_runs_train_then_eval_in_its_own_process(env) -> None:
@@ -52,15 +73,15 @@ def test_job_runs_train_then_eval_in_its_own_process(env) -> None:
     q.start()
     try:
         job = q.submit("train", {"run_id": run_id, "after": ["eval"], "timing_runs": 3}, run_id)
-        done = q.wait(job["id"], timeout=60)
+        done = q.wait(job.id, timeout=60)
     finally:
         q.stop()
-    assert done["status"] == "done", done["error"]
-    assert done["returncode"] == 0 and done["pid"] and Path(done["log_path"]).exists()
-    assert done["progress"]["type"] == "done"
+    assert done.status == "done", done.error
+    assert done.returncode == 0 and done.pid and Path(done.log_path).exists()
+    assert done.progress["type"] == "done"
     run = R.get_run(catalog, run_id)
-    assert run["status"] == "evaluated" and run["epochs_done"] == 1 and run["best_val_loss"] is not None
-    assert set(run["metrics"]) >= {"both", "color", "depth", "inference_ms"}
+    assert run.status == "evaluated" and run.epochs_done == 1 and run.best_val_loss is not None
+    assert set(run.metrics) >= {"both", "color", "depth", "inference_ms"}
     assert (paths.runs / run_id / "metrics.json").exists()
 
 
@@ -70,11 +91,11 @@ def test_failing_job_records_the_error(env) -> None:
     q.start()
     try:
         job = q.submit("eval", {"run_id": "no-such-run"})
-        done = q.wait(job["id"], timeout=30)
+        done = q.wait(job.id, timeout=30)
     finally:
         q.stop()
-    assert done["status"] == "failed" and done["returncode"] not in (0, P.EXIT_CANCELLED)
-    assert "FileNotFoundError" in done["error"]
+    assert done.status == "failed" and done.returncode not in (0, P.EXIT_CANCELLED)
+    assert "FileNotFoundError" in done.error
     with pytest.raises(ValueError):
         q.submit("rm -rf", {})
 
@@ -93,30 +114,30 @@ def test_one_at_a_time_cancel_and_requeue_on_shutdown(env) -> None:
     q.listeners.append(on_progress)
     a = q.submit("train", {"run_id": long_a}, long_a)
     b = q.submit("train", {"run_id": long_b}, long_b)
-    stepped[a["id"]] = threading.Event()
-    stepped[b["id"]] = threading.Event()
+    stepped[a.id] = threading.Event()
+    stepped[b.id] = threading.Event()
     q.start()
     try:
-        assert stepped[a["id"]].wait(60)
-        assert J.get_job(catalog, b["id"])["status"] == "queued"  # one at a time
-        q.cancel(a["id"])
-        ja = q.wait(a["id"], timeout=30)
-        assert ja["status"] == "cancelled" and ja["returncode"] == P.EXIT_CANCELLED
-        assert R.get_run(catalog, long_a)["status"] == "cancelled"
+        assert stepped[a.id].wait(60)
+        assert J.get_job(catalog, b.id).status == "queued"  # one at a time
+        q.cancel(a.id)
+        ja = q.wait(a.id, timeout=30)
+        assert ja.status == "cancelled" and ja.returncode == P.EXIT_CANCELLED
+        assert R.get_run(catalog, long_a).status == "cancelled"
         assert (paths.runs / long_a / "last.pt").exists()  # resumable
-        assert stepped[b["id"]].wait(60)
+        assert stepped[b.id].wait(60)
     finally:
         q.stop()
     # shutdown put the running job back in the queue; its run resumes at the next start
-    jb = J.get_job(catalog, b["id"])
-    assert jb["status"] == "queued", jb
+    jb = J.get_job(catalog, b.id)
+    assert jb.status == "queued", jb
     q2 = JobQueue(catalog, paths, poll_s=0.2)
     resumed = threading.Event()
     q2.listeners.append(lambda p: p.get("type") == "start" and p.get("resumed_at", 0) > 0 and resumed.set())
     q2.start()
     try:
         assert resumed.wait(60)
-        q2.cancel(b["id"])
-        assert q2.wait(b["id"], timeout=30)["status"] == "cancelled"
+        q2.cancel(b.id)
+        assert q2.wait(b.id, timeout=30).status == "cancelled"
     finally:
         q2.stop()

@@ -61,8 +61,8 @@ def test_cli_train_eval_report_export_and_parity(data: DataDir, cli_runs: list[s
     assert m["precision"] == "fp32" and "vs_r2" in m["modes"]["both"] and "explained_variance" in m["modes"]["both"]
     assert sum(map(sum, m["confusion"]["counts"])) == m["dataset"]["test_n"]
     catalog = Catalog(data.catalog)
-    assert R.get_run(catalog, runs[1])["status"] == "evaluated"
-    assert R.get_run(catalog, runs[0])["status"] == "trained"
+    assert R.get_run(catalog, runs[1]).status == "evaluated"
+    assert R.get_run(catalog, runs[0]).status == "trained"
     assert runner.invoke(cli.eval_, [runs[0], "--timing-runs", "3", *args]).exit_code == 0
 
     res = runner.invoke(cli.report, [runs[1], *args])
@@ -136,7 +136,7 @@ def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
             first = ws.receive_json()
             assert first["events"][0]["type"] == "start"
         job = queue.wait(job_id, timeout=60)
-        assert job["status"] == "done", job["error"]
+        assert job.status == "done", job.error
         p = client.get(f"/api/runs/{run_id}/progress").json()
         kinds = [e["type"] for e in p["events"]]
         assert kinds[0] == "start" and kinds.count("epoch") == 2 and "end" in kinds
@@ -158,7 +158,7 @@ def test_http_api_runs_a_job_and_streams_progress(data: DataDir) -> None:
         assert client.get(f"/api/jobs/{job_id}").json()["status"] == "done"
         log = client.get(f"/api/jobs/{job_id}/log")
         assert log.status_code == 200 and log.headers["content-type"].startswith("text/plain")
-        assert log.text.splitlines() == Path(job["log_path"]).read_text(encoding="utf-8").splitlines()[-200:]
+        assert log.text.splitlines() == Path(job.log_path).read_text(encoding="utf-8").splitlines()[-200:]
         assert client.get("/api/runs/nope").status_code == 404
         assert client.post(f"/api/runs/{run_id}/cancel").json() == {"cancelled": []}
 

@@ -48,10 +48,12 @@ def test_row_models_list_every_field_of_their_rows() -> None:
     """The models of dataclass rows follow the rows: a field added there must be described here
     (a model drops fields it does not know)."""
     from server.catalog.edits import EditRow
+    from server.catalog.jobs import JobRow
+    from server.catalog.runs import RunRow
     from server.catalog.sessions import SessionRow
     from server.link.model_push import Push
     from server.routes.deploy import PushView
-    from server.routes.models import SessionView
+    from server.routes.models import JobView, RunView, SessionView
     from server.routes.sessions import EditView
 
     def names(cls: Any) -> set[str]:
@@ -59,4 +61,6 @@ def test_row_models_list_every_field_of_their_rows() -> None:
 
     assert set(SessionView.model_fields) == names(SessionRow) | {"lost"}
     assert set(EditView.model_fields) == names(EditRow)
+    assert set(JobView.model_fields) == names(JobRow)
+    assert set(RunView.model_fields) == names(RunRow)
     assert set(PushView.model_fields) == names(Push) | {"fraction", "mb_per_s"}

@@ -34,7 +34,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[DataDir, str]:
     make_synthetic_dataset(paths.datasets / "tiny", n=30, seed=2)
     catalog = Catalog(paths.catalog)
     try:
-        run_id = service.create_run(catalog, paths, "tiny", "gated", model="netgated", preset="tiny", epochs=2, lr=1e-3)["id"]
+        run_id = service.create_run(catalog, paths, "tiny", "gated", model="netgated", preset="tiny", epochs=2, lr=1e-3).id
     finally:
         catalog.close()
     cfg = TrainConfig.from_dict(json.loads((paths.runs / run_id / "config.json").read_text()))
@@ -147,7 +147,7 @@ def test_steerlab_eval_rescores_a_run_scored_the_old_way(trained: tuple[DataDir,
     shutil.copytree(paths.datasets / "tiny", data.datasets / "tiny")
     catalog = Catalog(data.catalog)
     try:
-        old_id = service.create_run(catalog, data, "tiny", "old", model="netgated", preset="tiny", epochs=2, amp="auto")["id"]
+        old_id = service.create_run(catalog, data, "tiny", "old", model="netgated", preset="tiny", epochs=2, amp="auto").id
         folder = data.runs / old_id
         for name in ("best.pt", "last.pt", "progress.jsonl", "train_summary.json"):
             shutil.copy(paths.runs / run_id / name, folder / name)
@@ -184,8 +184,8 @@ def test_steerlab_eval_rescores_a_run_scored_the_old_way(trained: tuple[DataDir,
         row = R.get_run(catalog, old_id)
     finally:
         catalog.close()
-    assert row["metrics"]["both"]["vs_r2"] == m["modes"]["both"]["vs_r2"] and row["metrics"]["scoring_version"] == 2
-    assert row["metrics"]["inference_ms"] == m["inference"]["forward"]["mean_ms"]
+    assert row.metrics["both"]["vs_r2"] == m["modes"]["both"]["vs_r2"] and row.metrics["scoring_version"] == 2
+    assert row.metrics["inference_ms"] == m["inference"]["forward"]["mean_ms"]
 
     js = CliRunner().invoke(cli.eval_, [old_id, "--timing-runs", "2", "--warmup", "0", "--json", "--data-dir", str(data.root)])
     assert js.exit_code == 0 and json.loads(js.stdout)["precision"] == "fp32"  # progress goes to stderr, JSON alone on stdout
@@ -240,7 +240,7 @@ def test_run_api_serves_old_scoring_tables_and_reports_an_unknown_layout(tmp_pat
     make_synthetic_dataset(data.datasets / "tiny", n=10, seed=0)
     catalog = Catalog(data.catalog)
     try:
-        run_id = service.create_run(catalog, data, "tiny", "r", model="netgated", preset="tiny")["id"]
+        run_id = service.create_run(catalog, data, "tiny", "r", model="netgated", preset="tiny").id
     finally:
         catalog.close()
     settings = Settings(data_dir=data.root, zenoh=listener(free_tcp_endpoint()), auth=False)

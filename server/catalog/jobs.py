@@ -2,30 +2,65 @@
 
 Statuses: queued -> running -> done | failed | cancelled (a queued job can go straight to
 cancelled). ``cancel_requested`` is how another process (CLI, web) asks the queue to stop a job.
+Rows come back as :class:`JobRow` with the JSON columns decoded.
 """
 
 from __future__ import annotations
 
 import json
-from typing import Any
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
 
 from server.catalog.db import Catalog
 
 _NOW = "strftime('%Y-%m-%dT%H:%M:%fZ','now')"
-FINISHED = ("done", "failed", "cancelled")
+JobStatus = Literal["queued", "running", "done", "failed", "cancelled"]
+FINISHED: tuple[JobStatus, ...] = ("done", "failed", "cancelled")
 
 
-def _row(row: Any) -> dict[str, Any] | None:
+@dataclass(frozen=True)
+class JobRow:
+    """One row of ``jobs``, fields in column order (the API answers :meth:`to_dict`)."""
+
+    id: int
+    kind: str
+    args: dict[str, Any]
+    """The job's arguments, as the kind's module reads them (``--args JSON``)."""
+    status: JobStatus
+    run_id: str | None
+    created_at: str
+    started_at: str | None
+    finished_at: str | None
+    pid: int | None
+    """The process (and its process group) while running."""
+    returncode: int | None
+    cancel_requested: bool
+    progress: dict[str, Any] | None
+    """The last progress record the process printed (:mod:`server.jobs.progress`)."""
+    error: str | None
+    """The tail of the log, when the process failed."""
+    log_path: str | None
+
+    @property
+    def finished(self) -> bool:
+        """Whether the job has ended (done, failed or cancelled)."""
+        return self.status in FINISHED
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _row(row: Any) -> JobRow | None:
     if row is None:
         return None
     d = dict(row)
-    d["args"] = json.loads(d["args"]) if d.get("args") else {}
-    d["progress"] = json.loads(d["progress"]) if d.get("progress") else None
+    d["args"] = json.loads(d["args"]) if d["args"] else {}
+    d["progress"] = json.loads(d["progress"]) if d["progress"] else None
     d["cancel_requested"] = bool(d["cancel_requested"])
-    return d
+    return JobRow(**d)
 
 
-def enqueue(catalog: Catalog, kind: str, args: dict[str, Any] | None = None, run_id: str | None = None) -> dict[str, Any]:
+def enqueue(catalog: Catalog, kind: str, args: dict[str, Any] | None = None, run_id: str | None = None) -> JobRow:
     cur = catalog.conn.execute("INSERT INTO jobs (kind, args, run_id) VALUES (?, ?, ?)", (kind, json.dumps(args or {}), run_id))
     assert cur.lastrowid is not None
     job = get_job(catalog, cur.lastrowid)
@@ -33,11 +68,11 @@ def enqueue(catalog: Catalog, kind: str, args: dict[str, Any] | None = None, run
     return job
 
 
-def get_job(catalog: Catalog, job_id: int) -> dict[str, Any] | None:
+def get_job(catalog: Catalog, job_id: int) -> JobRow | None:
     return _row(catalog.conn.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone())
 
 
-def list_jobs(catalog: Catalog, status: str | None = None, run_id: str | None = None, limit: int = 200) -> list[dict[str, Any]]:
+def list_jobs(catalog: Catalog, status: str | None = None, run_id: str | None = None, limit: int = 200) -> list[JobRow]:
     where, params = [], []
     if status:
         where.append("status = ?")
@@ -49,7 +84,7 @@ def list_jobs(catalog: Catalog, status: str | None = None, run_id: str | None = 
     return [r for r in map(_row, catalog.conn.execute(sql, (*params, limit)).fetchall()) if r is not None]
 
 
-def claim_next(catalog: Catalog) -> dict[str, Any] | None:
+def claim_next(catalog: Catalog) -> JobRow | None:
     """Mark the oldest queued job running and return it; None when the queue is empty."""
     with catalog.transaction() as tx:
         row = tx.execute("SELECT id FROM jobs WHERE status = 'queued' ORDER BY id LIMIT 1").fetchone()
@@ -81,7 +116,7 @@ def requeue(catalog: Catalog, job_id: int) -> None:
     catalog.conn.execute("UPDATE jobs SET status = 'queued', pid = NULL, started_at = NULL WHERE id = ?", (job_id,))
 
 
-def request_cancel(catalog: Catalog, job_id: int) -> dict[str, Any] | None:
+def request_cancel(catalog: Catalog, job_id: int) -> JobRow | None:
     """Cancel a queued job now, or flag a running one for the queue to stop; return the job."""
     with catalog.transaction() as tx:
         tx.execute(
@@ -92,5 +127,5 @@ def request_cancel(catalog: Catalog, job_id: int) -> dict[str, Any] | None:
     return get_job(catalog, job_id)
 
 
-def running(catalog: Catalog) -> list[dict[str, Any]]:
+def running(catalog: Catalog) -> list[JobRow]:
     return list_jobs(catalog, status="running")

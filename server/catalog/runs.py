@@ -2,11 +2,13 @@
 
 Statuses: created -> queued -> training -> trained | stopped | early_stopped | cancelled | failed;
 ``evaluated`` once test metrics are stored. ``metrics`` holds a JSON summary of the test metrics.
+Rows come back as :class:`RunRow` with the JSON columns decoded.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import asdict, dataclass
 from typing import Any
 
 from server.catalog.db import Catalog
@@ -15,17 +17,41 @@ _NOW = "strftime('%Y-%m-%dT%H:%M:%fZ','now')"
 _UPDATABLE = {"status", "epochs_done", "best_val_loss", "best_epoch", "metrics", "note", "dataset_hash"}
 
 
-def _row(row: Any) -> dict[str, Any] | None:
+@dataclass(frozen=True)
+class RunRow:
+    """One row of ``runs``, fields in column order (the API answers :meth:`to_dict`)."""
+
+    id: str
+    dataset_id: str
+    dataset_hash: str | None
+    model: str
+    config: dict[str, Any]
+    """The training config (``server.learn.config.TrainConfig.to_dict``)."""
+    status: str
+    created_at: str
+    updated_at: str
+    epochs_done: int
+    best_val_loss: float | None
+    best_epoch: int | None
+    metrics: dict[str, Any] | None
+    """The test metrics' summary, once evaluated (``server.learn.service.metrics_summary``)."""
+    note: str | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _row(row: Any) -> RunRow | None:
     if row is None:
         return None
     d = dict(row)
-    d["config"] = json.loads(d["config"]) if d.get("config") else {}
-    d["metrics"] = json.loads(d["metrics"]) if d.get("metrics") else None
-    return d
+    d["config"] = json.loads(d["config"]) if d["config"] else {}
+    d["metrics"] = json.loads(d["metrics"]) if d["metrics"] else None
+    return RunRow(**d)
 
 
 def create_run(catalog: Catalog, run_id: str, dataset_id: str, dataset_hash: str | None, model: str,
-               config: dict[str, Any], status: str = "created") -> dict[str, Any]:
+               config: dict[str, Any], status: str = "created") -> RunRow:
     catalog.conn.execute(
         "INSERT INTO runs (id, dataset_id, dataset_hash, model, config, status) VALUES (?, ?, ?, ?, ?, ?)",
         (run_id, dataset_id, dataset_hash, model, json.dumps(config), status),
@@ -35,11 +61,11 @@ def create_run(catalog: Catalog, run_id: str, dataset_id: str, dataset_hash: str
     return run
 
 
-def get_run(catalog: Catalog, run_id: str) -> dict[str, Any] | None:
+def get_run(catalog: Catalog, run_id: str) -> RunRow | None:
     return _row(catalog.conn.execute("SELECT * FROM runs WHERE id = ?", (run_id,)).fetchone())
 
 
-def list_runs(catalog: Catalog, limit: int = 200) -> list[dict[str, Any]]:
+def list_runs(catalog: Catalog, limit: int = 200) -> list[RunRow]:
     rows = catalog.conn.execute("SELECT * FROM runs ORDER BY created_at DESC, id DESC LIMIT ?", (limit,)).fetchall()
     return [r for r in map(_row, rows) if r is not None]
 

@@ -67,7 +67,7 @@ def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: 
         from server.settings import DataDir
 
         job = J.enqueue(Catalog(DataDir(data_dir).ensure().catalog), "dagger", asdict(cfg), cfg.from_run)
-        click.echo(json.dumps({"job_id": job["id"], "dagger": cfg.dagger_id}))
+        click.echo(json.dumps({"job_id": job.id, "dagger": cfg.dagger_id}))
         return
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -116,7 +116,7 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
     if queue:
         job = J.enqueue(catalog, "train", {"run_id": run_id, "after": after}, run_id)
         R.update_run(catalog, run_id, status="queued")
-        click.echo(json.dumps({"run_id": run_id, "job_id": job["id"]}))
+        click.echo(json.dumps({"run_id": run_id, "job_id": job.id}))
         return
     if world > 1:
         _wait_for_config(service.run_dir(paths, run_id) / "config.json")
@@ -259,7 +259,7 @@ def _evaluate(run_id: str, args: dict[str, Any], as_json: bool, data_dir: Path) 
             raise click.ClickException(str(exc)) from None
     catalog = Catalog(paths.catalog)
     try:
-        if R.get_run(catalog, run_id):  # a run folder copied in without its catalog row is evaluated all the same
+        if R.get_run(catalog, run_id) is not None:  # a run folder copied in without its catalog row is evaluated all the same
             R.update_run(catalog, run_id, status="evaluated", metrics=service.metrics_summary(m))
     finally:
         catalog.close()

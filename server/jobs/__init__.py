@@ -27,6 +27,7 @@ from typing import Any, Callable
 
 from server.catalog import Catalog
 from server.catalog import jobs as J
+from server.catalog.jobs import JobRow
 from server.jobs import progress as P
 from server.jobs.kinds import JOB_KINDS, JobKind
 from server.settings import DataDir
@@ -36,7 +37,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class _Running:
-    job: dict[str, Any]
+    job: JobRow
     proc: subprocess.Popen[str]
     reader: threading.Thread
     log_path: Path
@@ -94,20 +95,20 @@ class JobQueue:
             self._thread.join(timeout if timeout is not None else self.kill_after_s + 10.0)
             self._thread = None
 
-    def submit(self, kind: str, args: dict[str, Any] | None = None, run_id: str | None = None) -> dict[str, Any]:
+    def submit(self, kind: str, args: dict[str, Any] | None = None, run_id: str | None = None) -> JobRow:
         if kind not in self.kinds:
             raise ValueError(f"unknown job kind {kind!r}; known: {sorted(self.kinds)}")
         job = J.enqueue(self.catalog, kind, args, run_id)
         self._wake.set()
         return job
 
-    def cancel(self, job_id: int) -> dict[str, Any] | None:
+    def cancel(self, job_id: int) -> JobRow | None:
         job = J.request_cancel(self.catalog, job_id)
         self._wake.set()
         self._notify()
         return job
 
-    def wait(self, job_id: int, timeout: float) -> dict[str, Any]:
+    def wait(self, job_id: int, timeout: float) -> JobRow:
         """Block until the job has finished (or raise TimeoutError)."""
         deadline = time.monotonic() + timeout
         with self._changed:
@@ -115,11 +116,11 @@ class JobQueue:
                 job = J.get_job(self.catalog, job_id)
                 if job is None:
                     raise KeyError(job_id)
-                if job["status"] in J.FINISHED:
+                if job.finished:
                     return job
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise TimeoutError(f"job {job_id} still {job['status']} after {timeout} s")
+                    raise TimeoutError(f"job {job_id} still {job.status} after {timeout} s")
                 self._changed.wait(min(left, self.poll_s))
 
     def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
@@ -134,12 +135,12 @@ class JobQueue:
 
     def _recover(self) -> None:
         for job in J.running(self.catalog):
-            if _alive(job["pid"]):
+            if job.pid is not None and _alive(job.pid):
                 try:
-                    os.killpg(job["pid"], signal.SIGTERM)
+                    os.killpg(job.pid, signal.SIGTERM)
                 except (ProcessLookupError, PermissionError):
                     pass
-            J.requeue(self.catalog, job["id"])
+            J.requeue(self.catalog, job.id)
 
     def _loop(self) -> None:
         try:
@@ -157,27 +158,27 @@ class JobQueue:
             self._shutdown()
             self.catalog.close()
 
-    def _launch(self, job: dict[str, Any]) -> None:
-        kind = self.kinds.get(job["kind"])
+    def _launch(self, job: JobRow) -> None:
+        kind = self.kinds.get(job.kind)
         if kind is None:
-            J.finish(self.catalog, job["id"], "failed", None, f"unknown job kind {job['kind']!r}")
+            J.finish(self.catalog, job.id, "failed", None, f"unknown job kind {job.kind!r}")
             self._notify()
             return
         log_dir = self.paths.root / "jobs"
         log_dir.mkdir(parents=True, exist_ok=True)
-        log_path = log_dir / f"{job['id']}.log"
-        cmd = [sys.executable, "-u", "-m", kind.module, job["kind"], "--data-dir", str(self.paths.root), "--job-id", str(job["id"]),
-               "--args", json.dumps(job["args"])]
+        log_path = log_dir / f"{job.id}.log"
+        cmd = [sys.executable, "-u", "-m", kind.module, job.kind, "--data-dir", str(self.paths.root), "--job-id", str(job.id),
+               "--args", json.dumps(job.args)]
         env = {**os.environ, **(self.env or {})}
         # The job imports the same steerlab as this process, installed or from a checkout.
         root = str(Path(__file__).resolve().parent.parent.parent)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH", "")) if p)
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, env=env,
                                 start_new_session=True)
-        J.set_started(self.catalog, job["id"], proc.pid, str(log_path))
+        J.set_started(self.catalog, job.id, proc.pid, str(log_path))
         entry = _Running(job=job, proc=proc, reader=threading.Thread(), log_path=log_path)
-        entry.reader = threading.Thread(target=self._read, args=(entry,), name=f"job-{job['id']}-out", daemon=True)
-        self._running[job["id"]] = entry
+        entry.reader = threading.Thread(target=self._read, args=(entry,), name=f"job-{job.id}-out", daemon=True)
+        self._running[job.id] = entry
         entry.reader.start()
         self._notify()
 
@@ -193,13 +194,13 @@ class JobQueue:
                     continue
                 entry.last_progress = record
                 for cb in list(self.listeners):
-                    cb({"job_id": entry.job["id"], **record})
+                    cb({"job_id": entry.job.id, **record})
                 now = time.monotonic()
                 if now - last_write > 0.25 or record.get("type") in ("epoch", "end"):
-                    J.set_progress(self.catalog, entry.job["id"], record)
+                    J.set_progress(self.catalog, entry.job.id, record)
                     last_write = now
         if entry.last_progress is not None:
-            J.set_progress(self.catalog, entry.job["id"], entry.last_progress)
+            J.set_progress(self.catalog, entry.job.id, entry.last_progress)
         self.catalog.close()
         self._wake.set()
 
@@ -210,7 +211,7 @@ class JobQueue:
                 continue
             entry.reader.join(5.0)
             row = J.get_job(self.catalog, job_id)
-            if self._stopping.is_set() and entry.term_sent_at is not None and row is not None and not row["cancel_requested"]:
+            if self._stopping.is_set() and entry.term_sent_at is not None and row is not None and not row.cancel_requested:
                 J.requeue(self.catalog, job_id)
             elif rc == P.EXIT_DONE:
                 J.finish(self.catalog, job_id, "done", rc)
@@ -222,15 +223,15 @@ class JobQueue:
             del self._running[job_id]
             self._notify()
 
-    def _on_failure(self, job: dict[str, Any], rc: int) -> None:
+    def _on_failure(self, job: JobRow, rc: int) -> None:
         """Run the kind's failure hook: a process killed outright cannot clean up after itself."""
-        kind = self.kinds.get(job["kind"])
+        kind = self.kinds.get(job.kind)
         try:
             hook = kind.failure_hook() if kind is not None else None
             if hook is not None:
                 hook(self.catalog, job, rc)
         except Exception:  # noqa: BLE001 - the queue keeps running whatever a hook does
-            log.exception("failure hook of job %s (%s) failed", job["id"], job["kind"])
+            log.exception("failure hook of job %s (%s) failed", job.id, job.kind)
 
     def _terminate(self, entry: _Running) -> None:
         now = time.monotonic()
@@ -246,7 +247,7 @@ class JobQueue:
     def _check_cancels(self) -> None:
         for job_id, entry in self._running.items():
             job = J.get_job(self.catalog, job_id)
-            if job is not None and job["cancel_requested"]:
+            if job is not None and job.cancel_requested:
                 self._terminate(entry)
 
     def _shutdown(self) -> None:

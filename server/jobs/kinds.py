@@ -3,7 +3,8 @@
 A kind names the module its process runs (``python -m <module> <kind> --data-dir D --job-id N
 --args JSON``, speaking :mod:`server.jobs.progress`) and, optionally, what to do when that
 process dies without saying why (killed outright, out of memory): a ``"module:function"``
-called in the queue's process with ``(catalog, job, returncode)``. The names are strings, so
+called in the queue's process with ``(catalog, job, returncode)`` (the job a
+:class:`server.catalog.jobs.JobRow`). The names are strings, so
 the queue stays generic and the web process imports no worker until a job of its kind fails.
 """
 

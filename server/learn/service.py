@@ -41,7 +41,7 @@ def run_dir(paths: DataDir, run_id: str) -> Path:
     return paths.runs / run_id
 
 
-def create_run(catalog: Catalog, paths: DataDir, dataset_id: str, run_id: str | None = None, **config: Any) -> dict[str, Any]:
+def create_run(catalog: Catalog, paths: DataDir, dataset_id: str, run_id: str | None = None, **config: Any) -> R.RunRow:
     """Register a new run: validate the config, write ``runs/<id>/config.json``, insert the row."""
     ds_path = dataset_dir(paths, dataset_id)
     card = read_card(ds_path)

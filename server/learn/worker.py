@@ -18,6 +18,7 @@ from typing import Any, Callable
 
 from server.catalog import Catalog
 from server.catalog import runs as R
+from server.catalog.jobs import JobRow
 from server.jobs import progress as P
 from server.learn import service
 from server.settings import DataDir
@@ -54,6 +55,12 @@ def do_train(catalog: Catalog, paths: DataDir, run_id: str, stop: threading.Even
 STAGE_STATUS = {"eval": "evaluating", "report": "writing report", "export": "exporting"}
 
 
+def _run_status(catalog: Catalog, run_id: str) -> str | None:
+    """The run's status in the catalog, None without a row (a run folder copied in alone)."""
+    run = R.get_run(catalog, run_id)
+    return run.status if run is not None else None
+
+
 def _stage(catalog: Catalog | None, paths: DataDir, run_id: str, phase: str) -> str | None:
     """Announce a stage on the job's progress, in progress.jsonl and in the run's status;
     return the status the run had before, to restore when the stage does not change it."""
@@ -61,7 +68,7 @@ def _stage(catalog: Catalog | None, paths: DataDir, run_id: str, phase: str) -> 
     service.append_progress(service.run_dir(paths, run_id), {"type": "phase", "phase": phase})
     if catalog is None:
         return None
-    before = (R.get_run(catalog, run_id) or {}).get("status")
+    before = _run_status(catalog, run_id)
     R.update_run(catalog, run_id, status=STAGE_STATUS[phase])
     return before
 
@@ -124,15 +131,15 @@ def do_export(paths: DataDir, run_id: str, catalog: Catalog | None = None) -> No
     _stage_done(catalog, paths, run_id, "export", before)
 
 
-def on_job_failed(catalog: Catalog, job: dict[str, Any], rc: int) -> None:
+def on_job_failed(catalog: Catalog, job: JobRow, rc: int) -> None:
     """The queue's hook for a ``train`` process that died without marking its run (kill -9, out
     of memory): mark the run failed. Its last checkpoint stays, so the run can be resumed."""
-    run_id = job.get("run_id")
+    run_id = job.run_id
     if not run_id:
         return
     run = R.get_run(catalog, run_id)
-    if run is not None and run["status"] not in ("done", "evaluated", "failed"):
-        R.update_run(catalog, run_id, status="failed", note=f"training job {job['id']} ended with code {rc}")
+    if run is not None and run.status not in ("done", "evaluated", "failed"):
+        R.update_run(catalog, run_id, status="failed", note=f"training job {job.id} ended with code {rc}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -163,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         P.emit({"type": "done", "steps": steps})
         return P.EXIT_DONE
     except Exception as exc:  # the queue records the log tail; mark the run too
-        if ns.kind == "train" or (R.get_run(catalog, run_id) or {}).get("status") in STAGE_STATUS.values():
+        if ns.kind == "train" or _run_status(catalog, run_id) in STAGE_STATUS.values():
             R.update_run(catalog, run_id, status="failed", note=f"{type(exc).__name__}: {exc}")
         raise
     finally:

@@ -13,9 +13,10 @@ from typing import Any, Literal
 from fastapi import APIRouter, HTTPException, Request
 from pydantic import BaseModel, Field
 
+from server.catalog.jobs import JobRow, JobStatus
 from server.routes import http_errors, library, services_of
 from server.routes.body import Body
-from server.routes.models import JobStatus, Open
+from server.routes.models import Open
 
 router = APIRouter(prefix="/api/datasets", tags=["datasets"])
 
@@ -130,12 +131,12 @@ def _check(lib: Any, body: BuildBody) -> list[str]:
     return ids
 
 
-def _job_view(job: dict[str, Any]) -> dict[str, Any]:
-    p = job.get("progress") or {}
+def _job_view(job: JobRow) -> dict[str, Any]:
+    p = job.progress or {}
     return {
-        "id": job["id"], "status": job["status"], "error": job.get("error"),
+        "id": job.id, "status": job.status, "error": job.error,
         "done": p.get("done", p.get("frames") if p.get("type") == "end" else 0), "total": p.get("total", p.get("frames")),
-        "dataset_id": p.get("dataset_id"), "hash": p.get("hash"), "created_at": job.get("created_at"),
+        "dataset_id": p.get("dataset_id"), "hash": p.get("hash"), "created_at": job.created_at,
     }  # fmt: skip
 
 
@@ -168,7 +169,7 @@ def build_jobs(request: Request) -> list[dict[str, Any]]:
     from server.catalog import jobs as J
     from server.datasets.worker import KIND
 
-    return [_job_view(j) for j in J.list_jobs(services_of(request).catalog, limit=50) if j["kind"] == KIND]
+    return [_job_view(j) for j in J.list_jobs(services_of(request).catalog, limit=50) if j.kind == KIND]
 
 
 @router.get("/jobs/{job_id}", response_model=BuildJob)
@@ -178,7 +179,7 @@ def build_job(job_id: str, request: Request) -> dict[str, Any]:
 
     numeric = job_id.isascii() and job_id.isdigit() and int(job_id) < 2**63  # SQLite INTEGER range
     job = J.get_job(services_of(request).catalog, int(job_id)) if numeric else None
-    if job is None or job["kind"] != KIND:
+    if job is None or job.kind != KIND:
         raise HTTPException(404, f"no build job {job_id}")
     return _job_view(job)
 

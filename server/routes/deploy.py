@@ -18,8 +18,9 @@ from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
+from server.catalog.jobs import JobRow, JobStatus
 from server.routes import JobId, ServicesDep, check_robot_id, services_of
-from server.routes.models import ControlView, JobStatus
+from server.routes.models import ControlView
 from server.services import Services
 from server.routes.body import Body
 
@@ -130,27 +131,27 @@ class ClosedLoopView(BaseModel):
     """The end of the job's log, if it failed."""
 
 
-def _closed_loop_view(s: Services, job: dict[str, Any]) -> ClosedLoopView:
+def _closed_loop_view(s: Services, job: JobRow) -> ClosedLoopView:
     """A closed-loop job as the deploy page shows it: request, progress, aggregates when done."""
     from server.closedloop.worker import out_dir
 
-    args, p = job["args"], job.get("progress") or {}
+    args, p = job.args, job.progress or {}
     summary = None
-    if job["status"] == "done":
-        data = _read(out_dir(s.paths.root, job["id"]) / "summary.json") or {}
+    if job.status == "done":
+        data = _read(out_dir(s.paths.root, job.id) / "summary.json") or {}
         summary = {n: d["aggregate"] for n, d in (data.get("drivers") or {}).items()}
     asked = ClosedLoopAsked(runs=args.get("run_ids", []), episodes=args.get("episodes"), seconds=args.get("seconds"),
                             worlds=args.get("worlds"))
-    return ClosedLoopView(id=job["id"], state=job["status"], request=asked, done=p.get("done", 0), total=p.get("total"),
-                          summary=summary, log_tail=job.get("error") if job["status"] == "failed" else None)
+    return ClosedLoopView(id=job.id, state=job.status, request=asked, done=p.get("done", 0), total=p.get("total"),
+                          summary=summary, log_tail=job.error if job.status == "failed" else None)
 
 
-def _closed_loop_job(s: Services, job_id: int) -> dict[str, Any]:
+def _closed_loop_job(s: Services, job_id: int) -> JobRow:
     from server.catalog import jobs as J
     from server.closedloop.worker import KIND
 
     job = J.get_job(s.catalog, job_id)
-    if job is None or job["kind"] != KIND:
+    if job is None or job.kind != KIND:
         raise HTTPException(404, f"no closed-loop evaluation {job_id}")
     return job
 
@@ -278,7 +279,7 @@ def list_closed_loop(s: ServicesDep) -> list[ClosedLoopView]:
     from server.catalog import jobs as J
     from server.closedloop.worker import KIND
 
-    return [_closed_loop_view(s, j) for j in J.list_jobs(s.catalog, limit=100) if j["kind"] == KIND]
+    return [_closed_loop_view(s, j) for j in J.list_jobs(s.catalog, limit=100) if j.kind == KIND]
 
 
 @router.get("/closedloop/{job_id}")

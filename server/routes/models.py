@@ -9,7 +9,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict
 
-JobStatus = Literal["queued", "running", "done", "failed", "cancelled"]
+from server.catalog.jobs import JobStatus
 
 
 class JobView(BaseModel):

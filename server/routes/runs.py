@@ -21,6 +21,8 @@ from server.routes.body import Body
 from server.auth import principal_from
 from server.catalog import jobs as J
 from server.catalog import runs as R
+from server.catalog.jobs import JobRow
+from server.catalog.runs import RunRow
 from server.learn import service
 from server.routes import services_of
 from server.routes.models import JobView, Open, RunView
@@ -117,11 +119,11 @@ def _operator(request: Request, why: str) -> None:
         raise HTTPException(403, f"viewer role: {why}, which needs an operator")
 
 
-def _submit(request: Request, kind: str, args: dict[str, Any], run_id: str) -> dict[str, Any]:
+def _submit(request: Request, kind: str, args: dict[str, Any], run_id: str) -> JobRow:
     return services_of(request).jobs.submit(kind, args, run_id)
 
 
-def _run_or_404(request: Request, run_id: str) -> tuple[dict[str, Any], Path]:
+def _run_or_404(request: Request, run_id: str) -> tuple[RunRow, Path]:
     s = services_of(request)
     try:
         folder = service.run_dir(s.paths, run_id)
@@ -135,7 +137,7 @@ def _run_or_404(request: Request, run_id: str) -> tuple[dict[str, Any], Path]:
 
 @router.get("", response_model=list[RunView])
 def list_runs(request: Request) -> list[dict[str, Any]]:
-    return R.list_runs(services_of(request).catalog)
+    return [r.to_dict() for r in R.list_runs(services_of(request).catalog)]
 
 
 @router.post("", status_code=201, response_model=RunCreated)
@@ -148,9 +150,11 @@ def create_run(request: Request, body: NewRun) -> dict[str, Any]:
         raise HTTPException(404, str(exc)) from None
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from None
-    job = _submit(request, "train", {"run_id": run["id"], "after": list(body.after), "timing_runs": body.timing_runs}, run["id"])
-    R.update_run(s.catalog, run["id"], status="queued")
-    return {"run": R.get_run(s.catalog, run["id"]), "job": job}
+    job = _submit(request, "train", {"run_id": run.id, "after": list(body.after), "timing_runs": body.timing_runs}, run.id)
+    R.update_run(s.catalog, run.id, status="queued")
+    queued = R.get_run(s.catalog, run.id)
+    assert queued is not None
+    return {"run": queued.to_dict(), "job": job.to_dict()}
 
 
 def _compare_name(request: Request, ids: str) -> tuple[list[Path], Path, str]:
@@ -232,7 +236,7 @@ def get_run(request: Request, run_id: str) -> dict[str, Any]:
 
     run, folder = _run_or_404(request, run_id)
     s = services_of(request)
-    out = dict(run)
+    out = run.to_dict()
     for key, rel in (("train_summary", "train_summary.json"), ("metrics_full", "metrics.json"), ("model_card", "export/model_card.json")):
         p = folder / rel
         out[key] = json.loads(p.read_text()) if p.exists() else None
@@ -248,7 +252,7 @@ def get_run(request: Request, run_id: str) -> dict[str, Any]:
     out["files"] = sorted(f for f in FILES if (folder / f).exists()) + sorted(f"plots/{p.name}" for p in (folder / "plots").glob("*.svg"))
     manifest = folder / "plots" / "figures.json"
     out["figures"] = json.loads(manifest.read_text()) if manifest.exists() else []
-    out["jobs"] = J.list_jobs(s.catalog, run_id=run_id, limit=20)
+    out["jobs"] = [j.to_dict() for j in J.list_jobs(s.catalog, run_id=run_id, limit=20)]
     return out
 
 
@@ -263,10 +267,10 @@ def progress(request: Request, run_id: str, offset: int = Query(0, ge=0)) -> dic
 def cancel(request: Request, run_id: str) -> dict[str, Any]:
     _run_or_404(request, run_id)
     s = services_of(request)
-    active = [j for j in J.list_jobs(s.catalog, run_id=run_id) if j["status"] in ACTIVE]
+    active = [j for j in J.list_jobs(s.catalog, run_id=run_id) if j.status in ACTIVE]
     for j in active:
-        s.jobs.cancel(j["id"])
-    return {"cancelled": [j["id"] for j in active]}
+        s.jobs.cancel(j.id)
+    return {"cancelled": [j.id for j in active]}
 
 
 class DaggerRequest(Body):
@@ -295,7 +299,7 @@ def start_dagger(request: Request, run_id: str, body: DaggerRequest) -> dict[str
         raise HTTPException(422, str(exc)) from None
     from dataclasses import asdict
 
-    return _submit(request, "dagger", asdict(cfg), run_id)
+    return _submit(request, "dagger", asdict(cfg), run_id).to_dict()
 
 
 @router.get("/{run_id}/dagger.svg")
@@ -318,7 +322,7 @@ def act(request: Request, run_id: str, action: Literal["resume", "eval", "report
     """Queue a job for the run: resume training, evaluate, write the report, or export."""
     run, folder = _run_or_404(request, run_id)
     s = services_of(request)
-    if any(j["status"] in ACTIVE for j in J.list_jobs(s.catalog, run_id=run_id)):
+    if any(j.status in ACTIVE for j in J.list_jobs(s.catalog, run_id=run_id)):
         raise HTTPException(409, f"run {run_id} already has a queued or running job")
     if action in ("eval", "export") and not ((folder / "best.pt").exists() or (folder / "last.pt").exists()):
         raise HTTPException(409, "the run has no checkpoint yet")
@@ -326,7 +330,7 @@ def act(request: Request, run_id: str, action: Literal["resume", "eval", "report
     job = _submit(request, kind, {"run_id": run_id, "after": ["eval", "report"] if action == "resume" else []}, run_id)
     if action == "resume":
         R.update_run(s.catalog, run_id, status="queued")
-    return job
+    return job.to_dict()
 
 
 @router.get("/{run_id}/report.html", response_class=HTMLResponse)
