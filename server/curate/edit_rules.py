@@ -209,12 +209,13 @@ def apply(n_frames: int, edits: Iterable[Edit], labels: np.ndarray | None = None
     relabeled = np.zeros(n_frames, bool)
     for fx in effects:
         if fx.edit.kind == "relabel":
-            s, e, lv = fx.edit.start, fx.edit.end, float(fx.edit.angular)  # type: ignore[arg-type]
-            kept = keep[s:e]
+            assert fx.edit.angular is not None, "check_new gives every relabel its level"
+            s, end, lv = fx.edit.start, fx.edit.end, float(fx.edit.angular)
+            kept = keep[s:end]
             fx.frames = int(kept.sum())
-            fx.changes = int((kept & (np.abs(base[s:e] - lv) > _LEVEL_TOL)).sum())
-            out[s:e] = lv
-            relabeled[s:e] = True
+            fx.changes = int((kept & (np.abs(base[s:end] - lv) > _LEVEL_TOL)).sum())
+            out[s:end] = lv
+            relabeled[s:end] = True
     return Effective(n_frames, keep, out, relabeled, effects, trim)
 
 

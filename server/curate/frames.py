@@ -88,7 +88,7 @@ class FrameIndex:
     key: str = ""
 
     def __getattr__(self, name: str) -> np.ndarray:
-        arrays = self.__dict__.get("arrays")
+        arrays: dict[str, np.ndarray] | None = self.__dict__.get("arrays")
         if arrays is not None and name in arrays:
             return arrays[name]
         raise AttributeError(name)
@@ -104,7 +104,7 @@ class FrameIndex:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + f".{os.getpid()}.{threading.get_ident()}.tmp")
         with open(tmp, "wb") as f:
-            np.savez(f, extra=np.frombuffer(json.dumps(extra).encode(), np.uint8), **self.arrays)
+            np.savez(f, allow_pickle=False, extra=np.frombuffer(json.dumps(extra).encode(), np.uint8), **self.arrays)
         os.replace(tmp, path)
 
     @classmethod
@@ -232,7 +232,7 @@ def _build(fd: int, size: int, key: str, path: Path) -> FrameIndex:
         have = sorted(by_topic) or ["no topics at all"]
         raise MissingTopics(f"recording {path} lacks {', '.join(missing)}; it has {', '.join(have)}."
                             " Use `steerlab sessions import` with a topic mapping for other layouts")
-    rows = []
+    rows: list[tuple[int | float, ...]] = []  # one per frame, the columns of _ARRAYS[:12]
     experts: list[float] = []
     incomplete = 0
     for t in sorted(frames):

@@ -308,6 +308,8 @@ def _import_ros2(paths: DataDir, catalog: Catalog, src: Path, files: list[Path],
     if not frames:
         raise ImportError_(f"{src}: no color frame has a depth frame within {max_skew_ms:g} ms and a command before it")
     first = cv2.imdecode(np.frombuffer(frames[0][1], np.uint8), cv2.IMREAD_COLOR)
+    if first is None:
+        raise ImportError_(f"{src}: the first color frame is not a decodable image")
     h, w = first.shape[:2]
     if intrinsics:
         K = list(intrinsics[0].k)

@@ -120,7 +120,8 @@ def _decompress(fd: int, loc: ChunkLoc) -> bytes:
         if loc.compression == "lz4":
             import lz4.frame
 
-            return lz4.frame.decompress(data)
+            chunk: bytes = lz4.frame.decompress(data)
+            return chunk
     except Exception as exc:  # noqa: BLE001 - zstandard.ZstdError, RuntimeError from lz4
         raise McapFormatError(f"chunk at {loc.data_offset} cannot be decompressed: {exc}") from None
     if loc.compression != "":

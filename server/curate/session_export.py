@@ -24,14 +24,8 @@ from typing import Any
 
 from server.curate import mcapio
 from server.curate.edit_rules import Edit, Effective
-from server.curate.frames import (
-    PER_FRAME_TOPICS,
-    TOPIC_APPLIED,
-    TOPIC_FRAME,
-    FrameIndex,
-    RecordingCorrupt,
-)
-from server.recording.ros2msgs import TOPIC_TF_STATIC
+from server.curate.frames import PER_FRAME_TOPICS, FrameIndex, RecordingCorrupt
+from server.recording.ros2msgs import TOPIC_APPLIED, TOPIC_FRAME, TOPIC_TF_STATIC
 from server.recording.ros2writer import library_string
 
 METADATA_EXPORT = "steerlab.export"
@@ -61,6 +55,8 @@ def _relabeler(schema: Any, encoding: str) -> Callable[[bytes, float], bytes]:
     from mcap_ros2.decoder import DecoderFactory
 
     decode = DecoderFactory().decoder_for(encoding, schema)
+    if decode is None:
+        raise RecordingCorrupt(f"no {encoding} decoder for schema {schema.name!r}")
     encode = serialize_dynamic(schema.name, schema.data.decode("utf-8"))[schema.name]
 
     def to_dict(obj: Any) -> Any:

@@ -278,7 +278,7 @@ class _Out:
 
     def write(self, lo: int, color: np.ndarray, depth: np.ndarray) -> None:
         for k, arr in enumerate((color, depth)):
-            data = memoryview(np.ascontiguousarray(arr)).cast("B")
+            data = np.ascontiguousarray(arr).data.cast("B")
             off = self.offsets[k] + lo * self.row_bytes[k]
             while data:
                 n = os.pwrite(self.fds[k], data, off)
@@ -330,8 +330,8 @@ def _decode_block(plan: _Plan, rows: np.ndarray, out: _Out, train: np.ndarray) -
     color, depth = cbuf[:m], dbuf[:m]
     lo = int(rows[0])
     h = hashlib.new(HASH_NAME)
-    h.update(memoryview(color).cast("B"))
-    h.update(memoryview(depth).cast("B"))
+    h.update(color.data.cast("B"))
+    h.update(depth.data.cast("B"))
     acc = StatsAccumulator()
     tr = train[lo : lo + m]
     if tr.all():
@@ -386,7 +386,8 @@ class _Pool:
     def submit(self, rows: np.ndarray) -> Future[tuple[bytes, StatsAccumulator]]:
         if self.kind == "processes":
             return self.executor.submit(_decode_forked, rows)
-        return self.executor.submit(_decode_block, *self.args[:1], rows, *self.args[1:])
+        plan, out, train = self.args
+        return self.executor.submit(_decode_block, plan, rows, out, train)
 
     def close(self) -> None:
         global _FORKED
@@ -473,7 +474,7 @@ def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = No
                       "sync_s": round(time.perf_counter() - t_sync, 3),
                       "decode_frames_per_s": round(n / max(t_sync - t_decode, 1e-9), 1)}
             np.save(tmp / "labels.npy", plan.labels)
-            np.savez(tmp / "splits.npz", **splits)
+            np.savez(tmp / "splits.npz", allow_pickle=False, **splits)
             np.savez(tmp / "frames.npz", session=plan.sess, frame_seq=plan.seq, capture_ns=plan.capture_ns, frame=plan.frame,
                      session_ids=np.asarray(plan.session_ids))
             st = stats.result()

@@ -89,6 +89,8 @@ def read_card(path: Path) -> dict[str, Any]:
         raise FileNotFoundError(f"no dataset card at {path}") from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path} is not a JSON card: {exc}") from None
+    if not isinstance(card, dict):
+        raise ValueError(f"{path} is not a dataset card (not a JSON object)")
     for key in ("sessions", "split"):
         if key not in card:
             raise ValueError(f"{path} is not a dataset card (no {key!r})")

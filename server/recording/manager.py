@@ -302,7 +302,7 @@ class RecordingManager:
 
     def _counts(self, session: ActiveSession) -> dict[str, Any]:
         w, c = session.writer, session.counters
-        duration = (w.last_capture_ns - w.first_capture_ns) / 1e9 if w.first_capture_ns is not None else 0.0
+        duration = w.duration_s
         return {
             "frames": w.frames, "bytes": w.bytes, "lost_gap": c.lost_gap, "lost_overflow": c.lost_overflow,
             "lost_bad": c.lost_bad, "dropped_other": c.dropped_other, "duration_s": duration, "first_capture_ns": w.first_capture_ns,

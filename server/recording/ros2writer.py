@@ -8,7 +8,7 @@ encoder from the registered ``.msg`` text, as with ``mcap_ros2``'s writer.
 
 from __future__ import annotations
 
-from typing import IO, Any
+from typing import IO, Any, Protocol, cast
 
 from mcap.records import Schema
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType
@@ -32,12 +32,24 @@ def cdr_encoder(name: str, msgdef: str) -> Any:
     return encoders[name]
 
 
+class Output(Protocol):
+    """What ``mcap.writer.Writer`` uses of a stream it is given: a binary file, or the recorder's
+    unbuffered :class:`server.recording.writer.FileSink`."""
+
+    def write(self, data: bytes, /) -> int: ...
+
+    def tell(self) -> int: ...
+
+    def flush(self) -> None: ...
+
+
 class Ros2Writer:
     """Schemas, channels and CDR messages on top of ``mcap.writer.Writer`` (profile ``ros2``)."""
 
-    def __init__(self, output: IO[Any], chunk_size: int, compression: CompressionType = CompressionType.ZSTD,
+    def __init__(self, output: Output, chunk_size: int, compression: CompressionType = CompressionType.ZSTD,
                  tool: str = "") -> None:  # fmt: skip
-        self.mcap = McapWriter(output, chunk_size=chunk_size, compression=compression)
+        # mcap types its output as a file; it only writes, tells and flushes it (``Output``).
+        self.mcap = McapWriter(cast(IO[Any], output), chunk_size=chunk_size, compression=compression)
         self.mcap.start(profile="ros2", library=library_string(tool))
         self._encoders: dict[int, Any] = {}
         self._channels: dict[str, int] = {}

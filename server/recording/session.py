@@ -237,7 +237,7 @@ class ActiveSession:
             "received": c.received,
             "queued": self.queue.qsize(),
             "bytes": w.bytes,
-            "duration_s": (w.last_capture_ns - w.first_capture_ns) / 1e9 if w.first_capture_ns is not None else 0.0,
+            "duration_s": w.duration_s,
             "lost_gap": c.lost_gap,
             "lost_overflow": c.lost_overflow,
             "lost_bad": c.lost_bad,

@@ -112,6 +112,13 @@ class SessionWriter:
     def bytes(self) -> int:
         return self.sink.tell()
 
+    @property
+    def duration_s(self) -> float:
+        """Capture time from the first frame written to the last, in seconds (0 before any)."""
+        if self.first_capture_ns is None or self.last_capture_ns is None:
+            return 0.0
+        return (self.last_capture_ns - self.first_capture_ns) / 1e9
+
     def _put(self, topic: str, msg: dict[str, Any], ns: int, size_hint: int) -> None:
         self._w.write_message(topic, self._schemas[m.TOPICS[topic]], msg, log_time=ns, publish_time=ns)
         self._pending += size_hint + _MSG_OVERHEAD
