@@ -69,7 +69,9 @@ class Load:
         self.stop = self.ctx.Event()
         self._conn, child = self.ctx.Pipe(duplex=False)
         self.applied: dict[int, int] = {}
+        self.stamped: dict[int, int] = {}  # seq -> the server's stamp when it published the command
         self.cv = threading.Condition()
+        self.driving = threading.Event()  # set while the operator's control socket is open
         self._wait(lambda: self._get("/api/health") is not None, 60, "server")
         self.agent = self.ctx.Process(target=_agent_child, args=(ep, "empty_room", child, self.stop))
         self.agent.start()
@@ -102,7 +104,7 @@ class Load:
             if seq == "fps":
                 return
             with self.cv:
-                self.applied[seq] = t[0]
+                self.applied[seq], self.stamped[seq] = t[0], t[1]
                 self.cv.notify_all()
 
     def phase(self, viewers: int, intents: int) -> dict[str, Any]:
@@ -117,7 +119,7 @@ class Load:
         self.http.post("/api/recording/sim1/start", json={"operator": "bench"}).raise_for_status()
         t0 = time.monotonic()
         c0 = list(counts)
-        lat = self._drive(intents)
+        lat, split = self._drive(intents)
         elapsed = time.monotonic() - t0
         frames = [c - b for c, b in zip(counts, c0)][:viewers]
         row = self.http.post("/api/recording/sim1/stop").json()
@@ -129,6 +131,7 @@ class Load:
         return {
             "viewers": viewers,
             "control_ms": summary(lat, intents),
+            "control_split_ms": {k: summary(v, intents) for k, v in split.items()},
             "viewer_fps": [round(f / elapsed, 1) for f in frames],
             "viewer_skipped": list(skipped)[:viewers],
             "recording": {"frames": row["frames"], "frames_in_file": frames_in_file(path), "lost_gap": row["lost_gap"],
@@ -137,14 +140,20 @@ class Load:
             "seconds": round(elapsed, 1),
         }
 
-    def _drive(self, n: int) -> list[float]:
+    def _drive(self, n: int) -> tuple[list[float], dict[str, list[float]]]:
+        """Send ``n`` intents; return the latencies (sent -> applied, ms) and their split at
+        the server's publish stamp: ``ws_to_publish`` (socket, event loop, control hub) and
+        ``publish_to_applied`` (Zenoh and the agent)."""
         from websockets.sync.client import connect
 
         url = self.url.replace("http://", "ws://") + "/ws/control/sim1?name=bench"
         sent_seq: dict[int, int] = {}
         cv = threading.Condition()
         lat: list[float] = []
+        split: dict[str, list[float]] = {"ws_to_publish": [], "publish_to_applied": []}
         with connect(url, additional_headers={"Authorization": f"Bearer {self.token}"}) as ws:
+            self.driving.set()
+
             def reader() -> None:
                 try:
                     for raw in ws:
@@ -167,12 +176,16 @@ class Load:
                 with self.cv:
                     self.cv.wait_for(lambda seq=seq: seq in self.applied, 2)
                     t_applied = self.applied.get(seq) if seq is not None else None
-                if t_applied is not None:
+                    t_pub = self.stamped.get(seq) if seq is not None else None
+                if t_applied is not None and t_pub is not None:
                     lat.append((t_applied - t_send) / 1e6)
+                    split["ws_to_publish"].append((t_pub - t_send) / 1e6)
+                    split["publish_to_applied"].append((t_applied - t_pub) / 1e6)
                 ws.send(json.dumps({"type": "ping"}))
                 self.stop.wait(0.05)
             ws.send(json.dumps({"type": "intent", "intent": "stop"}))
-        return lat
+            self.driving.clear()
+        return lat, split
 
     def __exit__(self, *exc: Any) -> None:
         self.stop.set()

@@ -47,6 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         import asyncio
 
         from server.connections import quiet_accept_errors
+        from server.memory import freeze_startup_heap, unfreeze_heap
 
         quiet_accept_errors(asyncio.get_running_loop())
         if settings.auth:
@@ -59,9 +60,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         hook = app.state.on_ready
         if hook is not None:
             hook(app)
+        freeze_startup_heap()  # full GC pauses walk only what came after start-up (server/memory.py)
         try:
             yield
         finally:
+            unfreeze_heap()
             await close_services(services)
 
     app = FastAPI(

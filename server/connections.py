@@ -15,13 +15,24 @@ process ran out, and asyncio then logged every failed ``accept()`` with a traceb
 
 :func:`quiet_accept_errors` makes the loop log "out of system resource" accept errors once a
 minute with a count, instead of a traceback each time.
+
+**Accepting in small batches.** asyncio accepts up to ``backlog`` connections in one callback,
+and each costs a transport, a protocol and a parse in the same loop iteration: 1,100 half-sent
+requests arriving at once made iterations of 2,000 callbacks, and the operator's commands,
+already read by the kernel, waited behind all of them (control p99 45 ms). uvicorn's
+``backlog`` is therefore :data:`ACCEPT_BATCH` (asyncio uses it as the batch size too), and
+:func:`widen_listen_backlog` sets the kernel's queue back to :data:`LISTEN_BACKLOG` once the
+server listens, so a burst waits in the kernel instead of being refused, and the loop takes
+at most :data:`ACCEPT_BATCH` of it between two looks at the sockets already open.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import resource
+import socket
 import time
 from typing import Any
 
@@ -31,6 +42,8 @@ from uvicorn.protocols.http.h11_impl import H11Protocol
 log = logging.getLogger(__name__)
 
 HEADER_TIMEOUT_S = 10.0
+ACCEPT_BATCH = 16  # connections accepted per loop iteration
+LISTEN_BACKLOG = 2048  # connections the kernel holds for us meanwhile (uvicorn's default)
 _BUSY_BODY = b'{"detail":"too many open connections; retry"}'
 BUSY = (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\nretry-after: 5\r\n"
         b"connection: close\r\ncontent-length: " + str(len(_BUSY_BODY)).encode() + b"\r\n\r\n" + _BUSY_BODY)
@@ -51,13 +64,17 @@ def guarded_protocol(max_connections: int, header_timeout_s: float = HEADER_TIME
         """uvicorn's h11 protocol with a request-head timeout and a connection cap."""
 
         _header_timer: asyncio.TimerHandle | None = None
+        _refused = False
 
         def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-            super().connection_made(transport)
-            if len(self.connections) > max_connections:
+            if len(self.connections) >= max_connections:
+                # Refused before any per-connection set-up: an attack past the cap costs a
+                # write and a close each, and leaves no state to clean up.
+                self._refused = True
                 transport.write(BUSY)
                 transport.close()
                 return
+            super().connection_made(transport)
             self._arm_header_timer()
 
         def on_response_complete(self) -> None:
@@ -65,6 +82,8 @@ def guarded_protocol(max_connections: int, header_timeout_s: float = HEADER_TIME
             self._arm_header_timer()
 
         def connection_lost(self, exc: Exception | None) -> None:
+            if self._refused:  # closed before reading anything: nothing of it to clean up
+                return
             if self._header_timer is not None:
                 self._header_timer.cancel()
             super().connection_lost(exc)
@@ -84,6 +103,21 @@ def guarded_protocol(max_connections: int, header_timeout_s: float = HEADER_TIME
                 self.transport.close()
 
     return GuardedH11Protocol
+
+
+def widen_listen_backlog(servers: list[asyncio.Server], backlog: int = LISTEN_BACKLOG) -> None:
+    """Give the listening sockets of ``servers`` a kernel queue of ``backlog`` connections.
+
+    asyncio calls ``listen(backlog)`` with the same number it uses as its accept batch; a
+    second ``listen`` (on a duplicate of the descriptor: the same socket) changes only the
+    kernel's queue, not the batch."""
+    for server in servers:
+        for sock in server.sockets:
+            dup = socket.socket(fileno=os.dup(sock.fileno()))
+            try:
+                dup.listen(backlog)
+            finally:
+                dup.close()
 
 
 class _AcceptErrorLog:

@@ -14,6 +14,16 @@ Two standard glibc knobs fix it, applied by :func:`tune_allocator` when the serv
 
 Neither changes what the program does; on a C library without them (musl, macOS) both are
 no-ops. ``STEERLAB_MALLOC_ARENA_MAX=0`` leaves glibc's default.
+
+**Python's cycle collector** is the other memory pause. A full (generation 2) collection walks
+every tracked object, ~100,000 once FastAPI, pydantic, NumPy, MuJoCo and Zenoh are loaded,
+and holds the GIL meanwhile: 70 ms of CPU on the event loop, measured while an attack opened
+1,100 connections, whose allocations bring full collections on sooner. The operator's
+commands wait for it like for anything else on the loop. :func:`freeze_startup_heap` (called
+once the server is up) moves the objects that exist then, which live as long as the server,
+out of the collector's sight (``gc.freeze``); later collections walk only what came after.
+:func:`unfreeze_heap` hands them back at shutdown, so a process that starts many servers
+(the tests) can still collect the cycles of those it stopped.
 """
 
 from __future__ import annotations
@@ -21,6 +31,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
+import gc
 import logging
 import threading
 from typing import Any
@@ -92,3 +103,18 @@ class Trimmer:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(5)
+
+
+def freeze_startup_heap() -> int:
+    """Collect once, then keep every object alive now out of later collections (``gc.freeze``);
+    returns how many objects were frozen."""
+    gc.collect()
+    gc.freeze()
+    frozen = gc.get_freeze_count()
+    log.debug("%d objects frozen out of the cycle collector", frozen)
+    return frozen
+
+
+def unfreeze_heap() -> None:
+    """Undo :func:`freeze_startup_heap`: frozen objects are collected again when unreachable."""
+    gc.unfreeze()

@@ -65,7 +65,7 @@ def _uvicorn_server(app: Any, settings: Any, log_level: str = "info") -> Any:
 
     import uvicorn
 
-    from server.connections import default_max_connections, guarded_protocol
+    from server.connections import ACCEPT_BATCH, default_max_connections, guarded_protocol, widen_listen_backlog
 
     class _Server(uvicorn.Server):
         """uvicorn.Server that signals when it is serving (startup done, socket bound), and
@@ -78,6 +78,7 @@ def _uvicorn_server(app: Any, settings: Any, log_level: str = "info") -> Any:
 
         async def startup(self, sockets: Any = None) -> None:
             await super().startup(sockets)
+            widen_listen_backlog(getattr(self, "servers", []))
             self.ready.set()
 
         @contextlib.contextmanager
@@ -100,7 +101,12 @@ def _uvicorn_server(app: Any, settings: Any, log_level: str = "info") -> Any:
 
     # ws_ping keeps dead sockets from lingering; our own 0.5 s heartbeat does the safety part.
     # ws_max_size: no browser message is near 64 KiB; a bigger frame closes the socket (1009).
+    # ws_per_message_deflate off: browsers offer it, and uvicorn would then deflate every live
+    # frame (JPEG, which does not shrink) on the event loop; with 32 viewers that alone held
+    # the loop most of the time and the operator's commands waited behind it.
     # http: uvicorn's h11 with a request-head timeout and a connection cap (server/connections.py).
+    # backlog: asyncio's accept batch per loop iteration; the kernel's queue is widened after
+    # start-up (server/connections.py: widen_listen_backlog), so bursts wait there.
     # Proxy headers (X-Forwarded-For) are trusted only from the configured proxies: uvicorn's
     # default trusts 127.0.0.1, which let any local client forge its address.
     # timeout_graceful_shutdown: open requests get 1 s at Ctrl-C, then the lifespan closes
@@ -116,8 +122,9 @@ def _uvicorn_server(app: Any, settings: Any, log_level: str = "info") -> Any:
     return _Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level=log_level, lifespan="on",
                                   http=guarded_protocol(max_conn, settings.header_timeout_s),
                                   ws_ping_interval=5.0, ws_ping_timeout=5.0, ws_max_size=WS_MAX_SIZE,
+                                  ws_per_message_deflate=False,
                                   h11_max_incomplete_event_size=64 * 1024, timeout_keep_alive=5,
-                                  timeout_graceful_shutdown=1, proxy_headers=bool(proxies),
+                                  timeout_graceful_shutdown=1, proxy_headers=bool(proxies), backlog=ACCEPT_BATCH,
                                   forwarded_allow_ips=",".join(proxies) if proxies else None))
 
 
