@@ -106,6 +106,50 @@ def test_accept_errors_are_logged_once_with_a_count(caplog: pytest.LogCaptureFix
         loop.close()
 
 
+def test_sockets_are_not_deflated_on_the_event_loop(auth_server: Any) -> None:
+    """Browsers offer permessage-deflate; accepting it made the loop deflate every live JPEG
+    (which does not shrink), for every viewer, and the operator's commands waited behind it."""
+    for path in ("/ws/live/sim1", "/ws/control/sim1?name=op"):
+        with connect(_ws_url(auth_server, path), additional_headers=_bearer(auth_server.token)) as ws:
+            assert "permessage-deflate" in (ws.request.headers.get("Sec-WebSocket-Extensions") or "")  # offered
+            assert ws.response.headers.get("Sec-WebSocket-Extensions") is None, path  # declined
+
+
+def test_connections_are_accepted_in_small_batches_from_a_deep_kernel_queue(auth_server: Any) -> None:
+    """asyncio accepts up to ``backlog`` connections per loop iteration: 1,100 half-sent
+    requests arriving at once made iterations of 2,000 callbacks. The batch is small, and the
+    kernel's queue, which asyncio sets to the same number, is widened again after start-up."""
+    import subprocess
+
+    from server.connections import ACCEPT_BATCH, LISTEN_BACKLOG
+
+    assert auth_server.server.config.backlog == ACCEPT_BATCH < 64
+    out = subprocess.run(["ss", "-ltnH", f"sport = :{auth_server.settings.port}"], capture_output=True, text=True,
+                         check=True).stdout.split()
+    somaxconn = int(Path("/proc/sys/net/core/somaxconn").read_text())
+    assert int(out[2]) == min(LISTEN_BACKLOG, somaxconn), out  # Send-Q of a listening socket: its backlog
+    burst = ACCEPT_BATCH + 4
+    assert burst < auth_server.settings.max_connections
+    with contextlib.ExitStack() as stack:  # a burst bigger than the batch is served, none refused
+        socks = [stack.enter_context(socket.create_connection((auth_server.settings.host, auth_server.settings.port)))
+                 for _ in range(burst)]
+        for s in socks:
+            s.sendall(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n")
+        assert [s.makefile("rb").read(12) for s in socks] == [b"HTTP/1.1 200"] * burst
+
+
+def test_the_start_up_heap_is_frozen_out_of_the_cycle_collector(server_settings: Any) -> None:
+    """A full collection walked every object FastAPI, NumPy, MuJoCo and Zenoh had made (70 ms
+    of CPU on the loop); objects made at start-up are frozen, and handed back at shutdown."""
+    import gc
+
+    from server.cli.serve import BackgroundServer
+
+    with BackgroundServer(server_settings):
+        assert gc.get_freeze_count() > 10_000
+    assert gc.get_freeze_count() == 0
+
+
 # -- 2, 3, 6. tokens -------------------------------------------------------------------------
 
 def test_guessing_on_auth_me_is_counted_and_rate_limited(auth_server: Any) -> None:
