@@ -138,6 +138,7 @@ class AuthStore:
         self._sessions: dict[str, tuple[Principal, float]] = {}
         self._failures: dict[str, list[float]] = {}
         self._watchers: dict[str, set[Callable[[], None]]] = {}
+        self._last_used: dict[str, float] = {}  # kid -> wall time of its last accepted use (memory only)
         self.first_token: str | None = None  # plaintext of a token made at this start; shown once
         if self.path.exists():
             data = json.loads(self.path.read_text())
@@ -187,6 +188,7 @@ class AuthStore:
         """Remove a token, end the sessions it signed in, and close the sockets opened with it."""
         with self._lock:
             gone = self._tokens.pop(kid, None)
+            self._last_used.pop(kid, None)
             if gone is not None:
                 self._save()
                 self._sessions = {k: v for k, v in self._sessions.items() if v[0].kid != kid}
@@ -207,9 +209,20 @@ class AuthStore:
         return unwatch
 
     def list_tokens(self) -> list[dict[str, Any]]:
+        """Every token without its secret; ``last_used_at`` is the last request it (or a session
+        it signed in) made since this server started, kept in memory so that using a token
+        never writes to disk (None: not used since the start)."""
         with self._lock:
             return [{"kid": t["kid"], "role": t["role"], "name": t["name"], "created_at": t["created_at"],
-                     "expires_at": t.get("expires_at"), "expired": _expired(t)} for t in self._tokens.values()]
+                     "expires_at": t.get("expires_at"), "expired": _expired(t),
+                     "last_used_at": _iso(self._last_used[t["kid"]]) if t["kid"] in self._last_used else None}
+                    for t in self._tokens.values()]
+
+    def _used(self, kid: str | None) -> None:
+        if kid is not None:
+            with self._lock:
+                if kid in self._tokens:
+                    self._last_used[kid] = time.time()
 
     def _candidate(self, token: str) -> dict[str, Any] | None:
         parts = token.split("_")
@@ -235,7 +248,10 @@ class AuthStore:
                 self._migrate(t["kid"], token)
         else:
             ok = hmac.compare_digest(_hmac(token, salt), t["hash"])
-        return Principal(t["role"], t["name"], "token", t["kid"]) if ok else None
+        if not ok:
+            return None
+        self._used(t["kid"])
+        return Principal(t["role"], t["name"], "token", t["kid"])
 
     async def averify_token(self, token: str) -> Principal | None:
         """:meth:`verify_token` for the event loop: legacy scrypt entries run on a thread."""
@@ -304,6 +320,7 @@ class AuthStore:
             hit = self._sessions.get(_digest(sid))
         if hit is None or hit[1] < time.monotonic():
             return None
+        self._used(hit[0].kid)
         return hit[0]
 
     def end_session(self, sid: str | None) -> None:

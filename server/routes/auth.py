@@ -91,9 +91,10 @@ def me(request: Request) -> dict[str, Any]:
 
 @router.get("/tokens")
 def list_tokens(request: Request) -> list[dict[str, Any]]:
-    """Tokens (ids, roles, names; never the secrets). Operators only: it reveals who has access."""
-    _operator(request)
-    return _store(request).list_tokens()
+    """Tokens (ids, roles, names, created, expiry, last use since the server started; never the
+    secrets), the caller's own marked ``yours``. Operators only: it reveals who has access."""
+    me = _operator(request)
+    return [{**t, "yours": t["kid"] == me.kid} for t in _store(request).list_tokens()]
 
 
 @router.post("/tokens", status_code=201)

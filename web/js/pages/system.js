@@ -1,8 +1,10 @@
 // The System page: agents, the server and browsers drawn live as an SVG graph, with every key
 // expression between them labelled with its rate, bandwidth, drops and decode errors
-// (the ROS-graph view of the paper's Fig. 2). Data: GET /api/system, once a second.
+// (the ROS-graph view of the paper's Fig. 2). Data: GET /api/system, once a second. Below it,
+// for operators, the access tokens (tokens.js).
 import { getJSON } from '../api.js';
 import { el, bits } from '../format.js';
+import { tokenPanel } from '../tokens.js';
 
 const NS = 'http://www.w3.org/2000/svg';
 const W = 900;
@@ -104,7 +106,8 @@ export async function mount(root) {
   const tbl = el('div', { class: 'table' });
   const note = el('p', { class: 'muted' });
   const web = el('p', { id: 'browsers' });
-  root.append(el('section', { class: 'page system' }, el('h1', {}, 'System'), graph, web, tbl, note));
+  const page = el('section', { class: 'page system' }, el('h1', {}, 'System'), graph, web, tbl, note);
+  root.append(page);
   let stopped = false;
   async function refresh() {
     try {
@@ -120,6 +123,8 @@ export async function mount(root) {
     }
   }
   await refresh();
+  const tokens = await tokenPanel().catch((e) => el('p', { class: 'error' }, `cannot show the tokens: ${e.message}`));
+  if (tokens && !stopped) page.append(tokens);
   const t = setInterval(refresh, 1000);
   return () => { stopped = true; clearInterval(t); };
 }
