@@ -47,7 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         import asyncio
 
         from server.connections import quiet_accept_errors
-        from server.memory import freeze_startup_heap, unfreeze_heap
+        from server.memory import freeze_startup_heap
 
         quiet_accept_errors(asyncio.get_running_loop())
         if settings.auth:
@@ -64,7 +64,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
-            unfreeze_heap()
             await close_services(services)
 
     app = FastAPI(

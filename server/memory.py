@@ -22,8 +22,11 @@ and holds the GIL meanwhile: 70 ms of CPU on the event loop, measured while an a
 commands wait for it like for anything else on the loop. :func:`freeze_startup_heap` (called
 once the server is up) moves the objects that exist then, which live as long as the server,
 out of the collector's sight (``gc.freeze``); later collections walk only what came after.
-:func:`unfreeze_heap` hands them back at shutdown, so a process that starts many servers
-(the tests) can still collect the cycles of those it stopped.
+A process that ends with the server (``steerlab serve``) leaves them frozen, which also
+spares it a last full collection on the way out (a second of the shutdown on a loaded
+machine); :func:`unfreeze_heap` hands them back where the process goes on after a server
+(``BackgroundServer.stop``: the tests start many), so the cycles of stopped servers are still
+collected.
 """
 
 from __future__ import annotations

@@ -28,7 +28,7 @@ SLOW: set[str] = {
     # Whole files: training, job processes, torchrun, fault injection, fuzzing, recordings made twice.
     "test_api_fuzz.py", "test_autopilot.py", "test_collect_determinism.py", "test_ddp.py", "test_fault_netns.py",
     "test_faults.py", "test_jobs.py", "test_learn_e2e.py", "test_lerobot_export.py", "test_reproduction_recipe.py",
-    "test_scoring.py",
+    "test_scoring.py", "test_shutdown.py",
     # Single tests (several seconds each on a quiet 2-core machine).
     "test_closedloop.py::test_straight_model_and_expert_on_two_episodes",
     "test_closedloop.py::test_eval_cli_closed_loop",

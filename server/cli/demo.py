@@ -100,7 +100,7 @@ def demo(world: str, seed: int, robot_id: str, data_dir: Path, host: str, port: 
                 raise click.ClickException("the simulated agent died; see the log")
     finally:
         click.echo("stopping: robot, recordings, Zenoh…")
-        server.stop()
+        server.stop(unfreeze=False)  # the process ends here
         if deploy is not None:
             deploy.close()
         if agent is not None:

@@ -158,10 +158,17 @@ class BackgroundServer:
                 raise RuntimeError("server failed to start; see the log")
         return self
 
-    def stop(self, timeout: float = 20.0) -> None:
+    def stop(self, timeout: float = 20.0, unfreeze: bool = True) -> None:
+        """Shut the server down. Its start-up heap goes back to the cycle collector, for a
+        process that goes on (a test session, a benchmark); ``unfreeze=False`` where the process
+        ends next (``steerlab demo``): that spares it a last full collection (server/memory.py)."""
+        from server.memory import unfreeze_heap
+
         self.server.should_exit = True
         if self._thread.is_alive():
             self._thread.join(timeout)
+        if unfreeze:
+            unfreeze_heap()
 
     def __enter__(self) -> "BackgroundServer":
         return self.start()
