@@ -11,10 +11,11 @@ from typing import Any, Iterator
 import httpx
 import pytest
 
+from tests import test_browser_pages as pages
 from tests.conftest import signed_in_server
-from tests.test_browser_pages import _axe, axe_path  # noqa: F401  (axe_path is a fixture)
 
 pytestmark = pytest.mark.browser
+axe_path = pages.axe_path  # the fixture: axe-core as npm installed it
 
 
 @pytest.fixture
@@ -53,7 +54,7 @@ def test_make_copy_list_and_revoke_a_token_in_the_ui(site: Any, chromium: Any, a
         row = page.wait_for_selector(f"#token-list tr[data-kid='{kid}']")
         text = row.inner_text()
         assert "guest-ui" in text and "viewer" in text.lower() and "never" not in text  # it expires
-        assert _axe(page, axe_path, "system with a new token") == []
+        assert pages._axe(page, axe_path, "system with a new token") == []
 
         page.click("#new-token-secret button:has-text('Done')")
         assert page.query_selector("#new-token-value") is None  # shown once: gone from the page

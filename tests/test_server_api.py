@@ -169,3 +169,37 @@ def test_websockets_refuse_other_sites_pages(sim_server: Any) -> None:
         with connect(base + path, origin=sim_server.url, open_timeout=5) as ws:
             assert ws.recv(timeout=5)
     assert sim_server.services.control.status("sim1")["operator"] is None
+
+
+def test_depth_is_colorized_once_per_frame_however_many_viewers_ask(monkeypatch: Any) -> None:
+    """Every viewer asks for the same frame at once; colorizing it on several threads in
+    parallel wasted the CPU the event loop needed. One computes, the others get its result."""
+    import threading
+
+    from server.link import live
+    from server.synthetic.framesets import framesets
+
+    calls: list[int] = []
+    real = live.colorized_depth_jpeg
+
+    def counted(png: bytes, *args: Any) -> bytes:
+        calls.append(1)
+        return real(png, *args)
+
+    monkeypatch.setattr(live, "colorized_depth_jpeg", counted)
+    cache = live.DepthCache()
+    fs = next(iter(framesets(1, seed=1)))
+    start = threading.Barrier(8)
+    got: list[bytes] = []
+
+    def viewer() -> None:
+        start.wait()
+        got.append(cache.get("sim1", fs))
+
+    threads = [threading.Thread(target=viewer) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1 and len(set(got)) == 1 and len(got) == 8 and got[0][:2] == b"\xff\xd8"  # one JPEG
+    assert cache.cached("sim1", fs.seq) == got[0] and cache.cached("sim1", fs.seq + 1) is None

@@ -42,25 +42,45 @@ def colorized_depth_jpeg(depth_png: bytes, quality: int = DEPTH_JPEG_QUALITY) ->
 
 
 class DepthCache:
-    """Colorized depth of the newest frame of each robot, computed once for all viewers."""
+    """Colorized depth of the newest frame of each robot, computed once for all viewers.
+
+    With many viewers every one of them asks for the same frame at once: the first computes
+    it, the others wait for that result instead of colorizing it again on other threads, and
+    a viewer finding it made already (:meth:`cached`) does not leave the event loop at all.
+    """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._cache: dict[str, tuple[int, bytes]] = {}
+        self._computing: dict[str, threading.Lock] = {}  # one colorization per robot at a time
         self.errors = 0
+        self.computed = 0
 
-    def get(self, robot_id: str, fs: Frameset) -> bytes:
+    def cached(self, robot_id: str, seq: int) -> bytes | None:
+        """The colorized depth of frame ``seq`` if it has been made (cheap: for the event loop)."""
         with self._lock:
             hit = self._cache.get(robot_id)
-        if hit is not None and hit[0] == fs.seq:
-            return hit[1]
-        try:
-            jpeg = colorized_depth_jpeg(fs.depth_png)
-        except Exception:  # noqa: BLE001 - a bad depth image shows as missing, counted
-            self.errors += 1
-            jpeg = b""
+        return hit[1] if hit is not None and hit[0] == seq else None
+
+    def get(self, robot_id: str, fs: Frameset) -> bytes:
+        """The colorized depth of ``fs``, made now if no viewer has made it yet (blocking)."""
+        hit = self.cached(robot_id, fs.seq)
+        if hit is not None:
+            return hit
         with self._lock:
-            self._cache[robot_id] = (fs.seq, jpeg)
+            gate = self._computing.setdefault(robot_id, threading.Lock())
+        with gate:
+            hit = self.cached(robot_id, fs.seq)  # made by another viewer's thread meanwhile
+            if hit is not None:
+                return hit
+            try:
+                jpeg = colorized_depth_jpeg(fs.depth_png)
+            except Exception:  # noqa: BLE001 - a bad depth image shows as missing, counted
+                self.errors += 1
+                jpeg = b""
+            self.computed += 1
+            with self._lock:
+                self._cache[robot_id] = (fs.seq, jpeg)
         return jpeg
 
 
@@ -122,7 +142,11 @@ async def stream_latest(slot: Any, robot_id: str, depth: DepthCache, send: Any, 
                 stats["skipped"] = stats.get("skipped", 0) + max(0, skipped)
                 stats["sent"] = stats.get("sent", 0) + 1
             last_version = version
-            depth_jpeg = await asyncio.to_thread(depth.get, robot_id, fs) if want_depth else b""
+            depth_jpeg = b""
+            if want_depth:
+                depth_jpeg = depth.cached(robot_id, fs.seq)
+                if depth_jpeg is None:
+                    depth_jpeg = await asyncio.to_thread(depth.get, robot_id, fs)
             await send(pack_frame(fs, received_ns, depth_jpeg))
     finally:
         slot.unregister(ev)
