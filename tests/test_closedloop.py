@@ -68,7 +68,9 @@ def test_straight_model_and_expert_on_two_episodes(tmp_path: Path) -> None:
     assert e["level_share"]["+0.0"] < 1.0
     assert all(ep["speedup"] > 1.0 for ep in model["episodes"] + expert["episodes"])  # faster than real time
     html = (tmp_path / "cl" / "report.html").read_text()
-    assert html.count("<svg") == 5 and "collision at" in html and "expert" in html  # 4 plots + the levels chart
+    # the levels chart and one figure per episode with both drivers side by side (matplotlib, tests/test_closedloop_figures.py)
+    assert html.count("<svg") == 3 and "collision" in html and "expert" in html
+    assert (tmp_path / "cl" / "figures" / "episode-00-office-1018.pdf").exists() and (tmp_path / "cl" / "figures.zip").exists()
     saved = json.loads((tmp_path / "cl" / "summary.json").read_text())
     assert saved["drivers"]["straight"]["aggregate"]["collisions"] == a["collisions"]
     assert json.loads((tmp_path / "runs" / "straight" / "closedloop.json").read_text())["report"].endswith("report.html")
@@ -100,10 +102,12 @@ def test_eval_cli_closed_loop(tmp_path: Path) -> None:
     res = CliRunner().invoke(main, ["eval", "straight", "--closed-loop", "--episodes", "1", "--seconds", "3",
                                     "--worlds", "office", "--json", "--data-dir", str(tmp_path)])
     assert res.exit_code == 0, res.output
-    summary = json.loads(res.output[res.output.index("{"):])
+    summary = json.loads(res.stdout)  # progress and the summary line are on stderr
     assert set(summary["drivers"]) == {"straight", "expert"}
+    assert "episodes [" in res.stderr and "episodes/s  ETA" in res.stderr
+    assert res.stderr.splitlines()[-1].startswith("drove 2 episodes (2 driver(s)) in ")
     assert Path(summary["report"]).exists()
     missing = CliRunner().invoke(main, ["eval", "nope", "--closed-loop", "--data-dir", str(tmp_path)])
-    assert missing.exit_code != 0 and "has no export" in missing.output
+    assert missing.exit_code != 0 and "no run 'nope'" in missing.output
     two = CliRunner().invoke(main, ["eval", "a", "b", "--data-dir", str(tmp_path)])
     assert two.exit_code != 0 and "one RUN" in two.output
