@@ -577,16 +577,13 @@ async def _revocable(app: ASGIApp, scope: Scope, receive: Any, send: Any, store:
         await send(msg)
 
     async def guarded_receive() -> Any:
+        # Straight through, no race per message: a race made two tasks and an asyncio.wait for
+        # every message, and each of its hops waited behind whatever else the loop had ready
+        # (the operator's commands too). A revocation is seen by the watcher below, which
+        # closes the socket; the pending receive then gets uvicorn's disconnect.
         if revoked.is_set():
             return await _close_revoked()
-        inner = asyncio.ensure_future(receive())
-        stop = asyncio.ensure_future(revoked.wait())
-        done, _ = await asyncio.wait({inner, stop}, return_when=asyncio.FIRST_COMPLETED)
-        if inner in done:
-            stop.cancel()
-            return inner.result()
-        inner.cancel()
-        return await _close_revoked()
+        return await receive()
 
     async def _close_revoked() -> dict[str, Any]:
         if not state["closed"]:
