@@ -16,7 +16,7 @@ Neither changes what the program does; on a C library without them (musl, macOS)
 no-ops. ``STEERLAB_MALLOC_ARENA_MAX=0`` leaves glibc's default.
 
 **Python's cycle collector** is the other memory pause. A full (generation 2) collection walks
-every tracked object, ~100,000 once FastAPI, pydantic, NumPy, MuJoCo and Zenoh are loaded,
+every tracked object, ~83,000 in `steerlab serve` once it is up (FastAPI, pydantic, NumPy, Zenoh),
 and holds the GIL meanwhile: 70 ms of CPU on the event loop, measured while an attack opened
 1,100 connections, whose allocations bring full collections on sooner. The operator's
 commands wait for it like for anything else on the loop. :func:`freeze_startup_heap` (called

@@ -139,7 +139,7 @@ def test_connections_are_accepted_in_small_batches_from_a_deep_kernel_queue(auth
 
 
 def test_the_start_up_heap_is_frozen_out_of_the_cycle_collector(server_settings: Any) -> None:
-    """A full collection walked every object FastAPI, NumPy, MuJoCo and Zenoh had made (70 ms
+    """A full collection walked every object FastAPI, pydantic, NumPy and Zenoh had made (70 ms
     of CPU on the loop); objects made at start-up are frozen, and handed back at shutdown."""
     import gc
 
