@@ -1,7 +1,7 @@
 """What an attack costs the server's event loop: per-iteration CPU, the busiest callbacks, GC pauses.
 
-The real app (login on) under uvicorn on a thread, the sim agent in the same process, and one
-attack of ``bench_attacks.py`` in a process of its own. While the attack runs, every
+The real app (login on) under uvicorn on a thread, the sim agent and one attack of
+``bench_attacks.py`` each in a process of its own (as with ``steerlab serve``). While the attack runs, every
 callback the event loop runs is timed in CPU time of the loop's thread (``time.thread_time``:
 what the loop itself spends, not the time the scheduler of a loaded machine takes from it),
 summed per loop iteration, and every collection of Python's cycle collector is timed (wall
@@ -112,12 +112,20 @@ def _callback_name(handle: Any) -> str:
     return str(name)
 
 
+def _drain(conn: Any) -> None:
+    """Read the agent's reports (applied commands) so that its pipe never fills."""
+    while True:
+        try:
+            conn.recv()
+        except (EOFError, OSError):
+            return
+
+
 def main() -> None:
     import multiprocessing as mp
 
-    from robot_agent.agent import Agent, AgentConfig
-    from robot_agent.sim import build_sim
-    from robot_agent.zenoh_config import connector, free_tcp_endpoint, listener
+    from bench_control import _agent_child
+    from robot_agent.zenoh_config import free_tcp_endpoint, listener
     from server.cli.serve import BackgroundServer, announce_login, free_port
     from server.settings import Settings
 
@@ -134,14 +142,15 @@ def main() -> None:
             lines: list[str] = []
             announce_login(srv.app, srv.url, lines.append)
             token = lines[1].rsplit(" ", 1)[1]
-            cam, drive, world = build_sim("empty_room", seed=0)
-            agent = Agent(AgentConfig(robot_id="sim1", rate_hz=30, cmd_timeout=0.3, autodrive=False, realtime=True),
-                          camera=cam, drive=drive, zenoh=connector(ep), world=world)
+            ctx = mp.get_context("spawn")
+            agent_stop = ctx.Event()
+            reports, child_end = ctx.Pipe(duplex=False)
+            agent = ctx.Process(target=_agent_child, args=(ep, "empty_room", child_end, agent_stop))
             agent.start()
+            threading.Thread(target=_drain, args=(reports,), daemon=True).start()
             try:
                 bridge = srv.services.bridge
-                bridge.wait_for(lambda: (r := bridge.robot("sim1", create=False)) is not None and r.state is not None, 30)
-                ctx = mp.get_context("spawn")
+                bridge.wait_for(lambda: (r := bridge.robot("sim1", create=False)) is not None and r.state is not None, 60)
                 go, stop, made = ctx.Event(), ctx.Event(), ctx.Value("q", 0)
                 child = ctx.Process(target=bench_attacks._attack_child,
                                     args=(a.attack, bench_attacks.Target(srv.url, token), go, stop, made))
@@ -157,7 +166,8 @@ def main() -> None:
                 probe.recording = False
                 elapsed = time.monotonic() - t0
             finally:
-                agent.stop()
+                agent_stop.set()
+                agent.join(20)
     print(json.dumps({"benchmark": "loop_probe", "attack": a.attack, "attack_requests": made.value,
                       "seconds": round(elapsed, 1), **probe.report(), "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}))
 

@@ -60,6 +60,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         hook = app.state.on_ready
         if hook is not None:
             hook(app)
+        # What the first requests would import on the event loop (anyio's backend runs every
+        # sync route on a thread; to_thread's pool), imported now, and frozen with the rest.
+        import anyio._backends._asyncio  # noqa: F401
+        import concurrent.futures.thread  # noqa: F401
+
         freeze_startup_heap()  # full GC pauses walk only what came after start-up (server/memory.py)
         try:
             yield
