@@ -1,6 +1,7 @@
 """Access tokens in the web UI (System page), in Chromium against the real app with login on:
 an operator makes a viewer token, copies its secret (shown once), sees it listed, revokes it
-after a confirmation, and the token no longer signs anyone in. A viewer sees no token panel.
+after a confirmation, and the token no longer signs anyone in. A viewer sees no token panel;
+with login off the page says there are no tokens.
 axe-core checks the page with the new secret on screen."""
 
 from __future__ import annotations
@@ -104,3 +105,13 @@ def test_a_dismissed_confirmation_keeps_the_token_and_viewers_see_no_panel(site:
             viewer.close()
     finally:
         ctx.close()
+
+
+def test_with_login_off_the_system_page_says_there_are_no_tokens(live_server: Any, chromium: Any) -> None:
+    page = chromium.new_page()
+    try:
+        page.goto(f"{live_server.url}/#/system")
+        note = page.wait_for_selector("section.tokens").inner_text()
+        assert "Login is off" in note and page.query_selector("#new-token") is None
+    finally:
+        page.close()

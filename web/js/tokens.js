@@ -49,10 +49,16 @@ function row(t, onRevoke) {
       onclick: () => onRevoke(t) }, 'Revoke')));
 }
 
-/** The panel, or null when this user may not manage tokens (a viewer, or login is off). */
+/** The panel; a note when login is off; null when this user may not manage tokens (a viewer). */
 export async function tokenPanel() {
   const me = await getJSON('/api/auth/me').catch(() => null);
-  if (!me || !me.auth || me.role !== 'operator') return null;
+  if (me && !me.auth) {
+    return el('section', { class: 'tokens', 'aria-labelledby': 'tokens-title' },
+      el('h2', { id: 'tokens-title' }, 'Access tokens'),
+      el('p', { class: 'muted' }, 'Login is off on this server (--no-auth): anyone who reaches it may drive, ',
+        'and there are no tokens. Restart it without --no-auth to require sign-in.'));
+  }
+  if (!me || me.role !== 'operator') return null;
 
   const list = el('tbody');
   const error = el('p', { class: 'error', role: 'alert' });
