@@ -25,7 +25,6 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -64,7 +63,15 @@ class WallClockCamera(Camera):
 
     def capture(self) -> CameraFrame:
         t = time.time_ns()
-        return replace(self.inner.capture(), capture_ns=t)
+        frame = self.inner.capture()
+        frame.capture_ns = t  # CameraFrame is a plain class (its images may be deferred)
+        return frame
+
+    def capture_deferred(self) -> CameraFrame:
+        t = time.time_ns()
+        frame = self.inner.capture_deferred()
+        frame.capture_ns = t
+        return frame
 
     def close(self) -> None:
         self.inner.close()
