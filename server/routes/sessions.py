@@ -16,6 +16,7 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response
 from pydantic import BaseModel, Field
 
+from server.catalog.edits import EditRow
 from server.routes import http_errors, library
 from server.routes.body import Body
 from server.routes.models import Open, SessionView
@@ -43,21 +44,6 @@ class ImportsFolder(BaseModel):
     files: list[ImportFile]
 
 
-class EditView(BaseModel):
-    """A stored edit (``server/catalog/edits.py``)."""
-
-    id: int
-    session_id: str
-    pos: int
-    kind: str
-    start: int
-    end: int
-    angular: float | None
-    note: str
-    state: str
-    created_at: str
-
-
 class EditsView(BaseModel):
     """The effective frames after the active edits, each edit's effect, and undo/redo."""
 
@@ -71,7 +57,7 @@ class EditsView(BaseModel):
     """Each active edit with the frames it removes or changes."""
     can_undo: int
     can_redo: int
-    redo_stack: list[EditView]
+    redo_stack: list[EditRow]
 
 
 class SessionDetail(SessionView, Open):
@@ -107,15 +93,15 @@ class LabelShift(BaseModel):
 
 
 class EditAdded(EditsView):
-    added: EditView
+    added: EditRow
 
 
 class EditUndone(EditsView):
-    undone: EditView | None
+    undone: EditRow | None
 
 
 class EditRedone(EditsView):
-    redone: EditView | None
+    redone: EditRow | None
 
 
 class SessionExported(BaseModel):
