@@ -144,9 +144,8 @@ async def stream_latest(slot: Any, robot_id: str, depth: DepthCache, send: Any, 
             last_version = version
             depth_jpeg = b""
             if want_depth:
-                depth_jpeg = depth.cached(robot_id, fs.seq)
-                if depth_jpeg is None:
-                    depth_jpeg = await asyncio.to_thread(depth.get, robot_id, fs)
+                made = depth.cached(robot_id, fs.seq)
+                depth_jpeg = made if made is not None else await asyncio.to_thread(depth.get, robot_id, fs)
             await send(pack_frame(fs, received_ns, depth_jpeg))
     finally:
         slot.unregister(ev)
