@@ -14,6 +14,19 @@ Two standard glibc knobs fix it, applied by :func:`tune_allocator` when the serv
 
 Neither changes what the program does; on a C library without them (musl, macOS) both are
 no-ops. ``STEERLAB_MALLOC_ARENA_MAX=0`` leaves glibc's default.
+
+**Python's cycle collector** is the other memory pause. A full (generation 2) collection walks
+every tracked object, ~83,000 in `steerlab serve` once it is up (FastAPI, pydantic, NumPy, Zenoh),
+and holds the GIL meanwhile: 70 ms of CPU on the event loop, measured while an attack opened
+1,100 connections, whose allocations bring full collections on sooner. The operator's
+commands wait for it like for anything else on the loop. :func:`freeze_startup_heap` (called
+once the server is up) moves the objects that exist then, which live as long as the server,
+out of the collector's sight (``gc.freeze``); later collections walk only what came after.
+A process that ends with the server (``steerlab serve``) leaves them frozen, which also
+spares it a last full collection on the way out (a second of the shutdown on a loaded
+machine); :func:`unfreeze_heap` hands them back where the process goes on after a server
+(``BackgroundServer.stop``: the tests start many), so the cycles of stopped servers are still
+collected.
 """
 
 from __future__ import annotations
@@ -21,6 +34,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
+import gc
 import logging
 import threading
 from typing import Any
@@ -92,3 +106,18 @@ class Trimmer:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(5)
+
+
+def freeze_startup_heap() -> int:
+    """Collect once, then keep every object alive now out of later collections (``gc.freeze``);
+    returns how many objects were frozen."""
+    gc.collect()
+    gc.freeze()
+    frozen = gc.get_freeze_count()
+    log.debug("%d objects frozen out of the cycle collector", frozen)
+    return frozen
+
+
+def unfreeze_heap() -> None:
+    """Undo :func:`freeze_startup_heap`: frozen objects are collected again when unreachable."""
+    gc.unfreeze()
