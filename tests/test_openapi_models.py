@@ -46,18 +46,17 @@ def test_every_json_route_declares_a_response_model(data_dir: Any) -> None:
 
 def test_row_models_list_every_field_of_their_rows() -> None:
     """The models of dataclass rows follow the rows: a field added there must be described here
-    (a model drops fields it does not know). Edits answer with the row dataclass itself."""
-    from server.catalog.jobs import JobRow
+    (a model drops fields it does not know). Edits and jobs answer with the row dataclass
+    itself, and so does a run where it is answered alone."""
     from server.catalog.runs import RunRow
     from server.catalog.sessions import SessionRow
     from server.link.model_push import Push
     from server.routes.deploy import PushView
-    from server.routes.models import JobView, RunView, SessionView
+    from server.routes.models import RunView, SessionView
 
     def names(cls: Any) -> set[str]:
         return {f.name for f in dataclasses.fields(cls)}
 
     assert set(SessionView.model_fields) == names(SessionRow) | {"lost"}
-    assert set(JobView.model_fields) == names(JobRow)
     assert set(RunView.model_fields) == names(RunRow)
     assert set(PushView.model_fields) == names(Push) | {"fraction", "mb_per_s"}

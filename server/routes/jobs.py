@@ -10,7 +10,6 @@ from fastapi.responses import PlainTextResponse
 from server.catalog import jobs as J
 from server.catalog.jobs import JobRow, JobStatus
 from server.routes import JobId, ServicesDep
-from server.routes.models import JobView
 from server.services import Services
 
 router = APIRouter(prefix="/api/jobs", tags=["jobs"])
@@ -25,14 +24,14 @@ def _job_or_404(s: Services, job_id: int) -> JobRow:
 
 @router.get("")
 def list_jobs(s: ServicesDep, status: JobStatus | None = None, run_id: str | None = None,
-              limit: int = Query(100, ge=1, le=1000)) -> list[JobView]:
+              limit: int = Query(100, ge=1, le=1000)) -> list[JobRow]:
     """Jobs, newest first, optionally of one status or one run."""
-    return [JobView(**j.to_dict()) for j in J.list_jobs(s.catalog, status=status, run_id=run_id, limit=limit)]
+    return [j for j in J.list_jobs(s.catalog, status=status, run_id=run_id, limit=limit)]
 
 
 @router.get("/{job_id}")
-def get_job(s: ServicesDep, job_id: JobId) -> JobView:
-    return JobView(**_job_or_404(s, job_id).to_dict())
+def get_job(s: ServicesDep, job_id: JobId) -> JobRow:
+    return _job_or_404(s, job_id)
 
 
 @router.get("/{job_id}/log", response_class=PlainTextResponse)
@@ -46,9 +45,9 @@ def job_log(s: ServicesDep, job_id: JobId, tail: int = Query(200, ge=1, le=100_0
 
 
 @router.post("/{job_id}/cancel")
-def cancel_job(s: ServicesDep, job_id: JobId) -> JobView:
+def cancel_job(s: ServicesDep, job_id: JobId) -> JobRow:
     """Ask the job to stop (SIGTERM, then SIGKILL after a grace period); queued jobs never start."""
     _job_or_404(s, job_id)
     job = s.jobs.cancel(job_id)
     assert job is not None
-    return JobView(**job.to_dict())
+    return job

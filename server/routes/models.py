@@ -9,27 +9,6 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict
 
-from server.catalog.jobs import JobStatus
-
-
-class JobView(BaseModel):
-    """A row of the job queue (``server/catalog/jobs.py``)."""
-
-    id: int
-    kind: str
-    args: dict[str, Any]
-    status: JobStatus
-    run_id: str | None = None
-    created_at: str
-    started_at: str | None = None
-    finished_at: str | None = None
-    pid: int | None = None
-    returncode: int | None = None
-    cancel_requested: bool
-    progress: dict[str, Any] | None = None
-    error: str | None = None
-    log_path: str | None = None
-
 
 class Open(BaseModel):
     """A JSON object with these fields and possibly more (passed through as they are): for
@@ -39,7 +18,8 @@ class Open(BaseModel):
 
 
 class RunView(BaseModel):
-    """A row of the training runs (``server/catalog/runs.py``)."""
+    """A row of the training runs (``server/catalog/runs.py``), as a model for
+    ``RunDetail`` to extend; routes that answer the row alone answer ``RunRow`` itself."""
 
     id: str
     dataset_id: str

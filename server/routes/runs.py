@@ -25,7 +25,7 @@ from server.catalog.jobs import JobRow
 from server.catalog.runs import RunRow
 from server.learn import service
 from server.routes import services_of
-from server.routes.models import JobView, Open, RunView
+from server.routes.models import Open, RunView
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
 ws_router = APIRouter(tags=["runs"])
@@ -65,12 +65,12 @@ class RunDetail(RunView, Open):
     """Files to download from ``/api/runs/{id}/files/``."""
     figures: list[dict[str, Any]]
     """The figure manifest (``plots/figures.json``)."""
-    jobs: list[JobView]
+    jobs: list[JobRow]
 
 
 class RunCreated(BaseModel):
-    run: RunView
-    job: JobView
+    run: RunRow
+    job: JobRow
 
 
 class Comparison(Open):
@@ -135,13 +135,13 @@ def _run_or_404(request: Request, run_id: str) -> tuple[RunRow, Path]:
     return run, folder
 
 
-@router.get("", response_model=list[RunView])
-def list_runs(request: Request) -> list[dict[str, Any]]:
-    return [r.to_dict() for r in R.list_runs(services_of(request).catalog)]
+@router.get("")
+def list_runs(request: Request) -> list[RunRow]:
+    return R.list_runs(services_of(request).catalog)
 
 
-@router.post("", status_code=201, response_model=RunCreated)
-def create_run(request: Request, body: NewRun) -> dict[str, Any]:
+@router.post("", status_code=201)
+def create_run(request: Request, body: NewRun) -> RunCreated:
     s = services_of(request)
     cfg = body.model_dump(exclude={"dataset_id", "after", "timing_runs"})
     try:
@@ -154,7 +154,7 @@ def create_run(request: Request, body: NewRun) -> dict[str, Any]:
     R.update_run(s.catalog, run.id, status="queued")
     queued = R.get_run(s.catalog, run.id)
     assert queued is not None
-    return {"run": queued.to_dict(), "job": job.to_dict()}
+    return RunCreated(run=queued, job=job)
 
 
 def _compare_name(request: Request, ids: str) -> tuple[list[Path], Path, str]:
@@ -252,7 +252,7 @@ def get_run(request: Request, run_id: str) -> dict[str, Any]:
     out["files"] = sorted(f for f in FILES if (folder / f).exists()) + sorted(f"plots/{p.name}" for p in (folder / "plots").glob("*.svg"))
     manifest = folder / "plots" / "figures.json"
     out["figures"] = json.loads(manifest.read_text()) if manifest.exists() else []
-    out["jobs"] = [j.to_dict() for j in J.list_jobs(s.catalog, run_id=run_id, limit=20)]
+    out["jobs"] = J.list_jobs(s.catalog, run_id=run_id, limit=20)
     return out
 
 
@@ -285,8 +285,8 @@ class DaggerRequest(Body):
     decay: float = Field(0.5, ge=0, le=1)
 
 
-@router.post("/{run_id}/dagger", status_code=202, response_model=JobView)
-def start_dagger(request: Request, run_id: str, body: DaggerRequest) -> dict[str, Any]:
+@router.post("/{run_id}/dagger", status_code=202)
+def start_dagger(request: Request, run_id: str, body: DaggerRequest) -> JobRow:
     """Queue automated DAgger from this run (job kind ``dagger``): roll-outs, expert labels, retraining, suite."""
     from server.dagger.loop import DaggerConfig, new_dagger_id
 
@@ -299,7 +299,7 @@ def start_dagger(request: Request, run_id: str, body: DaggerRequest) -> dict[str
         raise HTTPException(422, str(exc)) from None
     from dataclasses import asdict
 
-    return _submit(request, "dagger", asdict(cfg), run_id).to_dict()
+    return _submit(request, "dagger", asdict(cfg), run_id)
 
 
 @router.get("/{run_id}/dagger.svg")
@@ -317,8 +317,8 @@ def dagger_svg(request: Request, run_id: str) -> Any:
     return Response(curve_svg(d["curve"], d.get("expert")), media_type="image/svg+xml")
 
 
-@router.post("/{run_id}/{action}", status_code=202, response_model=JobView)
-def act(request: Request, run_id: str, action: Literal["resume", "eval", "report", "export"]) -> dict[str, Any]:
+@router.post("/{run_id}/{action}", status_code=202)
+def act(request: Request, run_id: str, action: Literal["resume", "eval", "report", "export"]) -> JobRow:
     """Queue a job for the run: resume training, evaluate, write the report, or export."""
     run, folder = _run_or_404(request, run_id)
     s = services_of(request)
@@ -330,7 +330,7 @@ def act(request: Request, run_id: str, action: Literal["resume", "eval", "report
     job = _submit(request, kind, {"run_id": run_id, "after": ["eval", "report"] if action == "resume" else []}, run_id)
     if action == "resume":
         R.update_run(s.catalog, run_id, status="queued")
-    return job.to_dict()
+    return job
 
 
 @router.get("/{run_id}/report.html", response_class=HTMLResponse)
