@@ -45,6 +45,8 @@ from server.datasets import card as C
 from server.datasets.split import StatsAccumulator, make_split
 
 BLOCK_ROWS = 128
+FLUSH_BLOCKS = 4
+"""The build flushes its rows to disk after every this many blocks (about 37 MB of 240x240 rows)."""
 HASH_NAME = "sha256"
 Progress = Callable[[int, int], None]
 
@@ -244,11 +246,12 @@ def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
 class _Out:
     """Where decoded rows go: the two ``.npy`` files, written with ``pwrite`` past their headers.
 
-    The files are created (header and size) by ``np.lib.format.open_memmap``; rows are then
-    written with ``os.pwrite`` from a per-thread buffer instead of through the mapping, because
-    first-touch page faults on a fresh mapping cost more than decoding the JPEG on a VM, into
-    blocks reserved up front with ``posix_fallocate`` (extending a sparse file as it is written
-    ran at ~170 MB/s on ext4 here, a preallocated one at ~3 GB/s).
+    The files are created (header and size) by ``np.lib.format.open_memmap``; each row is then
+    written with ``os.pwrite`` straight from the array it was decoded into (or, for depth, from
+    the decompressed chunk), while it is still in cache, instead of through the mapping, because
+    first-touch page faults on a fresh mapping cost more than decoding the JPEG on a VM. The
+    blocks are reserved up front with ``posix_fallocate`` (extending a sparse file as it is
+    written ran at ~170 MB/s on ext4 here, a preallocated one at ~3 GB/s).
     """
 
     def __init__(self, folder: Path, n: int, size: int) -> None:
@@ -267,22 +270,19 @@ class _Out:
                 pass  # a filesystem without fallocate just writes slower
             self.fds.append(fd)
         self.row_bytes = (size * size * 3, size * size * 2)
-        self._local = threading.local()
 
-    def buffers(self) -> tuple[np.ndarray, np.ndarray]:
-        b = getattr(self._local, "b", None)
-        if b is None:
-            s = self.size
-            b = self._local.b = (np.zeros((BLOCK_ROWS, s, s, 3), np.uint8), np.zeros((BLOCK_ROWS, s, s), np.uint16))
-        return b
+    def write(self, which: int, row: int, data: memoryview) -> None:
+        """Write one row (``which``: 0 color, 1 depth) from a contiguous byte view."""
+        fd, off = self.fds[which], self.offsets[which] + row * self.row_bytes[which]
+        while data:
+            n = os.pwrite(fd, data, off)
+            data, off = data[n:], off + n
 
-    def write(self, lo: int, color: np.ndarray, depth: np.ndarray) -> None:
-        for k, arr in enumerate((color, depth)):
-            data = memoryview(np.ascontiguousarray(arr)).cast("B")
-            off = self.offsets[k] + lo * self.row_bytes[k]
-            while data:
-                n = os.pwrite(self.fds[k], data, off)
-                data, off = data[n:], off + n
+    def flush(self) -> None:
+        """Write the rows so far to disk now (``fdatasync``), while the workers decode the next ones,
+        so that the final ``fsync`` has little left to wait for."""
+        for fd in self.fds:
+            os.fdatasync(fd)
 
     def close(self, sync: bool = True) -> None:
         for fd in self.fds:
@@ -292,53 +292,74 @@ class _Out:
         self.fds = []
 
 
-def _decode_block(plan: _Plan, rows: np.ndarray, out: _Out, train: np.ndarray) -> tuple[bytes, StatsAccumulator]:
+def _color_row(plan: _Plan, s: int, f: int, buf: bytes, size: int) -> np.ndarray:
+    """Frame ``f`` of session ``s`` as a (size, size, 3) uint8 RGB array of its own."""
     import cv2
 
     global _IMREAD_RGB
     if _IMREAD_RGB is None:
         _IMREAD_RGB = _imread_rgb()
+    jpeg = np.frombuffer(plan.readers[s].color_jpeg(f, buf), np.uint8)
+    rgb = cv2.imdecode(jpeg, _IMREAD_RGB) if _IMREAD_RGB is not None else None
+    if rgb is None:
+        bgr = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise BuildError(f"session {plan.session_ids[s]} frame {f}: color is not a decodable JPEG")
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if rgb.shape[:2] != (size, size):
+        rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(rgb)
+
+
+def _depth_row(plan: _Plan, s: int, f: int, buf: bytes, size: int) -> np.ndarray:
+    """Frame ``f`` of session ``s`` as (size, size) native uint16 mm: a view into ``buf`` where it can be."""
+    d = plan.readers[s].depth_mm(f, buf)
+    if not d.dtype.isnative:
+        d = d.astype(np.uint16)
+    if d.shape != (size, size):
+        import cv2
+
+        d = cv2.resize(np.ascontiguousarray(d), (size, size), interpolation=cv2.INTER_NEAREST)
+    return np.ascontiguousarray(d)
+
+
+def _decode_block(plan: _Plan, rows: np.ndarray, out: _Out, train: np.ndarray) -> tuple[bytes, StatsAccumulator]:
+    """Decode, hash, count and write one block of consecutive rows; return its digest and statistics.
+
+    The block's digest covers its color rows, then its depth rows (the layout of
+    :func:`content_hash`). So color goes first, frame by frame: each decoded image is hashed,
+    counted (training rows) and written while it is in cache; then depth the same way, straight
+    from the decompressed chunks, which stay in memory for the block.
+    """
     size = out.size
     chunks: dict[tuple[int, int], bytes] = {}
-    cbuf, dbuf = out.buffers()
 
     def chunk(s: int, ci: int) -> bytes:
         key = (s, ci)
-        if key not in chunks:
-            chunks[key] = plan.readers[s].chunk(ci, keep=False)
-        return chunks[key]
+        buf = chunks.get(key)
+        if buf is None:
+            buf = chunks[key] = plan.readers[s].chunk(ci, keep=False)
+        return buf
 
-    for k, r in enumerate(rows.tolist()):
-        s, f = int(plan.sess[r]), int(plan.frame[r])
-        reader = plan.readers[s]
-        a = reader.index.arrays
-        jpeg = reader.color_jpeg(f, chunk(s, int(a["color_chunk"][f])))
-        rgb = cv2.imdecode(np.frombuffer(jpeg, np.uint8), _IMREAD_RGB) if _IMREAD_RGB is not None else None
-        if rgb is None:
-            bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise BuildError(f"session {plan.session_ids[s]} frame {f}: color is not a decodable JPEG")
-            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        d = reader.depth_mm(f, chunk(s, int(a["depth_chunk"][f])))
-        if rgb.shape[:2] != (size, size):
-            rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
-        if d.shape != (size, size):
-            d = cv2.resize(np.ascontiguousarray(d), (size, size), interpolation=cv2.INTER_NEAREST)
-        cbuf[k] = rgb
-        dbuf[k] = d
-    m = len(rows)
-    color, depth = cbuf[:m], dbuf[:m]
     lo = int(rows[0])
+    where = list(zip(plan.sess[rows].tolist(), plan.frame[rows].tolist()))
+    keep = train[rows].tolist()
     h = hashlib.new(HASH_NAME)
-    h.update(memoryview(color).cast("B"))
-    h.update(memoryview(depth).cast("B"))
     acc = StatsAccumulator()
-    tr = train[lo : lo + m]
-    if tr.all():
-        acc.add(color, depth)
-    elif tr.any():
-        acc.add(color[tr], depth[tr])
-    out.write(lo, color, depth)
+    for k, (s, f) in enumerate(where):
+        rgb = _color_row(plan, s, f, chunk(s, int(plan.readers[s].index.arrays["color_chunk"][f])), size)
+        view = memoryview(rgb).cast("B")
+        h.update(view)
+        if keep[k]:
+            acc.add_color(rgb)
+        out.write(0, lo + k, view)
+    for k, (s, f) in enumerate(where):
+        d = _depth_row(plan, s, f, chunk(s, int(plan.readers[s].index.arrays["depth_chunk"][f])), size)
+        view = memoryview(d).cast("B")
+        h.update(view)
+        if keep[k]:
+            acc.add_depth(d)
+        out.write(1, lo + k, view)
     return h.digest(), acc
 
 
@@ -456,6 +477,8 @@ def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = No
                             digests[k], acc = fut.result()
                             stats.merge(acc)
                             done += len(blocks[k])
+                            if (k + 1) % FLUSH_BLOCKS == 0:
+                                out.flush()
                             if progress:
                                 progress(done, n)
                     except BaseException:

@@ -88,11 +88,18 @@ def make_split(mode: str, session_of_row: np.ndarray, capture_ns: np.ndarray, se
     return random_split(n, seed) if mode == "random" else block_split(session_of_row, capture_ns, seed, block_s)
 
 
+DEPTH_EXACT_PX = (1 << 53) // (65535 * 65535)
+"""Depth pixels summed per float64 call: their sum of squares stays below 2**53, so it is exact."""
+
+
 class StatsAccumulator:
     """Exact per-channel sums over uint8 color and uint16 depth, in any order (integer arithmetic).
 
-    Each call adds a block of rows; the result does not depend on how rows are grouped, so
-    threads may add blocks in any order and the statistics stay bit-for-bit reproducible.
+    Each call adds images; the result does not depend on how rows are grouped, so workers may add
+    them in any order and the statistics stay bit-for-bit reproducible. Color keeps a histogram
+    per channel (float32 counts from ``cv2.calcHist``, exact below 2**24 per call); depth keeps
+    the sum and the sum of squares as Python ints, each part summed in float64 by OpenCV, exact
+    because every partial sum is an integer below 2**53 (see :data:`DEPTH_EXACT_PX`).
     """
 
     def __init__(self) -> None:
@@ -102,24 +109,35 @@ class StatsAccumulator:
         self.d_sq = 0
 
     def add(self, color: np.ndarray, depth: np.ndarray) -> StatsAccumulator:
-        import cv2  # calcHist is exact (counts < 2**24 per call) and releases the GIL
+        """Add color (..., H, W, 3) uint8 and depth (..., H, W) uint16 images."""
+        self.add_color(color)
+        self.add_depth(depth)
+        return self
+
+    def add_color(self, color: np.ndarray) -> None:
+        """Add color images (..., H, W, 3) uint8 to the per-channel histograms."""
+        import cv2  # calcHist releases the GIL
 
         w = color.shape[-2]
         img = np.ascontiguousarray(color).reshape(-1, w, 3)
-        dimg = np.ascontiguousarray(depth).reshape(-1, depth.shape[-1])
-        step = max(1, (1 << 23) // (w * 1))  # image rows per call: keeps every bin count exact in float32
+        step = max(1, (1 << 23) // w)  # image rows per call: keeps every bin count exact in float32
         for lo in range(0, img.shape[0], step):
             part = img[lo : lo + step]
             for ch in range(3):
                 self.rgb_hist[ch] += cv2.calcHist([part], [ch], None, [256], [0, 256]).astype(np.int64).ravel()
+
+    def add_depth(self, depth: np.ndarray) -> None:
+        """Add depth images (..., H, W) uint16 to the sum and sum of squares (exact, see the class)."""
+        import cv2  # sumElems and norm release the GIL; both sum float64 in SIMD, far cheaper than a histogram
+
+        w = depth.shape[-1]
+        dimg = np.ascontiguousarray(depth).reshape(-1, w)
+        step = max(1, DEPTH_EXACT_PX // w)
         for lo in range(0, dimg.shape[0], step):
-            hist = cv2.calcHist([dimg[lo : lo + step]], [0], None, [65536], [0, 65536]).astype(np.int64).ravel()
-            nz = np.flatnonzero(hist)
-            v = nz.astype(object)  # Python ints: the sum of squares can exceed 2**63
-            self.d_sum += int(sum(v * hist[nz].astype(object)))
-            self.d_sq += int(sum(v * v * hist[nz].astype(object)))
+            part = dimg[lo : lo + step].astype(np.float64)
+            self.d_sum += int(cv2.sumElems(part)[0])
+            self.d_sq += int(cv2.norm(part, cv2.NORM_L2SQR))
         self.n_px += int(dimg.size)
-        return self
 
     def merge(self, other: StatsAccumulator) -> None:
         self.n_px += other.n_px
