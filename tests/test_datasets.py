@@ -151,6 +151,70 @@ def test_block_split_keeps_blocks_together() -> None:
     assert np.array_equal(random_split(500, 3)["val"], r["val"]) and not np.array_equal(random_split(500, 4)["val"], r["val"])
 
 
+def _reference_stats(color: np.ndarray, depth: np.ndarray) -> dict[str, object]:
+    """The statistics as defined: integer histograms and sums, then the card's float64 formulas."""
+    hist = np.stack([np.bincount(color[..., ch].ravel(), minlength=256) for ch in range(3)]).astype(np.int64)
+    v = np.arange(256, dtype=np.float64)
+    n = hist.sum(axis=1).astype(np.float64)
+    mean = (hist * v).sum(axis=1) / n
+    var = (hist * v * v).sum(axis=1) / n - mean**2
+    d = [int(x) for x in depth.ravel()]
+    d_mean = sum(d) / len(d)
+    d_var = sum(x * x for x in d) / len(d) - d_mean**2
+    return {"rgb_mean": [float(x) for x in mean], "rgb_std": [float(max(np.sqrt(max(x, 0.0)), 1e-6)) for x in var],
+            "depth_mean": float(d_mean), "depth_std": float(max(np.sqrt(max(d_var, 0.0)), 1e-6)), "pixels": len(d),
+            "depth_includes_invalid": True}
+
+
+def test_statistics_are_exact_in_any_grouping() -> None:
+    """Per frame or per block, bright or full-range depth: bit for bit the integer definition (the
+    depth sums go through float64 in parts small enough to stay exact)."""
+    from server.datasets.split import DEPTH_EXACT_PX, StatsAccumulator
+
+    assert DEPTH_EXACT_PX * 65535**2 <= 2**53  # every float64 partial sum of squares is an exact integer
+    rng = np.random.default_rng(5)
+    color = rng.integers(0, 256, (6, 240, 240, 3), dtype=np.uint8)
+    color[0] = 255
+    depth = rng.integers(0, 65536, (6, 240, 240), dtype=np.uint16)
+    depth[1] = 65535
+    depth[2] = rng.integers(60000, 65536, (240, 240), dtype=np.uint16)
+    want = _reference_stats(color, depth)
+    whole = StatsAccumulator().add(color, depth).result()
+    per_frame = StatsAccumulator()
+    for k in (5, 0, 3, 1, 4, 2):
+        part = StatsAccumulator()
+        part.add_color(color[k])
+        part.add_depth(depth[k])
+        per_frame.merge(part)
+    assert whole == per_frame.result() == want
+    big = np.full((40, 240, 240), 65535, np.uint16)  # more than one float64 call's worth
+    acc = StatsAccumulator()
+    acc.add_depth(big)
+    assert acc.d_sq == 40 * 240 * 240 * 65535**2 and acc.d_sum == 40 * 240 * 240 * 65535
+
+
+def test_resized_build_matches_opencv_resizing(built: tuple[Library, list[str], D.DatasetRow]) -> None:
+    """Another image size: color resized INTER_AREA, depth nearest, from the recorded frames; the
+    statistics are those of the written training rows."""
+    import cv2
+
+    lib, (_a, b), _row = built
+    row = build_dataset(lib, BuildConfig(sessions=[b], image_size=100, split="random", seed=1))
+    folder = lib.paths.root / row.path
+    color = np.load(folder / "color.npy")
+    depth = np.load(folder / "depth.npy")
+    frame = np.load(folder / "frames.npz")["frame"]
+    assert color.shape == (row.frames, 100, 100, 3) and depth.shape == (row.frames, 100, 100)
+    r = lib.reader(lib.session(b))
+    for k in (0, row.frames // 2, row.frames - 1):
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(r.color_jpeg(int(frame[k])), np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        assert np.array_equal(color[k], cv2.resize(rgb, (100, 100), interpolation=cv2.INTER_AREA))
+        d = np.ascontiguousarray(r.depth_mm(int(frame[k])))
+        assert np.array_equal(depth[k], cv2.resize(d, (100, 100), interpolation=cv2.INTER_NEAREST))
+    tr = np.load(folder / "splits.npz")["train"]
+    assert json.loads((folder / "stats.json").read_text()) == _reference_stats(color[tr], depth[tr])
+
+
 def test_bad_builds_fail_cleanly(built: tuple[Library, list[str], D.DatasetRow], tmp_path: Path) -> None:
     lib, (_a, b), _ = built
     before = len(D.list_datasets(lib.catalog))
