@@ -7,10 +7,14 @@ Prints one JSON object. Sessions are recorded first with the real recorder (synt
 frames of realistic JPEG/PNG size). Figures:
 
 - ``index``: building the frame index of one recording (first open; later opens use the cache).
-- ``build``: dataset build with 1 decoding thread and 2 workers (forked processes, see the builder) (the goal: >= 1000 frames/s on 2 cores),
-  from recordings whose index is cached; ``build_cold`` includes indexing. Each also gives the
-  CPU time per frame (all threads) and the rate that implies on two otherwise idle cores, since
-  wall-clock figures on a shared machine say more about the neighbours than about the code.
+- ``build``: dataset build with 1 decoding thread, 2 workers (``workers_2``: forked processes, as
+  in the build job's process, which runs alone) and 2 threads (``workers_2_threads``: what the
+  builder does beside other threads), ``--rounds`` times in turn, best of the rounds (the goal:
+  >= 1000 frames/s on 2 cores), from recordings whose index is cached; ``build_cold`` includes
+  indexing. Each also gives the CPU time per frame (all threads and the ended decoding
+  processes) and the rate that implies on two otherwise idle cores, since wall-clock figures on
+  a shared machine say more about the neighbours than about the code, and the speedup of 2
+  workers over 1 in each round (parallel efficiency: 2.0 is perfect).
 - ``fetch_reader``: one color JPEG + one depth frame by index through :class:`FrameReader`,
   random order; ``fetch_http``: the same through the real server (``/frames/{i}/color.jpg`` +
   ``depth.jpg``, the viewer's requests), random order and a sequential scrub.
@@ -25,6 +29,7 @@ frames of realistic JPEG/PNG size). Figures:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -32,7 +37,9 @@ import subprocess
 import sys
 import types
 import tempfile
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -48,22 +55,60 @@ def _cpu() -> float:
     return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)))
 
 
+@contextlib.contextmanager
+def another_thread(on: bool) -> Iterator[None]:
+    """Keep a second, idle thread alive while on: the builder then decodes on threads, as it does
+    in a process that runs other threads (it forks decoding processes only where it runs alone)."""
+    if not on:
+        yield
+        return
+    started, done = threading.Event(), threading.Event()
+    t = threading.Thread(target=lambda: (started.set(), done.wait()), daemon=True)
+    t.start()
+    started.wait()
+    try:
+        yield
+    finally:
+        done.set()
+        t.join()
+
+
 def pct(xs: list[float]) -> dict[str, float]:
     a = np.asarray(xs) * 1e3
     return {"p50_ms": round(float(np.percentile(a, 50)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2),
             "mean_ms": round(float(a.mean()), 2), "n": len(xs)}
 
 
-def baseline_builder(rev: str) -> types.ModuleType:
-    """``server.datasets.build`` as it is at git revision ``rev``, as a module of its own."""
+BASELINE_HELPERS = ("server/datasets/split.py",)
+"""Modules the builder imports that are taken from the baseline revision too (its statistics and splits)."""
+
+
+def _module_at(rev: str, path: str, name: str) -> types.ModuleType:
     root = Path(__file__).resolve().parent.parent
-    src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:server/datasets/build.py"], check=True,
-                         capture_output=True, text=True).stdout
-    mod = types.ModuleType("build_baseline")
-    mod.__file__ = f"{rev}:server/datasets/build.py"
-    sys.modules[mod.__name__] = mod  # dataclasses look their module up
+    src = subprocess.run(["git", "-C", str(root), "show", f"{rev}:{path}"], check=True, capture_output=True, text=True).stdout
+    mod = types.ModuleType(name)
+    mod.__file__ = f"{rev}:{path}"
+    sys.modules[name] = mod  # dataclasses look their module up
     exec(compile(src, mod.__file__, "exec"), mod.__dict__)
     return mod
+
+
+def baseline_builder(rev: str) -> types.ModuleType:
+    """``server.datasets.build`` as it is at git revision ``rev``, as a module of its own, with the
+    helpers of :data:`BASELINE_HELPERS` as they are at ``rev`` (the MCAP reading is this tree's)."""
+    saved = {}
+    for path in BASELINE_HELPERS:
+        dotted = path.removesuffix(".py").replace("/", ".")
+        saved[dotted] = sys.modules.get(dotted)
+        sys.modules[dotted] = _module_at(rev, path, dotted.rsplit(".", 1)[-1] + "_baseline")
+    try:  # the builder's "from server.datasets.split import ..." binds the baseline's helpers
+        return _module_at(rev, "server/datasets/build.py", "build_baseline")
+    finally:
+        for dotted, mod in saved.items():
+            if mod is None:
+                sys.modules.pop(dotted, None)
+            else:
+                sys.modules[dotted] = mod
 
 
 def build_vs_baseline(lib: object, sids: list[str], rev: str, rounds: int, workers: int) -> dict[str, object]:
@@ -80,7 +125,7 @@ def build_vs_baseline(lib: object, sids: list[str], rev: str, rounds: int, worke
             cpu_s = _cpu() - c0
             hashes.add(row.hash)
             stats.add((lib.paths.root / row.path / "stats.json").read_text())  # type: ignore[attr-defined]
-            res[name].append({"frames_per_s": row.card["build"]["frames_per_s"],
+            res[name].append({"frames_per_s": row.card["build"]["frames_per_s"], "pool": row.card["build"].get("pool"),
                               "decode_frames_per_s": row.card["build"]["decode_frames_per_s"],
                               "cpu_ms_per_frame": round(cpu_s / row.frames * 1e3, 3)})
     assert len(hashes) == 1 and len(stats) == 1, f"the builders disagree: {hashes}"
@@ -95,7 +140,7 @@ def main() -> None:
     ap.add_argument("--sessions", type=int, default=3)
     ap.add_argument("--fetches", type=int, default=300)
     ap.add_argument("--baseline-rev", default=None, metavar="REV", help="also compare with the builder at this git revision")
-    ap.add_argument("--rounds", type=int, default=2, help="rounds of each builder for --baseline-rev")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of the build variants, and of each builder for --baseline-rev")
     ap.add_argument("--no-fetch", action="store_true", help="skip the frame fetch figures (build only)")
     args = ap.parse_args()
 
@@ -126,17 +171,22 @@ def main() -> None:
 
         cold = build_dataset(Library(paths, cat), BuildConfig(sessions=sids, workers=2))  # indexes + caches
         out["build_cold"] = {"workers": 2, **cold.card["build"]}
-        builds = {}
-        for workers in (1, 2, 2):
-            c0 = _cpu()
-            row = build_dataset(lib, BuildConfig(sessions=sids, workers=workers))
-            cpu_s = _cpu() - c0
-            assert row.hash == cold.hash
-            key = f"workers_{workers}"
-            prev = builds.get(key)
-            if prev is None or row.card["build"]["frames_per_s"] > prev["frames_per_s"]:
-                builds[key] = {"frames": row.frames, **row.card["build"], "cpu_ms_per_frame": round(cpu_s / row.frames * 1e3, 3),
-                               "implied_frames_per_s_on_2_idle_cores": round(2 * row.frames / cpu_s, 1)}
+        builds: dict[str, dict[str, object]] = {}
+        for _round in range(args.rounds):
+            fps: dict[str, float] = {}
+            for key, workers, beside in (("workers_1", 1, False), ("workers_2", 2, False), ("workers_2_threads", 2, True)):
+                with another_thread(beside):  # a second thread in the process: the builder decodes on threads
+                    c0 = _cpu()
+                    row = build_dataset(lib, BuildConfig(sessions=sids, workers=workers))
+                    cpu_s = _cpu() - c0
+                assert row.hash == cold.hash
+                fps[key] = row.card["build"]["frames_per_s"]
+                prev = builds.get(key)
+                if prev is None or fps[key] > prev["frames_per_s"]:  # type: ignore[operator]
+                    builds[key] = {"frames": row.frames, **row.card["build"], "cpu_ms_per_frame": round(cpu_s / row.frames * 1e3, 3),
+                                   "implied_frames_per_s_on_2_idle_cores": round(2 * row.frames / cpu_s, 1)}
+            for key in ("workers_2", "workers_2_threads"):  # 2 workers against 1 in the same round: 2.0 is perfect
+                builds[key].setdefault("speedup_over_1_worker_per_round", []).append(round(fps[key] / fps["workers_1"], 2))  # type: ignore[union-attr]
         out["build"] = builds
         out["build_goal_frames_per_s"] = 1000
         if args.baseline_rev:

@@ -135,3 +135,26 @@ def test_bad_files_give_clear_errors(recording: tuple[DataDir, Path], tmp_path: 
         w.finish()
     with pytest.raises(MissingTopics, match="lacks /camera/color/image_raw/compressed"):
         build_index(other)
+
+
+def test_chunks_decompressed_into_a_buffer_are_the_same_and_checked(recording: tuple[DataDir, Path], tmp_path: Path) -> None:
+    """The bulk path (a chunk decompressed into the caller's buffer) gives the same bytes, falls
+    back where the buffer is too small, and still fails a damaged chunk on its CRC."""
+    _, path = recording
+    idx = build_index(path)
+    scratch = bytearray(int(idx.chunk_usize.max()))
+    with FrameReader(path, idx) as r:
+        for ci in range(len(idx.chunk_offset)):
+            plain = r.chunk(ci, keep=False)
+            into = r.chunk(ci, keep=False, into=scratch)
+            assert isinstance(into, memoryview) and into.obj is scratch and bytes(into) == plain
+            assert r.chunk(ci, keep=False, into=bytearray(10)) == plain
+        i = int(np.flatnonzero(idx.color_chunk == 1)[0])
+        assert r.color_jpeg(i, r.chunk(1, keep=False, into=scratch)) == r.color_jpeg(i)
+    data = bytearray(path.read_bytes())
+    off, n = int(idx.chunk_offset[1]), int(idx.chunk_length[1])
+    data[off + n // 2] ^= 0x01  # one bit of the compressed bytes: zstd may decode it, the CRC may not pass
+    damaged = tmp_path / "bitflip.mcap"
+    damaged.write_bytes(bytes(data))
+    with FrameReader(damaged, idx) as r, pytest.raises(RecordingCorrupt):
+        r.chunk(1, keep=False, into=scratch)

@@ -311,7 +311,7 @@ class FrameReader:
             self.fd = os.open(self.path, os.O_RDONLY)
         except FileNotFoundError:
             raise RecordingMissing(f"recording {self.path} does not exist") from None
-        self._cache: OrderedDict[int, bytes] = OrderedDict()
+        self._cache: OrderedDict[int, bytes | memoryview] = OrderedDict()
         self._cache_chunks = cache_chunks
         self._lock = threading.Lock()
 
@@ -321,15 +321,16 @@ class FrameReader:
         return mcapio.ChunkLoc(int(a["chunk_offset"][ci]), int(a["chunk_length"][ci]), comp,
                                int(a["chunk_usize"][ci]), 0, 0, int(a["chunk_crc"][ci]))
 
-    def chunk(self, ci: int, keep: bool = True) -> bytes:
-        """Uncompressed chunk ``ci``; ``keep=False`` bypasses the cache (bulk reads)."""
+    def chunk(self, ci: int, keep: bool = True, into: bytearray | None = None) -> bytes | memoryview:
+        """Uncompressed chunk ``ci``; ``keep=False`` bypasses the cache (bulk reads), and may
+        decompress ``into`` a buffer of the caller's (see :func:`mcapio.read_chunk`)."""
         with self._lock:
             buf = self._cache.get(ci)
             if buf is not None:
                 self._cache.move_to_end(ci)
                 return buf
         try:
-            buf = mcapio.read_chunk(self.fd, self._loc(ci))
+            buf = mcapio.read_chunk(self.fd, self._loc(ci), None if keep else into)
         except mcapio.McapFormatError as exc:
             raise RecordingCorrupt(f"recording {self.path}: {exc}") from None
         if keep:
@@ -344,7 +345,7 @@ class FrameReader:
             raise IndexError(f"frame {i} outside 0..{self.index.n - 1}")
         return int(i)
 
-    def color_jpeg(self, i: int, buf: bytes | None = None) -> bytes:
+    def color_jpeg(self, i: int, buf: bytes | memoryview | None = None) -> bytes:
         """The color frame exactly as recorded (JPEG bytes)."""
         a = self.index.arrays
         i = self._check(i)
@@ -352,7 +353,7 @@ class FrameReader:
         off, n = int(a["color_off"][i]), int(a["color_len"][i])
         return bytes(mcapio.compressed_image(memoryview(buf)[off : off + n])[2])
 
-    def depth_mm(self, i: int, buf: bytes | None = None) -> np.ndarray:
+    def depth_mm(self, i: int, buf: bytes | memoryview | None = None) -> np.ndarray:
         """The depth frame as a read-only (H, W) uint16 array of millimetres."""
         a = self.index.arrays
         i = self._check(i)

@@ -108,7 +108,21 @@ def walk(fd: int, file_size: int) -> Iterator[TopRecord]:
         pos = body + length
 
 
-def _decompress(fd: int, loc: ChunkLoc) -> bytes:
+def _zstd_into(data: bytes, into: memoryview) -> int:
+    """Decompress a zstd frame into ``into``; the bytes written, or one more than fit if it holds more."""
+    import zstandard
+
+    n = 0
+    with zstandard.ZstdDecompressor().stream_reader(data) as reader:
+        while n < len(into):
+            k = reader.readinto(into[n:])
+            if not k:
+                return n
+            n += k
+        return n + len(reader.read(1))
+
+
+def _decompress(fd: int, loc: ChunkLoc, into: bytearray | None = None) -> bytes | memoryview:
     data = os.pread(fd, loc.data_length, loc.data_offset)
     if len(data) != loc.data_length:
         raise McapFormatError(f"chunk at {loc.data_offset} is cut short")
@@ -116,11 +130,19 @@ def _decompress(fd: int, loc: ChunkLoc) -> bytes:
         if loc.compression == "zstd":
             import zstandard
 
+            if into is not None and len(into) >= loc.uncompressed_size:
+                view = memoryview(into)[: loc.uncompressed_size]
+                n = _zstd_into(data, view)
+                if n != loc.uncompressed_size:
+                    raise McapFormatError(f"chunk at {loc.data_offset}: {n} bytes or more, header says {loc.uncompressed_size}")
+                return view
             return zstandard.ZstdDecompressor().decompress(data, max_output_size=loc.uncompressed_size)
         if loc.compression == "lz4":
             import lz4.frame
 
             return lz4.frame.decompress(data)
+    except McapFormatError:
+        raise
     except Exception as exc:  # noqa: BLE001 - zstandard.ZstdError, RuntimeError from lz4
         raise McapFormatError(f"chunk at {loc.data_offset} cannot be decompressed: {exc}") from None
     if loc.compression != "":
@@ -128,13 +150,15 @@ def _decompress(fd: int, loc: ChunkLoc) -> bytes:
     return data
 
 
-def read_chunk(fd: int, loc: ChunkLoc) -> bytes:
+def read_chunk(fd: int, loc: ChunkLoc, into: bytearray | None = None) -> bytes | memoryview:
     """The uncompressed records of a chunk (zstd, lz4 or none), checked against its CRC-32.
 
     zstd frames written without a checksum decompress garbage without complaint, so the CRC
-    is the only way to notice a damaged chunk.
+    is the only way to notice a damaged chunk. With ``into`` (at least the chunk's uncompressed
+    size), a zstd chunk is decompressed into it and a view of it returned: bulk readers reuse
+    their buffers instead of faulting in fresh pages for every chunk.
     """
-    out = _decompress(fd, loc)
+    out = _decompress(fd, loc, into)
     if len(out) != loc.uncompressed_size:
         raise McapFormatError(f"chunk at {loc.data_offset}: {len(out)} bytes, header says {loc.uncompressed_size}")
     if loc.crc and zlib.crc32(out) != loc.crc:

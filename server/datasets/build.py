@@ -323,22 +323,41 @@ def _depth_row(plan: _Plan, s: int, f: int, buf: bytes, size: int) -> np.ndarray
     return np.ascontiguousarray(d)
 
 
+_SCRATCH = threading.local()
+
+
+def _scratch() -> list[bytearray]:
+    """This worker's chunk buffers, reused block after block: the i-th chunk a block reads is
+    decompressed into the i-th buffer (a fresh 1 MiB object per chunk faulted in 34 new pages a frame)."""
+    bufs: list[bytearray] | None = getattr(_SCRATCH, "bufs", None)
+    if bufs is None:
+        bufs = _SCRATCH.bufs = []
+    return bufs
+
+
 def _decode_block(plan: _Plan, rows: np.ndarray, out: _Out, train: np.ndarray) -> tuple[bytes, StatsAccumulator]:
     """Decode, hash, count and write one block of consecutive rows; return its digest and statistics.
 
     The block's digest covers its color rows, then its depth rows (the layout of
     :func:`content_hash`). So color goes first, frame by frame: each decoded image is hashed,
     counted (training rows) and written while it is in cache; then depth the same way, straight
-    from the decompressed chunks, which stay in memory for the block.
+    from the decompressed chunks, which stay in this worker's buffers for the block.
     """
     size = out.size
-    chunks: dict[tuple[int, int], bytes] = {}
+    chunks: dict[tuple[int, int], bytes | memoryview] = {}
+    scratch = _scratch()
 
-    def chunk(s: int, ci: int) -> bytes:
+    def chunk(s: int, ci: int) -> bytes | memoryview:
         key = (s, ci)
         buf = chunks.get(key)
         if buf is None:
-            buf = chunks[key] = plan.readers[s].chunk(ci, keep=False)
+            reader = plan.readers[s]
+            need = int(reader.index.arrays["chunk_usize"][ci])
+            if len(scratch) == len(chunks):
+                scratch.append(bytearray(need))
+            elif len(scratch[len(chunks)]) < need:
+                scratch[len(chunks)] = bytearray(need)
+            buf = chunks[key] = reader.chunk(ci, keep=False, into=scratch[len(chunks)])
         return buf
 
     lo = int(rows[0])
