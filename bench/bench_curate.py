@@ -33,6 +33,7 @@ import contextlib
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import types
@@ -111,6 +112,12 @@ def baseline_builder(rev: str) -> types.ModuleType:
                 sys.modules[dotted] = mod
 
 
+def drop(lib: object, row: object) -> None:
+    """Delete a built dataset's folder: each build then starts with as much free page cache as the
+    first (400 MB a build piled up in the cache made later builds pay for reclaiming it)."""
+    shutil.rmtree(lib.paths.root / row.path)  # type: ignore[attr-defined]
+
+
 def build_vs_baseline(lib: object, sids: list[str], rev: str, rounds: int, workers: int) -> dict[str, object]:
     """The builder at ``rev`` against this one, alternating ``rounds`` times; same hash required."""
     from server.datasets import build as new
@@ -125,6 +132,7 @@ def build_vs_baseline(lib: object, sids: list[str], rev: str, rounds: int, worke
             cpu_s = _cpu() - c0
             hashes.add(row.hash)
             stats.add((lib.paths.root / row.path / "stats.json").read_text())  # type: ignore[attr-defined]
+            drop(lib, row)
             res[name].append({"frames_per_s": row.card["build"]["frames_per_s"], "pool": row.card["build"].get("pool"),
                               "decode_frames_per_s": row.card["build"]["decode_frames_per_s"],
                               "cpu_ms_per_frame": round(cpu_s / row.frames * 1e3, 3)})
@@ -180,6 +188,7 @@ def main() -> None:
                     row = build_dataset(lib, BuildConfig(sessions=sids, workers=workers))
                     cpu_s = _cpu() - c0
                 assert row.hash == cold.hash
+                drop(lib, row)
                 fps[key] = row.card["build"]["frames_per_s"]
                 prev = builds.get(key)
                 if prev is None or fps[key] > prev["frames_per_s"]:  # type: ignore[operator]
