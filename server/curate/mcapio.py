@@ -19,6 +19,7 @@ import struct
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import overload
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -150,6 +151,10 @@ def _decompress(fd: int, loc: ChunkLoc, into: bytearray | None = None) -> bytes 
     return data
 
 
+@overload
+def read_chunk(fd: int, loc: ChunkLoc, into: None = None) -> bytes: ...
+@overload
+def read_chunk(fd: int, loc: ChunkLoc, into: bytearray | None) -> bytes | memoryview: ...
 def read_chunk(fd: int, loc: ChunkLoc, into: bytearray | None = None) -> bytes | memoryview:
     """The uncompressed records of a chunk (zstd, lz4 or none), checked against its CRC-32.
 

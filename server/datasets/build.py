@@ -7,13 +7,12 @@ when rebuilding), so the same config gives the same content hash. Work happens i
 complete and synced; the catalog row is written after the rename. Nothing is half-written.
 
 Speed: rows are decoded in blocks of :data:`BLOCK_ROWS` by a pool of ``workers``: processes forked
-from this one where that is safe (see :func:`_pool`; the build job's own process), else threads.
-Processes do not share the GIL, which two threads spent about a fifth of their time waiting on.
-One block reads and
-decompresses the chunks it needs once, decodes JPEG with OpenCV straight to RGB (cv2 and zstd
-release the GIL), copies raw 16UC1 depth, computes the block's hash and (for training rows)
-exact integer statistics while the data is in cache, and writes the rows into the ``.npy``
-files made by ``np.lib.format.open_memmap``.
+from this one where that is safe (see :class:`_Pool`; the build job's own process), else threads.
+Processes do not share the GIL (about a tenth of a frame's CPU holds it); on a loaded machine
+both cost the same CPU per frame. One block reads and decompresses the chunks it needs once, into the worker's reused
+buffers; then each color frame is decoded with OpenCV straight to RGB, hashed, counted (training
+rows, exact integer statistics) and written into the ``.npy`` file while it is in cache, and the
+depth frames likewise, straight from the decompressed chunks (see :func:`_decode_block`).
 """
 
 from __future__ import annotations
@@ -292,7 +291,7 @@ class _Out:
         self.fds = []
 
 
-def _color_row(plan: _Plan, s: int, f: int, buf: bytes, size: int) -> np.ndarray:
+def _color_row(plan: _Plan, s: int, f: int, buf: bytes | memoryview, size: int) -> np.ndarray:
     """Frame ``f`` of session ``s`` as a (size, size, 3) uint8 RGB array of its own."""
     import cv2
 
@@ -311,7 +310,7 @@ def _color_row(plan: _Plan, s: int, f: int, buf: bytes, size: int) -> np.ndarray
     return np.ascontiguousarray(rgb)
 
 
-def _depth_row(plan: _Plan, s: int, f: int, buf: bytes, size: int) -> np.ndarray:
+def _depth_row(plan: _Plan, s: int, f: int, buf: bytes | memoryview, size: int) -> np.ndarray:
     """Frame ``f`` of session ``s`` as (size, size) native uint16 mm: a view into ``buf`` where it can be."""
     d = plan.readers[s].depth_mm(f, buf)
     if not d.dtype.isnative:
