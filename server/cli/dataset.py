@@ -49,7 +49,7 @@ def dataset() -> None:
               help="Label each frame with the command applied this long after its capture "
                    "[default: auto, each session's response lag: its driver's reaction time rounded up to a tick, plus a tick].")
 @click.option("--include-stopped", is_flag=True, help="Keep frames where the robot stood still (left out by default).")
-@click.option("--workers", default=2, show_default=True, type=click.IntRange(1, 64), help="Decoding threads.")
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(1, 64), help="Decoding workers (processes or threads).")
 @click.option("--from-card", "from_card", default=None,
               help="Rebuild from a card: a dataset id, its folder or a card.json (ignores the other options).")
 @click.option("--all-sessions", is_flag=True, help="Use every complete or recovered session not in the trash.")
