@@ -109,10 +109,12 @@ def episode_figure(preset: str, seed: int, runs: Sequence[tuple[str, EpisodeResu
     axes[0].set_ylabel("y (m)")
     _legend(fig, kinds)
     names = ", ".join(n for n, _, _ in runs)
+    recorded = "; ".join(f"{n}: {ep.session_id}" for n, ep, _ in runs if ep.session_id)
     return Fig(f"episode-{index:02d}-{preset}-{seed}", f"Episode {index + 1}: {preset}, seed {seed}",
                f"Top-down view of {preset} (seed {seed}) in metres, driven by {names} on the same start: walls dark grey, "
                "obstacles light grey; the path is coloured by who drove; triangles mark the safety operator's take-overs "
-               "and red crosses collisions.", fig)
+               "and red crosses collisions." + (f" Recorded sessions (open them in the viewer): {recorded}." if recorded else ""),
+               fig)
 
 
 def levels_figure(shares: dict[str, dict[str, float]]) -> Fig:
