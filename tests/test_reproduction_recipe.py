@@ -22,7 +22,7 @@ from server.cli import main
 def _run(*args: str) -> str:
     res = CliRunner().invoke(main, list(args), catch_exceptions=False)
     assert res.exit_code == 0, res.output
-    return res.output
+    return res.stdout  # progress lines go to stderr
 
 
 def _record(data: Path) -> None:
@@ -74,3 +74,5 @@ def test_the_recipe_on_tiny_data_is_deterministic_and_scores_both_nets(tmp_path:
     html = next(line for line in out.splitlines() if line.strip().endswith(".html"))
     table = json.loads(Path(html.strip().replace(".html", ".json")).read_text())
     assert len(table["table2"]["rows"]) == 2 and len(table["table3"]["rows"]) == 4
+    paper = Path(html.strip().replace(".html", ".md")).read_text()
+    assert paper.count("| paper |") == 2 + 4 and "| NetGated | netgated (netgated-random) |" in paper

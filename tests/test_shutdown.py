@@ -95,8 +95,8 @@ def test_sigterm_serve_with_a_training_job_sockets_and_a_recording(tmp_path: Pat
     cat = Catalog(paths.catalog)
     try:
         job, run = J.get_job(cat, job_id), R.get_run(cat, run_id)
-        assert job["status"] == "queued", job  # requeued: the next start resumes it
-        assert run["status"] != "failed" and (paths.runs / run_id / "last.pt").exists(), run
+        assert job is not None and job.status == "queued", job  # requeued: the next start resumes it
+        assert run is not None and run.status != "failed" and (paths.runs / run_id / "last.pt").exists(), run
         row = sessions.get(cat, sid)
         assert row is not None and row.status == "complete", row
         with open(paths.root / row.path, "rb") as f:
