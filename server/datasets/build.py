@@ -364,20 +364,16 @@ def _decode_block(plan: _Plan, rows: np.ndarray, out: _Out, train: np.ndarray) -
     keep = train[rows].tolist()
     h = hashlib.new(HASH_NAME)
     acc = StatsAccumulator()
-    for k, (s, f) in enumerate(where):
-        rgb = _color_row(plan, s, f, chunk(s, int(plan.readers[s].index.arrays["color_chunk"][f])), size)
-        view = rgb.data.cast("B")
-        h.update(view)
-        if keep[k]:
-            acc.add_color(rgb)
-        out.write(0, lo + k, view)
-    for k, (s, f) in enumerate(where):
-        d = _depth_row(plan, s, f, chunk(s, int(plan.readers[s].index.arrays["depth_chunk"][f])), size)
-        view = d.data.cast("B")
-        h.update(view)
-        if keep[k]:
-            acc.add_depth(d)
-        out.write(1, lo + k, view)
+    # Colour rows first, then depth rows: the hash covers a block's colour bytes, then its depth bytes.
+    passes = ((0, "color_chunk", _color_row, acc.add_color), (1, "depth_chunk", _depth_row, acc.add_depth))
+    for array, chunk_col, decode, add in passes:
+        for k, (s, f) in enumerate(where):
+            row = decode(plan, s, f, chunk(s, int(plan.readers[s].index.arrays[chunk_col][f])), size)
+            view = row.data.cast("B")
+            h.update(view)
+            if keep[k]:
+                add(row)
+            out.write(array, lo + k, view)
     return h.digest(), acc
 
 
