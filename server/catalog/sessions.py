@@ -156,7 +156,9 @@ def list_sessions(
     sql = "SELECT * FROM sessions"
     if where:
         sql += " WHERE " + " AND ".join(where)
-    sql += f" ORDER BY id {'DESC' if newest_first else 'ASC'}"
+    way = "DESC" if newest_first else "ASC"
+    # recording order: ids made in the same second differ only in their random suffix
+    sql += f" ORDER BY started_at {way}, id {way}"
     if limit is not None:
         sql += " LIMIT ?"
         args.append(int(limit))
