@@ -100,9 +100,13 @@ def test_eval_cli_closed_loop(tmp_path: Path) -> None:
 
     make_run(tmp_path / "runs" / "straight", "netgated", "tiny", omega=0.0)
     res = CliRunner().invoke(main, ["eval", "straight", "--closed-loop", "--episodes", "1", "--seconds", "3",
-                                    "--worlds", "office", "--json", "--data-dir", str(tmp_path)])
+                                    "--worlds", "office", "--json", "--data-dir", str(tmp_path),
+                                    "--figures", str(tmp_path / "figs"), "--format", "pdf"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)  # progress and the summary line are on stderr
+    assert sorted(Path(p).name for p in summary["figure_files"]) == ["episode-00-office-1000.pdf", "rates.pdf",
+                                                                     "steering-levels.pdf"]
+    assert all(Path(p).read_bytes().startswith(b"%PDF-") for p in summary["figure_files"])
     assert set(summary["drivers"]) == {"straight", "expert"}
     assert "episodes [" in res.stderr and "episodes/s  ETA" in res.stderr
     assert res.stderr.splitlines()[-1].startswith("drove 2 episodes (2 driver(s)) in ")

@@ -46,10 +46,11 @@ def test_the_report_inlines_matplotlib_figures_and_offers_them_for_download(drov
     summary, episodes = drove
     html = write_report(tmp_path, summary, episodes).read_text()
     manifest = json.loads((tmp_path / "figures" / "figures.json").read_text())
-    assert [f["name"] for f in manifest] == ["steering-levels", "episode-00-empty_room-0"]
-    assert html.count("<svg") == 2 and html.count("Matplotlib") >= 2 and "<polyline" not in html
+    assert [f["name"] for f in manifest] == ["rates", "steering-levels", "episode-00-empty_room-0"]
+    assert html.count("<svg") == 3 and html.count("Matplotlib") >= 3 and "<polyline" not in html
     for label in ("x (m)", "y (m)", "share of driving time (%)", "steering level, angular velocity (rad/s)", "collision",
-                  "take-over", "driver under test", "safety operator (take-over)"):
+                  "take-over", "driver under test", "safety operator (take-over)", "collisions per 100 m",
+                  "interventions per 100 m", "collision-free episodes (%)"):
         assert label in html, label
     assert f'href="{FIGURES_ZIP}"' in html
     names = set(zipfile.ZipFile(tmp_path / FIGURES_ZIP).namelist())
@@ -63,7 +64,7 @@ def test_the_report_inlines_matplotlib_figures_and_offers_them_for_download(drov
 
 def test_an_episode_panel_shows_the_world_the_path_and_the_markers(drove: tuple[dict, dict]) -> None:
     summary, episodes = drove
-    fig = closedloop_figures(summary, episodes)[1]
+    fig = closedloop_figures(summary, episodes)[2]
     model_ax, expert_ax = fig.figure.axes
     assert len(model_ax.patches) >= 4  # the room's walls as outlines
     marks = {ln.get_marker(): len(ln.get_xdata()) for ln in model_ax.lines if ln.get_linestyle() == "None"}
@@ -71,6 +72,69 @@ def test_an_episode_panel_shows_the_world_the_path_and_the_markers(drove: tuple[
     assert {ln.get_color() for ln in model_ax.lines if ln.get_linestyle() != "None"} == {"#1f77b4", "#ff7f0e"}
     assert "x" not in {ln.get_marker() for ln in expert_ax.lines}
     assert model_ax.get_xlim() == expert_ax.get_xlim() and model_ax.get_aspect() == 1.0
+
+
+def test_the_rates_figure_has_each_drivers_interval_as_error_bars(drove: tuple[dict, dict]) -> None:
+    summary, episodes = drove
+    fig = closedloop_figures(summary, episodes)[0]
+    assert fig.name == "rates"
+    coll, _, share = fig.figure.axes
+    assert [t.get_text() for t in coll.get_yticklabels()] == ["m1", "expert"]
+    bars = [c for c in coll.containers if type(c).__name__ == "ErrorbarContainer"]
+    a = summary["drivers"]["m1"]["aggregate"]["collisions_per_100m_ci"]
+    (segments,) = bars[0][2]
+    assert np.allclose(segments.get_segments()[0], [[a["lo"], 0], [a["hi"], 0]])  # the exact interval, not a guess
+    assert coll.get_xlabel() == "collisions per 100 m" and share.get_xlabel() == "collision-free episodes (%)"
+    s = summary["drivers"]["expert"]["aggregate"]["collision_free_share_ci"]
+    (segments,) = [c for c in share.containers if type(c).__name__ == "ErrorbarContainer"][1][2]
+    assert np.allclose(segments.get_segments()[0], [[100 * s["lo"], 1], [100 * s["hi"], 1]])
+
+
+def _valid_figure_files(files: list[Path], formats: tuple[str, ...]) -> None:
+    """Every file parses as what its suffix says: SVG (XML with an svg root), PDF, PNG at 300 dpi."""
+    import xml.etree.ElementTree as ET
+
+    from PIL import Image
+
+    assert files and {p.suffix.lstrip(".") for p in files} == set(formats)
+    for p in files:
+        data = p.read_bytes()
+        if p.suffix == ".svg":
+            assert ET.fromstring(data).tag == "{http://www.w3.org/2000/svg}svg", p
+        elif p.suffix == ".pdf":
+            assert data.startswith(b"%PDF-") and b"%%EOF" in data[-64:], p
+        else:
+            with Image.open(p) as im:
+                im.verify()
+                assert im.format == "PNG" and round(im.info["dpi"][0]) == 300, (p, im.info)
+
+
+def test_closedloop_cli_writes_the_figures_to_a_folder_and_refuses_a_bad_one(tmp_path: Path) -> None:
+    """``steerlab closedloop --figures DIR``: the report's figures land in DIR and are printed; a
+    bad DIR is one line, before any episode is driven."""
+    from click.testing import CliRunner
+
+    from server.cli import main
+
+    drive = ["closedloop", "--episodes", "1", "--seconds", "2", "--worlds", "empty_room", "--no-record", "--workers", "1",
+             "--data-dir", str(tmp_path / "data")]
+    (tmp_path / "a-file").write_text("x")
+    for bad, said in ((tmp_path / "a-file", "is a file"), (tmp_path / "a-file" / "sub", "cannot create the folder")):
+        res = CliRunner().invoke(main, [*drive, "--figures", str(bad)])
+        assert res.exit_code == 1 and said in res.output and len(res.output.strip().splitlines()) == 1, res.output
+        assert "Traceback" not in res.output
+    assert not (tmp_path / "data" / "closedloop").exists()  # refused before driving
+    res = CliRunner().invoke(main, [*drive, "--format", "pdf,gif", "--figures", str(tmp_path / "f")])
+    assert res.exit_code == 2 and "unknown figure format gif" in res.output
+
+    res = CliRunner().invoke(main, [*drive, "--figures", str(tmp_path / "paper" / "figs")])
+    assert res.exit_code == 0, res.output
+    printed = [Path(line.split(": ", 1)[1]) for line in res.stdout.splitlines() if line.startswith("figure: ")]
+    out = tmp_path / "paper" / "figs"
+    assert sorted(printed) == sorted(out.iterdir()) and len(printed) == 3 * 3  # rates, levels, one episode
+    assert {p.stem for p in printed} == {"rates", "steering-levels", "episode-00-empty_room-1000"}
+    _valid_figure_files(printed, ("svg", "pdf", "png"))
+    assert res.stderr.splitlines()[-1].endswith(f"; 9 figure files in {out}")
 
 
 def test_the_dagger_curve_has_error_bars_and_the_expert_band(tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ from typing import Any, Callable
 
 import click
 
+from server.cli.figures import copy_figures, figures_options, prepare_figures_dir
 from server.cli.options import data_dir_option
 from server.cli.progress import Progress
 from server.closedloop.episodes import RATE_HZ
@@ -33,13 +34,22 @@ def _bar() -> tuple[Progress, Callable[[dict[str, Any]], None]]:
     return bar, progress
 
 
+FIGURES_HELP = ("also write the report's figures here (rates with 95% intervals, steering levels, every episode), "
+                "created if missing.")
+
+
 def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, seconds: float = 60.0, worlds: str = "",
-                    as_json: bool = False, **options: Any) -> dict[str, Any]:
+                    as_json: bool = False, figures_dir: Path | None = None, formats: tuple[str, ...] = ("svg", "pdf", "png"),
+                    **options: Any) -> dict[str, Any]:
     """Run the evaluation with a progress bar, then print the rates with their intervals and which
-    drivers differ from the expert (or the whole summary as JSON). ``workers`` None: the cores, at most 2."""
-    from server.closedloop.report import summary_lines
+    drivers differ from the expert (or the whole summary as JSON). ``workers`` None: the cores, at most 2.
+    With ``figures_dir`` the report's figures are also copied there in ``formats`` and their paths
+    printed (under ``figure_files`` with ``--json``); the folder is checked before any episode runs."""
+    from server.closedloop.report import FIGURES_DIR, summary_lines
     from server.closedloop.runner import default_workers, run_closed_loop
 
+    if figures_dir is not None:
+        prepare_figures_dir(figures_dir)
     if options.get("workers") is None:
         options["workers"] = default_workers()
     bar, progress = _bar()
@@ -50,14 +60,19 @@ def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, se
                                       progress=progress, **options)
         except (FileNotFoundError, ValueError) as exc:
             raise click.ClickException(str(exc)) from None
+        written = [] if figures_dir is None else copy_figures(Path(summary["report"]).parent / FIGURES_DIR, figures_dir, formats)
         if as_json:
-            click.echo(json.dumps(summary, indent=2, default=lambda _: None))
+            click.echo(json.dumps({**summary, **({"figure_files": [str(p) for p in written]} if figures_dir else {})}, indent=2,
+                                  default=lambda _: None))
         else:
             for line in summary_lines(summary):
                 click.echo(line)
             click.echo(f"report: {summary['report']}")
+            for p in written:
+                click.echo(f"figure: {p}")
         n = sum(len(d["episodes"]) for d in summary["drivers"].values())
-        bar.finish(f"drove {n} episodes ({len(summary['drivers'])} driver(s)) in {bar.elapsed():.1f} s; report {summary['report']}")
+        where = f"; {len(written)} figure files in {figures_dir}" if figures_dir is not None else ""
+        bar.finish(f"drove {n} episodes ({len(summary['drivers'])} driver(s)) in {bar.elapsed():.1f} s; report {summary['report']}{where}")
     return summary
 
 
@@ -78,14 +93,15 @@ def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, se
               help="a named, versioned suite of held-out episodes (overrides --episodes/--seconds/--worlds/--seed0/--rate).")
 @click.option("--workers", type=click.IntRange(1, 64), default=None, help="episode processes [default: the cores, at most 2].")
 @click.option("--no-record", is_flag=True, help="do not record the episodes as sessions.")
+@figures_options(FIGURES_HELP)
 @data_dir_option
 def closedloop(run_ids: tuple[str, ...], episodes: int, seconds: float, worlds: str, seed0: int, backend: str,
                rate_hz: float, no_expert: bool, out: Path | None, as_json: bool, suite: str | None, workers: int | None,
-               no_record: bool, data_dir: Path) -> None:
+               no_record: bool, figures_dir: Path | None, formats: tuple[str, ...], data_dir: Path) -> None:
     """Evaluate exported models closed-loop in held-out sim worlds (summary.json, report.html).
 
     No RUN (or `expert`): the expert alone, e.g. `steerlab closedloop --suite quick`.
     """
     closed_loop_cli([r for r in run_ids if r != "expert"], data_dir, episodes=episodes, seconds=seconds, worlds=worlds,
                     as_json=as_json, seed0=seed0, backend=backend, rate_hz=rate_hz, expert=not no_expert, out=out,
-                    suite=suite, workers=workers, record=not no_record)
+                    suite=suite, workers=workers, record=not no_record, figures_dir=figures_dir, formats=formats)

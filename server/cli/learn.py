@@ -19,6 +19,7 @@ from typing import Any
 
 import click
 
+from server.cli.figures import copy_figures, figures_options, prepare_figures_dir
 from server.cli.options import data_dir_option
 from server.cli.progress import Progress, fmt_duration
 from server.settings import DataDir
@@ -220,10 +221,11 @@ def _wait_for_config(path: Path, timeout: float = 60.0) -> None:
               help="closed loop: a named, versioned suite of held-out episodes (overrides --episodes/--seconds/--worlds).")
 @click.option("--workers", type=click.IntRange(1, 64), default=None, help="closed loop: episode processes (default: cores, at most 2).")
 @click.option("--no-record", is_flag=True, help="closed loop: do not record the episodes as sessions.")
+@figures_options("closed loop: also write the report's figures here (rates with 95% intervals, steering levels, every episode).")
 @data_dir_option
 def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_amp: str, timing_runs: int, warmup: int, ablation_space: str,
           as_json: bool, closed_loop: bool, episodes: int, seconds: float, worlds: str, suite: str | None, workers: int | None,
-          no_record: bool, data_dir: Path) -> None:
+          no_record: bool, figures_dir: Path | None, formats: tuple[str, ...], data_dir: Path) -> None:
     """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator.
 
     Also the way to rescore a run evaluated by an older steerlab: it rewrites metrics.json,
@@ -234,8 +236,11 @@ def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_amp: str, timi
         from server.cli.closedloop import closed_loop_cli
 
         closed_loop_cli([r for r in run_ids if r != "expert"], data_dir, episodes=episodes, seconds=seconds, worlds=worlds,
-                        as_json=as_json, suite=suite, workers=workers, record=not no_record)
+                        as_json=as_json, suite=suite, workers=workers, record=not no_record, figures_dir=figures_dir,
+                        formats=formats)
         return
+    if figures_dir is not None:
+        raise click.UsageError("--figures goes with --closed-loop; the test split's figures come with: steerlab report RUN --figures DIR")
     if len(run_ids) != 1:
         raise click.UsageError("offline evaluation takes one RUN; use --closed-loop to compare several")
     spaces = ["normalized", "raw"] if ablation_space == "all" else [ablation_space]
@@ -296,23 +301,11 @@ def run_folder(paths: DataDir, run_id: str) -> Path:
     return folder
 
 
-def _formats(_ctx: Any, _param: Any, value: str) -> tuple[str, ...]:
-    from server.learn.figures import parse_formats
-
-    try:
-        return parse_formats(value)
-    except ValueError as exc:
-        raise click.BadParameter(str(exc)) from None
-
-
 @click.command()
 @click.argument("run_ids", nargs=-1, required=True)
 @click.option("--compare", is_flag=True, help="one report with the runs side by side (Tables 2 and 3, overlaid figures).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="folder for the comparison (default <data>/runs/).")
-@click.option("--figures", "figures_dir", type=click.Path(file_okay=False, path_type=Path),
-              help="also copy the paper figures here (one subfolder per run when several).")
-@click.option("--format", "formats", default="svg,pdf,png", show_default=True, callback=_formats,
-              help="figure formats for --figures: a comma list of svg, pdf, png (PNG at 300 dpi).")
+@figures_options("also copy the paper figures here (one subfolder per run when several).")
 @data_dir_option
 def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, figures_dir: Path | None, formats: tuple[str, ...],
            data_dir: Path) -> None:
@@ -322,32 +315,26 @@ def report(run_ids: tuple[str, ...], compare: bool, out: Path | None, figures_di
 
     paths = DataDir(data_dir)
     folders = [run_folder(paths, r) for r in run_ids]
+    if figures_dir:
+        prepare_figures_dir(figures_dir)
     written: list[Path] = []
     with Progress("reports", 1 if compare else len(folders), "runs" if not compare else "comparisons") as bar:
         if compare:
             res = rep.compare(folders, out or paths.runs, name="compare-" + "-vs-".join(run_ids) if len(run_ids) <= 3 else "compare")
             if figures_dir:
-                written += _copy_figures(Path(res["figures_dir"]), figures_dir, formats)
+                written += copy_figures(Path(res["figures_dir"]), figures_dir, formats)
             bar.advance(note=Path(res["html"]).name)
             click.echo(res["html"])
         else:
             for f in folders:
                 html = rep.write_report(f)
                 if figures_dir:
-                    written += _copy_figures(f / "plots", figures_dir / f.name if len(folders) > 1 else figures_dir, formats)
+                    written += copy_figures(f / "plots", figures_dir / f.name if len(folders) > 1 else figures_dir, formats)
                 bar.advance(note=f.name)
                 click.echo(html)
         where = f"; {len(written)} figure files in {figures_dir}" if figures_dir else ""
         what = f"a comparison of {len(folders)} runs" if compare else f"{len(folders)} report(s)"
         bar.finish(f"wrote {what} in {bar.elapsed():.1f} s{where}")
-
-
-def _copy_figures(src: Path, dst: Path, formats: tuple[str, ...]) -> list[Path]:
-    """Copy the figure files of the given formats from a plots folder to ``dst``."""
-    import shutil
-
-    dst.mkdir(parents=True, exist_ok=True)
-    return [Path(shutil.copy2(p, dst / p.name)) for p in sorted(src.iterdir()) if p.suffix.lstrip(".") in formats]
 
 
 @click.command()

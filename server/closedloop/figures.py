@@ -4,6 +4,8 @@
   walls and obstacles as outlines, the path coloured by who drove (the driver under test, the
   expert by β-mixing, the safety operator during a take-over), the start, each take-over and
   each collision marked;
+- the headline rates per driver (collisions and interventions per 100 m with 95 % exact Poisson
+  intervals, the collision-free share of episodes with its Wilson interval) as points with error bars;
 - the share of driving time at each steering level, grouped bars per driver;
 - the DAgger curve: collisions per 100 m per iteration with 95 % exact Poisson intervals as
   error bars, the expert's rate and interval as a line and band.
@@ -123,7 +125,7 @@ def levels_figure(shares: dict[str, dict[str, float]]) -> Fig:
     fig, (ax,) = new_figure(size=(6.0, 3.2))
     width = 0.8 / max(len(names), 1)
     for i, name in enumerate(names):
-        color = DRIVER_COLORS["expert"] if name == "expert" else PALETTE[(i if i < 2 else i + 2) % len(PALETTE)]
+        color = driver_color(name, i)
         xs = [k + (i - (len(names) - 1) / 2) * width for k in range(len(LEVEL_KEYS))]
         ax.bar(xs, [100 * shares[name].get(key, 0.0) for key in LEVEL_KEYS], width=width * 0.95, color=color, label=name)
     ax.set_xticks(range(len(LEVEL_KEYS)), [f"{float(k):+.1f}" for k in LEVEL_KEYS])
@@ -134,12 +136,52 @@ def levels_figure(shares: dict[str, dict[str, float]]) -> Fig:
                "Share of the time each driver was in control at each steering level (positive = left).", fig)
 
 
+RATE_PANELS = (("collisions_per_100m_ci", "collisions per 100 m", 1.0),
+               ("interventions_per_100m_ci", "interventions per 100 m", 1.0),
+               ("collision_free_share_ci", "collision-free episodes (%)", 100.0))
+
+
+def driver_color(name: str, index: int) -> str:
+    """The expert in green, the drivers under test in the palette's other colours, in order."""
+    return DRIVER_COLORS["expert"] if name == "expert" else PALETTE[(index if index < 2 else index + 2) % len(PALETTE)]
+
+
+def rates_figure(aggregates: dict[str, dict[str, Any]]) -> Fig:
+    """Per driver, the headline figures with their 95 % intervals as error bars, one panel each
+    (collisions per 100 m, interventions per 100 m, collision-free share of episodes)."""
+    names = list(aggregates)
+    fig, axes = new_figure(ncols=len(RATE_PANELS), size=(2.6, 0.5 + 0.42 * max(len(names), 2)), sharey=True)
+    for ax, (key, label, scale) in zip(axes, RATE_PANELS):
+        for i, name in enumerate(names):
+            v = aggregates[name].get(key) or {}
+            if not all(finite(v.get(k)) for k in ("value", "lo", "hi")):
+                ax.annotate("n/a", (0, i), xytext=(4, 0), textcoords="offset points", va="center", fontsize=7)
+                continue
+            x, lo, hi = scale * v["value"], scale * v["lo"], scale * v["hi"]
+            ax.errorbar([x], [i], xerr=[[max(x - lo, 0.0)], [max(hi - x, 0.0)]], fmt="o", ms=5, capsize=4, lw=1.4,
+                        color=driver_color(name, i))
+            ax.annotate(f"{x:.2f}" if scale == 1.0 else f"{x:.0f}", (x, i), xytext=(0, 6), textcoords="offset points",
+                        ha="center", fontsize=7, color=driver_color(name, i))
+        right = 100.0 if scale != 1.0 else max(ax.get_xlim()[1], 1.0)
+        ax.set_xlim(-0.04 * right, 1.04 * right)  # a margin, so points at 0 or 100 % show whole
+        ax.set_xlabel(label)
+        ax.grid(axis="y", visible=False)
+    axes[0].set_yticks(range(len(names)), names)
+    axes[0].set_ylim(len(names) - 0.5, -0.5)
+    return Fig("rates", "Collisions, interventions and collision-free episodes per driver (95% intervals)",
+               "Each driver's rate per 100 m driven (points) with its exact Poisson (Garwood) 95% interval, and the share of "
+               "episodes without a collision with its Wilson score 95% interval (error bars); every driver drove the same "
+               "episodes. Two drivers differ on a figure only where their intervals do not overlap.", fig)
+
+
 @styled
 def closedloop_figures(summary: dict[str, Any], episodes: dict[str, list[EpisodeResult]]) -> list[Fig]:
-    """The closed-loop report's figures: the steering-level shares, then one figure per episode
-    with every driver's run of it side by side (all drivers drive the same planned episodes)."""
+    """The closed-loop report's figures: the rates with their intervals, the steering-level shares,
+    then one figure per episode with every driver's run of it side by side (all drivers drive the
+    same planned episodes)."""
     names = list(summary["drivers"])
-    out = [levels_figure({n: summary["drivers"][n]["aggregate"]["level_share"] for n in names})]
+    out = [rates_figure({n: summary["drivers"][n]["aggregate"] for n in names}),
+           levels_figure({n: summary["drivers"][n]["aggregate"]["level_share"] for n in names})]
     count = max((len(episodes.get(n, [])) for n in names), default=0)
     for i in range(count):
         runs = [(n, episodes[n][i], summary["drivers"][n]["episodes"][i]) for n in names if i < len(episodes.get(n, []))]
