@@ -29,6 +29,7 @@ SLOW: set[str] = {
     "test_api_fuzz.py", "test_autopilot.py", "test_collect_determinism.py", "test_ddp.py", "test_fault_netns.py",
     "test_faults.py", "test_jobs.py", "test_learn_e2e.py", "test_lerobot_export.py", "test_reproduction_recipe.py",
     "test_scoring.py", "test_shutdown.py",
+    "test_deploy_figures.py",  # exports a model and drives it closed-loop once (tens of seconds on 2 busy cores)
     # Single tests (several seconds each on a quiet 2-core machine).
     "test_closedloop.py::test_straight_model_and_expert_on_two_episodes",
     "test_closedloop.py::test_eval_cli_closed_loop",

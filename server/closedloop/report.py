@@ -16,10 +16,8 @@ from typing import Any
 
 from server.closedloop.episodes import EpisodeResult
 from server.closedloop.figures import closedloop_figures
+from server.closedloop.results import FIGURES_DIR, FIGURES_ZIP
 from server.plots import Fig, figure_html, write_figures, zip_files
-
-FIGURES_DIR = "figures"
-FIGURES_ZIP = "figures.zip"
 
 
 def _fmt(v: Any, digits: int = 2) -> str:

@@ -4,7 +4,9 @@ and run closed-loop evaluations in the sim. See docs/deploy.md.
 Pushes run on threads over the server's Zenoh session (``services.deploys``, a
 :class:`server.link.model_push.DeployManager`); closed-loop evaluations are ``closedloop`` jobs of
 the server's queue (:mod:`server.closedloop.worker`, each in its own process), written to
-``<data>/closedloop/job-<id>/``.
+``<data>/closedloop/job-<id>/``. Every result folder under ``<data>/closedloop/`` (the jobs' and
+the CLI's) is served by name under ``/api/deploy/results/{name}/``: its figures (the manifest,
+each file as SVG, PDF or 300 dpi PNG, the zip) and its report.
 """
 
 from __future__ import annotations
@@ -12,11 +14,14 @@ from __future__ import annotations
 import asyncio
 import json
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Request
+from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
+
+from server.closedloop.results import FIGURES_DIR, FIGURES_ZIP, NAME_PATTERN, figure_manifest, result_dir, result_name
 
 from server.catalog.jobs import JobRow, JobStatus
 from server.routes import JobId, ServicesDep, check_robot_id, services_of
@@ -25,6 +30,10 @@ from server.services import Services
 from server.routes.body import Body
 
 router = APIRouter(prefix="/api/deploy", tags=["deploy"])
+
+ResultName = Annotated[str, PathParam(pattern=NAME_PATTERN, description="a closed-loop result: its folder under "
+                                      "<data>/closedloop/ (job-<id> for the server's jobs, a timestamp for the CLI's)")]
+FIGURE_TYPES = {"svg": "image/svg+xml", "pdf": "application/pdf", "png": "image/png"}
 
 
 class PushRequest(Body):
@@ -129,6 +138,32 @@ class ClosedLoopView(BaseModel):
     """Driver -> aggregate figures, once done."""
     log_tail: str | None = None
     """The end of the job's log, if it failed."""
+    result: str | None = None
+    """Once done, the result's name (``/api/deploy/results/{result}/...``: figures, zip, report)."""
+
+
+class FigureView(BaseModel):
+    """One figure of a closed-loop result, as ``figures.json`` describes it."""
+
+    name: str
+    title: str
+    caption: str
+    files: dict[str, str]
+    """Format (svg, pdf, png at 300 dpi) -> URL."""
+
+
+class ResultFigures(BaseModel):
+    """A closed-loop result's figures: what the Deploy page shows and offers to download."""
+
+    result: str
+    drivers: list[str]
+    """The drivers compared (the runs and the expert), from ``summary.json``."""
+    suite: str | None
+    report: str
+    """URL of the HTML report."""
+    zip: str | None
+    """URL of every figure in every format, zipped."""
+    figures: list[FigureView]
 
 
 def _closed_loop_view(s: Services, job: JobRow) -> ClosedLoopView:
@@ -143,7 +178,8 @@ def _closed_loop_view(s: Services, job: JobRow) -> ClosedLoopView:
     asked = ClosedLoopAsked(runs=args.get("run_ids", []), episodes=args.get("episodes"), seconds=args.get("seconds"),
                             worlds=args.get("worlds"))
     return ClosedLoopView(id=job.id, state=job.status, request=asked, done=p.get("done", 0), total=p.get("total"),
-                          summary=summary, log_tail=job.error if job.status == "failed" else None)
+                          summary=summary, log_tail=job.error if job.status == "failed" else None,
+                          result=out_dir(s.paths.root, job.id).name if job.status == "done" else None)
 
 
 def _closed_loop_job(s: Services, job_id: int) -> JobRow:
@@ -184,8 +220,9 @@ def deployable_runs(request: Request) -> list[dict[str, Any]]:
             "variants": {k: {f: v.get(f) for f in ("file", "test_mae", "mae_delta_pct", "batch5_ms", "deployable",
                                                      "not_deployable_because")}
                          for k, v in (card.get("variants") or {}).items()},
-            "closed_loop": None if cl is None else {"report": cl.get("report"), **{k: cl["aggregate"].get(k) for k in (
-                "collisions_per_100m", "interventions", "driving_distance_m")}},
+            "closed_loop": None if cl is None else {"report": cl.get("report"), "result": result_name(s.paths.root, cl.get("report")),
+                                                    **{k: (cl.get("aggregate") or {}).get(k) for k in (
+                                                        "collisions_per_100m", "interventions", "driving_distance_m")}},
         })
     return out
 
@@ -301,7 +338,6 @@ def closed_loop_report(job_id: JobId, s: ServicesDep) -> FileResponse:
 @router.get("/closedloop/{job_id}/figures.zip")
 def closed_loop_figures(job_id: JobId, s: ServicesDep) -> FileResponse:
     """The report's figures (SVG, PDF, 300 dpi PNG) as one zip; the report links to it."""
-    from server.closedloop.report import FIGURES_ZIP
     from server.closedloop.worker import out_dir
 
     _closed_loop_job(s, job_id)
@@ -309,3 +345,63 @@ def closed_loop_figures(job_id: JobId, s: ServicesDep) -> FileResponse:
     if not path.exists():
         raise HTTPException(404, "the evaluation has not finished")
     return FileResponse(path, media_type="application/zip", filename=f"closedloop-{job_id}-figures.zip")
+
+
+def _result(s: Services, name: str) -> tuple[Path, list[dict[str, Any]]]:
+    """A result's folder and figure manifest; 404 for an unknown result or one without figures."""
+    folder = result_dir(s.paths.root, name)
+    if folder is None:
+        raise HTTPException(404, f"no closed-loop result {name!r} (GET /api/deploy/closedloop lists the evaluations)")
+    manifest = figure_manifest(folder)
+    if manifest is None:
+        raise HTTPException(404, f"closed-loop result {name!r} has no figures yet: it is still running, failed, or was "
+                                 "written before figures were saved")
+    return folder, manifest
+
+
+@router.get("/results/{name}/figures")
+def result_figures(name: ResultName, s: ServicesDep) -> ResultFigures:
+    """The figures of a closed-loop result (rates with 95 % intervals, steering levels, every
+    episode) with a URL per file and format, the zip and the report."""
+    folder, manifest = _result(s, name)
+    base = f"/api/deploy/results/{name}"
+    summary = _read(folder / "summary.json") or {}
+    figures = [FigureView(name=str(f.get("name", "")), title=str(f.get("title", "")), caption=str(f.get("caption", "")),
+                          files={Path(str(x)).suffix.lstrip("."): f"{base}/figures/{x}" for x in f["files"]
+                                 if Path(str(x)).suffix.lstrip(".") in FIGURE_TYPES})
+               for f in manifest]
+    suite = summary.get("suite")
+    return ResultFigures(result=name, drivers=list(summary.get("drivers") or {}),
+                         suite=suite.get("tag") if isinstance(suite, dict) else None, report=f"{base}/report",
+                         zip=f"{base}/figures.zip" if (folder / FIGURES_ZIP).is_file() else None, figures=figures)
+
+
+@router.get("/results/{name}/figures/{file}")
+def result_figure_file(name: ResultName, file: str, s: ServicesDep) -> FileResponse:
+    """One figure file of a result, as its manifest lists it (``rates.svg``, ``episode-00-office-1000.pdf``...)."""
+    folder, manifest = _result(s, name)
+    listed = {str(x) for f in manifest for x in f["files"]}
+    path = folder / FIGURES_DIR / file
+    if file not in listed or "/" in file or not path.is_file() or path.suffix.lstrip(".") not in FIGURE_TYPES:
+        raise HTTPException(404, f"no figure file {file!r} in closed-loop result {name!r}")
+    return FileResponse(path, media_type=FIGURE_TYPES[path.suffix.lstrip(".")], filename=f"{name}-{file}",
+                        content_disposition_type="inline")
+
+
+@router.get("/results/{name}/figures.zip")
+def result_figures_zip(name: ResultName, s: ServicesDep) -> FileResponse:
+    """Every figure of a result in SVG, PDF and 300 dpi PNG, as one zip."""
+    folder, _ = _result(s, name)
+    path = folder / FIGURES_ZIP
+    if not path.is_file():
+        raise HTTPException(404, f"closed-loop result {name!r} has no figures.zip")
+    return FileResponse(path, media_type="application/zip", filename=f"closedloop-{name}-figures.zip")
+
+
+@router.get("/results/{name}/report")
+def result_report(name: ResultName, s: ServicesDep) -> FileResponse:
+    """A result's self-contained HTML report (its "Download the figures" link is the zip above)."""
+    folder = result_dir(s.paths.root, name)
+    if folder is None or not (folder / "report.html").is_file():
+        raise HTTPException(404, f"no closed-loop report {name!r}")
+    return FileResponse(folder / "report.html", media_type="text/html")

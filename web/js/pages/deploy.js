@@ -1,9 +1,13 @@
 // The Deploy page: push a run's exported model to a robot (with progress), see which model
 // each robot drives and has installed, switch a robot to autopilot, and run closed-loop
-// evaluations in held-out sim worlds (each in its own process) with links to their reports.
-// Data: /api/deploy/runs, /api/robots, /api/deploy/robots/<id>, /api/deploy/pushes, /api/deploy/closedloop.
+// evaluations in held-out sim worlds (each in its own process) with their progress, their
+// figures shown on the page (rates with 95% intervals, steering levels, every episode; each in
+// SVG, PDF and 300 dpi PNG, or all in one zip) and links to their reports.
+// Data: /api/deploy/runs, /api/robots, /api/deploy/robots/<id>, /api/deploy/pushes, /api/deploy/closedloop,
+// /api/deploy/results/<result>/figures.
 import { getJSON, postJSON } from '../api.js';
 import { el, bytes } from '../format.js';
+import { figureGallery } from '../lab.js';
 
 const STYLE = `.deploy table{border-collapse:collapse;margin:.5em 0}.deploy td,.deploy th{border-bottom:1px solid var(--line);padding:.3rem .6rem;text-align:left}
 .deploy th{color:var(--muted);font-weight:600}.deploy section{margin:1.5em 0}.deploy progress{width:14em}
@@ -26,16 +30,21 @@ export async function mount(root, ctx) {
   const robotBox = el('div', { id: 'deploy-robot-info' });
   const clForm = el('form', { id: 'closedloop-form' });
   const clBox = el('div', { id: 'closedloop-list' });
+  const figBox = el('div', { id: 'closedloop-figures' });
   const status = el('p', { class: 'muted', id: 'deploy-status', role: 'status' });
   page.append(
     el('section', {}, el('h2', {}, 'Robot'), el('label', {}, 'Push to ', robotSel), robotBox),
     el('section', {}, el('h2', {}, 'Exported models'), runsBox, status),
     el('section', {}, el('h2', {}, 'Pushes'), pushBox),
-    el('section', {}, el('h2', {}, 'Closed-loop evaluation (sim)'), clForm, clBox));
+    el('section', {}, el('h2', {}, 'Closed-loop evaluation (sim)'), clForm, clBox),
+    el('section', {}, el('h2', {}, 'Closed-loop figures'), figBox));
   root.append(page);
 
   let runs = [];
+  let evaluations = [];
   const picked = new Set();
+  let chosen = null; // a result picked with its "figures" button; else the ticked runs' latest
+  let shown; // the result whose figures are on the page (null: none; undefined: not drawn yet)
 
   async function loadRobots() {
     const list = await getJSON('/api/robots').catch(() => []);
@@ -96,10 +105,16 @@ export async function mount(root, ctx) {
     runsBox.replaceChildren(runs.length ? table(['', 'run', 'model', 'params', 'dataset', 'test MAE', 'ONNX size', 'int8-FC variant',
       'closed-loop coll./100 m', ''],
       runs.map((r) => [
-        el('input', { type: 'checkbox', 'data-run': r.run_id, checked: picked.has(r.run_id),
-          onchange: (ev) => { if (ev.target.checked) picked.add(r.run_id); else picked.delete(r.run_id); } }),
+        el('input', { type: 'checkbox', 'data-run': r.run_id, checked: picked.has(r.run_id), 'aria-label': `tick ${r.run_id}`,
+          onchange: (ev) => {
+            if (ev.target.checked) picked.add(r.run_id); else picked.delete(r.run_id);
+            chosen = null; showFigures();
+          } }),
         r.run_id, r.arch, r.params ? r.params.toLocaleString() : '–', r.dataset, num(r.test_mae),
-        bytes(r.files['model.onnx']), int8Cell(r), r.closed_loop ? num(r.closed_loop.collisions_per_100m) : '–',
+        bytes(r.files['model.onnx']), int8Cell(r),
+        r.closed_loop ? el('span', {}, num(r.closed_loop.collisions_per_100m), ' ', r.closed_loop.result
+          ? el('button', { 'data-show-result': r.closed_loop.result, onclick: () => showFigures(r.closed_loop.result) }, 'figures')
+          : '') : '–',
         el('span', {}, el('button', { 'data-push': r.run_id, onclick: () => push(r.run_id) }, 'Push to robot'),
           int8Ok(r) ? el('button', { 'data-push-int8': r.run_id, onclick: () => push(r.run_id, 'onnx-int8fc') }, 'Push int8-FC') : '')]))
       : el('p', { class: 'muted' }, 'No exported runs yet: export a run from its page (or steerlab train --then export).'));
@@ -137,20 +152,71 @@ export async function mount(root, ctx) {
 
   async function loadClosedLoop() {
     const list = await getJSON('/api/deploy/closedloop').catch(() => []);
+    const finished = (l) => l.filter((j) => j.result).map((j) => j.id).join();
+    const changed = finished(list) !== finished(evaluations);
+    evaluations = list;
     clBox.replaceChildren(list.length ? table(['id', 'runs', 'state', 'episodes', 'driver: coll./100 m [95% CI] · MDBI (m)', ''],
-      list.slice(0, 10).map((j) => [j.id, (j.request.runs || []).join(', '), j.state, `${j.done}/${j.total ?? '?'}`,
+      list.slice(0, 10).map((j) => [j.id, (j.request.runs || []).join(', '), j.state,
+        j.state === 'running' || j.state === 'queued'
+          ? el('span', {}, el('progress', { max: j.total || 1, value: j.done, 'aria-label': `evaluation ${j.id}: episodes driven` }),
+            ` ${j.done}/${j.total ?? '?'}`) : `${j.done}/${j.total ?? '?'}`,
         j.summary ? Object.entries(j.summary).map(([n, a]) => `${n}: ${num(a.collisions_per_100m)}`
           + (a.collisions_per_100m_ci ? ` [${num(a.collisions_per_100m_ci.lo)}, ${num(a.collisions_per_100m_ci.hi)}]` : '')
           + ` · ${dist(a.mean_distance_between_interventions_m)}`).join(' | ')
           : (j.log_tail ? j.log_tail.split('\n').slice(-2).join(' ') : ''),
-        j.state === 'done' ? el('a', { href: `/api/deploy/closedloop/${j.id}/report`, target: '_blank' }, 'report') : '']))
+        j.state === 'done' ? el('span', {}, el('a', { href: `/api/deploy/closedloop/${j.id}/report`, target: '_blank' }, 'report'),
+          ' ', j.result ? el('button', { 'data-show-result': j.result, onclick: () => showFigures(j.result) }, 'figures') : '') : '']))
       : el('p', { class: 'muted' }, 'No evaluations yet. Tick runs above, then evaluate.'));
+    if (changed) { await loadRuns(); showFigures(); } // a finished evaluation: new figures, new rates per run
     return list.some((j) => j.state === 'queued' || j.state === 'running');
+  }
+
+  // Which result's figures to show: the one picked, else the latest result of a ticked run
+  // (runs are listed newest first), else the newest finished evaluation.
+  function wantedResult() {
+    if (chosen) return chosen;
+    const ticked = runs.find((r) => picked.has(r.run_id) && r.closed_loop && r.closed_loop.result);
+    if (ticked) return ticked.closed_loop.result;
+    const job = evaluations.find((j) => j.result);
+    return job ? job.result : null;
+  }
+
+  async function showFigures(pick) {
+    if (pick) chosen = pick;
+    const want = wantedResult();
+    if (want === shown) return;
+    shown = want;
+    if (!want) {
+      figBox.replaceChildren(el('p', { class: 'muted' }, 'No closed-loop figures yet: evaluate runs above; their figures show here.'));
+      return;
+    }
+    let r;
+    try {
+      r = await getJSON(`/api/deploy/results/${encodeURIComponent(want)}/figures`);
+    } catch (e) {
+      if (shown === want) figBox.replaceChildren(el('p', { class: 'muted' }, `figures of ${want}: ${e.message}`));
+      return;
+    }
+    if (shown !== want) return; // another choice came while this one loaded
+    const gallery = (list) => figureGallery(list, (file) => `/api/deploy/results/${encodeURIComponent(want)}/figures/${
+      encodeURIComponent(file)}`, (f) => f.files);
+    const episodes = r.figures.filter((f) => f.name.startsWith('episode-'));
+    const summary = r.figures.filter((f) => !f.name.startsWith('episode-'));
+    figBox.replaceChildren(
+      el('p', { id: 'closedloop-figures-of', 'data-result': r.result }, 'Result ', el('b', {}, r.result),
+        r.suite ? ` (suite ${r.suite})` : '', `: ${r.drivers.join(', ')} on the same episodes. `,
+        r.zip ? el('a', { id: 'closedloop-figures-zip', href: r.zip, download: `closedloop-${r.result}-figures.zip` },
+          `Download all ${r.figures.length} figures (zip: SVG, PDF, 300 dpi PNG)`) : '',
+        ' · ', el('a', { href: r.report, target: '_blank' }, 'report')),
+      gallery(summary),
+      episodes.length ? el('details', { id: 'closedloop-episodes' }, el('summary', {}, `Episodes (${episodes.length}), top-down paths`),
+        gallery(episodes)) : '');
   }
 
   robotSel.addEventListener('change', loadRobotInfo);
   await loadRobots();
   await Promise.all([loadRuns(), loadRobotInfo(), loadPushes(), loadClosedLoop()]);
+  showFigures();
   const fast = setInterval(async () => { if (await loadPushes()) loadRobotInfo(); }, 500);
   const slow = setInterval(() => { loadClosedLoop(); loadRobots(); loadRobotInfo(); }, 3000);
   return () => { clearInterval(fast); clearInterval(slow); };
