@@ -28,6 +28,15 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> tuple[DataDir, str]:
     make_run(paths.runs / "straight", "netgated", "tiny", omega=0.0)
     summary = run_closed_loop(["straight"], episodes=1, seconds=2.0, data_dir=paths.root, worlds=["empty_room"], record=False)
     (paths.root / "closedloop" / "unfinished").mkdir()  # a result folder with no figures (yet)
+    from server.catalog import Catalog
+    from server.catalog import runs as R
+
+    cat = Catalog(paths.catalog)
+    try:
+        cfg = json.loads((paths.runs / "straight" / "config.json").read_text())
+        R.create_run(cat, "straight", "untrained", None, "netgated", cfg, status="exported")
+    finally:
+        cat.close()
     return paths, Path(summary["report"]).parent.name
 
 
@@ -130,6 +139,12 @@ def test_the_deploy_page_shows_the_ticked_runs_closed_loop_figures(data: tuple[D
             page.wait_for_selector("#closedloop-figures :text('No closed-loop figures yet')", timeout=10000)
             page.click(f"#deploy-runs button[data-show-result='{name}']")  # or pick the run's result by its button
             page.wait_for_selector(f"#closedloop-figures-of[data-result='{name}']", timeout=10000)
+
+            page.goto(f"{srv.url}/#/run?id=straight")  # the run's page: its closed-loop rates as a figure, not only a table
+            page.wait_for_selector(f"#run-closedloop-figures[data-result='{name}'] figure[data-figure='rates'] img", timeout=20000)
+            page.wait_for_function("document.querySelector(\"#run-closedloop-figures figure[data-figure='rates'] img\")"
+                                   ".naturalWidth > 0", timeout=10000)
+            assert page.locator("#run-closedloop-figures figure[data-figure^='episode-']").count() == 0  # those stay on Deploy
         finally:
             ctx.close()
     assert errors == []

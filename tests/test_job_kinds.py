@@ -143,6 +143,9 @@ def test_a_closed_loop_evaluation_runs_as_a_queue_job(client: TestClient) -> Non
     done = client.get(f"/api/deploy/closedloop/{view['id']}").json()
     assert done["state"] == "done" and done["done"] == done["total"] == 2  # the model and the expert, one episode each
     assert set(done["summary"]) == {"exported", "expert"}
+    assert done["result"] == f"job-{view['id']}"  # its figures, as the Deploy page shows them
+    figures = client.get(f"/api/deploy/results/{done['result']}/figures").json()
+    assert [f["name"] for f in figures["figures"]][:2] == ["rates", "steering-levels"]
     assert [j["id"] for j in client.get("/api/deploy/closedloop").json()] == [view["id"]]
     report = client.get(f"/api/deploy/closedloop/{view['id']}/report")
     assert report.status_code == 200 and report.headers["content-type"].startswith("text/html")

@@ -150,7 +150,7 @@ def rates_figure(aggregates: dict[str, dict[str, Any]]) -> Fig:
     """Per driver, the headline figures with their 95 % intervals as error bars, one panel each
     (collisions per 100 m, interventions per 100 m, collision-free share of episodes)."""
     names = list(aggregates)
-    fig, axes = new_figure(ncols=len(RATE_PANELS), size=(2.6, 0.5 + 0.42 * max(len(names), 2)), sharey=True)
+    fig, axes = new_figure(ncols=len(RATE_PANELS), size=(2.6, 0.9 + 0.45 * max(len(names), 2)), sharey=True)
     for ax, (key, label, scale) in zip(axes, RATE_PANELS):
         for i, name in enumerate(names):
             v = aggregates[name].get(key) or {}

@@ -44,7 +44,7 @@ def result_dir(data_dir: Path, name: str) -> Path | None:
 def result_name(data_dir: Path, report: str | Path | None) -> str | None:
     """The name of the result whose report is ``report`` (a run's ``closedloop.json`` keeps that
     path), or None when the report is not in a served result folder."""
-    if not report:
+    if not report or not isinstance(report, (str, Path)):  # closedloop.json is read as it is
         return None
     folder = Path(report).parent
     return folder.name if result_dir(data_dir, folder.name) is not None and folder.resolve() == (

@@ -23,6 +23,7 @@ from server.catalog import jobs as J
 from server.catalog import runs as R
 from server.catalog.jobs import JobRow
 from server.catalog.runs import RunRow
+from server.closedloop.results import result_name
 from server.learn import service
 from server.routes import services_of
 from server.routes.models import Open, RunView
@@ -243,6 +244,8 @@ def get_run(request: Request, run_id: str) -> dict[str, Any]:
     for key, rel in (("closedloop", "closedloop.json"), ("dagger", "dagger.json"), ("lineage", "lineage.json")):
         p = folder / rel
         out[key] = json.loads(p.read_text()) if p.exists() else None
+    if isinstance(out["closedloop"], dict):  # where its figures are served (/api/deploy/results/{result}/...)
+        out["closedloop"]["result"] = result_name(s.paths.root, out["closedloop"].get("report"))
     out["tables"] = None
     if out["metrics_full"]:
         try:

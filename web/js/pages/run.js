@@ -45,6 +45,21 @@ function daggerForm(id) {
     ' ', el('label', {}, 'of ', seconds, ' s'), ' ', el('label', {}, 'epochs ', epochs), ' ', button, ' ', status);
 }
 
+// The evaluation's summary figures (rates with 95% intervals, steering levels), drawn when it ran;
+// every episode's figure is on the Deploy page and in the zip.
+function closedLoopFigures(result) {
+  const base = `/api/deploy/results/${encodeURIComponent(result)}`;
+  const box = el('div', { id: 'run-closedloop-figures', 'data-result': result });
+  getJSON(`${base}/figures`).then((r) => box.replaceChildren(
+    figureGallery(r.figures.filter((f) => !f.name.startsWith('episode-')), (file) => `${base}/figures/${encodeURIComponent(file)}`,
+      (f) => f.files),
+    el('p', { class: 'toolbar downloads' }, r.zip ? el('a', { href: r.zip, download: `closedloop-${result}-figures.zip` },
+      `closed-loop figures (${r.figures.length}, zip)`) : '', el('a', { href: r.report, target: '_blank' }, 'closed-loop report'),
+    el('a', { href: '#/deploy' }, 'every episode on the Deploy page'))))
+    .catch((e) => box.replaceChildren(el('p', { class: 'muted' }, `closed-loop figures: ${e.message}`)));
+  return box;
+}
+
 function closedLoopSection(run, base) {
   const parts = [];
   const cl = run.closedloop;
@@ -57,6 +72,7 @@ function closedLoopSection(run, base) {
         ['collisions per 100 m', ci(a.collisions_per_100m_ci), ci(ex.collisions_per_100m_ci)],
         ['interventions per 100 m', ci(a.interventions_per_100m_ci), ci(ex.interventions_per_100m_ci)],
         ['collision-free episodes (%)', ci(a.collision_free_share_ci, 100), ci(ex.collision_free_share_ci, 100)]]));
+    if (cl.result) parts.push(closedLoopFigures(cl.result));
   }
   const d = run.dagger;
   if (d) {
