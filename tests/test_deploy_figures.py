@@ -35,6 +35,11 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> tuple[DataDir, str]:
     try:
         cfg = json.loads((paths.runs / "straight" / "config.json").read_text())
         R.create_run(cat, "straight", "untrained", None, "netgated", cfg, status="exported")
+        from server.catalog import jobs as J
+
+        job = J.enqueue(cat, "closedloop", {"run_ids": ["straight"], "episodes": 3})  # stopped after 2 of 6 episodes
+        J.set_progress(cat, job.id, {"type": "episode", "driver": "expert", "done": 2, "total": 6})
+        J.finish(cat, job.id, "cancelled")
     finally:
         cat.close()
     return paths, Path(summary["report"]).parent.name
@@ -145,6 +150,12 @@ def test_the_deploy_page_shows_the_ticked_runs_closed_loop_figures(data: tuple[D
             page.wait_for_function("document.querySelector(\"#run-closedloop-figures figure[data-figure='rates'] img\")"
                                    ".naturalWidth > 0", timeout=10000)
             assert page.locator("#run-closedloop-figures figure[data-figure^='episode-']").count() == 0  # those stay on Deploy
+
+            page.goto(f"{srv.url}/#/runs")  # the job queue shows how far a job got as a bar with counts
+            bar = page.locator("progress[aria-label^='job '][aria-label$=' progress']")
+            bar.wait_for(timeout=20000)
+            assert (bar.get_attribute("value"), bar.get_attribute("max")) == ("2", "6")
+            assert "2/6 episode" in page.inner_text("main")
         finally:
             ctx.close()
     assert errors == []

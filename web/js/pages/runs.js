@@ -57,6 +57,20 @@ function newRunForm(datasets, onCreated) {
   return form;
 }
 
+// A job's last progress event: training's epoch and loss; a bar with counts where the job says
+// how far it is (dataset builds, closed-loop episodes, DAgger iterations); else its phase.
+function jobProgress(j) {
+  const p = j.progress;
+  if (!p) return '–';
+  if (p.type === 'step') return `epoch ${p.epoch + 1}, loss ${num(p.loss, 3)}`;
+  const what = p.phase || p.type || '';
+  if (Number.isFinite(p.done) && Number.isFinite(p.total) && p.total > 0) {
+    return el('span', {}, el('progress', { max: p.total, value: p.done, 'aria-label': `job ${j.id} progress` }),
+      ` ${p.done}/${p.total} ${what}`);
+  }
+  return what || '–';
+}
+
 export async function mount(root, ctx) {
   const runsBox = el('div');
   const jobsBox = el('div');
@@ -86,7 +100,7 @@ export async function mount(root, ctx) {
         })) : el('p', { class: 'muted' }, 'No runs yet.'));
       jobsBox.replaceChildren(jobs.length ? table(['job', 'kind', 'run', 'status', 'progress', ''],
         jobs.map((j) => [j.id, j.kind, j.run_id || '–', j.status,
-          j.progress ? (j.progress.type === 'step' ? `epoch ${j.progress.epoch + 1}, loss ${num(j.progress.loss, 3)}` : j.progress.type) : '–',
+          jobProgress(j),
           ['queued', 'running'].includes(j.status)
             ? el('button', { type: 'button', onclick: async () => { await postJSON(`/api/jobs/${j.id}/cancel`); refresh(); } }, 'Cancel')
             : '']))
