@@ -96,10 +96,10 @@ def test_a_results_figures_are_served_by_name_in_every_format(client: TestClient
     "/api/deploy/results/..%2Fruns/figures",
     "/api/deploy/results/.hidden/figures",
     "/api/deploy/results/" + "a" * 300 + "/figures",
-    "/api/deploy/results/{name}/figures/figures.json",  # on disk, but not a figure
-    "/api/deploy/results/{name}/figures/nope.svg",
-    "/api/deploy/results/{name}/figures/..%2F..%2Fsummary.json",
-    "/api/deploy/results/{name}/figures/rates.svg%00",
+    "/api/deploy/results/{name}/figure/figures.json",  # on disk, but not a figure
+    "/api/deploy/results/{name}/figure/nope.svg",
+    "/api/deploy/results/{name}/figure/..%2F..%2Fsummary.json",
+    "/api/deploy/results/{name}/figure/rates.svg%00",
 ])
 def test_unknown_results_and_files_are_a_clear_4xx(client: TestClient, data: tuple[DataDir, str], path: str) -> None:
     r = client.get(path.format(name=data[1]))

@@ -83,6 +83,10 @@ def test_report_cli_writes_figures_in_the_asked_formats(runs: list[Path], tmp_pa
     assert "wrote" in res.stdout.splitlines()[-1] or "wrote" in res.stderr
     bad = CliRunner().invoke(cli.report, ["a", "--figures", str(out), "--format", "jpg", "--data-dir", str(data)])
     assert bad.exit_code == 2 and "svg, pdf, png" in bad.stderr and "Traceback" not in bad.stderr
+    (tmp_path / "a-file").write_text("x")
+    for where, said in ((tmp_path / "a-file", "is a file"), (tmp_path / "a-file" / "sub", "cannot create the folder")):
+        bad = CliRunner().invoke(cli.report, ["a", "--figures", str(where), "--data-dir", str(data)])
+        assert bad.exit_code == 1 and said in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
 
 
 def test_figure_zip_holds_every_file(runs: list[Path]) -> None:

@@ -1,7 +1,8 @@
 """``steerlab closedloop RUN...``: drive exported models in held-out sim worlds, the expert as reference.
 
 ``steerlab eval RUN... --closed-loop`` is the same evaluation with the common options; this
-command has them all. Progress is a line on stderr (episodes done, rate, ETA). The episodes and the report are
+command has them all. Progress is a line on stderr (episodes done, rate, ETA). ``--figures DIR`` also
+copies the report's figures (SVG, PDF, 300 dpi PNG, or ``--format``) into DIR. The episodes and the report are
 :func:`server.closedloop.runner.run_closed_loop`; the deploy page runs the same as a job of the
 server's queue (:mod:`server.closedloop.worker`).
 """

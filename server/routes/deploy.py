@@ -367,7 +367,7 @@ def result_figures(name: ResultName, s: ServicesDep) -> ResultFigures:
     base = f"/api/deploy/results/{name}"
     summary = _read(folder / "summary.json") or {}
     figures = [FigureView(name=str(f.get("name", "")), title=str(f.get("title", "")), caption=str(f.get("caption", "")),
-                          files={Path(str(x)).suffix.lstrip("."): f"{base}/figures/{x}" for x in f["files"]
+                          files={Path(str(x)).suffix.lstrip("."): f"{base}/figure/{x}" for x in f["files"]
                                  if Path(str(x)).suffix.lstrip(".") in FIGURE_TYPES})
                for f in manifest]
     suite = summary.get("suite")
@@ -376,7 +376,7 @@ def result_figures(name: ResultName, s: ServicesDep) -> ResultFigures:
                          zip=f"{base}/figures.zip" if (folder / FIGURES_ZIP).is_file() else None, figures=figures)
 
 
-@router.get("/results/{name}/figures/{file}")
+@router.get("/results/{name}/figure/{file}")
 def result_figure_file(name: ResultName, file: str, s: ServicesDep) -> FileResponse:
     """One figure file of a result, as its manifest lists it (``rates.svg``, ``episode-00-office-1000.pdf``...)."""
     folder, manifest = _result(s, name)

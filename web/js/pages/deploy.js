@@ -198,7 +198,7 @@ export async function mount(root, ctx) {
       return;
     }
     if (shown !== want) return; // another choice came while this one loaded
-    const gallery = (list) => figureGallery(list, (file) => `/api/deploy/results/${encodeURIComponent(want)}/figures/${
+    const gallery = (list) => figureGallery(list, (file) => `/api/deploy/results/${encodeURIComponent(want)}/figure/${
       encodeURIComponent(file)}`, (f) => f.files);
     const episodes = r.figures.filter((f) => f.name.startsWith('episode-'));
     const summary = r.figures.filter((f) => !f.name.startsWith('episode-'));

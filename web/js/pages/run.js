@@ -51,7 +51,7 @@ function closedLoopFigures(result) {
   const base = `/api/deploy/results/${encodeURIComponent(result)}`;
   const box = el('div', { id: 'run-closedloop-figures', 'data-result': result });
   getJSON(`${base}/figures`).then((r) => box.replaceChildren(
-    figureGallery(r.figures.filter((f) => !f.name.startsWith('episode-')), (file) => `${base}/figures/${encodeURIComponent(file)}`,
+    figureGallery(r.figures.filter((f) => !f.name.startsWith('episode-')), (file) => `${base}/figure/${encodeURIComponent(file)}`,
       (f) => f.files),
     el('p', { class: 'toolbar downloads' }, r.zip ? el('a', { href: r.zip, download: `closedloop-${result}-figures.zip` },
       `closed-loop figures (${r.figures.length}, zip)`) : '', el('a', { href: r.report, target: '_blank' }, 'closed-loop report'),
