@@ -68,8 +68,9 @@ def test_straight_model_and_expert_on_two_episodes(tmp_path: Path) -> None:
     assert e["level_share"]["+0.0"] < 1.0
     assert all(ep["speedup"] > 1.0 for ep in model["episodes"] + expert["episodes"])  # faster than real time
     html = (tmp_path / "cl" / "report.html").read_text()
-    # the levels chart and one figure per episode with both drivers side by side (matplotlib, tests/test_closedloop_figures.py)
-    assert html.count("<svg") == 3 and "collision" in html and "expert" in html
+    # the rates and levels charts and one figure per episode with both drivers side by side (matplotlib,
+    # tests/test_closedloop_figures.py)
+    assert html.count("<svg") == 4 and "collision" in html and "expert" in html
     assert (tmp_path / "cl" / "figures" / "episode-00-office-1018.pdf").exists() and (tmp_path / "cl" / "figures.zip").exists()
     saved = json.loads((tmp_path / "cl" / "summary.json").read_text())
     assert saved["drivers"]["straight"]["aggregate"]["collisions"] == a["collisions"]
