@@ -181,3 +181,18 @@ def test_a_run_of_a_chain_has_the_curve_among_its_report_figures(tmp_path: Path)
     manifest = json.loads((run / "plots" / "figures.json").read_text())
     assert manifest[-1]["name"] == "dagger-curve" and (run / "plots" / "dagger-curve.png").exists()
     assert "DAgger: collisions per 100 m per iteration" in (run / "report.html").read_text()
+
+
+def test_a_runs_report_draws_its_closed_loop_rates_beside_the_table(drove: tuple[dict, dict], tmp_path: Path) -> None:
+    from server.learn import report
+    from server.synthetic.dataset import make_evaluated_run
+
+    summary, _ = drove
+    run = make_evaluated_run(tmp_path / "runs" / "m1", "netgated", epochs=2, n_test=20)
+    (run / "closedloop.json").write_text(json.dumps({**summary["drivers"]["m1"], "expert": summary["drivers"]["expert"]["aggregate"],
+                                                     "report": str(tmp_path / "cl" / "report.html")}))
+    html = report.write_report(run).read_text()
+    manifest = json.loads((run / "plots" / "figures.json").read_text())
+    assert "closedloop-rates" in [f["name"] for f in manifest] and (run / "plots" / "closedloop-rates.pdf").exists()
+    section = html[html.index("<h2>Closed loop"):]
+    assert "collisions per 100 m" in section and "<svg" in section and "collision-free episodes (%)" in section

@@ -62,11 +62,16 @@ JITTER_NOTE = (f"True values are quantized to seven steering levels; points are 
                f"±{JITTER} rad/s and {int(ALPHA * 100)}% opacity so that overlapping points show as darker areas.")
 
 
+CLOSED_LOOP_RATES = "closedloop-rates"
+"""The run's figure of its latest closed-loop rates with their intervals, beside the expert's."""
+
+
 @styled
 def run_figures(d: dict[str, Any]) -> list[Fig]:
     """Figures of one run (``report.collect`` output): loss (Fig. 7), gates (Fig. 6),
-    scatter (Fig. 8), residuals (Fig. 9), the confusion matrix of quantized predictions and,
-    for a run of a DAgger chain, the chain's curve so far."""
+    scatter (Fig. 8), residuals (Fig. 9), the confusion matrix of quantized predictions, the
+    latest closed-loop rates with their 95 % intervals (with the expert's) and, for a run of a
+    DAgger chain, the chain's curve so far."""
     out: list[Fig] = []
     ep = d["epochs"]
     if ep:
@@ -105,6 +110,13 @@ def run_figures(d: dict[str, Any]) -> list[Fig]:
     m = d["metrics"]
     if m and m.get("confusion"):
         out.append(_confusion(m["confusion"]["counts"], m["confusion"]["levels"]))
+    cl = d.get("closedloop") or {}
+    if (cl.get("aggregate") or {}).get("collisions_per_100m_ci"):
+        from server.closedloop.figures import rates_figure
+
+        rates = rates_figure({d.get("run") or "this run": cl["aggregate"], **({"expert": cl["expert"]} if cl.get("expert") else {})})
+        rates.name = CLOSED_LOOP_RATES
+        out.append(rates)
     if d.get("dagger") and d["dagger"].get("curve"):
         from server.closedloop.figures import curve_figure
 

@@ -157,7 +157,7 @@ def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
             parts.append(f"<p>Mean gates on the test set: w_rgb {m['test_gates']['w_rgb']:.3f}, w_depth {m['test_gates']['w_depth']:.3f}</p>")
     else:
         parts.append("<p class='muted'>Not evaluated yet: run <code>steerlab eval RUN</code>.</p>")
-    parts.append(figure_html(figs))
+    parts.append(figure_html([f for f in figs if f.name != F.CLOSED_LOOP_RATES]))
     cl = d.get("closedloop")
     if cl and cl.get("aggregate", {}).get("collisions_per_100m_ci"):
         a, ex = cl["aggregate"], cl.get("expert") or {}
@@ -171,7 +171,8 @@ def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
             [["distance driven (m)", f"{a['driving_distance_m']:.1f}", f"{ex.get('driving_distance_m', 0):.1f}" if ex else "n/a"],
              ["collisions per 100 m", ci(a["collisions_per_100m_ci"]), ci(ex.get("collisions_per_100m_ci"))],
              ["interventions per 100 m", ci(a["interventions_per_100m_ci"]), ci(ex.get("interventions_per_100m_ci"))],
-             ["collision-free share", ci(a["collision_free_share_ci"]), ci(ex.get("collision_free_share_ci"))]]))
+             ["collision-free share", ci(a["collision_free_share_ci"]), ci(ex.get("collision_free_share_ci"))]])
+            + figure_html([f for f in figs if f.name == F.CLOSED_LOOP_RATES], heading="h3"))
     if d["card"]:
         c = d["card"]
         parts.append("<h2>Export</h2>" + _table(["file", "value"], [["onnx", "export/model.onnx"], ["torchscript", "export/model.ts"],

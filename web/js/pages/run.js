@@ -213,7 +213,9 @@ export async function mount(root, ctx) {
     }
     parts.push(...closedLoopSection(run, base));
     // The DAgger section above shows the chain's live curve; the report's copy stays in the figures zip.
-    const gallery = run.figures.filter((f) => !(run.dagger && f.name === 'dagger-curve'));
+    // So does the closed-loop section its rates (from the evaluation's own figures).
+    const gallery = run.figures.filter((f) => !(run.dagger && f.name === 'dagger-curve')
+      && !(run.closedloop && run.closedloop.result && f.name === 'closedloop-rates'));
     if (gallery.length) {
       parts.push(el('h2', {}, 'Figures'), figureGallery(gallery, (name) => `${base}/files/plots/${name}?v=${encodeURIComponent(run.updated_at)}`));
     }
