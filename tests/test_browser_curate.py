@@ -124,6 +124,11 @@ def test_scrub_trim_undo(served: Any, chromium: Any) -> None:
         page.click("#redo")
         page.wait_for_selector("#edit-list li.trim", timeout=5000)
 
+        # export the edited copy: the button waits while it is written, then links the 90 frames
+        page.click("#export")
+        page.wait_for_selector("#export-result a:text('90 frames')", timeout=20000)
+        assert page.locator("#export").is_enabled()
+
         # play at 4x moves the playhead forward
         page.select_option("#speed", "4")
         start = int(viewer.get_attribute("data-frame"))

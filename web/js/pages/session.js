@@ -240,10 +240,19 @@ export async function mount(root, ctx) {
         el('label', {}, 'use the command ', shiftIn, ' ms after capture ', el('button', { id: 'shift-show', onclick: showShift }, 'Show')),
         shiftOut)),
     el('div', { class: 'cur-toolbar', style: 'margin-top:0.75rem' },
-      el('button', { id: 'export', onclick: () => act(async () => {
-        const r = await postJSON(`${base}/export`);
-        exportOut.replaceChildren(el('a', { href: r.url, download: '' }, `${r.frames} frames, ${bytes(r.bytes)}`), ` → ${r.path}`);
-      }) }, 'Export edited MCAP'),
+      el('button', { id: 'export', onclick: (ev) => {
+        // Writing the edited copy reads the whole recording: say so until it is done.
+        const button = ev.currentTarget;
+        button.disabled = true;
+        exportOut.textContent = `exporting ${info.id} with its edits…`;
+        act(async () => {
+          const r = await postJSON(`${base}/export`);
+          exportOut.replaceChildren(el('a', { href: r.url, download: '' }, `${r.frames} frames, ${bytes(r.bytes)}`), ` → ${r.path}`);
+        }).finally(() => {
+          button.disabled = false;
+          if (exportOut.textContent.startsWith('exporting')) exportOut.textContent = '';
+        });
+      } }, 'Export edited MCAP'),
       exportOut,
       el('span', { class: 'spacer' }),
       el('button', { id: 'delete', onclick: () => act(async () => {
