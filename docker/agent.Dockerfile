@@ -46,7 +46,7 @@ COPY server ./server
 COPY web ./web
 COPY docker/healthcheck_agent.py ./docker/healthcheck_agent.py
 # sim: MuJoCo for agent-sim; serial: pyserial for the Arduino; autopilot: onnxruntime.
-RUN pip install --no-cache-dir ".[sim,serial,autopilot]"
+RUN pip install --no-cache-dir ".[sim,serial,autopilot,openvino]"
 ENV MUJOCO_GL=egl PYTHONUNBUFFERED=1
 # The robot profile runs as root for USB/serial device access; the sim needs none.
 RUN useradd --create-home --uid 1000 steerlab

@@ -1,8 +1,9 @@
 """The autopilot: an exported steering model that drives the agent in autopilot mode.
 
 :func:`load_model` opens an export of ``server/learn/model_export.py`` (``model.onnx`` with ONNX
-Runtime, the optional extra ``autopilot``, or ``model.ts`` with TorchScript, which needs torch)
-as a :class:`Predictor`: raw camera arrays in (RGB uint8, depth in millimetres), angular
+Runtime, the optional extra ``autopilot``; ``model.onnx`` in bf16 with OpenVINO, the optional
+extra ``openvino``, when the pushed card asks for the ``openvino-bf16`` variant; or ``model.ts``
+with TorchScript, which needs torch) as a :class:`Predictor`: raw camera arrays in (RGB uint8, depth in millimetres), angular
 velocity (and NetGated's two gates) out; the normalization is inside the model.
 
 :class:`AutopilotSource` is the agent's CommandSource for autopilot mode. Inference never
@@ -30,7 +31,7 @@ from robot_agent.safety import LINEAR_SPEED
 
 log = logging.getLogger("steerlab.autopilot")
 
-BACKENDS = ("auto", "onnx", "torchscript")
+BACKENDS = ("auto", "onnx", "openvino", "torchscript")
 ONNX_FILE = "model.onnx"
 TS_FILE = "model.ts"
 
@@ -45,27 +46,12 @@ class Predictor(Protocol):
         """(omega rad/s, (w_rgb, w_depth) or None) for rgb (H,W,3) uint8 and depth (H,W) mm."""
 
 
-class OnnxPredictor:
-    """An ONNX model on ONNX Runtime's CPU provider, all graph optimizations on."""
+class _SessionPredictor:
+    """One frame through an ONNX session (:mod:`robot_agent.runtimes`): omega and, for NetGated, the gates."""
 
     backend = "onnx"
-
-    def __init__(self, path: str | Path, threads: int | None = None, spin: bool = False) -> None:
-        import onnxruntime as ort
-
-        self.path = Path(path)
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        if not spin:
-            # ORT's worker threads busy-wait between runs by default: on a small robot CPU
-            # that steals the cores the camera, the encoder and the loop need.
-            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        if threads:
-            opts.intra_op_num_threads = int(threads)
-            opts.inter_op_num_threads = 1
-        self.threads = threads
-        self.session = ort.InferenceSession(str(self.path), opts, providers=["CPUExecutionProvider"])
-        self.outputs = [o.name for o in self.session.get_outputs()]
+    session: Any
+    path: Path
 
     def predict(self, rgb: np.ndarray, depth_mm: np.ndarray) -> tuple[float, tuple[float, float] | None]:
         feeds = {"rgb": np.ascontiguousarray(rgb, np.uint8)[None], "depth": np.asarray(depth_mm, np.float32)[None]}
@@ -74,6 +60,35 @@ class OnnxPredictor:
         if len(out) > 1:
             gates = (float(out[1][0, 0]), float(out[1][0, 1]))
         return float(out[0][0]), gates
+
+
+class OnnxPredictor(_SessionPredictor):
+    """An ONNX model on ONNX Runtime's CPU provider, all graph optimizations on."""
+
+    backend = "onnx"
+
+    def __init__(self, path: str | Path, threads: int | None = None, spin: bool = False) -> None:
+        from robot_agent.runtimes import ort_session
+
+        self.path = Path(path)
+        self.threads = threads
+        self.precision = "fp32"
+        self.session = ort_session(self.path, threads, spin)
+        self.outputs = [o.name for o in self.session.get_outputs()]
+
+
+class OpenVinoPredictor(_SessionPredictor):
+    """An ONNX model on OpenVINO's CPU plugin at ``precision`` (bf16 where the CPU has it, see :mod:`robot_agent.runtimes`)."""
+
+    backend = "openvino"
+
+    def __init__(self, path: str | Path, threads: int | None = None, precision: str = "bf16") -> None:
+        from robot_agent.runtimes import OpenVinoSession
+
+        self.path = Path(path)
+        self.threads = threads
+        self.session = OpenVinoSession(self.path, precision, threads)
+        self.precision = self.session.precision
 
 
 class TorchScriptPredictor:
@@ -106,14 +121,15 @@ def resolve_model_file(path: str | Path, backend: str = "auto") -> tuple[Path, s
     """The model file and backend for ``path``: a ``.onnx``/``.ts`` file, or a folder holding them.
 
     With ``auto`` a folder resolves to ONNX when onnxruntime is installed (it is the faster of
-    the two on the CPUs measured, see docs/deploy.md), else to TorchScript.
+    the two on the CPUs measured, see docs/deploy.md), else to TorchScript. ``openvino`` runs
+    the folder's ``model.onnx`` on OpenVINO.
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, not {backend!r}")
     p = Path(path)
     if p.is_dir():
         onnx_file, ts_file = p / ONNX_FILE, p / TS_FILE
-        if backend == "onnx" or (backend == "auto" and onnx_file.exists() and _has_onnxruntime()):
+        if backend in ("onnx", "openvino") or (backend == "auto" and onnx_file.exists() and _has_onnxruntime()):
             p = onnx_file
         elif ts_file.exists() or backend == "torchscript":
             p = ts_file
@@ -132,9 +148,39 @@ def _has_onnxruntime() -> bool:
     return importlib.util.find_spec("onnxruntime") is not None
 
 
-def load_model(path: str | Path, backend: str = "auto", threads: int | None = None) -> Predictor:
-    """Open an exported model (file or export folder) with ONNX Runtime or TorchScript."""
+def card_runtime(card: dict[str, Any] | None) -> tuple[str, str] | None:
+    """(runtime, precision) a model's card asks for (a pushed variant's ``variant`` block), or None.
+
+    The Deploy page pushes ``openvino-bf16`` as the same ``model.onnx`` as fp32 with a card
+    whose ``variant`` says ``runtime: openvino``; every other card leaves the choice to the backend.
+    """
+    variant = (card or {}).get("variant") or {}
+    if variant.get("runtime") == "openvino":
+        return "openvino", str(variant.get("precision_hint") or "bf16")
+    return None
+
+
+def load_model(path: str | Path, backend: str = "auto", threads: int | None = None,
+               card: dict[str, Any] | None = None) -> Predictor:
+    """Open an exported model (file or export folder) with ONNX Runtime, OpenVINO or TorchScript.
+
+    With ``auto``, a ``card`` that names OpenVINO (see :func:`card_runtime`) picks OpenVINO at the
+    card's precision. Where OpenVINO is not installed, the ONNX file runs on ONNX Runtime in fp32
+    instead, and a warning says so.
+    """
+    precision = "bf16"
+    wanted = card_runtime(card) if backend == "auto" else None
+    if wanted is not None:
+        backend, precision = wanted
     file, backend = resolve_model_file(path, backend)
+    if backend == "openvino":
+        from robot_agent.runtimes import has_openvino
+
+        if has_openvino():
+            return OpenVinoPredictor(file, threads, precision)
+        log.warning("OpenVINO is not installed (pip install 'steerlab[openvino]'): running %s on ONNX Runtime in fp32 "
+                    "instead of OpenVINO %s", file, precision)
+        backend = "onnx"
     if backend == "onnx":
         return OnnxPredictor(file, threads)
     return TorchScriptPredictor(file, threads)
@@ -329,7 +375,7 @@ def activator(agent: Any, backend: str = "auto", threads: int | None = None) -> 
     """
 
     def activate(model: Any) -> None:
-        predictor = load_model(model.path, backend, threads)
+        predictor = load_model(model.path, backend, threads, card=model.card)
         source = AutopilotSource(predictor, ModelInfo(model.name, model.sha256, predictor.backend, model.path, model.card))
         source.ready.wait(30)
         agent.set_autopilot(source)

@@ -57,7 +57,8 @@ def zenoh_from_cli(connect: tuple[str, ...], listen: tuple[str, ...], config: Pa
 @click.option("--speed", default=1.0, show_default=True, type=float, help="Sim pacing: multiple of real time; 0 = as fast as possible.")
 @click.option("--model", type=click.Path(exists=True, path_type=Path), help="Exported model (file or a run's export/ folder) for autopilot mode.")
 @click.option("--model-store", type=click.Path(file_okay=False, path_type=Path), help="Folder of pushed models; enables deploy from the server.")
-@click.option("--model-backend", type=click.Choice(["auto", "onnx", "torchscript"]), default="auto", show_default=True)
+@click.option("--model-backend", type=click.Choice(["auto", "onnx", "openvino", "torchscript"]), default="auto", show_default=True,
+              help="auto: ONNX Runtime (or TorchScript), unless a pushed model's card names OpenVINO; openvino: model.onnx in bf16.")
 @click.option("--autopilot-threads", type=click.IntRange(1, 64), default=None, help="Inference threads (1 suits a 2-core robot).")
 @click.option("--autopilot-quantize/--autopilot-clamp", default=True, show_default=True, help="Quantize model output to the steering levels, or only clamp it.")
 @click.option("--connect", multiple=True, help="Zenoh endpoint to connect to (default tcp/127.0.0.1:7447).")

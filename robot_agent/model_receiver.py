@@ -8,7 +8,7 @@ one query each, each answered by one :class:`~robot_agent.model_wire.Reply`; see
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from robot_agent.model_wire import (
@@ -199,6 +199,9 @@ class DeployService:
                                                       "message": "file checksum mismatch: rejected, model in use kept"})
             model = self.store.install(t.part, got, b.name, b.filename, b.card)
             self.counters["installed"] += 1
+        relabel = bool(b.card) and (model.name, model.card) != (b.name, b.card)
+        if relabel:  # the same file pushed as another variant: a new name and card, kept once it loads
+            model = replace(model, name=b.name, card=b.card)
         self._transfer = None
         if c.activate:
             if self.activate is not None:
@@ -207,6 +210,9 @@ class DeployService:
                 except Exception as exc:  # noqa: BLE001 - reported to the server, old model kept
                     self.counters["load_failed"] += 1
                     return Reply(Code.LOAD_FAILED, {"message": f"{type(exc).__name__}: {exc}", "model": model.to_dict()})
+        if relabel:
+            model = self.store.relabel(model.sha256, b.name, b.card)
+        if c.activate:
             self.store.set_current(model.sha256)
         return Reply(Code.OK, {"model": model.to_dict(), "active": bool(c.activate)})
 

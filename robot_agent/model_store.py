@@ -66,6 +66,22 @@ class ModelStore:
         assert m is not None
         return m
 
+    def relabel(self, sha256_hex: str, name: str, card: dict[str, Any]) -> InstalledModel:
+        """Give an installed file a new name and card (one file can be pushed as several variants).
+
+        ``openvino-bf16`` is the same ``model.onnx`` as fp32 with a card that says how to run it,
+        so a push of it finds the file installed and only its card changes.
+        """
+        folder = self.models / sha256_hex
+        meta = json.loads((folder / "meta.json").read_text())
+        meta.update(name=name, card=card)
+        _atomic_write(folder / "meta.json", json.dumps(meta))
+        if card:
+            _atomic_write(folder / "model_card.json", json.dumps(card))
+        m = self._meta(sha256_hex)
+        assert m is not None
+        return m
+
     def get(self, sha256_hex: str) -> InstalledModel | None:
         return self._meta(sha256_hex)
 

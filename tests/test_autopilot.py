@@ -48,6 +48,39 @@ def test_onnx_and_torchscript_agree(tmp_path: Path) -> None:
     assert np.ptp(outs) > 0  # the output depends on the frame
 
 
+def test_openvino_bf16_runs_model_onnx_close_to_fp32(tmp_path: Path) -> None:
+    """The openvino-bf16 variant as the agent loads it (a pushed card naming OpenVINO): close to ONNX Runtime fp32."""
+    from server.synthetic.run import make_run
+
+    make_run(tmp_path / "rand", "netgated", "tiny", seed=4)
+    export = tmp_path / "rand" / "export"
+    fp32 = load_model(export, "onnx")
+    pushed_card = {"precision": "openvino-bf16", "variant": {"runtime": "openvino", "precision_hint": "bf16"}}
+    ov = load_model(export / "model.onnx", card=pushed_card)
+    assert (ov.backend, ov.path.name) == ("openvino", "model.onnx") and ov.precision in ("bf16", "f32")
+    assert load_model(export, "openvino", threads=1).backend == "openvino"
+    for s in range(3):
+        f = frame(s)
+        a, ga = fp32.predict(f.color, f.depth_mm)
+        b, gb = ov.predict(f.color, f.depth_mm)
+        # bf16 keeps 8 bits of mantissa: a few parts in a thousand of the output, accumulated in fp32
+        assert abs(a - b) <= 0.02 * abs(a) + 1e-3, (a, b)
+        assert ga is not None and gb is not None and np.allclose(ga, gb, rtol=0.02, atol=1e-3)
+
+
+def test_without_openvino_the_variant_runs_on_onnx_runtime(export_dir: Path, monkeypatch: pytest.MonkeyPatch,
+                                                          caplog: pytest.LogCaptureFixture) -> None:
+    import robot_agent.runtimes
+
+    monkeypatch.setattr(robot_agent.runtimes, "has_openvino", lambda: False)
+    card = {"variant": {"runtime": "openvino", "precision_hint": "bf16"}}
+    with caplog.at_level("WARNING", logger="steerlab.autopilot"):
+        p = load_model(export_dir / "model.onnx", card=card)
+    assert p.backend == "onnx" and "OpenVINO is not installed" in caplog.text and "ONNX Runtime in fp32" in caplog.text
+    f = frame()
+    assert p.predict(f.color, f.depth_mm)[0] == pytest.approx(0.2, abs=1e-4)
+
+
 class Gated:
     """A model that computes only when the test lets it: ``started`` counts predictions begun,
     each ``go`` permit lets one finish. It stands for a model slower than the loop."""

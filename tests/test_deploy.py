@@ -38,6 +38,7 @@ class Link:
         self.agent_session = connector(endpoint).open()
         self.store = ModelStore(store)
         self.activated: list[Any] = []
+        self.backends: list[str] = []
         self.fail_activation = False
         self.service = DeployService("sim1", self.agent_session, self.store, self._activate)
         self.service.start()
@@ -53,8 +54,9 @@ class Link:
             raise RuntimeError("model does not load")
         from robot_agent.autopilot import load_model
 
-        load_model(model.path)  # a real load: a broken file raises here
+        predictor = load_model(model.path, card=model.card)  # a real load: a broken file raises here
         self.activated.append(model)
+        self.backends.append(predictor.backend)
 
     def close(self) -> None:
         self.service.close()
@@ -234,6 +236,46 @@ def test_int8_variant_is_pushed_only_when_its_measured_accuracy_allows(link: Lin
     assert current.sha256 == sha_hex(file) and link.activated[-1].sha256 == current.sha256  # loaded for real
 
 
+def test_openvino_variant_reaches_the_agent_as_the_same_file_with_its_card(link: Link, run_dir: Path, tmp_path: Path) -> None:
+    """openvino-bf16 is model.onnx again: the agent already has the file, so only the card changes, and it runs on OpenVINO."""
+    import json
+    import shutil
+    import time
+
+    from server.link.model_push import NotDeployable, export_of
+
+    with pytest.raises(NotDeployable, match="not measured"):  # the fixture's card could not measure it
+        export_of(run_dir, "openvino-bf16")
+    run = tmp_path / "runs" / "run-ov"
+    shutil.copytree(run_dir, run)
+    card_file = run / "export" / "model_card.json"
+    card = json.loads(card_file.read_text())
+    card["variants"]["openvino-bf16"].update(test_mae=0.1003, mae_delta_pct=0.3, deployable=True)
+    card_file.write_text(json.dumps(card))
+    file, slim = export_of(run, "openvino-bf16")
+    assert file.name == "model.onnx" and slim["precision"] == "openvino-bf16"
+    assert slim["variant"]["runtime"] == "openvino" and slim["variant"]["precision_hint"] == "bf16"
+    assert slim["variant"]["mae_delta_pct"] == 0.3 and "bf16" in slim["variant"]["precision"]
+    mgr = DeployManager(lambda: link.server, run.parent, chunk_size=CHUNK)
+
+    def push(backend: str) -> Any:
+        p = mgr.start("sim1", run.name, backend)
+        deadline = time.monotonic() + 30
+        while p.state == "running" and time.monotonic() < deadline:
+            link.service._thread.join(0.02)
+        assert p.state == "done", p.error
+        return p
+
+    push("onnx")
+    assert link.store.current().card["precision"] == "fp32" and link.backends == ["onnx"]
+    push("openvino-bf16")
+    current = link.store.current()
+    assert current.name == "netgated:run-ov:openvino-bf16" and current.card["variant"]["runtime"] == "openvino"
+    assert current.sha256 == sha_hex(file) and [m.sha256 for m in link.store.list()] == [current.sha256]
+    assert link.backends == ["onnx", "openvino"] and link.service.counters["installed"] == 1  # not sent twice
+    assert json.loads((Path(current.path).parent / "model_card.json").read_text())["precision"] == "openvino-bf16"
+
+
 @pytest.mark.browser
 def test_routes_and_pages_push_a_run_to_a_live_agent_and_show_the_driving_model(
         server_settings: Any, zenoh_endpoint: str, start_agent: Any, run_dir: Path,
@@ -267,6 +309,9 @@ def test_routes_and_pages_push_a_run_to_a_live_agent_and_show_the_driving_model(
                 refused = http.post("/api/deploy/robots/sim1/push", json={"run_id": "run-tiny", "backend": "onnx-int8fc"})
                 assert refused.status_code == 409 and "not deployable" in refused.json()["detail"]
                 assert listed[0]["variants"]["int8-fc"]["deployable"] is False
+                assert listed[0]["variants"]["openvino-bf16"]["runtime"] == "openvino"
+                refused = http.post("/api/deploy/robots/sim1/push", json={"run_id": "run-tiny", "backend": "openvino-bf16"})
+                assert refused.status_code == 409 and "not deployable" in refused.json()["detail"]
                 p = http.post("/api/deploy/robots/sim1/push", json={"run_id": "run-tiny"})
                 assert p.status_code == 202, p.text
                 while (d := http.get("/api/deploy/pushes", params={"robot_id": "sim1"}).json()[0])["state"] == "running":
@@ -297,6 +342,8 @@ def check_pages(chromium: Any, url: str, sha: str) -> None:
         page.wait_for_selector("#deploy-runs [data-push='run-tiny']", timeout=10_000)
         assert "not deployable" in page.inner_text("#deploy-runs")  # int8 variant shown, its button withheld
         assert page.query_selector("#deploy-runs [data-push-int8]") is None
+        assert page.query_selector("#deploy-runs [data-push-openvino]") is None
+        assert "OpenVINO bf16 variant" in page.inner_text("#deploy-runs")
         page.wait_for_function("document.querySelector('#driving-model')?.textContent.includes('netgated:run-tiny')",
                                timeout=10_000)
         assert sha[:12] in page.inner_text("#deploy-robot-info")

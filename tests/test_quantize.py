@@ -1,4 +1,5 @@
-"""The int8 fully-connected ONNX variant: an exact Gemm rewrite, int8 weights, accuracy measured on the test split."""
+"""Precision variants: the int8 fully-connected ONNX file (an exact Gemm rewrite, int8 weights) and model.onnx
+in bf16 on OpenVINO, each with its accuracy measured on the test split."""
 
 from __future__ import annotations
 
@@ -59,26 +60,48 @@ def test_card_records_precision_and_the_measured_mae_delta(exported: Path) -> No
 
     card = json.loads((exported / "model_card.json").read_text())
     v = card["variants"]
-    assert card["precision"] == "fp32" and set(v) == {"fp32", "int8-fc"}
+    assert card["precision"] == "fp32" and set(v) == {"fp32", "int8-fc", "openvino-bf16"}
     ds = D.open_dataset(card["dataset"]["path"])
     idx = ds.splits["test"]
     labels = ds.labels[idx].astype(np.float64)
     maes = {}
     for name in v:
-        pred = Q.onnx_predictions(Q.session(exported / v[name]["file"], 1), ds.color, ds.depth, idx)
+        pred = Q.onnx_predictions(Q.variant_session(name, exported, v[name]["threads"]), ds.color, ds.depth, idx)
         maes[name] = float(np.mean(np.abs(pred - labels)))
-        assert v[name]["test_mae"] == pytest.approx(maes[name], rel=1e-6) and v[name]["test_n"] == len(idx)
-    delta = 100 * (maes["int8-fc"] - maes["fp32"]) / maes["fp32"]
-    assert v["int8-fc"]["mae_delta_pct"] == pytest.approx(delta, abs=1e-3)
-    assert v["int8-fc"]["deployable"] == (delta <= Q.MAX_MAE_DELTA_PCT)
+        assert v[name]["test_mae"] == pytest.approx(maes[name], rel=1e-5) and v[name]["test_n"] == len(idx)
+    for name in ("int8-fc", "openvino-bf16"):
+        delta = 100 * (maes[name] - maes["fp32"]) / maes["fp32"]
+        assert v[name]["mae_delta_pct"] == pytest.approx(delta, abs=1e-3)
+        assert v[name]["deployable"] == (delta <= Q.MAX_MAE_DELTA_PCT)
     assert "int8" in v["int8-fc"]["precision"] and v["int8-fc"]["bytes"] < v["fp32"]["bytes"]
-    assert "## Precision variants" in (exported / "model_card.md").read_text()
+    md = (exported / "model_card.md").read_text()
+    assert "## Precision variants" in md and "| openvino-bf16 | `model.onnx` | openvino" in md
+
+
+def test_openvino_variant_is_model_onnx_in_bf16(exported: Path) -> None:
+    """No file of its own: the card names the runtime, the precision asked for and the one this CPU ran."""
+    v = json.loads((exported / "model_card.json").read_text())["variants"]["openvino-bf16"]
+    assert (v["file"], v["runtime"], v["precision_hint"]) == ("model.onnx", "openvino", "bf16")
+    assert "bf16" in v["precision"] and v["inference_precision"] in ("bf16", "f32")
+    assert v["bytes"] == (exported / "model.onnx").stat().st_size and v["batch5_ms"] > 0
 
 
 def test_variant_without_a_dataset_is_not_deployable(exported: Path) -> None:
     v = Q.measure_variants(exported, None, 240, timing_runs=1)
-    assert v["fp32"]["deployable"] and not v["int8-fc"]["deployable"]
+    assert v["fp32"]["deployable"] and not v["int8-fc"]["deployable"] and not v["openvino-bf16"]["deployable"]
     assert "not measured" in v["int8-fc"]["not_deployable_because"]
+    assert "not measured" in v["openvino-bf16"]["not_deployable_because"]
+
+
+def test_openvino_variant_without_openvino_is_listed_not_deployable(exported: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where the export runs without the openvino extra, the card says why the variant cannot drive."""
+    from server.learn import data as D
+
+    card = json.loads((exported / "model_card.json").read_text())
+    monkeypatch.setattr(Q, "has_openvino", lambda: False)
+    v = Q.measure_variants(exported, D.open_dataset(card["dataset"]["path"]), 240, timing_runs=1)
+    assert v["int8-fc"]["test_mae"] is not None and v["openvino-bf16"]["deployable"] is False
+    assert v["openvino-bf16"]["not_deployable_because"] == "openvino is not installed where the model was exported"
 
 
 def test_subset_dataset_keeps_the_first_frames_of_each_split(tmp_path: Path) -> None:

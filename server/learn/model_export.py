@@ -13,8 +13,10 @@ N is dynamic. The models compute in fp32. Normalization ((x - mean) / std per ch
 dataset's train-split statistics) is inside the graph, so the caller never needs stats.json.
 Files in ``runs/<id>/export/``: ``model.ts`` (TorchScript), ``model.onnx``, ``model_int8fc.onnx``
 (the same graph with int8 fully connected weights, see :mod:`server.learn.quantize`),
-``model_card.json``, ``model_card.md``. The card's ``variants`` give each ONNX file's precision,
-batch-5 time and test MAE measured at export, and whether it is deployable (MAE within 1 %).
+``model_card.json``, ``model_card.md``. The card's ``variants`` give each way to run the export
+(each ONNX file on ONNX Runtime, and ``model.onnx`` in bf16 on OpenVINO) with its runtime,
+precision, batch-5 time and test MAE measured at export, and whether it is deployable (MAE
+within 1 % of fp32's).
 """
 
 from __future__ import annotations
@@ -77,7 +79,7 @@ def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, ch
 
     Parity: on ``check_n`` random raw frames, each fp32 export's outputs must match the eager
     checkpoint model (with the same Normalizer) to 1e-4 absolute; the max differences are recorded.
-    The int8-FC variant is judged on the test split instead (its MAE vs the fp32 file's).
+    The int8-FC and OpenVINO bf16 variants are judged on the test split instead (their MAE vs the fp32 file's).
     """
     import onnxruntime as ort
 
@@ -100,7 +102,7 @@ def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, ch
         check_rgb, check_depth = example_inputs(check_n, size, seed=1)
         ref = _outputs(wrapper(check_rgb, check_depth))
         ts = _outputs(torch.jit.load(str(out_dir / "model.ts"))(check_rgb, check_depth))
-    Q.quantize_fc(out_dir / "model.onnx", out_dir / Q.VARIANTS["int8-fc"][0])
+    Q.quantize_fc(out_dir / "model.onnx", out_dir / Q.VARIANTS["int8-fc"].file)
     sess = ort.InferenceSession(str(out_dir / "model.onnx"), providers=["CPUExecutionProvider"])
     onnx_out = sess.run(None, {"rgb": check_rgb.numpy(), "depth": check_depth.numpy()})
     parity = {
@@ -222,14 +224,16 @@ def card_markdown(card: dict[str, Any]) -> str:
     lines += ["", "## Export parity", "", f"Max |difference| vs checkpoint on {p['frames']} frames: TorchScript "
               f"{p['torchscript_max_abs_diff']:.2e}, ONNX {p['onnx_max_abs_diff']:.2e}.", ""]
     if card.get("variants"):
-        lines += ["## Precision variants (ONNX, measured at export)", "",
-                  "| variant | file | precision | MB | batch 5 | test MAE | MAE vs fp32 | deployable |", "|---|---|---|---|---|---|---|---|"]
+        lines += ["## Precision variants (measured at export)", "",
+                  "| variant | file | runtime | precision | MB | batch 5 | test MAE | MAE vs fp32 | deployable |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for name, v in card["variants"].items():
             mae = f"{v['test_mae']:.4f}" if v.get("test_mae") is not None else "n/a"
             delta = f"{v['mae_delta_pct']:+.2f} %" if v.get("mae_delta_pct") is not None else "n/a"
             ok = "yes" if v["deployable"] else f"no: {v.get('not_deployable_because', '')}"
-            lines.append(f"| {name} | `{v['file']}` | {v['precision']} | {v['bytes'] / 1e6:.1f} | {v['batch5_ms']:.1f} ms "
-                         f"({v['threads']} threads) | {mae} | {delta} | {ok} |")
+            ms = f"{v['batch5_ms']:.1f} ms ({v['threads']} threads)" if v.get("batch5_ms") is not None else "n/a"
+            runtime = v.get("runtime", "onnxruntime") + (f", ran {v['inference_precision']}" if v.get("inference_precision") else "")
+            lines.append(f"| {name} | `{v['file']}` | {runtime} | {v['precision']} | {v['bytes'] / 1e6:.1f} | {ms} | {mae} | {delta} | {ok} |")
         lines.append("")
     return "\n".join(lines)
 

@@ -1,4 +1,4 @@
-"""Precision variants of an exported ONNX model: int8 weights on the fully connected layers.
+"""Precision variants of an exported ONNX model: int8 FC weights, and bf16 on OpenVINO.
 
 NetConEmb's first FC layer (28,800 x 2,880) is 332 MB of fp32 weights read on every forward,
 so the net is memory-bound on a small CPU; NetGated's two 7,200 x 1,440 embeddings are 83 MB.
@@ -12,6 +12,11 @@ alone, so :func:`gemm_to_matmul` first rewrites every ``Gemm`` as ``MatMul`` + `
 the same arithmetic in fp32). The variant's accuracy is measured, never assumed: the export
 step runs both files on the dataset's test split (:func:`onnx_predictions`) and records the
 MAE delta in the model card; a variant whose MAE is more than 1 % worse is not deployable.
+
+``openvino-bf16`` is no file of its own: the same ``model.onnx`` run by OpenVINO with its bf16
+precision hint (convolutions and FC layers in bf16 on AMX / AVX-512 BF16, see
+:mod:`robot_agent.runtimes`). It is the fastest variant at batch 5 on this class of CPU; the
+export measures its MAE like the others', so its card entry says whether it may drive.
 """
 
 from __future__ import annotations
@@ -23,13 +28,31 @@ import time
 from pathlib import Path
 from typing import Any
 
+from dataclasses import dataclass
+
 import numpy as np
 
-# name -> (file in export/, what the model card says about its arithmetic)
-VARIANTS: dict[str, tuple[str, str]] = {
-    "fp32": ("model.onnx", "fp32 everywhere"),
-    "int8-fc": ("model_int8fc.onnx", ("fully connected weights int8 (per output channel, symmetric), activations "
-                                      "quantized per call to uint8; convolutions, pooling and normalization fp32")),
+from robot_agent.runtimes import ONNXRUNTIME, OPENVINO, OpenVinoSession, has_openvino, ort_session
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One way to run an export: its file in ``export/``, the runtime, and what the card says about its arithmetic."""
+
+    file: str
+    runtime: str  # robot_agent.runtimes.ONNXRUNTIME or OPENVINO
+    precision: str
+    precision_hint: str | None = None  # OpenVINO's INFERENCE_PRECISION_HINT
+
+
+VARIANTS: dict[str, Variant] = {
+    "fp32": Variant("model.onnx", ONNXRUNTIME, "fp32 everywhere"),
+    "int8-fc": Variant("model_int8fc.onnx", ONNXRUNTIME, (
+        "fully connected weights int8 (per output channel, symmetric), activations quantized per call to uint8; "
+        "convolutions, pooling and normalization fp32")),
+    "openvino-bf16": Variant("model.onnx", OPENVINO, (
+        "model.onnx on OpenVINO's CPU plugin with its bf16 hint: convolutions and fully connected layers in bf16 "
+        "(weights and activations; AMX / AVX-512 BF16, fp32 accumulation), normalization and output fp32"), "bf16"),
 }
 MAX_MAE_DELTA_PCT = 1.0  # a variant may be at most this much worse (relative test MAE) to be deployable
 
@@ -92,14 +115,20 @@ def quantize_fc(src: str | Path, dst: str | Path) -> None:
 
 
 def session(path: str | Path, threads: int | None = None) -> Any:
-    """An ONNX Runtime CPU session on ``path`` with all graph optimizations and ``threads`` intra-op threads."""
-    import onnxruntime as ort
+    """An ONNX Runtime CPU session on ``path`` with all graph optimizations and ``threads`` intra-op threads.
 
-    opts = ort.SessionOptions()
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    if threads:
-        opts.intra_op_num_threads = int(threads)
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    Its threads spin between runs (ONNX Runtime's default), the fastest setting for back-to-back runs.
+    """
+    return ort_session(path, threads, spin=True)
+
+
+def variant_session(name: str, export_dir: Path, threads: int | None = None) -> Any:
+    """A session running variant ``name`` of the export in ``export_dir`` (``run(None, feeds)``)."""
+    v = VARIANTS[name]
+    path = export_dir / v.file
+    if v.runtime == OPENVINO:
+        return OpenVinoSession(path, v.precision_hint or "f32", threads)
+    return session(path, threads)
 
 
 def onnx_predictions(sess: Any, color: np.ndarray, depth: np.ndarray, idx: np.ndarray, batch: int = 5) -> np.ndarray:
@@ -131,19 +160,33 @@ def batch_ms(sessions: dict[str, Any], size: int, batch: int = 5, runs: int = 10
 
 
 def measure_variants(export_dir: Path, ds: Any | None, size: int, timing_runs: int = 10) -> dict[str, Any]:
-    """Per variant: file, precision, size, batch-5 time and test MAE; the delta vs fp32 and deployability.
+    """Per variant: file, runtime, precision, size, batch-5 time and test MAE; the delta vs fp32 and deployability.
 
     ``ds`` is the run's :class:`~server.learn.data.DatasetFiles` (None when it is gone: then the
-    MAE cannot be measured and only fp32 is deployable).
+    MAE cannot be measured and only fp32 is deployable). An OpenVINO variant where OpenVINO is
+    not installed is listed as not deployable, with the reason.
     """
     threads = min(2, os.cpu_count() or 1)
-    paths = {name: export_dir / file for name, (file, _) in VARIANTS.items() if (export_dir / file).exists()}
-    sessions = {name: session(path, threads) for name, path in paths.items()}
+    present = {name: v for name, v in VARIANTS.items() if (export_dir / v.file).exists()}
+    runnable = {name: v for name, v in present.items() if v.runtime != OPENVINO or has_openvino()}
+    sessions = {name: variant_session(name, export_dir, threads) for name in runnable}
     times = batch_ms(sessions, size, runs=timing_runs)
     out: dict[str, Any] = {}
-    for name, sess in sessions.items():
-        entry: dict[str, Any] = {"file": paths[name].name, "precision": VARIANTS[name][1], "bytes": paths[name].stat().st_size,
-                                 "batch5_ms": round(times[name], 2), "threads": threads}
+    for name, v in present.items():
+        path = export_dir / v.file
+        entry: dict[str, Any] = {"file": v.file, "runtime": v.runtime, "precision": v.precision, "bytes": path.stat().st_size,
+                                 "threads": threads}
+        if v.precision_hint:
+            entry["precision_hint"] = v.precision_hint
+        if name not in sessions:
+            entry.update(batch5_ms=None, mae_delta_pct=None, deployable=False,
+                         not_deployable_because=f"{v.runtime} is not installed where the model was exported")
+            out[name] = entry
+            continue
+        sess = sessions[name]
+        entry["batch5_ms"] = round(times[name], 2)
+        if isinstance(sess, OpenVinoSession):
+            entry["inference_precision"] = sess.precision  # what this CPU ran: f32 where it has no bf16
         if ds is not None and len(ds.splits["test"]):
             idx = ds.splits["test"]
             pred = onnx_predictions(sess, ds.color, ds.depth, idx)
@@ -154,6 +197,8 @@ def measure_variants(export_dir: Path, ds: Any | None, size: int, timing_runs: i
     for name, entry in out.items():
         if name == "fp32":
             entry["mae_delta_pct"], entry["deployable"] = 0.0, True
+        elif "not_deployable_because" in entry:
+            continue
         elif base is None or "test_mae" not in entry:
             entry["mae_delta_pct"], entry["deployable"] = None, False
             entry["not_deployable_because"] = "test MAE not measured (dataset unavailable)"

@@ -141,8 +141,11 @@ def _sha256_file(path: Path) -> bytes:
     return h.digest()
 
 
-BACKEND_FILES = {"onnx": "model.onnx", "onnx-int8fc": "model_int8fc.onnx", "torchscript": "model.ts"}
-BACKEND_VARIANT = {"onnx": "fp32", "onnx-int8fc": "int8-fc", "torchscript": "fp32"}
+BACKEND_FILES = {"onnx": "model.onnx", "onnx-int8fc": "model_int8fc.onnx", "openvino-bf16": "model.onnx", "torchscript": "model.ts"}
+BACKEND_VARIANT = {"onnx": "fp32", "onnx-int8fc": "int8-fc", "openvino-bf16": "openvino-bf16", "torchscript": "fp32"}
+# What the agent is told of the variant; ``runtime`` and ``precision_hint`` choose how it runs the file
+# (robot_agent.autopilot.card_runtime): openvino-bf16 is the fp32 model.onnx, run by OpenVINO in bf16.
+VARIANT_FIELDS = ("precision", "runtime", "precision_hint", "inference_precision", "test_mae", "mae_delta_pct", "batch5_ms")
 
 
 class NotDeployable(ValueError):
@@ -152,8 +155,9 @@ class NotDeployable(ValueError):
 def export_of(run_dir: Path, backend: str = "onnx") -> tuple[Path, dict[str, Any]]:
     """The exported model file of a run for ``backend`` (see :data:`BACKEND_FILES`) and its slim card.
 
-    ``onnx-int8fc`` is the int8 fully-connected variant; it is refused (:class:`NotDeployable`)
-    unless the model card measured its test MAE within 1 % of fp32.
+    ``onnx-int8fc`` is the int8 fully-connected variant, ``openvino-bf16`` the same ``model.onnx``
+    as ``onnx`` with a card that has the agent run it on OpenVINO in bf16; each is refused
+    (:class:`NotDeployable`) unless the model card measured its test MAE within 1 % of fp32.
     """
     if backend not in BACKEND_FILES:
         raise ValueError(f"backend must be one of {sorted(BACKEND_FILES)}, not {backend!r}")
@@ -173,7 +177,7 @@ def export_of(run_dir: Path, backend: str = "onnx") -> tuple[Path, dict[str, Any
     slim.setdefault("run", run_dir.name)
     slim["precision"] = variant_name
     if variant:
-        slim["variant"] = {k: variant.get(k) for k in ("precision", "test_mae", "mae_delta_pct", "batch5_ms")}
+        slim["variant"] = {k: variant.get(k) for k in VARIANT_FIELDS if k in variant}
     return file, slim
 
 

@@ -29,7 +29,7 @@ router = APIRouter(prefix="/api/deploy", tags=["deploy"])
 
 class PushRequest(Body):
     run_id: str = Field(min_length=1, max_length=200)
-    backend: Literal["onnx", "onnx-int8fc", "torchscript"] = "onnx"
+    backend: Literal["onnx", "onnx-int8fc", "openvino-bf16", "torchscript"] = "onnx"
     activate: bool = True
 
 
@@ -65,7 +65,7 @@ class DeployableRun(BaseModel):
     files: dict[str, int]
     """Exported file -> bytes."""
     variants: dict[str, dict[str, Any]]
-    """Precision variant -> file, test MAE, its change, batch-5 time, deployable or why not."""
+    """Precision variant -> file, runtime, test MAE, its change, batch-5 time, deployable or why not."""
     closed_loop: dict[str, Any] | None
 
 
@@ -181,8 +181,8 @@ def deployable_runs(request: Request) -> list[dict[str, Any]]:
             "dataset": (card.get("dataset") or {}).get("id"),
             "test_mae": ((card.get("metrics") or {}).get("both") or {}).get("mae"),
             "files": {n: (export / n).stat().st_size for n in ("model.onnx", "model_int8fc.onnx", "model.ts") if (export / n).exists()},
-            "variants": {k: {f: v.get(f) for f in ("file", "test_mae", "mae_delta_pct", "batch5_ms", "deployable",
-                                                     "not_deployable_because")}
+            "variants": {k: {f: v.get(f) for f in ("file", "runtime", "inference_precision", "test_mae", "mae_delta_pct", "batch5_ms",
+                                                     "deployable", "not_deployable_because")}
                          for k, v in (card.get("variants") or {}).items()},
             "closed_loop": None if cl is None else {"report": cl.get("report"), **{k: cl["aggregate"].get(k) for k in (
                 "collisions_per_100m", "interventions", "driving_distance_m")}},

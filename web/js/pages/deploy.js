@@ -79,29 +79,37 @@ export async function mount(root, ctx) {
     loadPushes();
   }
 
-  // The int8 fully-connected variant, as the export measured it: its test MAE vs fp32 and batch-5 time.
-  const int8Of = (r) => (r.variants || {})['int8-fc'];
-  const int8Ok = (r) => Boolean(int8Of(r) && int8Of(r).deployable);
-  function int8Cell(r) {
-    const v = int8Of(r);
+  // The variants the export measured beside fp32, each pushable once its test MAE is within 1 % of fp32's:
+  // int8 fully connected weights (its own file), and model.onnx run by OpenVINO in bf16.
+  const VARIANTS = [
+    { name: 'int8-fc', backend: 'onnx-int8fc', label: 'int8-FC', attr: 'data-push-int8' },
+    { name: 'openvino-bf16', backend: 'openvino-bf16', label: 'OpenVINO bf16', attr: 'data-push-openvino' },
+  ];
+  const variantOf = (r, name) => (r.variants || {})[name];
+  const deployable = (r, name) => Boolean(variantOf(r, name) && variantOf(r, name).deployable);
+  function variantCell(r, name) {
+    const v = variantOf(r, name);
     if (!v) return '–';
     const fp = (r.variants || {}).fp32 || {};
     const delta = v.mae_delta_pct == null ? 'MAE n/a' : `MAE ${v.mae_delta_pct >= 0 ? '+' : ''}${v.mae_delta_pct.toFixed(2)} %`;
     const speed = `${num(v.batch5_ms)} ms vs ${num(fp.batch5_ms)} ms (batch 5)`;
-    return el('span', { title: v.not_deployable_because || '' }, `${delta}, ${speed}${v.deployable ? '' : ', not deployable'}`);
+    const ran = v.inference_precision && v.inference_precision !== 'bf16' ? `, ran ${v.inference_precision}` : '';
+    return el('span', { title: v.not_deployable_because || '' }, `${delta}, ${speed}${ran}${v.deployable ? '' : ', not deployable'}`);
   }
+  const pushButtons = (r) => VARIANTS.filter((v) => deployable(r, v.name))
+    .map((v) => el('button', { [v.attr]: r.run_id, onclick: () => push(r.run_id, v.backend) }, `Push ${v.label}`));
 
   async function loadRuns() {
     runs = await getJSON('/api/deploy/runs').catch(() => []);
-    runsBox.replaceChildren(runs.length ? table(['', 'run', 'model', 'params', 'dataset', 'test MAE', 'ONNX size', 'int8-FC variant',
-      'closed-loop coll./100 m', ''],
+    runsBox.replaceChildren(runs.length ? table(['', 'run', 'model', 'params', 'dataset', 'test MAE', 'ONNX size',
+      ...VARIANTS.map((v) => `${v.label} variant`), 'closed-loop coll./100 m', ''],
       runs.map((r) => [
         el('input', { type: 'checkbox', 'data-run': r.run_id, checked: picked.has(r.run_id),
           onchange: (ev) => { if (ev.target.checked) picked.add(r.run_id); else picked.delete(r.run_id); } }),
         r.run_id, r.arch, r.params ? r.params.toLocaleString() : '–', r.dataset, num(r.test_mae),
-        bytes(r.files['model.onnx']), int8Cell(r), r.closed_loop ? num(r.closed_loop.collisions_per_100m) : '–',
-        el('span', {}, el('button', { 'data-push': r.run_id, onclick: () => push(r.run_id) }, 'Push to robot'),
-          int8Ok(r) ? el('button', { 'data-push-int8': r.run_id, onclick: () => push(r.run_id, 'onnx-int8fc') }, 'Push int8-FC') : '')]))
+        bytes(r.files['model.onnx']), ...VARIANTS.map((v) => variantCell(r, v.name)),
+        r.closed_loop ? num(r.closed_loop.collisions_per_100m) : '–',
+        el('span', {}, el('button', { 'data-push': r.run_id, onclick: () => push(r.run_id) }, 'Push to robot'), ...pushButtons(r))]))
       : el('p', { class: 'muted' }, 'No exported runs yet: export a run from its page (or steerlab train --then export).'));
   }
 
