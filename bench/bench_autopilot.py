@@ -4,7 +4,9 @@ Two measurements per model:
 
 1. ``inference``: one frame per call, median / p90 ms over ``--runs`` calls after warm-up, for
    ONNX Runtime fp32, ONNX Runtime int8-FC (``model_int8fc.onnx``, the export's int8 fully
-   connected variant, see server/learn/quantize.py), and TorchScript fp32, at 1 and 2 threads.
+   connected variant, see server/learn/quantize.py), OpenVINO bf16 (``model.onnx``, the
+   ``openvino-bf16`` variant; skipped where OpenVINO is not installed) and TorchScript fp32, at
+   1 and 2 threads (``--variants`` picks some).
 2. ``loop``: the real agent at 30 Hz in real time on the MuJoCo sim with the threaded
    :class:`~robot_agent.autopilot.AutopilotSource`, driven by an autopilot-mode heartbeat over
    loopback Zenoh for ``--seconds``: the agent's frame rate, the autopilot rate and the latency
@@ -142,9 +144,15 @@ def main() -> None:
     ap.add_argument("--skip-loop", action="store_true")
     ap.add_argument("--parts", default="inference,loop,push", help="comma list of inference, loop, push")
     ap.add_argument("--workdir", default=None, help="keep exports here (default: a temp dir)")
+    ap.add_argument("--variants", default="onnx_fp32,onnx_int8fc,openvino_bf16,torchscript_fp32",
+                    help="comma list of the inference variants to time (onnx_fp32 is the loop's baseline)")
     ns = ap.parse_args()
+    known = {"onnx_fp32", "onnx_int8fc", "openvino_bf16", "torchscript_fp32"}
+    if unknown := set(ns.variants.split(",")) - known:
+        ap.error(f"unknown variants {sorted(unknown)}; known: {', '.join(sorted(known))}")
 
-    from robot_agent.autopilot import AutopilotSource, ModelInfo, OnnxPredictor, TorchScriptPredictor, file_sha256
+    from robot_agent.autopilot import AutopilotSource, ModelInfo, OnnxPredictor, OpenVinoPredictor, TorchScriptPredictor, file_sha256
+    from robot_agent.runtimes import has_openvino
     from server.synthetic.run import make_run
 
     work = Path(ns.workdir or tempfile.mkdtemp(prefix="bench-autopilot-"))
@@ -173,11 +181,15 @@ def main() -> None:
                                "bytes": {"onnx": onnx.stat().st_size, "onnx_int8": int8.stat().st_size, "ts": ts.stat().st_size},
                                "inference": {}}
         variants = {"onnx_fp32": lambda th, f=onnx: OnnxPredictor(f, th), "onnx_int8fc": lambda th, f=int8: OnnxPredictor(f, th),
+                    "openvino_bf16": lambda th, f=onnx: OpenVinoPredictor(f, th, "bf16"),
                     "torchscript_fp32": lambda th, f=ts: TorchScriptPredictor(f, th)}
+        wanted = {"onnx_fp32", *ns.variants.split(",")} - ({"openvino_bf16"} if not has_openvino() else set())
         if "push" in parts:
             res["push"] = push(onnx, 1 << 20)
         if "inference" in parts:
             for name, make in variants.items():
+                if name not in wanted:
+                    continue
                 for th in (1, 2):
                     res["inference"][f"{name}_t{th}"] = time_predictor(make(th), ns.runs)
         best = min(res["inference"], key=lambda k: res["inference"][k]["median_ms"]) if res["inference"] else "onnx_fp32_t1"
