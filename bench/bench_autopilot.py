@@ -146,6 +146,8 @@ def main() -> None:
     ap.add_argument("--workdir", default=None, help="keep exports here (default: a temp dir)")
     ap.add_argument("--variants", default="onnx_fp32,onnx_int8fc,openvino_bf16,torchscript_fp32",
                     help="comma list of the inference variants to time (onnx_fp32 is the loop's baseline)")
+    ap.add_argument("--loop-with", default="fastest,onnx_fp32_t1",
+                    help="comma list of <variant>_t<threads> to drive the loop with ('fastest': the fastest timed one)")
     ns = ap.parse_args()
     known = {"onnx_fp32", "onnx_int8fc", "openvino_bf16", "torchscript_fp32"}
     if unknown := set(ns.variants.split(",")) - known:
@@ -196,7 +198,7 @@ def main() -> None:
         res["fastest"] = best
         if "loop" in parts:
             res["loop"] = {}
-            for name in sorted({best, "onnx_fp32_t1"}):
+            for name in sorted({best if n == "fastest" else n for n in ns.loop_with.split(",")}):
                 variant, th = name.rsplit("_t", 1)
                 predictor = variants[variant](int(th))
                 info = ModelInfo(f"{arch}:{variant}", file_sha256(predictor.path), predictor.backend, str(predictor.path))
