@@ -14,6 +14,7 @@ A session's ``run(None, feeds)`` returns the graph's outputs in order, as ONNX R
 from __future__ import annotations
 
 import importlib.util
+import os
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +55,9 @@ class OpenVinoSession:
     """
 
     def __init__(self, path: str | Path, precision: str = "bf16", threads: int | None = None) -> None:
+        # OpenVINO's conversion tools report usage over the network unless opted out; this path
+        # only compiles an ONNX file, and the opt-out keeps any part of it from trying.
+        os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
         import openvino as ov
 
         if precision not in ("bf16", "f32"):
