@@ -47,7 +47,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from server.learn import data as D  # noqa: E402
+from server.learn import data as D, host_memory  # noqa: E402
 from server.learn.config import TrainConfig  # noqa: E402
 from server.learn.device import DeviceChoice, choose_device  # noqa: E402
 from server.synthetic.dataset import make_synthetic_dataset, subset_dataset  # noqa: E402
@@ -58,9 +58,12 @@ BATCH = 10
 
 
 class Variant:
-    """One training configuration of the product path: model, optimizer, device choice, config."""
+    """One training configuration of the product path: model, optimizer, device choice, config, and
+    whether host memory is kept for reuse (``keep_memory``, see server.learn.host_memory)."""
 
-    def __init__(self, arch: str, ds: D.DatasetFiles, dev: DeviceChoice, cfg: TrainConfig, naive: bool = False) -> None:
+    def __init__(self, arch: str, ds: D.DatasetFiles, dev: DeviceChoice, cfg: TrainConfig, naive: bool = False,
+                 keep_memory: bool = False) -> None:
+        self.keep_memory = keep_memory
         torch.manual_seed(0)
         self.model = build_model(arch, make_config(arch, cfg.preset, image_size=ds.image_size))
         if dev.channels_last:
@@ -72,6 +75,12 @@ class Variant:
         self.batches = D.epoch_batches(ds.splits["train"], BATCH, 0, 0, shuffle=True)
         self.i = 0
 
+    def enter(self) -> None:
+        """Put the process's malloc in this variant's mode (process-wide, so set before each block of steps)."""
+        libc = host_memory._glibc()
+        if libc is not None:
+            (host_memory.keep_freed_memory if self.keep_memory else host_memory.release_freed_memory)(libc)
+
     def step(self) -> float:
         b = self.batches[self.i % len(self.batches)]
         self.i += 1
@@ -81,40 +90,59 @@ class Variant:
         return time.perf_counter() - t0
 
 
-def variants_for(arch: str, ds: D.DatasetFiles, with_compile: bool, preset: str = "paper") -> dict[str, Variant]:
+VARIANTS = ("naive", "fp32", "bf16-mmap", "bf16", "fp32+keepmem")
+
+
+def variants_for(arch: str, ds: D.DatasetFiles, with_compile: bool, preset: str = "paper",
+                 names: tuple[str, ...] = VARIANTS) -> dict[str, Variant]:
+    """The variants named (see the module docstring), plus bf16+compile with ``with_compile``."""
     base = TrainConfig(dataset=str(ds.path), model=arch, preset=preset, lr=1e-4, amp="off")
+    bf16 = dataclasses.replace(base, amp="bf16")
     cpu_fp32 = choose_device("cpu", "off")
     cpu_bf16 = choose_device("cpu", "bf16")
-    out = {"naive": Variant(arch, ds, dataclasses.replace(cpu_fp32, channels_last=False), base, naive=True),
-           "fp32": Variant(arch, ds, cpu_fp32, base),
-           "bf16": Variant(arch, ds, cpu_bf16, dataclasses.replace(base, amp="bf16"))}
+    make: dict[str, Callable[[], Variant]] = {
+        "naive": lambda: Variant(arch, ds, dataclasses.replace(cpu_fp32, channels_last=False), base, naive=True),
+        "fp32": lambda: Variant(arch, ds, cpu_fp32, base),
+        "bf16-mmap": lambda: Variant(arch, ds, cpu_bf16, bf16),
+        "bf16": lambda: Variant(arch, ds, cpu_bf16, bf16, keep_memory=True),
+        "fp32+keepmem": lambda: Variant(arch, ds, cpu_fp32, base, keep_memory=True),
+    }
+    out = {k: make[k]() for k in names}
     if with_compile:
-        out["bf16+compile"] = Variant(arch, ds, cpu_bf16, dataclasses.replace(base, amp="bf16", compile=True))
+        out["bf16+compile"] = Variant(arch, ds, cpu_bf16, dataclasses.replace(bf16, compile=True), keep_memory=True)
     return out
 
 
-def interleaved(fns: dict[str, Callable[[], float]], runs: int, warmup: int) -> tuple[dict[str, float], dict[str, float]]:
-    """(median seconds per call, seconds of the warm-up calls) of each fn, calling them round-robin."""
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    warm: dict[str, float] = {k: 0.0 for k in fns}
-    for i in range(warmup + runs):
-        for k, fn in fns.items():
-            dt = fn()
-            if i >= warmup:
-                times[k].append(dt)
-            else:
-                warm[k] += dt
-    return {k: statistics.median(v) for k, v in times.items()}, warm
+def interleaved(variants: dict[str, Variant], runs: int, block: int = 2) -> tuple[dict[str, float], dict[str, float]]:
+    """(median seconds per step, seconds of the first step) of each variant, in round-robin blocks.
+
+    Each block sets the variant's malloc mode, runs one untimed step (which settles the heap after
+    the previous variant's mode), then ``block`` timed steps; blocks repeat until each variant has
+    ``runs`` timed steps. The very first step of each variant (compile, first touch) is reported apart.
+    """
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    first: dict[str, float] = {}
+    while min(len(v) for v in times.values()) < runs:
+        for k, v in variants.items():
+            v.enter()
+            dt = v.step()
+            first.setdefault(k, dt)
+            for _ in range(min(block, runs - len(times[k]))):
+                times[k].append(v.step())
+    libc = host_memory._glibc()
+    if libc is not None:
+        host_memory.release_freed_memory(libc)
+    return {k: statistics.median(v) for k, v in times.items()}, first
 
 
-def bench_throughput(arch: str, ds: D.DatasetFiles, steps: int, with_compile: bool, preset: str = "paper") -> dict[str, Any]:
-    vs = variants_for(arch, ds, with_compile, preset)
-    med, warm = interleaved({k: v.step for k, v in vs.items()}, steps, warmup=1)
-    base = med["naive"]
-    return {"params": count_params(vs["fp32"].model), "steps": steps, "batch": BATCH,
+def bench_throughput(arch: str, ds: D.DatasetFiles, steps: int, with_compile: bool, preset: str = "paper",
+                     names: tuple[str, ...] = VARIANTS) -> dict[str, Any]:
+    vs = variants_for(arch, ds, with_compile, preset, names)
+    med, warm = interleaved(vs, steps)
+    ref = {k: med[k] for k in ("naive", "fp32", "bf16-mmap") if k in med}
+    return {"params": count_params(next(iter(vs.values())).model), "steps": steps, "batch": BATCH,
             "samples_per_s": {k: round(BATCH / t, 2) for k, t in med.items()},
-            "speedup_vs_naive": {k: round(base / t, 2) for k, t in med.items()},
-            "speedup_vs_fp32": {k: round(med["fp32"] / t, 2) for k, t in med.items()},
+            **{f"speedup_vs_{r}": {k: round(rt / t, 2) for k, t in med.items()} for r, rt in ref.items()},
             "first_step_s": {k: round(t, 1) for k, t in warm.items()}}
 
 
@@ -153,6 +181,7 @@ def main() -> None:
     ap.add_argument("--nets", default="netconemb,netgated")
     ap.add_argument("--steps", type=int, default=6, help="timed steps per variant")
     ap.add_argument("--compile", action="store_true", help="add the torch.compile variant")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"throughput variants to time, of {','.join(VARIANTS)}")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     ap.add_argument("--converge", type=Path, default=None, metavar="DATASET", help="short real runs on this dataset instead")
     ap.add_argument("--subset", type=int, default=300)
@@ -172,7 +201,7 @@ def main() -> None:
             if a.converge:
                 result["nets"][arch] = bench_converge(arch, a.converge, a.subset, a.epochs, a.seeds, a.compile, a.preset)
             else:
-                result["nets"][arch] = bench_throughput(arch, ds, a.steps, a.compile, a.preset)
+                result["nets"][arch] = bench_throughput(arch, ds, a.steps, a.compile, a.preset, tuple(a.variants.split(",")))
     result["wall_s"] = round(time.perf_counter() - t0, 1)
     result["loadavg_after"] = os.getloadavg()
     print(json.dumps(result, indent=2))

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from server.learn import data as D
 from server.learn.config import TrainConfig
 from server.learn.device import DeviceChoice, choose_device
+from server.learn.host_memory import reuse_freed_memory
 from server.learn.models import build_model, config_dict, count_params, forward, make_config
 
 CHECKPOINT_FORMAT = 1
@@ -172,6 +173,16 @@ def validate(model: torch.nn.Module, ds: D.DatasetFiles, norm: D.Normalizer, dev
     return sums[0].item() / n, ([sums[2].item() / n, sums[3].item() / n] if is_gated else None)
 
 
+def keeps_host_memory(dev: DeviceChoice) -> bool:
+    """Whether a run on ``dev`` keeps freed host memory for reuse (:mod:`server.learn.host_memory`).
+
+    On for CPU runs under autocast (``--amp bf16``): fresh gradient and activation buffers were
+    re-faulted by the kernel every step, about 15 % of a step (bench/bench_train.py, ``bf16`` against
+    ``bf16-mmap``). It changes no number; fp32 runs (``--amp off``, the reproduction) keep malloc's defaults.
+    """
+    return dev.device.type == "cpu" and dev.amp_dtype is not None
+
+
 def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_event: Callable[[dict[str, Any]], None] | None = None,
           should_stop: Callable[[], bool] | None = None) -> dict[str, Any]:
     """Train (or continue) the run in ``run_dir``; return the summary (also train_summary.json).
@@ -179,10 +190,16 @@ def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_even
     ``should_stop`` is polled after every step (the worker's SIGTERM flag); stopping saves
     ``last.pt`` at the exact step so that a later call with ``resume=True`` carries on.
     """
-    run_dir = Path(run_dir)
+    dev = choose_device(cfg.device, cfg.amp)
+    with reuse_freed_memory(keeps_host_memory(dev)):
+        return _train(cfg, Path(run_dir), dev, resume, on_event, should_stop)
+
+
+def _train(cfg: TrainConfig, run_dir: Path, dev: DeviceChoice, resume: bool, on_event: Callable[[dict[str, Any]], None] | None,
+           should_stop: Callable[[], bool] | None) -> dict[str, Any]:
+    """The body of :func:`train`, on the device chosen there."""
     rank, world = _dist_info()
     distributed = world > 1
-    dev = choose_device(cfg.device, cfg.amp)
     if distributed:
         if dev.device.type == "cuda":
             dev.device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
