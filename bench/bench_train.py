@@ -2,18 +2,29 @@
 
 Throughput (default): every variant runs ``server.learn.train.train_step`` (the step ``steerlab
 train`` runs) on batches of 10 gathered from a memory-mapped dataset and normalized by
-``train._prepare``, so the data pipeline is in the figure. Variants take turns (A, B, C, ...) in
-this process so that other load hits them alike; medians reported:
+``train._prepare``, so the data pipeline is in the figure. Variants take turns in this process so
+that other load hits them alike; medians reported:
 
 - ``naive``         fp32, NCHW, ``torch.optim.Adam`` defaults (the reference point of earlier figures);
 - ``fp32``          the product's default (``--amp off``): channels_last, fused Adam;
-- ``bf16``          the product with ``--amp bf16`` (``auto`` picks it on a CPU with AVX-512 BF16 / AMX; bf16 autocast on the
-                    convolutions, FC layers fp32, see models.fc_region), channels_last, fused Adam;
-- ``bf16+compile``  the same with ``compile=True`` (torch.compile; its one-off compile time is
-                    reported apart). Only with ``--compile``: compiling takes minutes on 2 cores.
+- ``bf16``          the product with ``--amp bf16`` (``auto`` picks it on a CPU with AVX-512 BF16 / AMX): bf16
+                    autocast on the convolutions, FC layers fp32 (models.fc_region), channels_last, fused Adam,
+                    freed host memory kept for reuse (server.learn.host_memory, train.keeps_host_memory);
+- ``bf16-mmap``     the same with glibc malloc's defaults (large blocks mapped and unmapped every step):
+                    ``--amp bf16`` as it was before host memory was kept, the same-run baseline of that lever;
+- ``bf16+compile``  ``bf16`` with ``compile=True`` (torch.compile; its one-off compile time is
+                    reported apart). Only with ``--compile``.
+
+Experiments, not product options, timed only when named in ``--variants``:
+``fp32+keepmem`` (fp32 with host memory kept), ``bf16+fc-autocast`` (autocast reaches the FC layers
+too: bf16 matmuls on AMX, weights cast from the fp32 masters on every step), ``bf16+1thread``
+(``bf16`` on one torch thread).
+
+Variants take turns in blocks (malloc's mode is process-wide; see ``interleaved``).
 
     python bench/bench_train.py                                  # both nets, 6 timed steps each
     python bench/bench_train.py --nets netgated --steps 4 --compile
+    python bench/bench_train.py --steps 4 --variants bf16-mmap,bf16,bf16+fc-autocast,bf16+1thread
 
 Convergence (``--converge DATASET``): short real runs through ``server.learn.train.train`` on the
 first ``--subset`` train and ``--subset // 4`` val frames of a built dataset (copied to a temporary
@@ -32,6 +43,7 @@ Prints one JSON object with the load average before and after.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import os
@@ -42,12 +54,13 @@ import time
 from pathlib import Path
 from collections.abc import Callable
 from typing import Any
+from unittest import mock
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from server.learn import data as D, host_memory  # noqa: E402
+from server.learn import data as D, host_memory, models  # noqa: E402
 from server.learn.config import TrainConfig  # noqa: E402
 from server.learn.device import DeviceChoice, choose_device  # noqa: E402
 from server.synthetic.dataset import make_synthetic_dataset, subset_dataset  # noqa: E402
@@ -62,8 +75,8 @@ class Variant:
     whether host memory is kept for reuse (``keep_memory``, see server.learn.host_memory)."""
 
     def __init__(self, arch: str, ds: D.DatasetFiles, dev: DeviceChoice, cfg: TrainConfig, naive: bool = False,
-                 keep_memory: bool = False) -> None:
-        self.keep_memory = keep_memory
+                 keep_memory: bool = False, threads: int = 0, fc_autocast: bool = False) -> None:
+        self.keep_memory, self.threads, self.fc_autocast = keep_memory, threads, fc_autocast
         torch.manual_seed(0)
         self.model = build_model(arch, make_config(arch, cfg.preset, image_size=ds.image_size))
         if dev.channels_last:
@@ -80,17 +93,23 @@ class Variant:
         libc = host_memory._glibc()
         if libc is not None:
             (host_memory.keep_freed_memory if self.keep_memory else host_memory.release_freed_memory)(libc)
+        torch.set_num_threads(self.threads or DEFAULT_THREADS)
 
     def step(self) -> float:
         b = self.batches[self.i % len(self.batches)]
         self.i += 1
+        # an experiment, not a product option: autocast reaches the FC layers too (models.fc_region bypassed)
+        fc = mock.patch.object(models, "fc_region", lambda x: contextlib.nullcontext()) if self.fc_autocast else contextlib.nullcontext()
         t0 = time.perf_counter()
-        rgb, depth, y = _prepare(self.dev, self.norm, D.gather(self.ds, b))
-        train_step(self.net, self.opt, self.dev, self.cfg, rgb, depth, y).item()
+        with fc:
+            rgb, depth, y = _prepare(self.dev, self.norm, D.gather(self.ds, b))
+            train_step(self.net, self.opt, self.dev, self.cfg, rgb, depth, y).item()
         return time.perf_counter() - t0
 
 
-VARIANTS = ("naive", "fp32", "bf16-mmap", "bf16", "fp32+keepmem")
+VARIANTS = ("naive", "fp32", "bf16-mmap", "bf16")
+EXPERIMENTS = ("fp32+keepmem", "bf16+fc-autocast", "bf16+1thread")
+DEFAULT_THREADS = torch.get_num_threads()
 
 
 def variants_for(arch: str, ds: D.DatasetFiles, with_compile: bool, preset: str = "paper",
@@ -106,6 +125,8 @@ def variants_for(arch: str, ds: D.DatasetFiles, with_compile: bool, preset: str 
         "bf16-mmap": lambda: Variant(arch, ds, cpu_bf16, bf16),
         "bf16": lambda: Variant(arch, ds, cpu_bf16, bf16, keep_memory=True),
         "fp32+keepmem": lambda: Variant(arch, ds, cpu_fp32, base, keep_memory=True),
+        "bf16+fc-autocast": lambda: Variant(arch, ds, cpu_bf16, bf16, keep_memory=True, fc_autocast=True),
+        "bf16+1thread": lambda: Variant(arch, ds, cpu_bf16, bf16, keep_memory=True, threads=1),
     }
     out = {k: make[k]() for k in names}
     if with_compile:
@@ -181,7 +202,7 @@ def main() -> None:
     ap.add_argument("--nets", default="netconemb,netgated")
     ap.add_argument("--steps", type=int, default=6, help="timed steps per variant")
     ap.add_argument("--compile", action="store_true", help="add the torch.compile variant")
-    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"throughput variants to time, of {','.join(VARIANTS)}")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"throughput variants to time, of {','.join(VARIANTS + EXPERIMENTS)}")
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch's default)")
     ap.add_argument("--converge", type=Path, default=None, metavar="DATASET", help="short real runs on this dataset instead")
     ap.add_argument("--subset", type=int, default=300)
