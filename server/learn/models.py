@@ -59,7 +59,8 @@ def fc_region(x: torch.Tensor) -> Any:
 
     At batch 10 the big FC layers are memory-bound: casting their weights to bf16 on every step
     (83M parameters for NetConEmb) costs more than bf16 saves, while the convolutions are
-    compute-bound and gain from bf16 (AMX / tensor cores). Measured in bench/bench_train.py.
+    compute-bound and gain from bf16 (AMX / tensor cores). Measured in bench/bench_train.py
+    (``bf16`` against the ``bf16+fc-autocast`` experiment, which bypasses this region).
     """
     if torch.is_autocast_enabled(x.device.type):
         return torch.autocast(x.device.type, enabled=False)
