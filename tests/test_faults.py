@@ -46,13 +46,18 @@ def _agent_proc(endpoint: str, robot_id: str) -> subprocess.Popen:
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+LOST_TIMEOUT_S = 6.0
+"""Long enough for a restarted agent process (Python, MuJoCo) to come back on a busy machine, where
+it took 2.9 s; short enough to wait for the give-up."""
+
+
 @pytest.fixture
 def fast_server(server_settings: Any) -> Iterator[Any]:
-    """The real app, declaring a robot lost after 1 s and ending its recording 2 s later."""
+    """The real app, declaring a robot lost after 1 s and ending its recording LOST_TIMEOUT_S later."""
     from server.cli.serve import BackgroundServer
 
     server_settings.robot_lost_s = 1.0
-    server_settings.recording_lost_timeout_s = 2.0
+    server_settings.recording_lost_timeout_s = LOST_TIMEOUT_S
     with BackgroundServer(server_settings) as srv:
         yield srv
 
@@ -79,14 +84,14 @@ def test_agent_killed_mid_recording_marks_the_gap_and_ends_the_session(fast_serv
         agent.send_signal(signal.SIGKILL)
         agent.wait(10)
         killed = time.monotonic()
-        assert _wait(lambda: rid in s.recording_ended, 10), "the session was never ended"
+        assert _wait(lambda: rid in s.recording_ended, LOST_TIMEOUT_S + 10), "the session was never ended"
         ended_after = time.monotonic() - killed
     finally:
         if agent.poll() is None:
             agent.kill()
             agent.wait()
     print(json.dumps({"session_ended_after_kill_s": round(ended_after, 3)}))
-    assert 2.0 <= ended_after < 6.0, ended_after
+    assert LOST_TIMEOUT_S <= ended_after < LOST_TIMEOUT_S + 6.0, ended_after
     ended = s.recording_ended[rid]
     assert "robot lost" in ended["reason"] and ended["session"]["status"] == "complete", ended
     row = httpx.get(f"{fast_server.url}/api/recording/{rid}/sessions", timeout=5).json()[0]
