@@ -90,7 +90,7 @@ class Variant:
 
     def enter(self) -> None:
         """Put the process's malloc in this variant's mode (process-wide, so set before each block of steps)."""
-        libc = host_memory._glibc()
+        libc = host_memory.glibc()
         if libc is not None:
             (host_memory.keep_freed_memory if self.keep_memory else host_memory.release_freed_memory)(libc)
         torch.set_num_threads(self.threads or DEFAULT_THREADS)
@@ -150,7 +150,7 @@ def interleaved(variants: dict[str, Variant], runs: int, block: int = 2) -> tupl
             first.setdefault(k, dt)
             for _ in range(min(block, runs - len(times[k]))):
                 times[k].append(v.step())
-    libc = host_memory._glibc()
+    libc = host_memory.glibc()
     if libc is not None:
         host_memory.release_freed_memory(libc)
     return {k: statistics.median(v) for k, v in times.items()}, first

@@ -47,7 +47,7 @@ TRIM_PERIOD_S = 30.0
 
 
 @functools.cache
-def _glibc() -> Any | None:
+def glibc() -> Any | None:
     """The process's C library if it is glibc (it has ``malloc_trim`` and ``mallopt``), else None."""
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
@@ -63,7 +63,7 @@ def tune_allocator(arena_max: int = DEFAULT_ARENA_MAX) -> bool:
 
     Arenas already made keep existing, so call it before the server starts its threads.
     """
-    libc = _glibc()
+    libc = glibc()
     if libc is None or arena_max <= 0:
         return False
     ok = bool(libc.mallopt(M_ARENA_MAX, int(arena_max)))
@@ -73,7 +73,7 @@ def tune_allocator(arena_max: int = DEFAULT_ARENA_MAX) -> bool:
 
 def trim() -> bool:
     """Give free heap pages back to the kernel (``malloc_trim(0)``); True if any were released."""
-    libc = _glibc()
+    libc = glibc()
     return bool(libc.malloc_trim(0)) if libc is not None else False
 
 
@@ -92,7 +92,7 @@ class Trimmer:
         self._thread = threading.Thread(target=self._run, name="malloc-trim", daemon=True)
 
     def start(self) -> "Trimmer":
-        if _glibc() is not None:
+        if glibc() is not None:
             self._thread.start()
         return self
 

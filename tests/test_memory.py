@@ -12,7 +12,7 @@ import pytest
 from robot_agent.zenoh_config import DATA_TX_QUEUE_BATCHES, ZenohSettings, listener
 from server import memory
 
-glibc = pytest.mark.skipif(memory._glibc() is None, reason="malloc_trim and mallopt are glibc's")
+glibc = pytest.mark.skipif(memory.glibc() is None, reason="malloc_trim and mallopt are glibc's")
 
 
 def _rss_mb() -> float:

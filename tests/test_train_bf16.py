@@ -14,7 +14,7 @@ from server.learn.models import build_model, make_config
 from server.learn.train import TrainConfig, _prepare, keeps_host_memory, make_optimizer, train, train_step
 from server.synthetic.dataset import make_synthetic_dataset
 
-glibc = pytest.mark.skipif(host_memory._glibc() is None, reason="mallopt is glibc's; elsewhere the context does nothing")
+glibc = pytest.mark.skipif(host_memory.glibc() is None, reason="mallopt is glibc's; elsewhere the context does nothing")
 
 
 @pytest.fixture(scope="module")

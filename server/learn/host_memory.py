@@ -15,9 +15,10 @@ Where the C library is not glibc (macOS, musl) it does nothing.
 from __future__ import annotations
 
 import ctypes
-import ctypes.util
 from contextlib import contextmanager
 from typing import Iterator
+
+from server.memory import glibc
 
 # mallopt parameters (glibc malloc.h)
 _M_TRIM_THRESHOLD = -1
@@ -26,20 +27,6 @@ _DEFAULT_TRIM_THRESHOLD = 128 * 1024
 _DEFAULT_MMAP_MAX = 65536
 _KEEP_TRIM_THRESHOLD = 2**31 - 1  # the largest value mallopt takes (an int)
 _depth = 0  # open reuse_freed_memory contexts; the outermost one restores the defaults
-
-
-def _glibc() -> ctypes.CDLL | None:
-    """The process's C library if it is glibc (it has ``mallopt`` and ``malloc_trim``), else None."""
-    name = ctypes.util.find_library("c")
-    if not name:
-        return None
-    try:
-        libc = ctypes.CDLL(name)
-    except OSError:
-        return None
-    if not (hasattr(libc, "mallopt") and hasattr(libc, "malloc_trim") and hasattr(libc, "gnu_get_libc_version")):
-        return None
-    return libc
 
 
 def keep_freed_memory(libc: ctypes.CDLL) -> bool:
@@ -61,7 +48,7 @@ def reuse_freed_memory(enabled: bool = True) -> Iterator[bool]:
     The settings are process-wide: nested contexts share them and the outermost exit restores them.
     """
     global _depth
-    libc = _glibc() if enabled else None
+    libc = glibc() if enabled else None
     if libc is None:
         yield False
         return
