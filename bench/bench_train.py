@@ -210,6 +210,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--preset", default="paper", choices=["paper", "tiny"], help="model size (tiny: a quick check, not a figure)")
     a = ap.parse_args()
+    unknown = set(a.variants.split(",")) - set(VARIANTS + EXPERIMENTS)
+    if unknown:
+        ap.error(f"unknown --variants {','.join(sorted(unknown))}; choose from {','.join(VARIANTS + EXPERIMENTS)}")
     if a.threads:
         torch.set_num_threads(a.threads)
     result: dict[str, Any] = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "loadavg_before": os.getloadavg(),
