@@ -45,15 +45,16 @@ class Fig:
     """Bytes already drawn per format, so the inlined SVG and the saved file are drawn once."""
 
 
-def new_figure(ncols: int = 1, size: tuple[float, float] = (5.0, 3.2), **subplot_kw: Any) -> tuple[Any, list[Any]]:
-    """A light-themed Figure with ``ncols`` axes side by side, each ``size`` inches (shared axes when asked)."""
+def new_figure(ncols: int = 1, size: tuple[float, float] = (5.0, 3.2), nrows: int = 1, **subplot_kw: Any) -> tuple[Any, list[Any]]:
+    """A light-themed Figure with ``nrows`` x ``ncols`` axes, each ``size`` inches (shared axes
+    when asked); the axes come back row by row in one list."""
     import matplotlib
     from matplotlib.figure import Figure
 
     with matplotlib.rc_context(STYLE):
-        fig = Figure(figsize=(size[0] * ncols if ncols > 1 else size[0], size[1]), layout="constrained")
-        axes = fig.subplots(1, ncols, squeeze=False, **subplot_kw)[0]
-    return fig, list(axes)
+        fig = Figure(figsize=(size[0] * ncols, size[1] * nrows), layout="constrained")
+        axes = fig.subplots(nrows, ncols, squeeze=False, **subplot_kw)
+    return fig, [ax for row in axes for ax in row]
 
 
 def styled(fn: Callable[..., T]) -> Callable[..., T]:

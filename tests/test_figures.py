@@ -27,7 +27,7 @@ def test_report_writes_every_figure_in_svg_pdf_and_300_dpi_png(runs: list[Path])
     html = report.write_report(runs[1]).read_text()
     plots = runs[1] / "plots"
     manifest = json.loads((plots / "figures.json").read_text())
-    assert [f["name"] for f in manifest] == ["loss", "gates", "scatter", "residuals", "confusion"]
+    assert [f["name"] for f in manifest] == ["loss", "gates", "scatter", "residuals", "confusion", "ablation", "per-level"]
     for f in manifest:
         svg = (plots / f"{f['name']}.svg").read_text()
         assert svg.lstrip().startswith("<?xml") and "<svg" in svg
@@ -57,7 +57,7 @@ def test_scatter_points_are_jittered_and_transparent(runs: list[Path]) -> None:
 
 def test_compare_overlays_loss_and_puts_scatter_side_by_side_on_shared_axes(runs: list[Path], tmp_path: Path) -> None:
     res = report.compare(runs, tmp_path / "cmp", name="cmp")
-    assert [f["name"] for f in res["figures"]] == ["loss", "scatter", "residuals"]
+    assert [f["name"] for f in res["figures"]] == ["loss", "scatter", "residuals", "ablation"]
     figs = F.compare_figures([report.collect(r) for r in runs])
     loss = figs[0].figure.axes[0]
     assert len(loss.get_lines()) == 4  # two runs x (train, validation) on one axes
@@ -65,7 +65,7 @@ def test_compare_overlays_loss_and_puts_scatter_side_by_side_on_shared_axes(runs
         a, b = f.figure.axes
         assert a.get_shared_x_axes().joined(a, b) and a.get_shared_y_axes().joined(a, b)
     html = Path(res["html"]).read_text()
-    assert html.count("<svg") == 3 and "shared axes" in html
+    assert html.count("<svg") == 4 and "shared axes" in html
     assert (tmp_path / "cmp" / "cmp-figures" / "scatter.pdf").exists()
     md = Path(res["markdown"]).read_text()
     assert md.startswith("### Table 2") and "| NetGated | paper | 6.11 |" in md

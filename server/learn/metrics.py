@@ -1,6 +1,7 @@
-"""Regression metrics of the paper's Table 2 and the per-level analyses, in plain numpy.
+"""Regression metrics of the paper's Table 2 and the per-level analyses, in plain numpy, and
+how a metrics.json lays them out (its scoring version, its ablation blocks).
 
-No torch here: reports and the web process may import this module.
+No torch here: reports, figures and the web process may import this module.
 """
 
 from __future__ import annotations
@@ -75,6 +76,16 @@ SCORING_VERSION = 2
 def scoring_version(metrics: dict) -> int:
     """The scoring version a metrics.json was written with (1 = before R^2 and fp32)."""
     return int((metrics.get("scoring") or {}).get("version", 1))
+
+
+def ablation_blocks(metrics: dict) -> dict[str, dict]:
+    """Table 3's results per zeroing space, ``{"normalized": {"note", "color", "depth"}, "raw": ...}``,
+    in the order evaluation computed them. A metrics.json written before raw-space zeroing existed
+    has only ``modes`` (zeroed in normalized space) and its ``ablation_note``."""
+    if metrics.get("ablation"):
+        return dict(metrics["ablation"])
+    return {"normalized": {"note": metrics.get("ablation_note", ""), "color": metrics["modes"]["color"],
+                           "depth": metrics["modes"]["depth"]}}
 
 
 # Keys of one row of Table 2/3 in metrics.json: "vs_r2" is VS = R^2; "explained_variance" is its own column.

@@ -95,20 +95,13 @@ def _timing(m: dict[str, Any]) -> list[Any]:
             f"{inf['name']} ({inf['precision']}, {inf['runs']} runs)"]
 
 
-def ablation_blocks(m: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """Ablation results per zeroing space ({"normalized": {"color": ..., "depth": ...}, ...})."""
-    if m.get("ablation"):
-        return m["ablation"]
-    return {"normalized": {"note": m.get("ablation_note", ""), "color": m["modes"]["color"], "depth": m["modes"]["depth"]}}
-
-
 def table2_rows(m: dict[str, Any], label: str) -> list[list[Any]]:
     return [[label, *_scores(m, m["modes"]["both"]), *_timing(m)]]
 
 
 def table3_rows(m: dict[str, Any], label: str) -> list[list[Any]]:
     names = {"color": "Color images", "depth": "Depth images"}
-    return [[label, names[k], space, *_scores(m, block[k])] for space, block in ablation_blocks(m).items() for k in ("color", "depth")]
+    return [[label, names[k], space, *_scores(m, block[k])] for space, block in M.ablation_blocks(m).items() for k in ("color", "depth")]
 
 
 T2 = ["Net", "MAE ×10³", "RMSE ×10³", "MedAE ×10³", "VS (R²)", "explained var.", "precision", "inference ms mean (forward)",
@@ -131,8 +124,17 @@ def run_tables(m: dict[str, Any], label: str | None = None) -> dict[str, Any]:
     """Tables 2 and 3 of one metrics.json as headers + rows, with the notes saying what they hold (for the UI)."""
     label = label or m["arch"]
     return {"table2": {"headers": T2, "rows": table2_rows(m, label)}, "table3": {"headers": T3, "rows": table3_rows(m, label)},
-            "notes": scoring_notes(m), "ablation_notes": {space: b.get("note", "") for space, b in ablation_blocks(m).items()},
+            "notes": scoring_notes(m), "ablation_notes": {space: b.get("note", "") for space, b in M.ablation_blocks(m).items()},
             "scoring_version": M.scoring_version(m)}
+
+
+BESIDE_TABLES = (F.ABLATION, F.PER_LEVEL, F.CLOSED_LOOP_RATES)
+"""Figures a report draws under the table they plot, not among the others."""
+
+
+def _figure(figs: list[F.Fig], name: str, heading: str = "h3") -> str:
+    """The figure called ``name`` inlined (empty if there is none)."""
+    return figure_html([f for f in figs if f.name == name], heading=heading)
 
 
 def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
@@ -148,16 +150,17 @@ def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
                      + _table(t["table2"]["headers"], t["table2"]["rows"]))
         parts.append("<h2>Ablation (paper Table 3)</h2>" + "".join(f"<p class='muted'>{escape(space)}: {escape(note)}</p>"
                                                                      for space, note in t["ablation_notes"].items())
-                     + _table(t["table3"]["headers"], t["table3"]["rows"]))
+                     + _table(t["table3"]["headers"], t["table3"]["rows"]) + _figure(figs, F.ABLATION))
         if "quantized_accuracy" in m["modes"]["both"]:
             parts.append(f"<p>Quantized accuracy (prediction rounded to the nearest level): {m['modes']['both']['quantized_accuracy']:.3f}</p>")
         rows = [[f"{r['level']:+.1f}", r["n"], r["mae"], r["rmse"], r["bias"], r["accuracy"]] for r in m.get("per_level", [])]
-        parts.append("<h2>Error per steering level</h2>" + _table(["level", "n", "MAE", "RMSE", "bias", "quantized acc."], rows))
+        parts.append("<h2>Error per steering level</h2>" + _table(["level (rad/s)", "n", "MAE (rad/s)", "RMSE (rad/s)", "bias (rad/s)",
+                                                                   "quantized acc."], rows) + _figure(figs, F.PER_LEVEL))
         if m.get("test_gates"):
             parts.append(f"<p>Mean gates on the test set: w_rgb {m['test_gates']['w_rgb']:.3f}, w_depth {m['test_gates']['w_depth']:.3f}</p>")
     else:
         parts.append("<p class='muted'>Not evaluated yet: run <code>steerlab eval RUN</code>.</p>")
-    parts.append(figure_html([f for f in figs if f.name != F.CLOSED_LOOP_RATES]))
+    parts.append(figure_html([f for f in figs if f.name not in BESIDE_TABLES]))
     cl = d.get("closedloop")
     if cl and cl.get("aggregate", {}).get("collisions_per_100m_ci"):
         a, ex = cl["aggregate"], cl.get("expert") or {}
@@ -172,7 +175,7 @@ def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
              ["collisions per 100 m", ci(a["collisions_per_100m_ci"]), ci(ex.get("collisions_per_100m_ci"))],
              ["interventions per 100 m", ci(a["interventions_per_100m_ci"]), ci(ex.get("interventions_per_100m_ci"))],
              ["collision-free share", ci(a["collision_free_share_ci"]), ci(ex.get("collision_free_share_ci"))]])
-            + figure_html([f for f in figs if f.name == F.CLOSED_LOOP_RATES], heading="h3"))
+            + _figure(figs, F.CLOSED_LOOP_RATES))
     if d["card"]:
         c = d["card"]
         parts.append("<h2>Export</h2>" + _table(["file", "value"], [["onnx", "export/model.onnx"], ["torchscript", "export/model.ts"],
@@ -192,10 +195,15 @@ def write_report(run_dir: str | Path) -> Path:
     return out
 
 
+COMPARE_LAYOUT = 2
+"""Bumped when a comparison gains or changes a figure or table, so older ones are drawn again
+(2: the ablation figure)."""
+
+
 def inputs_key(run_dirs: list[Path]) -> str:
     """A digest of what a comparison is drawn from: each run folder's files and export card, by
-    name, size and modification time."""
-    h = hashlib.sha256()
+    name, size and modification time, and the comparison's layout."""
+    h = hashlib.sha256(f"layout {COMPARE_LAYOUT};".encode())
     for r in run_dirs:
         for p in sorted([*Path(r).glob("*"), Path(r) / "export" / "model_card.json"]):
             if p.is_file():
@@ -240,8 +248,8 @@ def compare(run_dirs: list[Path], out_dir: Path, name: str = "compare", formats:
               "notes": notes, "figures": json.loads((fig_dir / "figures.json").read_text()), "figures_dir": str(fig_dir)}
     html = [f"<!doctype html><html><head><meta charset='utf-8'><title>steerlab comparison</title><style>{CSS}</style></head><body>",
             "<h1>Run comparison</h1><h2>Test metrics (Table 2)</h2>", _table(T2, t2), "<h2>Ablation (Table 3)</h2>", _table(T3, t3),
-            "".join(f"<p class='muted'>{escape(run)}: {escape(' '.join(n))}</p>" for run, n in notes.items()),
-            figure_html(figs), "</body></html>"]
+            _figure(figs, F.ABLATION), "".join(f"<p class='muted'>{escape(run)}: {escape(' '.join(n))}</p>" for run, n in notes.items()),
+            figure_html([f for f in figs if f.name not in BESIDE_TABLES]), "</body></html>"]
     (out_dir / f"{name}.html").write_text("".join(html), encoding="utf-8")
     paper = P.side_by_side_markdown([(F.run_label(d), d["metrics"]) for d in data if d["metrics"]])
     (out_dir / f"{name}.md").write_text(paper, encoding="utf-8")

@@ -66,6 +66,9 @@ class RunDetail(RunView, Open):
     """Files to download from ``/api/runs/{id}/files/``."""
     figures: list[dict[str, Any]]
     """The figure manifest (``plots/figures.json``)."""
+    stamp: str
+    """Changes whenever a file the page shows changes (size or modification time of each, the
+    figure manifest included): what the Run page's refresh compares."""
     jobs: list[JobRow]
 
 
@@ -122,6 +125,18 @@ def _operator(request: Request, why: str) -> None:
 
 def _submit(request: Request, kind: str, args: dict[str, Any], run_id: str) -> JobRow:
     return services_of(request).jobs.submit(kind, args, run_id)
+
+
+def files_stamp(folder: Path, names: list[str]) -> str:
+    """A short digest of the name, size and modification time of each of ``names`` in ``folder``."""
+    h = hashlib.sha1()
+    for name in names:
+        try:
+            st = (folder / name).stat()
+        except OSError:
+            continue
+        h.update(f"{name}:{st.st_size}:{st.st_mtime_ns};".encode())
+    return h.hexdigest()[:16]
 
 
 def _run_or_404(request: Request, run_id: str) -> tuple[RunRow, Path]:
@@ -255,6 +270,7 @@ def get_run(request: Request, run_id: str) -> dict[str, Any]:
     out["files"] = sorted(f for f in FILES if (folder / f).exists()) + sorted(f"plots/{p.name}" for p in (folder / "plots").glob("*.svg"))
     manifest = folder / "plots" / "figures.json"
     out["figures"] = json.loads(manifest.read_text()) if manifest.exists() else []
+    out["stamp"] = files_stamp(folder, [*out["files"], "plots/figures.json"])
     out["jobs"] = J.list_jobs(s.catalog, run_id=run_id, limit=20)
     return out
 

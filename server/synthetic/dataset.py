@@ -98,10 +98,13 @@ def subset_dataset(src: str | Path, dst: str | Path, n_train: int, n_val: int, n
     return dst
 
 
-def make_evaluated_run(run_dir: str | Path, arch: str = "netconemb", epochs: int = 6, n_test: int = 132, seed: int = 0) -> Path:
+def make_evaluated_run(run_dir: str | Path, arch: str = "netconemb", epochs: int = 6, n_test: int = 132, seed: int = 0,
+                       scoring: int = 1) -> Path:
     """Write a synthetic, already evaluated run folder (no torch): config, progress.jsonl with
     ``epochs`` epochs, predictions.npz of ``n_test`` quantized labels with noisy predictions,
     and metrics.json computed by :mod:`server.learn.metrics`, as evaluation lays them out.
+    ``scoring=1``: the layout of an older steerlab (no R², normalized zeroing only);
+    ``scoring=2``: today's (VS = R², fp32, both zeroing spaces, forward and end-to-end timing).
     For tests and screenshots of reports; the card says ``synthetic``."""
     from server.learn import metrics as M
 
@@ -126,5 +129,36 @@ def make_evaluated_run(run_dir: str | Path, arch: str = "netconemb", epochs: int
                "confusion": {"levels": list(M.LEVELS), "counts": M.confusion_matrix(y, preds["both"])},
                "inference": {"median_ms": 1.0, "runs": 1, "name": "synthetic", "amp": "off"},
                "ablation_note": "synthetic predictions"}
+    if scoring >= 2:
+        _current_scoring(run_dir, metrics, y, rng)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return run_dir
+
+
+def _current_scoring(run_dir: Path, metrics: dict, y: np.ndarray, rng: np.random.Generator) -> None:
+    """Turn ``metrics`` into scoring version 2's layout, with raw-space zeroing (a larger,
+    biased error) beside normalized, and add its predictions to predictions.npz."""
+    from server.learn import metrics as M
+
+    with np.load(run_dir / "predictions.npz") as z:
+        preds = {k: z[k] for k in z.files}
+    for mode, (bias, s) in (("color", (0.05, 0.12)), ("depth", (-0.08, 0.15))):
+        preds[f"pred_{mode}_normalized"] = preds[f"pred_{mode}"]
+        preds[f"pred_{mode}_raw"] = y + bias + rng.normal(0, s, size=len(y))
+    np.savez(run_dir / "predictions.npz", **preds)
+
+    def scored(p: np.ndarray) -> dict:
+        return {**M.regression_metrics(y, p), "precision": "fp32"}
+
+    metrics["modes"] = {"both": {**scored(preds["pred_both"]), "quantized_accuracy": metrics["modes"]["both"]["quantized_accuracy"]},
+                        "color": scored(preds["pred_color"]), "depth": scored(preds["pred_depth"])}
+    notes = {"normalized": "synthetic predictions, zeroed in normalized input space", "raw": "synthetic predictions, zeroed in raw input space"}
+    metrics["ablation"] = {space: {"note": note, **{m: scored(preds[f"pred_{m}_{space}"]) for m in ("color", "depth")}}
+                           for space, note in notes.items()}
+    timing = {"mean_ms": 1.0, "median_ms": 1.0, "p90_ms": 1.1}
+    metrics.update({
+        "scoring": {"version": M.SCORING_VERSION, "vs": "VS = R^2 (synthetic)", "explained_variance": "1 - Var(y - y_hat) / Var(y)"},
+        "precision": "fp32", "precision_note": "Tables 2 and 3 computed in fp32 on synthetic data",
+        "ablation_space": "normalized", "ablation_note": notes["normalized"],
+        "inference": {"batch": 5, "runs": 1, "warmup": 0, "precision": "fp32", "name": "synthetic",
+                      "forward": {**timing, "includes": "synthetic"}, "end_to_end": {**timing, "includes": "synthetic"}}})

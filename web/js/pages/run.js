@@ -5,8 +5,10 @@
 // metrics, exported models), and the actions the run's state allows (cancel, resume, eval,
 // report, export, DAgger), the closed-loop figures with 95% intervals and, for a run of a DAgger
 // chain, its curve of collisions per 100 m per iteration against the expert and its lineage.
+// Tables 3 and the error per steering level have their figures under them.
 // Progress comes over WS /ws/runs/{id}/progress, falling back to polling
-// GET /api/runs/{id}/progress?offset=N; each stage's start and end refresh the page at once.
+// GET /api/runs/{id}/progress?offset=N; each stage's start and end refresh the page at once, and
+// the page redraws whenever a file it shows changes (GET /api/runs/{id}'s stamp, polled every 3 s).
 import { getJSON, postJSON, wsURL } from '../api.js';
 import { el, duration } from '../format.js';
 import { lineChart } from '../charts.js';
@@ -175,7 +177,9 @@ export async function mount(root, ctx) {
     const job = run.jobs.find((j) => ACTIVE.includes(j.status));
     stage.textContent = (job && job.status === 'queued' ? STATUS_STAGE.queued : STATUS_STAGE[run.status])
       || (job ? `${job.kind}…` : '');
-    const key = JSON.stringify([run.status, run.updated_at, run.files, run.jobs.map((j) => j.status)]);
+    // run.stamp changes with any file the page shows (a later closed-loop evaluation rewriting
+    // closedloop.json, a report redrawing its figures), so those redraw without a reload.
+    const key = JSON.stringify([run.status, run.updated_at, run.stamp, run.files, run.jobs.map((j) => j.status)]);
     if (key === lastRunJSON) return;
     lastRunJSON = key;
     const base = `/api/runs/${encodeURIComponent(id)}`;
@@ -197,6 +201,12 @@ export async function mount(root, ctx) {
     const m = run.metrics_full;
     const t = run.tables;
     const parts = [];
+    const figSrc = (name) => `${base}/files/plots/${name}?v=${encodeURIComponent(run.stamp)}`;
+    // The figure of a table (Table 3, the error per steering level), drawn under it.
+    const beside = (name) => {
+      const f = run.figures.filter((x) => x.name === name);
+      return f.length ? [figureGallery(f, figSrc)] : [];
+    };
     if (m && t) {
       const fmtRow = (r) => r.map((v) => (typeof v === 'number' ? num(v) : v));
       parts.push(el('h2', {}, 'Test metrics (Table 2)'), ...t.notes.map((n) => el('p', { class: 'muted' }, n)),
@@ -205,19 +215,22 @@ export async function mount(root, ctx) {
         parts.push(el('p', {}, `Quantized accuracy (prediction rounded to the nearest level): ${num(m.modes.both.quantized_accuracy, 3)}`));
       }
       parts.push(el('h2', {}, 'Ablation (Table 3)'), ...Object.entries(t.ablation_notes).map(([space, note]) => el('p', { class: 'muted' }, `${space}: ${note}`)),
-        table(t.table3.headers, t.table3.rows.map(fmtRow)));
+        table(t.table3.headers, t.table3.rows.map(fmtRow)), ...beside('ablation'));
       parts.push(el('h2', {}, 'Error per steering level'), table(['level (rad/s)', 'n', 'MAE (rad/s)', 'RMSE (rad/s)', 'bias (rad/s)', 'quantized acc.'],
-        m.per_level.map((r) => [r.level.toFixed(1), r.n, num(r.mae, 3), num(r.rmse, 3), num(r.bias, 3), num(r.accuracy, 3)])));
+        m.per_level.map((r) => [r.level.toFixed(1), r.n, num(r.mae, 3), num(r.rmse, 3), num(r.bias, 3), num(r.accuracy, 3)])),
+      ...beside('per-level'));
     } else if (run.tables_error) {
       parts.push(el('p', { class: 'error' }, run.tables_error));
     }
     parts.push(...closedLoopSection(run, base));
     // The DAgger section above shows the chain's live curve; the report's copy stays in the figures zip.
     // So does the closed-loop section its rates (from the evaluation's own figures).
+    // The tables' own figures are under their tables (when the tables are shown).
+    const drawn = m && t ? ['ablation', 'per-level'] : [];
     const gallery = run.figures.filter((f) => !(run.dagger && f.name === 'dagger-curve')
-      && !(run.closedloop && run.closedloop.result && f.name === 'closedloop-rates'));
+      && !(run.closedloop && run.closedloop.result && f.name === 'closedloop-rates') && !drawn.includes(f.name));
     if (gallery.length) {
-      parts.push(el('h2', {}, 'Figures'), figureGallery(gallery, (name) => `${base}/files/plots/${name}?v=${encodeURIComponent(run.updated_at)}`));
+      parts.push(el('h2', {}, 'Figures'), figureGallery(gallery, figSrc));
     }
     results.replaceChildren(...parts);
   }
