@@ -18,6 +18,7 @@ import pytest
 from server.learn import figures as F
 from server.learn import metrics as M
 from server.learn import report
+from server.plots import write_figures
 from server.synthetic.dataset import make_evaluated_run
 
 
@@ -126,7 +127,8 @@ def test_compare_draws_the_ablation_of_every_run_under_table_3(runs: list[Path],
 
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[Any]:
-    """The real app over two evaluated runs in the catalog, with their reports written."""
+    """The real app over two evaluated runs in the catalog; run a has the two figures written
+    as its report writes them (the other figures are left out: encoding them takes seconds)."""
     from fastapi.testclient import TestClient
 
     from robot_agent.zenoh_config import free_tcp_endpoint, listener
@@ -141,7 +143,8 @@ def client(tmp_path: Path) -> Iterator[Any]:
         for run_id, arch, scoring in (("a", "netconemb", 2), ("b", "netgated", 1)):
             folder = make_evaluated_run(data.runs / run_id, arch, seed=len(arch), scoring=scoring)
             R.create_run(cat, run_id, "synthetic", None, arch, json.loads((folder / "config.json").read_text()), status="evaluated")
-            report.write_report(folder)
+        figs = [f for f in F.run_figures(report.collect(data.runs / "a")) if f.name in (F.ABLATION, F.PER_LEVEL)]
+        write_figures(figs, data.runs / "a" / "plots")
     finally:
         cat.close()
     settings = Settings(data_dir=data.root, zenoh=listener(free_tcp_endpoint()), auth=False)
@@ -162,8 +165,8 @@ def test_routes_serve_the_figures_and_refuse_bad_ids_without_a_5xx(client: Any) 
     assert "ablation" in [f["name"] for f in cmp["figures"]]
     r = client.get("/api/runs/compare/figure/ablation.svg", params={"ids": "a,b"})
     assert r.status_code == 200 and "netgated (b)" in r.text
-    with zipfile.ZipFile(io.BytesIO(client.get("/api/runs/compare/figures.zip", params={"ids": "a,b", "formats": "pdf"}).content)) as z:
-        assert "compare-figures/ablation.pdf" in z.namelist()
+    with zipfile.ZipFile(io.BytesIO(client.get("/api/runs/compare/figures.zip", params={"ids": "a,b", "formats": "svg"}).content)) as z:
+        assert "compare-figures/ablation.svg" in z.namelist()
     for url, params in (("/api/runs/nope/files/plots/ablation.svg", {}), ("/api/runs/a/files/plots/ablation.eps", {}),
                         ("/api/runs/a/files/plots/..%2Fmetrics.json", {}), ("/api/runs/%00/files/plots/ablation.svg", {}),
                         ("/api/runs/compare/figure/ablation.svg", {"ids": "a,nope"}),
