@@ -155,7 +155,14 @@ def test_import_and_dataset_build_job(curate_server: Any, tmp_path: Path) -> Non
         ds = c.get(f"/api/datasets/{st['dataset_id']}").json()
         assert ds["frames"] == 90 + 45 + 12 and ds["card"]["split"]["mode"] == "random" and ds["name"] == "api"
         assert [d["id"] for d in c.get("/api/datasets").json()] == [ds["id"]]
-        ex = c.post(f"/api/datasets/{ds['id']}/export", json={"format": "numpy"})
-        assert ex.status_code == 200 and Path(ex.json()["path"]).is_dir()
+        ex = c.post(f"/api/datasets/{ds['id']}/export", json={"format": "numpy"})  # a job, with progress
+        assert ex.status_code == 202 and ex.json()["job"]["kind"] == "dataset_export" and not ex.json()["existing"]
+        eid = ex.json()["job"]["id"]
+        assert curate_server.services.jobs.wait(eid, timeout=60).status == "done"
+        st = c.get(f"/api/datasets/jobs/{eid}").json()
+        assert st["status"] == "done" and st["done"] == st["total"] == ds["frames"] and st["unit"] == "frames"
+        assert st["path"] == ex.json()["path"] and Path(st["path"]).is_dir() and len(list(Path(st["path"], "color").iterdir())) == ds["frames"]
+        again = c.post(f"/api/datasets/{ds['id']}/export", json={"format": "numpy"})
+        assert again.status_code == 200 and again.json()["existing"] and again.json()["job"] is None
         assert c.post(f"/api/datasets/{ds['id']}/export", json={"format": "tfrecord"}).status_code == 422
         assert c.get("/api/datasets/nope").status_code == 404

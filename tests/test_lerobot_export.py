@@ -158,3 +158,37 @@ def test_lerobot_itself_loads_the_export(exported: dict[str, Any]) -> None:
     assert item["task"] == "avoid obstacles"
     assert float(item["action"][0]) == pytest.approx(float(labels[0]))
     assert float(item["action"][1]) == pytest.approx(float(labels[1]))
+
+
+def test_the_export_job_reports_images_done_of_total_and_writes_once(exported: dict[str, Any]) -> None:
+    """``dataset_export`` as the server's queue runs it: its own process, ``@progress`` lines."""
+    import os
+    import subprocess
+    import sys
+
+    from server.jobs import progress as P
+
+    paths = DataDir(exported["folder"].parent.parent)
+    cat = Catalog(paths.catalog)
+    try:
+        from server.catalog import datasets as D
+
+        dataset_id = D.list_datasets(cat)[0].id
+    finally:
+        cat.close()
+    cmd = [sys.executable, "-m", "server.datasets.worker", "dataset_export", "--data-dir", str(paths.root), "--args",
+           json.dumps({"dataset_id": dataset_id, "format": "lerobot"})]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+    records = []
+    for _ in range(2):
+        done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+        assert done.returncode == P.EXIT_DONE, done.stdout + done.stderr
+        records.append([r for r in map(P.parse, done.stdout.splitlines()) if r is not None])
+    first, second = records
+    bars = [r for r in first if r["type"] == "export"]
+    assert bars and all(r["unit"] == "images" and r["total"] == 2 * exported["frames"] for r in bars)
+    assert bars[-1]["done"] == bars[-1]["total"] and [r["done"] for r in bars] == sorted(r["done"] for r in bars)
+    out = Path(first[-1]["path"])
+    assert first[-1]["type"] == "end" and first[-1]["frames"] == exported["frames"] and (out / "meta/info.json").is_file()
+    assert out == paths.exports / f"{dataset_id}-lerobot" and not list(paths.exports.glob(".*.part"))
+    assert second == [{"type": "end", "format": "lerobot", "path": str(out), "frames": exported["frames"], "existing": True}]

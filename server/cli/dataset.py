@@ -166,17 +166,17 @@ def show_cmd(data_dir: Path, dataset_id: str, as_json: bool) -> None:
               help="Output folder [default: <data>/exports/<id>-<format>].")
 def export_cmd(data_dir: Path, dataset_id: str, fmt: str, output: Path | None) -> None:
     """Export as a LeRobot v3.0 dataset (needs pyarrow) or plain NumPy + PNG files."""
-    from server.datasets.export_lerobot import ExportUnavailable, export_lerobot
-    from server.datasets.export_numpy import export_numpy
+    from server.datasets.export_lerobot import ExportUnavailable
+    from server.datasets.exports import export_dataset, export_folder
 
     paths, catalog = open_data_dir(data_dir)
     row = _resolve(catalog, dataset_id)
     catalog.close()
-    out = output or paths.exports / f"{row.id}-{fmt}"
+    out = output or export_folder(paths, row.id, fmt)
     folder = paths.root / row.path
     try:
         with Progress(f"exporting {row.id} ({fmt})", max(row.frames, 1), "frames") as bar:
-            res = (export_lerobot if fmt == "lerobot" else export_numpy)(folder, out, progress=lambda d, t: bar.update(d, t))
+            res = export_dataset(fmt, folder, out, progress=lambda d, t: bar.update(d, t))
             bar.finish(f"exported {row.id}: {res['frames']} frames ({fmt}) in {bar.elapsed():.1f} s to {res['path']}")
     except (ExportUnavailable, FileExistsError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None

@@ -35,7 +35,7 @@ from typing import Any, Callable
 import numpy as np
 
 from server.datasets import lerobot_stats as S
-from server.datasets.files import require_files
+from server.datasets.files import partial_folder, require_files
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -53,6 +53,15 @@ def _pyarrow() -> Any:
     except ImportError:
         raise ExportUnavailable("the LeRobot export needs pyarrow: pip install pyarrow") from None
     return pa, pq
+
+
+def check_dependencies() -> None:
+    """Raise ExportUnavailable, naming the package, unless pyarrow and pandas can be imported."""
+    _pyarrow()
+    try:
+        import pandas  # noqa: F401
+    except ImportError:
+        raise ExportUnavailable("the LeRobot export needs pandas: pip install pandas") from None
 
 
 def episode_bounds(sess: np.ndarray, seq: np.ndarray, frame: np.ndarray, cap: np.ndarray,
@@ -119,7 +128,7 @@ def export_lerobot(dataset_dir: Path, out: Path, fps: int | None = None, robot_t
     fps = int(fps) if fps else max(1, round(1e9 / period))
     starts = episode_bounds(sess, seq, frame, cap, period)
     ends = np.r_[starts[1:], n].astype(np.int64)
-    tmp = out.with_name(f".{out.name}.part")
+    tmp = partial_folder(out)
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "data/chunk-000").mkdir(parents=True)
     (tmp / "meta/episodes/chunk-000").mkdir(parents=True)

@@ -17,7 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from server.datasets.files import require_files
+from server.datasets.files import partial_folder, require_files
 
 
 def export_numpy(dataset_dir: Path, out: Path, workers: int = 2,
@@ -30,7 +30,7 @@ def export_numpy(dataset_dir: Path, out: Path, workers: int = 2,
     require_files(dataset_dir)
     if out.exists():
         raise FileExistsError(f"{out} already exists; remove it or give another folder with -o")
-    tmp = out.with_name(f".{out.name}.part")
+    tmp = partial_folder(out)
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "color").mkdir(parents=True)
     (tmp / "depth").mkdir()

@@ -1,10 +1,17 @@
-"""The files a built dataset folder holds, and a check that names what is missing and how to fix it."""
+"""The files a built dataset folder holds, a check that names what is missing and how to fix it, and
+where an export is written until it is complete."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 FILES = ("color.npy", "depth.npy", "labels.npy", "splits.npz", "stats.json", "card.json", "frames.npz")
+
+
+def partial_folder(out: Path) -> Path:
+    """Where an export to ``out`` is written before it is renamed into place (``.<name>.part``
+    beside it), so that an unfinished export never looks like a finished one."""
+    return Path(out).with_name(f".{Path(out).name}.part")
 
 
 def require_files(dataset_dir: Path, names: tuple[str, ...] = FILES) -> None:

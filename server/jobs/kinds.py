@@ -41,9 +41,10 @@ JOB_KINDS: dict[str, JobKind] = {
     "report": JobKind(_LEARN),
     "export": JobKind(_LEARN),
     "dataset_build": JobKind("server.datasets.worker"),
+    "dataset_export": JobKind("server.datasets.worker"),
     "closedloop": JobKind("server.closedloop.worker"),
     "dagger": JobKind("server.dagger.worker"),
 }
 """kind -> :class:`JobKind`: what the server's queue runs (train, eval, report and export are the
-learn worker's, dataset builds the datasets worker's, closed-loop evaluations the closed-loop one's, DAgger chains
+learn worker's, dataset builds and exports the datasets worker's, closed-loop evaluations the closed-loop one's, DAgger chains
 the DAgger one's)."""

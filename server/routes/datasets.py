@@ -1,16 +1,16 @@
-"""``/api/datasets``: build (as a background job), list, show, preview and export datasets.
+"""``/api/datasets``: build and export (as background jobs), list, show and preview datasets.
 
-A build runs as a ``dataset_build`` job of the server's JobQueue (its own process, progress in
-the job row); ``POST`` answers at once with a job id to poll at ``/api/datasets/jobs/{id}``.
+A build runs as a ``dataset_build`` job of the server's JobQueue, an export as a
+``dataset_export`` job (each its own process, progress in the job row); ``POST`` answers at once
+with a job id to poll at ``/api/datasets/jobs/{id}``.
 """
 
 from __future__ import annotations
 
-import asyncio
 from functools import partial
 from typing import Any, Literal
 
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, HTTPException, Request, Response
 from pydantic import BaseModel, Field
 
 from server.catalog.jobs import JobRow, JobStatus
@@ -52,13 +52,21 @@ class DatasetView(DatasetBase):
 
 
 class BuildJob(BaseModel):
-    """A dataset build job: status and progress."""
+    """A dataset build or export job: status and progress (``done`` of ``total`` ``unit``)."""
 
     id: int
+    kind: str
+    """``dataset_build`` or ``dataset_export``."""
     status: JobStatus
     error: str | None
     done: int | None
     total: int | None
+    unit: str
+    """What ``done`` and ``total`` count: frames, or images (the LeRobot export: colour, then depth)."""
+    format: str | None
+    """An export's format."""
+    path: str | None
+    """An export's folder, once written."""
     dataset_id: str | None
     """Once built."""
     hash: str | None
@@ -85,11 +93,14 @@ class Preview(BaseModel):
 
 
 class DatasetExport(Open):
-    """An export's summary (the LeRobot one adds episodes, fps and codebase version)."""
+    """An export already written (``existing``), or the job now writing it (``job``, to poll at
+    ``GET /api/datasets/jobs/{id}``)."""
 
     format: str
     path: str
     frames: int
+    existing: bool
+    job: BuildJob | None
 
 
 class BuildBody(Body):
@@ -133,10 +144,13 @@ def _check(lib: Any, body: BuildBody) -> list[str]:
 
 def _job_view(job: JobRow) -> dict[str, Any]:
     p = job.progress or {}
+    end = p.get("type") == "end"
     return {
-        "id": job.id, "status": job.status, "error": job.error,
-        "done": p.get("done", p.get("frames") if p.get("type") == "end" else 0), "total": p.get("total", p.get("frames")),
-        "dataset_id": p.get("dataset_id"), "hash": p.get("hash"), "created_at": job.created_at,
+        "id": job.id, "kind": job.kind, "status": job.status, "error": job.error,
+        "done": p.get("done", p.get("frames") if end else 0), "total": p.get("total", p.get("frames")),
+        "unit": p.get("unit", "frames") if not end else "frames",
+        "format": job.args.get("format"), "path": p.get("path") if end else None,
+        "dataset_id": p.get("dataset_id", job.args.get("dataset_id")), "hash": p.get("hash"), "created_at": job.created_at,
     }  # fmt: skip
 
 
@@ -165,22 +179,23 @@ def build(body: BuildBody, request: Request) -> dict[str, Any]:
 
 @router.get("/jobs", response_model=list[BuildJob])
 def build_jobs(request: Request) -> list[dict[str, Any]]:
-    """Recent dataset builds (queued, running, finished)."""
+    """Recent dataset builds and exports (queued, running, finished)."""
     from server.catalog import jobs as J
-    from server.datasets.worker import KIND
+    from server.datasets.worker import EXPORT_KIND, KIND
 
-    return [_job_view(j) for j in J.list_jobs(services_of(request).catalog, limit=50) if j.kind == KIND]
+    return [_job_view(j) for j in J.list_jobs(services_of(request).catalog, limit=50) if j.kind in (KIND, EXPORT_KIND)]
 
 
 @router.get("/jobs/{job_id}", response_model=BuildJob)
 def build_job(job_id: str, request: Request) -> dict[str, Any]:
+    """One dataset build or export job."""
     from server.catalog import jobs as J
-    from server.datasets.worker import KIND
+    from server.datasets.worker import EXPORT_KIND, KIND
 
     numeric = job_id.isascii() and job_id.isdigit() and int(job_id) < 2**63  # SQLite INTEGER range
     job = J.get_job(services_of(request).catalog, int(job_id)) if numeric else None
-    if job is None or job.kind != KIND:
-        raise HTTPException(404, f"no build job {job_id}")
+    if job is None or job.kind not in (KIND, EXPORT_KIND):
+        raise HTTPException(404, f"no dataset job {job_id}")
     return _job_view(job)
 
 
@@ -240,23 +255,35 @@ class ExportBody(Body):
 
 
 @router.post("/{dataset_id}/export", response_model=DatasetExport)
-async def export(dataset_id: str, body: ExportBody, request: Request) -> dict[str, Any]:
-    """Write ``<data>/exports/<id>-<format>/`` (LeRobot v3.0 or NumPy/PNG)."""
-    from server.datasets.export_lerobot import ExportUnavailable, export_lerobot
-    from server.datasets.export_numpy import export_numpy
+def export(dataset_id: str, body: ExportBody, request: Request, response: Response) -> dict[str, Any]:
+    """Export to ``<data>/exports/<id>-<format>/`` (LeRobot v3.0 or NumPy/PNG) as a job
+    (``dataset_export``, 202; poll ``GET /api/datasets/jobs/{id}`` for frames done of total), or
+    200 with the folder when it is already written. A second request while the job is queued or
+    running gets the same job."""
+    from server.catalog import jobs as J
+    from server.datasets.export_lerobot import ExportUnavailable
+    from server.datasets.exports import check_format, export_folder
+    from server.datasets.files import require_files
+    from server.datasets.worker import EXPORT_KIND
 
     s = services_of(request)
     row = show(dataset_id, request)
-    if body.format not in ("lerobot", "numpy"):
-        raise HTTPException(422, f"unknown export format {body.format!r}; use lerobot or numpy")
-    src = s.paths.root / row["path"]
-    out = s.paths.exports / f"{row['id']}-{body.format}"
-    if out.exists():
-        return {"format": body.format, "path": str(out), "frames": row["frames"], "existing": True}
-    fn = export_lerobot if body.format == "lerobot" else export_numpy
+    summary = {"format": body.format, "frames": row["frames"]}
     try:
-        return await asyncio.to_thread(fn, src, out)
+        check_format(body.format)
+        out = export_folder(s.paths, row["id"], body.format)
+        if out.exists():
+            return {**summary, "path": str(out), "existing": True, "job": None}
+        require_files(s.paths.root / row["path"])
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
     except ExportUnavailable as exc:
         raise HTTPException(501, str(exc)) from None
     except FileNotFoundError as exc:
         raise HTTPException(404, str(exc)) from None
+    args = {"dataset_id": row["id"], "format": body.format}
+    active = [j for status in ("running", "queued") for j in J.list_jobs(s.catalog, status=status)
+              if j.kind == EXPORT_KIND and j.args == args]
+    job = active[0] if active else s.jobs.submit(EXPORT_KIND, args)
+    response.status_code = 202
+    return {**summary, "path": str(out), "existing": False, "job": _job_view(job)}

@@ -1,6 +1,7 @@
 // The Datasets page (#/datasets?sessions=a,b): build a dataset from sessions (split mode, seed,
 // block length, latency shift with its effect on the label distribution), follow the build
-// job's progress, and list, inspect and export the datasets built.
+// job's progress, and list, inspect and export the datasets built (an export is a job too, shown
+// with a bar of frames done of total).
 import { getJSON, postJSON } from '../api.js';
 import { el } from '../format.js';
 import { labelBars } from '../labelbars.js';
@@ -29,6 +30,7 @@ export async function mount(root, ctx) {
   const list = el('tbody');
   const detail = el('div', { id: 'ds-detail' });
   let pollTimer = 0;
+  const exportTimers = new Set();
   let alive = true;
 
   const chosen = () => [...pick.querySelectorAll('input:checked')].map((c) => c.value);
@@ -75,14 +77,33 @@ export async function mount(root, ctx) {
         ` ${s.frames} of ${s.recorded_frames} frames, ${s.edits.length} edits`))),
       el('div', { class: 'cur-toolbar' },
         ...['lerobot', 'numpy'].map((fmt) => el('button', { class: `export-${fmt}`, onclick: async (ev) => {
-          const out = ev.target.parentElement.querySelector('.export-out');
-          out.textContent = 'exporting…';
+          const button = ev.target;
+          const out = button.parentElement.querySelector('.export-out');
+          button.disabled = true;
+          out.replaceChildren('queueing the export…');
           try {
             const r = await postJSON(`/api/datasets/${d.id}/export`, { format: fmt });
-            out.textContent = `${fmt}: ${r.path}`;
-          } catch (e) { out.textContent = e.message; }
+            if (r.job) await followExport(r.job.id, fmt, out);
+            else out.replaceChildren(`${fmt}: ${r.path} (already exported)`);
+          } catch (e) { out.replaceChildren(e.message); }
+          button.disabled = false;
         } }, fmt === 'lerobot' ? 'Export LeRobot v3' : 'Export NumPy/PNG')),
-        el('span', { class: 'export-out muted' }))));
+        el('span', { class: 'export-out muted', role: 'status' }))));
+  }
+
+  // Follow an export job (kind dataset_export) until it ends, with a bar of frames (or, for
+  // LeRobot, images) done of total; then its folder, or why it failed.
+  async function followExport(jobId, fmt, out) {
+    while (alive) {
+      const j = await getJSON(`/api/datasets/jobs/${jobId}`);
+      if (j.status === 'done') { out.replaceChildren(`${fmt}: ${j.path}`); return; }
+      if (j.status === 'failed' || j.status === 'cancelled') {
+        out.replaceChildren(`${fmt} export ${j.status}${j.error ? `: ${j.error.split('\n').pop()}` : ''}`);
+        return;
+      }
+      out.replaceChildren(jobBar(j, `${fmt} export`));
+      await new Promise((resolve) => { exportTimers.add(setTimeout(resolve, 300)); });
+    }
   }
 
   async function loadList() {
@@ -102,9 +123,7 @@ export async function mount(root, ctx) {
     if (!alive) return;
     try {
       const j = await getJSON(`/api/datasets/jobs/${jobId}`);
-      const bar = el('progress', { max: j.total || 1, value: j.done || 0 });
-      progress.replaceChildren(bar, el('span', { class: 'muted', id: 'ds-job-status', 'data-status': j.status },
-        `${j.status}${j.total ? ` · ${j.done}/${j.total} frames` : ''}${j.error ? ` · ${j.error}` : ''}`));
+      progress.replaceChildren(jobBar(j, 'build', 'ds-job-status'));
       if (j.status === 'done') {
         buildBtn.disabled = false;
         await loadList();
@@ -144,7 +163,15 @@ export async function mount(root, ctx) {
     await Promise.all([loadSessions(), loadList()]);
     await showPreview();
   } catch (e) { error.textContent = e.message; }
-  return () => { alive = false; clearTimeout(pollTimer); };
+  return () => { alive = false; clearTimeout(pollTimer); exportTimers.forEach(clearTimeout); };
+}
+
+/** A dataset job's progress as the Runs page shows a job's: a bar with done/total and the unit. */
+function jobBar(j, what, id = null) {
+  const counts = j.total ? ` · ${j.done}/${j.total} ${j.unit}` : '';
+  return el('span', { class: 'job-bar', 'data-job': j.id },
+    el('progress', { max: j.total || 1, value: j.done || 0, 'aria-label': `${what} progress` }),
+    el('span', { class: 'muted', ...(id ? { id } : {}), 'data-status': j.status }, ` ${what} ${j.status}${counts}${j.error ? ` · ${j.error}` : ''}`));
 }
 
 /** A dataset's latency shift for display: "400 ms", or "auto" (each session its own). */
