@@ -153,6 +153,16 @@ def test_datasets_page_builds(served: Any, chromium: Any) -> None:
         page.wait_for_selector("#ds-detail [data-dataset]", timeout=10000)
         assert "browser" in page.inner_text("#ds-detail")
         assert page.locator("#datasets-table tbody tr[data-dataset]").count() == 1
+        # export as a job: a progress bar while it is queued and runs, then the folder
+        page.evaluate("""() => { window.exportSeen = []; const out = document.querySelector('#ds-detail .export-out');
+            new MutationObserver(() => window.exportSeen.push([!!out.querySelector('progress'), out.textContent]))
+              .observe(out, { childList: true, subtree: true, characterData: true }); }""")
+        page.click("#ds-detail button.export-numpy")
+        page.wait_for_function("() => document.querySelector('#ds-detail .export-out').textContent.startsWith('numpy: ')",
+                               timeout=60000)
+        seen = page.evaluate("() => window.exportSeen")
+        assert any(bar and "numpy export" in text for bar, text in seen), seen
+        assert page.inner_text("#ds-detail .export-out").endswith("-numpy") and page.locator("#ds-detail button.export-numpy").is_enabled()
         page.select_option("#ds-label", "expert")  # this session was recorded without a sim expert
         page.click("#ds-build")
         page.wait_for_function("() => document.querySelector('#dataset-error').textContent"

@@ -151,6 +151,32 @@ def test_run_page_stages_buttons_hover_and_figure_download(site: Any, chromium: 
     try:
         page.goto(f"{site.url}/#/run?id=cmp-b")
         page.wait_for_selector("figure[data-figure='confusion'] figcaption", timeout=20000)
+        # Table 3 and the error per steering level each have their figure under them (loaded), not in the gallery
+        page.wait_for_function("() => [...document.querySelectorAll(\"figure[data-figure='ablation'] img, "
+                               "figure[data-figure='per-level'] img\")].filter((i) => i.complete && i.naturalWidth > 0).length === 2",
+                               timeout=20000)
+        placed = page.evaluate("""() => ['ablation', 'per-level'].map((name) => {
+            const fig = document.querySelector(`figure[data-figure='${name}']`);
+            const table = fig.parentElement.previousElementSibling;
+            return [table.tagName, table.querySelector('th').parentElement.textContent,
+                    document.querySelectorAll(`figure[data-figure='${name}']`).length];
+        })""")
+        assert placed[0][0] == "TABLE" and "zeroed in" in placed[0][1] and placed[0][2] == 1, placed
+        assert placed[1][0] == "TABLE" and "quantized acc." in placed[1][1] and placed[1][2] == 1, placed
+        assert "Ablation (Table 3)" in page.get_attribute("figure[data-figure='ablation'] img", "alt")
+        # a closed-loop evaluation written later, and written again, shows without a reload
+        cl = site.paths.runs / "cmp-b" / "closedloop.json"
+
+        def closed_loop(distance: float) -> None:
+            ci = {"value": 1.5, "lo": 0.5, "hi": 3.0}
+            cl.write_text(json.dumps({"aggregate": {"driving_distance_m": distance, "collisions_per_100m_ci": ci,
+                                                    "interventions_per_100m_ci": ci, "collision_free_share_ci": ci}}))
+
+        closed_loop(123.0)
+        page.wait_for_selector("td:text-is('123.0')", timeout=10000)
+        closed_loop(456.0)
+        page.wait_for_selector("td:text-is('456.0')", timeout=10000)
+        cl.unlink()
         btn = lambda a: page.locator(f"#run-actions button[data-action='{a}']")  # noqa: E731
         # finished, evaluated, no checkpoint: nothing to cancel or resume, nothing to evaluate
         assert [btn(a).is_disabled() for a in ("cancel", "resume", "eval", "export", "report")] == [True, True, True, True, False]
@@ -188,6 +214,8 @@ def test_run_page_stages_buttons_hover_and_figure_download(site: Any, chromium: 
 
         page.goto(f"{site.url}/#/compare?ids=cmp-a,cmp-b")
         page.wait_for_selector("figure[data-figure='scatter'] figcaption:text('shared axes')", timeout=20000)
+        assert page.evaluate("() => document.querySelector(\"figure[data-figure='ablation']\").parentElement"
+                             ".previousElementSibling.textContent.includes('zeroed in')")
         with page.expect_download() as dl:
             page.click("#figures-zip")
         with zipfile.ZipFile(dl.value.path()) as z:
