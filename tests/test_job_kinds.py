@@ -82,7 +82,7 @@ def test_closing_the_app_ends_every_job_process_and_push(data: DataDir) -> None:
     from server.app import create_app
     from server.catalog import jobs as J
 
-    assert set(JOB_KINDS) == {"train", "eval", "report", "export", "dataset_build", "closedloop", "dagger"}
+    assert set(JOB_KINDS) == {"train", "eval", "report", "export", "dataset_build", "dataset_export", "closedloop", "dagger"}
     app = create_app(_settings(data, max_parallel_jobs=len(JOB_KINDS)))
     with TestClient(app, base_url="http://localhost") as c:
         s = app.state.services
@@ -99,6 +99,8 @@ def test_closing_the_app_ends_every_job_process_and_push(data: DataDir) -> None:
         # The dagger worker starts and refuses this run (no expert labels): a short-lived process.
         jobs["dagger"] = s.jobs.submit("dagger", {"from_run": "exported", "dagger_id": "dg-close", "iterations": 1,
                                                   "suite": "quick"}).id
+        # The export worker starts and finds no such dataset in the catalog: a short-lived process.
+        jobs["dataset_export"] = s.jobs.submit("dataset_export", {"dataset_id": "tiny", "format": "numpy"}).id
         for kind in ("eval", "report", "export"):
             jobs[kind] = s.jobs.submit(kind, {"run_id": "exported", "timing_runs": 3}).id
         assert set(jobs) == set(JOB_KINDS)
