@@ -21,8 +21,8 @@ import numpy as np
 from server.learn import metrics as M
 from server.plots import DPI, FORMATS, PALETTE, Fig, encode, new_figure, parse_formats, save, styled, zip_files
 
-__all__ = ["ABLATION", "DPI", "FORMATS", "Fig", "JITTER", "PER_LEVEL", "ablation_figure", "compare_figures", "encode", "jittered", "parse_formats", "per_level_figure", "run_figures", "run_label",
-           "save", "zip_files"]
+__all__ = ["ABLATION", "DPI", "FORMATS", "Fig", "JITTER", "PER_LEVEL", "ablation_figure", "compare_figures", "encode", "jittered",
+           "parse_formats", "per_level_figure", "run_figures", "run_label", "save", "zip_files"]
 JITTER = 0.02  # rad/s, uniform half-width; well under half the 0.1 rad/s level spacing
 ALPHA = 0.35
 LOSS_LABEL = "Huber loss ((rad/s)²)"
