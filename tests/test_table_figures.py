@@ -187,3 +187,6 @@ def test_the_run_stamp_changes_when_closedloop_json_does(client: Any) -> None:
     again = client.get("/api/runs/a").json()
     assert again["files"] == first["files"] and again["updated_at"] == first["updated_at"]
     assert again["stamp"] != first["stamp"]
+    with open(folder / "progress.jsonl", "a", encoding="utf-8") as f:  # a training step: followed by the progress stream
+        f.write(json.dumps({"type": "step", "step": 1, "loss": 0.1}) + "\n")
+    assert client.get("/api/runs/a").json()["stamp"] == again["stamp"]

@@ -38,6 +38,10 @@ FILES = {"report.html", "metrics.json", "metrics.csv", "config.json", "train_sum
          "export/model.onnx", "export/model.ts", "export/model_card.json", "export/model_card.md"}
 
 
+UNSTAMPED = {"progress.jsonl", "best.pt"}
+"""Files a run's ``stamp`` leaves out: they change while training, which the page follows otherwise."""
+
+
 class Table(BaseModel):
     headers: list[str]
     rows: list[list[Any]]
@@ -68,7 +72,8 @@ class RunDetail(RunView, Open):
     """The figure manifest (``plots/figures.json``)."""
     stamp: str
     """Changes whenever a file the page shows changes (size or modification time of each, the
-    figure manifest included): what the Run page's refresh compares."""
+    figure manifest included; not the progress log nor the checkpoint): what the Run page's
+    refresh compares."""
     jobs: list[JobRow]
 
 
@@ -270,7 +275,8 @@ def get_run(request: Request, run_id: str) -> dict[str, Any]:
     out["files"] = sorted(f for f in FILES if (folder / f).exists()) + sorted(f"plots/{p.name}" for p in (folder / "plots").glob("*.svg"))
     manifest = folder / "plots" / "figures.json"
     out["figures"] = json.loads(manifest.read_text()) if manifest.exists() else []
-    out["stamp"] = files_stamp(folder, [*out["files"], "plots/figures.json"])
+    # Not progress.jsonl (streamed on its own, rewritten every step) nor the checkpoint.
+    out["stamp"] = files_stamp(folder, [*(f for f in out["files"] if f not in UNSTAMPED), "plots/figures.json"])
     out["jobs"] = J.list_jobs(s.catalog, run_id=run_id, limit=20)
     return out
 
