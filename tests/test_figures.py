@@ -61,7 +61,7 @@ def test_compare_overlays_loss_and_puts_scatter_side_by_side_on_shared_axes(runs
     figs = F.compare_figures([report.collect(r) for r in runs])
     loss = figs[0].figure.axes[0]
     assert len(loss.get_lines()) == 4  # two runs x (train, validation) on one axes
-    for f in figs[1:]:
+    for f in figs[1:3]:  # scatter, residuals
         a, b = f.figure.axes
         assert a.get_shared_x_axes().joined(a, b) and a.get_shared_y_axes().joined(a, b)
     html = Path(res["html"]).read_text()
