@@ -54,7 +54,8 @@ def site(server_settings: Any, start_agent: Callable[..., Any]) -> Iterator[Any]
         R.create_run(cat, run_id, "synthetic", None, arch, cfg, status="evaluated")
         R.update_run(cat, run_id, epochs_done=cfg["epochs"], best_val_loss=0.01, best_epoch=cfg["epochs"] - 1,
                      metrics=service.metrics_summary(m))
-        write_report(folder)
+        if run_id == RUNS[-1]:  # the Run page shown is cmp-b's; cmp-a's report would only cost seconds of drawing
+            write_report(folder)
     cat.close()
     server_settings.auth = True
     start_agent("sim1")
