@@ -46,13 +46,16 @@ def shoot_drive(out: Path, browser: object) -> None:
 
 
 def shoot_report(data_dir: Path, run: str, out: Path, browser: object) -> None:
-    """The top of ``RUN``'s report (tables and first figures), at 1100 px wide."""
+    """``RUN``'s report from its Table 2 on (the metrics, Table 3 and the first figures), at 1100 px
+    wide; the settings table above it is left out (it holds the data folder's local path)."""
     from server.learn.report import write_report
 
     html = write_report(data_dir / "runs" / run)
     page = browser.new_page(viewport={"width": 1100, "height": 1400})  # type: ignore[attr-defined]
     page.goto(html.as_uri())
-    page.screenshot(path=str(out))
+    box = page.locator("h2").first.bounding_box()
+    top = max(0.0, box["y"] - 16) if box else 0.0
+    page.screenshot(path=str(out), full_page=True, clip={"x": 0, "y": top, "width": 1100, "height": 1400})
     page.close()
 
 
