@@ -185,7 +185,7 @@ def test_run_pages_in_chromium(data: DataDir, cli_runs: list[str], chromium: Any
             assert page.locator(f"th:text-is('{header}')").count() == tables, header
         assert page.locator("text=computed in fp32").count() == 1
         page.wait_for_function("document.querySelectorAll('svg.chart polyline').length >= 5", timeout=20000)  # step, 2 epoch, 2 gates
-        assert page.locator(".figs figure img").count() >= 4 and "jitter" in page.inner_text(".figs")
+        assert page.locator(".figs figure img").count() >= 4 and "jitter" in " ".join(page.locator(".figs").all_inner_texts())
         page.goto(f"{srv.url}/#/runs")
         page.wait_for_selector(f"text={cli_runs[0]}", timeout=20000)
         boxes = page.locator("table input[type=checkbox]").all()
