@@ -203,10 +203,22 @@ def test_manager_pushes_a_run_with_progress(link: Link, run_dir: Path) -> None:
     assert d["fraction"] == 1.0 and d["result"]["model"]["run"] == run_dir.name
     assert link.store.current().name == f"netgated:{run_dir.name}"
 
-
-def test_int8_variant_is_pushed_only_when_its_measured_accuracy_allows(link: Link, run_dir: Path, tmp_path: Path) -> None:
+def _measured_copy(run_dir: Path, run: Path, variant: str, **measured: float) -> Path:
+    """A copy of the fixture's run whose card carries ``variant`` as measured and deployable (as an
+    export on a dataset writes it)."""
     import json
     import shutil
+
+    shutil.copytree(run_dir, run)
+    card_file = run / "export" / "model_card.json"
+    card = json.loads(card_file.read_text())
+    card["variants"][variant].update(deployable=True, **measured)
+    card_file.write_text(json.dumps(card))
+    return run
+
+
+
+def test_int8_variant_is_pushed_only_when_its_measured_accuracy_allows(link: Link, run_dir: Path, tmp_path: Path) -> None:
     import time
 
     from server.link.model_push import NotDeployable, export_of
@@ -217,12 +229,7 @@ def test_int8_variant_is_pushed_only_when_its_measured_accuracy_allows(link: Lin
     with pytest.raises(ValueError, match="backend"):
         export_of(run_dir, "int4")
     # A copy whose card carries a measured delta within 1 % (as an export on a dataset writes it).
-    run = tmp_path / "runs" / "run-int8"
-    shutil.copytree(run_dir, run)
-    card_file = run / "export" / "model_card.json"
-    card = json.loads(card_file.read_text())
-    card["variants"]["int8-fc"].update(test_mae=0.101, mae_delta_pct=0.4, deployable=True)
-    card_file.write_text(json.dumps(card))
+    run = _measured_copy(run_dir, tmp_path / "runs" / "run-int8", "int8-fc", test_mae=0.101, mae_delta_pct=0.4)
     file, slim = export_of(run, "onnx-int8fc")
     assert file.name == "model_int8fc.onnx" and slim["precision"] == "int8-fc" and slim["variant"]["mae_delta_pct"] == 0.4
     mgr = DeployManager(lambda: link.server, run.parent, chunk_size=CHUNK)
@@ -239,19 +246,13 @@ def test_int8_variant_is_pushed_only_when_its_measured_accuracy_allows(link: Lin
 def test_openvino_variant_reaches_the_agent_as_the_same_file_with_its_card(link: Link, run_dir: Path, tmp_path: Path) -> None:
     """openvino-bf16 is model.onnx again: the agent already has the file, so only the card changes, and it runs on OpenVINO."""
     import json
-    import shutil
     import time
 
     from server.link.model_push import NotDeployable, export_of
 
     with pytest.raises(NotDeployable, match="not measured"):  # the fixture's card could not measure it
         export_of(run_dir, "openvino-bf16")
-    run = tmp_path / "runs" / "run-ov"
-    shutil.copytree(run_dir, run)
-    card_file = run / "export" / "model_card.json"
-    card = json.loads(card_file.read_text())
-    card["variants"]["openvino-bf16"].update(test_mae=0.1003, mae_delta_pct=0.3, deployable=True)
-    card_file.write_text(json.dumps(card))
+    run = _measured_copy(run_dir, tmp_path / "runs" / "run-ov", "openvino-bf16", test_mae=0.1003, mae_delta_pct=0.3)
     file, slim = export_of(run, "openvino-bf16")
     assert file.name == "model.onnx" and slim["precision"] == "openvino-bf16"
     assert slim["variant"]["runtime"] == "openvino" and slim["variant"]["precision_hint"] == "bf16"
