@@ -91,7 +91,8 @@ def test_agent_killed_mid_recording_marks_the_gap_and_ends_the_session(fast_serv
             agent.kill()
             agent.wait()
     print(json.dumps({"session_ended_after_kill_s": round(ended_after, 3)}))
-    assert LOST_TIMEOUT_S <= ended_after < LOST_TIMEOUT_S + 6.0, ended_after
+    # the watcher stamps "lost" with its tick's clock reading, a few ms either side of this test's
+    assert LOST_TIMEOUT_S - 0.25 <= ended_after < LOST_TIMEOUT_S + 6.0, ended_after
     ended = s.recording_ended[rid]
     assert "robot lost" in ended["reason"] and ended["session"]["status"] == "complete", ended
     row = httpx.get(f"{fast_server.url}/api/recording/{rid}/sessions", timeout=5).json()[0]

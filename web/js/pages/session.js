@@ -247,6 +247,7 @@ export async function mount(root, ctx) {
         exportOut.textContent = `exporting ${info.id} with its edits…`;
         act(async () => {
           const r = await postJSON(`${base}/export`);
+          button.disabled = false; // with the result, in the same step: the link and the button come back together
           exportOut.replaceChildren(el('a', { href: r.url, download: '' }, `${r.frames} frames, ${bytes(r.bytes)}`), ` → ${r.path}`);
         }).finally(() => {
           button.disabled = false;
