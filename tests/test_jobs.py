@@ -141,3 +141,33 @@ def test_one_at_a_time_cancel_and_requeue_on_shutdown(env) -> None:
         assert q2.wait(b.id, timeout=30).status == "cancelled"
     finally:
         q2.stop()
+
+
+def test_a_dataset_build_runs_beside_training_not_behind_it(env) -> None:
+    """Lanes: training holds the compute lane for hours; a dataset build (data lane) starts and
+    finishes meanwhile, and a second training job still waits its turn."""
+    from server.jobs.kinds import JOB_KINDS
+    from server.synthetic.session import record_session
+
+    paths, catalog = env
+    assert JOB_KINDS["dataset_build"].lane == JOB_KINDS["dataset_export"].lane == "data"
+    assert {JOB_KINDS[k].lane for k in ("train", "eval", "report", "export", "closedloop", "dagger")} == {"compute"}
+    sid = record_session(paths, catalog, 40)
+    long_a = new_run(catalog, paths, epochs=10_000)
+    long_b = new_run(catalog, paths, epochs=10_000)
+    q = JobQueue(catalog, paths, poll_s=0.2, kill_after_s=20)
+    stepped = threading.Event()
+    q.listeners.append(lambda p: p.get("type") in ("step", "epoch") and stepped.set())
+    a = q.submit("train", {"run_id": long_a}, long_a)
+    b = q.submit("train", {"run_id": long_b}, long_b)
+    build = q.submit("dataset_build", {"sessions": [sid], "name": "beside", "split": "random", "latency_shift_ms": 0})
+    q.start()
+    try:
+        assert stepped.wait(60)
+        done = q.wait(build.id, timeout=120)
+        assert done.status == "done", done.error
+        assert J.get_job(catalog, a.id).status == "running" and J.get_job(catalog, b.id).status == "queued"
+        q.cancel(a.id)
+        assert q.wait(a.id, timeout=30).status == "cancelled"
+    finally:
+        q.stop()

@@ -8,6 +8,7 @@ Rows come back as :class:`JobRow` with the JSON columns decoded.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
@@ -84,10 +85,19 @@ def list_jobs(catalog: Catalog, status: str | None = None, run_id: str | None = 
     return [r for r in map(_row, catalog.conn.execute(sql, (*params, limit)).fetchall()) if r is not None]
 
 
-def claim_next(catalog: Catalog) -> JobRow | None:
-    """Mark the oldest queued job running and return it; None when the queue is empty."""
+def claim_next(catalog: Catalog, kinds: Iterable[str] | None = None) -> JobRow | None:
+    """Mark the oldest queued job running and return it; None when the queue is empty. With
+    ``kinds``, only a job of one of those kinds is claimed (one lane of the queue)."""
     with catalog.transaction() as tx:
-        row = tx.execute("SELECT id FROM jobs WHERE status = 'queued' ORDER BY id LIMIT 1").fetchone()
+        if kinds is None:
+            row = tx.execute("SELECT id FROM jobs WHERE status = 'queued' ORDER BY id LIMIT 1").fetchone()
+        else:
+            names = sorted(set(kinds))
+            if not names:
+                return None
+            marks = ",".join("?" * len(names))
+            row = tx.execute(f"SELECT id FROM jobs WHERE status = 'queued' AND kind IN ({marks}) ORDER BY id LIMIT 1",
+                             names).fetchone()  # fmt: skip
         if row is None:
             return None
         tx.execute(f"UPDATE jobs SET status = 'running', started_at = {_NOW} WHERE id = ?", (row[0],))

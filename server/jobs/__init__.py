@@ -1,6 +1,8 @@
 """A generic job queue: jobs are rows in the catalog, each runs in its own process.
 
-``JobQueue(catalog, paths).start()`` runs queued jobs one at a time (``max_parallel``), as
+``JobQueue(catalog, paths).start()`` runs queued jobs one at a time (``max_parallel``) in each
+lane (:attr:`JobKind.lane`: training and evaluation in ``compute``, dataset builds and exports in
+``data``, so minutes of dataset work never wait behind hours of training), as
 ``python -m <module> <kind> --data-dir D --job-id N --args JSON``; the kinds and their modules
 are :data:`server.jobs.kinds.JOB_KINDS`. Jobs may be queued by any
 process (web, CLI): the queue polls the catalog and is woken at once by :meth:`submit`.
@@ -147,16 +149,35 @@ class JobQueue:
             while not self._stopping.is_set():
                 self._reap()
                 self._check_cancels()
-                while len(self._running) < self.max_parallel and not self._stopping.is_set():
-                    job = J.claim_next(self.catalog)
-                    if job is None:
-                        break
+                for lane, kinds in self._lanes().items():
+                    while self._in_lane(lane) < self.max_parallel and not self._stopping.is_set():
+                        job = J.claim_next(self.catalog, kinds)
+                        if job is None:
+                            break
+                        self._launch(job)
+                # a job of a kind this queue does not know is claimed here and fails at launch
+                while not self._stopping.is_set() and (job := J.claim_next(self.catalog, self._unknown_kinds())) is not None:
                     self._launch(job)
                 self._wake.wait(self.poll_s)
                 self._wake.clear()
         finally:
             self._shutdown()
             self.catalog.close()
+
+    def _lanes(self) -> dict[str, list[str]]:
+        """lane -> the kinds that run in it."""
+        lanes: dict[str, list[str]] = {}
+        for name, kind in self.kinds.items():
+            lanes.setdefault(kind.lane, []).append(name)
+        return lanes
+
+    def _in_lane(self, lane: str) -> int:
+        return sum(1 for e in self._running.values() if (k := self.kinds.get(e.job.kind)) is not None and k.lane == lane)
+
+    def _unknown_kinds(self) -> list[str]:
+        """Kinds of queued jobs that this queue has no :class:`JobKind` for (they fail at launch)."""
+        rows = self.catalog.conn.execute("SELECT DISTINCT kind FROM jobs WHERE status = 'queued'").fetchall()
+        return [r[0] for r in rows if r[0] not in self.kinds]
 
     def _launch(self, job: JobRow) -> None:
         kind = self.kinds.get(job.kind)

@@ -23,6 +23,10 @@ class JobKind:
     """Run as ``python -m module``."""
     on_failure: str | None = None
     """``"module:function"``, called with (catalog, job, returncode) when the process fails."""
+    lane: str = "compute"
+    """Jobs of one lane run one after another (up to the queue's ``max_parallel``); lanes run side
+    by side. Hours of training hold the ``compute`` lane, so a dataset build or export, which takes
+    minutes, has its own ``data`` lane and does not wait behind it."""
 
     def failure_hook(self) -> Callable[..., Any] | None:
         """The imported ``on_failure`` function, or None."""
@@ -40,11 +44,11 @@ JOB_KINDS: dict[str, JobKind] = {
     "eval": JobKind(_LEARN),
     "report": JobKind(_LEARN),
     "export": JobKind(_LEARN),
-    "dataset_build": JobKind("server.datasets.worker"),
-    "dataset_export": JobKind("server.datasets.worker"),
+    "dataset_build": JobKind("server.datasets.worker", lane="data"),
+    "dataset_export": JobKind("server.datasets.worker", lane="data"),
     "closedloop": JobKind("server.closedloop.worker"),
     "dagger": JobKind("server.dagger.worker"),
 }
 """kind -> :class:`JobKind`: what the server's queue runs (train, eval, report and export are the
 learn worker's, dataset builds and exports the datasets worker's, closed-loop evaluations the closed-loop one's, DAgger chains
-the DAgger one's)."""
+the DAgger one's). Dataset builds and exports run in the ``data`` lane, beside the rest."""
