@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from server.catalog.db import Catalog
+from server.curate.import_progress import ImportProgress
 from server.curate.library import Library
 from server.jobs import JobQueue
 from server.link.bridge import ZenohBridge
@@ -62,6 +63,7 @@ class Services:
     # robot id -> the last recording the server ended by itself (robot lost, disk full...)
     recording_ended: dict[str, dict[str, Any]] = field(default_factory=dict)
     foxglove: FoxgloveLive | None = None  # while settings.foxglove_port asks for it
+    imports: ImportProgress = field(default_factory=ImportProgress)  # imports in flight, for their progress bars
 
 
 def _make_foxglove(settings: Settings, bridge: ZenohBridge) -> FoxgloveLive | None:

@@ -186,7 +186,8 @@ def test_sessions_page_imports_a_file_from_the_imports_folder(served: Any, chrom
         page.wait_for_function("() => document.querySelector('#import-status').textContent.includes('not a readable MCAP')",
                                timeout=15000)
         page.click("button.import[data-file='from-usb.mcap']")
-        page.wait_for_function("() => document.querySelector('#import-status').textContent.includes('120 frames')",
-                               timeout=30000)
+        page.wait_for_function("() => / session \\S+, 120 frames$/.test(document.querySelector('#import-status').textContent)",
+                               timeout=30000)  # the result, not the progress line ("... of 120 frames written")
+        assert page.is_hidden("#import-progress")  # the bar goes with the import it followed
         page.wait_for_function("() => document.querySelectorAll('#sessions-table tr[data-session]').length === 2",
                                timeout=10000)

@@ -142,3 +142,65 @@ def test_import_our_own_layout_reproduces_frames(lab: tuple[DataDir, Catalog]) -
     with FrameReader(src, a) as ra, FrameReader(paths.root / S.get(cat, res.session_id).path, b) as rb:
         assert ra.color_jpeg(7) == rb.color_jpeg(7)
         assert np.array_equal(ra.depth_mm(7), rb.depth_mm(7))
+
+
+def _phases(calls: list[tuple[str, int, int]]) -> dict[str, list[tuple[int, int]]]:
+    out: dict[str, list[tuple[int, int]]] = {}
+    for phase, done, total in calls:
+        out.setdefault(phase, []).append((done, total))
+    return out
+
+
+def test_import_reports_progress_per_phase(lab: tuple[DataDir, Catalog], tmp_path: Path) -> None:
+    """A ROS 2 bag reports its messages read (total from the file's statistics), then its frames
+    written; our own layout reports frames written. Counts only grow and end at the total."""
+    paths, cat = lab
+    src = write_ros2_bag(tmp_path, n=40)
+    calls: list[tuple[str, int, int]] = []
+    res = import_mcap(paths, cat, src, TopicMap(color="/rgb/image_raw", depth="/depth/image_raw", cmd="/cmd_vel"),
+                      progress=lambda *a: calls.append(a))  # fmt: skip
+    phases = _phases(calls)
+    assert list(phases) == ["reading", "writing"] and calls[0][0] == "reading"
+    reading, writing = phases["reading"], phases["writing"]
+    from mcap.reader import make_reader
+
+    with open(src, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    wanted = {"/rgb/image_raw", "/depth/image_raw", "/cmd_vel", "/rgb/camera_info"}
+    n_msgs = sum(n for cid, n in summary.statistics.channel_message_counts.items() if summary.channels[cid].topic in wanted)
+    assert reading[0] == (0, n_msgs) and reading[-1] == (n_msgs, n_msgs) and len(reading) > 2
+    assert [d for d, _ in reading] == sorted(d for d, _ in reading)
+    assert writing[0] == (0, 40) and writing[-1] == (40, 40) == (res.frames, res.frames)
+    assert [d for d, _ in writing] == sorted(d for d, _ in writing) and len(writing) > 2
+
+    calls.clear()
+    mine = import_mcap(paths, cat, paths.root / S.get(cat, res.session_id).path, progress=lambda *a: calls.append(a))
+    phases = _phases(calls)
+    assert list(phases) == ["writing"] and phases["writing"][0] == (0, 40) and phases["writing"][-1] == (40, 40)
+    assert mine.frames == 40
+
+
+def test_import_progress_route_shows_imports_in_flight(tmp_path: Path) -> None:
+    """The Sessions page polls ``/api/sessions/imports/progress`` while an import runs: it lists
+    what the import reported and forgets the import when it ends."""
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    with TestClient(create_app(Settings(data_dir=tmp_path / "data", auth=False)), base_url="http://127.0.0.1") as client:
+        assert client.get("/api/sessions/imports/progress").json() == []
+        tracker = client.app.state.services.imports  # type: ignore[attr-defined]
+        report = tracker.begin("big.mcap")
+        report("reading", 160, 900)
+        (row,) = client.get("/api/sessions/imports/progress").json()
+        assert (row["path"], row["phase"], row["done"], row["total"]) == ("big.mcap", "reading", 160, 900)
+        tracker.end("big.mcap")
+        imports = DataDir(tmp_path / "data").ensure().imports
+        name = write_ros2_bag(imports, 12, float_depth=False).relative_to(imports).as_posix()
+        r = client.post("/api/sessions/import", json={"path": name})
+        assert r.status_code == 200 and r.json()["frames"] == 12, r.text
+        assert client.get("/api/sessions/imports/progress").json() == []  # ended, success or not
+        assert client.post("/api/sessions/import", json={"path": name, "color_topic": "/nope"}).status_code == 422
+        assert client.get("/api/sessions/imports/progress").json() == []

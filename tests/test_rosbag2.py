@@ -53,11 +53,17 @@ def test_export_rosbag2_folder_reads_back_in_rosbags(lab: tuple[DataDir, Catalog
 
 
 def test_import_takes_a_rosbag2_folder(lab: tuple[DataDir, Catalog], tmp_path: Path) -> None:
-    paths, _ = lab
+    from server.catalog import sessions as S
+
+    paths, cat = lab
     bag = write_ros2_bag(tmp_path, 20, width=640, height=480, float_depth=False).parent
     assert (bag / "metadata.yaml").is_file()
     r = sessions_cli(paths, "import", str(bag))
     assert r.exit_code == 0 and "imported 20 frames" in r.output, r.output
+    assert "reading " in r.stderr and "writing " in r.stderr, r.stderr  # the two phases' progress lines
+    assert "20/20 frames" in r.stderr and "messages" in r.stderr
+    (sid,) = r.stdout.split()  # stdout: the new session's id alone, for scripts
+    assert S.get(cat, sid) is not None
 
 
 def test_import_rejects_a_folder_that_is_not_a_bag(lab: tuple[DataDir, Catalog], tmp_path: Path) -> None:

@@ -94,11 +94,55 @@ def import_cmd(data_dir: Path, path: Path, color_topic: str | None, depth_topic:
     """Import an MCAP file or a rosbag2 folder (ours, or any ROS 2 bag, topics guessed or given) as a new session."""
     from server.curate.importer import TopicMap, import_mcap
 
-    with _library(data_dir) as lib:
+    with _library(data_dir) as lib, _ImportBars(path.name) as bars:
         res = import_mcap(lib.paths, lib.catalog, path, TopicMap(color_topic, depth_topic, cmd_topic, camera_info_topic),
-                          robot_id=robot_id, max_skew_ms=max_skew_ms)  # fmt: skip
+                          robot_id=robot_id, max_skew_ms=max_skew_ms, progress=bars.update)  # fmt: skip
         skipped = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in res.skipped.items() if v)
-        click.echo(f"imported {res.frames} frames as {res.session_id} ({res.kind})" + (f"; skipped {skipped}" if skipped else ""))
+        bars.finish(f"imported {res.frames} frames as {res.session_id} ({res.kind}) in {bars.elapsed():.1f} s"
+                    + (f"; skipped {skipped}" if skipped else ""))  # fmt: skip
+        click.echo(res.session_id)
+
+
+class _ImportBars:
+    """One progress line per phase of an import (reading the messages, writing the frames), then
+    the summary; on stderr, so stdout carries only the new session's id."""
+
+    def __init__(self, name: str) -> None:
+        import time
+
+        self.name, self.t0 = name, time.monotonic()
+        self.phase = ""
+        self.bar: Any = None
+
+    def __enter__(self) -> _ImportBars:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(*exc)
+
+    def update(self, phase: str, done: int, total: int) -> None:
+        """The importer's progress callback."""
+        from server.cli.progress import Progress
+
+        if phase != self.phase:
+            if self.bar is not None:
+                self.bar.finish(f"{self.phase} {self.name}: {int(self.bar.done):,} done")
+            self.phase = phase
+            self.bar = Progress(f"{phase} {self.name}", total, "messages" if phase == "reading" else "frames")
+        self.bar.update(done, total)
+
+    def elapsed(self) -> float:
+        import time
+
+        return time.monotonic() - self.t0
+
+    def finish(self, summary: str) -> None:
+        if self.bar is not None:
+            self.bar.finish(summary)
+            self.bar = None
+        else:
+            click.echo(summary, err=True)
 
 
 @click.command("delete")

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -30,6 +30,14 @@ COLOR_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 DEPTH_TYPES = ("sensor_msgs/msg/Image",)
 CMD_TYPES = ("geometry_msgs/msg/Twist", "geometry_msgs/msg/TwistStamped")
 INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
+
+
+ProgressFn = Callable[[str, int, int], None]
+"""``(phase, done, total)``: ``"reading"`` counts the messages decoded (total 0 when the file has
+no statistics to say how many), ``"writing"`` the frames written to the new session."""
+
+PROGRESS_EVERY = 16
+"""Report progress every this many messages or frames (and at the end of each phase)."""
 
 
 class ImportError_(ValueError):
@@ -160,9 +168,30 @@ def _recorder(paths: DataDir, catalog: Catalog, messages: int) -> Any:
     return RecordingManager(paths, catalog, queue_size=messages + 64)
 
 
+def _message_count(files: list[Path], topics: list[str]) -> int:
+    """How many messages ``files`` hold on ``topics``, from their summary statistics; 0 when a file has none."""
+    from mcap.reader import make_reader
+
+    total = 0
+    for path in files:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        if summary is None or summary.statistics is None or not summary.statistics.channel_message_counts:
+            return 0
+        counts = summary.statistics.channel_message_counts
+        total += sum(counts.get(cid, 0) for cid, ch in summary.channels.items() if ch.topic in topics)
+    return total
+
+
+def _no_progress(phase: str, done: int, total: int) -> None:
+    """The default progress callback: nothing to report to."""
+
+
 def import_mcap(paths: DataDir, catalog: Catalog, src: Path, mapping: TopicMap | None = None, *,
-                robot_id: str = "imported", max_skew_ms: float = 20.0, jpeg_quality: int = 90) -> ImportResult:  # fmt: skip
-    """Import ``src`` into a new session (see the module docstring)."""
+                robot_id: str = "imported", max_skew_ms: float = 20.0, jpeg_quality: int = 90,
+                progress: ProgressFn | None = None) -> ImportResult:  # fmt: skip
+    """Import ``src`` into a new session (see the module docstring). ``progress`` is called as
+    the import reads and writes (:data:`ProgressFn`), so a long import can show how far it is."""
     from server.curate.rosbag2 import Rosbag2Error, storage_files
     from server.recording import ros2msgs as m
 
@@ -184,11 +213,12 @@ def import_mcap(paths: DataDir, catalog: Catalog, src: Path, mapping: TopicMap |
     if ours and not any((mapping.color, mapping.depth, mapping.cmd)):
         if len(files) > 1:
             raise ImportError_(f"{src}: a steerlab recording split over {len(files)} storage files; import each file")
-        return _import_steerlab(paths, catalog, files[0], robot_id)
-    return _import_ros2(paths, catalog, src, files, mapping, channels, robot_id, max_skew_ms, jpeg_quality)
+        return _import_steerlab(paths, catalog, files[0], robot_id, progress or _no_progress)
+    return _import_ros2(paths, catalog, src, files, mapping, channels, robot_id, max_skew_ms, jpeg_quality,
+                        progress or _no_progress)  # fmt: skip
 
 
-def _import_steerlab(paths: DataDir, catalog: Catalog, src: Path, robot_id: str) -> ImportResult:
+def _import_steerlab(paths: DataDir, catalog: Catalog, src: Path, robot_id: str, progress: ProgressFn) -> ImportResult:
     from dataclasses import fields
 
     from robot_agent.codec import encode_depth
@@ -218,8 +248,11 @@ def _import_steerlab(paths: DataDir, catalog: Catalog, src: Path, robot_id: str)
             rec.on_command_sent(rid, Command(j + 1, ns, float(idx.sent_linear[j]), float(idx.sent_angular[j]),
                                              Mode.TELEOP, "import"))  # fmt: skip
         state_fields = {f.name for f in fields(State)}
+        progress("writing", 0, idx.n)
         with FrameReader(src, idx) as r:
             for i in range(idx.n):
+                if i and i % PROGRESS_EVERY == 0:
+                    progress("writing", i, idx.n)
                 mode = Mode[MODES[int(idx.mode[i])].upper()]
                 ap = AppliedCommand(int(idx.cmd_seq[i]), float(idx.linear[i]), float(idx.angular[i]), mode)
                 fs = Frameset(int(idx.seq[i]), int(idx.capture_ns[i]), k, ap, r.color_jpeg(i), encode_depth(r.depth_mm(i).copy()))
@@ -229,6 +262,7 @@ def _import_steerlab(paths: DataDir, catalog: Catalog, src: Path, robot_id: str)
                   "in_collision": bool(idx.state_in_collision[j]), "watchdog_ok": bool(idx.state_watchdog_ok[j]),
                   "stop_reason": idx.state_stop[j]}  # fmt: skip
             rec.on_state(rid, State(**{a: b for a, b in st.items() if a in state_fields}))
+        progress("writing", idx.n, idx.n)
     finally:
         summary = rec.stop(rid)
     return ImportResult(sid, int(summary.get("frames", 0)), str(src), "steerlab")
@@ -243,7 +277,7 @@ def _decoded(files: list[Path], topics: list[str], make_reader: Any, factory: An
 
 
 def _import_ros2(paths: DataDir, catalog: Catalog, src: Path, files: list[Path], mapping: TopicMap, channels: dict[str, str],
-                 robot_id: str, max_skew_ms: float, quality: int) -> ImportResult:  # fmt: skip
+                 robot_id: str, max_skew_ms: float, quality: int, progress: ProgressFn) -> ImportResult:  # fmt: skip
     import cv2
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -263,7 +297,16 @@ def _import_ros2(paths: DataDir, catalog: Catalog, src: Path, files: list[Path],
     intrinsics: list[Any] = []
     topics = [t for t in (color_t, depth_t, cmd_t, info_t) if t]
     try:
+        expected = _message_count(files, topics)
+    except Exception:  # noqa: BLE001 - the count only sizes the progress bar; decoding below reports damage
+        expected = 0
+    progress("reading", 0, expected)
+    read = 0
+    try:
         for m, ch, msg in _decoded(files, topics, make_reader, DecoderFactory):
+            read += 1
+            if read % PROGRESS_EVERY == 0:
+                progress("reading", read, max(expected, read))
             t = _stamp(msg, m.log_time)
             if ch.topic == color_t:
                 jpeg = color_jpeg(msg, quality)
@@ -281,6 +324,7 @@ def _import_ros2(paths: DataDir, catalog: Catalog, src: Path, files: list[Path],
         raise
     except Exception as exc:  # noqa: BLE001 - any decoding failure is a bad input file
         raise ImportError_(f"{src}: cannot decode messages: {exc}") from None
+    progress("reading", read, read)
     if not colors or not depths or not cmds:
         empty = [n for n, v in (("color", colors), ("depth", depths), ("cmd", cmds)) if not v]
         raise ImportError_(f"{src}: no messages on the {', '.join(empty)} topic(s)")
@@ -325,13 +369,17 @@ def _import_ros2(paths: DataDir, catalog: Catalog, src: Path, files: list[Path],
     try:
         for j, (t, lin, ang) in enumerate(cmds):
             rec.on_command_sent(robot_id, Command(j + 1, t, lin, ang, Mode.TELEOP, "import"))
+        progress("writing", 0, len(frames))
         for i, (t, jpeg, (_td, png, shape), c) in enumerate(frames):
+            if i and i % PROGRESS_EVERY == 0:
+                progress("writing", i, len(frames))
             if tuple(shape) != (h, w):
                 from robot_agent.codec import decode_depth
 
                 png = encode_depth(cv2.resize(decode_depth(png), (w, h), interpolation=cv2.INTER_NEAREST))
             ap = AppliedCommand(c + 1, cmds[c][1], cmds[c][2], Mode.TELEOP)
             rec.on_frameset(robot_id, Frameset(i + 1, t, k, ap, jpeg, png), t)
+        progress("writing", len(frames), len(frames))
     finally:
         summary = rec.stop(robot_id)
     return ImportResult(sid, int(summary.get("frames", 0)), str(src), "ros2",

@@ -17,7 +17,7 @@ from fastapi.responses import FileResponse, Response
 from pydantic import BaseModel, Field
 
 from server.catalog.edits import EditRow
-from server.routes import http_errors, library
+from server.routes import http_errors, library, services_of
 from server.routes.body import Body
 from server.routes.models import Open, SessionView
 
@@ -152,6 +152,24 @@ def list_imports(request: Request) -> dict[str, Any]:
             files.append({"name": p.relative_to(root).as_posix(), "bytes": st.st_size, "modified": st.st_mtime,
                           "kind": "file"})  # fmt: skip
     return {"folder": str(root), "files": files}
+
+
+class ImportInFlight(BaseModel):
+    path: str
+    """The source's name under ``imports/``."""
+    phase: str
+    """``starting``, ``reading`` (messages decoded) or ``writing`` (frames written)."""
+    done: int
+    total: int
+    """0 while unknown (a bag without summary statistics)."""
+    started: float
+
+
+@router.get("/imports/progress", response_model=list[ImportInFlight])
+def import_progress(request: Request) -> list[dict[str, Any]]:
+    """The imports running now, each with its phase and counts (the Sessions page polls this
+    while its import request is waiting)."""
+    return services_of(request).imports.snapshot()
 
 
 @router.get("/{sid}", response_model=SessionDetail)
@@ -378,10 +396,16 @@ async def import_session(body: ImportBody, request: Request) -> dict[str, Any]:
     lib = library(request)
     mapping = TopicMap(body.color_topic, body.depth_topic, body.cmd_topic, body.camera_info_topic)
 
+    tracker = services_of(request).imports
+
     def go() -> dict[str, Any]:
         path = import_source(lib.paths.imports, body.path)
-        res = import_mcap(lib.paths, lib.catalog, path, mapping, robot_id=body.robot_id, max_skew_ms=body.max_skew_ms,
-                          jpeg_quality=body.jpeg_quality)  # fmt: skip
+        report = tracker.begin(body.path)
+        try:
+            res = import_mcap(lib.paths, lib.catalog, path, mapping, robot_id=body.robot_id, max_skew_ms=body.max_skew_ms,
+                              jpeg_quality=body.jpeg_quality, progress=report)  # fmt: skip
+        finally:
+            tracker.end(body.path)
         return res.to_dict()
 
     return await asyncio.to_thread(http_errors, go)

@@ -5,6 +5,7 @@
 import { getJSON, postJSON } from './api.js';
 import { el, bytes } from './format.js';
 
+const POLL_MS = 400;
 const TOPICS = [['color_topic', 'color topic'], ['depth_topic', 'depth topic'], ['cmd_topic', 'cmd topic']];
 
 /** The panel; ``onImported(result)`` runs after each import that made a session. */
@@ -12,6 +13,7 @@ export function importPanel(onImported) {
   const folder = el('code', { id: 'imports-folder' });
   const list = el('tbody');
   const status = el('p', { class: 'muted', id: 'import-status', role: 'status' });
+  const bar = el('progress', { id: 'import-progress', 'aria-label': 'import progress', hidden: true });
   const topics = TOPICS.map(([key, label]) => el('input', { name: key, placeholder: `${label} (ROS 2 bags)`, size: 22 }));
   const panel = el('details', { class: 'import-panel', id: 'import-panel' },
     el('summary', {}, 'Import files'),
@@ -21,7 +23,7 @@ export function importPanel(onImported) {
     el('table', { class: 'cur', id: 'imports-table' },
       el('thead', {}, el('tr', {}, el('th', {}, 'file'), el('th', { class: 'num' }, 'size'), el('th', {}, 'modified'), el('th', {}, ''))),
       list),
-    status);
+    bar, status);
 
   async function run(file, button) {
     const body = { path: file.name };
@@ -29,6 +31,19 @@ export function importPanel(onImported) {
     button.disabled = true;
     status.className = 'muted';
     status.textContent = `importing ${file.name}…`;
+    bar.hidden = false;
+    bar.removeAttribute('value');
+    let waiting = true;
+    const poll = async () => {
+      while (waiting) {
+        try {
+          const mine = (await getJSON('/api/sessions/imports/progress')).find((p) => p.path === file.name);
+          if (waiting && mine) showProgress(file.name, mine);
+        } catch { /* the import's own answer reports any failure */ }
+        await new Promise((resolve) => setTimeout(resolve, POLL_MS));
+      }
+    };
+    poll();
     try {
       const res = await postJSON('/api/sessions/import', body);
       status.textContent = `${file.name}: session ${res.session_id}, ${res.frames} frames`;
@@ -37,7 +52,22 @@ export function importPanel(onImported) {
       status.className = 'cur-error';
       status.textContent = `${file.name}: ${e.message}`;
     } finally {
+      waiting = false;
+      bar.hidden = true;
       button.disabled = false;
+    }
+  }
+
+  /** The phase and counts of an import in flight: a bar when the total is known. */
+  function showProgress(name, p) {
+    const unit = p.phase === 'reading' ? 'messages read' : p.phase === 'writing' ? 'frames written' : 'starting';
+    if (p.total > 0) {
+      bar.max = p.total;
+      bar.value = p.done;
+      status.textContent = `importing ${name}: ${p.done.toLocaleString()} of ${p.total.toLocaleString()} ${unit}`;
+    } else {
+      bar.removeAttribute('value');
+      status.textContent = `importing ${name}: ${p.done.toLocaleString()} ${unit}`;
     }
   }
 
