@@ -4,7 +4,7 @@ Prints one JSON object. The agent drives the MuJoCo sim (``empty_room``) in real
 the client is a second Zenoh session in this process, connected over TCP on loopback with
 shared memory off, so the figures stand for a network link rather than same-process delivery.
 
-    python bench/bench_agent.py [--commands 1000] [--seconds 20]
+    python bench/bench_agent.py [--commands 1000] [--seconds 20] [--rates 30,90] [--burn K]
     python bench/bench_agent.py --tx-queue-ab 3 --burn 2 --seconds 15
     python bench/bench_agent.py --encoder-ab 3 --burn 1 --rate 30 --seconds 20
 
@@ -228,10 +228,10 @@ class Burners:
 ENCODER_VARIANTS = ("inline", "threads-noise-on-loop", "threads")
 
 
-def encoder_ab(rounds: int, rate: float, seconds: float, burners: int) -> dict:
+def encoder_ab(rounds: int, rate: float, seconds: float, burners: int, variants: tuple[str, ...] = ENCODER_VARIANTS) -> dict:
     """Inline vs threaded frame encoding (with the noise model on the loop, as before, and off
-    it, as now), alternating rounds, commands at 100 Hz throughout."""
-    runs: dict[str, list[dict]] = {name: [] for name in ENCODER_VARIANTS}
+    it, as now), alternating rounds, commands at 100 Hz throughout; ``variants`` picks which."""
+    runs: dict[str, list[dict]] = {name: [] for name in variants}
     with Burners(burners):
         for _ in range(rounds):
             for name, rs in runs.items():
@@ -280,14 +280,21 @@ def main() -> None:
     ap.add_argument("--commands", type=int, default=1000)
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--tx-queue-ab", type=int, default=0, metavar="N", help="Compare data tx queue sizes, N rounds each.")
-    ap.add_argument("--burn", type=int, default=0, metavar="K", help="Busy processes beside the --tx-queue-ab / --encoder-ab runs.")
+    ap.add_argument("--burn", type=int, default=0, metavar="K", help="Busy processes beside the runs (streaming, --tx-queue-ab, --encoder-ab).")
     ap.add_argument("--encoder-ab", type=int, default=0, metavar="N", help="Compare inline vs threaded encoding, N rounds each.")
     ap.add_argument("--rate", type=float, default=30.0, help="Frame rate of the --encoder-ab runs.")
+    ap.add_argument("--encoders", default=",".join(ENCODER_VARIANTS),
+                    help=f"Comma list of the --encoder-ab variants to run, of {','.join(ENCODER_VARIANTS)}.")
+    ap.add_argument("--rates", default="30,90", help="Comma list of the streaming runs' frame rates (the plain run).")
     a = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     if a.encoder_ab:
         load = os.getloadavg()
-        res = encoder_ab(a.encoder_ab, a.rate, a.seconds, a.burn)
+        variants = tuple(v.strip() for v in a.encoders.split(",") if v.strip())
+        unknown = sorted(set(variants) - set(ENCODER_VARIANTS))
+        if unknown or not variants:
+            ap.error(f"--encoders: unknown {unknown}; choose from {','.join(ENCODER_VARIANTS)}")
+        res = encoder_ab(a.encoder_ab, a.rate, a.seconds, a.burn, variants)
         print(json.dumps({"machine": f"{os.cpu_count()} cores, CPU only", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                           "loadavg_before": load, "loadavg_after": os.getloadavg(), "encoder_ab": res}, indent=2))
         return
@@ -295,11 +302,18 @@ def main() -> None:
         print(json.dumps({"machine": f"{os.cpu_count()} cores, CPU only", "tx_queue_ab": tx_queue_ab(a.tx_queue_ab, a.seconds, a.burn)},
                          indent=2))
         return
-    out = {
-        "machine": f"{os.cpu_count()} cores, CPU only",
-        "command_latency": bench_command_latency(a.commands),
-        "streaming": [bench_streaming(30.0, a.seconds), bench_streaming(90.0, a.seconds)],
-    }
+    rates = [float(r) for r in a.rates.split(",") if r.strip()]
+    load = os.getloadavg()
+    with Burners(a.burn):
+        out = {
+            "machine": f"{os.cpu_count()} cores, CPU only",
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+            "loadavg_before": load,
+            "burners": a.burn,
+            "command_latency": bench_command_latency(a.commands),
+            "streaming": [bench_streaming(rate, a.seconds) for rate in rates],
+        }
+    out["loadavg_after"] = os.getloadavg()
     print(json.dumps(out, indent=2))
 
 
