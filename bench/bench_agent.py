@@ -50,13 +50,17 @@ def pct(values: list[float], q: float) -> float:
 
 def start_agent(ep: str, rate: float, on_applied=None, encoder: str = "threads") -> Agent:
     """The agent on the sim. ``encoder`` is an AgentConfig encoder, or ``threads-noise-on-loop``:
-    encoder threads with the camera's noise model kept on the loop thread (as before it moved)."""
+    encoder threads with the camera's noise model kept on the loop thread (as before it moved);
+    a ``+fifo`` suffix runs the loop thread under SCHED_FIFO (``AgentConfig.loop_priority``)."""
     cam, drive, world = build_sim("empty_room", seed=0, realtime=True, camera_hz=rate)
+    priority = 0
+    if encoder.endswith("+fifo"):
+        encoder, priority = encoder.removesuffix("+fifo"), FIFO_PRIORITY
     if encoder == "threads-noise-on-loop":
         cam.capture_deferred = cam.capture  # type: ignore[method-assign]
         encoder = "threads"
-    agent = Agent(AgentConfig(robot_id="bench", rate_hz=rate, encoder=encoder), cam, drive, connector(ep), world=world,
-                  on_applied=on_applied)
+    agent = Agent(AgentConfig(robot_id="bench", rate_hz=rate, encoder=encoder, loop_priority=priority), cam, drive,
+                  connector(ep), world=world, on_applied=on_applied)
     agent.start()
     return agent
 
@@ -176,6 +180,7 @@ def bench_streaming(rate: float, seconds: float, encoder: str = "threads", comma
         cpu = cpu_s / (wall1 - wall0)
         out = {
             "encoder": encoder,
+            "loop_priority": agent.counters.loop_priority,
             "rate_hz": rate,
             "seconds": seconds,
             "fps_received": round(len(got) / (wall1 - wall0), 2),  # frames of the window, arrived
@@ -225,10 +230,13 @@ class Burners:
             pr.join(5)
 
 
-ENCODER_VARIANTS = ("inline", "threads-noise-on-loop", "threads")
+ENCODER_VARIANTS = ("inline", "threads-noise-on-loop", "threads", "inline+fifo", "threads+fifo")
+DEFAULT_ENCODER_VARIANTS = ("inline", "threads-noise-on-loop", "threads")
+FIFO_PRIORITY = 10
+"""SCHED_FIFO priority of the ``+fifo`` variants' loop thread."""
 
 
-def encoder_ab(rounds: int, rate: float, seconds: float, burners: int, variants: tuple[str, ...] = ENCODER_VARIANTS) -> dict:
+def encoder_ab(rounds: int, rate: float, seconds: float, burners: int, variants: tuple[str, ...] = DEFAULT_ENCODER_VARIANTS) -> dict:
     """Inline vs threaded frame encoding (with the noise model on the loop, as before, and off
     it, as now), alternating rounds, commands at 100 Hz throughout; ``variants`` picks which."""
     runs: dict[str, list[dict]] = {name: [] for name in variants}
@@ -283,7 +291,7 @@ def main() -> None:
     ap.add_argument("--burn", type=int, default=0, metavar="K", help="Busy processes beside the runs (streaming, --tx-queue-ab, --encoder-ab).")
     ap.add_argument("--encoder-ab", type=int, default=0, metavar="N", help="Compare inline vs threaded encoding, N rounds each.")
     ap.add_argument("--rate", type=float, default=30.0, help="Frame rate of the --encoder-ab runs.")
-    ap.add_argument("--encoders", default=",".join(ENCODER_VARIANTS),
+    ap.add_argument("--encoders", default=",".join(DEFAULT_ENCODER_VARIANTS),
                     help=f"Comma list of the --encoder-ab variants to run, of {','.join(ENCODER_VARIANTS)}.")
     ap.add_argument("--rates", default="30,90", help="Comma list of the streaming runs' frame rates (the plain run).")
     a = ap.parse_args()

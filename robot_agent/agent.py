@@ -21,6 +21,7 @@ from robot_agent import codec
 from robot_agent.backends.errors import CameraTimeout, DeviceUnavailable
 from robot_agent.frame_encoder import FrameEncoder
 from robot_agent.hardware.base import Camera, CameraFrame, Drive
+from robot_agent.realtime import realtime_priority
 from robot_agent.protocol import (
     AppliedCommand,
     Command,
@@ -82,6 +83,12 @@ class AgentConfig:
     wait_for_subscriber_s: float = 0.0
     """Before the first tick, wait up to this long for a subscriber of the frames, so that
     frame 1 is the first one anybody receives (offline collection: deterministic start)."""
+    loop_priority: int = 0
+    """0: the loop thread runs at the process's normal priority. 1..99: it asks Linux for
+    ``SCHED_FIFO`` at that priority, as robot control loops do, so other work on the cores cannot
+    make it miss a camera tick (the loop sleeps every tick, so it cannot starve the rest). Needs
+    ``CAP_SYS_NICE`` or an ``rtprio`` limit; without them the agent logs once and runs on at
+    normal priority."""
 
     def validate(self) -> None:
         Keys(self.robot_id)
@@ -97,6 +104,8 @@ class AgentConfig:
             raise ValueError(f"encoder must be one of {ENCODERS}, not {self.encoder!r}")
         if self.max_ticks is not None and self.max_ticks < 1:
             raise ValueError("max_ticks must be at least 1")
+        if not 0 <= self.loop_priority <= 99:
+            raise ValueError(f"loop_priority must be 0 (normal) or 1..99 (SCHED_FIFO), got {self.loop_priority}")
 
 
 class _Counters:
@@ -109,6 +118,7 @@ class _Counters:
         self.last_cmd_latency_ms: float | None = None
         self.fps = 0.0
         self.camera_error: str | None = None
+        self.loop_priority = 0  # SCHED_FIFO priority the loop thread got (0: normal)
 
 
 class Agent:
@@ -325,6 +335,8 @@ class Agent:
         next_wall = time.perf_counter()
         last_state_ns = -state_every_ns
         fps_t0, fps_n = time.perf_counter(), 0
+        if self.config.loop_priority:
+            self.counters.loop_priority = realtime_priority(self.config.loop_priority)
         # The camera lives on this thread: GL contexts (the sim) and many SDKs are thread-bound.
         self.camera.start()
         self.started.set()

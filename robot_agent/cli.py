@@ -49,6 +49,9 @@ def zenoh_from_cli(connect: tuple[str, ...], listen: tuple[str, ...], config: Pa
 @click.option("--camera-opt", multiple=True, help="Camera backend option key=value (repeatable).")
 @click.option("--drive-opt", multiple=True, help="Drive backend option key=value (repeatable).")
 @click.option("--rate", default=30.0, show_default=True, type=click.FloatRange(1, 90), help="Loop rate in Hz.")
+@click.option("--loop-priority", default=0, show_default=True, type=click.IntRange(0, 99),
+              help="SCHED_FIFO priority for the camera loop thread (1-99; 0 = normal): ticks stay on time beside "
+                   "other work. Needs CAP_SYS_NICE or an rtprio limit.")
 @click.option("--cmd-timeout", default=0.3, show_default=True, type=click.FloatRange(0.05, 5), help="Stop after this long without a valid command (s).")
 @click.option("--jpeg-quality", default=90, show_default=True, type=click.IntRange(1, 100))
 @click.option("--autodrive", is_flag=True, help="Sim only: the privileged-geometry expert drives (unattended collection).")
@@ -108,6 +111,7 @@ def agent(**o: Any) -> None:
         speed=o["speed"],
         autodrive=o["autodrive"],
         autopilot_quantize=o["autopilot_quantize"],
+        loop_priority=o["loop_priority"],
     )
     try:
         config.validate()

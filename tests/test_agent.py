@@ -245,3 +245,34 @@ def test_threaded_encoder_sends_the_same_framesets_in_order_as_inline_encoding()
     assert steps == {round(1e9 / RATE)}
     with pytest.raises(ValueError, match="encoder"):
         AgentConfig(encoder="gpu").validate()
+
+
+def test_loop_priority_puts_only_the_loop_thread_under_sched_fifo(caplog: pytest.LogCaptureFixture) -> None:
+    """``loop_priority`` asks for SCHED_FIFO on the loop thread alone. Where the system grants it
+    (root, CAP_SYS_NICE, an rtprio limit) the loop thread runs FIFO and the rest of the process
+    does not; where it refuses, the agent says so once and the loop runs at normal priority.
+    Either way frames flow."""
+    for bad in (-1, 100):
+        with pytest.raises(ValueError, match="loop_priority"):
+            AgentConfig(loop_priority=bad).validate()
+    ep = free_tcp_endpoint()
+    client = Client(ep, "rt")
+    cam, drive, world = build_sim("empty_room", seed=1, camera_hz=RATE)
+    agent = Agent(AgentConfig(robot_id="rt", rate_hz=RATE, loop_priority=7), cam, drive, connector(ep), world=world)
+    with caplog.at_level("WARNING", logger="steerlab.agent"):
+        agent.start()
+        try:
+            client.wait_for(lambda: len(client.frames) >= 3, timeout=20)
+            assert agent._thread is not None and agent._thread.native_id is not None
+            policy = os.sched_getscheduler(agent._thread.native_id)
+            got = agent.counters.loop_priority
+            if got:
+                assert got == 7 and policy == os.SCHED_FIFO
+                assert os.sched_getparam(agent._thread.native_id).sched_priority == 7
+            else:
+                assert policy == os.SCHED_OTHER
+                assert any("SCHED_FIFO" in r.getMessage() for r in caplog.records)
+            assert os.sched_getscheduler(0) == os.SCHED_OTHER  # this (the test's) thread is untouched
+        finally:
+            agent.stop()
+            client.close()
