@@ -33,6 +33,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 
@@ -167,10 +168,12 @@ def bench_streaming(rate: float, seconds: float, encoder: str = "threads", comma
             time.sleep(0.01)
         lat.clear(), seqs.clear(), cmd_lat.clear()
         sent0, dropped0 = agent.counters.frames_sent, agent.counters.frames_dropped
+        agent.tick_timing.reset()
         loop_id = agent._thread.native_id if agent._thread is not None else None
         cpu0, wall0, loop0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), thread_cpu_s(loop_id)
         time.sleep(seconds)
         sent1, dropped1 = agent.counters.frames_sent, agent.counters.frames_dropped
+        ticks = agent.tick_timing.summary()
         cpu1, wall1, loop1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), thread_cpu_s(loop_id)
         window_cmds = list(cmd_lat.values())
         time.sleep(0.5)  # let frames in flight arrive before counting
@@ -193,6 +196,10 @@ def bench_streaming(rate: float, seconds: float, encoder: str = "threads", comma
             "process_cpu_percent": round(100 * cpu, 1),
             "cpu_ms_per_frame": round(1000 * cpu_s / max(sent1 - sent0, 1), 3),
             "loop_thread_cpu_ms_per_frame": round(1000 * (loop1 - loop0) / max(sent1 - sent0, 1), 3),
+            # Every tick that made the loop miss (up to 64), split into its phases, and which
+            # phase was the longest in each: robot_agent/tick_timing.py.
+            "missed_ticks": {"longest_phase": ticks["longest_phase"], "phase_max_ms": ticks["max_ms"],
+                             "misses": ticks["misses"]},
         }
         if commands:
             out["command_latency"] = {"applied": len(window_cmds), "p50_ms": pct(window_cmds, 50), "p99_ms": pct(window_cmds, 99),
@@ -230,6 +237,15 @@ class Burners:
             pr.join(5)
 
 
+def _merge_counts(counts: "Iterable[dict[str, int]]") -> dict[str, int]:
+    """The sum of several {phase: misses} counts."""
+    total: dict[str, int] = {}
+    for c in counts:
+        for k, v in c.items():
+            total[k] = total.get(k, 0) + v
+    return total
+
+
 ENCODER_VARIANTS = ("inline", "threads-noise-on-loop", "threads", "inline+fifo", "threads+fifo")
 DEFAULT_ENCODER_VARIANTS = ("inline", "threads-noise-on-loop", "threads")
 FIFO_PRIORITY = 10
@@ -254,6 +270,7 @@ def encoder_ab(rounds: int, rate: float, seconds: float, burners: int, variants:
             "loop_thread_cpu_ms_per_frame": [r["loop_thread_cpu_ms_per_frame"] for r in rs],
             "command_p99_ms": [r["command_latency"]["p99_ms"] for r in rs],
             "capture_to_received_p99_ms": [r["latency_p99_ms"] for r in rs],
+            "missed_longest_phase": _merge_counts(r["missed_ticks"]["longest_phase"] for r in rs),
         }
     return {"rate_hz": rate, "rounds": rounds, "seconds": seconds, "burners": burners, "baseline": "inline",
             "summary": summary, "runs": runs}

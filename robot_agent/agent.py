@@ -22,6 +22,7 @@ from robot_agent.backends.errors import CameraTimeout, DeviceUnavailable
 from robot_agent.frame_encoder import FrameEncoder
 from robot_agent.hardware.base import Camera, CameraFrame, Drive
 from robot_agent.realtime import realtime_priority
+from robot_agent.tick_timing import TickTiming
 from robot_agent.protocol import (
     AppliedCommand,
     Command,
@@ -152,6 +153,7 @@ class Agent:
         max_age = config.max_cmd_age if config.realtime else None
         self.gate = CommandGate(config.cmd_timeout, max_age)
         self.counters = _Counters()
+        self.tick_timing = TickTiming()  # why a missed tick was missed (benchmarks read it)
         self._lock = threading.Lock()
         self._applied = AppliedCommand(0, 0.0, 0.0, Mode.STOP)
         self._stop_reason: str | None = "no_command"
@@ -332,7 +334,6 @@ class Agent:
         period = 1.0 / self.config.rate_hz
         period_ns = int(period * 1e9)
         state_every_ns = int(1e9 / self.config.state_hz)
-        next_wall = time.perf_counter()
         last_state_ns = -state_every_ns
         fps_t0, fps_n = time.perf_counter(), 0
         if self.config.loop_priority:
@@ -343,6 +344,9 @@ class Agent:
         ticks = 0
         try:
             self._await_subscriber()
+            # The schedule starts now, after the camera's start-up: time spent opening it is not
+            # a run of missed ticks.
+            next_wall = time.perf_counter()
             while not self._stop.is_set():
                 if self.config.max_ticks is not None and ticks >= self.config.max_ticks:
                     if self._encoder is not None:
@@ -353,6 +357,7 @@ class Agent:
                     self._state_pub.put(self._state().encode())
                     break
                 ticks += 1
+                self.tick_timing.begin(next_wall)
                 self._tick()
                 now = self.now_ns()
                 if now - last_state_ns >= state_every_ns:
@@ -365,6 +370,7 @@ class Agent:
                 elapsed = time.perf_counter() - fps_t0
                 if elapsed >= 1.0:
                     self.counters.fps, fps_t0, fps_n = fps_n / elapsed, time.perf_counter(), 0
+                self.tick_timing.mark("rest")
                 next_wall = self._pace(next_wall, period)
         except Exception:
             log.exception("agent loop failed; stopping the robot")
@@ -373,6 +379,7 @@ class Agent:
                 self.drive.stop()
             raise
         finally:
+            self.tick_timing.close()
             self.camera.close()
             self.finished.set()
 
@@ -392,16 +399,20 @@ class Agent:
     def _pace(self, next_wall: float, period: float) -> float:
         """Sleep until the next tick; count the ticks a slow tick made us miss as dropped frames."""
         if not self.config.realtime:
+            self.tick_timing.end(0, 0.0)
             if self.config.speed <= 0:
                 return time.perf_counter()
             period /= self.config.speed
         next_wall += period
         now = time.perf_counter()
+        missed = 0
         if now > next_wall:
             missed = int((now - next_wall) / period)
             if missed and self.config.realtime:
                 self.counters.frames_dropped += missed
-            next_wall += missed * period
+        if self.config.realtime:
+            self.tick_timing.end(missed, max(0.0, now - next_wall) * 1e3)
+        next_wall += missed * period
         self._stop.wait(max(0.0, next_wall - time.perf_counter()))
         return next_wall
 
@@ -413,6 +424,7 @@ class Agent:
             # there too, on first read of the images; the loop only renders and ticks.
             frame = self.camera.capture_deferred() if self._encoder is not None else self.camera.capture()
         except (CameraTimeout, DeviceUnavailable) as exc:
+            self.tick_timing.mark("capture")
             # No frame this tick (late, or the camera is reconnecting): safety still runs.
             self.counters.frames_dropped += 1
             self.counters.camera_error = str(exc)
@@ -420,7 +432,9 @@ class Agent:
                 self._apply(self.gate.decide(self.now_ns()))
             return
         self.counters.camera_error = None
+        self.tick_timing.mark("capture")
         self._publish_frame(frame, applied, self._expert_label())
+        self.tick_timing.mark("publish")
         now = self.now_ns()
         if self.autopilot is not None:
             proposal = self.autopilot.propose(frame, now)
@@ -437,6 +451,7 @@ class Agent:
                 self._offer(cmd, now, operator=False)
         with self._lock:
             self._apply(self.gate.decide(now))
+        self.tick_timing.mark("decide")
 
     def _expert_label(self) -> float | None:
         """The labeler's action for this capture; a failing labeler is logged once and skipped."""
@@ -466,6 +481,7 @@ class Agent:
             return
         fs = dataclasses.replace(fs, color_jpeg=codec.encode_color(frame.color, self.config.jpeg_quality),
                                  depth_png=codec.encode_depth(frame.depth_mm))
+        self.tick_timing.mark("encode")
         self._frames_pub.put(fs.encode())
         self._frame_sent()
 

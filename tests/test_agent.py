@@ -276,3 +276,61 @@ def test_loop_priority_puts_only_the_loop_thread_under_sched_fifo(caplog: pytest
         finally:
             agent.stop()
             client.close()
+
+
+class _StallingCamera:
+    """The sim camera, slow to open (as a real one is) and stalling once, on its ``stall_at``-th frame."""
+
+    def __init__(self, camera: Any, start_s: float, stall_at: int, stall_s: float) -> None:
+        self._camera, self._start_s, self._stall_at, self._stall_s = camera, start_s, stall_at, stall_s
+        self.captures = 0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._camera, name)
+
+    def start(self) -> None:
+        time.sleep(self._start_s)
+        self._camera.start()
+
+    def _stall(self) -> None:
+        self.captures += 1
+        if self.captures == self._stall_at:
+            time.sleep(self._stall_s)
+
+    def capture(self) -> Any:
+        self._stall()
+        return self._camera.capture()
+
+    def capture_deferred(self) -> Any:
+        self._stall()
+        return self._camera.capture_deferred()
+
+
+def test_a_missed_tick_is_counted_once_and_its_cause_kept() -> None:
+    """Opening the camera is not a run of missed ticks; a capture that stalls for four periods
+    makes the loop miss ticks, and the tick timing keeps that tick's phases, with the capture as
+    the longest, and its wall time split into CPU run, waiting for a core and blocked."""
+    ep = free_tcp_endpoint()
+    client = Client(ep, "miss")
+    sim_cam, drive, world = build_sim("empty_room", seed=2, realtime=True, noise=False, camera_hz=RATE)
+    cam = _StallingCamera(sim_cam, start_s=0.5, stall_at=10, stall_s=4 / RATE)
+    agent = Agent(AgentConfig(robot_id="miss", rate_hz=RATE), cam, drive, connector(ep), world=world)  # type: ignore[arg-type]
+    agent.start()
+    try:
+        client.wait_for(lambda: len(client.frames) >= 20, timeout=20)
+    finally:
+        agent.stop()
+        client.close()
+    seqs = [fs.seq for _, fs in client.frames]
+    summary = agent.tick_timing.summary()
+    misses = summary["misses"]
+    assert all(m["wake"] < 250 for m in misses)  # the half second of opening the camera is no tick's lateness
+    assert agent.counters.frames_dropped >= 3 and sum(m["missed"] for m in misses) == agent.counters.frames_dropped
+    stalled = max(misses, key=lambda m: m["capture"])
+    assert stalled["capture"] >= 4000 / RATE and summary["longest_phase"].get("capture", 0) >= 1
+    assert summary["max_ms"]["capture"] == pytest.approx(stalled["capture"], abs=1e-3)
+    if os.path.exists("/proc/thread-self/schedstat"):  # Linux: the stall was a wait, not work
+        assert stalled["blocked_ms"] >= 0.8 * 4000 / RATE > stalled["cpu_ms"]
+        assert stalled["blocked_ms"] + stalled["cpu_ms"] + stalled["runqueue_ms"] <= sum(
+            stalled[p] for p in ("capture", "encode", "publish", "decide", "rest")) + 1e-3
+    assert seqs[-1] - seqs[0] + 1 - len(seqs) == agent.counters.frames_dropped  # the gap is the misses
