@@ -47,8 +47,11 @@ def _agent_proc(endpoint: str, robot_id: str) -> subprocess.Popen:
 
 
 LOST_TIMEOUT_S = 6.0
-"""Long enough for a restarted agent process (Python, MuJoCo) to come back on a busy machine, where
-it took 2.9 s; short enough to wait for the give-up."""
+"""How long the server waits for a lost robot before it ends the recording; short, to wait for
+the give-up."""
+COMEBACK_WINDOW_S = 60.0
+"""The give-up window while a restarted agent process (Python, MuJoCo) comes back: 2.9 s on a busy
+machine, 8 s once with a training job on both cores."""
 
 
 @pytest.fixture
@@ -71,7 +74,9 @@ def test_agent_killed_mid_recording_marks_the_gap_and_ends_the_session(fast_serv
                                  and r.state is not None, 60), "agent never came up"
         sid = httpx.post(f"{fast_server.url}/api/recording/{rid}/start", json={"operator": "t"}, timeout=10).json()["session_id"]
         assert _wait(lambda: (s.recorder.status(rid) or {}).get("frames", 0) >= 20, 20)
-        # 1: the agent dies and comes back before the recording gives up on it.
+        # 1: the agent dies and comes back before the recording gives up on it (the watcher reads
+        # the window from the live settings at every tick).
+        s.settings.recording_lost_timeout_s = COMEBACK_WINDOW_S
         agent.send_signal(signal.SIGKILL)
         agent.wait(10)
         assert s.bridge.wait_for(lambda: not s.bridge.robot(rid).alive, 5), "liveliness never dropped"
@@ -81,6 +86,7 @@ def test_agent_killed_mid_recording_marks_the_gap_and_ends_the_session(fast_serv
         assert _wait(lambda: (s.recorder.status(rid) or {}).get("frames", 0) >= before + 10, 20)
         assert s.recorder.status(rid)["session_id"] == sid  # the same session goes on
         # 2: it dies for good: the session is ended by the server.
+        s.settings.recording_lost_timeout_s = LOST_TIMEOUT_S
         agent.send_signal(signal.SIGKILL)
         agent.wait(10)
         killed = time.monotonic()
