@@ -6,8 +6,8 @@ its schedule: the sleep overshooting, or lateness carried over from the tick bef
 ``capture`` (the camera; in the sim, rendering), ``encode`` (JPEG and PNG, when the loop encodes
 inline), ``publish`` (Zenoh's ``put``, or handing the frame to the encoder threads), ``decide``
 (autopilot, local source, the command gate) and ``rest`` (the state message, the drive's step).
-The phases of every tick that made the loop miss are kept (the newest ``keep``), with the
-longest time each phase has taken.
+The phases of every tick that made the loop miss are kept (the newest ``keep``, each with its
+tick's number since the last reset, from 1), with the longest time each phase has taken.
 
 Where Linux gives a thread its scheduler statistics (``/proc/thread-self/schedstat``: CPU time
 run and time spent runnable but waiting for a core), each miss also says how the tick's wall
@@ -86,7 +86,7 @@ class TickTiming:
                 if ms > self._max_ms.get(phase, 0.0):
                     self._max_ms[phase] = ms
             if missed:
-                record: dict[str, float] = {"missed": missed, "late_ms": round(late_ms, 3)}
+                record: dict[str, float] = {"tick": self._ticks, "missed": missed, "late_ms": round(late_ms, 3)}
                 record.update((p, round(cur.get(p, 0.0), 3)) for p in PHASES)
                 if stat is not None and begun is not None:
                     wall = sum(cur.get(p, 0.0) for p in PHASES if p != "wake")

@@ -326,10 +326,12 @@ def test_a_missed_tick_is_counted_once_and_its_cause_kept() -> None:
     misses = summary["misses"]
     assert all(m["wake"] < 250 for m in misses)  # the half second of opening the camera is no tick's lateness
     assert agent.counters.frames_dropped >= 3 and sum(m["missed"] for m in misses) == agent.counters.frames_dropped
-    stalled = max(misses, key=lambda m: m["capture"])
+    stalled = next(m for m in misses if m["tick"] == 10)  # the tenth tick's capture stalled
     assert stalled["capture"] >= 4000 / RATE and summary["longest_phase"].get("capture", 0) >= 1
-    assert summary["max_ms"]["capture"] == pytest.approx(stalled["capture"], abs=1e-3)
+    assert summary["max_ms"]["capture"] >= stalled["capture"]
     if os.path.exists("/proc/thread-self/schedstat"):  # Linux: the stall was a wait, not work
+        # The sim camera renders once as it opens, so the first tick does no GL start-up work.
+        assert not any(m["tick"] == 1 and m["cpu_ms"] > 60 for m in misses), misses
         assert stalled["blocked_ms"] >= 0.8 * 4000 / RATE > stalled["cpu_ms"]
         assert stalled["blocked_ms"] + stalled["cpu_ms"] + stalled["runqueue_ms"] <= sum(
             stalled[p] for p in ("capture", "encode", "publish", "decide", "rest")) + 1e-3

@@ -155,7 +155,7 @@ def test_run_page_stages_buttons_hover_and_figure_download(site: Any, chromium: 
         # Table 3 and the error per steering level each have their figure under them (loaded), not in the gallery
         page.wait_for_function("() => [...document.querySelectorAll(\"figure[data-figure='ablation'] img, "
                                "figure[data-figure='per-level'] img\")].filter((i) => i.complete && i.naturalWidth > 0).length === 2",
-                               timeout=20000)
+                               timeout=60000)  # over 20 s once, with training on both cores
         placed = page.evaluate("""() => ['ablation', 'per-level'].map((name) => {
             const fig = document.querySelector(`figure[data-figure='${name}']`);
             const table = fig.parentElement.previousElementSibling;

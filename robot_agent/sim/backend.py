@@ -50,6 +50,10 @@ class SimCamera(Camera):
     def intrinsics(self) -> Intrinsics:
         return self._intrinsics
 
+    def start(self) -> None:
+        """Open the renderer on the calling (the loop's) thread, before the first tick is due."""
+        self.world.warm_up()
+
     def capture(self) -> CameraFrame:
         """Render the world now (or return the current frame if one is less than a period old)."""
         return self._capture(deferred=False)

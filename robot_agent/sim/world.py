@@ -172,6 +172,16 @@ class SimWorld:
         self._apply_lighting()
         return self._renderer.render(self.data)
 
+    def warm_up(self) -> None:
+        """Open the renderer and render once, discarding the image.
+
+        The first render of a world creates its GL context and compiles its shaders, which
+        took about 150 ms of CPU here: done inside the first camera tick, that made a real-time
+        loop miss its next three ticks. Rendering changes no physics or random state, so the
+        frames after it are the same as without it.
+        """
+        self.render()
+
     def _apply_lighting(self) -> None:
         diffuse, ambient, head = self.layout.lighting.at(self.sim_time)
         self.model.light_diffuse[:] = diffuse
