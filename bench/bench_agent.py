@@ -25,6 +25,7 @@ CPU per frame is given beside it (``loop_thread_cpu_ms_per_frame``, from /proc).
 from __future__ import annotations
 
 import argparse
+import gc
 import multiprocessing as mp
 import json
 import os
@@ -123,6 +124,37 @@ def thread_cpu_s(native_id: int | None) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+class GcTimes:
+    """Python's garbage collections in this process while it is open: how many per generation,
+    and each one that took over 5 ms, with its ``time.perf_counter`` (to match with a missed
+    tick's ``at_s``)."""
+
+    def __init__(self) -> None:
+        self.counts = [0, 0, 0]
+        self.long: list[dict] = []
+        self._t0 = 0.0
+
+    def _callback(self, phase: str, info: dict) -> None:
+        now = time.perf_counter()
+        if phase == "start":
+            self._t0 = now
+            return
+        self.counts[info["generation"]] += 1
+        ms = (now - self._t0) * 1e3
+        if ms > 5:
+            self.long.append({"generation": info["generation"], "ms": round(ms, 3), "at_s": round(now, 4)})
+
+    def __enter__(self) -> GcTimes:
+        gc.callbacks.append(self._callback)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        gc.callbacks.remove(self._callback)
+
+    def summary(self) -> dict:
+        return {"collections_by_generation": self.counts, "over_5ms": self.long}
+
+
 def bench_streaming(rate: float, seconds: float, encoder: str = "threads", commands: bool = False) -> dict:
     """Frames sustained, lost and latency at ``rate`` Hz for ``seconds``; with ``commands``, command latency too."""
     import zenoh
@@ -169,11 +201,13 @@ def bench_streaming(rate: float, seconds: float, encoder: str = "threads", comma
         lat.clear(), seqs.clear(), cmd_lat.clear()
         sent0, dropped0 = agent.counters.frames_sent, agent.counters.frames_dropped
         agent.tick_timing.reset()
+        gc_times = GcTimes().__enter__()
         loop_id = agent._thread.native_id if agent._thread is not None else None
         cpu0, wall0, loop0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), thread_cpu_s(loop_id)
         time.sleep(seconds)
         sent1, dropped1 = agent.counters.frames_sent, agent.counters.frames_dropped
         ticks = agent.tick_timing.summary()
+        gc_times.__exit__()
         cpu1, wall1, loop1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), thread_cpu_s(loop_id)
         window_cmds = list(cmd_lat.values())
         time.sleep(0.5)  # let frames in flight arrive before counting
@@ -200,6 +234,7 @@ def bench_streaming(rate: float, seconds: float, encoder: str = "threads", comma
             # phase was the longest in each: robot_agent/tick_timing.py.
             "missed_ticks": {"longest_phase": ticks["longest_phase"], "phase_max_ms": ticks["max_ms"],
                              "misses": ticks["misses"]},
+            "gc": gc_times.summary(),
         }
         if commands:
             out["command_latency"] = {"applied": len(window_cmds), "p50_ms": pct(window_cmds, 50), "p99_ms": pct(window_cmds, 99),

@@ -11,6 +11,7 @@ drives only while no operator command is live, so a person can always take over.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import threading
 import time
@@ -90,6 +91,12 @@ class AgentConfig:
     make it miss a camera tick (the loop sleeps every tick, so it cannot starve the rest). Needs
     ``CAP_SYS_NICE`` or an ``rtprio`` limit; without them the agent logs once and runs on at
     normal priority."""
+    freeze_gc: bool = True
+    """In real time, once everything is built and the camera is open, collect garbage and move
+    every object alive then out of the cyclic collector's reach (``gc.freeze``). A full
+    collection of an agent process scanned its ~57,000 start-up objects in 27 to 50 ms on the
+    loop thread, long enough to miss a tick; after the freeze it takes 0.01 ms. Frozen objects
+    are still freed when nothing refers to them; only cycles among them are never collected."""
 
     def validate(self) -> None:
         Keys(self.robot_id)
@@ -344,6 +351,9 @@ class Agent:
         ticks = 0
         try:
             self._await_subscriber()
+            if self.config.realtime and self.config.freeze_gc:
+                gc.collect()
+                gc.freeze()
             # The schedule starts now, after the camera's start-up: time spent opening it is not
             # a run of missed ticks.
             next_wall = time.perf_counter()
@@ -363,6 +373,7 @@ class Agent:
                 if now - last_state_ns >= state_every_ns:
                     last_state_ns = now
                     self._state_pub.put(self._state().encode())
+                self.tick_timing.mark("state")
                 with self._lock:
                     self.drive.advance(period)
                 self._sim_ns += period_ns
@@ -370,7 +381,7 @@ class Agent:
                 elapsed = time.perf_counter() - fps_t0
                 if elapsed >= 1.0:
                     self.counters.fps, fps_t0, fps_n = fps_n / elapsed, time.perf_counter(), 0
-                self.tick_timing.mark("rest")
+                self.tick_timing.mark("step")
                 next_wall = self._pace(next_wall, period)
         except Exception:
             log.exception("agent loop failed; stopping the robot")

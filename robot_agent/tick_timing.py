@@ -5,16 +5,17 @@ due. To say why, each tick is split into phases: ``wake`` (how late the tick sta
 its schedule: the sleep overshooting, or lateness carried over from the tick before), then
 ``capture`` (the camera; in the sim, rendering), ``encode`` (JPEG and PNG, when the loop encodes
 inline), ``publish`` (Zenoh's ``put``, or handing the frame to the encoder threads), ``decide``
-(autopilot, local source, the command gate) and ``rest`` (the state message, the drive's step).
+(autopilot, local source, the command gate), ``state`` (the State message, at ``state_hz``) and
+``step`` (the drive's step: a physics step in the sim, nothing on most hardware).
 The phases of every tick that made the loop miss are kept (the newest ``keep``, each with its
-tick's number since the last reset, from 1), with the longest time each phase has taken.
+tick's number since the last reset, from 1, and its ``time.perf_counter`` at the end, ``at_s``), with the longest time each phase has taken.
 
 Where Linux gives a thread its scheduler statistics (``/proc/thread-self/schedstat``: CPU time
 run and time spent runnable but waiting for a core), each miss also says how the tick's wall
 time splits into CPU the loop ran (``cpu_ms``), waiting for a core (``runqueue_ms``, and
 ``wake_runqueue_ms`` for its wake-up) and the rest, blocked (``blocked_ms``: Python's interpreter
 lock held by another thread, a lock, I/O). That tells slow code from a starved thread. It costs
-seven clock reads and two 1 µs reads of that file a tick.
+eight clock reads and two 1 µs reads of that file a tick.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import time
 from collections import Counter, deque
 from typing import Any
 
-PHASES = ("wake", "capture", "encode", "publish", "decide", "rest")
+PHASES = ("wake", "capture", "encode", "publish", "decide", "state", "step")
 
 
 class TickTiming:
@@ -86,7 +87,8 @@ class TickTiming:
                 if ms > self._max_ms.get(phase, 0.0):
                     self._max_ms[phase] = ms
             if missed:
-                record: dict[str, float] = {"tick": self._ticks, "missed": missed, "late_ms": round(late_ms, 3)}
+                record: dict[str, float] = {"tick": self._ticks, "at_s": round(time.perf_counter(), 4), "missed": missed,
+                                            "late_ms": round(late_ms, 3)}
                 record.update((p, round(cur.get(p, 0.0), 3)) for p in PHASES)
                 if stat is not None and begun is not None:
                     wall = sum(cur.get(p, 0.0) for p in PHASES if p != "wake")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import itertools
 import os
 import signal
@@ -307,20 +308,25 @@ class _StallingCamera:
 
 
 def test_a_missed_tick_is_counted_once_and_its_cause_kept() -> None:
-    """Opening the camera is not a run of missed ticks; a capture that stalls for four periods
-    makes the loop miss ticks, and the tick timing keeps that tick's phases, with the capture as
-    the longest, and its wall time split into CPU run, waiting for a core and blocked."""
+    """Opening the camera is not a run of missed ticks, and the objects alive at start are frozen
+    out of the garbage collector's full scans; a capture that stalls for four periods makes the
+    loop miss ticks, and the tick timing keeps that tick's phases, with the capture as the
+    longest, and its wall time split into CPU run, waiting for a core and blocked."""
     ep = free_tcp_endpoint()
     client = Client(ep, "miss")
     sim_cam, drive, world = build_sim("empty_room", seed=2, realtime=True, noise=False, camera_hz=RATE)
     cam = _StallingCamera(sim_cam, start_s=0.5, stall_at=10, stall_s=4 / RATE)
     agent = Agent(AgentConfig(robot_id="miss", rate_hz=RATE), cam, drive, connector(ep), world=world)  # type: ignore[arg-type]
+    gc.unfreeze()
     agent.start()
     try:
         client.wait_for(lambda: len(client.frames) >= 20, timeout=20)
+        # In real time the agent froze what was alive at its start: a full collection is then cheap.
+        assert gc.get_freeze_count() > 1000
     finally:
         agent.stop()
         client.close()
+        gc.unfreeze()
     seqs = [fs.seq for _, fs in client.frames]
     summary = agent.tick_timing.summary()
     misses = summary["misses"]
@@ -334,5 +340,5 @@ def test_a_missed_tick_is_counted_once_and_its_cause_kept() -> None:
         assert not any(m["tick"] == 1 and m["cpu_ms"] > 60 for m in misses), misses
         assert stalled["blocked_ms"] >= 0.8 * 4000 / RATE > stalled["cpu_ms"]
         assert stalled["blocked_ms"] + stalled["cpu_ms"] + stalled["runqueue_ms"] <= sum(
-            stalled[p] for p in ("capture", "encode", "publish", "decide", "rest")) + 1e-3
+            stalled[p] for p in ("capture", "encode", "publish", "decide", "state", "step")) + 0.01  # each rounded to 1 us
     assert seqs[-1] - seqs[0] + 1 - len(seqs) == agent.counters.frames_dropped  # the gap is the misses
