@@ -6,9 +6,10 @@ its schedule: the sleep overshooting, or lateness carried over from the tick bef
 ``capture`` (the camera; in the sim, rendering), ``encode`` (JPEG and PNG, when the loop encodes
 inline), ``publish`` (Zenoh's ``put``, or handing the frame to the encoder threads), ``decide``
 (autopilot, local source, the command gate), ``state`` (the State message, at ``state_hz``) and
-``step`` (the drive's step: a physics step in the sim, nothing on most hardware).
-The phases of every tick that made the loop miss are kept (the newest ``keep``, each with its
-tick's number since the last reset, from 1, and its ``time.perf_counter`` at the end, ``at_s``), with the longest time each phase has taken.
+``step`` (the drive's step: a physics step in the sim, nothing on most hardware). The phases of
+every tick that made the loop miss are kept (the newest ``keep``, each with its tick's number
+since the last reset, from 1, and its ``time.perf_counter`` at the end, ``at_s``), with the
+longest time each phase has taken.
 
 Where Linux gives a thread its scheduler statistics (``/proc/thread-self/schedstat``: CPU time
 run and time spent runnable but waiting for a core), each miss also says how the tick's wall
