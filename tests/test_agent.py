@@ -341,4 +341,7 @@ def test_a_missed_tick_is_counted_once_and_its_cause_kept() -> None:
         assert stalled["blocked_ms"] >= 0.8 * 4000 / RATE > stalled["cpu_ms"]
         assert stalled["blocked_ms"] + stalled["cpu_ms"] + stalled["runqueue_ms"] <= sum(
             stalled[p] for p in ("capture", "encode", "publish", "decide", "state", "step")) + 0.01  # each rounded to 1 us
-    assert seqs[-1] - seqs[0] + 1 - len(seqs) == agent.counters.frames_dropped  # the gap is the misses
+    # The stall's missed ticks are one gap in the frames' seq (misses after the last frame received
+    # are counted too, hence at most).
+    assert any(b - a == 1 + stalled["missed"] for a, b in itertools.pairwise(seqs)), seqs
+    assert seqs[-1] - seqs[0] + 1 - len(seqs) <= agent.counters.frames_dropped
