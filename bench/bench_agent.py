@@ -7,6 +7,7 @@ shared memory off, so the figures stand for a network link rather than same-proc
     python bench/bench_agent.py [--commands 1000] [--seconds 20] [--rates 30,90] [--burn K]
     python bench/bench_agent.py --tx-queue-ab 3 --burn 2 --seconds 15
     python bench/bench_agent.py --encoder-ab 3 --burn 1 --rate 30 --seconds 20
+    python bench/bench_agent.py --command-floor 2 --burn 1 --seconds 60
 
 ``--tx-queue-ab N`` instead compares, in the same run, 90 Hz streaming with Zenoh's default
 transmit queue for the ``data`` priority (2 batches) against steerlab's
@@ -20,6 +21,11 @@ threads (``"threads"``), N rounds each, alternating, at ``--rate`` Hz, with comm
 latency is measured in the same window), under ``--burn K`` busy processes. CPU per frame is the
 whole process's CPU time (agent + client) over the frames the agent sent; the loop thread's own
 CPU per frame is given beside it (``loop_thread_cpu_ms_per_frame``, from /proc).
+
+``--command-floor N`` measures what the command latency is made of: the same 100 Hz commands with
+an idle agent (1 Hz, no frame subscriber: the command path alone, Zenoh and the Python callback),
+with a streaming agent whose camera hands out one still frame (no render or noise), and with the
+full 30 Hz tick, N rounds each, alternating, under ``--burn K``; each with its histogram.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robot_agent.agent import Agent, AgentConfig  # noqa: E402
+from robot_agent.hardware.base import CameraFrame  # noqa: E402
 from robot_agent.protocol import Command, Frameset, Keys, Mode  # noqa: E402
 from robot_agent.sim import build_sim  # noqa: E402
 from robot_agent.zenoh_config import connector, free_tcp_endpoint, listener  # noqa: E402
@@ -201,13 +208,12 @@ def bench_streaming(rate: float, seconds: float, encoder: str = "threads", comma
         lat.clear(), seqs.clear(), cmd_lat.clear()
         sent0, dropped0 = agent.counters.frames_sent, agent.counters.frames_dropped
         agent.tick_timing.reset()
-        gc_times = GcTimes().__enter__()
         loop_id = agent._thread.native_id if agent._thread is not None else None
-        cpu0, wall0, loop0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), thread_cpu_s(loop_id)
-        time.sleep(seconds)
-        sent1, dropped1 = agent.counters.frames_sent, agent.counters.frames_dropped
-        ticks = agent.tick_timing.summary()
-        gc_times.__exit__()
+        with GcTimes() as gc_times:
+            cpu0, wall0, loop0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), thread_cpu_s(loop_id)
+            time.sleep(seconds)
+            sent1, dropped1 = agent.counters.frames_sent, agent.counters.frames_dropped
+            ticks = agent.tick_timing.summary()
         cpu1, wall1, loop1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter(), thread_cpu_s(loop_id)
         window_cmds = list(cmd_lat.values())
         time.sleep(0.5)  # let frames in flight arrive before counting
@@ -311,6 +317,81 @@ def encoder_ab(rounds: int, rate: float, seconds: float, burners: int, variants:
             "summary": summary, "runs": runs}
 
 
+FLOOR_VARIANTS = {
+    "idle": "the agent at 1 Hz, nobody subscribed to its frames: the command path alone",
+    "still_frame": "30 Hz, the camera handing out one pre-rendered frame: no render or noise, "
+                   "encoding, publishing and physics as usual",
+    "full": "30 Hz on the sim, frames received by a subscriber: the --encoder-ab inline run",
+}
+
+
+def command_window(variant: str, seconds: float) -> dict:
+    """Publish -> applied for commands sent at 100 Hz for ``seconds``, in one FLOOR_VARIANTS case."""
+    import zenoh
+
+    ep = free_tcp_endpoint()
+    server = listener(ep).open()
+    lat: dict[int, float] = {}
+
+    def on_applied(cmd: Command, t_ns: int) -> None:
+        if cmd.sender == "bench":
+            lat[cmd.seq] = (t_ns - cmd.stamp_ns) / 1e6
+
+    sub = None
+    if variant == "full":
+        sub = server.declare_subscriber(Keys("bench").frames, lambda s: Frameset.decode(s.payload.to_bytes()))
+    agent = start_agent(ep, 1.0 if variant == "idle" else 30.0, on_applied, "inline")
+    if variant == "still_frame":
+        # The first capture renders on the loop thread (the GL context is bound to it); every
+        # later tick gets that frame again.
+        render, kept = agent.camera.capture, []
+
+        def still() -> CameraFrame:
+            if not kept:
+                kept.append(render())
+            return kept[0]
+
+        agent.camera.capture = still  # type: ignore[method-assign]
+    pub = server.declare_publisher(Keys("bench").cmd, priority=zenoh.Priority.REAL_TIME,
+                                   congestion_control=zenoh.CongestionControl.DROP, express=True)
+    try:
+        agent.started.wait(10)
+        seq, warm_until, t_end = 0, time.monotonic() + 1.0, time.monotonic() + 1.0 + seconds
+        while time.monotonic() < t_end:
+            seq += 1
+            if time.monotonic() < warm_until:
+                lat.clear()  # the route's first commands, and the agent's start-up, are not counted
+            pub.put(Command(seq, time.time_ns(), 0.1, (seq % 7 - 3) / 10, Mode.TELEOP, "bench").encode())
+            time.sleep(0.01)
+        time.sleep(0.2)
+    finally:
+        agent.stop()
+        if sub is not None:
+            sub.undeclare()
+        server.close()
+    v = np.array(list(lat.values()))
+    edges = [0, 1, 2, 3, 4, 5, 6, 8, 12, 1000]
+    return {"applied": int(v.size), "p50_ms": pct(list(v), 50), "p99_ms": pct(list(v), 99),
+            "max_ms": round(float(v.max()), 3) if v.size else None,
+            "over_2ms_percent": round(100 * float((v > 2).mean()), 2) if v.size else None,
+            "over_4ms_percent": round(100 * float((v > 4).mean()), 2) if v.size else None,
+            "histogram_ms": {f"{lo}-{hi}": int(n) for lo, hi, n in zip(edges, edges[1:], np.histogram(v, edges)[0])}}
+
+
+def command_floor(rounds: int, seconds: float, burners: int) -> dict:
+    """The command latency's floor on this machine and what a streaming tick adds to it: each
+    FLOOR_VARIANTS case, alternating rounds, under ``burners`` busy processes."""
+    runs: dict[str, list[dict]] = {name: [] for name in FLOOR_VARIANTS}
+    with Burners(burners):
+        for _ in range(rounds):
+            for name, rs in runs.items():
+                rs.append(command_window(name, seconds))
+    return {"rounds": rounds, "seconds": seconds, "burners": burners, "variants": FLOOR_VARIANTS,
+            "summary": {name: {"p99_ms": [r["p99_ms"] for r in rs], "p50_ms": [r["p50_ms"] for r in rs],
+                               "over_4ms_percent": [r["over_4ms_percent"] for r in rs]} for name, rs in runs.items()},
+            "runs": runs}
+
+
 def tx_queue_ab(rounds: int, seconds: float, burners: int) -> dict:
     """90 Hz streaming with Zenoh's default data queue vs ours (and a longer wait before a
     drop), alternating, under ``burners`` busy processes."""
@@ -346,8 +427,16 @@ def main() -> None:
     ap.add_argument("--encoders", default=",".join(DEFAULT_ENCODER_VARIANTS),
                     help=f"Comma list of the --encoder-ab variants to run, of {','.join(ENCODER_VARIANTS)}.")
     ap.add_argument("--rates", default="30,90", help="Comma list of the streaming runs' frame rates (the plain run).")
+    ap.add_argument("--command-floor", type=int, default=0, metavar="N",
+                    help="Command latency with an idle agent, a still frame and the full tick, N rounds each (--seconds each).")
     a = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
+    if a.command_floor:
+        load = os.getloadavg()
+        res = command_floor(a.command_floor, a.seconds, a.burn)
+        print(json.dumps({"machine": f"{os.cpu_count()} cores, CPU only", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                          "loadavg_before": load, "loadavg_after": os.getloadavg(), "command_floor": res}, indent=2))
+        return
     if a.encoder_ab:
         load = os.getloadavg()
         variants = tuple(v.strip() for v in a.encoders.split(",") if v.strip())
