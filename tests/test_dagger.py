@@ -22,6 +22,10 @@ def test_beta_schedule_and_roll_out_seeds() -> None:
     assert len(set(pairs)) == 12 and all(500 <= s < 1000 for _, s in pairs)  # training seeds, never the suite's
     with pytest.raises(ValueError, match="training range"):
         DaggerConfig(from_run="r", iterations=50, rollouts=100)
+    with pytest.raises(ValueError, match="amp must be"):
+        DaggerConfig(from_run="r", amp="int8")
+    with pytest.raises(ValueError, match="backend must be"):
+        DaggerConfig(from_run="r", backend="tensorrt")
     m = Mixing(0.25, seed=7)
     draws = [m.expert_drives(t / 10) for t in range(4000)]  # 400 one-second segments
     assert all(len(set(draws[k:k + 10])) == 1 for k in range(0, 4000, 10))  # one draw per segment
@@ -39,14 +43,16 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     make_run(s.paths.runs / "base", "netgated", "tiny")
     R.create_run(s.catalog, "base", "untrained", None, "netgated", {"model": "netgated", "preset": "tiny"})
     # Iteration 0 (the start and the expert on the suite), then a stop; the server's job resumes the chain.
+    # The untrained base is fp32; the chain retrains in bf16 and drives with OpenVINO (its options).
     cfg = DaggerConfig(from_run="base", iterations=1, suite="quick", rollouts=1, seconds=4, epochs=1, workers=1,
-                       dagger_id=new_dagger_id())
+                       amp="bf16", backend="openvino", dagger_id=new_dagger_id())
     stopped = run_dagger(cfg, s.paths.root, should_stop=lambda: True)
     assert stopped["status"] == "stopped" and [it["iteration"] for it in stopped["iterations"]] == [0]
     with httpx.Client(base_url=live_server.url, timeout=10) as http:
         assert http.post("/api/runs/base/dagger", json={"iterations": 0}).status_code == 422
         assert http.post("/api/runs/nope/dagger", json={}).status_code == 404
         assert http.post("/api/runs/base/dagger", json={"iterations": 1, "typo": 1}).status_code == 422
+        assert http.post("/api/runs/base/dagger", json={"backend": "tensorrt"}).status_code == 422
         job = s.jobs.submit("dagger", asdict(cfg), "base")
         done = s.jobs.wait(job.id, timeout=1200)
         assert done.status == "done", (done.error, Path(done.log_path).read_text()[-3000:])
@@ -59,7 +65,9 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         lineage = run["lineage"]
         assert lineage["parent_run"] == "base" and lineage["iteration"] == 1 and lineage["beta"] == 0.5
         assert run["config"]["init_from"].endswith("base/best.pt")  # warm-started from the previous iteration
+        assert run["config"]["amp"] == "bf16"
         assert run["closedloop"]["suite"]["tag"] == "quick@v1" and run["closedloop"]["expert"] is not None
+        assert run["closedloop"]["settings"]["backend"] == "openvino"
         svg = http.get(f"/api/runs/{it1}/dagger.svg")
         assert svg.status_code == 200 and "<svg" in svg.text and "DAgger iteration" in svg.text and "Matplotlib" in svg.text
         assert http.get("/api/runs/base/nope.svg").status_code in (404, 405)

@@ -83,7 +83,8 @@ def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, se
 @click.option("--seconds", type=click.FloatRange(1, 3600), default=60.0, show_default=True, help="sim seconds per episode.")
 @click.option("--worlds", default="", help="comma list of sim presets (default: the training worlds).")
 @click.option("--seed0", type=int, default=HELD_OUT_SEED0, show_default=True, help="first evaluation seed.")
-@click.option("--backend", type=click.Choice(["onnx", "torchscript"]), default="onnx", show_default=True)
+@click.option("--backend", type=click.Choice(["onnx", "openvino", "torchscript", "auto"]), default="onnx", show_default=True,
+              help="runtime the learned drivers run on (openvino: the export's model.onnx in bf16 on AMX; auto: the model card's).")
 @click.option("--rate", "rate_hz", type=click.FloatRange(1, 90), default=RATE_HZ, show_default=True,
               help="agent loop rate in Hz (sim time).")
 @click.option("--no-expert", is_flag=True, help="leave out the expert's reference episodes.")

@@ -45,6 +45,10 @@ ROLLOUT_MODES = ["teleop", "autopilot"]
 """Frames kept from roll-outs: the expert's and the policy's (with expert labels both are right); not the stop frames."""
 
 Progress = Callable[[dict[str, Any]], None]
+AMP_CHOICES = (None, "off", "bf16", "fp16", "auto")
+"""Retraining precisions (None: the starting run's)."""
+POLICY_BACKENDS = ("onnx", "openvino", "torchscript", "auto")
+"""Runtimes a chain's policy can drive with (robot_agent.autopilot.load_model)."""
 
 
 @dataclass
@@ -62,6 +66,15 @@ class DaggerConfig:
     epochs: int = 20
     lr: float | None = None  # default: the starting run's
     device: str = "auto"
+    amp: str | None = None
+    """The retraining's precision (``off``, ``bf16``, ``fp16``, ``auto``, as ``steerlab train --amp``);
+    None: the starting run's. A chain from an fp32 reproduction run may retrain in bf16, which
+    ran 2.3x the fp32 samples/s on NetGated here (docs/benchmarks.md): its numbers are the
+    closed-loop suite's, not the paper's tables."""
+    backend: str = "onnx"
+    """The runtime the policy drives with, in roll-outs and on the suite (``onnx``: ONNX Runtime
+    fp32; ``openvino``: the export's ``model.onnx`` in bf16; ``torchscript``; ``auto``: what the
+    model card names). One chain keeps one backend, so its curve compares like with like."""
     workers: int = 1
     seed: int = 0
     dagger_id: str = ""
@@ -72,6 +85,10 @@ class DaggerConfig:
         if not (0.0 <= self.beta0 <= 1.0 and 0.0 <= self.decay <= 1.0):
             raise ValueError("beta0 and decay must be in [0, 1]")
         get_suite(self.suite)
+        if self.amp not in AMP_CHOICES:
+            raise ValueError(f"amp must be one of {AMP_CHOICES}, not {self.amp!r}")
+        if self.backend not in POLICY_BACKENDS:
+            raise ValueError(f"backend must be one of {POLICY_BACKENDS}, not {self.backend!r}")
         last_seed = ROLLOUT_SEED0 + self.iterations * self.rollouts - 1
         if last_seed > TRAINING_SEED_MAX:
             raise ValueError(f"{self.iterations} x {self.rollouts} roll-outs need seeds up to {last_seed}, past the "
@@ -204,7 +221,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
           "resumed_at": len(state["iterations"])})
     if not state["iterations"]:
         emit({"type": "phase", "phase": "suite", "iteration": 0, "run": cfg.from_run, "done": 0, "total": total})
-        s0 = run_closed_loop([cfg.from_run], data_dir=paths.root, suite=suite, workers=cfg.workers, out=out / "suite-0",
+        s0 = run_closed_loop([cfg.from_run], data_dir=paths.root, suite=suite, workers=cfg.workers, out=out / "suite-0", backend=cfg.backend,
                              tags={**tags, "iteration": 0})
         ex = s0["drivers"]["expert"]["aggregate"]
         state["expert_aggregate"] = ex
@@ -228,7 +245,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
             emit({"type": "phase", "phase": "rollout", "iteration": i, "beta": beta, "done": i, "total": total})
             tasks = [EpisodeTask(driver=current, preset=w, seed=seed, seconds=cfg.seconds, episode=k,
                                  export=str(cur_dir / "export"), rate_hz=suite.rate_hz, delay_ticks=suite.delay_ticks,
-                                 takeover_s=suite.takeover_s, noise=suite.noise, beta=beta, mix_seed=seed,
+                                 takeover_s=suite.takeover_s, noise=suite.noise, beta=beta, mix_seed=seed, backend=cfg.backend,
                                  data_dir=str(paths.root),
                                  metadata={**tags, "iteration": i, "beta": beta, "from_run": current, "driver": current,
                                            "purpose": "dagger roll-out"})
@@ -254,7 +271,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
             service.create_run(catalog, paths, pending["dataset"], run_id, model=parent_cfg.model, preset=parent_cfg.preset,
                                model_overrides=parent_cfg.model_overrides, epochs=cfg.epochs,
                                lr=parent_cfg.lr if cfg.lr is None else cfg.lr, seed=cfg.seed, device=cfg.device,
-                               amp=parent_cfg.amp, init_from=str(best_checkpoint(cur_dir)))
+                               amp=cfg.amp or parent_cfg.amp, init_from=str(best_checkpoint(cur_dir)))
             (new_dir / "lineage.json").write_text(json.dumps(lineage, indent=1))
         R.update_run(catalog, run_id, status="training", note=f"DAgger {cfg.dagger_id} iteration {i} from {current}")
         tcfg = TrainConfig.from_dict(json.loads((new_dir / "config.json").read_text()))
@@ -266,7 +283,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
             break
         export_run(new_dir)
         emit({"type": "phase", "phase": "suite", "iteration": i, "run": run_id, "done": i, "total": total})
-        si = run_closed_loop([run_id], data_dir=paths.root, suite=suite, expert=False, workers=cfg.workers,  # 5. measure
+        si = run_closed_loop([run_id], data_dir=paths.root, suite=suite, expert=False, workers=cfg.workers, backend=cfg.backend,  # 5. measure
                              out=out / f"suite-{i}", tags={**tags, "iteration": i})
         _attach_expert(new_dir / "closedloop.json", state["expert_aggregate"], state.get("expert_report"))
         state["iterations"].append({**lineage, "run": run_id, "point": _curve_point(i, run_id, si, beta)})

@@ -308,6 +308,8 @@ class DaggerRequest(Body):
     epochs: int = Field(20, ge=1, le=10_000)
     beta0: float = Field(0.5, ge=0, le=1)
     decay: float = Field(0.5, ge=0, le=1)
+    amp: Literal["off", "bf16", "fp16", "auto"] | None = None
+    backend: Literal["onnx", "openvino", "torchscript", "auto"] = "onnx"
 
 
 @router.post("/{run_id}/dagger", status_code=202)
