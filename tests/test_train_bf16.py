@@ -43,9 +43,10 @@ def steps(dataset: Path, amp: str, n: int, keep: bool, lr: float = 1e-3) -> tupl
     return model, losses
 
 
-def test_kept_host_memory_changes_no_number(dataset: Path) -> None:
-    a, la = steps(dataset, "bf16", 4, keep=False)
-    b, lb = steps(dataset, "bf16", 4, keep=True)
+@pytest.mark.parametrize("amp", ["bf16", "off"])
+def test_kept_host_memory_changes_no_number(dataset: Path, amp: str) -> None:
+    a, la = steps(dataset, amp, 4, keep=False)
+    b, lb = steps(dataset, amp, 4, keep=True)
     assert la == lb
     for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
         assert torch.equal(va, vb), k
@@ -79,9 +80,9 @@ def test_freed_memory_stays_in_the_process_inside_and_goes_back_after() -> None:
     assert rss_bytes() < kept - size // 2  # on exit the free heap is handed back
 
 
-def test_only_cpu_autocast_runs_keep_host_memory() -> None:
+def test_cpu_runs_keep_host_memory() -> None:
     assert keeps_host_memory(choose_device("cpu", "bf16"))
-    assert not keeps_host_memory(choose_device("cpu", "off"))  # fp32, the reproduction: malloc as before
+    assert keeps_host_memory(choose_device("cpu", "off"))  # fp32, the reproduction, too
 
 
 def test_a_bf16_run_trains_and_closes_its_memory_context(dataset: Path, tmp_path: Path) -> None:

@@ -176,11 +176,14 @@ def validate(model: torch.nn.Module, ds: D.DatasetFiles, norm: D.Normalizer, dev
 def keeps_host_memory(dev: DeviceChoice) -> bool:
     """Whether a run on ``dev`` keeps freed host memory for reuse (:mod:`server.learn.host_memory`).
 
-    On for CPU runs under autocast (``--amp bf16``): fresh gradient and activation buffers were
-    re-faulted by the kernel every step, about 15 % of a step (bench/bench_train.py, ``bf16`` against
-    ``bf16-mmap``). It changes no number; fp32 runs (``--amp off``, the reproduction) keep malloc's defaults.
+    On for every CPU run: fresh gradient and activation buffers were re-faulted by the kernel every
+    step. Under bf16 that was about 15 % of a step (bench/bench_train.py, ``bf16`` against
+    ``bf16-mmap``); in fp32 (``--amp off``, the reproduction) keeping the memory ran 1.63x the
+    samples/s for NetConEmb and 1.28x for NetGated (``fp32+keepmem`` against ``fp32``). Only where
+    tensors live changes: the tiny nets' weights come out bit-equal with and without it
+    (tests/test_train_bf16.py).
     """
-    return dev.device.type == "cpu" and dev.amp_dtype is not None
+    return dev.device.type == "cpu"
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = True, on_event: Callable[[dict[str, Any]], None] | None = None,
