@@ -6,7 +6,10 @@ train`` runs) on batches of 10 gathered from a memory-mapped dataset and normali
 that other load hits them alike; medians reported:
 
 - ``naive``         fp32, NCHW, ``torch.optim.Adam`` defaults (the reference point of earlier figures);
-- ``fp32``          the product's default (``--amp off``): channels_last, fused Adam;
+- ``fp32``          the product's default (``--amp off``): channels_last, fused Adam, freed host memory
+                    kept for reuse (server.learn.host_memory, train.keeps_host_memory);
+- ``fp32-mmap``     the same with glibc malloc's defaults: ``--amp off`` as it was before fp32 runs kept
+                    host memory, the same-run baseline of that lever;
 - ``bf16``          the product with ``--amp bf16`` (``auto`` picks it on a CPU with AVX-512 BF16 / AMX): bf16
                     autocast on the convolutions, FC layers fp32 (models.fc_region), channels_last, fused Adam,
                     freed host memory kept for reuse (server.learn.host_memory, train.keeps_host_memory);
@@ -16,7 +19,7 @@ that other load hits them alike; medians reported:
                     reported apart). Only with ``--compile``.
 
 Experiments, not product options, timed only when named in ``--variants``:
-``fp32+keepmem`` (fp32 with host memory kept), ``bf16+fc-autocast`` (autocast reaches the FC layers
+``bf16+fc-autocast`` (autocast reaches the FC layers
 too: bf16 matmuls on AMX, weights cast from the fp32 masters on every step), ``bf16+1thread``
 (``bf16`` on one torch thread).
 
@@ -107,8 +110,8 @@ class Variant:
         return time.perf_counter() - t0
 
 
-VARIANTS = ("naive", "fp32", "bf16-mmap", "bf16")
-EXPERIMENTS = ("fp32+keepmem", "bf16+fc-autocast", "bf16+1thread")
+VARIANTS = ("naive", "fp32-mmap", "fp32", "bf16-mmap", "bf16")
+EXPERIMENTS = ("bf16+fc-autocast", "bf16+1thread")
 DEFAULT_THREADS = torch.get_num_threads()
 
 
@@ -121,10 +124,10 @@ def variants_for(arch: str, ds: D.DatasetFiles, with_compile: bool, preset: str 
     cpu_bf16 = choose_device("cpu", "bf16")
     make: dict[str, Callable[[], Variant]] = {
         "naive": lambda: Variant(arch, ds, dataclasses.replace(cpu_fp32, channels_last=False), base, naive=True),
-        "fp32": lambda: Variant(arch, ds, cpu_fp32, base),
+        "fp32-mmap": lambda: Variant(arch, ds, cpu_fp32, base),
+        "fp32": lambda: Variant(arch, ds, cpu_fp32, base, keep_memory=True),
         "bf16-mmap": lambda: Variant(arch, ds, cpu_bf16, bf16),
         "bf16": lambda: Variant(arch, ds, cpu_bf16, bf16, keep_memory=True),
-        "fp32+keepmem": lambda: Variant(arch, ds, cpu_fp32, base, keep_memory=True),
         "bf16+fc-autocast": lambda: Variant(arch, ds, cpu_bf16, bf16, keep_memory=True, fc_autocast=True),
         "bf16+1thread": lambda: Variant(arch, ds, cpu_bf16, bf16, keep_memory=True, threads=1),
     }
@@ -160,7 +163,7 @@ def bench_throughput(arch: str, ds: D.DatasetFiles, steps: int, with_compile: bo
                      names: tuple[str, ...] = VARIANTS) -> dict[str, Any]:
     vs = variants_for(arch, ds, with_compile, preset, names)
     med, warm = interleaved(vs, steps)
-    ref = {k: med[k] for k in ("naive", "fp32", "bf16-mmap") if k in med}
+    ref = {k: med[k] for k in ("naive", "fp32-mmap", "fp32", "bf16-mmap") if k in med}
     return {"params": count_params(next(iter(vs.values())).model), "steps": steps, "batch": BATCH,
             "samples_per_s": {k: round(BATCH / t, 2) for k, t in med.items()},
             **{f"speedup_vs_{r}": {k: round(rt / t, 2) for k, t in med.items()} for r, rt in ref.items()},

@@ -68,9 +68,9 @@ class DaggerConfig:
     device: str = "auto"
     amp: str | None = None
     """The retraining's precision (``off``, ``bf16``, ``fp16``, ``auto``, as ``steerlab train --amp``);
-    None: the starting run's. A chain from an fp32 reproduction run may retrain in bf16, which
-    ran 2.3x the fp32 samples/s on NetGated here (docs/benchmarks.md): its numbers are the
-    closed-loop suite's, not the paper's tables."""
+    None: the starting run's. A chain from an fp32 reproduction run may retrain in bf16, about
+    1.5x the fp32 samples/s for NetGated on a 2-core CPU (docs/benchmarks.md, "Training"): its
+    numbers are the closed-loop suite's, not the paper's tables."""
     backend: str = "onnx"
     """The runtime the policy drives with, in roll-outs and on the suite (``onnx``: ONNX Runtime
     fp32; ``openvino``: the export's ``model.onnx`` in bf16; ``torchscript``; ``auto``: what the
