@@ -9,10 +9,7 @@ so that other load hits them alike; medians reported:
 - ``int8-fc``         ``model_int8fc.onnx``;
 - ``openvino-f32``    ``model.onnx`` on OpenVINO's CPU plugin, latency hint, fp32;
 - ``openvino-bf16``   the exported ``openvino-bf16`` variant: ``model.onnx`` on OpenVINO with its
-                      bf16 precision hint (convolutions and FC layers in bf16 on AMX), compiled
-                      for each batch size it runs (``robot_agent.runtimes.OpenVinoSession``);
-- ``openvino-bf16-dynamic``  the same with the batch dimension left dynamic in one compile (the
-                      session before it compiled static copies);
+                      bf16 precision hint (convolutions and FC layers in bf16 on AMX);
 - ``*-par``           the same file with the two branches run concurrently (ONNX Runtime's
                       parallel executor, 2 inter-op threads x 1 intra-op thread);
 - ``torch-bf16conv-int8fc``  a candidate, not exported: eager torch with the convolutions in bf16
@@ -197,9 +194,8 @@ def parallel_session(path: Path) -> Any:
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
-ALL_VARIANTS = ("fp32", "int8-fc", "openvino-f32", "openvino-bf16", "openvino-bf16-dynamic", "fp32-par", "int8-fc-par",
-                "torch-bf16conv-int8fc", "torch-bf16-jit")
-BF16 = ("openvino-bf16", "openvino-bf16-dynamic", "torch-bf16-jit")
+ALL_VARIANTS = ("fp32", "int8-fc", "openvino-f32", "openvino-bf16", "fp32-par", "int8-fc-par", "torch-bf16conv-int8fc", "torch-bf16-jit")
+BF16 = ("openvino-bf16", "torch-bf16-jit")
 
 
 def make_session(name: str, arch: str, files: dict[str, Path], threads: int) -> Any:
@@ -209,8 +205,7 @@ def make_session(name: str, arch: str, files: dict[str, Path], threads: int) -> 
     if name in ("fp32", "int8-fc"):
         return Q.session(files[name], threads)
     if name.startswith("openvino-"):
-        precision = name.split("-")[1]
-        return OpenVinoSession(files["fp32"], precision, threads, static=not name.endswith("-dynamic"))
+        return OpenVinoSession(files["fp32"], name.split("-", 1)[1], threads)
     if name.endswith("-par"):
         return parallel_session(files[name.removesuffix("-par")])
     return TorchRunner(arch, threads) if name == "torch-bf16conv-int8fc" else TorchJitBf16Runner(arch, threads)

@@ -68,28 +68,6 @@ def test_openvino_bf16_runs_model_onnx_close_to_fp32(tmp_path: Path) -> None:
         assert ga is not None and gb is not None and np.allclose(ga, gb, rtol=0.02, atol=1e-3)
 
 
-def test_openvino_compiles_one_static_copy_per_batch_size(tmp_path: Path) -> None:
-    """Batches of 1 and 5 run on static compiles with the dynamic compile's outputs; past the cap, the dynamic one."""
-    from robot_agent.runtimes import OpenVinoSession
-    from server.synthetic.run import make_run
-
-    make_run(tmp_path / "rand", "netgated", "tiny", seed=4)
-    onnx_file = tmp_path / "rand" / "export" / "model.onnx"
-    static = OpenVinoSession(onnx_file, "f32", threads=1)
-    dynamic = OpenVinoSession(onnx_file, "f32", threads=1, static=False)
-    assert static.static_batches == [1] and dynamic.static_batches == []
-    g = np.random.default_rng(0)
-    for n in (5, 1, 2, 3, 4):
-        feeds = {"rgb": g.integers(0, 256, (n, 240, 240, 3), dtype=np.uint8),
-                 "depth": g.random((n, 240, 240), dtype=np.float32) * 4000}
-        got, want = static.run(None, feeds), dynamic.run(None, feeds)
-        assert [o.shape for o in got] == [o.shape for o in want] and got[0].shape[0] == n
-        for a, b in zip(got, want):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-    assert static.static_batches == [1, 2, 3, 5]  # 4 sizes at most; batch 4 ran on the dynamic compile
-    assert dynamic.static_batches == []
-
-
 def test_without_openvino_the_variant_runs_on_onnx_runtime(export_dir: Path, monkeypatch: pytest.MonkeyPatch,
                                                           caplog: pytest.LogCaptureFixture) -> None:
     import robot_agent.runtimes
