@@ -32,11 +32,17 @@ function daggerForm(id) {
   const rollouts = el('input', { id: 'dagger-rollouts', type: 'number', value: 8, min: 1, max: 100, style: 'width:4rem' });
   const seconds = el('input', { id: 'dagger-seconds', type: 'number', value: 60, min: 1, max: 3600, style: 'width:5rem' });
   const epochs = el('input', { id: 'dagger-epochs', type: 'number', value: 20, min: 1, style: 'width:4rem' });
+  // Retraining precision ('' = the run's own) and the runtime the policy drives with (see docs/deploy.md).
+  const amp = el('select', { id: 'dagger-amp' }, el('option', { value: '' }, "this run's precision"),
+    el('option', { value: 'bf16' }, 'bf16'), el('option', { value: 'off' }, 'fp32'));
+  const backend = el('select', { id: 'dagger-backend' }, el('option', { value: 'onnx' }, 'ONNX Runtime fp32'),
+    el('option', { value: 'openvino' }, 'OpenVINO bf16'), el('option', { value: 'auto' }, "the model card's runtime"));
   const status = el('span', { class: 'muted', id: 'dagger-status' });
   const button = el('button', { type: 'button', id: 'dagger-start', onclick: async () => {
     try {
       const job = await postJSON(`/api/runs/${encodeURIComponent(id)}/dagger`, { iterations: Number(iterations.value),
-        suite: suite.value, rollouts: Number(rollouts.value), seconds: Number(seconds.value), epochs: Number(epochs.value) });
+        suite: suite.value, rollouts: Number(rollouts.value), seconds: Number(seconds.value), epochs: Number(epochs.value),
+        amp: amp.value || null, backend: backend.value });
       status.textContent = `queued as job ${job.id}`;  // the chain's runs appear on the Runs page as it goes
     } catch (e) { status.textContent = e.message; }
   } }, 'Start DAgger');
@@ -44,7 +50,8 @@ function daggerForm(id) {
     el('p', { class: 'muted' }, 'Roll out this run with β-mixing (β = 0.5, 0.25, …) in training worlds, label every frame with '
       + 'the expert, aggregate, retrain warm-started, and measure each iteration on the suite.'),
     el('label', {}, 'iterations ', iterations), ' ', suite, ' ', el('label', {}, 'roll-outs ', rollouts),
-    ' ', el('label', {}, 'of ', seconds, ' s'), ' ', el('label', {}, 'epochs ', epochs), ' ', button, ' ', status);
+    ' ', el('label', {}, 'of ', seconds, ' s'), ' ', el('label', {}, 'epochs ', epochs), ' ',
+    el('label', {}, 'retrain in ', amp), ' ', el('label', {}, 'drive with ', backend), ' ', button, ' ', status);
 }
 
 // The evaluation's summary figures (rates with 95% intervals, steering levels), drawn when it ran;
