@@ -60,6 +60,39 @@ def test_the_expert_drives_the_same_episodes_every_time(tmp_path: Path) -> None:
     assert all(e["session_id"] for e in ea) and not any(e["session_id"] for e in eb)
     assert a["suite"]["tag"] == "quick@v1" and "Poisson" in a["intervals"]["rate"]
 
+    # Resume: run again into b's folder with one kept episode gone; only that one is driven again.
+    kept = sorted((tmp_path / "b" / "cl" / "episodes").glob("*.json"))
+    assert len(kept) == 3
+    kept[1].unlink()
+    events: list[dict] = []
+    c = run_closed_loop([], data_dir=tmp_path / "b", suite="quick", workers=1, record=False, out=tmp_path / "b" / "cl",
+                        progress=events.append)
+    assert events[0]["type"] == "start" and events[0]["resumed"] == 2 and c["resumed_episodes"] == 2
+    assert [(e["preset"], e["seed"]) for e in events if e["type"] == "episode"] == [tuple(get_suite("quick").pairs[1])]
+    for x, y in zip(eb, c["drivers"]["expert"]["episodes"]):
+        for k in ("ticks", "distance_m", "driving_collisions", "interventions", "level_share", "time_stuck_s"):
+            assert x[k] == y[k], k
+    assert [x["wall_s"] == y["wall_s"] for x, y in zip(eb, c["drivers"]["expert"]["episodes"])] == [True, False, True]
+    assert "kept from an earlier run" in (tmp_path / "b" / "cl" / "report.html").read_text()
+
+
+def test_a_kept_episode_is_reused_only_with_the_same_settings(tmp_path: Path) -> None:
+    from server.closedloop import episode_store
+    from server.closedloop.episodes import EpisodeResult, Tick
+    from server.closedloop.pool import EpisodeTask
+
+    task = EpisodeTask(driver="run-a", preset="office", seed=1000, seconds=10.0, export="/x/export", backend="onnx")
+    ep = EpisodeResult("model", "office", 1000, 10.0, ticks=[Tick(0.0, 1.0, 2.0, 0.5, 0.1, "model", 0, False, False)],
+                       interventions=[{"t": 1.0, "x": 1.0, "y": 2.0, "cause": "collision"}], wall_s=3.5, model_ms=2.0,
+                       session_id="s1")
+    episode_store.save(tmp_path, 4, task, ep)
+    assert episode_store.load(tmp_path, 4, task) == ep
+    assert episode_store.load(tmp_path, 5, task) is None  # another episode of the plan
+    for change in ({"backend": "openvino"}, {"seconds": 20.0}, {"noise": False}, {"beta": 0.5}, {"export": "/y/export"}):
+        assert episode_store.load(tmp_path, 4, EpisodeTask(**{**task.__dict__, **change})) is None, change
+    episode_store.path_for(tmp_path, 4, task).write_text("{not json")
+    assert episode_store.load(tmp_path, 4, task) is None  # unreadable: driven again, not a crash
+
 
 def test_episodes_are_sessions_with_expert_labels_and_take_over_markers(tmp_path: Path) -> None:
     """A model that never steers hits an obstacle; its episode is a session the viewer and the builder use."""

@@ -80,7 +80,8 @@ def render_report(summary: dict[str, Any], figs: list[Fig]) -> str:
     suite_p = (f"<p>Suite <b>{html.escape(suite.get('tag', ''))}</b>: {html.escape(suite.get('description', ''))}. "
                f"Intervals: rates by {html.escape(methods.get('rate', ''))}, the collision-free share by "
                f"{html.escape(methods.get('share', ''))}; two drivers differ only where their intervals do not overlap. "
-               f"Wall time {summary.get('wall_s', 0):g} s with {s.get('workers', 1)} process(es).</p>"
+               f"Wall time {summary.get('wall_s', 0):g} s with {s.get('workers', 1)} process(es)"
+               f"{_resumed(summary)}.</p>"
                f"<ul>{''.join(verdicts)}</ul>") if suite else ""
     by_episode = [f for f in figs if f.name.startswith("episode-")]
     others = [f for f in figs if not f.name.startswith("episode-")]
@@ -118,3 +119,9 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
 
 def _txt(v: dict[str, Any]) -> str:
     return html.unescape(_fmt(v, 1))
+
+
+def _resumed(summary: dict[str, Any]) -> str:
+    """", N episodes kept from a cut-off run" when the evaluation resumed (its wall time is then this run's only)."""
+    n = int(summary.get("resumed_episodes") or 0)
+    return f", this run's only: {n} episode(s) were kept from an earlier run that was cut off" if n else ""

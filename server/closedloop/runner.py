@@ -5,7 +5,9 @@ Called by ``steerlab closedloop`` and ``steerlab eval RUN... --closed-loop``
 :mod:`server.closedloop.worker`), or directly. Writes ``<out>/summary.json``,
 ``<out>/report.html`` and ``<out>/progress.jsonl``; default ``<out>`` is
 ``<data>/closedloop/<timestamp>/``, with the report's figures in ``figures/`` and ``figures.zip``.
-Each run also gets ``runs/<id>/closedloop.json``.
+Each run also gets ``runs/<id>/closedloop.json``. Every finished episode is kept in
+``<out>/episodes/`` (:mod:`server.closedloop.episode_store`): run again into the same ``out``,
+an evaluation that was cut off drives only the episodes it had not finished.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from server.closedloop import episode_store
 from server.closedloop.episodes import RATE_HZ, TAKEOVER_S, EpisodeResult
 from server.closedloop.metrics import (
     INTERVAL_METHODS,
@@ -130,23 +133,27 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
                          metadata={"suite": sv.tag, "driver": name, "closedloop": out_dir.name, **(tags or {})})
              for name in names for i, (w, seed) in enumerate(sv.pairs)]
     plan = [tuple(p) for p in sv.pairs]
+    kept = {i: ep for i, t in enumerate(tasks) if (ep := episode_store.load(out_dir, i, t)) is not None}
+    todo = [i for i in range(len(tasks)) if i not in kept]
     emit({"type": "start", "drivers": names, "plan": plan, "seconds": sv.seconds, "total": len(tasks), "suite": sv.tag,
-          "workers": workers})
-    done = [0]
+          "workers": workers, "resumed": len(kept)})
+    done = [len(kept)]
     t_start = time.perf_counter()
 
-    def on_done(i: int, task: EpisodeTask, ep: EpisodeResult) -> None:
+    def on_done(j: int, task: EpisodeTask, ep: EpisodeResult) -> None:
+        episode_store.save(out_dir, todo[j], task, ep)
         done[0] += 1
         m = episode_metrics(ep)
         emit({"type": "episode", "driver": task.driver, "done": done[0], "total": len(tasks), "session_id": ep.session_id,
               **{k: m[k] for k in ("preset", "seed", "driving_distance_m", "driving_collisions", "interventions", "wall_s")}})
 
     try:
-        eps = run_tasks(tasks, workers, on_done)
+        driven = run_tasks([tasks[i] for i in todo], workers, on_done)
     finally:
         emit({"type": "end", "done": done[0], "total": len(tasks)})
         log.close()
     wall = time.perf_counter() - t_start
+    eps = [kept[i] if i in kept else driven[todo.index(i)] for i in range(len(tasks))]
     results: dict[str, list[EpisodeResult]] = {n: [] for n in names}
     for task, ep in zip(tasks, eps):
         results[task.driver].append(ep)
@@ -157,6 +164,7 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
                      "backend": backend, "noise": sv.noise, "workers": workers, "recorded": record},
         "intervals": dict(INTERVAL_METHODS),
         "wall_s": round(wall, 1),
+        "resumed_episodes": len(kept),
         "drivers": {},
     }
     for name in names:
