@@ -26,6 +26,9 @@ def test_beta_schedule_and_roll_out_seeds() -> None:
         DaggerConfig(from_run="r", amp="int8")
     with pytest.raises(ValueError, match="backend must be"):
         DaggerConfig(from_run="r", backend="tensorrt")
+    with pytest.raises(ValueError, match="dataset_rate_hz"):
+        DaggerConfig(from_run="r", dataset_rate_hz=0.0)
+    assert DaggerConfig(from_run="r").dataset_rate_hz == 10.0
     m = Mixing(0.25, seed=7)
     draws = [m.expert_drives(t / 10) for t in range(4000)]  # 400 one-second segments
     assert all(len(set(draws[k:k + 10])) == 1 for k in range(0, 4000, 10))  # one draw per segment
@@ -77,6 +80,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     assert row.metadata["dagger"] == chain["id"] and row.metadata["iteration"] == 1 and row.seed >= 500
     card = json.loads((s.paths.datasets / lineage["dataset"] / "card.json").read_text())
     assert card["label"] == "expert" and [c["id"] for c in card["sessions"]] == [sid]
+    assert card["frames_kept"]["max_rate_hz"] == 10.0 and card["sessions"][0]["dropped_by_rate"] > 0  # 30 Hz roll-out, 10 kept
     suite_sessions = S.list_sessions(s.catalog)
     tagged = [r for r in suite_sessions if r.metadata.get("suite") == "quick@v1"]
     assert sorted(r.metadata["driver"] for r in tagged) == sorted(["base", "expert", it1] * 3)  # 3 episodes each, once
@@ -116,6 +120,16 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     assert (queued[-1].args["amp"], queued[-1].args["backend"]) == ("bf16", "openvino")
     assert queued[-1].args["dagger_id"].startswith("dagger-")  # a requeued job resumes its own chain
     s.jobs.cancel(queued[-1].id)
+
+
+def test_a_chain_from_before_the_rate_cap_resumes_with_every_frame(tmp_path: Path) -> None:
+    from server.dagger.loop import config_of
+
+    cfg = DaggerConfig(from_run="r", dagger_id="dagger-old")
+    old = {k: v for k, v in asdict(cfg).items() if k != "dataset_rate_hz"}
+    (tmp_path / "dagger" / "dagger-old").mkdir(parents=True)
+    (tmp_path / "dagger" / "dagger-old" / "dagger.json").write_text(json.dumps({"config": old}))
+    assert config_of(tmp_path, "dagger-old").dataset_rate_hz is None  # its earlier iterations aggregated every frame
 
 
 def test_warm_start_and_a_start_without_expert_labels_is_refused(tmp_path: Path) -> None:

@@ -333,7 +333,8 @@ def test_defaults_keep_moving_operator_frames_with_the_response_lag(tmp_path: Pa
     assert kept == [*range(21, 26), *range(31, 57)]
     s = row.card["sessions"][0]
     assert (s["latency_shift_ms"], s["dropped_by_mode"], s["dropped_stopped"]) == (400.0, 20, 5)
-    assert row.card["latency_shift_ms"] == "auto" and row.card["frames_kept"] == {"modes": ["teleop"], "stopped": False}
+    assert row.card["latency_shift_ms"] == "auto" and row.card["frames_kept"] == {"modes": ["teleop"], "stopped": False,
+                                                                                 "max_rate_hz": None}
     labels = np.load(paths.datasets / row.id / "labels.npy")
     idx = lib.index(lib.session(sid))
     assert labels[0] == pytest.approx(idx.angular[20 + 4])  # frame 21 takes frame 25's label
@@ -410,3 +411,25 @@ def test_hash_equals_an_independent_rebuild_from_the_mcap_files(built: tuple[Lib
         h.update(k.encode())
         h.update(splits[k].astype("<i8").tobytes())
     assert h.hexdigest() == row.hash
+
+
+def test_a_rate_cap_keeps_every_third_frame_of_a_30_hz_session(built: tuple[Library, list[str], D.DatasetRow]) -> None:
+    from server.datasets.build import cap_rate
+
+    lib, (_a, b), _row = built
+    capped = build_dataset(lib, BuildConfig(sessions=[b], split="random", latency_shift_ms=0.0, max_rate_hz=10.0))
+    full = build_dataset(lib, BuildConfig(sessions=[b], split="random", latency_shift_ms=0.0))
+    folder = lib.paths.root / capped.path
+    cap_ns = np.load(folder / "frames.npz")["capture_ns"]
+    full_ns = np.load(lib.paths.root / full.path / "frames.npz")["capture_ns"]
+    assert np.array_equal(np.sort(cap_ns), np.sort(full_ns)[::3])  # frames 0, 3, 6, ... of the session
+    entry = capped.card["sessions"][0]
+    assert entry["dropped_by_rate"] == full.frames - capped.frames > 0
+    assert capped.card["frames_kept"]["max_rate_hz"] == 10.0
+    assert build_dataset(lib, config_from_card(capped.card, workers=1)).hash == capped.hash  # the card rebuilds it
+    # A camera's jitter does not drop a frame that is due; a frame early by more than a quarter period is dropped.
+    t = np.array([0, 98, 205, 290, 330, 401], np.int64) * 1_000_000
+    assert cap_rate(t, np.arange(6), 10.0).tolist() == [0, 1, 2, 3, 5]
+    assert cap_rate(t, np.array([1, 3, 4]), 10.0).tolist() == [1, 3]
+    with pytest.raises(BuildError, match="max_rate_hz"):
+        cap_rate(t, np.arange(6), 0.0)

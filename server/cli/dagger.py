@@ -37,12 +37,14 @@ from server.cli.options import data_dir_option
 @click.option("--backend", type=click.Choice(["onnx", "openvino", "torchscript", "auto"]), default="onnx", show_default=True,
               help="runtime the policy drives with in roll-outs and on the suite (openvino: bf16 on AMX).")
 @click.option("--workers", type=click.IntRange(1, 64), default=None, help="episode processes (default: cores, at most 2).")
+@click.option("--dataset-rate", "dataset_rate", type=click.FloatRange(0, 1000), default=10.0, show_default=True,
+              help="frames per second kept of each roll-out in the aggregated dataset (0: every frame).")
 @click.option("--queue", is_flag=True, help="add a job for the server's queue instead of running here.")
 @data_dir_option
 def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: str, rollouts: int, seconds: float, worlds: str,
            beta0: float, decay: float,
-           epochs: int, lr: float | None, device: str, amp: str | None, backend: str, workers: int | None, queue: bool,
-           data_dir: Path) -> None:
+           epochs: int, lr: float | None, device: str, amp: str | None, backend: str, workers: int | None,
+           dataset_rate: float, queue: bool, data_dir: Path) -> None:
     """Roll out, label with the expert, aggregate, retrain warm-started, measure on the suite; N times."""
     from server.closedloop.runner import default_workers
     from server.dagger.loop import (
@@ -62,7 +64,7 @@ def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: 
             cfg = DaggerConfig(from_run=from_run, iterations=iterations, suite=suite, rollouts=rollouts, seconds=seconds,
                                worlds=[w for w in worlds.split(",") if w], beta0=beta0, decay=decay, epochs=epochs, lr=lr,
                                device=device, amp=amp, backend=backend, workers=workers or default_workers(),
-                               dagger_id=new_dagger_id())
+                               dataset_rate_hz=dataset_rate or None, dagger_id=new_dagger_id())
     except FileNotFoundError as exc:
         raise click.ClickException(str(exc)) from None
     except ValueError as exc:

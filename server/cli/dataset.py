@@ -60,9 +60,12 @@ def dataset() -> None:
 @click.option("--label", type=click.Choice(["applied", "expert"]), default="applied", show_default=True,
               help="Label frames with the command applied at capture, or with the sim expert's action for that "
                    "capture (recorded whoever drove: automated DAgger); sessions without expert labels are refused.")
+@click.option("--max-rate", "max_rate", default=None, type=click.FloatRange(0, 1000, min_open=True),
+              help="Keep at most this many frames per second of each session (e.g. 10 for a 30 Hz recording: "
+                   "every third frame) [default: every frame].")
 def build_cmd(data_dir: Path, sessions: tuple[str, ...], name: str, split_mode: str, seed: int, block_s: float,
               latency: float | None, include_stopped: bool, workers: int, from_card: str | None, all_sessions: bool,
-              modes: tuple[str, ...], label: str) -> None:  # fmt: skip
+              modes: tuple[str, ...], label: str, max_rate: float | None) -> None:  # fmt: skip
     """Build a dataset from SESSIONS (ids or unique prefixes), with their edits applied."""
     from server.catalog import sessions as S
     from server.curate.frames import RecordingError
@@ -92,7 +95,7 @@ def build_cmd(data_dir: Path, sessions: tuple[str, ...], name: str, split_mode: 
             ids = [resolve_session(catalog, i).id for i in ids]  # a unique prefix -> the id; else one line with the fix
             cfg = BuildConfig(sessions=list(dict.fromkeys(ids)), name=name, split=split_mode, seed=seed, block_s=block_s,
                               latency_shift_ms=latency, workers=workers, modes=list(modes) or None,
-                              include_stopped=include_stopped, label=label)  # fmt: skip
+                              include_stopped=include_stopped, label=label, max_rate_hz=max_rate)  # fmt: skip
         with Progress("building", 0, "frames") as bar:
             row = build_dataset(lib, cfg, lambda done, total: bar.update(done, total))
             b = row.card.get("build", {})

@@ -14,7 +14,8 @@ i = 1..N then does five things, every product an ordinary steerlab object:
 2. **record** them as sessions (metadata: ``dagger``, ``iteration``, ``beta``, ``from_run``);
    every frame carries the expert's action for that capture, whoever drove;
 3. **aggregate**: a dataset labelled with the expert's action (``label="expert"``) over the
-   starting run's own sessions and every roll-out so far;
+   starting run's own sessions and every roll-out so far, at most ``dataset_rate_hz`` frames per
+   second of each session (10 by default: every third frame of a 30 Hz roll-out);
 4. **retrain** a run warm-started from the previous iteration's best checkpoint
    (``init_from``), then export it;
 5. **measure** it on the suite (the expert's figures from iteration 0 stand: the suite is
@@ -78,6 +79,10 @@ class DaggerConfig:
     workers: int = 1
     seed: int = 0
     dagger_id: str = ""
+    dataset_rate_hz: float | None = 10.0
+    """Frames per second kept of each roll-out in the aggregated dataset (None: all). Roll-outs run
+    at the suite's 30 Hz; keeping every third frame gives the paper's 10 frames/s and a third of
+    the near-duplicate frames to retrain on, each iteration (docs/deploy.md)."""
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.rollouts < 1 or self.seconds <= 0 or self.epochs < 1:
@@ -87,6 +92,8 @@ class DaggerConfig:
         get_suite(self.suite)
         if self.amp not in AMP_CHOICES:
             raise ValueError(f"amp must be one of {AMP_CHOICES}, not {self.amp!r}")
+        if self.dataset_rate_hz is not None and not self.dataset_rate_hz > 0:
+            raise ValueError(f"dataset_rate_hz must be > 0 or None, not {self.dataset_rate_hz!r}")
         if self.backend not in POLICY_BACKENDS:
             raise ValueError(f"backend must be one of {POLICY_BACKENDS}, not {self.backend!r}")
         last_seed = ROLLOUT_SEED0 + self.iterations * self.rollouts - 1
@@ -116,7 +123,9 @@ def config_of(data_dir: str | Path, dagger_id: str) -> DaggerConfig:
     path = Path(data_dir) / "dagger" / dagger_id / "dagger.json"
     if "/" in dagger_id or not path.exists():
         raise FileNotFoundError(f"no DAgger chain {dagger_id!r} in {Path(data_dir) / 'dagger'}")
-    return DaggerConfig(**json.loads(path.read_text())["config"])
+    stored = json.loads(path.read_text())["config"]
+    stored.setdefault("dataset_rate_hz", None)  # chains from before the rate cap aggregated every frame
+    return DaggerConfig(**stored)
 
 
 def _curve_point(iteration: int, run_id: str, summary: dict[str, Any], beta: float | None) -> dict[str, Any]:
@@ -258,7 +267,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
             emit({"type": "phase", "phase": "dataset", "iteration": i, "sessions": len(new_sessions), "done": i, "total": total})
             ds = build_dataset(Library(paths, catalog), BuildConfig(
                 sessions=sessions, name=f"{cfg.dagger_id} iteration {i}", label="expert", modes=ROLLOUT_MODES, seed=cfg.seed,
-                latency_shift_ms=0.0))
+                latency_shift_ms=0.0, max_rate_hz=cfg.dataset_rate_hz))
             pending["dataset"] = ds.id
             save()
         run_id = f"{cfg.dagger_id}-it{i}"

@@ -88,6 +88,10 @@ class BuildConfig:
     # recorded whoever drove: automated DAgger; trims and excludes apply, relabels and the
     # latency shift do not, the label already belongs to the capture)
     label: str = "applied"
+    # keep at most this many frames per second of each session (by capture time, first frame
+    # first); None keeps every frame. A 30 Hz closed-loop roll-out capped at 10 keeps every
+    # third frame: the paper's rate, a third of the near-duplicate frames to train on
+    max_rate_hz: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -182,6 +186,26 @@ def expert_labels(session_id: str, idx: Any) -> _Labels:
     return _Labels(np.where(valid, expert, 0.0).astype(np.float64), valid)
 
 
+def cap_rate(capture_ns: np.ndarray, use: np.ndarray, max_rate_hz: float) -> np.ndarray:
+    """The frames of ``use`` (indices, in capture order) kept at no more than ``max_rate_hz``.
+
+    Greedy from the first frame: a frame is kept when it comes at least 3/4 of a period after
+    the last kept one, so that the jitter of a real camera does not drop a frame that is due
+    (a 30 Hz recording capped at 10 keeps frames 0, 3, 6, ...). Deterministic: it depends only
+    on the capture times.
+    """
+    if not max_rate_hz > 0:
+        raise BuildError(f"max_rate_hz must be > 0, got {max_rate_hz}")
+    min_gap = 0.75e9 / float(max_rate_hz)
+    keep, last = [], None
+    for i in use.tolist():
+        t = int(capture_ns[i])
+        if last is None or t - last >= min_gap:
+            keep.append(i)
+            last = t
+    return np.asarray(keep, np.int64)
+
+
 def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
     if not cfg.sessions:
         raise BuildError("a dataset needs at least one session")
@@ -219,6 +243,9 @@ def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
         moving = np.ones(idx.n, bool) if cfg.include_stopped else np.asarray(idx.linear) > 0
         mode_ok = _mode_mask(idx, cfg.kept_modes())
         use = np.flatnonzero(eff.keep & sh.valid & mode_ok & moving)
+        before_rate = len(use)
+        if cfg.max_rate_hz is not None:
+            use = cap_rate(np.asarray(idx.capture_ns, np.int64), use, cfg.max_rate_hz)
         pinned[row.id] = [{k: v for k, v in e.to_dict().items() if k != "id"} for e in edits]
         ids.append(row.id)
         readers.append(FrameReader(lib.recording_path(row), idx))  # own fds: the library's cache evicts
@@ -227,7 +254,7 @@ def _plan(lib: Library, cfg: BuildConfig) -> _Plan:
             "recording_bytes": lib.recording_path(row).stat().st_size, "recorded_frames": idx.n,
             "effective_frames": eff.kept, "dropped_by_shift": int((eff.keep & ~sh.valid).sum()),
             "latency_shift_ms": shift, "dropped_by_mode": int((eff.keep & ~mode_ok).sum()),
-            "dropped_stopped": int((eff.keep & mode_ok & ~moving).sum()),
+            "dropped_stopped": int((eff.keep & mode_ok & ~moving).sum()), "dropped_by_rate": before_rate - len(use),
             "frames": len(use), "edits": pinned[row.id],
             "first_seq": int(idx.seq[0]), "last_seq": int(idx.seq[-1]),
         })  # fmt: skip
@@ -566,6 +593,7 @@ def config_from_card(card: dict[str, Any], workers: int = 2) -> BuildConfig:
         # Cards from before the label defaults kept every mode and the stopped frames.
         modes=b["modes"] if "include_stopped" in b else (b.get("modes") or list(MODES)),
         include_stopped=bool(b.get("include_stopped", True)),
+        max_rate_hz=None if b.get("max_rate_hz") is None else float(b["max_rate_hz"]),
     )
 
 

@@ -115,6 +115,8 @@ class BuildBody(Body):
     label: Literal["applied", "expert"] = Field(default="applied", description="applied command, or the sim expert's action")
     include_stopped: bool = Field(default=False, description="keep frames where the robot stood still")
     include_autopilot: bool = Field(default=False, description="keep frames an autopilot drove")
+    max_rate_hz: float | None = Field(default=None, gt=0, le=1000,
+                                      description="keep at most this many frames per second of each session; null: all")
 
 
 def _check(lib: Any, body: BuildBody) -> list[str]:
@@ -172,7 +174,7 @@ def build(body: BuildBody, request: Request) -> dict[str, Any]:
     ids = _check(lib, body)
     cfg = BuildConfig(sessions=ids, name=body.name, split=body.split, seed=body.seed, block_s=body.block_s,
                       latency_shift_ms=body.latency_shift_ms, image_size=body.image_size,
-                      include_stopped=body.include_stopped, label=body.label,
+                      include_stopped=body.include_stopped, label=body.label, max_rate_hz=body.max_rate_hz,
                       modes=["teleop", "autopilot"] if body.include_autopilot else None)  # fmt: skip
     return _job_view(s.jobs.submit(KIND, cfg.to_dict()))
 

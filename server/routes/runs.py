@@ -310,6 +310,7 @@ class DaggerRequest(Body):
     decay: float = Field(0.5, ge=0, le=1)
     amp: Literal["off", "bf16", "fp16", "auto"] | None = None
     backend: Literal["onnx", "openvino", "torchscript", "auto"] = "onnx"
+    dataset_rate_hz: float | None = Field(10.0, gt=0, le=1000)
 
 
 @router.post("/{run_id}/dagger", status_code=202)
