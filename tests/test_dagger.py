@@ -106,6 +106,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         page.select_option("#dagger-suite", "quick")
         page.select_option("#dagger-amp", "bf16")
         page.select_option("#dagger-backend", "openvino")
+        page.fill("#dagger-rate", "0")  # every frame
         page.click("#dagger-start")
         page.wait_for_function(f"() => !['', {json.dumps(refused)}].includes(document.querySelector('#dagger-status')?.textContent)",
                                timeout=10000)
@@ -118,6 +119,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     queued = sorted((j for j in J.list_jobs(s.catalog) if j.kind == "dagger"), key=lambda j: j.id)
     assert len(queued) == 2 and queued[-1].args["from_run"] == it1 and queued[-1].args["suite"] == "quick"
     assert (queued[-1].args["amp"], queued[-1].args["backend"]) == ("bf16", "openvino")
+    assert queued[-1].args["dataset_rate_hz"] is None
     assert queued[-1].args["dagger_id"].startswith("dagger-")  # a requeued job resumes its own chain
     s.jobs.cancel(queued[-1].id)
 
