@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -59,6 +60,13 @@ def test_the_expert_drives_the_same_episodes_every_time(tmp_path: Path) -> None:
             assert x[k] == y[k], k
     assert all(e["session_id"] for e in ea) and not any(e["session_id"] for e in eb)
     assert a["suite"]["tag"] == "quick@v1" and "Poisson" in a["intervals"]["rate"]
+    # Per world kind: the quick suite's three kinds, which add up to the whole; a figure and a table.
+    worlds = a["drivers"]["expert"]["by_world"]
+    assert list(worlds) == ["office", "crowd", "dark_hall"] and all(w["episodes"] == 1 for w in worlds.values())
+    assert sum(w["driving_distance_m"] for w in worlds.values()) == pytest.approx(a["drivers"]["expert"]["aggregate"]["driving_distance_m"])
+    manifest = json.loads((tmp_path / "a" / "cl" / "figures" / "figures.json").read_text())
+    assert [f["name"] for f in manifest][:3] == ["rates", "rates-by-world", "steering-levels"]
+    assert "By world kind" in (tmp_path / "a" / "cl" / "report.html").read_text()
 
     # Resume: run again into b's folder with one kept episode gone; only that one is driven again.
     kept = sorted((tmp_path / "b" / "cl" / "episodes").glob("*.json"))

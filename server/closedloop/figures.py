@@ -6,6 +6,7 @@
   each collision marked;
 - the headline rates per driver (collisions and interventions per 100 m with 95 % exact Poisson
   intervals, the collision-free share of episodes with its Wilson interval) as points with error bars;
+- collisions per 100 m per world kind and driver, with the same intervals;
 - the share of driving time at each steering level, grouped bars per driver;
 - the DAgger curve: collisions per 100 m per iteration with 95 % exact Poisson intervals as
   error bars, the expert's rate and interval as a line and band.
@@ -174,14 +175,48 @@ def rates_figure(aggregates: dict[str, dict[str, Any]]) -> Fig:
                "episodes. Two drivers differ on a figure only where their intervals do not overlap.", fig)
 
 
+def worlds_figure(worlds: dict[str, dict[str, dict[str, Any]]]) -> Fig:
+    """Collisions per 100 m per world kind (rows) and driver (colours), each with its exact Poisson
+    95 % interval: which kinds of world a driver fails in. ``worlds`` is driver -> world -> aggregate."""
+    names = list(worlds)
+    kinds = list(dict.fromkeys(w for n in names for w in worlds[n]))
+    fig, (ax,) = new_figure(size=(5.6, 0.9 + 0.55 * max(len(kinds), 2)))
+    step = 0.7 / max(len(names), 1)
+    for i, name in enumerate(names):
+        color = driver_color(name, i)
+        for k, world in enumerate(kinds):
+            v = (worlds[name].get(world) or {}).get("collisions_per_100m_ci") or {}
+            y = k + (i - (len(names) - 1) / 2) * step
+            if not all(finite(v.get(key)) for key in ("value", "lo", "hi")):
+                continue
+            ax.errorbar([v["value"]], [y], xerr=[[max(v["value"] - v["lo"], 0.0)], [max(v["hi"] - v["value"], 0.0)]], fmt="o",
+                        ms=5, capsize=3, lw=1.3, color=color, label=name if k == 0 else None)
+            ax.annotate(f"{v['value']:.1f} ({int(v.get('count', 0))})", (v["value"], y), xytext=(5, 3),
+                        textcoords="offset points", fontsize=7, color=color)
+    ax.set_yticks(range(len(kinds)), kinds)
+    ax.set_ylim(len(kinds) - 0.5, -0.5)
+    right = max(ax.get_xlim()[1], 1.0)
+    ax.set_xlim(-0.02 * right, right)  # a margin, so a rate of 0 shows whole
+    ax.set_xlabel("collisions per 100 m (95% exact Poisson interval)")
+    ax.grid(axis="y", visible=False)
+    ax.legend(loc="lower right")
+    return Fig("rates-by-world", "Collisions per 100 m by world kind (95% intervals)",
+               "Each driver's collisions per 100 m driven in each world kind of the suite (points, labelled with the rate and, "
+               "in brackets, the number of collisions) with exact Poisson 95% intervals (error bars); every driver drove the "
+               "same episodes.", fig)
+
+
 @styled
 def closedloop_figures(summary: dict[str, Any], episodes: dict[str, list[EpisodeResult]]) -> list[Fig]:
     """The closed-loop report's figures: the rates with their intervals, the steering-level shares,
     then one figure per episode with every driver's run of it side by side (all drivers drive the
     same planned episodes)."""
     names = list(summary["drivers"])
-    out = [rates_figure({n: summary["drivers"][n]["aggregate"] for n in names}),
-           levels_figure({n: summary["drivers"][n]["aggregate"]["level_share"] for n in names})]
+    out = [rates_figure({n: summary["drivers"][n]["aggregate"] for n in names})]
+    if all("by_world" in summary["drivers"][n] for n in names) and len({w for n in names
+                                                                       for w in summary["drivers"][n]["by_world"]}) > 1:
+        out.append(worlds_figure({n: summary["drivers"][n]["by_world"] for n in names}))
+    out += [levels_figure({n: summary["drivers"][n]["aggregate"]["level_share"] for n in names})]
     count = max((len(episodes.get(n, [])) for n in names), default=0)
     for i in range(count):
         runs = [(n, episodes[n][i], summary["drivers"][n]["episodes"][i]) for n in names if i < len(episodes.get(n, []))]

@@ -94,6 +94,15 @@ def aggregate(per_episode: Iterable[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def by_world(per_episode: Iterable[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """:func:`aggregate` per world kind (``preset``), in the order the kinds first appear: where a
+    driver fails, not just how often."""
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for e in per_episode:
+        groups.setdefault(str(e["preset"]), []).append(e)
+    return {w: aggregate(eps) for w, eps in groups.items()}
+
+
 CI_KEYS = ("collisions_per_100m_ci", "interventions_per_100m_ci", "collision_free_share_ci")
 
 

@@ -69,6 +69,9 @@ def render_report(summary: dict[str, Any], figs: list[Fig]) -> str:
     for key, label, digits in ROWS:
         cells = "".join(f"<td>{_fmt(summary['drivers'][n]['aggregate'].get(key), digits)}</td>" for n in names)
         body.append(f"<tr><th>{label}</th>{cells}</tr>")
+    worlds = list(dict.fromkeys(w for n in names for w in summary["drivers"][n].get("by_world", {})))
+    by_world = [f"<tr><th>{html.escape(w)}</th>" + "".join(
+        f"<td>{_world_cell(summary['drivers'][n].get('by_world', {}).get(w))}</td>" for n in names) + "</tr>" for w in worlds]
     s = summary["settings"]
     suite = summary.get("suite") or {}
     methods = summary.get("intervals") or {}
@@ -95,6 +98,8 @@ figure{{margin:1.5em 0}}figure svg{{max-width:100%;height:auto}}figcaption{{colo
 operator turns in place until clear, drives {s['takeover_s']:g} s, and hands back. Definitions: docs/deploy.md.</p>
 {suite_p}
 <table><tr><th></th>{head}</tr>{''.join(body)}</table>
+{(f"<h2>By world kind</h2><p>Collisions per 100 m [95% CI] (collisions in distance driven); collision-free episodes.</p>"
+  f"<table><tr><th>world</th>{head}</tr>{''.join(by_world)}</table>") if len(worlds) > 1 else ""}
 <p><a href="{FIGURES_ZIP}" download>Download the figures</a> (SVG, PDF and 300 dpi PNG, {len(figs)} figures).</p>
 {figure_html(others)}
 <h2>Episodes</h2>
@@ -109,12 +114,26 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
         a = d["aggregate"]
         lines.append(f"{name:<28} {a['driving_distance_m']:7.1f} m  collisions/100m {_txt(a['collisions_per_100m_ci'])}  "
                      f"interventions/100m {_txt(a['interventions_per_100m_ci'])}  collision-free {_txt(a['collision_free_share_ci'])}")
+    for name, d in summary["drivers"].items():
+        worlds = d.get("by_world") or {}
+        if len(worlds) > 1:
+            lines.append(f"{name:<28} by world, collisions/100m: " + "; ".join(
+                f"{w} {_txt(a['collisions_per_100m_ci'])}" for w, a in worlds.items()))
     for name, flags in (summary.get("differ_from_expert") or {}).items():
         said = [k.replace("_ci", "") for k, v in flags.items() if v]
         lines.append(f"{name}: " + (f"differs from the expert on {', '.join(said)}" if said else "indistinguishable from the expert"))
     methods = summary.get("intervals") or {}
     lines.append(f"intervals: rates {methods.get('rate', '')}; share {methods.get('share', '')}")
     return lines
+
+
+def _world_cell(a: dict[str, Any] | None) -> str:
+    """One world's cell: its collision rate with interval, the counts, the collision-free share."""
+    if not a:
+        return "–"
+    free = a["collision_free_share_ci"]
+    return (f"{_fmt(a['collisions_per_100m_ci'], 1)} ({a['collisions']} in {a['driving_distance_m']:.1f} m); "
+            f"{round(free['value'] * free['n']) if free.get('n') else 0} of {a['episodes']} free")
 
 
 def _txt(v: dict[str, Any]) -> str:

@@ -23,6 +23,7 @@ from server.closedloop.episodes import RATE_HZ, TAKEOVER_S, EpisodeResult
 from server.closedloop.metrics import (
     INTERVAL_METHODS,
     aggregate,
+    by_world,
     comparisons,
     episode_metrics,
 )
@@ -173,7 +174,7 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
         if name in run_dirs:
             card = run_dirs[name] / "export" / "model_card.json"
             info = json.loads(card.read_text()).get("model") if card.exists() else None
-        summary["drivers"][name] = {"model": info, "aggregate": aggregate(per), "episodes": per}
+        summary["drivers"][name] = {"model": info, "aggregate": aggregate(per), "by_world": by_world(per), "episodes": per}
     summary["differ_from_expert"] = comparisons(summary["drivers"])
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=_nan_safe))
     write_report(out_dir, summary, results)
