@@ -87,4 +87,4 @@ def differ(a: dict[str, Any], b: dict[str, Any]) -> bool:
     vals = (a.get("lo"), a.get("hi"), b.get("lo"), b.get("hi"))
     if any(v is None or (isinstance(v, float) and math.isnan(v)) for v in vals):
         return False
-    return a["hi"] < b["lo"] or b["hi"] < a["lo"]
+    return bool(a["hi"] < b["lo"] or b["hi"] < a["lo"])

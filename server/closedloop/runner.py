@@ -61,7 +61,8 @@ def training_pairs(run_dir: Path) -> set[tuple[str, int]]:
 
 def episode_plan(worlds: list[str], episodes: int, seed0: int, exclude: set[tuple[str, int]]) -> list[tuple[str, int]]:
     """``episodes`` (world, seed) pairs: worlds in turn, seeds counting up from ``seed0``, skipping training pairs."""
-    plan, seed = [], seed0
+    plan: list[tuple[str, int]] = []
+    seed = seed0
     while len(plan) < episodes:
         world = worlds[len(plan) % len(worlds)]
         if (world, seed) not in exclude:
