@@ -248,7 +248,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
             break
         beta = cfg.beta(i)
         cur_dir = service.run_dir(paths, current)
-        pending = state["pending"] if (state["pending"] or {}).get("iteration") == i else {"iteration": i}
+        pending: dict[str, Any] = state["pending"] if (state["pending"] or {}).get("iteration") == i else {"iteration": i}
         state["pending"] = pending
         if "sessions" not in pending:  # 1-2. roll out and record
             emit({"type": "phase", "phase": "rollout", "iteration": i, "beta": beta, "done": i, "total": total})
