@@ -56,7 +56,8 @@ class LazyGroup(click.Group):
                 f"'steerlab {cmd_name}' needs the package {exc.name!r}; install the matching extra, "
                 f"e.g. pip install 'steerlab[all]'"
             ) from None
-        return getattr(module, attr)
+        command: click.Command = getattr(module, attr)
+        return command
 
 
 @click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})

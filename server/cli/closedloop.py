@@ -19,7 +19,7 @@ from server.cli.figures import copy_figures, figures_options, prepare_figures_di
 from server.cli.options import data_dir_option
 from server.cli.progress import Progress
 from server.closedloop.episodes import RATE_HZ
-from server.closedloop.runner import HELD_OUT_SEED0
+from server.closedloop.suite import HELD_OUT_SEED0
 
 
 def _bar() -> tuple[Progress, Callable[[dict[str, Any]], None]]:
@@ -46,7 +46,8 @@ def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, se
     drivers differ from the expert (or the whole summary as JSON). ``workers`` None: the cores, at most 2.
     With ``figures_dir`` the report's figures are also copied there in ``formats`` and their paths
     printed (under ``figure_files`` with ``--json``); the folder is checked before any episode runs."""
-    from server.closedloop.report import FIGURES_DIR, summary_lines
+    from server.closedloop.report import summary_lines
+    from server.closedloop.results import FIGURES_DIR
     from server.closedloop.runner import default_workers, run_closed_loop
 
     if figures_dir is not None:

@@ -106,7 +106,7 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
         run_id = run_id or service.new_run_id(model)
         cfg = dict(model=model, preset=preset, epochs=epochs, lr=lr, seed=seed, patience=patience, device=device, amp=amp,
                    num_workers=num_workers, init_from=_checkpoint_of(paths, init_from) if init_from else "")
-        if rank == 0:
+        if catalog is not None:  # rank 0 alone writes the catalog
             try:
                 from server.learn.data import open_dataset
 
@@ -115,6 +115,8 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
             except (FileNotFoundError, ValueError, FileExistsError) as exc:
                 raise click.ClickException(str(exc)) from None
     if queue:
+        if catalog is None:
+            raise click.UsageError("--queue adds the job from one process, not from every rank under torchrun")
         job = J.enqueue(catalog, "train", {"run_id": run_id, "after": after}, run_id)
         R.update_run(catalog, run_id, status="queued")
         click.echo(json.dumps({"run_id": run_id, "job_id": job.id}))

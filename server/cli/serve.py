@@ -245,7 +245,13 @@ def serve(data_dir: Path, host: str | None, port: int | None, listen: tuple[str,
         click.secho(NO_AUTH_WARNING, fg="red", bold=True, err=True)
     app = create_app(settings)
     base = f"http://{settings.host}:{settings.port}"
-    app.state.on_ready = lambda a: (announce_login(a, base), announce_foxglove(a, base))
+
+    def on_ready(a: Any) -> None:
+        """Once the server is up: print where to sign in and how to reach Foxglove."""
+        announce_login(a, base)
+        announce_foxglove(a, base)
+
+    app.state.on_ready = on_ready
     server = _uvicorn_server(app, settings, log_level)
     click.echo(f"steerlab server on {base}  (data: {settings.data_dir})")
     server.run()
