@@ -228,3 +228,42 @@ def test_reads_a_dataset_from_the_real_builder(tmp_path: Path) -> None:
     assert ds.hash == row.hash and len(ds.splits["train"]) + len(ds.splits["val"]) + len(ds.splits["test"]) == 30
     s = train(TrainConfig(dataset=str(ds.path), model="netconemb", preset="tiny", epochs=1, amp="off", max_steps=2), tmp_path / "run")
     assert s["status"] == "stopped" and s["global_step"] == 2 and s["dataset"]["hash"] == row.hash
+
+
+def test_score_a_run_on_another_dataset(data: DataDir, cli_runs: list[str]) -> None:
+    """`steerlab eval RUN --on DATASET`: the run's own normalization, a file of its own, metrics.json untouched."""
+    import torch
+
+    from server.learn import data as D
+    from server.learn.models import forward
+    from server.learn.train import load_checkpoint
+
+    make_synthetic_dataset(data.datasets / "other", n=15, seed=11)
+    run = cli_runs[1]
+    metrics = data.runs / run / "metrics.json"
+    before = metrics.read_bytes() if metrics.exists() else None
+    res = CliRunner().invoke(cli.eval_, [run, "--on", "other", "--data-dir", str(data.root)])
+    assert res.exit_code == 0, res.output
+    assert "all: 15 |" in res.output and "15/15 frames 100%" in res.stderr
+    out = json.loads((data.runs / run / "scored_on" / "other.json").read_text())
+    assert (metrics.read_bytes() if metrics.exists() else None) == before
+    assert out["dataset"]["frames"] == 15 and out["precision"] == "fp32" and not out["same_dataset"]
+    # Reference: the checkpoint's net on the frames, normalized by hand with the statistics it was trained on.
+    model, ckpt = load_checkpoint(data.runs / run / out["checkpoint"])
+    ds = D.open_dataset(data.datasets / "other")
+    st = ckpt["stats"]
+    assert st != ds.stats  # the other dataset's own statistics would score something else
+    rgb = (torch.from_numpy(np.asarray(ds.color[:], np.float32)).permute(0, 3, 1, 2)
+           - torch.tensor(st["rgb_mean"]).view(1, 3, 1, 1)) / torch.tensor(st["rgb_std"]).view(1, 3, 1, 1)
+    depth = ((torch.from_numpy(np.asarray(ds.depth[:], np.float32)) - float(st["depth_mean"])) / float(st["depth_std"])).unsqueeze(1)
+    with torch.no_grad():
+        pred, _ = forward(model, rgb, depth)
+    mae = float(np.mean(np.abs(pred.numpy().astype(np.float64) - np.asarray(ds.labels[:], np.float64))))
+    assert out["scores"]["mae"] == pytest.approx(mae, rel=1e-4, abs=1e-7)
+    bad = CliRunner().invoke(cli.eval_, [run, "--on", "nope", "--data-dir", str(data.root)])
+    assert bad.exit_code != 0 and "no dataset 'nope'" in bad.output
+    from server.learn.score_on import score_on
+
+    scored = score_on(tmp_path / "run", ds.path, split="test")
+    assert scored["same_dataset"] and scored["dataset"]["frames"] == len(ds.splits["test"])
+    assert list(scored["by_world"]) == ["empty_room"] and scored["by_world"]["empty_room"]["n"] == len(ds.splits["test"])

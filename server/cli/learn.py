@@ -223,12 +223,21 @@ def _wait_for_config(path: Path, timeout: float = 60.0) -> None:
               help="closed loop: a named, versioned suite of held-out episodes (overrides --episodes/--seconds/--worlds).")
 @click.option("--workers", type=click.IntRange(1, 64), default=None, help="closed loop: episode processes (default: cores, at most 2).")
 @click.option("--no-record", is_flag=True, help="closed loop: do not record the episodes as sessions.")
+@click.option("--on", "on_dataset", default=None,
+              help="score RUN on another dataset (an id or a folder), normalized as RUN was trained; writes "
+                   "runs/RUN/scored_on/<dataset>.json and leaves RUN's own metrics alone.")
+@click.option("--split", "on_split", type=click.Choice(["all", "train", "val", "test"]), default="all", show_default=True,
+              help="with --on: the frames of that dataset to score.")
 @figures_options("closed loop: also write the report's figures here (rates with 95% intervals, steering levels, every episode).")
 @data_dir_option
 def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_amp: str, timing_runs: int, warmup: int, ablation_space: str,
           as_json: bool, closed_loop: bool, episodes: int, seconds: float, worlds: str, suite: str | None, workers: int | None,
-          no_record: bool, figures_dir: Path | None, formats: tuple[str, ...], data_dir: Path) -> None:
+          no_record: bool, on_dataset: str | None, on_split: str, figures_dir: Path | None, formats: tuple[str, ...],
+          data_dir: Path) -> None:
     """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator.
+
+    With --on DATASET, score it on another dataset's frames instead (e.g. sessions of held-out
+    worlds), overall and per world kind.
 
     Also the way to rescore a run evaluated by an older steerlab: it rewrites metrics.json,
     metrics.csv, predictions.npz, the catalog's numbers, and report.html and the model card where
@@ -245,6 +254,9 @@ def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_amp: str, timi
         raise click.UsageError("--figures goes with --closed-loop; the test split's figures come with: steerlab report RUN --figures DIR")
     if len(run_ids) != 1:
         raise click.UsageError("offline evaluation takes one RUN; use --closed-loop to compare several")
+    if on_dataset is not None:
+        _score_on(run_ids[0], on_dataset, on_split, device, as_json, data_dir)
+        return
     spaces = ["normalized", "raw"] if ablation_space == "all" else [ablation_space]
     _evaluate(run_ids[0], {"device": device, "amp": amp, "timing_amp": timing_amp, "timing_runs": timing_runs, "warmup": warmup,
                            "ablation_spaces": spaces}, as_json, data_dir)
@@ -286,6 +298,33 @@ def _evaluate(run_id: str, args: dict[str, Any], as_json: bool, data_dir: Path) 
     for note in t["notes"] + [f"{k}: {v}" for k, v in t["ablation_notes"].items()]:
         click.echo(note)
     bar.finish(summary)
+
+
+def _score_on(run_id: str, dataset: str, split: str, device: str, as_json: bool, data_dir: Path) -> None:
+    """``steerlab eval RUN --on DATASET``: see :mod:`server.learn.score_on`."""
+    from server.learn.score_on import score_on
+
+    paths = DataDir(data_dir)
+    folder = run_folder(paths, run_id)
+    ds_path = Path(dataset) if Path(dataset).is_dir() else paths.datasets / dataset
+    if "/" not in dataset and not ds_path.is_dir():
+        raise click.ClickException(f"no dataset {dataset!r} in {paths.datasets}; `steerlab dataset list` shows them")
+    if not (ds_path / "card.json").exists():
+        raise click.ClickException(f"{ds_path} is not a dataset folder (it has no card.json)")
+    with Progress(f"scoring {run_id} on {ds_path.name}", 0, "frames") as bar:
+        try:
+            r = score_on(folder, ds_path, split=split, device=device, on_frames=lambda done, total: bar.update(done, total))
+        except (FileNotFoundError, ValueError, KeyError) as exc:
+            raise click.ClickException(str(exc)) from None
+        if as_json:
+            click.echo(json.dumps(r, indent=2))
+        else:
+            click.echo("frames | MAE | RMSE | MedAE (x10^3 rad/s) | VS (R^2) | on the right level")
+            for name, sc in [("all", r["scores"]), *r["by_world"].items()]:
+                click.echo(f"{name}: {sc['n']} | {1e3 * sc['mae']:.2f} | {1e3 * sc['rmse']:.2f} | {1e3 * sc['medae']:.2f} | "
+                           f"{sc['vs_r2']:.3f} | {100 * sc['quantized_accuracy']:.1f} %")
+        bar.finish(f"scored {run_id} ({r['precision']}) on {r['dataset']['frames']} frames of {r['dataset']['id']}; "
+                   f"wrote {folder / 'scored_on' / (r['dataset']['id'] + '.json')}")
 
 
 def run_folder(paths: DataDir, run_id: str) -> Path:

@@ -57,17 +57,18 @@ def best_checkpoint(run_dir: Path) -> Path:
 
 @torch.no_grad()
 def predict(model: torch.nn.Module, ds: D.DatasetFiles, idx: np.ndarray, dev: DeviceChoice, batch: int = 5,
-            mode: str = "both", space: str = "normalized",
-            on_batch: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+            mode: str = "both", space: str = "normalized", on_batch: Callable[[int], None] | None = None,
+            stats: dict[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Predictions (float64) for the given indices and the gates (N, 2) if the net has them.
 
     ``mode`` zeroes a modality (see data.ablate) in ``space``: "normalized" (after the
     Normalizer) or "raw" (the camera values before it). ``on_batch(n)`` is told the frames of
-    each batch once they are predicted.
+    each batch once they are predicted. ``stats`` normalizes with other statistics than the
+    dataset's own (a run's training statistics, to score it on another dataset).
     """
     if space not in D.ABLATION_SPACES:
         raise ValueError(f"ablation space must be one of {D.ABLATION_SPACES}, not {space!r}")
-    norm = D.Normalizer(ds.stats).to(dev.device)
+    norm = D.Normalizer(stats if stats is not None else ds.stats).to(dev.device)
     preds, gates = [], []
     with strict_fp32():
         for b in D.epoch_batches(idx, batch, 0, 0, shuffle=False):
