@@ -228,6 +228,11 @@ def test_reads_a_dataset_from_the_real_builder(tmp_path: Path) -> None:
     assert ds.hash == row.hash and len(ds.splits["train"]) + len(ds.splits["val"]) + len(ds.splits["test"]) == 30
     s = train(TrainConfig(dataset=str(ds.path), model="netconemb", preset="tiny", epochs=1, amp="off", max_steps=2), tmp_path / "run")
     assert s["status"] == "stopped" and s["global_step"] == 2 and s["dataset"]["hash"] == row.hash
+    from server.learn.score_on import score_on  # per world kind, from the card's sessions
+
+    scored = score_on(tmp_path / "run", ds.path, split="test")
+    assert scored["same_dataset"] and scored["dataset"]["frames"] == len(ds.splits["test"])
+    assert list(scored["by_world"]) == ["empty_room"] and scored["by_world"]["empty_room"]["n"] == len(ds.splits["test"])
 
 
 def test_score_a_run_on_another_dataset(data: DataDir, cli_runs: list[str]) -> None:
@@ -262,8 +267,3 @@ def test_score_a_run_on_another_dataset(data: DataDir, cli_runs: list[str]) -> N
     assert out["scores"]["mae"] == pytest.approx(mae, rel=1e-4, abs=1e-7)
     bad = CliRunner().invoke(cli.eval_, [run, "--on", "nope", "--data-dir", str(data.root)])
     assert bad.exit_code != 0 and "no dataset 'nope'" in bad.output
-    from server.learn.score_on import score_on
-
-    scored = score_on(tmp_path / "run", ds.path, split="test")
-    assert scored["same_dataset"] and scored["dataset"]["frames"] == len(ds.splits["test"])
-    assert list(scored["by_world"]) == ["empty_room"] and scored["by_world"]["empty_room"]["n"] == len(ds.splits["test"])
