@@ -89,7 +89,11 @@ def test_a_kept_episode_is_reused_only_with_the_same_settings(tmp_path: Path) ->
     from server.closedloop.episodes import EpisodeResult, Tick
     from server.closedloop.pool import EpisodeTask
 
-    task = EpisodeTask(driver="run-a", preset="office", seed=1000, seconds=10.0, export="/x/export", backend="onnx")
+    export = tmp_path / "run-a" / "export"
+    export.mkdir(parents=True)
+    card = {"run": "run-a", "arch": "netgated", "params": 10, "checkpoint_epoch": 3, "best_val_loss": 0.01}
+    (export / "model_card.json").write_text(json.dumps(card))
+    task = EpisodeTask(driver="run-a", preset="office", seed=1000, seconds=10.0, export=str(export), backend="onnx")
     ep = EpisodeResult("model", "office", 1000, 10.0, ticks=[Tick(0.0, 1.0, 2.0, 0.5, 0.1, "model", 0, False, False)],
                        interventions=[{"t": 1.0, "x": 1.0, "y": 2.0, "cause": "collision"}], wall_s=3.5, model_ms=2.0,
                        session_id="s1")
@@ -98,6 +102,10 @@ def test_a_kept_episode_is_reused_only_with_the_same_settings(tmp_path: Path) ->
     assert episode_store.load(tmp_path, 5, task) is None  # another episode of the plan
     for change in ({"backend": "openvino"}, {"seconds": 20.0}, {"noise": False}, {"beta": 0.5}, {"export": "/y/export"}):
         assert episode_store.load(tmp_path, 4, EpisodeTask(**{**task.__dict__, **change})) is None, change
+    (export / "model_card.json").write_text(json.dumps({**card, "run": "run-a", "tool": "re-exported"}))
+    assert episode_store.load(tmp_path, 4, task) == ep  # the same weights exported again
+    (export / "model_card.json").write_text(json.dumps({**card, "checkpoint_epoch": 9, "best_val_loss": 0.005}))
+    assert episode_store.load(tmp_path, 4, task) is None  # retrained: driven again
     episode_store.path_for(tmp_path, 4, task).write_text("{not json")
     assert episode_store.load(tmp_path, 4, task) is None  # unreadable: driven again, not a crash
 

@@ -5,8 +5,8 @@ evaluation cut off by a restart (a server stopped, a session ended) would otherw
 and lose up to an hour. :func:`save` writes each episode's result to ``<out>/episodes/`` as it
 ends (atomically: a temporary file renamed); :func:`load` gives it back when the same
 evaluation is run again into the same folder, but only if everything that decides the episode
-(driver, model export, runtime, world, seed, seconds, rate, latency, take-over rule, noise,
-β-mixing) is the same as recorded, so a changed setting is always driven anew.
+(driver, model export and the weights its card names, runtime, world, seed, seconds, rate,
+latency, take-over rule, noise, β-mixing) is the same as recorded, so a changed setting is always driven anew.
 """
 
 from __future__ import annotations
@@ -21,12 +21,26 @@ from typing import Any
 from server.closedloop.episodes import EpisodeResult, Tick
 
 EPISODES_DIR = "episodes"
-FORMAT = 1
+FORMAT = 2
+
+
+def model_identity(export: str | None) -> dict[str, Any] | None:
+    """Which trained weights an export holds, from its model card (run, checkpoint epoch, best
+    validation loss, parameters): the same after a re-export of the same checkpoint, different
+    after retraining. None for the expert; ``{"card": None}`` when the card is unreadable."""
+    if export is None:
+        return None
+    try:
+        card = json.loads((Path(export) / "model_card.json").read_text())
+    except (OSError, ValueError):
+        return {"card": None}
+    return {k: card.get(k) for k in ("run", "arch", "params", "checkpoint_epoch", "best_val_loss")}
 
 
 def identity(task: Any) -> dict[str, Any]:
     """What decides an :class:`~server.closedloop.pool.EpisodeTask`'s outcome (not where it is recorded)."""
-    return {"format": FORMAT, "driver": task.driver, "export": task.export, "backend": task.backend if task.export else None,
+    return {"format": FORMAT, "driver": task.driver, "export": task.export, "model": model_identity(task.export),
+            "backend": task.backend if task.export else None,
             "preset": task.preset, "seed": int(task.seed), "seconds": float(task.seconds), "rate_hz": float(task.rate_hz),
             "delay_ticks": int(task.delay_ticks), "takeover_s": float(task.takeover_s), "noise": bool(task.noise),
             "beta": task.beta, "mix_seed": int(task.mix_seed) if task.beta is not None else None}
