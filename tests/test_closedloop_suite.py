@@ -71,6 +71,7 @@ def test_the_expert_drives_the_same_episodes_every_time(tmp_path: Path) -> None:
     # Resume: run again into b's folder with one kept episode gone; only that one is driven again.
     kept = sorted((tmp_path / "b" / "cl" / "episodes").glob("*.json"))
     assert len(kept) == 3
+    untouched = {p: p.stat().st_mtime_ns for p in (kept[0], kept[2])}
     kept[1].unlink()
     events: list[dict] = []
     c = run_closed_loop([], data_dir=tmp_path / "b", suite="quick", workers=1, record=False, out=tmp_path / "b" / "cl",
@@ -80,7 +81,8 @@ def test_the_expert_drives_the_same_episodes_every_time(tmp_path: Path) -> None:
     for x, y in zip(eb, c["drivers"]["expert"]["episodes"]):
         for k in ("ticks", "distance_m", "driving_collisions", "interventions", "level_share", "time_stuck_s"):
             assert x[k] == y[k], k
-    assert [x["wall_s"] == y["wall_s"] for x, y in zip(eb, c["drivers"]["expert"]["episodes"])] == [True, False, True]
+    # The two kept episodes were read, not written again; the driven one was kept anew.
+    assert {p: p.stat().st_mtime_ns for p in untouched} == untouched and kept[1].exists()
     assert "kept from an earlier run" in (tmp_path / "b" / "cl" / "report.html").read_text()
 
 
