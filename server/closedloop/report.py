@@ -141,6 +141,7 @@ def _txt(v: dict[str, Any]) -> str:
 
 
 def _resumed(summary: dict[str, Any]) -> str:
-    """", N episodes kept from a cut-off run" when the evaluation resumed (its wall time is then this run's only)."""
+    """Said after the wall time when the evaluation resumed: the time is this run's alone, and how
+    many episodes it kept from an earlier run that was cut off."""
     n = int(summary.get("resumed_episodes") or 0)
-    return f", this run's only: {n} episode(s) were kept from an earlier run that was cut off" if n else ""
+    return f" (this run alone: {n} episode(s) were kept from an earlier run that was cut off)" if n else ""

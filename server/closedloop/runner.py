@@ -155,7 +155,8 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
         emit({"type": "end", "done": done[0], "total": len(tasks)})
         log.close()
     wall = time.perf_counter() - t_start
-    eps = [kept[i] if i in kept else driven[todo.index(i)] for i in range(len(tasks))]
+    by_index = {**kept, **dict(zip(todo, driven))}
+    eps = [by_index[i] for i in range(len(tasks))]
     results: dict[str, list[EpisodeResult]] = {n: [] for n in names}
     for task, ep in zip(tasks, eps):
         results[task.driver].append(ep)
