@@ -240,6 +240,34 @@ def test_runs_form_lists_datasets_or_links_to_build_one(site: Any, chromium: Any
     assert errors == []
 
 
+def test_runs_form_queues_a_run_with_the_ticked_augmentation(site: Any, chromium: Any) -> None:
+    from server.catalog import datasets as DS
+    from server.synthetic.dataset import make_synthetic_dataset
+
+    folder = make_synthetic_dataset(site.paths.datasets / "tiny-aug", n=20, seed=1)
+    card = json.loads((folder / "card.json").read_text())
+    cat = Catalog(site.paths.catalog)
+    try:
+        DS.insert(cat, DS.DatasetRow(id="tiny-aug", hash=card.get("hash", "h"), frames=20, path="datasets/tiny-aug", card=card), [])
+    finally:
+        cat.close()
+    ctx, page, errors = _signed_in(chromium, site, viewport={"width": 1280, "height": 900})
+    try:
+        page.goto(f"{site.url}/#/runs")
+        page.wait_for_selector("#run-dataset option[value='tiny-aug']", state="attached", timeout=15000)
+        page.select_option("#new-run select[name=preset]", "tiny")
+        page.fill("#new-run input[name=epochs]", "1")
+        page.check("#run-augment input[value=mirror]")
+        page.click("#new-run button[type=submit]")
+        page.wait_for_url("**/#/run?id=*", timeout=15000)  # queued: the page moves to the new run
+        run_id = page.url.rsplit("id=", 1)[1]
+    finally:
+        ctx.close()
+    assert errors == []
+    config = json.loads((site.paths.runs / run_id / "config.json").read_text())
+    assert config["augment"] == ["mirror"] and config["preset"] == "tiny" and config["epochs"] == 1
+
+
 DEVICES = {
     "phone portrait": {"viewport": {"width": 390, "height": 844}, "device_scale_factor": 3},
     "phone landscape": {"viewport": {"width": 844, "height": 390}, "device_scale_factor": 3},

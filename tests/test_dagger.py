@@ -44,6 +44,8 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
 
     s = live_server.services
     make_run(s.paths.runs / "base", "netgated", "tiny")
+    base_cfg = s.paths.runs / "base" / "config.json"
+    base_cfg.write_text(json.dumps({**json.loads(base_cfg.read_text()), "augment": ["mirror"]}))  # inherited by each iteration
     R.create_run(s.catalog, "base", "untrained", None, "netgated", {"model": "netgated", "preset": "tiny"})
     # Iteration 0 (the start and the expert on the suite), then a stop; the server's job resumes the chain.
     # The untrained base is fp32; the chain retrains in bf16 and drives with OpenVINO (its options).
@@ -68,7 +70,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         lineage = run["lineage"]
         assert lineage["parent_run"] == "base" and lineage["iteration"] == 1 and lineage["beta"] == 0.5
         assert run["config"]["init_from"].endswith("base/best.pt")  # warm-started from the previous iteration
-        assert run["config"]["amp"] == "bf16"
+        assert run["config"]["amp"] == "bf16" and run["config"]["augment"] == ["mirror"]
         assert run["closedloop"]["suite"]["tag"] == "quick@v1" and run["closedloop"]["expert"] is not None
         assert run["closedloop"]["settings"]["backend"] == "openvino"
         svg = http.get(f"/api/runs/{it1}/dagger.svg")

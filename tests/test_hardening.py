@@ -358,6 +358,8 @@ def test_inputs_that_got_a_500_get_a_clear_4xx(live_server: Any, method: str, pa
 def test_unknown_fields_are_named_in_the_422(live_server: Any) -> None:
     r = httpx.post(f"{live_server.url}/api/runs", json={"dataset_id": "tiny", "export": True}, timeout=10)
     assert r.status_code == 422 and "export" in r.text
+    r = httpx.post(f"{live_server.url}/api/runs", json={"dataset_id": "tiny", "augment": ["rotate"]}, timeout=10)
+    assert r.status_code == 422 and "mirror" in r.text  # the allowed augmentations are named
     runs = httpx.get(f"{live_server.url}/api/runs", timeout=10).json()
     assert runs == []  # nothing was queued
 

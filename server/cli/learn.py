@@ -72,6 +72,9 @@ class Bar:
               help="training precision: off = fp32 (what reproducing the paper uses); bf16 / fp16 autocast (fp16 with a "
                    "gradient scaler) or auto (the device's fast type) only when asked. The run's config and card record it.")
 @click.option("--num-workers", type=int, default=0, show_default=True, help="DataLoader prefetch processes.")
+@click.option("--augment", default="", metavar="NAMES",
+              help="training-time augmentation, a comma list: mirror (flip left-right, negate the label), photometric "
+                   "(colour gain and offset). None by default; see docs/learning.md.")
 @click.option("--run-id", help="name of the run (default: <model>-<time>-<hex>); required under torchrun.")
 @click.option("--resume", "resume_id", help="continue an existing run from its last checkpoint.")
 @click.option("--init-from", "init_from", default="",
@@ -80,7 +83,7 @@ class Bar:
 @click.option("--queue", "queue", is_flag=True, help="add a job for the server's queue instead of training here.")
 @data_dir_option
 def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: float, seed: int, patience: int, device: str, amp: str,
-          num_workers: int, run_id: str | None, resume_id: str | None, init_from: str, then: str, queue: bool,
+          num_workers: int, augment: str, run_id: str | None, resume_id: str | None, init_from: str, then: str, queue: bool,
           data_dir: Path) -> None:
     """Train NetConEmb or NetGated on a built dataset (Huber loss, Adam, batches 10/5/5)."""
     from server.catalog import Catalog
@@ -105,7 +108,8 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
             raise click.UsageError("under torchrun, name the run with --run-id so that all ranks agree")
         run_id = run_id or service.new_run_id(model)
         cfg = dict(model=model, preset=preset, epochs=epochs, lr=lr, seed=seed, patience=patience, device=device, amp=amp,
-                   num_workers=num_workers, init_from=_checkpoint_of(paths, init_from) if init_from else "")
+                   num_workers=num_workers, init_from=_checkpoint_of(paths, init_from) if init_from else "",
+                   augment=[a.strip() for a in augment.split(",") if a.strip()])
         if catalog is not None:  # rank 0 alone writes the catalog
             try:
                 from server.learn.data import open_dataset

@@ -280,7 +280,8 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
             service.create_run(catalog, paths, pending["dataset"], run_id, model=parent_cfg.model, preset=parent_cfg.preset,
                                model_overrides=parent_cfg.model_overrides, epochs=cfg.epochs,
                                lr=parent_cfg.lr if cfg.lr is None else cfg.lr, seed=cfg.seed, device=cfg.device,
-                               amp=cfg.amp or parent_cfg.amp, init_from=str(best_checkpoint(cur_dir)))
+                               amp=cfg.amp or parent_cfg.amp, augment=parent_cfg.augment,
+                               init_from=str(best_checkpoint(cur_dir)))
             (new_dir / "lineage.json").write_text(json.dumps(lineage, indent=1))
         R.update_run(catalog, run_id, status="training", note=f"DAgger {cfg.dagger_id} iteration {i} from {current}")
         tcfg = TrainConfig.from_dict(json.loads((new_dir / "config.json").read_text()))

@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 MODELS = ("netconemb", "netgated")
 PRESETS = ("paper", "tiny")
+AUGMENTATIONS = ("mirror", "photometric")  # what each does: server/learn/augment.py
+
+
+def check_augment(names: Iterable[str]) -> list[str]:
+    """The augmentation names in canonical order, duplicates removed; ValueError naming an unknown one."""
+    given = list(names)
+    unknown = [n for n in given if n not in AUGMENTATIONS]
+    if unknown:
+        raise ValueError(f"unknown augmentation {unknown[0]!r}: choose from {', '.join(AUGMENTATIONS)}")
+    return [n for n in AUGMENTATIONS if n in given]
 
 
 @dataclass
@@ -32,6 +43,7 @@ class TrainConfig:
     max_steps: int = 0  # stop (resumably) after this many global steps; 0 = no limit
     init_from: str = ""  # warm start: a checkpoint (e.g. a parent run's best.pt) whose weights start training
     compile: bool = False  # torch.compile the training step's model (opt-in: kernels may round differently)
+    augment: list[str] = field(default_factory=list)  # training-time augmentation: mirror, photometric (none by default)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -40,6 +52,9 @@ class TrainConfig:
             raise ValueError(f"preset must be one of {PRESETS}, not {self.preset!r}")
         if self.epochs < 1 or self.lr < 0 or min(self.batch_train, self.batch_val, self.batch_test) < 1:
             raise ValueError("epochs and batch sizes must be >= 1 and lr >= 0")
+        if isinstance(self.augment, str):
+            raise ValueError("augment is a list of names, e.g. [\"mirror\"]")
+        self.augment = check_augment(self.augment)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":

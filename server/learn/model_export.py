@@ -201,7 +201,7 @@ def _train_summary(config: dict[str, Any] | None) -> str:
     """The training settings a reader of the card wants first, as JSON (or ``n/a``)."""
     if not config:
         return "n/a"
-    return json.dumps({k: config.get(k) for k in ("epochs", "lr", "seed", "batch_train", "preset")})
+    return json.dumps({k: config.get(k) for k in ("epochs", "lr", "seed", "batch_train", "preset", "augment") if k in config})
 
 
 def card_markdown(card: dict[str, Any]) -> str:

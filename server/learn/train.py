@@ -28,6 +28,7 @@ import torch.distributed as dist
 import torch.nn.functional as F
 
 from server.learn import data as D
+from server.learn.augment import augment_batch, step_generator
 from server.learn.config import TrainConfig
 from server.learn.device import DeviceChoice, choose_device
 from server.learn.host_memory import reuse_freed_memory
@@ -275,6 +276,8 @@ def _train(cfg: TrainConfig, run_dir: Path, dev: DeviceChoice, resume: bool, on_
         data_s, comp_s = 0.0, 0.0
         t0 = time.perf_counter()
         for batch in D.iterate(ds, batches[state["step_in_epoch"]:], cfg.num_workers):
+            if cfg.augment:
+                batch = augment_batch(*batch, cfg.augment, step_generator(cfg.seed + rank, epoch, state["step_in_epoch"]))
             t1 = time.perf_counter()
             rgb, depth, y = _prepare(dev, norm, batch)
             lv = train_step(net, opt, dev, cfg, rgb, depth, y, scaler).item()  # synchronizes, so the timing below is real

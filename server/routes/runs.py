@@ -119,6 +119,7 @@ class NewRun(Body):
     patience: int = Field(0, ge=0)
     device: str = "auto"
     amp: Literal["auto", "bf16", "fp16", "off"] = "off"  # training precision: fp32 unless asked
+    augment: list[Literal["mirror", "photometric"]] = Field(default_factory=list, max_length=2)  # server/learn/augment.py
     after: list[Literal["eval", "report", "export"]] = ["eval", "report"]
     timing_runs: int = Field(100, ge=1, le=10_000)  # timed inference passes (batch 5) during eval
 

@@ -35,6 +35,11 @@ function newRunForm(datasets, onCreated) {
     field('lr', el('input', { name: 'lr', type: 'number', value: 0.0001, step: 'any', min: 0 })),
     field('Seed', el('input', { name: 'seed', type: 'number', value: 0 })),
     field('Early stop patience', el('input', { name: 'patience', type: 'number', value: 0, min: 0 })),
+    el('fieldset', { id: 'run-augment' }, el('legend', {}, 'Augment (training only)'),
+      field('mirror', el('input', { name: 'augment', value: 'mirror', type: 'checkbox',
+        title: 'flip colour and depth left-right and negate the label, for half the samples' })),
+      field('photometric', el('input', { name: 'augment', value: 'photometric', type: 'checkbox',
+        title: 'random colour gain and offset per sample' }))),
     field('then export', el('input', { name: 'export', type: 'checkbox' })),
     el('button', { type: 'submit', disabled: !datasets.length }, 'Queue training'), ' ', status);
   form.addEventListener('submit', async (ev) => {
@@ -42,7 +47,7 @@ function newRunForm(datasets, onCreated) {
     const f = new FormData(form);
     const body = {
       dataset_id: f.get('dataset_id'), model: f.get('model'), preset: f.get('preset'), epochs: +f.get('epochs'),
-      lr: +f.get('lr'), seed: +f.get('seed'), patience: +f.get('patience'),
+      lr: +f.get('lr'), seed: +f.get('seed'), patience: +f.get('patience'), augment: f.getAll('augment'),
       after: ['eval', 'report', ...(f.get('export') ? ['export'] : [])],
     };
     status.textContent = 'queueing…';
