@@ -1,12 +1,14 @@
 """SQL of the ``datasets`` and ``dataset_sessions`` tables (migration 002).
 
 A row is written once, after the dataset's folder is complete (:mod:`server.datasets.build`);
-datasets are immutable, so there is no update.
+datasets are immutable, so there is no update. :func:`delete` removes a row and its sessions in
+one transaction, with the caller's checks and folder move inside it (:mod:`server.datasets.delete`).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -55,6 +57,27 @@ def insert(catalog: Catalog, row: DatasetRow, session_frames: list[tuple[str, in
             "INSERT INTO dataset_sessions (dataset_id, session_id, position, frames) VALUES (?, ?, ?, ?)",
             [(row.id, sid, i, n) for i, (sid, n) in enumerate(session_frames)],
         )
+
+
+def delete(catalog: Catalog, dataset_id: str, inside: Callable[[DatasetRow], None] | None = None) -> DatasetRow | None:
+    """Remove the dataset ``dataset_id`` and its ``dataset_sessions`` rows in one write transaction;
+    return the row removed, or None when there is no such dataset (nothing changes).
+
+    ``inside(row)`` runs in that transaction after the deletes and before the commit, holding the
+    catalog's write lock: the caller's last checks (nobody may queue a job meanwhile) and its
+    folder move go there. If it raises, the transaction rolls back, so the rows stay, and the
+    exception propagates.
+    """
+    with catalog.transaction() as tx:
+        r = tx.execute("SELECT * FROM datasets WHERE id = ?", (dataset_id,)).fetchone()
+        if r is None:
+            return None
+        row = _row(catalog, r)
+        tx.execute("DELETE FROM dataset_sessions WHERE dataset_id = ?", (dataset_id,))
+        tx.execute("DELETE FROM datasets WHERE id = ?", (dataset_id,))
+        if inside is not None:
+            inside(row)
+    return row
 
 
 def get(catalog: Catalog, dataset_id: str) -> DatasetRow | None:

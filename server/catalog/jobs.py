@@ -137,5 +137,11 @@ def request_cancel(catalog: Catalog, job_id: int) -> JobRow | None:
     return get_job(catalog, job_id)
 
 
+def active(catalog: Catalog) -> list[JobRow]:
+    """Every queued or running job, oldest first (no limit: what a deletion must not pull data from under)."""
+    rows = catalog.conn.execute("SELECT * FROM jobs WHERE status IN ('queued', 'running') ORDER BY id").fetchall()
+    return [r for r in map(_row, rows) if r is not None]
+
+
 def running(catalog: Catalog) -> list[JobRow]:
     return list_jobs(catalog, status="running")

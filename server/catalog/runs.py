@@ -84,3 +84,17 @@ def update_run(catalog: Catalog, run_id: str, **fields: Any) -> None:
 
 def delete_run(catalog: Catalog, run_id: str) -> bool:
     return catalog.conn.execute("DELETE FROM runs WHERE id = ?", (run_id,)).rowcount > 0
+
+
+def dataset_refs(catalog: Catalog) -> list[tuple[str, str, str]]:
+    """(run id, dataset id, its config's ``dataset`` folder or "") of every run, by run id: what
+    deleting a dataset checks (a run made from a folder names it only in its config)."""
+    out = []
+    for r in catalog.conn.execute("SELECT id, dataset_id, config FROM runs ORDER BY id").fetchall():
+        try:
+            cfg = json.loads(r["config"]) if r["config"] else {}
+        except json.JSONDecodeError:
+            cfg = {}
+        folder = cfg.get("dataset") if isinstance(cfg, dict) else None
+        out.append((r["id"], r["dataset_id"], folder if isinstance(folder, str) else ""))
+    return out
