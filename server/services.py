@@ -1,7 +1,8 @@
 """The server's long-lived parts, built and torn down by the app's lifespan.
 
 :func:`open_services` builds everything from a :class:`~server.settings.Settings`: the data
-directory, the catalog, the recorder (recovering files a crash left unfinished), the Zenoh
+directory, the catalog, the recorder (recovering files a crash left unfinished; dataset
+deletions a crash cut short are finished or undone too), the Zenoh
 bridge, the control loop, the job queue (every background process: training, evaluation,
 reports, exports, dataset builds, closed-loop evaluations), the model pushes, the curation
 library and the allocator trim thread. Nothing else creates a long-lived part: routes reach
@@ -22,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 from server.catalog.db import Catalog
 from server.curate.import_progress import ImportProgress
 from server.curate.library import Library
+from server.datasets.delete import recover as recover_deletions
 from server.jobs import JobQueue
 from server.link.bridge import ZenohBridge
 from server.link.control import ControlHub
@@ -94,6 +96,11 @@ async def open_services(settings: Settings) -> Services:
     recovered = list(recorder.recover_unfinished())
     if recovered:
         log.warning("recovered %d unfinished recording(s): %s", len(recovered), recovered)
+    try:
+        for line in recover_deletions(paths, catalog):  # dataset deletions a crash cut short
+            log.warning("%s", line)
+    except OSError as exc:  # a trashed folder that cannot be moved must not keep the server down
+        log.error("could not recover the dataset trash in %s: %s", paths.trash, exc)
     topology = Topology()
     bridge = ZenohBridge(settings.zenoh, topology, recorder)
     control = ControlHub(bridge.send_command, settings.command_rate_hz, settings.operator_timeout_s,
