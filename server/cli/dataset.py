@@ -1,8 +1,9 @@
-"""``steerlab dataset``: build, list, show and export datasets.
+"""``steerlab dataset``: build, list, show, export and delete datasets.
 
 ``build`` runs in this process with a progress bar (the web UI runs the same build as a job).
 ``build --from-card`` rebuilds a dataset from its card and says whether the content hash
-matches: datasets are reproducible.
+matches: datasets are reproducible. ``delete`` frees a dataset's disk space; it refuses while a
+job needs the dataset, and while runs use it unless ``--force``.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def _resolve(catalog: Any, ident: str) -> Any:
 
 @click.group()
 def dataset() -> None:
-    """Build datasets from curated sessions; list, show and export them."""
+    """Build datasets from curated sessions; list, show, export and delete them."""
 
 
 @dataset.command("build")
@@ -184,6 +185,43 @@ def export_cmd(data_dir: Path, dataset_id: str, fmt: str, output: Path | None) -
     except (ExportUnavailable, FileExistsError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None
     click.echo(res["path"])
+
+
+@dataset.command("delete")
+@data_dir_option
+@click.argument("dataset_id", metavar="DATASET")
+@click.option("--force", is_flag=True, help="Delete it even though runs use it (the runs stay). Never while a job needs it.")
+def delete_cmd(data_dir: Path, dataset_id: str, force: bool) -> None:
+    """Delete DATASET (an id or unique prefix): its catalog row and its folder. Recordings are kept.
+
+    Refused while a queued or running job needs it, and while runs use it unless --force.
+    """
+    from server.datasets.delete import DatasetNotFound, DeleteRefused, delete_dataset
+
+    paths, catalog = open_data_dir(data_dir)
+    try:
+        row = _resolve(catalog, dataset_id)
+        res = delete_dataset(paths, catalog, row.id, force=force)
+    except (DatasetNotFound, DeleteRefused) as exc:
+        raise click.ClickException(str(exc)) from None
+    except OSError as exc:
+        raise click.ClickException(f"dataset {dataset_id} was not deleted: its folder could not be moved ({exc})") from None
+    finally:
+        catalog.close()
+    note = " (its folder was already missing)" if res.folder_missing else ""
+    if res.runs:
+        note += f"; still named by {len(res.runs)} run{'s' if len(res.runs) != 1 else ''}: {', '.join(res.runs[:10])}"
+    if res.leftover:
+        note += f"; {res.leftover} is left to remove (the server's next start does)"
+    click.echo(f"deleted {res.id}: {res.frames} frames, {_size_text(res.bytes)}{note}")
+
+
+def _size_text(n: int) -> str:
+    """Bytes for people: "3.2 GB", "512 kB"."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if n >= scale:
+            return f"{n / scale:.1f} {unit}"
+    return f"{n} bytes"
 
 
 def _shift_text(shift: object) -> str:

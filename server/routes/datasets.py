@@ -1,16 +1,18 @@
-"""``/api/datasets``: build and export (as background jobs), list, show and preview datasets.
+"""``/api/datasets``: build and export (as background jobs), list, show, preview and delete datasets.
 
 A build runs as a ``dataset_build`` job of the server's JobQueue, an export as a
 ``dataset_export`` job (each its own process, progress in the job row); ``POST`` answers at once
-with a job id to poll at ``/api/datasets/jobs/{id}``.
+with a job id to poll at ``/api/datasets/jobs/{id}``. ``DELETE`` removes a dataset in the request
+(:mod:`server.datasets.delete`), or refuses with 409 while runs or jobs use it.
 """
 
 from __future__ import annotations
 
+import re
 from functools import partial
 from typing import Any, Literal
 
-from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import APIRouter, HTTPException, Query, Request, Response
 from pydantic import BaseModel, Field
 
 from server.catalog.jobs import JobRow, JobStatus
@@ -44,6 +46,23 @@ class DatasetItem(DatasetBase):
     counts: dict[str, Any]
     split: dict[str, Any]
     latency_shift_ms: Shift
+
+
+class DatasetDeleted(BaseModel):
+    """A deleted dataset (:class:`server.datasets.delete.Deleted`)."""
+
+    id: str
+    path: str
+    """The folder it had, relative to the data directory (now removed)."""
+    frames: int
+    bytes: int
+    """The size of the files removed."""
+    runs: list[str]
+    """Runs that used it and still name it (a forced deletion)."""
+    folder_missing: bool
+    """The folder was already gone; only the row was removed."""
+    leftover: str | None
+    """A trashed folder that could not be removed yet (the server removes it at its next start)."""
 
 
 class DatasetView(DatasetBase):
@@ -250,6 +269,38 @@ def show(dataset_id: str, request: Request) -> dict[str, Any]:
             raise HTTPException(404, f"no dataset {dataset_id!r}")
         row = found[0]
     return row.to_dict()
+
+
+DATASET_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+"""What a dataset id looks like (``ds-<UTC time>-<hex>`` from a build); anything else is a 422."""
+
+
+@router.delete("/{dataset_id}", response_model=DatasetDeleted)
+def delete(dataset_id: str, request: Request,
+           force: bool = Query(False, description="delete even though runs use it (never while a job needs it)")) -> dict[str, Any]:
+    """Delete a dataset: its catalog row, then its folder (through ``<data>/trash/datasets/``).
+
+    Operators only (403 for a viewer). The whole id, not a prefix: a deletion cannot be undone.
+    404 for an unknown id, 422 for one that cannot be a dataset id; 409 with the reason while a
+    queued or running job needs it, or while runs use it and ``force`` is not set (the answer
+    names them). Recordings and exports are not touched.
+    """
+    from server.auth import principal_from
+    from server.datasets.delete import DatasetNotFound, DeleteRefused, delete_dataset
+
+    if not principal_from(request).can("operator"):
+        raise HTTPException(403, "viewer role: deleting a dataset needs an operator")
+    if not DATASET_ID.match(dataset_id):
+        raise HTTPException(422, f"{dataset_id[:80]!r} is not a dataset id: letters, digits, '.', '_' and '-', at most 128")
+    s = services_of(request)
+    try:
+        return delete_dataset(s.paths, s.catalog, dataset_id, force=force).to_dict()
+    except DatasetNotFound as exc:
+        raise HTTPException(404, str(exc)) from None
+    except DeleteRefused as exc:
+        raise HTTPException(409, str(exc)) from None
+    except OSError as exc:
+        raise HTTPException(409, f"dataset {dataset_id} was not deleted: its folder could not be moved ({exc})") from None
 
 
 class ExportBody(Body):
