@@ -1,8 +1,9 @@
 // The Datasets page (#/datasets?sessions=a,b): build a dataset from sessions (split mode, seed,
 // block length, latency shift with its effect on the label distribution), follow the build
-// job's progress, and list, inspect and export the datasets built (an export is a job too, shown
-// with a bar of frames done of total).
-import { getJSON, postJSON } from '../api.js';
+// job's progress, and list, inspect, export and delete the datasets built (an export is a job
+// too, shown with a bar of frames done of total; a deletion the server refuses, because runs or
+// jobs use the dataset, shows the server's reason).
+import { getJSON, postJSON, deleteJSON } from '../api.js';
 import { el } from '../format.js';
 import { labelBars } from '../labelbars.js';
 import { levelKeys } from '../steering.js';
@@ -29,6 +30,8 @@ export async function mount(root, ctx) {
   const progress = el('div', { id: 'ds-progress' });
   const list = el('tbody');
   const detail = el('div', { id: 'ds-detail' });
+  const listError = el('p', { class: 'cur-error', role: 'alert', id: 'datasets-error' });
+  const listStatus = el('p', { class: 'muted', role: 'status', id: 'datasets-status' });
   let pollTimer = 0;
   const exportTimers = new Set();
   let alive = true;
@@ -112,11 +115,34 @@ export async function mount(root, ctx) {
       const tr = el('tr', { class: 'row', 'data-dataset': d.id },
         el('td', {}, el('code', {}, d.id)), el('td', {}, d.name || ''), el('td', { class: 'num' }, String(d.frames)),
         el('td', {}, `${d.split.mode || ''}`), el('td', { class: 'num' }, shiftText(d.latency_shift_ms)),
-        el('td', {}, el('code', {}, d.hash.slice(0, 12))), el('td', { class: 'num' }, String(d.sessions.length)));
+        el('td', {}, el('code', {}, d.hash.slice(0, 12))), el('td', { class: 'num' }, String(d.sessions.length)),
+        el('td', {}, el('button', { class: 'delete', 'aria-label': `delete ${d.id}`, onclick: (ev) => {
+          ev.stopPropagation();
+          remove(d, ev.target);
+        } }, 'Delete')));
       tr.addEventListener('click', async () => showDetail(await getJSON(`/api/datasets/${d.id}`)));
       return tr;
     }));
-    if (!rows.length) list.append(el('tr', {}, el('td', { colspan: 7, class: 'muted' }, 'No datasets yet.')));
+    if (!rows.length) list.append(el('tr', {}, el('td', { colspan: 8, class: 'muted' }, 'No datasets yet.')));
+  }
+
+  // Delete a dataset after a confirm(); the server refuses (409) while runs or jobs use it, and
+  // its reason, which names them, is shown above the table.
+  async function remove(d, button) {
+    listError.textContent = '';
+    listStatus.textContent = '';
+    if (!window.confirm(`Delete dataset ${d.id}${d.name ? ` (${d.name})` : ''}? Its ${d.frames} frames and its card`
+      + ' are removed from disk; the recordings it was built from stay.')) return;
+    button.disabled = true;
+    try {
+      await deleteJSON(`/api/datasets/${encodeURIComponent(d.id)}`);
+      if (detail.querySelector(`[data-dataset="${CSS.escape(d.id)}"]`)) detail.replaceChildren();
+      listStatus.textContent = `Deleted ${d.id}.`;
+      await loadList();
+    } catch (e) {
+      listError.textContent = e.message;
+      button.disabled = false;
+    }
   }
 
   async function poll(jobId) {
@@ -156,8 +182,9 @@ export async function mount(root, ctx) {
         el('label', {}, 'labels ', label),
         buildBtn, progress, error),
       el('div', { class: 'cur-panel' }, el('h2', {}, 'Labels'), preview)),
+    listError, listStatus,
     el('table', { class: 'cur', id: 'datasets-table', style: 'margin-top:1rem' },
-      el('thead', {}, el('tr', {}, ...['id', 'name', 'frames', 'split', 'shift', 'hash', 'sessions'].map((h) => el('th', {}, h)))), list),
+      el('thead', {}, el('tr', {}, ...['id', 'name', 'frames', 'split', 'shift', 'hash', 'sessions', 'actions'].map((h) => el('th', {}, h)))), list),
     detail));
   try {
     await Promise.all([loadSessions(), loadList()]);
