@@ -101,7 +101,7 @@ def test_eval_cli_closed_loop(tmp_path: Path) -> None:
 
     make_run(tmp_path / "runs" / "straight", "netgated", "tiny", omega=0.0)
     res = CliRunner().invoke(main, ["eval", "straight", "--closed-loop", "--episodes", "1", "--seconds", "3",
-                                    "--worlds", "office", "--json", "--data-dir", str(tmp_path),
+                                    "--worlds", "office", "--json", "--data-dir", str(tmp_path), "--backend", "openvino",
                                     "--figures", str(tmp_path / "figs"), "--format", "pdf"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)  # progress and the summary line are on stderr
@@ -109,6 +109,7 @@ def test_eval_cli_closed_loop(tmp_path: Path) -> None:
                                                                      "steering-levels.pdf"]
     assert all(Path(p).read_bytes().startswith(b"%PDF-") for p in summary["figure_files"])
     assert set(summary["drivers"]) == {"straight", "expert"}
+    assert summary["settings"]["backend"] == "openvino"
     assert "episodes [" in res.stderr and "episodes/s  ETA" in res.stderr
     assert res.stderr.splitlines()[-1].startswith("drove 2 episodes (2 driver(s)) in ")
     assert Path(summary["report"]).exists()

@@ -227,6 +227,9 @@ def _wait_for_config(path: Path, timeout: float = 60.0) -> None:
               help="closed loop: a named, versioned suite of held-out episodes (overrides --episodes/--seconds/--worlds).")
 @click.option("--workers", type=click.IntRange(1, 64), default=None, help="closed loop: episode processes (default: cores, at most 2).")
 @click.option("--no-record", is_flag=True, help="closed loop: do not record the episodes as sessions.")
+@click.option("--backend", type=click.Choice(["onnx", "openvino", "torchscript", "auto"]), default="onnx", show_default=True,
+              help="closed loop: runtime the learned drivers run on (openvino: the export's model.onnx in bf16 on AMX; "
+                   "auto: the model card's).")
 @click.option("--on", "on_dataset", default=None,
               help="score RUN on another dataset (an id or a folder), normalized as RUN was trained; writes "
                    "runs/RUN/scored_on/<dataset>.json and leaves RUN's own metrics alone.")
@@ -236,7 +239,7 @@ def _wait_for_config(path: Path, timeout: float = 60.0) -> None:
 @data_dir_option
 def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_amp: str, timing_runs: int, warmup: int, ablation_space: str,
           as_json: bool, closed_loop: bool, episodes: int, seconds: float, worlds: str, suite: str | None, workers: int | None,
-          no_record: bool, on_dataset: str | None, on_split: str, figures_dir: Path | None, formats: tuple[str, ...],
+          no_record: bool, backend: str, on_dataset: str | None, on_split: str, figures_dir: Path | None, formats: tuple[str, ...],
           data_dir: Path) -> None:
     """Evaluate a run on its test split (paper Tables 2 and 3), or closed-loop in the simulator.
 
@@ -252,7 +255,7 @@ def eval_(run_ids: tuple[str, ...], device: str, amp: str, timing_amp: str, timi
 
         closed_loop_cli([r for r in run_ids if r != "expert"], data_dir, episodes=episodes, seconds=seconds, worlds=worlds,
                         as_json=as_json, suite=suite, workers=workers, record=not no_record, figures_dir=figures_dir,
-                        formats=formats)
+                        formats=formats, backend=backend)
         return
     if figures_dir is not None:
         raise click.UsageError("--figures goes with --closed-loop; the test split's figures come with: steerlab report RUN --figures DIR")
