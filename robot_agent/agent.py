@@ -4,8 +4,9 @@ Each tick captures an RGB-D frame and publishes it as one :class:`~robot_agent.p
 labelled with the command being applied at capture, then takes the newest valid command through
 the :class:`~robot_agent.safety.CommandGate` and drives. Commands that arrive between ticks are
 applied at once from the Zenoh callback, so command latency does not wait for the next frame.
-State is published at ``state_hz``. A local command source (the sim expert, later an autopilot)
-drives only while no operator command is live, so a person can always take over.
+State is published at ``state_hz``. A local command source (the sim expert) drives only while no
+operator command is live, so a person can always take over; an autopilot (a trained model) is
+asked every tick and steers only while the operator's commands ask for autopilot mode.
 """
 
 from __future__ import annotations

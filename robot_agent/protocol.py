@@ -1,7 +1,8 @@
-"""The steerlab wire protocol: every Zenoh key expression and every message.
+"""The steerlab wire protocol: the Zenoh key expressions and messages of driving and streaming.
 
-All traffic between the server and a robot agent goes through this module, so that a name
-or a byte layout is defined in exactly one place. See ``docs/architecture.md`` for the
+The traffic between the server and a robot agent goes through this module, so that a name or a
+byte layout is defined in exactly one place; model deployment's key and messages are in
+``robot_agent/model_wire.py``. See ``docs/architecture.md`` for the
 byte-level description.
 
 Every message starts with a 5-byte header: the magic ``b"STL"``, the protocol version

@@ -1,8 +1,10 @@
-"""Local command sources: who drives when no operator does.
+"""Local command sources: what proposes commands on the robot itself.
 
-The sim expert (for unattended collection) is one; the autopilot (a trained model) is
-another. The agent asks its source for a command each tick, but only while no operator
-command is live, so any operator command takes over at once.
+The sim expert (for unattended collection) is the agent's *source*: it is asked for a command
+each tick, but only while no operator command is live, so any operator command takes over at
+once. The autopilot (a trained model) has a slot of its own: it is asked every tick, and its
+newest output steers only while the operator's commands ask for autopilot mode (see
+``robot_agent/agent.py``).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A frame index of a recording, cached next to it, and a random-access frame reader.
+"""A frame index of a recording, cached under ``<data>/cache/``, and a random-access frame reader.
 
 Building the index walks the MCAP once: every chunk is decompressed and, for each frame (the
 messages sharing one capture time), it notes in which chunk and at which offset its color and
