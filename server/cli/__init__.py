@@ -1,7 +1,8 @@
 """The ``steerlab`` command line.
 
 Each subcommand lives in the module of its area and is imported only when it is run, so that
-``steerlab agent`` on a robot never imports FastAPI, and nothing imports torch unless it needs a net (train, eval, export, closed loop).
+``steerlab agent`` on a robot never imports FastAPI, and nothing imports torch unless it needs a
+net (train, eval, export, closed loop).
 The command names are stable and documented in the README.
 """
 
