@@ -250,10 +250,11 @@ def curve_figure(points: list[dict[str, Any]], expert: dict[str, Any] | None, ke
             ax.annotate(f"{v['value']:.2f}", (x, v["value"]), textcoords="offset points", xytext=(6, 4), fontsize=7,
                         color=PALETTE[0])
         ax.set_xticks(xs)
+        ax.set_xlim(min(xs) - 0.3, max(xs) + 0.5)  # room for the last point's value label
     ax.set_ylim(bottom=0)
     ax.set_xlabel("DAgger iteration (0 = the starting run)")
     ax.set_ylabel(label)
-    ax.legend(loc="upper right")
+    ax.legend(loc="best")
     return Fig("dagger-curve", f"DAgger: {label} per iteration",
                f"{label[0].upper() + label[1:]} on the suite after each DAgger iteration (points, with 95% exact Poisson "
                "intervals as error bars) and the expert on the same episodes (line, with its interval as a band).", fig)
