@@ -137,3 +137,38 @@ def test_a_run_from_before_the_compile_option_resumes(dataset: Path, tmp_path: P
     done = train(old_cfg, run, resume=True)
     assert done["status"] == "done" and done["global_step"] > 2
     assert [e["resumed_at"] for e in events(run) if e["type"] == "start"] == [0, 2]
+
+
+def test_a_full_disk_at_a_checkpoint_is_one_clear_error_and_resume_goes_on(tmp_path: Path) -> None:
+    """A write limit (RLIMIT_FSIZE, the kernel's own refusal, as a full disk refuses) that best.pt fits
+    under but last.pt (with Adam's moments) does not: the CLI says what failed and how to go on, leaves
+    no partial file, and `train --resume` finishes the run once the limit is gone."""
+    import resource
+    import signal
+    import subprocess
+    import sys
+
+    data = tmp_path / "data"
+    make_synthetic_dataset(data / "datasets" / "tiny", n=20, seed=1)
+    probe = train(cfg(data / "datasets" / "tiny", epochs=1), tmp_path / "probe")
+    assert probe["status"] == "done"
+    best, last = ((tmp_path / "probe" / n).stat().st_size for n in ("best.pt", "last.pt"))
+    assert last > best * 2
+    limit = (best + last) // 2
+
+    def limited() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit then fails with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    cmd = [sys.executable, "-m", "server.cli", "train", "--dataset", "tiny", "--model", "netgated", "--preset", "tiny",
+           "--epochs", "1", "--run-id", "full", "--data-dir", str(data)]
+    res = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=limited, timeout=600)
+    assert res.returncode != 0
+    assert "could not write" in res.stderr and "last.pt" in res.stderr and "steerlab train --resume full" in res.stderr
+    assert "Traceback" not in res.stderr, res.stderr[-2000:]
+    run = data / "runs" / "full"
+    assert (run / "best.pt").exists() and not (run / "last.pt").exists() and not list(run.glob("*.tmp"))
+    res = subprocess.run([sys.executable, "-m", "server.cli", "train", "--resume", "full", "--data-dir", str(data)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert json.loads((run / "train_summary.json").read_text())["status"] == "done"

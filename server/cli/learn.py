@@ -131,6 +131,7 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
 
     # The worker does the same as a queued job, here in the foreground with a bar on stderr.
     from server.learn.config import TrainConfig
+    from server.learn.train import CheckpointWriteError
     from server.learn.train import train as run_training
 
     folder = service.run_dir(paths, run_id)
@@ -144,7 +145,7 @@ def train(dataset_id: str | None, model: str, preset: str, epochs: int, lr: floa
     except Exception as exc:
         if catalog is not None:
             R.update_run(catalog, run_id, status="failed", note=f"{type(exc).__name__}: {exc}")
-        if isinstance(exc, FileNotFoundError):  # e.g. its dataset lost files since: the message names the fix
+        if isinstance(exc, (FileNotFoundError, CheckpointWriteError)):  # lost dataset files, a full disk: the message names the fix
             raise click.ClickException(str(exc)) from None
         raise
     finally:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -57,9 +58,25 @@ class ProgressLog:
             self._f.close()
 
 
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written (typically a full disk); the previous one is kept."""
+
+
 def _atomic_save(obj: Any, path: Path) -> None:
+    """Write ``obj`` to ``path`` through a temporary file and a rename, so that a reader (or a
+    resume) never sees half a checkpoint. If the write fails, the partial file is removed and the
+    error names the file, the space left on its disk and how to go on; ``path`` keeps its last
+    complete version."""
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
+    try:
+        torch.save(obj, tmp)
+    except (OSError, RuntimeError) as exc:  # torch's zip writer reports a short write as RuntimeError
+        tmp.unlink(missing_ok=True)
+        free_mb = shutil.disk_usage(path.parent).free / 1e6
+        raise CheckpointWriteError(
+            f"could not write {path} ({free_mb:,.0f} MB free on its disk): {str(exc).strip()[:200]}. "
+            f"The previous checkpoint is kept; free some space (steerlab dataset delete) and continue with "
+            f"steerlab train --resume {path.parent.name}") from exc
     os.replace(tmp, path)
 
 
