@@ -294,6 +294,30 @@ def test_dataset_cli(built: tuple[Library, list[str], D.DatasetRow], tmp_path: P
     assert "no dataset" in run("show", "nope").output
 
 
+def test_a_dataset_that_does_not_fit_is_refused_before_any_row(built: tuple[Library, list[str], D.DatasetRow]) -> None:
+    """Under a file size limit (RLIMIT_FSIZE: the kernel refuses the block reservation as a full disk
+    does) the build says how much it needs and how much is free, and leaves nothing behind."""
+    import resource
+    import signal
+    import subprocess
+    import sys
+
+    lib, _, row = built
+    before = sorted(p.name for p in lib.paths.datasets.iterdir())
+
+    def limited() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))
+
+    res = subprocess.run([sys.executable, "-m", "server.cli", "dataset", "build", "--from-card", row.id, "--workers", "1",
+                          "--data-dir", str(lib.paths.root)], capture_output=True, text=True, preexec_fn=limited, timeout=300)
+    assert res.returncode != 0
+    assert "not enough disk space for the dataset" in res.stderr and "GB are free" in res.stderr, res.stderr[-2000:]
+    assert "Traceback" not in res.stderr
+    assert sorted(p.name for p in lib.paths.datasets.iterdir()) == before
+    assert not list(lib.paths.tmp.glob("*.building"))
+
+
 def test_mode_filter_keeps_only_take_over_frames(tmp_path: Path) -> None:
     """DAgger: from an autopilot session, keep only the frames an operator drove."""
     from robot_agent.protocol import Mode

@@ -17,6 +17,7 @@ depth frames likewise, straight from the decompressed chunks (see :func:`_decode
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import multiprocessing
@@ -61,6 +62,10 @@ _IMREAD_RGB = None
 
 class BuildError(RuntimeError):
     """The dataset cannot be built; the message says why."""
+
+
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+"""Errors that mean the dataset's files do not fit: a full disk, a quota, a file size limit."""
 
 
 @dataclass
@@ -284,18 +289,32 @@ class _Out:
         self.size = size
         self.fds: list[int] = []
         self.offsets: list[int] = []
-        for name, dtype, shape in (("color.npy", np.uint8, (n, size, size, 3)), ("depth.npy", np.uint16, (n, size, size))):
-            mm = np.lib.format.open_memmap(folder / name, mode="w+", dtype=dtype, shape=shape)
-            self.offsets.append(int(mm.offset))
-            size_bytes = int(mm.offset) + int(mm.nbytes)
-            del mm
-            fd = os.open(folder / name, os.O_WRONLY)
-            try:  # reserve the blocks now: growing a sparse file block by block is 10x slower on ext4
-                os.posix_fallocate(fd, 0, size_bytes)
-            except (OSError, AttributeError):
-                pass  # a filesystem without fallocate just writes slower
-            self.fds.append(fd)
         self.row_bytes = (size * size * 3, size * size * 2)
+        try:
+            for name, dtype, shape in (("color.npy", np.uint8, (n, size, size, 3)), ("depth.npy", np.uint16, (n, size, size))):
+                mm = np.lib.format.open_memmap(folder / name, mode="w+", dtype=dtype, shape=shape)
+                self.offsets.append(int(mm.offset))
+                size_bytes = int(mm.offset) + int(mm.nbytes)
+                del mm
+                fd = os.open(folder / name, os.O_WRONLY)
+                self.fds.append(fd)
+                try:  # reserve the blocks now: growing a sparse file block by block is 10x slower on ext4
+                    os.posix_fallocate(fd, 0, size_bytes)
+                except AttributeError:
+                    pass
+                except OSError as exc:
+                    if exc.errno in NO_SPACE:
+                        raise
+                    # a filesystem without fallocate just writes slower
+        except OSError as exc:
+            self.close(sync=False)
+            if exc.errno not in NO_SPACE:
+                raise
+            need = n * sum(self.row_bytes)
+            free = shutil.disk_usage(folder).free
+            raise BuildError(f"not enough disk space for the dataset: its {n:,} frames need {need / 1e9:.2f} GB, "
+                             f"{free / 1e9:.2f} GB are free in {folder.parent} ({os.strerror(exc.errno or 0)}); free some "
+                             f"(e.g. steerlab dataset delete) and build again. Nothing was written.") from None
 
     def write(self, which: int, row: int, data: memoryview) -> None:
         """Write one row (``which``: 0 color, 1 depth) from a contiguous byte view."""
