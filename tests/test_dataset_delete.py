@@ -165,7 +165,7 @@ def test_a_failure_after_the_move_puts_the_folder_back(lab: tuple[DataDir, Catal
     paths, cat = lab
     folder = _add_dataset(paths, cat, "ds-back")
     before = sorted(p.name for p in folder.iterdir())
-    real = DEL._fsync_dir
+    real = DEL.fsync_dir
     calls: list[Path] = []
 
     def fail_on_the_trash(path: Path) -> None:
@@ -174,7 +174,7 @@ def test_a_failure_after_the_move_puts_the_folder_back(lab: tuple[DataDir, Catal
             raise OSError(5, "Input/output error")
         real(path)
 
-    monkeypatch.setattr(DEL, "_fsync_dir", fail_on_the_trash)
+    monkeypatch.setattr(DEL, "fsync_dir", fail_on_the_trash)
     with pytest.raises(OSError):
         DEL.delete_dataset(paths, cat, "ds-back")
     assert calls and D.get(cat, "ds-back") is not None

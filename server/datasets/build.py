@@ -43,6 +43,7 @@ from server.curate.labels import check_shift, shift_labels
 from server.curate.library import Library
 from server.datasets import card as C
 from server.datasets.split import StatsAccumulator, make_split
+from server.durable import fsync_dir
 
 BLOCK_ROWS = 128
 FLUSH_BLOCKS = 4
@@ -567,9 +568,9 @@ def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = No
                                 "workers": int(cfg.workers), "pool": pool.kind, **timing},
                                software_version)
             C.write_card(tmp / "card.json", card)
-            _fsync_dir(tmp)
+            fsync_dir(tmp, files=True)
             os.replace(tmp, final)
-            _fsync_dir(paths.datasets, files=False)
+            fsync_dir(paths.datasets)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
@@ -580,19 +581,6 @@ def build_dataset(lib: Library, cfg: BuildConfig, progress: Progress | None = No
     finally:
         for reader in plan.readers:
             reader.close()
-
-
-def _fsync_dir(path: Path, files: bool = True) -> None:
-    """fsync the files directly in ``path`` (if ``files``), then the directory entry itself."""
-    for p in path.iterdir() if files else []:
-        if p.is_file():
-            with open(p, "rb") as f:
-                os.fsync(f.fileno())
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def config_from_card(card: dict[str, Any], workers: int = 2) -> BuildConfig:

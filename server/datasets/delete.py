@@ -36,6 +36,7 @@ from server.catalog import jobs as J
 from server.catalog import runs as R
 from server.catalog.db import Catalog
 from server.catalog.jobs import JobRow
+from server.durable import fsync_dir
 from server.settings import DataDir
 
 log = logging.getLogger(__name__)
@@ -173,15 +174,6 @@ def jobs_using(paths: DataDir, catalog: Catalog, row: D.DatasetRow, runs: list[s
     return out
 
 
-def _fsync_dir(path: Path) -> None:
-    """Make a rename in ``path`` durable before the catalog commits what it means."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _size(folder: Path) -> int:
     """Bytes of the files under ``folder``."""
     total = 0
@@ -231,8 +223,8 @@ def delete_dataset(paths: DataDir, catalog: Catalog, dataset_id: str, force: boo
             dest = _trash_name(paths, folder)
             os.rename(folder, dest)  # atomic; EXDEV if trash/ were another filesystem: nothing moved, all rolled back
             moved.append(dest)
-            _fsync_dir(folder.parent)
-            _fsync_dir(dest.parent)
+            fsync_dir(folder.parent)
+            fsync_dir(dest.parent)
 
     try:
         row = D.delete(catalog, dataset_id, inside)
@@ -283,7 +275,7 @@ def recover(paths: DataDir, catalog: Catalog) -> list[str]:
                 continue
             if not folder.exists():
                 os.rename(p, folder)
-                _fsync_dir(folder.parent)
+                fsync_dir(folder.parent)
                 done.append(f"dataset {ds_id}: its deletion did not finish; restored from {p}")
     for p in remove:
         shutil.rmtree(p, ignore_errors=True)

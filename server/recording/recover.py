@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Iterator
 
+from server.durable import fsync_dir
 from server.recording import ros2msgs as m
 
 CRASHED_SUFFIX = ".crashed"
@@ -96,7 +97,7 @@ def recover_file(path: Path) -> Recovery:
         crashed = _unique(path.with_name(path.name + CRASHED_SUFFIX))
         os.link(path, crashed)  # keep the original bytes under a second name before the swap
         os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        fsync_dir(path.parent)
     return Recovery(path, crashed, messages, original_bytes, good, stop_reason)
 
 
@@ -231,11 +232,3 @@ def finish_in_place(path: Path, original_bytes: int, why: str) -> tuple[int, int
         f.flush()
         os.fsync(f.fileno())
     return messages, good, stop_reason
-
-
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
