@@ -27,6 +27,7 @@ COMMANDS: dict[str, str] = {
     "report": "server.cli.learn:report",
     "export": "server.cli.learn:export",
     "dagger": "server.cli.dagger:dagger",
+    "jobs": "server.cli.jobs:jobs",
 }
 
 

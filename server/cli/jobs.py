@@ -1,0 +1,83 @@
+"""``steerlab jobs``: the server's job queue from the command line, listed and cancelled.
+
+Commands with ``--queue`` add jobs; these two read and change the same catalog rows the Runs
+page shows. A queued job is cancelled at once; a running one is flagged, and the server's queue
+(which polls the flag twice a second) stops its process as the page's Cancel does: training
+saves ``last.pt`` first, so the run resumes. Without a server running, a flagged job stays
+flagged and is not started again.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from server.cli.options import data_dir_option, open_data_dir
+
+
+def _summary(progress: dict[str, object] | None) -> str:
+    """The job's last progress record in a few words (what the Runs page's progress column shows)."""
+    if not progress:
+        return ""
+    if progress.get("type") == "step":
+        return f"epoch {int(progress.get('epoch', 0)) + 1}, loss {float(progress.get('loss', 0.0)):.3g}"  # type: ignore[arg-type]
+    what = str(progress.get("phase") or progress.get("type") or "")
+    done, total = progress.get("done"), progress.get("total")
+    return f"{what} {done}/{total}" if isinstance(done, int) and isinstance(total, int) else what
+
+
+@click.group()
+def jobs() -> None:
+    """The server's job queue: list jobs, cancel them."""
+
+
+@jobs.command("list")
+@click.option("--all", "show_all", is_flag=True, help="also finished jobs (the newest 50), not only queued and running ones.")
+@click.option("--json", "as_json", is_flag=True, help="print the rows as JSON.")
+@data_dir_option
+def list_(show_all: bool, as_json: bool, data_dir: Path) -> None:
+    """Queued and running jobs, oldest first (what runs next is at the top)."""
+    from server.catalog import jobs as J
+
+    _, catalog = open_data_dir(data_dir)
+    try:
+        rows = J.list_jobs(catalog, limit=50)[::-1] if show_all else J.active(catalog)
+    finally:
+        catalog.close()
+    if as_json:
+        click.echo(json.dumps([r.to_dict() for r in rows], indent=1))
+        return
+    if not rows:
+        click.echo("no jobs" if show_all else "no queued or running jobs (--all lists finished ones)")
+        return
+    for r in rows:
+        flag = " (cancel requested)" if r.cancel_requested and r.status == "running" else ""
+        click.echo(f"{r.id:>5}  {r.status:<9} {r.kind:<10} {r.run_id or '-':<32} {_summary(r.progress)}{flag}")
+
+
+@jobs.command("cancel")
+@click.argument("job_ids", nargs=-1, type=int, required=True)
+@data_dir_option
+def cancel(job_ids: tuple[int, ...], data_dir: Path) -> None:
+    """Cancel JOB_IDS: queued ones at once, running ones by the server's queue (a run stays resumable)."""
+    from server.catalog import jobs as J
+
+    _, catalog = open_data_dir(data_dir)
+    try:
+        missing = [i for i in job_ids if J.get_job(catalog, i) is None]
+        if missing:
+            raise click.ClickException(f"no job {missing[0]}; `steerlab jobs list --all` shows them")
+        for i in job_ids:
+            before = J.get_job(catalog, i)
+            assert before is not None
+            if before.finished:
+                click.echo(f"job {i} had already ended ({before.status})")
+                continue
+            after = J.request_cancel(catalog, i)
+            assert after is not None
+            click.echo(f"job {i} ({after.kind}) " + ("cancelled" if after.status == "cancelled"
+                                                    else "asked to stop; the server's queue stops it"))
+    finally:
+        catalog.close()

@@ -1,0 +1,71 @@
+"""``steerlab jobs list|cancel`` against a real catalog, and a real queue that stops a running
+training the command flagged (the run stays resumable)."""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+from typing import Any
+
+from click.testing import CliRunner
+
+from server.catalog import Catalog
+from server.catalog import jobs as J
+from server.catalog import runs as R
+from server.cli import main
+from server.jobs import JobQueue
+from server.jobs import progress as P
+from server.learn import service
+from server.settings import DataDir
+from server.synthetic.dataset import make_synthetic_dataset
+
+
+def _cli(data: Path, *args: str) -> Any:
+    return CliRunner().invoke(main, ["jobs", *args, "--data-dir", str(data)])
+
+
+def test_list_and_cancel_queued_jobs(tmp_path: Path) -> None:
+    paths = DataDir(tmp_path / "data").ensure()
+    cat = Catalog(paths.catalog)
+    a = J.enqueue(cat, "train", {"run_id": "ra"}, "ra")
+    b = J.enqueue(cat, "dagger", {"from_run": "ra"}, "ra")
+    cat.close()
+    out = _cli(paths.root, "list")
+    assert out.exit_code == 0
+    lines = out.output.splitlines()
+    assert [int(line.split()[0]) for line in lines] == [a.id, b.id] and "queued" in lines[0] and "dagger" in lines[1]
+    out = _cli(paths.root, "cancel", str(a.id))
+    assert out.exit_code == 0 and f"job {a.id} (train) cancelled" in out.output
+    assert [r["id"] for r in json.loads(_cli(paths.root, "list", "--json").output)] == [b.id]
+    assert "cancelled" in _cli(paths.root, "list", "--all").output
+    again = _cli(paths.root, "cancel", str(a.id))
+    assert again.exit_code == 0 and "already ended (cancelled)" in again.output
+    missing = _cli(paths.root, "cancel", "999")
+    assert missing.exit_code != 0 and "no job 999" in missing.output and "Traceback" not in missing.output
+    cat = Catalog(paths.catalog)
+    assert J.get_job(cat, b.id).status == "queued"  # a refused command changed nothing
+    cat.close()
+
+
+def test_a_running_training_cancelled_from_the_cli_stops_resumably(tmp_path: Path) -> None:
+    paths = DataDir(tmp_path / "data").ensure()
+    make_synthetic_dataset(paths.datasets / "tiny", n=20, seed=2)
+    cat = Catalog(paths.catalog)
+    run_id = service.create_run(cat, paths, "tiny", model="netgated", preset="tiny", epochs=10_000, lr=1e-3, amp="off").id
+    q = JobQueue(cat, paths, poll_s=0.2, kill_after_s=20)
+    stepped = threading.Event()
+    q.listeners.append(lambda p: p.get("type") == "step" and stepped.set())
+    job = q.submit("train", {"run_id": run_id}, run_id)
+    q.start()
+    try:
+        assert stepped.wait(60)
+        assert "running" in _cli(paths.root, "list").output
+        out = _cli(paths.root, "cancel", str(job.id))
+        assert out.exit_code == 0 and "asked to stop" in out.output
+        done = q.wait(job.id, timeout=60)
+        assert done.status == "cancelled" and done.returncode == P.EXIT_CANCELLED
+        assert R.get_run(cat, run_id).status == "cancelled" and (paths.runs / run_id / "last.pt").exists()
+    finally:
+        q.stop()
+        cat.close()
