@@ -11,18 +11,19 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import click
 
 from server.cli.options import data_dir_option, open_data_dir
 
 
-def _summary(progress: dict[str, object] | None) -> str:
+def _summary(progress: dict[str, Any] | None) -> str:
     """The job's last progress record in a few words (what the Runs page's progress column shows)."""
     if not progress:
         return ""
     if progress.get("type") == "step":
-        return f"epoch {int(progress.get('epoch', 0)) + 1}, loss {float(progress.get('loss', 0.0)):.3g}"  # type: ignore[arg-type]
+        return f"epoch {int(progress.get('epoch', 0)) + 1}, loss {float(progress.get('loss', 0.0)):.3g}"
     what = str(progress.get("phase") or progress.get("type") or "")
     done, total = progress.get("done"), progress.get("total")
     return f"{what} {done}/{total}" if isinstance(done, int) and isinstance(total, int) else what
