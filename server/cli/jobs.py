@@ -3,8 +3,9 @@
 Commands with ``--queue`` add jobs; these two read and change the same catalog rows the Runs
 page shows. A queued job is cancelled at once; a running one is flagged, and the server's queue
 (which polls the flag twice a second) stops its process as the page's Cancel does: training
-saves ``last.pt`` first, so the run resumes. Without a server running, a flagged job stays
-flagged and is not started again.
+saves ``last.pt`` first, so the run resumes. Only a running server acts on the flag: a job
+that was left "running" by a server that has since stopped is requeued when the server starts
+again, flag or not, so cancel it then.
 """
 
 from __future__ import annotations
