@@ -33,13 +33,17 @@ def do_train(catalog: Catalog, paths: DataDir, run_id: str, stop: threading.Even
     folder = service.run_dir(paths, run_id)
     cfg = TrainConfig.from_dict(json.loads((folder / "config.json").read_text()))
     R.update_run(catalog, run_id, status="training")
-    last_emit = [0.0]
+    last_step = [0.0]
 
     def on_event(ev: dict[str, Any]) -> None:
+        # Step events are thinned to four a second; only step events count towards that, so a run
+        # whose epochs take less than 0.25 s still shows its steps between the epoch events.
         now = time.monotonic()
-        if ev["type"] != "step" or now - last_emit[0] > 0.25:
+        if ev["type"] != "step":
             P.emit(ev)
-            last_emit[0] = now
+        elif now - last_step[0] > 0.25:
+            P.emit(ev)
+            last_step[0] = now
         if ev["type"] == "epoch" and ev["best"]:
             R.update_run(catalog, run_id, epochs_done=ev["epoch"] + 1, best_val_loss=ev["val_loss"], best_epoch=ev["epoch"])
         elif ev["type"] == "epoch":
