@@ -69,3 +69,26 @@ def test_a_running_training_cancelled_from_the_cli_stops_resumably(tmp_path: Pat
     finally:
         q.stop()
         cat.close()
+
+
+def test_a_job_cancelled_while_no_server_ran_ends_cancelled_at_the_next_start(tmp_path: Path) -> None:
+    paths = DataDir(tmp_path / "data").ensure()
+    make_synthetic_dataset(paths.datasets / "tiny", n=20, seed=2)
+    cat = Catalog(paths.catalog)
+    run_id = service.create_run(cat, paths, "tiny", model="netgated", preset="tiny", epochs=1, lr=1e-3, amp="off").id
+    R.update_run(cat, run_id, status="training")
+    flagged = J.enqueue(cat, "train", {"run_id": run_id}, run_id)
+    assert J.claim_next(cat) is not None  # it was running when its server died: no process is left
+    J.set_started(cat, flagged.id, 2**22 + 12345, str(tmp_path / "gone.log"))
+    out = _cli(paths.root, "cancel", str(flagged.id))
+    assert out.exit_code == 0 and "asked to stop" in out.output
+    q = JobQueue(cat, paths, poll_s=0.2)
+    q.start()  # recovers before it returns
+    try:
+        ended = J.get_job(cat, flagged.id)
+        assert ended.status == "cancelled" and ended.returncode == P.EXIT_CANCELLED
+        run = R.get_run(cat, run_id)
+        assert run.status == "cancelled" and "cancelled" in (run.note or "")
+    finally:
+        q.stop()
+        cat.close()

@@ -136,13 +136,20 @@ class JobQueue:
             self._changed.notify_all()
 
     def _recover(self) -> None:
+        """Jobs left running by a server that is gone: stop any process still alive, then requeue
+        each job, except one flagged for cancelling (``steerlab jobs cancel`` while no server ran),
+        which ends cancelled and has its kind's failure hook mark its run."""
         for job in J.running(self.catalog):
             if job.pid is not None and _alive(job.pid):
                 try:
                     os.killpg(job.pid, signal.SIGTERM)
                 except (ProcessLookupError, PermissionError):
                     pass
-            J.requeue(self.catalog, job.id)
+            if job.cancel_requested:
+                J.finish(self.catalog, job.id, "cancelled", P.EXIT_CANCELLED)
+                self._on_failure(job, P.EXIT_CANCELLED)
+            else:
+                J.requeue(self.catalog, job.id)
 
     def _loop(self) -> None:
         try:

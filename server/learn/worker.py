@@ -137,12 +137,18 @@ def do_export(paths: DataDir, run_id: str, catalog: Catalog | None = None) -> No
 
 def on_job_failed(catalog: Catalog, job: JobRow, rc: int) -> None:
     """The queue's hook for a ``train`` process that died without marking its run (kill -9, out
-    of memory): mark the run failed. Its last checkpoint stays, so the run can be resumed."""
+    of memory): mark the run failed, or cancelled when the job was cancelled while its process
+    was gone (``rc`` is then ``EXIT_CANCELLED``). Its last checkpoint stays, so the run can be
+    resumed."""
     run_id = job.run_id
     if not run_id:
         return
     run = R.get_run(catalog, run_id)
-    if run is not None and run.status not in ("done", "evaluated", "failed"):
+    if run is None or run.status in ("done", "evaluated", "failed", "cancelled"):
+        return
+    if rc == P.EXIT_CANCELLED:
+        R.update_run(catalog, run_id, status="cancelled", note=f"training job {job.id} cancelled while no server ran")
+    else:
         R.update_run(catalog, run_id, status="failed", note=f"training job {job.id} ended with code {rc}")
 
 
