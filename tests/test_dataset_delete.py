@@ -242,6 +242,7 @@ def test_http_delete(server: tuple[Any, DataDir, Catalog]) -> None:
         assert c.delete("/api/datasets/ds-http-unu").status_code == 404  # no prefixes: a deletion cannot be undone
         assert unused.is_dir()
 
+        assert {d["id"]: d["runs"] for d in c.get("/api/datasets").json()} == {"ds-http-unused": [], "ds-http-used": ["run-http"]}
         r = c.delete("/api/datasets/ds-http-used")
         assert r.status_code == 409 and "run-http" in r.json()["detail"]
         assert used.is_dir()
@@ -284,8 +285,9 @@ def test_http_delete_needs_an_operator(server_settings: Any) -> None:
 def test_datasets_page_deletes_after_confirming_and_shows_a_refusal(server: tuple[Any, DataDir, Catalog], chromium: Any) -> None:
     srv, paths, cat = server
     gone = _add_dataset(paths, cat, "ds-page-gone")
-    kept = _add_dataset(paths, cat, "ds-page-used")
-    _add_run(cat, "run-page", "ds-page-used", kept)
+    used = _add_dataset(paths, cat, "ds-page-used")
+    _add_run(cat, "run-page", "ds-page-used", used)
+    elsewhere = _add_dataset(paths, cat, "ds-page-elsewhere")
     ctx = chromium.new_context(viewport={"width": 1280, "height": 900})
     page = ctx.new_page()
     errors: list[str] = []
@@ -303,10 +305,17 @@ def test_datasets_page_deletes_after_confirming_and_shows_a_refusal(server: tupl
         page.wait_for_selector("tr[data-dataset='ds-page-gone']", state="detached", timeout=15000)
         page.wait_for_selector("#datasets-status:has-text('Deleted ds-page-gone')", timeout=5000)
         assert not gone.exists() and D.get(cat, "ds-page-gone") is None
+        # a dataset a run uses: the confirm names the run, and accepting it forces the deletion
         page.click("tr[data-dataset='ds-page-used'] button.delete")
-        page.wait_for_selector("#datasets-error:has-text('run-page')", timeout=15000)
-        assert page.locator("tr[data-dataset='ds-page-used']").count() == 1
-        assert page.locator("#ds-detail [data-dataset]").count() == 0  # the button did not open the dataset
+        page.wait_for_selector("#datasets-status:has-text('Deleted ds-page-used')", timeout=15000)
+        assert not used.exists() and D.get(cat, "ds-page-used") is None
+        assert R.get_run(cat, "run-page") is not None  # the run stays
+        # deleted behind the page's back (by the CLI, say): the refusal is shown, the row stays
+        DEL.delete_dataset(paths, cat, "ds-page-elsewhere")
+        page.click("tr[data-dataset='ds-page-elsewhere'] button.delete")
+        page.wait_for_selector("#datasets-error:has-text('ds-page-elsewhere')", timeout=15000)
+        assert page.locator("tr[data-dataset='ds-page-elsewhere']").count() == 1
+        assert page.locator("#ds-detail [data-dataset]").count() == 0  # the buttons did not open a dataset
         if AXE.exists():  # the Delete buttons and the refusal, which the all-pages check never sees
             page.add_script_tag(path=str(AXE))
             found = page.evaluate("async () => (await axe.run(document, { resultTypes: ['violations'] })).violations"
@@ -315,5 +324,6 @@ def test_datasets_page_deletes_after_confirming_and_shows_a_refusal(server: tupl
     finally:
         ctx.close()
     assert errors == []
-    assert len(dialogs) == 2 and "ds-page-gone" in dialogs[0] and "recordings" in dialogs[0]
-    assert kept.is_dir() and D.get(cat, "ds-page-used") is not None
+    assert len(dialogs) == 3 and "ds-page-gone" in dialogs[0] and "recordings" in dialogs[0]
+    assert "run-page" not in dialogs[0] and "used by run run-page" in dialogs[1] and "retrained" in dialogs[1]
+    assert not elsewhere.exists()

@@ -136,10 +136,20 @@ def _same_folder(named: str, folder: Path) -> bool:
     return p.name == folder.name and p.parent.name == folder.parent.name
 
 
-def runs_using(paths: DataDir, catalog: Catalog, row: D.DatasetRow) -> list[str]:
-    """Ids of the runs whose dataset is ``row``: by its id, or by its folder in their config."""
+def runs_using(paths: DataDir, catalog: Catalog, row: D.DatasetRow,
+               refs: list[tuple[str, str, str]] | None = None) -> list[str]:
+    """Ids of the runs whose dataset is ``row``: by its id, or by its folder in their config
+    (``refs``, :func:`server.catalog.runs.dataset_refs`, read once when many rows are asked)."""
     folder = paths.root / row.path
-    return [run_id for run_id, ds_id, named in R.dataset_refs(catalog) if ds_id == row.id or (named and _same_folder(named, folder))]
+    refs = R.dataset_refs(catalog) if refs is None else refs
+    return [run_id for run_id, ds_id, named in refs if ds_id == row.id or (named and _same_folder(named, folder))]
+
+
+def runs_by_dataset(paths: DataDir, catalog: Catalog, rows: list[D.DatasetRow]) -> dict[str, list[str]]:
+    """dataset id -> the runs that use it, for a list of datasets: what the Datasets page shows
+    and names before a deletion that must be forced."""
+    refs = R.dataset_refs(catalog)
+    return {row.id: runs_using(paths, catalog, row, refs) for row in rows}
 
 
 def _dagger_datasets(paths: DataDir, dagger_id: object) -> set[str]:

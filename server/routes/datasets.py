@@ -46,6 +46,9 @@ class DatasetItem(DatasetBase):
     counts: dict[str, Any]
     split: dict[str, Any]
     latency_shift_ms: Shift
+    runs: list[str]
+    """The runs that use it: deleting it then has to be forced (they stay, but cannot be retrained
+    or evaluated on it)."""
 
 
 class DatasetDeleted(BaseModel):
@@ -177,9 +180,14 @@ def _job_view(job: JobRow) -> dict[str, Any]:
 
 @router.get("", response_model=list[DatasetItem])
 def list_datasets(request: Request) -> list[dict[str, Any]]:
+    """Every dataset in the catalog, without its card, with the runs that use it."""
     from server.catalog import datasets as D
+    from server.datasets.delete import runs_by_dataset
 
-    return [r.to_dict(with_card=False) for r in D.list_datasets(services_of(request).catalog)]
+    s = services_of(request)
+    rows = D.list_datasets(s.catalog)
+    used = runs_by_dataset(s.paths, s.catalog, rows)
+    return [{**r.to_dict(with_card=False), "runs": used[r.id]} for r in rows]
 
 
 @router.post("", response_model=BuildJob)

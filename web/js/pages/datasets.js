@@ -116,7 +116,8 @@ export async function mount(root, ctx) {
         el('td', {}, el('code', {}, d.id)), el('td', {}, d.name || ''), el('td', { class: 'num' }, String(d.frames)),
         el('td', {}, `${d.split.mode || ''}`), el('td', { class: 'num' }, shiftText(d.latency_shift_ms)),
         el('td', {}, el('code', {}, d.hash.slice(0, 12))), el('td', { class: 'num' }, String(d.sessions.length)),
-        el('td', {}, el('button', { class: 'delete', 'aria-label': `delete ${d.id}`, onclick: (ev) => {
+        el('td', {}, el('button', { class: 'delete', 'aria-label': `delete ${d.id}`,
+          title: (d.runs || []).length ? `used by ${d.runs.length} run${d.runs.length > 1 ? 's' : ''}` : 'used by no run', onclick: (ev) => {
           ev.stopPropagation();
           remove(d, ev.target);
         } }, 'Delete')));
@@ -126,16 +127,22 @@ export async function mount(root, ctx) {
     if (!rows.length) list.append(el('tr', {}, el('td', { colspan: 8, class: 'muted' }, 'No datasets yet.')));
   }
 
-  // Delete a dataset after a confirm(); the server refuses (409) while runs or jobs use it, and
-  // its reason, which names them, is shown above the table.
+  // Delete a dataset after a confirm(). One that runs use is deleted only when forced, so the
+  // confirm names those runs and what they lose; the server still refuses (409) while a job needs
+  // the dataset, and its reason, which names the jobs, is shown above the table.
   async function remove(d, button) {
     listError.textContent = '';
     listStatus.textContent = '';
+    const runs = d.runs || [];
+    const shown = runs.slice(0, 5).join(', ') + (runs.length > 5 ? ` and ${runs.length - 5} more` : '');
+    const usedBy = runs.length
+      ? ` It is used by run${runs.length > 1 ? 's' : ''} ${shown}: they stay, but cannot be retrained or evaluated on it.`
+      : '';
     if (!window.confirm(`Delete dataset ${d.id}${d.name ? ` (${d.name})` : ''}? Its ${d.frames} frames and its card`
-      + ' are removed from disk; the recordings it was built from stay.')) return;
+      + ` are removed from disk; the recordings it was built from stay.${usedBy}`)) return;
     button.disabled = true;
     try {
-      await deleteJSON(`/api/datasets/${encodeURIComponent(d.id)}`);
+      await deleteJSON(`/api/datasets/${encodeURIComponent(d.id)}${runs.length ? '?force=true' : ''}`);
       if (detail.querySelector(`[data-dataset="${CSS.escape(d.id)}"]`)) detail.replaceChildren();
       listStatus.textContent = `Deleted ${d.id}.`;
       await loadList();
