@@ -152,3 +152,24 @@ def test_a_closed_loop_evaluation_runs_as_a_queue_job(client: TestClient) -> Non
     report = client.get(f"/api/deploy/closedloop/{view['id']}/report")
     assert report.status_code == 200 and report.headers["content-type"].startswith("text/html")
     assert "exported" in report.text
+
+
+def test_closedloop_queue_adds_a_job_the_app_runs_with_its_options(client: TestClient) -> None:
+    from click.testing import CliRunner
+
+    from server.cli import main
+
+    s = client.app.state.services
+    root = str(s.paths.root)
+    refused = CliRunner().invoke(main, ["closedloop", "exported", "--queue", "--json", "--data-dir", root])
+    assert refused.exit_code != 0 and "--queue" in refused.output
+    out = CliRunner().invoke(main, ["closedloop", "exported", "--episodes", "1", "--seconds", "2", "--worlds", "empty_room",
+                                    "--no-expert", "--backend", "torchscript", "--workers", "1", "--queue", "--data-dir", root])
+    assert out.exit_code == 0, out.output
+    job_id = int(out.stdout.strip())
+    # the app's queue polls the catalog, so a job another process added runs without a wake-up
+    job = s.jobs.wait(job_id, timeout=300)
+    assert job.status == "done", job.error
+    assert job.args["backend"] == "torchscript" and job.args["expert"] is False
+    done = client.get(f"/api/deploy/closedloop/{job_id}").json()
+    assert set(done["summary"]) == {"exported"} and done["done"] == done["total"] == 1  # no expert episodes

@@ -4,7 +4,7 @@
 command has them all. Progress is a line on stderr (episodes done, rate, ETA). ``--figures DIR`` also
 copies the report's figures (SVG, PDF, 300 dpi PNG, or ``--format``) into DIR. The episodes and the report are
 :func:`server.closedloop.runner.run_closed_loop`; the deploy page runs the same as a job of the
-server's queue (:mod:`server.closedloop.worker`).
+server's queue (:mod:`server.closedloop.worker`), and so does ``--queue``.
 """
 
 from __future__ import annotations
@@ -78,6 +78,24 @@ def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, se
     return summary
 
 
+def queue_closed_loop(data_dir: Path, args: dict[str, Any]) -> int:
+    """Add a ``closedloop`` job with ``args`` (:mod:`server.closedloop.worker`'s) to the catalog's
+    queue; return its id, which `steerlab jobs list` shows."""
+    from server.catalog import Catalog
+    from server.catalog import jobs as J
+    from server.closedloop.worker import KIND
+    from server.settings import DataDir
+
+    catalog = Catalog(DataDir(data_dir).ensure().catalog)
+    try:
+        job = J.enqueue(catalog, KIND, args, (args["run_ids"] or [None])[0])
+    finally:
+        catalog.close()
+    click.echo(f"queued job {job.id} ({KIND}: {', '.join(args['run_ids']) or 'the expert'}"
+               f"{', suite ' + args['suite'] if args['suite'] else ''}); `steerlab jobs list` shows the queue", err=True)
+    return job.id
+
+
 @click.command("closedloop")
 @click.argument("run_ids", nargs=-1)
 @click.option("--episodes", type=click.IntRange(1, 1000), default=5, show_default=True, help="episodes per model.")
@@ -96,15 +114,27 @@ def closed_loop_cli(run_ids: list[str], data_dir: Path, *, episodes: int = 5, se
               help="a named, versioned suite of held-out episodes (overrides --episodes/--seconds/--worlds/--seed0/--rate).")
 @click.option("--workers", type=click.IntRange(1, 64), default=None, help="episode processes [default: the cores, at most 2].")
 @click.option("--no-record", is_flag=True, help="do not record the episodes as sessions.")
+@click.option("--queue", is_flag=True,
+              help="add a job for the server's queue instead of running here (results in <data-dir>/closedloop/job-<id>/).")
 @figures_options(FIGURES_HELP)
 @data_dir_option
 def closedloop(run_ids: tuple[str, ...], episodes: int, seconds: float, worlds: str, seed0: int, backend: str,
                rate_hz: float, no_expert: bool, out: Path | None, as_json: bool, suite: str | None, workers: int | None,
-               no_record: bool, figures_dir: Path | None, formats: tuple[str, ...], data_dir: Path) -> None:
+               no_record: bool, queue: bool, figures_dir: Path | None, formats: tuple[str, ...], data_dir: Path) -> None:
     """Evaluate exported models closed-loop in held-out sim worlds (summary.json, report.html).
 
     No RUN (or `expert`): the expert alone, e.g. `steerlab closedloop --suite quick`.
+    With --queue the server's queue runs it, after the jobs before it (a training that exports the
+    model, say): the models are looked for when the job starts.
     """
+    if queue:
+        if out is not None or as_json or figures_dir is not None:
+            raise click.UsageError("--queue writes to <data-dir>/closedloop/job-<id>/: leave out --out, --json and --figures-dir")
+        args = {"run_ids": [r for r in run_ids if r != "expert"], "episodes": episodes, "seconds": seconds,
+                "worlds": [w for w in worlds.split(",") if w], "seed0": seed0, "rate_hz": rate_hz, "suite": suite,
+                "backend": backend, "expert": not no_expert, "workers": workers, "record": not no_record}
+        click.echo(str(queue_closed_loop(data_dir, args)))
+        return
     closed_loop_cli([r for r in run_ids if r != "expert"], data_dir, episodes=episodes, seconds=seconds, worlds=worlds,
                     as_json=as_json, seed0=seed0, backend=backend, rate_hz=rate_hz, expert=not no_expert, out=out,
                     suite=suite, workers=workers, record=not no_record, figures_dir=figures_dir, formats=formats)

@@ -52,6 +52,8 @@ class ClosedLoopRequest(Body):
     seconds: float = Field(60.0, gt=0, le=3600)
     worlds: list[str] | None = None
     suite: Literal["standard", "quick"] | None = None  # a named suite overrides episodes, seconds and worlds
+    backend: Literal["onnx", "openvino", "torchscript", "auto"] = "onnx"  # the learned drivers' runtime
+    expert: bool = True  # the expert drives the same episodes, as the reference
 
 
 def _runs_with_exports(s: Services, run_ids: list[str]) -> None:
@@ -307,7 +309,7 @@ def start_closed_loop(body: ClosedLoopRequest, s: ServicesDep) -> ClosedLoopView
 
     _runs_with_exports(s, body.run_ids)
     job = s.jobs.submit(KIND, {"run_ids": body.run_ids, "episodes": body.episodes, "seconds": body.seconds,
-                               "worlds": body.worlds, "suite": body.suite})
+                               "worlds": body.worlds, "suite": body.suite, "backend": body.backend, "expert": body.expert})
     return _closed_loop_view(s, job)
 
 
