@@ -118,6 +118,12 @@ def update(catalog: Catalog, session_id: str, **fields: Any) -> None:
     )
 
 
+def delete(catalog: Catalog, session_id: str) -> bool:
+    """Remove one session's row (its edits go with it); whether there was one. Datasets keep
+    their ``dataset_sessions`` rows: a dataset outlives a purged session."""
+    return catalog.conn.execute("DELETE FROM sessions WHERE id = ?", (session_id,)).rowcount > 0
+
+
 def get(catalog: Catalog, session_id: str) -> SessionRow | None:
     r = catalog.conn.execute("SELECT * FROM sessions WHERE id = ?", (session_id,)).fetchone()
     return _row(r) if r else None

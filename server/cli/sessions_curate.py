@@ -1,4 +1,4 @@
-"""Curation commands of ``steerlab sessions``: export, import, delete, restore, edit, undo, redo.
+"""Curation commands of ``steerlab sessions``: export, import, delete, restore, purge, edit, undo, redo.
 
 The group itself (with ``list`` and ``show``) is :mod:`server.cli.sessions`; these commands
 are added to it with ``sessions.add_command(...)`` (see :data:`COMMANDS`). Every failure is a
@@ -147,12 +147,64 @@ class _ImportBars:
 
 @click.command("delete")
 @data_dir_option
-@click.argument("session_id")
-def delete_cmd(data_dir: Path, session_id: str) -> None:
-    """Move a session to the trash (<data>/trash/); `restore` brings it back."""
+@click.argument("session_ids", nargs=-1, required=True)
+def delete_cmd(data_dir: Path, session_ids: tuple[str, ...]) -> None:
+    """Move sessions to the trash (<data>/trash/); `restore` brings one back, `purge` frees the disk."""
     with _library(data_dir) as lib:
-        row = lib.trash(session_id)
-        click.echo(f"{row.id} moved to the trash ({row.path})")
+        for session_id in session_ids:
+            row = lib.trash(session_id)
+            click.echo(f"{row.id} moved to the trash ({row.path})")
+
+
+def _gib(n: int) -> str:
+    return f"{n / 2**30:.2f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
+@click.command("purge")
+@data_dir_option
+@click.argument("session_ids", nargs=-1)
+@click.option("--all", "everything", is_flag=True, help="every session in the trash.")
+@click.option("--older-than", "days", type=click.FloatRange(0), default=None,
+              help="with --all: only sessions trashed at least this many days ago.")
+@click.option("--yes", is_flag=True, help="do not ask before deleting.")
+def purge_cmd(data_dir: Path, session_ids: tuple[str, ...], everything: bool, days: float | None, yes: bool) -> None:
+    """Delete sessions in the trash for good, to free the disk (no undo).
+
+    Only sessions already in the trash (`sessions delete`) are purged, each named by its whole id.
+    Datasets built from them keep their frames; `dataset build --from-card` can no longer rebuild
+    those datasets.
+    """
+    from datetime import datetime, timedelta, timezone
+
+    from server.catalog import sessions as S
+
+    if bool(session_ids) == everything:
+        raise click.UsageError("name the sessions to purge, or give --all (the whole trash)")
+    if days is not None and not everything:
+        raise click.UsageError("--older-than goes with --all")
+    with _library(data_dir) as lib:
+        if everything:
+            cutoff = None if days is None else datetime.now(timezone.utc) - timedelta(days=days)
+            rows = [r for r in S.list_sessions(lib.catalog, include_deleted=True, newest_first=False)
+                    if r.deleted_at and (cutoff is None or datetime.fromisoformat(r.deleted_at.replace("Z", "+00:00")) <= cutoff)]
+        else:
+            rows = [lib.session(i) for i in session_ids]
+            for given, row in zip(session_ids, rows):
+                if row.id != given:
+                    raise click.ClickException(f"no session {given!r}: a purge needs the whole id ({row.id}?), "
+                                               "as it cannot be undone")
+        if not rows:
+            click.echo("nothing to purge: the trash has no such session", err=True)
+            return
+        size = sum(r.bytes for r in rows)
+        if not yes:
+            click.confirm(f"delete {len(rows)} session(s) from the trash for good ({_gib(size)})?", abort=True, err=True)
+        freed = 0
+        for r in rows:
+            n = lib.purge(r.id)
+            freed += n
+            click.echo(f"{r.id} purged ({_gib(n)})")
+        click.echo(f"purged {len(rows)} session(s) from the trash, freed {_gib(freed)}", err=True)
 
 
 @click.command("restore")
@@ -211,4 +263,4 @@ def redo_cmd(data_dir: Path, session_id: str) -> None:
 
 
 # For server/cli/sessions.py: ``for cmd in COMMANDS: sessions.add_command(cmd)``.
-COMMANDS = [export_cmd, import_cmd, delete_cmd, restore_cmd, edit_cmd, undo_cmd, redo_cmd]
+COMMANDS = [export_cmd, import_cmd, delete_cmd, restore_cmd, purge_cmd, edit_cmd, undo_cmd, redo_cmd]

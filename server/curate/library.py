@@ -23,6 +23,7 @@ from server.catalog.db import Catalog
 from server.curate import edit_rules as ed
 from server.curate import labels as lab
 from server.curate.frames import FrameIndex, FrameReader, load_index
+from server.durable import fsync_dir
 from server.settings import DataDir
 
 
@@ -183,6 +184,38 @@ class Library:
         moved = {k: self._move(getattr(row, k), self.paths.recordings) for k in ("path", "thumbnail", "crashed_path")}
         S.update(self.catalog, row.id, deleted_at=None, **moved)
         return self.session(row.id)
+
+    def purge(self, sid: str) -> int:
+        """Delete a session in the trash for good: its files there, its cached frame index and its
+        catalog row (with its edits); return the bytes freed. Only the trash is purged, so a
+        session is always trashed (and restorable) first. The files go before the row, so a purge
+        cut short leaves the session listed in the trash with "file missing", and purging it again
+        finishes. Datasets built from it keep their frames, which are copies."""
+        row = self.session(sid)
+        if row.id != sid:
+            raise SessionNotFound(f"no session {sid!r}: a purge needs the whole id ({row.id}?), as it cannot be undone")
+        if not row.deleted_at:
+            raise SessionStateError(f"session {row.id} is not in the trash; `steerlab sessions delete {row.id}` moves it there first")
+        self._drop(row.id)
+        trash = self.paths.trash.resolve()
+        files = [self.paths.root / rel for rel in (row.path, row.thumbnail, row.crashed_path) if rel]
+        outside = [f for f in files if f.resolve().parent != trash]
+        if outside:
+            raise SessionStateError(f"session {row.id}'s file {outside[0]} is not in {trash}; not purging it")
+        if row.path:
+            files.append(self.cache_dir / f"{Path(row.path).stem}.frames.npz")
+        freed = 0
+        for f in files:
+            try:
+                size = f.stat().st_size
+                f.unlink()
+            except FileNotFoundError:
+                continue
+            freed += size
+        if trash.is_dir():
+            fsync_dir(trash)
+        S.delete(self.catalog, row.id)
+        return freed
 
     # -- views ------------------------------------------------------------------------------
 

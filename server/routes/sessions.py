@@ -1,4 +1,4 @@
-"""``/api/sessions``: list, view, edit, export, import, trash and restore recorded sessions.
+"""``/api/sessions``: list, view, edit, export, import, trash, restore and purge recorded sessions.
 
 Frames are served straight from the MCAP by index (``/frames/{i}/color.jpg`` is the JPEG as
 recorded; ``/frames/{i}/depth.jpg`` a false-color view, ``depth.png`` the raw 16-bit mm).
@@ -345,8 +345,26 @@ def delete(sid: str, request: Request) -> dict[str, Any]:
 
 @router.post("/{sid}/restore", response_model=SessionView)
 def restore(sid: str, request: Request) -> dict[str, Any]:
+    """Bring a session back from the trash."""
     lib = library(request)
     return http_errors(lambda: lib.restore(sid).to_dict())
+
+
+class Purged(BaseModel):
+    """A session deleted from the trash for good."""
+
+    id: str
+    bytes: int
+    """Disk space freed: its recording, thumbnail, crashed original and cached frame index."""
+
+
+@router.post("/{sid}/purge", response_model=Purged)
+def purge(sid: str, request: Request) -> dict[str, Any]:
+    """Delete a session in the trash for good (no undo); 409 unless it is in the trash. Datasets
+    built from it keep their frames."""
+    lib = library(request)
+    freed = http_errors(lambda: lib.purge(sid))
+    return {"id": sid, "bytes": freed}
 
 
 class ImportBody(Body):

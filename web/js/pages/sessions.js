@@ -1,6 +1,6 @@
 // The Sessions page (#/sessions): every recorded session with date, robot, world, duration,
 // frames, size, a histogram of its steering labels, a recovered flag and a thumbnail. Search,
-// sort, open the viewer, move to the trash and restore, pick sessions for a dataset, and import
+// sort, open the viewer, move to the trash, restore or delete for good, pick sessions for a dataset, and import
 // files from the server's imports/ folder.
 import { getJSON, postJSON, deleteJSON } from '../api.js';
 import { el, bytes, duration } from '../format.js';
@@ -44,7 +44,16 @@ export async function mount(root, ctx) {
       buildBtn.disabled = state.picked.size === 0;
     });
     const action = state.trash
-      ? el('button', { class: 'restore', onclick: (ev) => { ev.stopPropagation(); act(() => postJSON(`/api/sessions/${s.id}/restore`)); } }, 'Restore')
+      ? el('span', {},
+        el('button', { class: 'restore', onclick: (ev) => { ev.stopPropagation(); act(() => postJSON(`/api/sessions/${s.id}/restore`)); } }, 'Restore'),
+        ' ',
+        el('button', { class: 'purge', title: 'delete for good, to free the disk', 'aria-label': `delete ${s.id} for good`,
+          onclick: (ev) => {
+            ev.stopPropagation();
+            if (!window.confirm(`Delete session ${s.id} for good? Its recording (${bytes(s.bytes)}) is removed from`
+              + ' disk and cannot be restored; datasets built from it keep their frames.')) return;
+            act(() => postJSON(`/api/sessions/${encodeURIComponent(s.id)}/purge`));
+          } }, 'Delete forever'))
       : el('button', { class: 'delete', title: 'move to the trash', onclick: (ev) => {
         ev.stopPropagation();
         act(() => deleteJSON(`/api/sessions/${s.id}`));
