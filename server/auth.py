@@ -53,7 +53,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Awaitable, Callable, Iterable
+from typing import Any, Awaitable, Callable, Iterable, MutableMapping
 from urllib.parse import urlsplit
 
 ROLES = ("viewer", "operator")
@@ -354,7 +354,7 @@ def _expired(entry: dict[str, Any]) -> bool:
 
 # -- the middleware --------------------------------------------------------------------------
 
-Scope = dict[str, Any]
+Scope = MutableMapping[str, Any]
 ASGIApp = Callable[[Scope, Any, Any], Awaitable[None]]
 
 

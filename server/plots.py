@@ -17,12 +17,15 @@ import zipfile
 from dataclasses import dataclass, field
 from html import escape
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence, TypeVar
+
+if TYPE_CHECKING:
+    from matplotlib.typing import RcKeyType
 
 FORMATS = ("svg", "pdf", "png")
 DPI = 300
 PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b")
-STYLE = {
+STYLE: dict[RcKeyType, Any] = {
     "figure.facecolor": "white", "axes.facecolor": "white", "savefig.facecolor": "white",
     "axes.edgecolor": "#333333", "axes.labelcolor": "#111111", "text.color": "#111111",
     "xtick.color": "#333333", "ytick.color": "#333333", "axes.grid": True, "grid.color": "#dddddd",

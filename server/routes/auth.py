@@ -37,7 +37,7 @@ class TokenRequest(Body):
 
 
 def _store(request: Request) -> AuthStore:
-    store = request.app.state.auth
+    store: AuthStore | None = request.app.state.auth
     if store is None:
         raise HTTPException(404, "authentication is off on this server")
     return store

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
@@ -50,7 +51,7 @@ def make_synthetic_dataset(path: str | Path, n: int = 40, seed: int = 0, size: i
     np.save(path / "color.npy", color)
     np.save(path / "depth.npy", depth)
     np.save(path / "labels.npy", labels)
-    np.savez(path / "splits.npz", **splits)
+    np.savez(path / "splits.npz", **cast(dict[str, Any], splits))
     tr = splits["train"]
     c = color[tr].reshape(-1, 3).astype(np.float64)
     d = depth[tr].astype(np.float64)
@@ -92,7 +93,8 @@ def subset_dataset(src: str | Path, dst: str | Path, n_train: int, n_val: int, n
     np.save(dst / "depth.npy", np.ascontiguousarray(ds.depth[rows]))
     np.save(dst / "labels.npy", np.ascontiguousarray(ds.labels[rows]))
     bounds = np.cumsum([0] + [len(p) for p in parts])
-    np.savez(dst / "splits.npz", **{k: np.arange(bounds[i], bounds[i + 1]) for i, k in enumerate(("train", "val", "test"))})
+    split_rows: dict[str, Any] = {k: np.arange(bounds[i], bounds[i + 1]) for i, k in enumerate(("train", "val", "test"))}
+    np.savez(dst / "splits.npz", **split_rows)
     (dst / "stats.json").write_text(json.dumps(ds.stats))
     (dst / "card.json").write_text(json.dumps({"id": f"{ds.id}-subset-{n_train}-{n_val}-{n_test}", "hash": ""}))
     return dst
@@ -121,12 +123,13 @@ def make_evaluated_run(run_dir: str | Path, arch: str = "netconemb", epochs: int
             f.write(json.dumps(ev) + "\n")
     y = LEVELS[rng.integers(0, len(LEVELS), size=n_test)].astype(np.float64)
     preds = {m: y + rng.normal(0, s, size=n_test) for m, s in (("both", 0.03), ("color", 0.06), ("depth", 0.08))}
-    np.savez(run_dir / "predictions.npz", index=np.arange(n_test), y_true=y, **{f"pred_{k}": v for k, v in preds.items()})
+    named: dict[str, Any] = {f"pred_{k}": v for k, v in preds.items()}
+    np.savez(run_dir / "predictions.npz", index=np.arange(n_test), y_true=y, **named)
     modes = {k: M.regression_metrics(y, v) for k, v in preds.items()}
     modes["both"]["quantized_accuracy"] = M.quantized_accuracy(y, preds["both"])
     metrics = {"run": run_dir.name, "arch": arch, "dataset": {"id": "synthetic", "test_n": n_test}, "modes": modes,
                "per_level": M.per_level(y, preds["both"]),
-               "confusion": {"levels": list(M.LEVELS), "counts": M.confusion_matrix(y, preds["both"])},
+               "confusion": {"levels": list(STEERING_LEVELS), "counts": M.confusion_matrix(y, preds["both"])},
                "inference": {"median_ms": 1.0, "runs": 1, "name": "synthetic", "amp": "off"},
                "ablation_note": "synthetic predictions"}
     if scoring >= 2:
@@ -135,7 +138,7 @@ def make_evaluated_run(run_dir: str | Path, arch: str = "netconemb", epochs: int
     return run_dir
 
 
-def _current_scoring(run_dir: Path, metrics: dict, y: np.ndarray, rng: np.random.Generator) -> None:
+def _current_scoring(run_dir: Path, metrics: dict[str, Any], y: np.ndarray, rng: np.random.Generator) -> None:
     """Turn ``metrics`` into scoring version 2's layout, with raw-space zeroing (a larger,
     biased error) beside normalized, and add its predictions to predictions.npz."""
     from server.learn import metrics as M
@@ -147,7 +150,7 @@ def _current_scoring(run_dir: Path, metrics: dict, y: np.ndarray, rng: np.random
         preds[f"pred_{mode}_raw"] = y + bias + rng.normal(0, s, size=len(y))
     np.savez(run_dir / "predictions.npz", **preds)
 
-    def scored(p: np.ndarray) -> dict:
+    def scored(p: np.ndarray) -> dict[str, Any]:
         return {**M.regression_metrics(y, p), "precision": "fp32"}
 
     metrics["modes"] = {"both": {**scored(preds["pred_both"]), "quantized_accuracy": metrics["modes"]["both"]["quantized_accuracy"]},

@@ -32,7 +32,8 @@ def make_run(run_dir: str | Path, arch: str = "netgated", preset: str = "tiny", 
     torch.manual_seed(seed)
     model = build_model(arch, make_config(arch, preset))
     if omega is not None:
-        last = [m for m in model.head.modules() if isinstance(m, torch.nn.Linear)][-1]
+        head: torch.nn.Module = model.head  # type: ignore[assignment]  # nn.Module's __getattr__ is typed Tensor | Module
+        last = [m for m in head.modules() if isinstance(m, torch.nn.Linear)][-1]
         with torch.no_grad():
             last.weight.zero_()
             last.bias.fill_(float(omega))
