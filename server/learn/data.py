@@ -70,6 +70,12 @@ class Normalizer(nn.Module):
     Output is (x - mean) / std per channel, float32.
     """
 
+    # registered as buffers in __init__ (nn.Module's __getattr__ finds them)
+    rgb_mean: torch.Tensor
+    rgb_std: torch.Tensor
+    depth_mean: torch.Tensor
+    depth_std: torch.Tensor
+
     def __init__(self, stats: dict[str, object]) -> None:
         super().__init__()
         self.register_buffer("rgb_mean", torch.tensor(stats["rgb_mean"], dtype=torch.float32).view(1, 3, 1, 1))
@@ -87,7 +93,7 @@ class Normalizer(nn.Module):
         return rgb, depth
 
 
-def gather(ds: DatasetFiles, idx: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def gather(ds: DatasetFiles, idx: Sequence[int] | np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Raw batch for indices: rgb uint8 (B,H,W,3), depth int32 (B,H,W) mm, labels float32 (B,)."""
     order = np.asarray(idx, dtype=np.int64)
     # Reading the memory map in ascending order is kinder to the page cache; undo it afterwards.
@@ -123,7 +129,7 @@ def epoch_batches(indices: np.ndarray, batch_size: int, seed: int, epoch: int, s
     return [chosen[i : i + batch_size] for i in range(0, len(chosen), batch_size)]
 
 
-class BatchList(torch.utils.data.Dataset):
+class BatchList(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]):
     """A list of index batches as a map-style dataset, so a DataLoader can prefetch in workers."""
 
     def __init__(self, ds: DatasetFiles, batches: list[np.ndarray]) -> None:

@@ -51,7 +51,7 @@ def cpu_flags() -> set[str]:
 
 def cpu_has_native_bf16() -> bool:
     flags = cpu_flags()
-    return bool(torch.backends.mkldnn.is_available() and ({"avx512_bf16", "amx_bf16"} & flags))
+    return bool(torch.backends.mkldnn.is_available() and ({"avx512_bf16", "amx_bf16"} & flags))  # type: ignore[no-untyped-call]  # unannotated in torch
 
 
 def cpu_name() -> str:
@@ -71,7 +71,7 @@ def choose_device(requested: str = "auto", amp: str = "auto") -> DeviceChoice:
     device = torch.device(requested)
     if device.type == "cuda":
         name = torch.cuda.get_device_name(device)
-        auto_dtype = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        auto_dtype: torch.dtype | None = torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
     else:
         name = cpu_name()
         auto_dtype = torch.bfloat16 if cpu_has_native_bf16() else None

@@ -24,7 +24,7 @@ import json
 import statistics
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Sequence, cast
 
 import numpy as np
 import torch
@@ -92,7 +92,7 @@ def _timed(fn: Callable[[], None], dev: DeviceChoice, runs: int, warmup: int,
            on_call: Callable[[], None] | None = None) -> dict[str, float]:
     """Mean / median / p90 wall time (ms) of ``fn`` over ``runs`` calls after ``warmup`` untimed ones
     (``on_call`` after each call, outside the timing)."""
-    sync = torch.cuda.synchronize if dev.device.type == "cuda" else (lambda: None)
+    sync: Callable[[], None] = torch.cuda.synchronize if dev.device.type == "cuda" else (lambda: None)
     times = []
     for i in range(warmup + runs):
         sync()
@@ -191,7 +191,7 @@ def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: 
     timing_dev = choose_device(str(dev.device), timing_amp)
     model = model.to(dev.device)
     if dev.channels_last:
-        model = model.to(memory_format=torch.channels_last)
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # accepted, missing from the stubs
     idx = ds.splits["test"]
     y = np.asarray(ds.labels[idx], dtype=np.float64)
     total = len(idx) * (1 + 2 * len(spaces)) + 2 * (warmup + timing_runs) * TIMING_BATCH
@@ -245,7 +245,7 @@ def evaluate(run_dir: str | Path, *, dataset: str | Path | None = None, device: 
     phase(f"timing: {timing_runs} batch-5 runs after {warmup} warm-up, {timing_dev.precision}, forward and end-to-end")
     result["inference"] = time_inference(model, timing_dev, timing_frames(ds, idx, TIMING_BATCH), ds.stats, runs=timing_runs,
                                          warmup=warmup, on_batch=count)
-    np.savez(run_dir / "predictions.npz", **store)
+    np.savez(run_dir / "predictions.npz", **cast(dict[str, Any], store))
     (run_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     write_csv(result, run_dir / "metrics.csv")
     return result

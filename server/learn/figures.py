@@ -29,7 +29,7 @@ LOSS_LABEL = "Huber loss ((rad/s)²)"
 W_RAD = "angular velocity (rad/s)"
 
 
-def jittered(x: Sequence[float], seed: int = 0) -> np.ndarray:
+def jittered(x: Sequence[float] | np.ndarray, seed: int = 0) -> np.ndarray:
     """``x`` plus seeded uniform noise in [-JITTER, JITTER], so quantized values spread out."""
     x = np.asarray(x, dtype=np.float64)
     return x + np.random.default_rng(seed).uniform(-JITTER, JITTER, size=x.shape)

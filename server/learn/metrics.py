@@ -6,9 +6,13 @@ No torch here: reports, figures and the web process may import this module.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
-from robot_agent.safety import STEERING_LEVELS as LEVELS  # the expert's steering levels, rad/s
+from robot_agent.safety import STEERING_LEVELS
+
+LEVELS: tuple[float, ...] = STEERING_LEVELS  # the expert's steering levels, rad/s
 
 
 def _pair(y_true: np.ndarray, y_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -73,12 +77,12 @@ def explained_variance(y_true: np.ndarray, y_pred: np.ndarray) -> float:
 SCORING_VERSION = 2
 
 
-def scoring_version(metrics: dict) -> int:
+def scoring_version(metrics: dict[str, Any]) -> int:
     """The scoring version a metrics.json was written with (1 = before R^2 and fp32)."""
     return int((metrics.get("scoring") or {}).get("version", 1))
 
 
-def ablation_blocks(metrics: dict) -> dict[str, dict]:
+def ablation_blocks(metrics: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """Table 3's results per zeroing space, ``{"normalized": {"note", "color", "depth"}, "raw": ...}``,
     in the order evaluation computed them. A metrics.json written before raw-space zeroing existed
     has only ``modes`` (zeroed in normalized space) and its ``ablation_note``."""
@@ -103,7 +107,8 @@ def quantize(values: np.ndarray, levels: tuple[float, ...] = LEVELS) -> np.ndarr
     """Index of the nearest level for each value (ties go to the lower level)."""
     v = np.asarray(values, dtype=np.float64).ravel()
     lv = np.asarray(levels, dtype=np.float64)
-    return np.argmin(np.abs(v[:, None] - lv[None, :]), axis=1)
+    nearest: np.ndarray = np.argmin(np.abs(v[:, None] - lv[None, :]), axis=1)
+    return nearest
 
 
 def confusion_matrix(y_true: np.ndarray, y_pred: np.ndarray, levels: tuple[float, ...] = LEVELS) -> list[list[int]]:

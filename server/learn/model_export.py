@@ -94,14 +94,14 @@ def export_run(run_dir: str | Path, *, metrics: dict[str, Any] | None = None, ch
     output_names = ["omega", "gates"] if gated else ["omega"]
     rgb, depth = example_inputs(2, size)
     with torch.no_grad():
-        traced = torch.jit.trace(wrapper, (rgb, depth))
+        traced = torch.jit.trace(wrapper, (rgb, depth))  # type: ignore[no-untyped-call]  # unannotated in torch
         traced.save(str(out_dir / "model.ts"))
         dyn = {name: {0: "n"} for name in ["rgb", "depth", *output_names]}
         torch.onnx.export(wrapper, (rgb, depth), str(out_dir / "model.onnx"), input_names=["rgb", "depth"],
                           output_names=output_names, dynamic_axes=dyn, opset_version=OPSET, dynamo=False)
         check_rgb, check_depth = example_inputs(check_n, size, seed=1)
         ref = _outputs(wrapper(check_rgb, check_depth))
-        ts = _outputs(torch.jit.load(str(out_dir / "model.ts"))(check_rgb, check_depth))
+        ts = _outputs(torch.jit.load(str(out_dir / "model.ts"))(check_rgb, check_depth))  # type: ignore[no-untyped-call]  # unannotated in torch
     Q.quantize_fc(out_dir / "model.onnx", out_dir / Q.VARIANTS["int8-fc"].file)
     sess = ort.InferenceSession(str(out_dir / "model.onnx"), providers=["CPUExecutionProvider"])
     onnx_out = sess.run(None, {"rgb": check_rgb.numpy(), "depth": check_depth.numpy()})
@@ -163,7 +163,7 @@ def training_precision(run_dir: Path, ckpt: dict[str, Any]) -> str:
     else the requested ``amp`` of the train config ("off" = fp32)."""
     summary = run_dir / "train_summary.json"
     if summary.exists():
-        amp = (json.loads(summary.read_text()).get("device") or {}).get("amp")
+        amp: str | None = (json.loads(summary.read_text()).get("device") or {}).get("amp")
         if amp:
             return {"bfloat16": "bf16", "float16": "fp16"}.get(amp, amp)
     amp = (ckpt.get("train_config") or {}).get("amp", "auto")

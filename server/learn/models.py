@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -102,7 +102,8 @@ class NetConEmb(nn.Module):
         f_depth = self.depth_branch(depth)  # (N, 1, 240, 240) -> (N, 14400)
         with fc_region(f_rgb):
             fused = torch.cat([f_rgb.float(), f_depth.float()], dim=1)  # (N, 28800)
-            return self.head(fused).squeeze(1)  # (N,) angular velocity, rad/s
+            omega: torch.Tensor = self.head(fused).squeeze(1)  # (N,) angular velocity, rad/s
+            return omega
 
 
 # ----------------------------------------------------------------------------------------------
@@ -162,7 +163,7 @@ class NetGated(nn.Module):
 # ----------------------------------------------------------------------------------------------
 # Registry, presets, rebuilding from a checkpoint.
 
-ARCHS: dict[str, tuple[type, type]] = {"netconemb": (NetConEmb, NetConEmbConfig), "netgated": (NetGated, NetGatedConfig)}
+ARCHS: dict[str, tuple[type[nn.Module], type]] = {"netconemb": (NetConEmb, NetConEmbConfig), "netgated": (NetGated, NetGatedConfig)}
 
 # "paper" is the full size; "tiny" keeps the topology with narrow layers, for tests and smoke runs.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
@@ -197,7 +198,7 @@ def build_model(arch: str, config: Any | dict[str, Any] | None = None) -> nn.Mod
 
 def config_dict(model: nn.Module) -> dict[str, Any]:
     """The JSON-able config of a model (tuples become lists)."""
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(model.config).items()}
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cast("NetConEmbConfig | NetGatedConfig", model.config)).items()}
 
 
 def arch_of(model: nn.Module) -> str:

@@ -55,7 +55,7 @@ def score_on(run_dir: str | Path, dataset: str | Path, *, split: str = "all", de
     if dev.channels_last:
         import torch
 
-        model = model.to(memory_format=torch.channels_last)
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # accepted, missing from the stubs
     done = [0]
 
     def count(n: int) -> None:

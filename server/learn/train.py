@@ -21,7 +21,7 @@ import os
 import shutil
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, TypedDict, cast
 
 import numpy as np
 import torch
@@ -36,6 +36,23 @@ from server.learn.host_memory import reuse_freed_memory
 from server.learn.models import build_model, config_dict, count_params, forward, make_config
 
 CHECKPOINT_FORMAT = 1
+
+
+class _RunPosition(TypedDict):
+    epoch: int
+    step_in_epoch: int
+    global_step: int
+    best_val: float
+    best_epoch: int
+    bad_epochs: int
+    history: list[dict[str, Any]]
+
+
+class RunState(_RunPosition, total=False):
+    """A run's position, saved as ``state`` in last.pt; mid-epoch it also carries the epoch's partial loss."""
+
+    epoch_loss_sum: float
+    epoch_n: int
 
 
 class ProgressLog:
@@ -143,7 +160,7 @@ def compiled(net: torch.nn.Module, cfg: TrainConfig) -> torch.nn.Module:
     runs the step is compiled; checkpoints always hold the plain model's state_dict, so a run can
     be resumed with or without compile.
     """
-    return torch.compile(net) if cfg.compile else net
+    return cast(torch.nn.Module, torch.compile(net)) if cfg.compile else net  # compiling a Module gives a Module
 
 
 def train_step(net: torch.nn.Module, opt: torch.optim.Optimizer, dev: DeviceChoice, cfg: TrainConfig, rgb: torch.Tensor,
@@ -158,10 +175,10 @@ def train_step(net: torch.nn.Module, opt: torch.optim.Optimizer, dev: DeviceChoi
     loss = F.huber_loss(pred.float(), y, delta=cfg.huber_delta)
     opt.zero_grad(set_to_none=True)
     if scaler is None:
-        loss.backward()
+        loss.backward()  # type: ignore[no-untyped-call]  # unannotated in torch
         opt.step()
         return loss
-    scaler.scale(loss).backward()  # a pass-through unless autocast runs in fp16
+    scaler.scale(loss).backward()  # type: ignore[no-untyped-call]  # a pass-through unless autocast runs in fp16
     scaler.step(opt)
     scaler.update()
     return loss
@@ -240,12 +257,12 @@ def _train(cfg: TrainConfig, run_dir: Path, dev: DeviceChoice, resume: bool, on_
     mcfg = make_config(cfg.model, cfg.preset, image_size=ds.image_size, **cfg.model_overrides)
     model = build_model(cfg.model, mcfg).to(dev.device)
     if dev.channels_last:
-        model = model.to(memory_format=torch.channels_last)
+        model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # accepted, missing from the stubs
     norm = D.Normalizer(ds.stats).to(dev.device)
     opt = make_optimizer(model, cfg, dev)
     scaler = grad_scaler(dev)
 
-    state = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": []}
+    state: RunState = {"epoch": 0, "step_in_epoch": 0, "global_step": 0, "best_val": math.inf, "best_epoch": -1, "bad_epochs": 0, "history": []}
     last = run_dir / "last.pt"
     if resume and last.exists():
         ckpt = torch.load(last, map_location="cpu", weights_only=False)

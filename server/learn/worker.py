@@ -52,7 +52,8 @@ def do_train(catalog: Catalog, paths: DataDir, run_id: str, stop: threading.Even
     summary = train(cfg, folder, resume=True, on_event=on_event, should_stop=stop.is_set)
     note = "early stopped" if summary["status"] == "early_stopped" else None
     R.update_run(catalog, run_id, status=STATUS_OF[summary["status"]], epochs_done=summary["epochs_done"], note=note)
-    return summary["status"]
+    status: str = summary["status"]
+    return status
 
 
 # The run's status while each later stage works; the Run page shows it as it happens.
