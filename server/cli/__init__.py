@@ -28,6 +28,7 @@ COMMANDS: dict[str, str] = {
     "export": "server.cli.learn:export",
     "dagger": "server.cli.dagger:dagger",
     "jobs": "server.cli.jobs:jobs",
+    "check": "server.cli.check:check",
 }
 
 
