@@ -7,7 +7,10 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
+import httpx
+import pytest
 from click.testing import CliRunner, Result
 
 from server.catalog import Catalog
@@ -18,6 +21,7 @@ from server.cli import main
 from server.datasets.verify import compute_hash, verify_dataset
 from server.settings import DataDir
 from server.synthetic.session import record_session
+from tests.test_browser_pages import AXE, _axe
 
 
 def _check(data: Path, *args: str) -> Result:
@@ -100,3 +104,42 @@ def test_check_finds_each_kind_of_damage_and_changes_nothing(tmp_path: Path) -> 
 def test_verify_reports_a_dataset_it_cannot_read(tmp_path: Path) -> None:
     check = verify_dataset(tmp_path / "nothing", "0" * 64)
     assert not check.ok and check.computed is None and check.error and "FileNotFoundError" in check.error
+
+
+@pytest.mark.browser
+def test_storage_api_and_the_system_pages_panel(live_server: Any, chromium: Any) -> None:
+    paths = DataDir(Path(live_server.settings.data_dir))
+    cat = Catalog(paths.catalog)
+    try:
+        kept = record_session(paths, cat, 30, world="office")
+        lost = record_session(paths, cat, 30, robot_id="sim2", seed=3)
+        row = S.get(cat, lost)
+        assert row is not None
+        (paths.root / row.path).unlink()
+    finally:
+        cat.close()
+    r = httpx.get(f"{live_server.url}/api/system/storage", timeout=30)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["ok"] is False and body["checked"]["sessions"] == 2 and body["disk_free"] > 0
+    assert [(p["kind"], p["subject"]) for p in body["problems"]] == [("session", lost)]
+    assert body["usage"]["recordings"]["files"] >= 2
+
+    page = chromium.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        page.goto(f"{live_server.url}/#/system")
+        page.wait_for_selector("#storage .storage-bar .seg", timeout=15000)
+        assert page.locator("#storage tr[data-area='recordings']").count() == 1
+        assert "free of" in page.locator("#storage-summary").inner_text()
+        problem = page.locator("#storage-problems li[data-kind='session']")
+        assert problem.count() == 1 and lost in problem.inner_text() and "recording missing" in problem.inner_text()
+        assert kept not in page.locator("#storage-problems").inner_text()
+        page.click("#storage-again")
+        page.wait_for_selector("#storage-problems li", timeout=15000)
+        if AXE.exists():  # the panel with a problem listed, which the all-pages check (no problems) never shows
+            assert _axe(page, AXE, "System, Storage with a problem") == []
+    finally:
+        page.close()
+    assert errors == []

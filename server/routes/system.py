@@ -58,3 +58,27 @@ def system(request: Request) -> dict[str, Any]:
     operators = {rid: ch.holder.name for rid, ch in s.control.channels.items() if ch.holder is not None}
     return {"nodes": nodes, "edges": edges, "viewers": viewers, "operators": operators,
             "unattributed_decode_errors": s.topology.unattributed_errors, "stamp": now}
+
+
+class StorageReport(Open):
+    """``steerlab check``'s quick report (:class:`server.integrity.Report`): disk use and problems."""
+
+    root: str
+    disk_total: int
+    disk_free: int
+    usage: dict[str, dict[str, int]]
+    """area (recordings, trash, datasets, runs, ...) -> ``bytes`` and ``files``."""
+    checked: dict[str, int]
+    problems: list[dict[str, str]]
+    """Each with ``kind``, ``subject``, ``detail`` and ``fix`` (the command that deals with it)."""
+    ok: bool
+
+
+@router.get("/storage", response_model=StorageReport)
+def storage(request: Request) -> dict[str, Any]:
+    """The data directory's disk use per area, the free space, and the quick integrity check of
+    every session, dataset and run (read only; ``steerlab check --deep`` reads every byte)."""
+    from server.integrity import check_data_dir
+
+    s = services_of(request)
+    return check_data_dir(s.paths, s.catalog).to_dict()

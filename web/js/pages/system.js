@@ -1,10 +1,12 @@
 // The System page: agents, the server and browsers drawn live as an SVG graph, with every key
 // expression between them labelled with its rate, bandwidth, drops and decode errors
 // (the ROS-graph view of the paper's Fig. 2). Data: GET /api/system, once a second. Below it,
-// for operators, the access tokens (tokens.js).
+// the data directory's disk use and integrity (storage_panel.js), and for operators, the access
+// tokens (tokens.js).
 import { getJSON } from '../api.js';
 import { el, bits } from '../format.js';
 import { tokenPanel } from '../tokens.js';
+import { storagePanel } from '../storage_panel.js';
 
 const NS = 'http://www.w3.org/2000/svg';
 const W = 900;
@@ -106,7 +108,7 @@ export async function mount(root) {
   const tbl = el('div', { class: 'table' });
   const note = el('p', { class: 'muted' });
   const web = el('p', { id: 'browsers' });
-  const page = el('section', { class: 'page system' }, el('h1', {}, 'System'), graph, web, tbl, note);
+  const page = el('section', { class: 'page system' }, el('h1', {}, 'System'), graph, web, tbl, note, storagePanel());
   root.append(page);
   let stopped = false;
   async function refresh() {
