@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 
-from server.dagger.loop import DaggerConfig, new_dagger_id, run_dagger
+from server.dagger.loop import DaggerConfig, new_dagger_id, run_dagger, with_recording
 from server.closedloop.episodes import Mixing
 
 
@@ -58,7 +58,8 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         assert http.post("/api/runs/nope/dagger", json={}).status_code == 404
         assert http.post("/api/runs/base/dagger", json={"iterations": 1, "typo": 1}).status_code == 422
         assert http.post("/api/runs/base/dagger", json={"backend": "tensorrt"}).status_code == 422
-        job = s.jobs.submit("dagger", asdict(cfg), "base")
+        # resumed without recording its suites (what `steerlab dagger --resume ID --no-record-suites` queues)
+        job = s.jobs.submit("dagger", asdict(with_recording(cfg, False)), "base")
         done = s.jobs.wait(job.id, timeout=1200)
         assert done.status == "done", (done.error, Path(done.log_path).read_text()[-3000:])
         base = http.get("/api/runs/base").json()
@@ -85,7 +86,9 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     assert card["frames_kept"]["max_rate_hz"] == 10.0 and card["sessions"][0]["dropped_by_rate"] > 0  # 30 Hz roll-out, 10 kept
     suite_sessions = S.list_sessions(s.catalog)
     tagged = [r for r in suite_sessions if r.metadata.get("suite") == "quick@v1"]
-    assert sorted(r.metadata["driver"] for r in tagged) == sorted(["base", "expert", it1] * 3)  # 3 episodes each, once
+    # 3 episodes each, once; iteration 1's suite, not recorded, still gave its point and figures
+    assert sorted(r.metadata["driver"] for r in tagged) == sorted(["base", "expert"] * 3)
+    assert chain["curve"][1]["distance_m"] > 0
     report = (s.paths.root / "dagger" / chain["id"] / "report.html").read_text()
     assert "exact Poisson" in report and it1 in report
     # The run's page: closed-loop figures, the curve, the lineage, and the DAgger button.
@@ -109,6 +112,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         page.select_option("#dagger-amp", "bf16")
         page.select_option("#dagger-backend", "openvino")
         page.fill("#dagger-rate", "0")  # every frame
+        page.uncheck("#dagger-record-suites")
         page.click("#dagger-start")
         page.wait_for_function(f"() => !['', {json.dumps(refused)}].includes(document.querySelector('#dagger-status')?.textContent)",
                                timeout=10000)
@@ -121,7 +125,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     queued = sorted((j for j in J.list_jobs(s.catalog) if j.kind == "dagger"), key=lambda j: j.id)
     assert len(queued) == 2 and queued[-1].args["from_run"] == it1 and queued[-1].args["suite"] == "quick"
     assert (queued[-1].args["amp"], queued[-1].args["backend"]) == ("bf16", "openvino")
-    assert queued[-1].args["dataset_rate_hz"] is None
+    assert queued[-1].args["dataset_rate_hz"] is None and queued[-1].args["record_suites"] is False
     assert queued[-1].args["dagger_id"].startswith("dagger-")  # a requeued job resumes its own chain
     s.jobs.cancel(queued[-1].id)
 
@@ -134,6 +138,27 @@ def test_a_chain_from_before_the_rate_cap_resumes_with_every_frame(tmp_path: Pat
     (tmp_path / "dagger" / "dagger-old").mkdir(parents=True)
     (tmp_path / "dagger" / "dagger-old" / "dagger.json").write_text(json.dumps({"config": old}))
     assert config_of(tmp_path, "dagger-old").dataset_rate_hz is None  # its earlier iterations aggregated every frame
+
+
+def test_a_resumed_chain_may_stop_recording_its_suites_and_nothing_else(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from server.catalog import Catalog
+    from server.catalog import jobs as J
+    from server.cli import main
+
+    cfg = DaggerConfig(from_run="r", dagger_id="dagger-disk", epochs=3)
+    (tmp_path / "dagger" / "dagger-disk").mkdir(parents=True)
+    (tmp_path / "dagger" / "dagger-disk" / "dagger.json").write_text(json.dumps({"config": asdict(cfg)}))
+    for flag, recorded in (([], True), (["--no-record-suites"], False)):
+        out = CliRunner().invoke(main, ["dagger", "--resume", "dagger-disk", *flag, "--epochs", "99", "--queue",
+                                        "--data-dir", str(tmp_path)])
+        assert out.exit_code == 0, out.output
+        cat = Catalog(tmp_path / "catalog.db")
+        job = J.get_job(cat, json.loads(out.output)["job_id"])
+        cat.close()
+        assert job is not None and job.args["record_suites"] is recorded
+        assert job.args["epochs"] == 3  # the chain's own settings: only recording may change
 
 
 def test_warm_start_and_a_start_without_expert_labels_is_refused(tmp_path: Path) -> None:

@@ -39,12 +39,15 @@ from server.cli.options import data_dir_option
 @click.option("--workers", type=click.IntRange(1, 64), default=None, help="episode processes (default: cores, at most 2).")
 @click.option("--dataset-rate", "dataset_rate", type=click.FloatRange(0, 1000), default=10.0, show_default=True,
               help="frames per second kept of each roll-out in the aggregated dataset (0: every frame).")
+@click.option("--record-suites/--no-record-suites", "record_suites", default=None,
+              help="record the suite's episodes as sessions (default: yes, about 6 GB per standard suite; "
+                   "with --resume, the chain's own setting unless given).")
 @click.option("--queue", is_flag=True, help="add a job for the server's queue instead of running here.")
 @data_dir_option
 def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: str, rollouts: int, seconds: float, worlds: str,
            beta0: float, decay: float,
            epochs: int, lr: float | None, device: str, amp: str | None, backend: str, workers: int | None,
-           dataset_rate: float, queue: bool, data_dir: Path) -> None:
+           dataset_rate: float, record_suites: bool | None, queue: bool, data_dir: Path) -> None:
     """Roll out, label with the expert, aggregate, retrain warm-started, measure on the suite; N times."""
     from server.closedloop.runner import default_workers
     from server.dagger.loop import (
@@ -52,19 +55,21 @@ def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: 
         config_of,
         new_dagger_id,
         run_dagger,
+        with_recording,
     )
 
     if (from_run is None) == (resume_id is None):
         raise click.UsageError("give --from RUN (a new chain) or --resume ID (a stopped one)")
     try:
         if resume_id:
-            cfg = config_of(data_dir, resume_id)
+            cfg = with_recording(config_of(data_dir, resume_id), record_suites)
         else:
             assert from_run is not None
             cfg = DaggerConfig(from_run=from_run, iterations=iterations, suite=suite, rollouts=rollouts, seconds=seconds,
                                worlds=[w for w in worlds.split(",") if w], beta0=beta0, decay=decay, epochs=epochs, lr=lr,
                                device=device, amp=amp, backend=backend, workers=workers or default_workers(),
-                               dataset_rate_hz=dataset_rate or None, dagger_id=new_dagger_id())
+                               dataset_rate_hz=dataset_rate or None, dagger_id=new_dagger_id(),
+                               record_suites=True if record_suites is None else record_suites)
     except FileNotFoundError as exc:
         raise click.ClickException(str(exc)) from None
     except ValueError as exc:

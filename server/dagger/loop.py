@@ -34,7 +34,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +83,10 @@ class DaggerConfig:
     """Frames per second kept of each roll-out in the aggregated dataset (None: all). Roll-outs run
     at the suite's 30 Hz; keeping every third frame gives the paper's 10 frames/s and a third of
     the near-duplicate frames to retrain on, each iteration (docs/deploy.md)."""
+    record_suites: bool = True
+    """Record the suite's episodes as sessions (about 6 GB per standard suite and driver: 32
+    episodes of 100 s at 30 Hz). Off, a suite's figures and report are the same and only its
+    sessions are missing; roll-outs are always recorded, as they are the training data."""
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.rollouts < 1 or self.seconds <= 0 or self.epochs < 1:
@@ -126,6 +130,12 @@ def config_of(data_dir: str | Path, dagger_id: str) -> DaggerConfig:
     stored = json.loads(path.read_text())["config"]
     stored.setdefault("dataset_rate_hz", None)  # chains from before the rate cap aggregated every frame
     return DaggerConfig(**stored)
+
+
+def with_recording(cfg: DaggerConfig, record_suites: bool | None) -> DaggerConfig:
+    """``cfg`` with ``record_suites`` changed when given: the one setting a resumed chain may
+    change, as recording does not change a suite's figures."""
+    return cfg if record_suites is None else replace(cfg, record_suites=record_suites)
 
 
 def _curve_point(iteration: int, run_id: str, summary: dict[str, Any], beta: float | None) -> dict[str, Any]:
@@ -231,7 +241,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
     if not state["iterations"]:
         emit({"type": "phase", "phase": "suite", "iteration": 0, "run": cfg.from_run, "done": 0, "total": total})
         s0 = run_closed_loop([cfg.from_run], data_dir=paths.root, suite=suite, workers=cfg.workers, out=out / "suite-0", backend=cfg.backend,
-                             tags={**tags, "iteration": 0})
+                             tags={**tags, "iteration": 0}, record=cfg.record_suites)
         ex = s0["drivers"]["expert"]["aggregate"]
         state["expert_aggregate"] = ex
         state["expert_report"] = s0.get("report")
@@ -294,7 +304,7 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
         export_run(new_dir)
         emit({"type": "phase", "phase": "suite", "iteration": i, "run": run_id, "done": i, "total": total})
         si = run_closed_loop([run_id], data_dir=paths.root, suite=suite, expert=False, workers=cfg.workers, backend=cfg.backend,  # 5. measure
-                             out=out / f"suite-{i}", tags={**tags, "iteration": i})
+                             out=out / f"suite-{i}", tags={**tags, "iteration": i}, record=cfg.record_suites)
         _attach_expert(new_dir / "closedloop.json", state["expert_aggregate"], state.get("expert_report"))
         state["iterations"].append({**lineage, "run": run_id, "point": _curve_point(i, run_id, si, beta)})
         state["pending"] = None

@@ -312,6 +312,7 @@ class DaggerRequest(Body):
     amp: Literal["off", "bf16", "fp16", "auto"] | None = None
     backend: Literal["onnx", "openvino", "torchscript", "auto"] = "onnx"
     dataset_rate_hz: float | None = Field(10.0, gt=0, le=1000)
+    record_suites: bool = True  # the suite's episodes as sessions (about 6 GB per standard suite)
 
 
 @router.post("/{run_id}/dagger", status_code=202)

@@ -39,12 +39,15 @@ function daggerForm(id) {
     el('option', { value: 'openvino' }, 'OpenVINO bf16'), el('option', { value: 'auto' }, "the model card's runtime"));
   // Frames per second of each roll-out kept in the aggregated dataset (0 = every frame; roll-outs run at 30 Hz).
   const rate = el('input', { id: 'dagger-rate', type: 'number', value: 10, min: 0, max: 1000, style: 'width:4rem' });
+  // Recording the suite's episodes as sessions costs about 6 GB per standard suite; the figures are the same without.
+  const recordSuites = el('input', { id: 'dagger-record-suites', type: 'checkbox', checked: true });
   const status = el('span', { class: 'muted', id: 'dagger-status' });
   const button = el('button', { type: 'button', id: 'dagger-start', onclick: async () => {
     try {
       const job = await postJSON(`/api/runs/${encodeURIComponent(id)}/dagger`, { iterations: Number(iterations.value),
         suite: suite.value, rollouts: Number(rollouts.value), seconds: Number(seconds.value), epochs: Number(epochs.value),
-        amp: amp.value || null, backend: backend.value, dataset_rate_hz: Number(rate.value) || null });
+        amp: amp.value || null, backend: backend.value, dataset_rate_hz: Number(rate.value) || null,
+        record_suites: recordSuites.checked });
       status.textContent = `queued as job ${job.id}`;  // the chain's runs appear on the Runs page as it goes
     } catch (e) { status.textContent = e.message; }
   } }, 'Start DAgger');
@@ -54,7 +57,8 @@ function daggerForm(id) {
     el('label', {}, 'iterations ', iterations), ' ', suite, ' ', el('label', {}, 'roll-outs ', rollouts),
     ' ', el('label', {}, 'of ', seconds, ' s'), ' ', el('label', {}, 'epochs ', epochs), ' ',
     el('label', {}, 'retrain in ', amp), ' ', el('label', {}, 'drive with ', backend), ' ',
-    el('label', {}, 'keep ', rate, ' frames/s'), ' ', button, ' ', status);
+    el('label', {}, 'keep ', rate, ' frames/s'), ' ', el('label', {}, recordSuites, ' record the suites\' episodes'), ' ',
+    button, ' ', status);
 }
 
 // The evaluation's summary figures (rates with 95% intervals, steering levels), drawn when it ran;
