@@ -123,6 +123,23 @@ def test_cli_refuses_a_dataset_a_queued_job_needs_even_forced(lab: tuple[DataDir
     assert not folder.exists()
 
 
+def test_a_dagger_chain_holds_only_the_dataset_of_its_iteration_in_progress(lab: tuple[DataDir, Catalog]) -> None:
+    paths, cat = lab
+    done = _add_dataset(paths, cat, "ds-it1")
+    _add_dataset(paths, cat, "ds-it2")
+    _add_run(cat, "chain-it1", "ds-it1", done)
+    chain = paths.root / "dagger" / "dagger-x"
+    chain.mkdir(parents=True)
+    (chain / "dagger.json").write_text(json.dumps({"iterations": [{"iteration": 0, "dataset": None},
+                                                                   {"iteration": 1, "dataset": "ds-it1"}],
+                                                   "pending": {"sessions": ["s-1"], "dataset": "ds-it2"}}))
+    job = J.enqueue(cat, "dagger", {"from_run": "base", "dagger_id": "dagger-x"}, "base")
+    with pytest.raises(DEL.DatasetBusy, match=f"dagger job {job.id}"):
+        DEL.delete_dataset(paths, cat, "ds-it2", force=True)  # iteration 2 trains on it when the job runs
+    gone = DEL.delete_dataset(paths, cat, "ds-it1", force=True)  # iteration 1 is finished: its dataset may go
+    assert gone.runs == ["chain-it1"] and not done.exists() and D.get(cat, "ds-it2") is not None
+
+
 def test_a_build_that_has_registered_its_dataset_holds_it_until_the_job_ends(lab: tuple[DataDir, Catalog]) -> None:
     paths, cat = lab
     _add_dataset(paths, cat, "ds-just-built")

@@ -153,8 +153,10 @@ def runs_by_dataset(paths: DataDir, catalog: Catalog, rows: list[D.DatasetRow]) 
 
 
 def _dagger_datasets(paths: DataDir, dagger_id: object) -> set[str]:
-    """The datasets a DAgger chain has aggregated so far (its ``dagger.json``: each iteration's and
-    the one in progress)."""
+    """The dataset a DAgger chain's iteration in progress aggregated (``pending`` in its
+    ``dagger.json``), which it trains on when it resumes. Finished iterations' datasets are not
+    needed again: each iteration aggregates anew from the sessions, so they may be deleted (their
+    runs then stay, as for any forced deletion) to free the disk while the chain goes on."""
     import json
 
     if not isinstance(dagger_id, str) or not dagger_id or "/" in dagger_id or dagger_id.startswith("."):
@@ -163,15 +165,16 @@ def _dagger_datasets(paths: DataDir, dagger_id: object) -> set[str]:
         state = json.loads((paths.root / "dagger" / dagger_id / "dagger.json").read_text())
     except (OSError, ValueError):
         return set()
-    found = {it.get("dataset") for it in state.get("iterations") or [] if isinstance(it, dict)}
-    found.add((state.get("pending") or {}).get("dataset") if isinstance(state.get("pending"), dict) else None)
-    return {d for d in found if isinstance(d, str)}
+    pending = state.get("pending")
+    found = pending.get("dataset") if isinstance(pending, dict) else None
+    return {found} if isinstance(found, str) else set()
 
 
 def jobs_using(paths: DataDir, catalog: Catalog, row: D.DatasetRow, runs: list[str]) -> list[JobRow]:
     """The queued and running jobs that need ``row``: an export of it, a build that has written it
     (its end record names it before the job is marked done), a job on one of ``runs`` (training,
-    evaluation, reports, model export, a DAgger chain from it), a DAgger chain that aggregated it."""
+    evaluation, reports, model export, a DAgger chain from it), a DAgger chain whose iteration in
+    progress aggregated it."""
     out = []
     for job in J.active(catalog):
         p = job.progress or {}
