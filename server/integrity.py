@@ -30,6 +30,7 @@ from server.catalog.db import Catalog
 from server.curate.frames import RecordingError, build_index
 from server.curate.mcapio import MAGIC
 from server.datasets.verify import verify_dataset
+from server.disk import tree_size
 from server.settings import DataDir
 
 DATASET_FILES = ("card.json", "color.npy", "depth.npy", "labels.npy", "splits.npz", "stats.json")
@@ -71,24 +72,11 @@ class Report:
         return {**asdict(self), "ok": self.ok}
 
 
-def _tree_size(folder: Path) -> tuple[int, int]:
-    """(bytes, files) under ``folder``, without following links."""
-    total = files = 0
-    for dirpath, _, names in os.walk(folder):
-        for name in names:
-            try:
-                total += os.lstat(os.path.join(dirpath, name)).st_size
-            except OSError:
-                continue
-            files += 1
-    return total, files
-
-
 def usage(paths: DataDir) -> dict[str, dict[str, int]]:
     """Bytes and files per area of the data directory, and the catalog's own files."""
     out = {}
     for area in AREAS:
-        b, n = _tree_size(paths.root / area)
+        b, n = tree_size(paths.root / area)
         out[area] = {"bytes": b, "files": n}
     catalog = [p for p in paths.root.glob(paths.catalog.name + "*") if p.is_file()]
     out["catalog"] = {"bytes": sum(p.stat().st_size for p in catalog), "files": len(catalog)}

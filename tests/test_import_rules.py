@@ -73,7 +73,7 @@ def test_product_code_does_not_import_synthetic_data() -> None:
 
 
 LAYERS = ["cli", "app", "errors", "connections", "routes", "services", "foxglove_live", "synthetic", "dagger", "integrity",
-          "learn", "datasets", "curate", "closedloop", "jobs", "recording", "link", "catalog", "auth", "memory", "settings", "plots", "durable"]
+          "learn", "datasets", "curate", "closedloop", "jobs", "recording", "link", "catalog", "auth", "memory", "settings", "plots", "durable", "disk"]
 """``server``'s parts from the top down, as docs/architecture.md lists them."""
 ALLOWED_UPWARD = {("server/catalog/edits.py", "curate")}
 """The one upward import: the catalog checks an edit with the pure edit rules inside its transaction."""

@@ -48,11 +48,17 @@ def test_list_and_cancel_queued_jobs(tmp_path: Path) -> None:
     cat.close()
 
 
-def test_a_running_training_cancelled_from_the_cli_stops_resumably(tmp_path: Path) -> None:
+def _tiny_run(tmp_path: Path, epochs: int) -> tuple[DataDir, Catalog, str]:
+    """A data directory with a tiny synthetic dataset and a NetGated run on it, not started."""
     paths = DataDir(tmp_path / "data").ensure()
     make_synthetic_dataset(paths.datasets / "tiny", n=20, seed=2)
     cat = Catalog(paths.catalog)
-    run_id = service.create_run(cat, paths, "tiny", model="netgated", preset="tiny", epochs=10_000, lr=1e-3, amp="off").id
+    run_id = service.create_run(cat, paths, "tiny", model="netgated", preset="tiny", epochs=epochs, lr=1e-3, amp="off").id
+    return paths, cat, run_id
+
+
+def test_a_running_training_cancelled_from_the_cli_stops_resumably(tmp_path: Path) -> None:
+    paths, cat, run_id = _tiny_run(tmp_path, epochs=10_000)
     q = JobQueue(cat, paths, poll_s=0.2, kill_after_s=20)
     stepped = threading.Event()
     q.listeners.append(lambda p: p.get("type") == "step" and stepped.set())
@@ -72,10 +78,7 @@ def test_a_running_training_cancelled_from_the_cli_stops_resumably(tmp_path: Pat
 
 
 def test_a_job_cancelled_while_no_server_ran_ends_cancelled_at_the_next_start(tmp_path: Path) -> None:
-    paths = DataDir(tmp_path / "data").ensure()
-    make_synthetic_dataset(paths.datasets / "tiny", n=20, seed=2)
-    cat = Catalog(paths.catalog)
-    run_id = service.create_run(cat, paths, "tiny", model="netgated", preset="tiny", epochs=1, lr=1e-3, amp="off").id
+    paths, cat, run_id = _tiny_run(tmp_path, epochs=1)
     R.update_run(cat, run_id, status="training")
     flagged = J.enqueue(cat, "train", {"run_id": run_id}, run_id)
     assert J.claim_next(cat) is not None  # it was running when its server died: no process is left

@@ -36,6 +36,7 @@ from server.catalog import jobs as J
 from server.catalog import runs as R
 from server.catalog.db import Catalog
 from server.catalog.jobs import JobRow
+from server.disk import tree_size
 from server.durable import fsync_dir
 from server.settings import DataDir
 
@@ -187,17 +188,6 @@ def jobs_using(paths: DataDir, catalog: Catalog, row: D.DatasetRow, runs: list[s
     return out
 
 
-def _size(folder: Path) -> int:
-    """Bytes of the files under ``folder``."""
-    total = 0
-    for base, _dirs, files in os.walk(folder):
-        for name in files:
-            try:
-                total += os.lstat(os.path.join(base, name)).st_size
-            except OSError:
-                pass
-    return total
-
 
 def _trash_name(paths: DataDir, folder: Path) -> Path:
     """A free ``<data>/trash/datasets/<id>-<stamp>`` path for the dataset folder ``folder``
@@ -231,7 +221,7 @@ def delete_dataset(paths: DataDir, catalog: Catalog, dataset_id: str, force: boo
             raise DatasetBusy(row.id, jobs)
         if runs and not force:
             raise DatasetInUse(row.id, runs)
-        found.update(runs=runs, missing=not folder.exists(), bytes=0 if not folder.exists() else _size(folder))
+        found.update(runs=runs, missing=not folder.exists(), bytes=tree_size(folder)[0])
         if folder.exists():
             dest = _trash_name(paths, folder)
             os.rename(folder, dest)  # atomic; EXDEV if trash/ were another filesystem: nothing moved, all rolled back
