@@ -48,6 +48,32 @@ def test_list_and_cancel_queued_jobs(tmp_path: Path) -> None:
     cat.close()
 
 
+def test_requeue_moves_jobs_to_the_back_in_the_order_given(tmp_path: Path) -> None:
+    paths = DataDir(tmp_path / "data").ensure()
+    cat = Catalog(paths.catalog)
+    running = J.enqueue(cat, "train", {"run_id": "r0", "after": ["eval"]}, "r0")
+    assert J.claim_next(cat) is not None
+    a = J.enqueue(cat, "train", {"run_id": "ra", "after": ["eval", "export"]}, "ra")
+    b = J.enqueue(cat, "closedloop", {"run_ids": ["ra"], "suite": "standard", "record": False})
+    c = J.enqueue(cat, "dagger", {"from_run": "rc", "dagger_id": "dagger-c"}, "rc")
+    out = _cli(paths.root, "requeue", str(a.id), str(running.id))
+    assert out.exit_code == 0, out.output
+    assert f"job {a.id} (train ra) is now job" in out.output and f"job {running.id} (train r0) stops and is now job" in out.output
+    order = [(j.kind, j.args, j.run_id) for j in J.active(cat) if j.status == "queued"]
+    assert order == [("closedloop", b.args, None), ("dagger", c.args, "rc"), ("train", a.args, "ra"), ("train", running.args, "r0")]
+    old = J.get_job(cat, a.id)
+    assert old is not None and old.status == "cancelled"
+    still = J.get_job(cat, running.id)
+    assert still is not None and still.status == "running" and still.cancel_requested  # the server's queue stops it
+    again = _cli(paths.root, "requeue", str(a.id))
+    assert again.exit_code == 0 and "already ended (cancelled)" in again.output
+    missing = _cli(paths.root, "requeue", "999", str(b.id))
+    assert missing.exit_code != 0 and "no job 999" in missing.output
+    kept = J.get_job(cat, b.id)
+    assert kept is not None and kept.status == "queued"  # a refused command changed nothing
+    cat.close()
+
+
 def _tiny_run(tmp_path: Path, epochs: int) -> tuple[DataDir, Catalog, str]:
     """A data directory with a tiny synthetic dataset and a NetGated run on it, not started."""
     paths = DataDir(tmp_path / "data").ensure()

@@ -137,6 +137,26 @@ def request_cancel(catalog: Catalog, job_id: int) -> JobRow | None:
     return get_job(catalog, job_id)
 
 
+def requeue_at_back(catalog: Catalog, job_id: int) -> tuple[JobRow, JobRow] | None:
+    """Move a queued or running job to the back of the queue: it ends (a queued one cancelled at
+    once, a running one flagged for the queue to stop, so a training saves ``last.pt`` and the
+    new job resumes it) and a job of the same kind, arguments and run is added. Returns (the old
+    row, the new one); None when the job has already ended or does not exist."""
+    with catalog.transaction() as tx:
+        row = _row(tx.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone())
+        if row is None or row.finished:
+            return None
+        if row.status == "queued":
+            tx.execute(f"UPDATE jobs SET status = 'cancelled', cancel_requested = 1, finished_at = {_NOW} WHERE id = ?", (job_id,))
+        else:
+            tx.execute("UPDATE jobs SET cancel_requested = 1 WHERE id = ?", (job_id,))
+        cur = tx.execute("INSERT INTO jobs (kind, args, run_id) VALUES (?, ?, ?)", (row.kind, json.dumps(row.args), row.run_id))
+        new_id = cur.lastrowid
+    old, new = get_job(catalog, job_id), get_job(catalog, int(new_id or 0))
+    assert old is not None and new is not None
+    return old, new
+
+
 def active(catalog: Catalog) -> list[JobRow]:
     """Every queued or running job, oldest first (no limit: what a deletion must not pull data from under)."""
     rows = catalog.conn.execute("SELECT * FROM jobs WHERE status IN ('queued', 'running') ORDER BY id").fetchall()

@@ -1,11 +1,11 @@
-"""``steerlab jobs``: the server's job queue from the command line, listed and cancelled.
+"""``steerlab jobs``: the server's job queue from the command line, listed, cancelled, reordered.
 
-Commands with ``--queue`` add jobs; these two read and change the same catalog rows the Runs
-page shows. A queued job is cancelled at once; a running one is flagged, and the server's queue
+Commands with ``--queue`` add jobs; these read and change the same catalog rows the Runs page
+shows. A queued job is cancelled at once; a running one is flagged, and the server's queue
 (which polls the flag twice a second) stops its process as the page's Cancel does: training
-saves ``last.pt`` first, so the run resumes. Only a running server acts on the flag: a job
-that was left "running" by a server that has since stopped is requeued when the server starts
-again, flag or not, so cancel it then.
+saves ``last.pt`` first, so the run resumes. A job flagged while no server runs ends cancelled
+when the server starts again. ``requeue`` moves jobs to the back of the queue the same way: the
+job ends and an identical one is added, which resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def _summary(progress: dict[str, Any] | None) -> str:
 
 @click.group()
 def jobs() -> None:
-    """The server's job queue: list jobs, cancel them."""
+    """The server's job queue: list jobs, cancel them, move them to the back."""
 
 
 @jobs.command("list")
@@ -81,5 +81,33 @@ def cancel(job_ids: tuple[int, ...], data_dir: Path) -> None:
             assert after is not None
             click.echo(f"job {i} ({after.kind}) " + ("cancelled" if after.status == "cancelled"
                                                     else "asked to stop; the server's queue stops it"))
+    finally:
+        catalog.close()
+
+
+@jobs.command("requeue")
+@click.argument("job_ids", nargs=-1, type=int, required=True)
+@data_dir_option
+def requeue(job_ids: tuple[int, ...], data_dir: Path) -> None:
+    """Move JOB_IDS to the back of the queue, in the order given, so the jobs behind them run
+    first. Each ends (a running one is stopped by the server's queue, resumably) and an identical
+    job is added; the new ids are printed."""
+    from server.catalog import jobs as J
+
+    _, catalog = open_data_dir(data_dir)
+    try:
+        missing = [i for i in job_ids if J.get_job(catalog, i) is None]
+        if missing:
+            raise click.ClickException(f"no job {missing[0]}; `steerlab jobs list --all` shows them")
+        for i in job_ids:
+            moved = J.requeue_at_back(catalog, i)
+            if moved is None:
+                row = J.get_job(catalog, i)
+                click.echo(f"job {i} had already ended ({row.status if row else 'gone'})")
+                continue
+            old, new = moved
+            how = "stops and " if old.status == "running" else ""
+            click.echo(f"job {i} ({old.kind}{' ' + old.run_id if old.run_id else ''}) {how}is now job {new.id}, "
+                       "at the back of the queue")
     finally:
         catalog.close()
