@@ -23,14 +23,14 @@ function bar(report) {
   });
   return el('div', { class: 'storage-bar', 'aria-hidden': 'true' },
     ...areas.map(([name, a]) => seg(name, a.bytes, AREA_COLOURS[name] || '#444')),
-    seg('free', report.disk_free, 'transparent'));
+    seg('free', report.disk_free, 'var(--line)'));
 }
 
 function table(report) {
   const rows = Object.entries(report.usage).filter(([, a]) => a.files > 0).map(([name, a]) => el('tr', { 'data-area': name },
     el('td', {}, el('span', { class: 'swatch', style: `background:${AREA_COLOURS[name] || '#444'}` }), ` ${name}`),
     el('td', { class: 'num' }, bytes(a.bytes)), el('td', { class: 'num' }, String(a.files))));
-  rows.push(el('tr', { 'data-area': 'free' }, el('td', {}, 'free on the filesystem'),
+  rows.push(el('tr', { 'data-area': 'free' }, el('td', {}, el('span', { class: 'swatch', style: 'background:var(--line)' }), ' free on the filesystem'),
     el('td', { class: 'num' }, bytes(report.disk_free)), el('td', {}, '')));
   return el('table', { class: 'storage-table' },
     el('thead', {}, el('tr', {}, el('th', {}, 'area'), el('th', {}, 'size'), el('th', {}, 'files'))),
