@@ -11,12 +11,17 @@ job ends and an identical one is added, which resumes where it stopped.
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from server.cli.options import data_dir_option, open_data_dir
+
+if TYPE_CHECKING:
+    from server.catalog import Catalog
 
 
 def _summary(progress: dict[str, Any] | None) -> str:
@@ -59,11 +64,10 @@ def list_(show_all: bool, as_json: bool, data_dir: Path) -> None:
         click.echo(f"{r.id:>5}  {r.status:<9} {r.kind:<10} {r.run_id or '-':<32} {_summary(r.progress)}{flag}")
 
 
-@jobs.command("cancel")
-@click.argument("job_ids", nargs=-1, type=int, required=True)
-@data_dir_option
-def cancel(job_ids: tuple[int, ...], data_dir: Path) -> None:
-    """Cancel JOB_IDS: queued ones at once, running ones by the server's queue (a run stays resumable)."""
+@contextmanager
+def _existing_jobs(data_dir: Path, job_ids: tuple[int, ...]) -> Iterator[Catalog]:
+    """The catalog, once every one of ``job_ids`` is known to exist (else a one-line error and
+    nothing changed); closed afterwards."""
     from server.catalog import jobs as J
 
     _, catalog = open_data_dir(data_dir)
@@ -71,6 +75,19 @@ def cancel(job_ids: tuple[int, ...], data_dir: Path) -> None:
         missing = [i for i in job_ids if J.get_job(catalog, i) is None]
         if missing:
             raise click.ClickException(f"no job {missing[0]}; `steerlab jobs list --all` shows them")
+        yield catalog
+    finally:
+        catalog.close()
+
+
+@jobs.command("cancel")
+@click.argument("job_ids", nargs=-1, type=int, required=True)
+@data_dir_option
+def cancel(job_ids: tuple[int, ...], data_dir: Path) -> None:
+    """Cancel JOB_IDS: queued ones at once, running ones by the server's queue (a run stays resumable)."""
+    from server.catalog import jobs as J
+
+    with _existing_jobs(data_dir, job_ids) as catalog:
         for i in job_ids:
             before = J.get_job(catalog, i)
             assert before is not None
@@ -81,8 +98,6 @@ def cancel(job_ids: tuple[int, ...], data_dir: Path) -> None:
             assert after is not None
             click.echo(f"job {i} ({after.kind}) " + ("cancelled" if after.status == "cancelled"
                                                     else "asked to stop; the server's queue stops it"))
-    finally:
-        catalog.close()
 
 
 @jobs.command("requeue")
@@ -94,11 +109,7 @@ def requeue(job_ids: tuple[int, ...], data_dir: Path) -> None:
     job is added; the new ids are printed."""
     from server.catalog import jobs as J
 
-    _, catalog = open_data_dir(data_dir)
-    try:
-        missing = [i for i in job_ids if J.get_job(catalog, i) is None]
-        if missing:
-            raise click.ClickException(f"no job {missing[0]}; `steerlab jobs list --all` shows them")
+    with _existing_jobs(data_dir, job_ids) as catalog:
         for i in job_ids:
             moved = J.requeue_at_back(catalog, i)
             if moved is None:
@@ -109,5 +120,3 @@ def requeue(job_ids: tuple[int, ...], data_dir: Path) -> None:
             how = "stops and " if old.status == "running" else ""
             click.echo(f"job {i} ({old.kind}{' ' + old.run_id if old.run_id else ''}) {how}is now job {new.id}, "
                        "at the back of the queue")
-    finally:
-        catalog.close()
