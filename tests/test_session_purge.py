@@ -61,6 +61,13 @@ def test_cli_purges_only_the_trash_and_frees_the_files(recorded: tuple[DataDir, 
     assert refused.exit_code != 0 and "not in the trash" in refused.output and "Traceback" not in refused.output
     assert (paths.root / row.path).exists()
 
+    mixed = _cli(paths.root, "delete", b)
+    assert mixed.exit_code == 0
+    both = _cli(paths.root, "purge", b, a, "--yes")  # a is not in the trash: neither is purged
+    assert both.exit_code != 0 and f"session {a} is not in the trash" in both.output
+    still = S.get(cat, b)
+    assert still is not None and (paths.root / still.path).exists()
+    assert _cli(paths.root, "restore", b).exit_code == 0
     moved = _cli(paths.root, "delete", a, b)
     assert moved.exit_code == 0 and moved.output.count("moved to the trash") == 2
     prefix = _cli(paths.root, "purge", b[:-2], "--yes")

@@ -193,6 +193,10 @@ def purge_cmd(data_dir: Path, session_ids: tuple[str, ...], everything: bool, da
                 if row.id != given:
                     raise click.ClickException(f"no session {given!r}: a purge needs the whole id ({row.id}?), "
                                                "as it cannot be undone")
+            kept = [r.id for r in rows if not r.deleted_at]
+            if kept:  # checked for all before any is purged: a refused command changes nothing
+                raise click.ClickException(f"session {kept[0]} is not in the trash; `steerlab sessions delete {kept[0]}` "
+                                           "moves it there first")
         if not rows:
             click.echo("nothing to purge: the trash has no such session", err=True)
             return
