@@ -111,19 +111,25 @@ def _sessions(paths: DataDir, catalog: Catalog, deep: bool, out: list[Problem], 
         if not rec.exists():
             out.append(Problem("session", row.id, f"recording missing: {row.path}", gone))
             continue
-        size = rec.stat().st_size
+        try:
+            size = rec.stat().st_size
+            finished = _finished_mcap(rec)
+        except OSError as exc:
+            out.append(Problem("session", row.id, f"cannot read {row.path}: {exc.strerror or exc}",
+                               "give the server's user read access to the data directory"))
+            continue
         if row.bytes and size != row.bytes:
             out.append(Problem("session", row.id, f"recording is {size} bytes, the catalog recorded {row.bytes}",
                                "an edited recording is never written in place: restore the file from a backup"))
             continue
-        if not _finished_mcap(rec):
+        if not finished:
             out.append(Problem("session", row.id, f"{row.path} is not a finished MCAP file (no magic at its start or end)",
                                "restore the file from a backup, or `steerlab sessions import` a repaired copy"))
             continue
         if deep:
             try:
                 build_index(rec)
-            except RecordingError as exc:
+            except (RecordingError, OSError) as exc:
                 out.append(Problem("session", row.id, str(exc), "restore the file from a backup"))
     return len(rows), named
 

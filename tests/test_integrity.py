@@ -44,6 +44,7 @@ def test_check_finds_each_kind_of_damage_and_changes_nothing(tmp_path: Path) -> 
     a = record_session(paths, cat, 40, world="office")
     b = record_session(paths, cat, 30, robot_id="sim2", seed=5)
     c = record_session(paths, cat, 30, robot_id="sim3", seed=6)
+    d = record_session(paths, cat, 30, robot_id="sim4", seed=7)
     built = CliRunner().invoke(main, ["dataset", "build", a, "--split", "random", "--data-dir", str(paths.root)])
     assert built.exit_code == 0, built.output
     ds = D.list_datasets(cat)[0]
@@ -56,13 +57,16 @@ def test_check_finds_each_kind_of_damage_and_changes_nothing(tmp_path: Path) -> 
     deep = _check(paths.root, "--deep", "--json")
     assert deep.exit_code == 0, deep.output
     body = json.loads(deep.stdout)
-    assert body["ok"] and body["deep"] and body["checked"] == {"sessions": 3, "datasets": 1, "runs": 0}
+    assert body["ok"] and body["deep"] and body["checked"] == {"sessions": 4, "datasets": 1, "runs": 0}
     assert body["usage"]["recordings"]["files"] >= 3 and body["usage"]["datasets"]["bytes"] > 0
 
     # damage: a recording gone, one truncated, one bit flipped inside another (size and magic intact),
     # a stray recording, a dataset byte flipped, a trained run without its checkpoint
-    row_b, row_c, row_a = S.get(cat, b), S.get(cat, c), S.get(cat, a)
-    assert row_a is not None and row_b is not None and row_c is not None
+    row_b, row_c, row_a, row_d = S.get(cat, b), S.get(cat, c), S.get(cat, a), S.get(cat, d)
+    assert row_a is not None and row_b is not None and row_c is not None and row_d is not None
+    rec_d = paths.root / row_d.path  # a folder where its recording was: unreadable, even as root
+    rec_d.unlink()
+    rec_d.mkdir()
     (paths.root / row_b.path).unlink()
     rec_c = paths.root / row_c.path
     with open(rec_c, "r+b") as f:
@@ -84,6 +88,7 @@ def test_check_finds_each_kind_of_damage_and_changes_nothing(tmp_path: Path) -> 
     assert f"session {c}: recording is" in out and "the catalog recorded" in out
     assert "file recordings/copied-in.mcap: a recording no session names" in out and "sessions import" in out
     assert "run run-lost: 3 epoch(s) trained but no best.pt or last.pt" in out
+    assert f"session {d}: cannot read" in out
     assert f"session {a}:" not in out and f"dataset {ds.id}:" not in out  # only --deep reads them
     assert "Traceback" not in quick.output
 
@@ -97,7 +102,7 @@ def test_check_finds_each_kind_of_damage_and_changes_nothing(tmp_path: Path) -> 
 
     # read only: every file is as it was, and the catalog still lists everything
     assert {p: p.stat().st_size for p in before} == before
-    assert {r.id for r in S.list_sessions(cat, include_deleted=True)} == {a, b, c} and D.get(cat, ds.id) is not None
+    assert {r.id for r in S.list_sessions(cat, include_deleted=True)} == {a, b, c, d} and D.get(cat, ds.id) is not None
     cat.close()
 
 
