@@ -267,3 +267,10 @@ def test_score_a_run_on_another_dataset(data: DataDir, cli_runs: list[str]) -> N
     assert out["scores"]["mae"] == pytest.approx(mae, rel=1e-4, abs=1e-7)
     bad = CliRunner().invoke(cli.eval_, [run, "--on", "nope", "--data-dir", str(data.root)])
     assert bad.exit_code != 0 and "no dataset 'nope'" in bad.output
+    # the run's report shows it: a table row and the confusion matrix on those frames
+    from server.learn.report import write_report
+
+    html = write_report(data.runs / run).read_text()
+    assert "Scored on other datasets" in html and "<td>other</td>" in html and f"{1e3 * out['scores']['mae']:.2f}" in html
+    names = [f["name"] for f in json.loads((data.runs / run / "plots" / "figures.json").read_text())]
+    assert "scored-on-other" in names and (data.runs / run / "plots" / "scored-on-other.pdf").exists()

@@ -156,6 +156,8 @@ def per_level_figure(rows: list[dict[str, Any]]) -> Fig:
 
 
 CLOSED_LOOP_RATES = "closedloop-rates"
+SCORED_ON = "scored-on-"
+"""Name prefix of the confusion figures of a run scored on other datasets (then the dataset id)."""
 """The run's figure of its latest closed-loop rates with their intervals, beside the expert's."""
 
 
@@ -214,6 +216,15 @@ def run_figures(d: dict[str, Any]) -> list[Fig]:
         rates = rates_figure({d.get("run") or "this run": cl["aggregate"], **({"expert": cl["expert"]} if cl.get("expert") else {})})
         rates.name = CLOSED_LOOP_RATES
         out.append(rates)
+    for s in d.get("scored_on") or []:
+        ds = s["dataset"]
+        fig = _confusion(s["confusion"]["counts"], s["confusion"]["levels"])
+        fig.name = f"{SCORED_ON}{ds['id']}"
+        fig.title = f"Confusion on {ds['id']}"
+        fig.caption = (f"The {ds.get('frames')} frames of dataset {ds['id']}" + (f" ({ds['name']})" if ds.get("name") else "")
+                       + f", {ds.get('label') or 'applied'} labels (rows), against the run's prediction rounded to the nearest "
+                       "level (columns): scored with `steerlab eval RUN --on`.")
+        out.append(fig)
     if d.get("dagger") and d["dagger"].get("curve"):
         from server.closedloop.figures import curve_figure
 

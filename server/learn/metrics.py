@@ -14,6 +14,10 @@ from robot_agent.safety import STEERING_LEVELS
 
 LEVELS: tuple[float, ...] = STEERING_LEVELS  # the expert's steering levels, rad/s
 
+SCORED_ON_DIR = "scored_on"
+"""A run's folder for its scores on other datasets (``steerlab eval RUN --on DATASET``), one
+``<dataset id>.json`` each; reports read them."""
+
 
 def _pair(y_true: np.ndarray, y_pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     t = np.asarray(y_true, dtype=np.float64).ravel()

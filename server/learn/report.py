@@ -59,7 +59,19 @@ def collect(run_dir: str | Path) -> dict[str, Any]:
     return {"run": run_dir.name, "config": _json(run_dir / "config.json") or {}, "summary": _json(run_dir / "train_summary.json"),
             "metrics": _json(run_dir / "metrics.json"), "card": _json(run_dir / "export" / "model_card.json"),
             "epochs": [epochs[k] for k in sorted(epochs)], "steps": steps, "start": start, "predictions": preds,
-            "closedloop": _json(run_dir / "closedloop.json"), "dagger": _json(run_dir / "dagger.json")}
+            "closedloop": _json(run_dir / "closedloop.json"), "dagger": _json(run_dir / "dagger.json"),
+            "scored_on": _scored_on(run_dir)}
+
+
+def _scored_on(run_dir: Path) -> list[dict[str, Any]]:
+    """The run's scores on other datasets (``steerlab eval RUN --on DATASET``), by dataset id; a
+    file that cannot be read or lacks the scores is left out."""
+    out = []
+    for p in sorted((run_dir / M.SCORED_ON_DIR).glob("*.json")):
+        d = _json(p)
+        if isinstance(d, dict) and isinstance(d.get("scores"), dict) and isinstance(d.get("dataset"), dict):
+            out.append(d)
+    return out
 
 
 def _table(headers: list[str], rows: list[list[Any]]) -> str:
@@ -160,7 +172,8 @@ def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
             parts.append(f"<p>Mean gates on the test set: w_rgb {m['test_gates']['w_rgb']:.3f}, w_depth {m['test_gates']['w_depth']:.3f}</p>")
     else:
         parts.append("<p class='muted'>Not evaluated yet: run <code>steerlab eval RUN</code>.</p>")
-    parts.append(figure_html([f for f in figs if f.name not in BESIDE_TABLES]))
+    parts.append(figure_html([f for f in figs if f.name not in BESIDE_TABLES and not f.name.startswith(F.SCORED_ON)]))
+    parts.append(_scored_on_section(d.get("scored_on") or [], figs))
     cl = d.get("closedloop")
     if cl and cl.get("aggregate", {}).get("collisions_per_100m_ci"):
         a, ex = cl["aggregate"], cl.get("expert") or {}
@@ -182,6 +195,25 @@ def render(d: dict[str, Any], figs: list[F.Fig]) -> str:
                                                                     ["parity (ONNX max |diff|)", c["parity"]["onnx_max_abs_diff"]]]))
     parts.append("</body></html>")
     return "".join(parts)
+
+
+def _scored_on_section(scored: list[dict[str, Any]], figs: list[F.Fig]) -> str:
+    """The run scored on other datasets: a table (errors x10^3 rad/s, like Table 2) and each
+    dataset's confusion matrix; empty when it was scored on none."""
+    if not scored:
+        return ""
+    rows = []
+    for s in scored:
+        ds, sc = s["dataset"], s["scores"]
+        rows.append([f"{ds.get('id')}" + (f" ({ds['name']})" if ds.get("name") else ""), ds.get("frames"), ds.get("label") or "",
+                     f"{1e3 * sc['mae']:.2f}", f"{1e3 * sc['rmse']:.2f}", f"{1e3 * sc['medae']:.2f}", f"{sc['vs_r2']:.3f}",
+                     f"{100 * sc['quantized_accuracy']:.1f} %" if "quantized_accuracy" in sc else "",
+                     "yes" if s.get("same_dataset") else "no"])
+    head = ("<h2>Scored on other datasets</h2><p class='muted'>Frames the run was not tested on "
+            "(<code>steerlab eval RUN --on DATASET</code>), fp32, normalized as the run was trained; "
+            "errors x10^3 rad/s.</p>")
+    table = _table(["dataset", "frames", "labels", "MAE", "RMSE", "MedAE", "VS (R²)", "on the right level", "its own dataset"], rows)
+    return head + table + figure_html([f for f in figs if f.name.startswith(F.SCORED_ON)])
 
 
 def write_report(run_dir: str | Path) -> Path:

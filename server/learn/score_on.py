@@ -30,7 +30,7 @@ from server.learn.evaluate import best_checkpoint, predict
 from server.learn.train import load_checkpoint
 
 SPLITS = ("all", "train", "val", "test")
-OUT_DIR = "scored_on"
+OUT_DIR = M.SCORED_ON_DIR
 
 
 def _scores(y: np.ndarray, pred: np.ndarray) -> dict[str, Any]:
