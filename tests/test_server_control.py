@@ -175,3 +175,25 @@ def test_robot_stops_when_operator_goes_away(rig: Any, how: str) -> None:
     finally:
         if not closed:
             op.close()
+
+
+def test_mode_switches_through_the_api_for_the_lease_holder_stopped_or_not(rig: Any) -> None:
+    import httpx
+
+    srv, _agent = rig
+    op = ControlClient(srv.url, "sim1", "alice")
+    try:
+        assert op.expect(lambda m: m["type"] == "role")["role"] == "operator"
+        url = f"{srv.url}/api/deploy/robots/sim1/mode"
+        r = httpx.post(url, json={"mode": "teleop"}, timeout=10)  # stopped: still a switch, not a fault
+        assert r.status_code == 200, r.text
+        assert r.json()["autopilot"] is False and r.json()["mode"] == "stop"
+        r = httpx.post(url, json={"mode": "autopilot"}, timeout=10)
+        assert r.status_code == 200, r.text
+        assert r.json()["autopilot"] is True and r.json()["mode"] == "autopilot"
+        r = httpx.post(url, json={"mode": "teleop"}, timeout=10)  # going: back to the operator's steering
+        assert r.status_code == 200 and r.json()["autopilot"] is False and r.json()["mode"] == "teleop"
+        r = httpx.post(url, json={"mode": "stop"}, timeout=10)
+        assert r.status_code == 200 and r.json()["going"] is False
+    finally:
+        op.close()

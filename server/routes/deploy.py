@@ -297,8 +297,10 @@ def set_mode(robot_id: str, body: ModeRequest, request: Request) -> dict[str, An
         raise HTTPException(409, "no operator holds this robot: open its Drive page first (autopilot needs the heartbeat)")
     hub.handle(robot_id, ch.holder, {"type": "intent", "intent": body.mode})
     snap = hub.status(robot_id)
-    if snap.get("mode") != ("autopilot" if body.mode == "autopilot" else "teleop"):
-        raise HTTPException(501, f"the control hub did not switch to {body.mode} (intent not supported yet)")
+    # Autopilot or not is the channel's flag; its `mode` is "stop" while the robot stands, so a
+    # switch to teleop on a stopped robot is a success (it used to answer 501).
+    if bool(snap.get("autopilot")) != (body.mode == "autopilot"):
+        raise HTTPException(409, f"the control hub did not switch to {body.mode}: {snap.get('stop_reason') or 'refused'}")
     return snap
 
 
