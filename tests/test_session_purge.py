@@ -20,7 +20,7 @@ from server.catalog import edits as E
 from server.catalog import sessions as S
 from server.cli import main
 from server.curate.edit_rules import Edit
-from server.curate.library import Library
+from server.curate.library import Library, SessionStateError
 from server.settings import DataDir
 from server.synthetic.session import record_session
 
@@ -104,9 +104,17 @@ def test_a_purge_cut_short_finishes_when_run_again(recorded: tuple[DataDir, Cata
     lib = Library(paths, cat)
     try:
         row = lib.trash(b)
-        (paths.root / row.path).unlink()  # the files went, then the process died before the row did
+        assert row.thumbnail
+        thumb = paths.root / row.thumbnail
+        thumb.unlink()
+        thumb.mkdir()  # a file that cannot be removed: one clear error, the row stays
+        with pytest.raises(SessionStateError, match="could not remove"):
+            lib.purge(b)
+        assert S.get(cat, b) is not None
+        assert not (paths.root / row.path).exists()  # the recording went first: a purge cut short
+        thumb.rmdir()
         assert lib.list_view(deleted=True)[0]["file_exists"] is False
-        assert lib.purge(b) > 0  # the thumbnail and the cached index are still freed
+        assert lib.purge(b) > 0  # the cached index is still freed
         assert S.get(cat, b) is None
     finally:
         lib.close()

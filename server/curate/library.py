@@ -211,6 +211,8 @@ class Library:
                 f.unlink()
             except FileNotFoundError:
                 continue
+            except OSError as exc:  # the row stays, so purging again finishes once the file can go
+                raise SessionStateError(f"session {row.id}: could not remove {f}: {exc.strerror or exc}") from None
             freed += size
         if trash.is_dir():
             fsync_dir(trash)
