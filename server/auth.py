@@ -441,16 +441,32 @@ def query_token(scope: Scope) -> str | None:
 
 
 class RedactTokens:
-    """A logging filter that hides ``token=...`` in log lines (uvicorn logs socket URLs)."""
+    """A logging filter that hides ``token=...`` in log lines (uvicorn logs socket and login URLs).
+
+    The token is redacted inside each string argument, and the argument tuple keeps its shape:
+    uvicorn's access formatter unpacks ``record.args`` itself, so a record flattened to a bare
+    message would make every sign-in request a logging error instead of a log line.
+    """
 
     PATTERN = re.compile(r"(token=)[^&\s\"']+")
+
+    def _redact(self, value: Any) -> Any:
+        return self.PATTERN.sub(r"\1<redacted>", value) if isinstance(value, str) and "token=" in value else value
 
     def filter(self, record: Any) -> bool:
         try:
             text = record.getMessage()
         except Exception:  # noqa: BLE001 - a broken record is not ours to fix
             return True
-        if "token=" in text:
+        if "token=" not in text:
+            return True
+        if isinstance(record.args, tuple):
+            record.msg = self._redact(record.msg)
+            record.args = tuple(self._redact(a) for a in record.args)
+        elif isinstance(record.args, dict):
+            record.msg = self._redact(record.msg)
+            record.args = {k: self._redact(v) for k, v in record.args.items()}
+        else:
             record.msg, record.args = self.PATTERN.sub(r"\1<redacted>", text), None
         return True
 

@@ -242,3 +242,18 @@ def test_tokens_in_socket_urls_are_redacted_from_uvicorns_log() -> None:
                                ("127.0.0.1:5000", "/ws/foxglove/sim1?token=stl_ab12cd34_secret&x=1"), None)
     assert RedactTokens().filter(record)
     assert record.getMessage() == '127.0.0.1:5000 - "WebSocket /ws/foxglove/sim1?token=<redacted>&x=1" [accepted]'
+
+
+def test_redacted_access_log_lines_still_format_through_uvicorns_access_formatter() -> None:
+    """uvicorn's access formatter unpacks the record's five arguments; redaction must keep them."""
+    import logging
+
+    from uvicorn.logging import AccessFormatter
+
+    from server.auth import RedactTokens
+
+    record = logging.LogRecord("uvicorn.access", logging.INFO, __file__, 1, '%s - "%s %s HTTP/%s" %d',
+                               ("127.0.0.1:52572", "GET", "/login?token=o4IrwmCjpg5UTnZy", "1.1", 303), None)
+    assert RedactTokens().filter(record)
+    line = AccessFormatter("%(client_addr)s - \"%(request_line)s\" %(status_code)s", use_colors=False).format(record)
+    assert line == '127.0.0.1:52572 - "GET /login?token=<redacted> HTTP/1.1" 303 See Other'
