@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 
 from robot_agent.sim.expert import LEVELS, LINEAR, ExpertDriver
@@ -93,3 +96,50 @@ def test_noise_is_seeded_and_stays_near_the_clean_decision():
     assert n7 != n8  # other seed: other choices
     differ = [(a, b) for a, b in zip(c, n7) if a != b]
     assert 0 < len(differ) < 0.5 * len(c)
+
+
+def test_an_unknown_view_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown expert view 'xray'"):
+        ExpertDriver(SimWorld("empty_room", 0), view="xray")
+
+
+def test_the_camera_view_sees_the_wall_ahead_and_nothing_behind_or_beyond_it():
+    """empty_room: a 6 x 6 m box, robot at the centre facing +x; the wall's inner face is at x = 3."""
+    world = SimWorld("empty_room", 0)
+    expert = ExpertDriver(world, view="camera")
+    query = np.array([[1.5, 0.0],    # ahead, in the open: seen free
+                      [2.9, 0.0],    # ahead, just short of the wall: seen free
+                      [3.5, 0.0],    # beyond the wall: hidden
+                      [-1.5, 0.0],   # behind the robot: outside the view
+                      [0.5, 1.5]])   # to the left, outside the 65 degree field of view
+    surface, people, known = expert._camera_view(0.0, 0.0, 0.0, query)
+    assert known.tolist() == [True, True, False, False, False]
+    assert len(people) == 0
+    # Every surface point lies on the wall ahead, across the field of view and no wider.
+    assert np.allclose(surface[:, 0], 3.0, atol=0.01)
+    half_width = (3.0 - 0.16) * math.tan(math.radians(32.5))
+    assert np.abs(surface[:, 1]).max() == pytest.approx(half_width, abs=0.03)
+
+
+def test_the_camera_view_does_not_see_people_behind_the_robot():
+    world = SimWorld("crowd", 1)
+    expert = ExpertDriver(world, view="camera")
+    pos, _ = world.people_state()
+    x, y, _ = world.pose()
+    # Face each person in turn: seen. Turn away: not seen.
+    toward = [math.atan2(p[1] - y, p[0] - x) for p in pos]
+    first_seen = [expert._camera_view(x, y, a, np.zeros((0, 2)))[1] for a in toward]
+    away = [expert._camera_view(x, y, a + math.pi, np.zeros((0, 2)))[1] for a in toward]
+    unoccluded = [i for i, v in enumerate(first_seen) if v[i]]
+    assert len(unoccluded) >= len(pos) // 2  # most people are in plain sight of the spawn point
+    assert not any(away[i][i] for i in unoccluded)
+
+
+@pytest.mark.parametrize("preset", ["office", "crowd"])
+def test_the_camera_view_expert_also_drives_clear(preset):
+    world = SimWorld(preset, 1)
+    expert = ExpertDriver(world, seed=1, view="camera")
+    outputs = drive(world, 40.0, expert.decide)
+    assert world.collisions == 0
+    assert world.odometer_m > 3.5
+    assert set(outputs) <= set(LEVELS)

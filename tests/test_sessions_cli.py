@@ -93,6 +93,7 @@ def test_collect_over_zenoh_with_the_sim(data_dir: Path) -> None:
     assert seen and seen[-1]["session_id"] == summary["id"]
     row = db.get(catalog, summary["id"])
     assert (row.world, row.seed, row.operator, row.metadata["collector"]) == ("empty_room", 2, "expert", "steerlab sessions record")
+    assert row.metadata["expert_view"] == "full"  # what the expert perceived is part of the record
     with open(paths.root / row.path, "rb") as f:
         stats = make_reader(f).get_summary().statistics
         counts = {ch.topic: stats.channel_message_counts[cid] for cid, ch in make_reader(f).get_summary().channels.items()}
@@ -126,3 +127,13 @@ def test_the_group_includes_the_curation_commands(data_dir: Path) -> None:
     assert {"record", "list", "show", "export", "delete", "edit"} <= listed
     res = CliRunner().invoke(main, ["sessions", "delete", "--data-dir", str(data_dir), "zzz"])
     assert res.exit_code != 0 and "no session" in res.output
+
+
+def test_the_expert_view_reaches_the_expert_that_drives_the_collection() -> None:
+    from server.recording.collect import build_sim_with_expert
+
+    camera, drive, world, source = build_sim_with_expert(CollectConfig(seconds=1.0, world="empty_room", expert_view="camera"))
+    try:
+        assert source.expert.view == "camera"
+    finally:
+        world.close()

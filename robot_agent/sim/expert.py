@@ -7,6 +7,19 @@ steering level forward as a circular arc, and scores each by how long it stays c
 how much room it leaves, and where it leads. To look human it acts on what it saw
 ``reaction_delay_s`` ago, sometimes keeps a level a little longer before switching, and
 now and then drifts to a neighbouring level for a moment (``noise``).
+
+What it looks at is its ``view``:
+
+- ``"full"`` (the default): the whole layout and every person, wherever they are. Its arcs run
+  10 s ahead and a hard turn's arc ends almost behind the robot, so many of its decisions rest on
+  geometry that no frame shows.
+- ``"camera"``: only what the robot's camera could see at that instant. One ray per degree across
+  the camera's horizontal field of view, from the camera's position, finds the nearest static
+  surface along each bearing (out to :data:`VIEW_RANGE_M`); people count only where such a ray
+  reaches them unoccluded. Anything outside that view is taken as free. Its decision is then a
+  function of what one frame shows (plus its own last level), the information a policy that
+  reads one frame has; it is the teacher to compare with when asking how much of the gap between
+  a learned policy and the expert is the expert's privileged view.
 """
 
 from __future__ import annotations
@@ -18,7 +31,7 @@ import numpy as np
 
 from robot_agent.safety import STEERING_LEVELS
 from robot_agent.sim.mjcf import PERSON_RADIUS
-from robot_agent.sim.robot import CHASSIS_RADIUS
+from robot_agent.sim.robot import CAMERA_FOV_DEG, CAMERA_POS, CHASSIS_RADIUS
 from robot_agent.sim.world import SimWorld
 
 LINEAR = 0.1
@@ -32,14 +45,23 @@ MARGIN_M = 0.06
 """Clearance below which an arc point counts as a hit."""
 LOOKAHEAD_M = 3.0
 PEOPLE_PREDICT_S = 2.0
+VIEWS = ("full", "camera")
+"""What the expert perceives: the whole world, or what its camera sees (module docstring)."""
+VIEW_RANGE_M = 10.0
+"""How far the camera view reaches: the simulated depth camera's maximum range."""
+VIEW_RAYS = int(round(CAMERA_FOV_DEG)) + 1
+"""Rays across the camera's field of view: one per degree, about 5 cm apart at 3 m."""
 
 
 class ExpertDriver:
     """Decides the angular velocity for each tick of a :class:`SimWorld` run."""
 
     def __init__(self, world: SimWorld, *, reaction_delay_s: float = 0.25, noise: float = 0.1,
-                 seed: int = 0) -> None:
+                 seed: int = 0, view: str = "full") -> None:
+        if view not in VIEWS:
+            raise ValueError(f"unknown expert view {view!r}; known: {', '.join(VIEWS)}")
         self.world = world
+        self.view = view
         self.reaction_delay_s = float(reaction_delay_s)
         self.noise = float(noise)
         self.rng = np.random.default_rng([seed, 0xE7])
@@ -97,14 +119,22 @@ class ExpertDriver:
         ry = ay[:, -1:] + self._ray[None, :] * np.sin(end_yaw)
         n_arc = ax.size
         pts = np.concatenate([np.stack([ax.ravel(), ay.ravel()], 1), np.stack([rx.ravel(), ry.ravel()], 1)])
-        clear = self.world.layout.sdf(pts) - CHASSIS_RADIUS
+        if self.view == "camera":
+            surface, people, known = self._camera_view(x, y, yaw, pts)
+            clear = _distance_to(pts, surface) - CHASSIS_RADIUS
+        else:
+            clear, people, known = self.world.layout.sdf(pts) - CHASSIS_RADIUS, None, None
         arc_clear = clear[:n_arc].reshape(ax.shape)
         ray_clear = clear[n_arc:].reshape(rx.shape)
-        arc_clear = np.minimum(arc_clear, self._people_clearance(ax, ay))
+        arc_clear = np.minimum(arc_clear, self._people_clearance(ax, ay, people))
         hit = arc_clear < MARGIN_M
         free_steps = np.where(hit.any(axis=1), hit.argmax(axis=1), hit.shape[1])
         free_frac = free_steps / hit.shape[1]
         ray_hit = ray_clear < MARGIN_M
+        if known is not None:
+            # Where an arc leads counts only as far as it is seen to be free: unseen space is not
+            # a hit, but it is no promise either, or every arc leaving the view would look best.
+            ray_hit |= ~known[n_arc:].reshape(rx.shape)
         lead = np.where(ray_hit.any(axis=1), ray_hit.argmax(axis=1), ray_hit.shape[1]) / ray_hit.shape[1]
         lead = np.where(free_steps == hit.shape[1], lead, 0.0)
         room = np.clip(arc_clear[:, : int(4.0 / STEP_S)].min(axis=1), 0.0, 0.6) / 0.6
@@ -113,9 +143,53 @@ class ExpertDriver:
         score = 4.0 * free_frac + 1.0 * lead + 0.8 * room - 0.25 * turn - 0.3 * change
         return float(self._levels[int(np.argmax(score))])
 
-    def _people_clearance(self, ax: np.ndarray, ay: np.ndarray) -> np.ndarray:
-        """Clearance of arc points to people, moving at constant velocity for a while."""
+    def _camera_view(self, x: float, y: float, yaw: float,
+                     query: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the camera sees from pose (x, y, yaw): surface points, visible people, seen queries.
+
+        Sphere tracing through the layout's signed distance finds each ray's first surface; a
+        ray that reaches :data:`VIEW_RANGE_M` sees nothing. A person is visible when some ray
+        meets their disc before its surface hit. Returns the static surface points (K, 2), a
+        boolean mask of visible people over :meth:`SimWorld.people_state`, and a mask of the
+        ``query`` points (N, 2) that lie in the seen free space (inside the field of view, no
+        farther than the surface on their bearing).
+        """
+        cx, cy = x + CAMERA_POS[0] * math.cos(yaw), y + CAMERA_POS[0] * math.sin(yaw)
+        half = math.radians(CAMERA_FOV_DEG) / 2
+        bearing = yaw + np.linspace(-half, half, VIEW_RAYS)
+        d = np.stack([np.cos(bearing), np.sin(bearing)], axis=1)
+        origin = np.array([cx, cy])
+        t = np.zeros(VIEW_RAYS)
+        hit = np.zeros(VIEW_RAYS, bool)
+        for _ in range(64):
+            live = ~hit & (t < VIEW_RANGE_M)
+            if not live.any():
+                break
+            step = self.world.layout.sdf(origin + t[live, None] * d[live])
+            idx = np.nonzero(live)[0]
+            hit[idx[step < 0.005]] = True
+            t[idx] += np.maximum(step, 0.005)
+        surface = origin + t[hit, None] * d[hit]
+        pos, _ = self.world.people_state()
+        visible = np.zeros(len(pos), bool)
+        if len(pos):
+            rel = pos - origin  # (P, 2)
+            along = rel @ d.T  # (P, R): distance along each ray to the point nearest the person
+            across = np.abs(rel[:, 0:1] * d[None, :, 1] - rel[:, 1:2] * d[None, :, 0])
+            reach = np.where(hit, t, VIEW_RANGE_M)[None, :]
+            visible = ((across <= PERSON_RADIUS) & (along > 0) & (along - PERSON_RADIUS < reach)).any(axis=1)
+        rel_q = query - origin
+        angle = np.angle(np.exp(1j * (np.arctan2(rel_q[:, 1], rel_q[:, 0]) - yaw)))
+        ray = np.clip(np.rint((angle + half) / (2 * half) * (VIEW_RAYS - 1)).astype(int), 0, VIEW_RAYS - 1)
+        reach_q = np.where(hit, t, VIEW_RANGE_M)[ray]
+        known = (np.abs(angle) <= half) & (np.hypot(rel_q[:, 0], rel_q[:, 1]) <= reach_q)
+        return surface, visible, known
+
+    def _people_clearance(self, ax: np.ndarray, ay: np.ndarray, visible: np.ndarray | None = None) -> np.ndarray:
+        """Clearance of arc points to people (only ``visible`` ones if given), moving at constant velocity."""
         pos, vel = self.world.people_state()
+        if visible is not None:
+            pos, vel = pos[visible], vel[visible]
         if not len(pos):
             return np.full(ax.shape, np.inf)
         tp = np.minimum(self._t, PEOPLE_PREDICT_S)[None, :, None]
@@ -144,3 +218,12 @@ class ExpertDriver:
         if t < self._wobble_until:
             out = min(max(out + self._wobble, LEVELS[0]), LEVELS[-1])
         return round(out, 1)
+
+
+def _distance_to(points: np.ndarray, surface: np.ndarray) -> np.ndarray:
+    """Distance from each of ``points`` (N, 2) to the nearest of ``surface`` (K, 2); inf if K is 0."""
+    if not len(surface):
+        return np.full(len(points), np.inf)
+    d2 = ((points[:, None, :] - surface[None, :, :]) ** 2).sum(axis=2)
+    nearest: np.ndarray = np.sqrt(d2.min(axis=1))
+    return nearest

@@ -185,9 +185,12 @@ def show_cmd(data_dir: Path, session_id: str, as_json: bool) -> None:
 @click.option("--rate", "rate_hz", default=30.0, show_default=True, type=click.FloatRange(1, 90), help="Frames per second.")
 @click.option("--expert-noise", default=0.1, show_default=True, type=float, help="Expert steering noise (0..1).")
 @click.option("--reaction-delay", default=0.25, show_default=True, type=float, help="Expert reaction delay (s).")
+@click.option("--expert-view", type=click.Choice(["full", "camera"]), default="full", show_default=True,
+              help="What the expert perceives: the whole world, or only what its camera sees.")
 @click.option("--queue", "queue_size", default=512, show_default=True, type=click.IntRange(1), help="Recorder queue size.")
 def record_cmd(data_dir: Path, minutes: float, world: str, seed: int, robot_id: str, speed: float,
-               rate_hz: float, expert_noise: float, reaction_delay: float, queue_size: int) -> None:  # fmt: skip
+               rate_hz: float, expert_noise: float, reaction_delay: float, expert_view: str,
+               queue_size: int) -> None:  # fmt: skip
     """Record a session unattended: the simulator's expert drives.
 
     Runs a Zenoh listener and a simulated agent on a free loopback port in this process and
@@ -205,7 +208,8 @@ def record_cmd(data_dir: Path, minutes: float, world: str, seed: int, robot_id: 
     if recovered:
         click.echo(f"recovered {len(recovered)} unfinished session(s) first: {', '.join(recovered)}")
     cfg = CollectConfig(seconds=minutes * 60, world=world, seed=seed, robot_id=robot_id, speed=speed,
-                        rate_hz=rate_hz, expert_noise=expert_noise, reaction_delay_s=reaction_delay)  # fmt: skip
+                        rate_hz=rate_hz, expert_noise=expert_noise, reaction_delay_s=reaction_delay,
+                        expert_view=expert_view)  # fmt: skip
     stop = threading.Event()
     planned = max(1, round(cfg.seconds * cfg.rate_hz))
     with stop_on_signals(stop), Progress(f"recording {world}", planned, "frames") as bar:

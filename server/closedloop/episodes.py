@@ -209,13 +209,14 @@ class SafetyOperator:
 
 
 def run_episode(preset: str, seed: int, seconds: float, *, predictor: Any = None, info: Any = None, delay_ticks: int = 1,
-                expert_delay_s: float = 0.25, expert_noise: float = 0.1, noise: bool = True,
+                expert_delay_s: float = 0.25, expert_noise: float = 0.1, expert_view: str = "full", noise: bool = True,
                 takeover_s: float = TAKEOVER_S, rate_hz: float = RATE_HZ, timeout_s: float | None = None,
                 mixing: Mixing | None = None, recording: Any = None, robot_id: str | None = None) -> EpisodeResult:
     """Drive ``seconds`` of sim time in ``preset``/``seed`` with the model (or the expert if None).
 
     ``mixing`` lets the expert drive segments of a model's episode (DAgger roll-outs);
     ``recording`` (a :class:`server.closedloop.record.EpisodeRecording`) records it as a session.
+    ``expert_view`` is what the expert (driver, take-over driver and labeler) perceives.
     """
     from robot_agent.agent import Agent, AgentConfig
     from robot_agent.sim import build_sim
@@ -224,7 +225,7 @@ def run_episode(preset: str, seed: int, seconds: float, *, predictor: Any = None
     from robot_agent.zenoh_config import ZenohSettings
 
     cam, drive, world = build_sim(preset, seed, realtime=False, noise=noise, camera_hz=rate_hz)
-    expert = ExpertDriver(world, reaction_delay_s=expert_delay_s, noise=expert_noise, seed=seed)
+    expert = ExpertDriver(world, reaction_delay_s=expert_delay_s, noise=expert_noise, seed=seed, view=expert_view)
     result = EpisodeResult("model" if predictor is not None else "expert", preset, seed, seconds)
     model = SyncAutopilot(predictor, info, delay_ticks) if predictor is not None else None
     operator = SafetyOperator(world, drive, expert, result, model=model, seconds=seconds, takeover_s=takeover_s,

@@ -43,6 +43,8 @@ class CollectConfig:
     reaction_delay_s: float = 0.25
     expert_noise: float = 0.1
     operator: str = "expert"
+    expert_view: str = "full"
+    """What the expert perceives: ``full`` (privileged) or ``camera`` (see robot_agent.sim.expert)."""
 
 
 class RobotSubscriber:
@@ -134,7 +136,8 @@ def build_sim_with_expert(cfg: CollectConfig) -> tuple[Any, Any, Any, Any]:
     from robot_agent.sources import ExpertSource
 
     camera, drive, world = build_sim(cfg.world, cfg.seed, realtime=cfg.speed == 1.0, camera_hz=cfg.rate_hz)
-    expert = ExpertDriver(world, reaction_delay_s=cfg.reaction_delay_s, noise=cfg.expert_noise, seed=cfg.seed)
+    expert = ExpertDriver(world, reaction_delay_s=cfg.reaction_delay_s, noise=cfg.expert_noise, seed=cfg.seed,
+                          view=cfg.expert_view)
     return camera, drive, world, ExpertSource(expert)
 
 
@@ -173,7 +176,7 @@ def collect(
         meta = {
             "operator": cfg.operator, "world": cfg.world, "seed": cfg.seed, "speed": cfg.speed,
             "rate_hz": cfg.rate_hz, "expert_noise": cfg.expert_noise, "reaction_delay_s": cfg.reaction_delay_s,
-            "collector": "steerlab sessions record", "frames_planned": n_frames if offline else None,
+            "expert_view": cfg.expert_view, "collector": "steerlab sessions record", "frames_planned": n_frames if offline else None,
         }  # fmt: skip
         if offline:
             # Open the recording first: the agent captures frame 1 only once our subscriber is

@@ -1,0 +1,105 @@
+"""How much of the expert's steering can one camera frame explain? Full view against camera view.
+
+The sim expert (:mod:`robot_agent.sim.expert`) normally plans with the whole layout and every
+person. A policy that reads one frame sees only the camera's 65 degrees. This script drives the
+episodes of a closed-loop suite without rendering (geometry and physics only, the suite's loop
+rate, the expert's default reaction delay and noise) and measures two things:
+
+1. **Agreement.** While the full-view expert drives, the camera-view expert plans from the same
+   pose and the same last level at every tick. The share of ticks where the two pick the same
+   level, overall, per world kind and per full-view level, is an upper bound on how well a
+   one-frame policy can copy the full-view expert (people's velocities aside).
+2. **Driving.** The camera-view expert drives the same episodes alone: collisions per 100 m with
+   exact 95 % Poisson intervals, against the full-view expert's. If it stays clear, its labels
+   are a teacher a one-frame policy can in principle match.
+
+Usage: ``python bench/expert_view.py [--suite standard] [--episodes N]``. Prints JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from collections import Counter, defaultdict
+from typing import Any
+
+
+def _drive(preset: str, seed: int, seconds: float, rate_hz: float, view: str, shadow: bool) -> dict[str, Any]:
+    """One episode driven by the expert with ``view``; with ``shadow``, the camera view's plans beside."""
+    from robot_agent.sim.expert import LINEAR, ExpertDriver
+    from robot_agent.sim.world import SimWorld
+
+    world = SimWorld(preset, seed)
+    driver = ExpertDriver(world, seed=seed, view=view)
+    camera = ExpertDriver(world, seed=seed, view="camera") if shadow else None
+    pairs: Counter[tuple[float, float]] = Counter()
+    try:
+        for _ in range(int(round(seconds * rate_hz))):
+            previous = driver._planned  # noqa: SLF001 - the same last level for both plans
+            t = world.sim_time
+            angular = driver.decide(t)
+            if camera is not None:
+                pairs[(driver._planned, camera.plan(previous))] += 1  # noqa: SLF001
+            world.set_command(LINEAR, angular)
+            world.advance(1.0 / rate_hz)
+        return {"world": preset, "seed": seed, "collisions": world.collisions, "distance_m": world.odometer_m,
+                "pairs": pairs}
+    finally:
+        world.close()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--suite", default="standard")
+    ap.add_argument("--episodes", type=int, default=0, help="only the first N episodes (0: all)")
+    args = ap.parse_args()
+
+    from server.closedloop.intervals import rate_per_100m
+    from server.closedloop.suite import get_suite
+
+    suite = get_suite(args.suite)
+    pairs = list(suite.pairs)[: args.episodes or None]
+    out: dict[str, Any] = {"suite": suite.tag, "episodes": len(pairs), "seconds": suite.seconds,
+                           "rate_hz": suite.rate_hz, "load_avg_start": os.getloadavg(), "rendering": False}
+    t0 = time.perf_counter()
+    agree: dict[str, Counter[tuple[float, float]]] = defaultdict(Counter)
+    drives: dict[str, list[dict[str, Any]]] = {"full": [], "camera": []}
+    for preset, seed in pairs:
+        full = _drive(preset, seed, suite.seconds, suite.rate_hz, "full", shadow=True)
+        agree[preset].update(full["pairs"])
+        agree["all"].update(full["pairs"])
+        drives["full"].append(full)
+        drives["camera"].append(_drive(preset, seed, suite.seconds, suite.rate_hz, "camera", shadow=False))
+
+    def share(c: Counter[tuple[float, float]]) -> float:
+        n = sum(c.values())
+        return round(sum(v for (a, b), v in c.items() if a == b) / n, 4) if n else float("nan")
+
+    out["agreement"] = {k: {"ticks": sum(c.values()), "same_level": share(c),
+                            "same_side": round(sum(v for (a, b), v in c.items() if (a > 0) == (b > 0) and (a < 0) == (b < 0))
+                                               / max(1, sum(c.values())), 4)}
+                        for k, c in sorted(agree.items())}
+    levels = sorted({a for a, _ in agree["all"]})
+    out["agreement_by_full_level"] = {
+        f"{a:+.1f}": {"ticks": sum(v for (x, _), v in agree["all"].items() if x == a),
+                      "same_level": round(agree["all"][(a, a)] / max(1, sum(v for (x, _), v in agree["all"].items() if x == a)), 4)}
+        for a in levels}
+    out["confusion_full_vs_camera"] = {f"{a:+.1f}->{b:+.1f}": v for (a, b), v in sorted(agree["all"].items())}
+    for view, eps in drives.items():
+        k, dist = sum(e["collisions"] for e in eps), sum(e["distance_m"] for e in eps)
+        by_world: dict[str, Any] = {}
+        for w in sorted({e["world"] for e in eps}):
+            we = [e for e in eps if e["world"] == w]
+            by_world[w] = rate_per_100m(sum(e["collisions"] for e in we), sum(e["distance_m"] for e in we))
+        out[f"drive_{view}"] = {"collisions": k, "distance_m": round(dist, 2), "per_100m": rate_per_100m(k, dist),
+                                "collision_free_episodes": sum(e["collisions"] == 0 for e in eps),
+                                "by_world": by_world}
+    out["wall_s"] = round(time.perf_counter() - t0, 1)
+    out["load_avg_end"] = os.getloadavg()
+    print(json.dumps(out, indent=1, default=float))
+
+
+if __name__ == "__main__":
+    main()
