@@ -28,6 +28,8 @@ def test_beta_schedule_and_roll_out_seeds() -> None:
         DaggerConfig(from_run="r", backend="tensorrt")
     with pytest.raises(ValueError, match="dataset_rate_hz"):
         DaggerConfig(from_run="r", dataset_rate_hz=0.0)
+    with pytest.raises(ValueError, match="expert_view must be"):
+        DaggerConfig(from_run="r", expert_view="xray")
     assert DaggerConfig(from_run="r").dataset_rate_hz == 10.0
     m = Mixing(0.25, seed=7)
     draws = [m.expert_drives(t / 10) for t in range(4000)]  # 400 one-second segments
@@ -48,9 +50,10 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     base_cfg.write_text(json.dumps({**json.loads(base_cfg.read_text()), "augment": ["mirror"]}))  # inherited by each iteration
     R.create_run(s.catalog, "base", "untrained", None, "netgated", {"model": "netgated", "preset": "tiny"})
     # Iteration 0 (the start and the expert on the suite), then a stop; the server's job resumes the chain.
-    # The untrained base is fp32; the chain retrains in bf16 and drives with OpenVINO (its options).
+    # The untrained base is fp32; the chain retrains in bf16, drives with OpenVINO, and its roll-outs'
+    # expert sees only its camera view (its options).
     cfg = DaggerConfig(from_run="base", iterations=1, suite="quick", rollouts=1, seconds=4, epochs=1, workers=1,
-                       amp="bf16", backend="openvino", dagger_id=new_dagger_id())
+                       amp="bf16", backend="openvino", expert_view="camera", dagger_id=new_dagger_id())
     stopped = run_dagger(cfg, s.paths.root, should_stop=lambda: True)
     assert stopped["status"] == "stopped" and [it["iteration"] for it in stopped["iterations"]] == [0]
     with httpx.Client(base_url=live_server.url, timeout=10) as http:
@@ -81,6 +84,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     (sid,) = lineage["sessions"]
     row = S.get(s.catalog, sid)
     assert row.metadata["dagger"] == chain["id"] and row.metadata["iteration"] == 1 and row.seed >= 500
+    assert row.metadata["expert_view"] == "camera"
     card = json.loads((s.paths.datasets / lineage["dataset"] / "card.json").read_text())
     assert card["label"] == "expert" and [c["id"] for c in card["sessions"]] == [sid]
     assert card["frames_kept"]["max_rate_hz"] == 10.0 and card["sessions"][0]["dropped_by_rate"] > 0  # 30 Hz roll-out, 10 kept
@@ -113,6 +117,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         page.select_option("#dagger-backend", "openvino")
         page.fill("#dagger-rate", "0")  # every frame
         page.uncheck("#dagger-record-suites")
+        page.select_option("#dagger-expert-view", "camera")
         page.click("#dagger-start")
         page.wait_for_function(f"() => !['', {json.dumps(refused)}].includes(document.querySelector('#dagger-status')?.textContent)",
                                timeout=10000)
@@ -126,6 +131,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     assert len(queued) == 2 and queued[-1].args["from_run"] == it1 and queued[-1].args["suite"] == "quick"
     assert (queued[-1].args["amp"], queued[-1].args["backend"]) == ("bf16", "openvino")
     assert queued[-1].args["dataset_rate_hz"] is None and queued[-1].args["record_suites"] is False
+    assert queued[-1].args["expert_view"] == "camera"
     assert queued[-1].args["dagger_id"].startswith("dagger-")  # a requeued job resumes its own chain
     s.jobs.cancel(queued[-1].id)
 

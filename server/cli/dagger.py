@@ -42,12 +42,15 @@ from server.cli.options import data_dir_option
 @click.option("--record-suites/--no-record-suites", "record_suites", default=None,
               help="record the suite's episodes as sessions (default: yes, about 6 GB per standard suite; "
                    "with --resume, the chain's own setting unless given).")
+@click.option("--expert-view", type=click.Choice(["full", "camera"]), default="full", show_default=True,
+              help="what the roll-outs' expert perceives, labelling and mixing: the whole world or only its camera "
+                   "view (the suites keep the full view).")
 @click.option("--queue", is_flag=True, help="add a job for the server's queue instead of running here.")
 @data_dir_option
 def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: str, rollouts: int, seconds: float, worlds: str,
            beta0: float, decay: float,
            epochs: int, lr: float | None, device: str, amp: str | None, backend: str, workers: int | None,
-           dataset_rate: float, record_suites: bool | None, queue: bool, data_dir: Path) -> None:
+           dataset_rate: float, record_suites: bool | None, expert_view: str, queue: bool, data_dir: Path) -> None:
     """Roll out, label with the expert, aggregate, retrain warm-started, measure on the suite; N times."""
     from server.closedloop.runner import default_workers
     from server.dagger.loop import (
@@ -69,7 +72,7 @@ def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: 
                                worlds=[w for w in worlds.split(",") if w], beta0=beta0, decay=decay, epochs=epochs, lr=lr,
                                device=device, amp=amp, backend=backend, workers=workers or default_workers(),
                                dataset_rate_hz=dataset_rate or None, dagger_id=new_dagger_id(),
-                               record_suites=True if record_suites is None else record_suites)
+                               record_suites=True if record_suites is None else record_suites, expert_view=expert_view)
     except FileNotFoundError as exc:
         raise click.ClickException(str(exc)) from None
     except ValueError as exc:

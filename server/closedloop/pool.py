@@ -42,6 +42,7 @@ class EpisodeTask:
     noise: bool = True
     beta: float | None = None  # DAgger: expert share by β-mixing (None: no mixing)
     mix_seed: int = 0
+    expert_view: str = "full"  # what the episode's expert perceives (robot_agent.sim.expert): it labels and mixes
     data_dir: str | None = None  # record into this data dir's catalog; None: no recording
     metadata: dict[str, Any] = field(default_factory=dict)
 
@@ -96,7 +97,7 @@ def run_task(task: EpisodeTask) -> EpisodeResult:
     mixing = Mixing(task.beta, task.mix_seed) if task.beta is not None else None
     return run_episode(task.preset, task.seed, task.seconds, predictor=predictor, info=info, delay_ticks=task.delay_ticks,
                        takeover_s=task.takeover_s, noise=task.noise, rate_hz=task.rate_hz, mixing=mixing,
-                       recording=recording, robot_id=rid)
+                       recording=recording, robot_id=rid, expert_view=task.expert_view)
 
 
 def run_tasks(tasks: list[EpisodeTask], workers: int = 1,

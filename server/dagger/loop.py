@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from robot_agent.sim.expert import VIEWS as EXPERT_VIEWS
 from server.closedloop.suite import TRAINING_SEED_MAX, get_suite
 
 ROLLOUT_SEED0 = 500
@@ -87,6 +88,10 @@ class DaggerConfig:
     """Record the suite's episodes as sessions (about 6 GB per standard suite and driver: 32
     episodes of 100 s at 30 Hz). Off, a suite's figures and report are the same and only its
     sessions are missing; roll-outs are always recorded, as they are the training data."""
+    expert_view: str = "full"
+    """What the roll-outs' expert perceives (``full`` or ``camera``, robot_agent.sim.expert): it labels
+    every roll-out frame and drives the β-mixed segments. The suites keep the full-view expert, so
+    every point of the curve is measured against the same reference."""
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.rollouts < 1 or self.seconds <= 0 or self.epochs < 1:
@@ -100,6 +105,8 @@ class DaggerConfig:
             raise ValueError(f"dataset_rate_hz must be > 0 or None, not {self.dataset_rate_hz!r}")
         if self.backend not in POLICY_BACKENDS:
             raise ValueError(f"backend must be one of {POLICY_BACKENDS}, not {self.backend!r}")
+        if self.expert_view not in EXPERT_VIEWS:
+            raise ValueError(f"expert_view must be one of {EXPERT_VIEWS}, not {self.expert_view!r}")
         last_seed = ROLLOUT_SEED0 + self.iterations * self.rollouts - 1
         if last_seed > TRAINING_SEED_MAX:
             raise ValueError(f"{self.iterations} x {self.rollouts} roll-outs need seeds up to {last_seed}, past the "
@@ -265,9 +272,9 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
             tasks = [EpisodeTask(driver=current, preset=w, seed=seed, seconds=cfg.seconds, episode=k,
                                  export=str(cur_dir / "export"), rate_hz=suite.rate_hz, delay_ticks=suite.delay_ticks,
                                  takeover_s=suite.takeover_s, noise=suite.noise, beta=beta, mix_seed=seed, backend=cfg.backend,
-                                 data_dir=str(paths.root),
+                                 expert_view=cfg.expert_view, data_dir=str(paths.root),
                                  metadata={**tags, "iteration": i, "beta": beta, "from_run": current, "driver": current,
-                                           "purpose": "dagger roll-out"})
+                                           "purpose": "dagger roll-out", "expert_view": cfg.expert_view})
                      for k, (w, seed) in enumerate(cfg.rollout_pairs(i, worlds))]
             pending["sessions"] = [e.session_id for e in run_tasks(tasks, cfg.workers) if e.session_id]
             save()

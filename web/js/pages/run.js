@@ -41,13 +41,16 @@ function daggerForm(id) {
   const rate = el('input', { id: 'dagger-rate', type: 'number', value: 10, min: 0, max: 1000, style: 'width:4rem' });
   // Recording the suite's episodes as sessions costs about 6 GB per standard suite; the figures are the same without.
   const recordSuites = el('input', { id: 'dagger-record-suites', type: 'checkbox', checked: true });
+  // What the roll-outs' expert perceives when it labels and mixes; the suites keep the full view (docs/deploy.md).
+  const view = el('select', { id: 'dagger-expert-view' }, el('option', { value: 'full' }, 'the whole world'),
+    el('option', { value: 'camera' }, 'only its camera view'));
   const status = el('span', { class: 'muted', id: 'dagger-status' });
   const button = el('button', { type: 'button', id: 'dagger-start', onclick: async () => {
     try {
       const job = await postJSON(`/api/runs/${encodeURIComponent(id)}/dagger`, { iterations: Number(iterations.value),
         suite: suite.value, rollouts: Number(rollouts.value), seconds: Number(seconds.value), epochs: Number(epochs.value),
         amp: amp.value || null, backend: backend.value, dataset_rate_hz: Number(rate.value) || null,
-        record_suites: recordSuites.checked });
+        record_suites: recordSuites.checked, expert_view: view.value });
       status.textContent = `queued as job ${job.id}`;  // the chain's runs appear on the Runs page as it goes
     } catch (e) { status.textContent = e.message; }
   } }, 'Start DAgger');
@@ -58,7 +61,7 @@ function daggerForm(id) {
     ' ', el('label', {}, 'of ', seconds, ' s'), ' ', el('label', {}, 'epochs ', epochs), ' ',
     el('label', {}, 'retrain in ', amp), ' ', el('label', {}, 'drive with ', backend), ' ',
     el('label', {}, 'keep ', rate, ' frames/s'), ' ', el('label', {}, recordSuites, ' record the suites\' episodes'), ' ',
-    button, ' ', status);
+    el('label', {}, 'the expert sees ', view), ' ', button, ' ', status);
 }
 
 // The evaluation's summary figures (rates with 95% intervals, steering levels), drawn when it ran;
