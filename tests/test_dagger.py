@@ -164,7 +164,14 @@ def test_a_resumed_chain_may_stop_recording_its_suites_and_nothing_else(tmp_path
         job = J.get_job(cat, json.loads(out.output)["job_id"])
         cat.close()
         assert job is not None and job.args["record_suites"] is recorded
-        assert job.args["epochs"] == 3  # the chain's own settings: only recording may change
+        assert job.args["prune_datasets"] is False  # the chain's own setting
+        assert job.args["epochs"] == 3  # the chain's own settings: only recording and pruning may change
+    out = CliRunner().invoke(main, ["dagger", "--resume", "dagger-disk", "--prune-datasets", "--queue", "--data-dir", str(tmp_path)])
+    assert out.exit_code == 0, out.output
+    cat = Catalog(tmp_path / "catalog.db")
+    job = J.get_job(cat, json.loads(out.output)["job_id"])
+    cat.close()
+    assert job is not None and job.args["prune_datasets"] is True and job.args["record_suites"] is True
 
 
 def test_warm_start_and_a_start_without_expert_labels_is_refused(tmp_path: Path) -> None:
@@ -197,3 +204,49 @@ def test_warm_start_and_a_start_without_expert_labels_is_refused(tmp_path: Path)
     with pytest.raises(ValueError, match="cannot aggregate.*carries no expert labels"):
         run_dagger(DaggerConfig(from_run="child", iterations=1, suite="quick", rollouts=1, seconds=2), paths.root)
     assert not (paths.root / "closedloop").exists() and len(list(paths.recordings.glob("*.mcap"))) == 1  # nothing ran
+
+
+def test_pruning_deletes_the_last_iterations_aggregate_and_keeps_a_card_that_rebuilds_it(tmp_path: Path) -> None:
+    """``prune_datasets``: before iteration i aggregates, iteration i-1's dataset goes (its card kept);
+    the starting run's dataset is never touched; the kept card rebuilds the same content hash."""
+    from server.catalog import Catalog
+    from server.catalog import datasets as D
+    from server.curate.library import Library
+    from server.dagger.loop import _prune_previous
+    from server.datasets.build import BuildConfig, build_dataset, config_from_card
+    from server.settings import DataDir
+    from server.synthetic.session import record_session
+
+    paths = DataDir(tmp_path).ensure()
+    cat = Catalog(paths.catalog)
+    try:
+        sid = record_session(paths, cat, 30)
+        lib = Library(paths, cat)
+        start = build_dataset(lib, BuildConfig(sessions=[sid], name="start", split="random"))
+        it1 = build_dataset(lib, BuildConfig(sessions=[sid], name="dagger-x iteration 1", split="random", seed=1))
+        out = tmp_path / "dagger" / "dagger-x"
+        out.mkdir(parents=True)
+        events: list[dict[str, Any]] = []
+        state: dict[str, Any] = {"iterations": [{"iteration": 0, "dataset": None}, {"iteration": 1, "dataset": it1.id}]}
+        _prune_previous(paths, cat, {"iterations": state["iterations"][:1]}, out, events.append)  # iteration 0: nothing to prune
+        assert D.get(cat, it1.id) is not None and events == []
+        _prune_previous(paths, cat, state, out, events.append)
+        assert D.get(cat, it1.id) is None and not (paths.datasets / it1.id).exists()
+        assert D.get(cat, start.id) is not None and (paths.datasets / start.id).exists()
+        assert state["iterations"][1]["dataset_pruned"] is True
+        assert events and events[0]["type"] == "pruned" and events[0]["dataset"] == it1.id and events[0]["bytes"] > 0
+        card = json.loads((out / "datasets" / f"{it1.id}.card.json").read_text())
+        again = build_dataset(lib, config_from_card(card))
+        assert again.hash == it1.hash  # rebuilt from the recordings, bit for bit
+        _prune_previous(paths, cat, {"iterations": [{"iteration": 2, "dataset": "ds-gone"}]}, out, events.append)
+        assert len(events) == 1  # an aggregate already gone is passed over
+    finally:
+        cat.close()
+
+
+def test_a_resumed_chain_may_turn_pruning_on() -> None:
+    cfg = DaggerConfig(from_run="r", dagger_id="d", epochs=3)
+    assert with_recording(cfg, None, True).prune_datasets is True
+    assert with_recording(cfg, None, None) == cfg
+    assert with_recording(cfg, False, True) == DaggerConfig(from_run="r", dagger_id="d", epochs=3, record_suites=False,
+                                                            prune_datasets=True)

@@ -45,12 +45,16 @@ from server.cli.options import data_dir_option
 @click.option("--expert-view", type=click.Choice(["full", "camera"]), default="full", show_default=True,
               help="what the roll-outs' expert perceives, labelling and mixing: the whole world or only its camera "
                    "view (the suites keep the full view).")
+@click.option("--prune-datasets/--keep-datasets", "prune_datasets", default=None,
+              help="delete each finished iteration's aggregate before building the next, its card kept to rebuild it "
+                   "(default: keep; with --resume, the chain's own setting unless given).")
 @click.option("--queue", is_flag=True, help="add a job for the server's queue instead of running here.")
 @data_dir_option
 def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: str, rollouts: int, seconds: float, worlds: str,
            beta0: float, decay: float,
            epochs: int, lr: float | None, device: str, amp: str | None, backend: str, workers: int | None,
-           dataset_rate: float, record_suites: bool | None, expert_view: str, queue: bool, data_dir: Path) -> None:
+           dataset_rate: float, record_suites: bool | None, expert_view: str, prune_datasets: bool | None, queue: bool,
+           data_dir: Path) -> None:
     """Roll out, label with the expert, aggregate, retrain warm-started, measure on the suite; N times."""
     from server.closedloop.runner import default_workers
     from server.dagger.loop import (
@@ -65,14 +69,15 @@ def dagger(from_run: str | None, resume_id: str | None, iterations: int, suite: 
         raise click.UsageError("give --from RUN (a new chain) or --resume ID (a stopped one)")
     try:
         if resume_id:
-            cfg = with_recording(config_of(data_dir, resume_id), record_suites)
+            cfg = with_recording(config_of(data_dir, resume_id), record_suites, prune_datasets)
         else:
             assert from_run is not None
             cfg = DaggerConfig(from_run=from_run, iterations=iterations, suite=suite, rollouts=rollouts, seconds=seconds,
                                worlds=[w for w in worlds.split(",") if w], beta0=beta0, decay=decay, epochs=epochs, lr=lr,
                                device=device, amp=amp, backend=backend, workers=workers or default_workers(),
                                dataset_rate_hz=dataset_rate or None, dagger_id=new_dagger_id(),
-                               record_suites=True if record_suites is None else record_suites, expert_view=expert_view)
+                               record_suites=True if record_suites is None else record_suites, expert_view=expert_view,
+                               prune_datasets=bool(prune_datasets))
     except FileNotFoundError as exc:
         raise click.ClickException(str(exc)) from None
     except ValueError as exc:

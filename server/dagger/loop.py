@@ -92,6 +92,11 @@ class DaggerConfig:
     """What the roll-outs' expert perceives (``full`` or ``camera``, robot_agent.sim.expert): it labels
     every roll-out frame and drives the β-mixed segments. The suites keep the full-view expert, so
     every point of the curve is measured against the same reference."""
+    prune_datasets: bool = False
+    """Before aggregating iteration i, delete iteration i-1's aggregate (its run, trained and measured,
+    stays), keeping its card in ``<data>/dagger/<id>/datasets/``: ``steerlab dataset build
+    --from-card`` rebuilds it from the recordings, bit for bit. The disk then holds one aggregate
+    at a time instead of one per iteration (each is several GB, growing with the iterations)."""
 
     def __post_init__(self) -> None:
         if self.iterations < 1 or self.rollouts < 1 or self.seconds <= 0 or self.epochs < 1:
@@ -139,10 +144,36 @@ def config_of(data_dir: str | Path, dagger_id: str) -> DaggerConfig:
     return DaggerConfig(**stored)
 
 
-def with_recording(cfg: DaggerConfig, record_suites: bool | None) -> DaggerConfig:
-    """``cfg`` with ``record_suites`` changed when given: the one setting a resumed chain may
-    change, as recording does not change a suite's figures."""
-    return cfg if record_suites is None else replace(cfg, record_suites=record_suites)
+def with_recording(cfg: DaggerConfig, record_suites: bool | None, prune_datasets: bool | None = None) -> DaggerConfig:
+    """``cfg`` with ``record_suites`` and ``prune_datasets`` changed where given: the settings a
+    resumed chain may change, as neither changes a figure (they decide only what stays on disk)."""
+    if record_suites is not None:
+        cfg = replace(cfg, record_suites=record_suites)
+    return cfg if prune_datasets is None else replace(cfg, prune_datasets=prune_datasets)
+
+
+def _prune_previous(paths: Any, catalog: Any, state: dict[str, Any], out: Path, emit: Progress) -> None:
+    """Delete the last finished iteration's aggregate, its card kept in ``out/datasets/`` (see
+    :attr:`DaggerConfig.prune_datasets`). The starting run's own dataset is never touched; an
+    aggregate already gone (deleted by hand) is passed over."""
+    from server.catalog import datasets as D
+    from server.datasets.delete import DatasetNotFound, delete_dataset
+
+    last = state["iterations"][-1] if state["iterations"] else {}
+    ds_id = last.get("dataset")
+    row = D.get(catalog, ds_id) if last.get("iteration") and isinstance(ds_id, str) else None
+    if row is None:
+        return
+    card = paths.root / row.path / "card.json"
+    if card.exists():
+        (out / "datasets").mkdir(exist_ok=True)
+        (out / "datasets" / f"{ds_id}.card.json").write_bytes(card.read_bytes())
+    try:
+        gone = delete_dataset(paths, catalog, row.id, force=True)
+    except DatasetNotFound:
+        return
+    last["dataset_pruned"] = True
+    emit({"type": "pruned", "dataset": ds_id, "bytes": gone.bytes, "iteration": last["iteration"]})
 
 
 def _curve_point(iteration: int, run_id: str, summary: dict[str, Any], beta: float | None) -> dict[str, Any]:
@@ -281,6 +312,9 @@ def run_dagger(cfg: DaggerConfig, data_dir: str | Path, progress: Progress | Non
         new_sessions = pending["sessions"]
         sessions = list(dict.fromkeys(state["base_sessions"] + rollout_sessions + new_sessions))
         if "dataset" not in pending:  # 3. aggregate
+            if cfg.prune_datasets:
+                _prune_previous(paths, catalog, state, out, emit)
+                save()
             emit({"type": "phase", "phase": "dataset", "iteration": i, "sessions": len(new_sessions), "done": i, "total": total})
             ds = build_dataset(Library(paths, catalog), BuildConfig(
                 sessions=sessions, name=f"{cfg.dagger_id} iteration {i}", label="expert", modes=ROLLOUT_MODES, seed=cfg.seed,
