@@ -118,6 +118,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
         page.fill("#dagger-rate", "0")  # every frame
         page.uncheck("#dagger-record-suites")
         page.select_option("#dagger-expert-view", "camera")
+        page.check("#dagger-prune-datasets")
         page.click("#dagger-start")
         page.wait_for_function(f"() => !['', {json.dumps(refused)}].includes(document.querySelector('#dagger-status')?.textContent)",
                                timeout=10000)
@@ -131,7 +132,7 @@ def test_one_dagger_iteration_end_to_end(live_server: Any, chromium: Any) -> Non
     assert len(queued) == 2 and queued[-1].args["from_run"] == it1 and queued[-1].args["suite"] == "quick"
     assert (queued[-1].args["amp"], queued[-1].args["backend"]) == ("bf16", "openvino")
     assert queued[-1].args["dataset_rate_hz"] is None and queued[-1].args["record_suites"] is False
-    assert queued[-1].args["expert_view"] == "camera"
+    assert queued[-1].args["expert_view"] == "camera" and queued[-1].args["prune_datasets"] is True
     assert queued[-1].args["dagger_id"].startswith("dagger-")  # a requeued job resumes its own chain
     s.jobs.cancel(queued[-1].id)
 

@@ -44,13 +44,15 @@ function daggerForm(id) {
   // What the roll-outs' expert perceives when it labels and mixes; the suites keep the full view (docs/deploy.md).
   const view = el('select', { id: 'dagger-expert-view' }, el('option', { value: 'full' }, 'the whole world'),
     el('option', { value: 'camera' }, 'only its camera view'));
+  // Keep one aggregate on disk at a time: each finished iteration's goes, its card kept to rebuild it.
+  const prune = el('input', { id: 'dagger-prune-datasets', type: 'checkbox' });
   const status = el('span', { class: 'muted', id: 'dagger-status' });
   const button = el('button', { type: 'button', id: 'dagger-start', onclick: async () => {
     try {
       const job = await postJSON(`/api/runs/${encodeURIComponent(id)}/dagger`, { iterations: Number(iterations.value),
         suite: suite.value, rollouts: Number(rollouts.value), seconds: Number(seconds.value), epochs: Number(epochs.value),
         amp: amp.value || null, backend: backend.value, dataset_rate_hz: Number(rate.value) || null,
-        record_suites: recordSuites.checked, expert_view: view.value });
+        record_suites: recordSuites.checked, expert_view: view.value, prune_datasets: prune.checked });
       status.textContent = `queued as job ${job.id}`;  // the chain's runs appear on the Runs page as it goes
     } catch (e) { status.textContent = e.message; }
   } }, 'Start DAgger');
@@ -61,7 +63,8 @@ function daggerForm(id) {
     ' ', el('label', {}, 'of ', seconds, ' s'), ' ', el('label', {}, 'epochs ', epochs), ' ',
     el('label', {}, 'retrain in ', amp), ' ', el('label', {}, 'drive with ', backend), ' ',
     el('label', {}, 'keep ', rate, ' frames/s'), ' ', el('label', {}, recordSuites, ' record the suites\' episodes'), ' ',
-    el('label', {}, 'the expert sees ', view), ' ', button, ' ', status);
+    el('label', {}, 'the expert sees ', view), ' ',
+    el('label', {}, prune, ' keep only the newest aggregated dataset'), ' ', button, ' ', status);
 }
 
 // The evaluation's summary figures (rates with 95% intervals, steering levels), drawn when it ran;
