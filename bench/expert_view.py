@@ -11,9 +11,11 @@ rate, the expert's default reaction delay and noise) and measures two things:
    one-frame policy can copy the full-view expert (people's velocities aside).
 2. **Driving.** The camera-view expert drives the same episodes alone: collisions per 100 m with
    exact 95 % Poisson intervals, against the full-view expert's. If it stays clear, its labels
-   are a teacher a one-frame policy can in principle match.
+   are a teacher a one-frame policy can in principle match. Each collision is listed with its
+   episode, sim time, pose, the level applied and the geom it hit.
 
-Usage: ``python bench/expert_view.py [--suite standard] [--episodes N]``. Prints JSON.
+Usage: ``python bench/expert_view.py [--suite standard] [--episodes N] [--worlds office,...]``.
+Prints JSON.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ def _drive(preset: str, seed: int, seconds: float, rate_hz: float, view: str, sh
     driver = ExpertDriver(world, seed=seed, view=view)
     camera = ExpertDriver(world, seed=seed, view="camera") if shadow else None
     pairs: Counter[tuple[float, float]] = Counter()
+    hits: list[dict[str, Any]] = []
     try:
         for _ in range(int(round(seconds * rate_hz))):
             previous = driver._planned  # noqa: SLF001 - the same last level for both plans
@@ -43,9 +46,14 @@ def _drive(preset: str, seed: int, seconds: float, rate_hz: float, view: str, sh
             if camera is not None:
                 pairs[(driver._planned, camera.plan(previous))] += 1  # noqa: SLF001
             world.set_command(LINEAR, angular)
+            before = world.collisions
             world.advance(1.0 / rate_hz)
+            if world.collisions > before:  # what it ran into, where and when
+                x, y, yaw = world.pose()
+                hits.append({"world": preset, "seed": seed, "t_s": round(world.sim_time, 2), "hit": world.last_hit,
+                             "x": round(x, 2), "y": round(y, 2), "yaw": round(yaw, 2), "angular": angular})
         return {"world": preset, "seed": seed, "collisions": world.collisions, "distance_m": world.odometer_m,
-                "pairs": pairs}
+                "pairs": pairs, "hits": hits}
     finally:
         world.close()
 
@@ -54,13 +62,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default="standard")
     ap.add_argument("--episodes", type=int, default=0, help="only the first N episodes (0: all)")
+    ap.add_argument("--worlds", default="", help="comma list: only the suite's episodes in these world kinds")
     args = ap.parse_args()
 
     from server.closedloop.intervals import rate_per_100m
     from server.closedloop.suite import get_suite
 
     suite = get_suite(args.suite)
-    pairs = list(suite.pairs)[: args.episodes or None]
+    kinds = {w for w in args.worlds.split(",") if w}
+    pairs = [p for p in suite.pairs if not kinds or p[0] in kinds][: args.episodes or None]
     out: dict[str, Any] = {"suite": suite.tag, "episodes": len(pairs), "seconds": suite.seconds,
                            "rate_hz": suite.rate_hz, "load_avg_start": os.getloadavg(), "rendering": False}
     t0 = time.perf_counter()
@@ -95,7 +105,7 @@ def main() -> None:
             by_world[w] = rate_per_100m(sum(e["collisions"] for e in we), sum(e["distance_m"] for e in we))
         out[f"drive_{view}"] = {"collisions": k, "distance_m": round(dist, 2), "per_100m": rate_per_100m(k, dist),
                                 "collision_free_episodes": sum(e["collisions"] == 0 for e in eps),
-                                "by_world": by_world}
+                                "by_world": by_world, "hits": [h for e in eps for h in e["hits"]]}
     out["wall_s"] = round(time.perf_counter() - t0, 1)
     out["load_avg_end"] = os.getloadavg()
     print(json.dumps(out, indent=1, default=float))
