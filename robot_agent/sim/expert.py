@@ -16,7 +16,8 @@ What it looks at is its ``view``:
 - ``"camera"``: only what the robot's camera could see at that instant. One ray per degree across
   the camera's horizontal field of view, from the camera's position, finds the nearest static
   surface along each bearing (out to :data:`VIEW_RANGE_M`); people count only where such a ray
-  reaches them unoccluded. Anything outside that view is taken as free. Its decision is then a
+  reaches them unoccluded. Anything outside that view is no obstacle, and no open floor either:
+  where an arc leads counts only as far as it is seen to be free. Its decision is then a
   function of what one frame shows (plus its own last level), the information a policy that
   reads one frame has; it is the teacher to compare with when asking how much of the gap between
   a learned policy and the expert is the expert's privileged view.

@@ -36,10 +36,14 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from robot_agent.sim.expert import VIEWS as EXPERT_VIEWS
 from server.closedloop.suite import TRAINING_SEED_MAX, get_suite
+
+if TYPE_CHECKING:
+    from server.catalog import Catalog
+    from server.settings import DataDir
 
 ROLLOUT_SEED0 = 500
 """Roll-out seeds count up from here (recording sessions by hand usually use small seeds)."""
@@ -152,7 +156,7 @@ def with_recording(cfg: DaggerConfig, record_suites: bool | None, prune_datasets
     return cfg if prune_datasets is None else replace(cfg, prune_datasets=prune_datasets)
 
 
-def _prune_previous(paths: Any, catalog: Any, state: dict[str, Any], out: Path, emit: Progress) -> None:
+def _prune_previous(paths: DataDir, catalog: Catalog, state: dict[str, Any], out: Path, emit: Progress) -> None:
     """Delete the last finished iteration's aggregate, its card kept in ``out/datasets/`` (see
     :attr:`DaggerConfig.prune_datasets`). The starting run's own dataset is never touched; an
     aggregate already gone (deleted by hand) is passed over."""
