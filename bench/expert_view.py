@@ -14,7 +14,7 @@ rate, the expert's default reaction delay and noise) and measures two things:
    are a teacher a one-frame policy can in principle match. Each collision is listed with its
    episode, sim time, pose, the level applied and the geom it hit.
 
-Usage: ``python bench/expert_view.py [--suite standard] [--episodes N] [--worlds office,...]``.
+Usage: ``python bench/expert_view.py [--suite standard] [--episodes N] [--worlds office,...] [--fov DEG]``.
 Prints JSON.
 """
 
@@ -28,14 +28,15 @@ from collections import Counter, defaultdict
 from typing import Any
 
 
-def _drive(preset: str, seed: int, seconds: float, rate_hz: float, view: str, shadow: bool) -> dict[str, Any]:
+def _drive(preset: str, seed: int, seconds: float, rate_hz: float, view: str, shadow: bool,
+           fov_deg: float) -> dict[str, Any]:
     """One episode driven by the expert with ``view``; with ``shadow``, the camera view's plans beside."""
     from robot_agent.sim.expert import LINEAR, ExpertDriver
     from robot_agent.sim.world import SimWorld
 
     world = SimWorld(preset, seed)
-    driver = ExpertDriver(world, seed=seed, view=view)
-    camera = ExpertDriver(world, seed=seed, view="camera") if shadow else None
+    driver = ExpertDriver(world, seed=seed, view=view, fov_deg=fov_deg)
+    camera = ExpertDriver(world, seed=seed, view="camera", fov_deg=fov_deg) if shadow else None
     pairs: Counter[tuple[float, float]] = Counter()
     hits: list[dict[str, Any]] = []
     try:
@@ -63,25 +64,30 @@ def main() -> None:
     ap.add_argument("--suite", default="standard")
     ap.add_argument("--episodes", type=int, default=0, help="only the first N episodes (0: all)")
     ap.add_argument("--worlds", default="", help="comma list: only the suite's episodes in these world kinds")
+    ap.add_argument("--fov", type=float, default=None, help="the camera view's field of view in degrees "
+                    "(default: the robot camera's); wider asks what a wider camera would avoid")
     args = ap.parse_args()
 
+    from robot_agent.sim.robot import CAMERA_FOV_DEG
     from server.closedloop.intervals import rate_per_100m
     from server.closedloop.suite import get_suite
 
+    fov = CAMERA_FOV_DEG if args.fov is None else args.fov
     suite = get_suite(args.suite)
     kinds = {w for w in args.worlds.split(",") if w}
     pairs = [p for p in suite.pairs if not kinds or p[0] in kinds][: args.episodes or None]
     out: dict[str, Any] = {"suite": suite.tag, "episodes": len(pairs), "seconds": suite.seconds,
-                           "rate_hz": suite.rate_hz, "load_avg_start": os.getloadavg(), "rendering": False}
+                           "rate_hz": suite.rate_hz, "camera_fov_deg": fov, "load_avg_start": os.getloadavg(),
+                           "rendering": False}
     t0 = time.perf_counter()
     agree: dict[str, Counter[tuple[float, float]]] = defaultdict(Counter)
     drives: dict[str, list[dict[str, Any]]] = {"full": [], "camera": []}
     for preset, seed in pairs:
-        full = _drive(preset, seed, suite.seconds, suite.rate_hz, "full", shadow=True)
+        full = _drive(preset, seed, suite.seconds, suite.rate_hz, "full", shadow=True, fov_deg=fov)
         agree[preset].update(full["pairs"])
         agree["all"].update(full["pairs"])
         drives["full"].append(full)
-        drives["camera"].append(_drive(preset, seed, suite.seconds, suite.rate_hz, "camera", shadow=False))
+        drives["camera"].append(_drive(preset, seed, suite.seconds, suite.rate_hz, "camera", shadow=False, fov_deg=fov))
 
     def share(c: Counter[tuple[float, float]]) -> float:
         n = sum(c.values())

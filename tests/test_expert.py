@@ -143,3 +143,13 @@ def test_the_camera_view_expert_also_drives_clear(preset):
     assert world.collisions == 0
     assert world.odometer_m > 3.5
     assert set(outputs) <= set(LEVELS)
+
+
+def test_a_wider_camera_view_sees_beside_the_robot():
+    """The field of view is a parameter: at 180 degrees the point to the left is seen, at 65 it is not."""
+    world = SimWorld("empty_room", 0)
+    side = np.array([[0.5, 1.5]])
+    assert not ExpertDriver(world, view="camera")._camera_view(0.0, 0.0, 0.0, side)[2][0]
+    assert ExpertDriver(world, view="camera", fov_deg=180.0)._camera_view(0.0, 0.0, 0.0, side)[2][0]
+    with pytest.raises(ValueError, match="fov_deg"):
+        ExpertDriver(world, view="camera", fov_deg=0.0)

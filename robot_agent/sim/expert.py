@@ -50,7 +50,7 @@ VIEWS = ("full", "camera")
 """What the expert perceives: the whole world, or what its camera sees (module docstring)."""
 VIEW_RANGE_M = 10.0
 """How far the camera view reaches: the simulated depth camera's maximum range."""
-VIEW_RAYS = int(round(CAMERA_FOV_DEG)) + 1
+VIEW_RAYS_PER_DEG = 1
 """Rays across the camera's field of view: one per degree, about 5 cm apart at 3 m."""
 
 
@@ -58,11 +58,16 @@ class ExpertDriver:
     """Decides the angular velocity for each tick of a :class:`SimWorld` run."""
 
     def __init__(self, world: SimWorld, *, reaction_delay_s: float = 0.25, noise: float = 0.1,
-                 seed: int = 0, view: str = "full") -> None:
+                 seed: int = 0, view: str = "full", fov_deg: float = CAMERA_FOV_DEG) -> None:
         if view not in VIEWS:
             raise ValueError(f"unknown expert view {view!r}; known: {', '.join(VIEWS)}")
+        if not 1.0 <= fov_deg <= 359.0:
+            raise ValueError(f"fov_deg must be in [1, 359], not {fov_deg!r}")
         self.world = world
         self.view = view
+        self.fov_deg = float(fov_deg)
+        """The camera view's horizontal field of view: the robot's camera's by default; wider
+        values ask what a wider camera would let a one-frame driver avoid."""
         self.reaction_delay_s = float(reaction_delay_s)
         self.noise = float(noise)
         self.rng = np.random.default_rng([seed, 0xE7])
@@ -156,12 +161,13 @@ class ExpertDriver:
         farther than the surface on their bearing).
         """
         cx, cy = x + CAMERA_POS[0] * math.cos(yaw), y + CAMERA_POS[0] * math.sin(yaw)
-        half = math.radians(CAMERA_FOV_DEG) / 2
-        bearing = yaw + np.linspace(-half, half, VIEW_RAYS)
+        half = math.radians(self.fov_deg) / 2
+        n_rays = int(round(self.fov_deg * VIEW_RAYS_PER_DEG)) + 1
+        bearing = yaw + np.linspace(-half, half, n_rays)
         d = np.stack([np.cos(bearing), np.sin(bearing)], axis=1)
         origin = np.array([cx, cy])
-        t = np.zeros(VIEW_RAYS)
-        hit = np.zeros(VIEW_RAYS, bool)
+        t = np.zeros(n_rays)
+        hit = np.zeros(n_rays, bool)
         for _ in range(64):
             live = ~hit & (t < VIEW_RANGE_M)
             if not live.any():
@@ -181,7 +187,7 @@ class ExpertDriver:
             visible = ((across <= PERSON_RADIUS) & (along > 0) & (along - PERSON_RADIUS < reach)).any(axis=1)
         rel_q = query - origin
         angle = np.angle(np.exp(1j * (np.arctan2(rel_q[:, 1], rel_q[:, 0]) - yaw)))
-        ray = np.clip(np.rint((angle + half) / (2 * half) * (VIEW_RAYS - 1)).astype(int), 0, VIEW_RAYS - 1)
+        ray = np.clip(np.rint((angle + half) / (2 * half) * (n_rays - 1)).astype(int), 0, n_rays - 1)
         reach_q = np.where(hit, t, VIEW_RANGE_M)[ray]
         known = (np.abs(angle) <= half) & (np.hypot(rel_q[:, 0], rel_q[:, 1]) <= reach_q)
         return surface, visible, known
