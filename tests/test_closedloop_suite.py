@@ -162,3 +162,13 @@ def test_episodes_are_sessions_with_expert_labels_and_take_over_markers(tmp_path
         build_dataset(lib, BuildConfig(sessions=[row.id], label="oracle"))
     html = (tmp_path / "cl" / "report.html").read_text()
     assert "95% CI" in html and ep["session_id"] in html
+
+
+def test_an_episode_kept_with_one_expert_view_is_not_reused_for_another() -> None:
+    from server.closedloop.episode_store import identity
+    from server.closedloop.pool import EpisodeTask
+
+    full = EpisodeTask(driver="expert", preset="office", seed=1000, seconds=10.0)
+    camera = EpisodeTask(driver="expert", preset="office", seed=1000, seconds=10.0, expert_view="camera")
+    assert identity(full) != identity(camera)
+    assert "expert_view" not in identity(full)  # episodes kept before the option existed still match

@@ -43,7 +43,10 @@ def identity(task: Any) -> dict[str, Any]:
             "backend": task.backend if task.export else None,
             "preset": task.preset, "seed": int(task.seed), "seconds": float(task.seconds), "rate_hz": float(task.rate_hz),
             "delay_ticks": int(task.delay_ticks), "takeover_s": float(task.takeover_s), "noise": bool(task.noise),
-            "beta": task.beta, "mix_seed": int(task.mix_seed) if task.beta is not None else None}
+            "beta": task.beta, "mix_seed": int(task.mix_seed) if task.beta is not None else None,
+            # the expert's view decides take-overs and mixing; named only when not the default,
+            # so episodes kept before it existed (all full view) are still recognised
+            **({"expert_view": task.expert_view} if getattr(task, "expert_view", "full") != "full" else {})}
 
 
 def path_for(out_dir: Path, index: int, task: Any) -> Path:
