@@ -14,7 +14,12 @@ rate, the expert's default reaction delay and noise) and measures two things:
    are a teacher a one-frame policy can in principle match. Each collision is listed with its
    episode, sim time, pose, the level applied and the geom it hit.
 
-Usage: ``python bench/expert_view.py [--suite standard] [--episodes N] [--worlds office,...] [--fov DEG]``.
+``--view camera-memory`` (or ``--memory S``) gives the camera view a memory of what it saw over the
+last seconds, to ask how many of its collisions are corners that left the frame; ``--drive-only``
+skips the full view's drive and the agreement.
+
+Usage: ``python bench/expert_view.py [--suite standard] [--episodes N] [--worlds office,...] [--fov DEG]
+[--view camera|camera-memory] [--memory S] [--drive-only]``.
 Prints JSON.
 """
 
@@ -29,14 +34,14 @@ from typing import Any
 
 
 def _drive(preset: str, seed: int, seconds: float, rate_hz: float, view: str, shadow: bool,
-           fov_deg: float) -> dict[str, Any]:
-    """One episode driven by the expert with ``view``; with ``shadow``, the camera view's plans beside."""
+           fov_deg: float, camera_view: str = "camera", memory_s: float | None = None) -> dict[str, Any]:
+    """One episode driven by the expert with ``view``; with ``shadow``, ``camera_view``'s plans beside."""
     from robot_agent.sim.expert import LINEAR, ExpertDriver
     from robot_agent.sim.world import SimWorld
 
     world = SimWorld(preset, seed)
-    driver = ExpertDriver(world, seed=seed, view=view, fov_deg=fov_deg)
-    camera = ExpertDriver(world, seed=seed, view="camera", fov_deg=fov_deg) if shadow else None
+    driver = ExpertDriver(world, seed=seed, view=view, fov_deg=fov_deg, memory_s=None if view == "full" else memory_s)
+    camera = ExpertDriver(world, seed=seed, view=camera_view, fov_deg=fov_deg, memory_s=memory_s) if shadow else None
     pairs: Counter[tuple[float, float]] = Counter()
     hits: list[dict[str, Any]] = []
     try:
@@ -66,6 +71,11 @@ def main() -> None:
     ap.add_argument("--worlds", default="", help="comma list: only the suite's episodes in these world kinds")
     ap.add_argument("--fov", type=float, default=None, help="the camera view's field of view in degrees "
                     "(default: the robot camera's); wider asks what a wider camera would avoid")
+    ap.add_argument("--view", choices=("camera", "camera-memory"), default="camera",
+                    help="the one-frame view measured against the full one")
+    ap.add_argument("--memory", type=float, default=None,
+                    help="seconds the camera view remembers what it saw (default: the view's own)")
+    ap.add_argument("--drive-only", action="store_true", help="skip the full view's drive and the agreement")
     args = ap.parse_args()
 
     from robot_agent.sim.robot import CAMERA_FOV_DEG
@@ -77,23 +87,28 @@ def main() -> None:
     kinds = {w for w in args.worlds.split(",") if w}
     pairs = [p for p in suite.pairs if not kinds or p[0] in kinds][: args.episodes or None]
     out: dict[str, Any] = {"suite": suite.tag, "episodes": len(pairs), "seconds": suite.seconds,
-                           "rate_hz": suite.rate_hz, "camera_fov_deg": fov, "load_avg_start": os.getloadavg(),
-                           "rendering": False}
+                           "rate_hz": suite.rate_hz, "camera_fov_deg": fov, "camera_view": args.view,
+                           "memory_s": args.memory, "load_avg_start": os.getloadavg(), "rendering": False}
     t0 = time.perf_counter()
     agree: dict[str, Counter[tuple[float, float]]] = defaultdict(Counter)
     drives: dict[str, list[dict[str, Any]]] = {"full": [], "camera": []}
+    if args.drive_only:
+        del drives["full"]
     for preset, seed in pairs:
-        full = _drive(preset, seed, suite.seconds, suite.rate_hz, "full", shadow=True, fov_deg=fov)
-        agree[preset].update(full["pairs"])
-        agree["all"].update(full["pairs"])
-        drives["full"].append(full)
-        drives["camera"].append(_drive(preset, seed, suite.seconds, suite.rate_hz, "camera", shadow=False, fov_deg=fov))
+        if not args.drive_only:
+            full = _drive(preset, seed, suite.seconds, suite.rate_hz, "full", shadow=True, fov_deg=fov,
+                          camera_view=args.view, memory_s=args.memory)
+            agree[preset].update(full["pairs"])
+            agree["all"].update(full["pairs"])
+            drives["full"].append(full)
+        drives["camera"].append(_drive(preset, seed, suite.seconds, suite.rate_hz, args.view, shadow=False, fov_deg=fov,
+                                       memory_s=args.memory))
 
     def share(c: Counter[tuple[float, float]]) -> float:
         n = sum(c.values())
         return round(sum(v for (a, b), v in c.items() if a == b) / n, 4) if n else float("nan")
 
-    out["agreement"] = {k: {"ticks": sum(c.values()), "same_level": share(c),
+    out["agreement"] = {} if args.drive_only else {k: {"ticks": sum(c.values()), "same_level": share(c),
                             "same_side": round(sum(v for (a, b), v in c.items() if (a > 0) == (b > 0) and (a < 0) == (b < 0))
                                                / max(1, sum(c.values())), 4)}
                         for k, c in sorted(agree.items())}

@@ -10,6 +10,7 @@ from typing import Any
 
 import click
 
+from robot_agent.sim.views import VIEW_HELP, VIEWS
 from robot_agent.zenoh_config import DEFAULT_ENDPOINT, ZenohSettings
 
 
@@ -57,8 +58,8 @@ def zenoh_from_cli(connect: tuple[str, ...], listen: tuple[str, ...], config: Pa
 @click.option("--autodrive", is_flag=True, help="Sim only: the privileged-geometry expert drives (unattended collection).")
 @click.option("--reaction-delay", default=0.25, show_default=True, type=float, help="Expert reaction delay (s).")
 @click.option("--expert-noise", default=0.1, show_default=True, type=float, help="Expert steering noise (0..1).")
-@click.option("--expert-view", type=click.Choice(["full", "camera"]), default="full", show_default=True,
-              help="Sim only: what the expert perceives, the whole world or only what its camera sees.")
+@click.option("--expert-view", type=click.Choice(VIEWS), default="full", show_default=True,
+              help=f"Sim only: what the expert perceives: {VIEW_HELP}.")
 @click.option("--speed", default=1.0, show_default=True, type=float, help="Sim pacing: multiple of real time; 0 = as fast as possible.")
 @click.option("--model", type=click.Path(exists=True, path_type=Path), help="Exported model (file or a run's export/ folder) for autopilot mode.")
 @click.option("--model-store", type=click.Path(file_okay=False, path_type=Path), help="Folder of pushed models; enables deploy from the server.")

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from robot_agent.sim.expert import LEVELS, LINEAR, ExpertDriver
+from robot_agent.sim.expert import LEVELS, LINEAR, MEMORY_S, ExpertDriver
 from robot_agent.sim.world import SimWorld
 
 RATE = 30.0
@@ -153,3 +153,50 @@ def test_a_wider_camera_view_sees_beside_the_robot():
     assert ExpertDriver(world, view="camera", fov_deg=180.0)._camera_view(0.0, 0.0, 0.0, side)[2][0]
     with pytest.raises(ValueError, match="fov_deg"):
         ExpertDriver(world, view="camera", fov_deg=0.0)
+
+
+def test_the_camera_memory_view_keeps_a_wall_that_left_the_frame_for_memory_s():
+    """Facing +x it sees the wall at x = 3; turned to -x, the plain camera view has forgotten it,
+    the remembering one still holds it, until MEMORY_S of sim time has passed."""
+    world = SimWorld("empty_room", 0)
+    plain = ExpertDriver(world, view="camera")
+    memory = ExpertDriver(world, view="camera-memory")
+    assert plain.memory_s == 0.0 and memory.memory_s == MEMORY_S
+    none = np.zeros((0, 2))
+    for expert in (plain, memory):
+        expert._remember(expert._camera_view(0.0, 0.0, 0.0, none)[0])
+    world.advance(1.0)
+    behind = [e._remember(e._camera_view(0.0, 0.0, math.pi, none)[0]) for e in (plain, memory)]
+    assert np.allclose(behind[0][:, 0], -3.0, atol=0.01)  # only the wall now in view
+    assert np.isclose(behind[1][:, 0], 3.0, atol=0.01).sum() >= 60  # the wall ahead, remembered
+    world.advance(MEMORY_S)
+    later = memory._remember(memory._camera_view(0.0, 0.0, math.pi, none)[0])
+    assert np.allclose(later[:, 0], -3.0, atol=0.01)  # forgotten
+    with pytest.raises(ValueError, match="memory_s"):
+        ExpertDriver(world, view="camera", memory_s=-1.0)
+
+
+def test_the_camera_memory_expert_drives_clear_where_people_move():
+    world = SimWorld("crowd", 1)
+    expert = ExpertDriver(world, seed=1, view="camera-memory")
+    drive(world, 40.0, expert.decide)
+    assert world.collisions == 0
+    assert world.odometer_m > 3.5
+
+
+def test_every_entry_point_offers_every_view():
+    """The command lines, the DAgger API and the dagger loop all take the expert's views by name."""
+    import typing
+
+    import click
+
+    from robot_agent.cli import agent as agent_main
+    from robot_agent.sim.views import VIEWS
+    from server.cli.dagger import dagger as dagger_cmd
+    from server.cli.sessions import record_cmd
+    from server.routes.runs import DaggerRequest
+
+    assert typing.get_args(DaggerRequest.model_fields["expert_view"].annotation) == VIEWS
+    for cmd in (agent_main, dagger_cmd, record_cmd):
+        option = next(p for p in cmd.params if p.name == "expert_view")
+        assert isinstance(option.type, click.Choice) and tuple(option.type.choices) == VIEWS

@@ -21,6 +21,11 @@ What it looks at is its ``view``:
   function of what one frame shows (plus its own last level), the information a policy that
   reads one frame has; it is the teacher to compare with when asking how much of the gap between
   a learned policy and the expert is the expert's privileged view.
+- ``"camera-memory"``: the camera view plus what that view showed over the last
+  :data:`MEMORY_S` seconds, kept where it was seen: the static surfaces the robot has just
+  passed, as an operator remembers the corner that left the screen. The camera view alone forgets
+  a corner once it leaves the frame and then sweeps its flank into it; this view is the teacher
+  that does not. People are still seen only where they are now.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import numpy as np
 from robot_agent.safety import STEERING_LEVELS
 from robot_agent.sim.mjcf import PERSON_RADIUS
 from robot_agent.sim.robot import CAMERA_FOV_DEG, CAMERA_POS, CHASSIS_RADIUS
+from robot_agent.sim.views import VIEWS
 from robot_agent.sim.world import SimWorld
 
 LINEAR = 0.1
@@ -46,25 +52,38 @@ MARGIN_M = 0.06
 """Clearance below which an arc point counts as a hit."""
 LOOKAHEAD_M = 3.0
 PEOPLE_PREDICT_S = 2.0
-VIEWS = ("full", "camera")
-"""What the expert perceives: the whole world, or what its camera sees (module docstring)."""
 VIEW_RANGE_M = 10.0
 """How far the camera view reaches: the simulated depth camera's maximum range."""
 VIEW_RAYS_PER_DEG = 1
 """Rays across the camera's field of view: one per degree, about 5 cm apart at 3 m."""
+
+MEMORY_S = 5.0
+"""How long the ``"camera-memory"`` view keeps a seen surface: 0.5 m of driving at 0.1 m/s, more
+than the chassis needs to pass a corner that has just left the frame."""
+
+MEMORY_PERIOD_S = 0.25
+"""How often the remembered view takes in the current one (sim seconds): the surface moves 2.5 cm
+between samples, so denser samples would only repeat points."""
 
 
 class ExpertDriver:
     """Decides the angular velocity for each tick of a :class:`SimWorld` run."""
 
     def __init__(self, world: SimWorld, *, reaction_delay_s: float = 0.25, noise: float = 0.1,
-                 seed: int = 0, view: str = "full", fov_deg: float = CAMERA_FOV_DEG) -> None:
+                 seed: int = 0, view: str = "full", fov_deg: float = CAMERA_FOV_DEG,
+                 memory_s: float | None = None) -> None:
         if view not in VIEWS:
             raise ValueError(f"unknown expert view {view!r}; known: {', '.join(VIEWS)}")
         if not 1.0 <= fov_deg <= 359.0:
             raise ValueError(f"fov_deg must be in [1, 359], not {fov_deg!r}")
         self.world = world
         self.view = view
+        self.memory_s = (MEMORY_S if view == "camera-memory" else 0.0) if memory_s is None else float(memory_s)
+        """How long a camera view keeps what it saw (s): :data:`MEMORY_S` for ``"camera-memory"``,
+        0 for ``"camera"`` unless given; other values ask how much memory a one-frame driver lacks."""
+        if not 0.0 <= self.memory_s <= 600.0:
+            raise ValueError(f"memory_s must be in [0, 600], not {memory_s!r}")
+        self._memory: deque[tuple[float, np.ndarray]] = deque()
         self.fov_deg = float(fov_deg)
         """The camera view's horizontal field of view: the robot's camera's by default; wider
         values ask what a wider camera would let a one-frame driver avoid."""
@@ -125,8 +144,9 @@ class ExpertDriver:
         ry = ay[:, -1:] + self._ray[None, :] * np.sin(end_yaw)
         n_arc = ax.size
         pts = np.concatenate([np.stack([ax.ravel(), ay.ravel()], 1), np.stack([rx.ravel(), ry.ravel()], 1)])
-        if self.view == "camera":
+        if self.view != "full":
             surface, people, known = self._camera_view(x, y, yaw, pts)
+            surface = self._remember(surface)
             clear = _distance_to(pts, surface) - CHASSIS_RADIUS
         else:
             clear, people, known = self.world.layout.sdf(pts) - CHASSIS_RADIUS, None, None
@@ -191,6 +211,23 @@ class ExpertDriver:
         reach_q = np.where(hit, t, VIEW_RANGE_M)[ray]
         known = (np.abs(angle) <= half) & (np.hypot(rel_q[:, 0], rel_q[:, 1]) <= reach_q)
         return surface, visible, known
+
+    def _remember(self, surface: np.ndarray) -> np.ndarray:
+        """``surface`` with the surfaces seen over the last :attr:`memory_s` (all of it if 0 s).
+
+        A sample is taken every :data:`MEMORY_PERIOD_S` of sim time; a clock that went backwards
+        (a new run in the same world) forgets everything.
+        """
+        if self.memory_s <= 0:
+            return surface
+        now = self.world.sim_time
+        if self._memory and now < self._memory[-1][0]:
+            self._memory.clear()
+        if not self._memory or now - self._memory[-1][0] >= MEMORY_PERIOD_S - 1e-9:
+            self._memory.append((now, surface))
+        while self._memory and self._memory[0][0] < now - self.memory_s - 1e-9:
+            self._memory.popleft()
+        return np.concatenate([surface, *(s for _, s in self._memory)])
 
     def _people_clearance(self, ax: np.ndarray, ay: np.ndarray, visible: np.ndarray | None = None) -> np.ndarray:
         """Clearance of arc points to people (only ``visible`` ones if given), moving at constant velocity."""

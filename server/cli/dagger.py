@@ -15,6 +15,7 @@ from typing import Any
 
 import click
 
+from robot_agent.sim.views import VIEW_HELP, VIEWS
 from server.cli.options import data_dir_option
 
 
@@ -42,9 +43,9 @@ from server.cli.options import data_dir_option
 @click.option("--record-suites/--no-record-suites", "record_suites", default=None,
               help="record the suite's episodes as sessions (default: yes, about 6 GB per standard suite; "
                    "with --resume, the chain's own setting unless given).")
-@click.option("--expert-view", type=click.Choice(["full", "camera"]), default="full", show_default=True,
-              help="what the roll-outs' expert perceives, labelling and mixing: the whole world or only its camera "
-                   "view (the suites keep the full view).")
+@click.option("--expert-view", type=click.Choice(VIEWS), default="full", show_default=True,
+              help=f"what the roll-outs' expert perceives, labelling and mixing: {VIEW_HELP} (the suites keep "
+                   "the full view).")
 @click.option("--prune-datasets/--keep-datasets", "prune_datasets", default=None,
               help="delete each finished iteration's aggregate before building the next, its card kept to rebuild it "
                    "(default: keep; with --resume, the chain's own setting unless given).")

@@ -17,6 +17,7 @@ from typing import Any, Callable, Iterable
 
 import click
 
+from robot_agent.sim.views import VIEW_HELP, VIEWS
 from server.catalog import Catalog
 from server.catalog import sessions as db
 from server.cli.options import data_dir_option, open_data_dir
@@ -185,8 +186,8 @@ def show_cmd(data_dir: Path, session_id: str, as_json: bool) -> None:
 @click.option("--rate", "rate_hz", default=30.0, show_default=True, type=click.FloatRange(1, 90), help="Frames per second.")
 @click.option("--expert-noise", default=0.1, show_default=True, type=float, help="Expert steering noise (0..1).")
 @click.option("--reaction-delay", default=0.25, show_default=True, type=float, help="Expert reaction delay (s).")
-@click.option("--expert-view", type=click.Choice(["full", "camera"]), default="full", show_default=True,
-              help="What the expert perceives: the whole world, or only what its camera sees.")
+@click.option("--expert-view", type=click.Choice(VIEWS), default="full", show_default=True,
+              help=f"What the expert perceives: {VIEW_HELP}.")
 @click.option("--queue", "queue_size", default=512, show_default=True, type=click.IntRange(1), help="Recorder queue size.")
 def record_cmd(data_dir: Path, minutes: float, world: str, seed: int, robot_id: str, speed: float,
                rate_hz: float, expert_noise: float, reaction_delay: float, expert_view: str,

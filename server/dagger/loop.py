@@ -38,7 +38,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from robot_agent.sim.expert import VIEWS as EXPERT_VIEWS
+from robot_agent.sim.views import VIEWS as EXPERT_VIEWS
 from server.closedloop.suite import TRAINING_SEED_MAX, get_suite
 
 if TYPE_CHECKING:

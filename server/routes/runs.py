@@ -313,7 +313,7 @@ class DaggerRequest(Body):
     backend: Literal["onnx", "openvino", "torchscript", "auto"] = "onnx"
     dataset_rate_hz: float | None = Field(10.0, gt=0, le=1000)
     record_suites: bool = True  # the suite's episodes as sessions (about 6 GB per standard suite)
-    expert_view: Literal["full", "camera"] = "full"  # what the roll-outs' expert perceives (labels, mixing)
+    expert_view: Literal["full", "camera", "camera-memory"] = "full"  # what the roll-outs' expert perceives (labels, mixing)
     prune_datasets: bool = False  # keep one aggregate on disk at a time (cards kept to rebuild the others)
 
 

@@ -43,7 +43,8 @@ function daggerForm(id) {
   const recordSuites = el('input', { id: 'dagger-record-suites', type: 'checkbox', checked: true });
   // What the roll-outs' expert perceives when it labels and mixes; the suites keep the full view (docs/deploy.md).
   const view = el('select', { id: 'dagger-expert-view' }, el('option', { value: 'full' }, 'the whole world'),
-    el('option', { value: 'camera' }, 'only its camera view'));
+    el('option', { value: 'camera' }, 'only its camera view'),
+    el('option', { value: 'camera-memory' }, 'its camera view and the last 5 s of it'));
   // Keep one aggregate on disk at a time: each finished iteration's goes, its card kept to rebuild it.
   const prune = el('input', { id: 'dagger-prune-datasets', type: 'checkbox' });
   const status = el('span', { class: 'muted', id: 'dagger-status' });
