@@ -68,9 +68,15 @@ def test_straight_model_and_expert_on_two_episodes(tmp_path: Path) -> None:
     assert e["level_share"]["+0.0"] < 1.0
     assert all(ep["speedup"] > 1.0 for ep in model["episodes"] + expert["episodes"])  # faster than real time
     html = (tmp_path / "cl" / "report.html").read_text()
-    # the rates and levels charts and one figure per episode with both drivers side by side (matplotlib,
-    # tests/test_closedloop_figures.py)
-    assert html.count("<svg") == 4 and "collision" in html and "expert" in html
+    # Each collision the straight driver drove into is kept with where it touched the chassis.
+    touched = [c for ep in s_episodes(tmp_path) for c in ep["contacts"] if c["driver"] == "model"]
+    assert model["contacts"]["contacts"] == len(touched) == a["collisions"] >= 1
+    assert all(-180.0 <= c["bearing_deg"] <= 180.0 and c["hit"] for c in touched)
+    assert expert["contacts"]["contacts"] == 0
+    # the rates, levels and contact-bearing charts and one figure per episode with both drivers side by side
+    # (matplotlib, tests/test_closedloop_figures.py)
+    assert html.count("<svg") == 5 and "collision" in html and "expert" in html
+    assert "Where collisions touched the robot" in html and "with walls and obstacles" in html
     assert (tmp_path / "cl" / "figures" / "episode-00-office-1018.pdf").exists() and (tmp_path / "cl" / "figures.zip").exists()
     saved = json.loads((tmp_path / "cl" / "summary.json").read_text())
     assert saved["drivers"]["straight"]["aggregate"]["collisions"] == a["collisions"]
@@ -78,6 +84,11 @@ def test_straight_model_and_expert_on_two_episodes(tmp_path: Path) -> None:
     events = [json.loads(x) for x in (tmp_path / "cl" / "progress.jsonl").read_text().splitlines()]
     assert [ev["type"] for ev in events] == ["start"] + ["episode"] * 4 + ["end"]
     assert not math.isnan(a["speedup"])
+
+
+def s_episodes(data_dir: Path) -> list[dict]:
+    """The results of the episodes a suite kept under ``data_dir`` (server.closedloop.episode_store)."""
+    return [json.loads(p.read_text())["result"] for p in sorted((data_dir / "cl" / "episodes").glob("*.json"))]
 
 
 def test_an_episode_is_reproducible(tmp_path: Path) -> None:

@@ -56,6 +56,9 @@ class SimWorld:
         self._last_contact_t = -math.inf
         self.collision_time_s = 0.0
         self.last_hit: str | None = None
+        self.last_collision: dict[str, Any] | None = None
+        """The latest collision's onset: sim time ``t``, the geom ``hit``, the contact point
+        ``contact_xy`` and the chassis pose ``pose`` (x, y, yaw) at that instant."""
         self.odometer_m = 0.0
         self._slow_s = 0.0
         mj.mj_forward(self.model, self.data)
@@ -92,11 +95,13 @@ class SimWorld:
                 d.mocap_pos[self._person_mocap, :2] = self.crowd.pos
             mj.mj_step(m, d)
             if d.ncon and self._is_chassis[d.contact.geom].any():
+                name, contact_xy = self._contact()
                 if d.time - self._last_contact_t > COLLISION_GAP_S:
                     self.collisions += 1
+                    self.last_collision = {"t": float(d.time), "hit": name, "contact_xy": contact_xy, "pose": self.pose()}
                 self._last_contact_t = d.time
                 self.collision_time_s += ts
-                self.last_hit = self._hit_name()
+                self.last_hit = name
 
     @property
     def in_collision(self) -> bool:
@@ -117,13 +122,15 @@ class SimWorld:
             self.crowd.plan(xy, PLAN_PERIOD_S)
         self._next_plan = self.data.time + PLAN_PERIOD_S
 
-    def _hit_name(self) -> str:
+    def _contact(self) -> tuple[str, tuple[float, float]]:
+        """The geom the chassis touches and the contact point (x, y), for the first such contact."""
         mj, d = self._mj, self.data
-        for g1, g2 in d.contact.geom[: d.ncon]:
+        for k, (g1, g2) in enumerate(d.contact.geom[: d.ncon]):
             if g1 in self._chassis or g2 in self._chassis:
                 other = g2 if g1 in self._chassis else g1
-                return mj.mj_id2name(self.model, mj.mjtObj.mjOBJ_GEOM, int(other)) or str(other)
-        return ""
+                name = mj.mj_id2name(self.model, mj.mjtObj.mjOBJ_GEOM, int(other)) or str(other)
+                return name, (float(d.contact.pos[k][0]), float(d.contact.pos[k][1]))
+        return "", (math.nan, math.nan)
 
     # --- robot state ---------------------------------------------------------------
     def pose(self) -> tuple[float, float, float]:

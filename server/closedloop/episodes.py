@@ -26,6 +26,7 @@ import numpy as np
 from robot_agent.hardware.base import CameraFrame
 from robot_agent.protocol import Mode
 from robot_agent.safety import LINEAR_SPEED, quantize_angular
+from server.closedloop import contacts
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +96,7 @@ class EpisodeResult:
     wall_s: float = 0.0
     model_ms: float | None = None
     session_id: str | None = None  # the recorded session, when the episode was recorded
+    contacts: list[dict[str, Any]] = field(default_factory=list)  # each collision onset: server.closedloop.contacts
 
 
 class SyncAutopilot:
@@ -156,6 +158,11 @@ class SafetyOperator:
         stuck = bool(self.world.stuck)
         new_hit = status.collisions > self._last_collisions
         self._last_collisions = status.collisions
+        collision = getattr(self.world, "last_collision", None)
+        if new_hit and collision is not None:
+            drove = self.result.ticks[-1].driver if self.result.ticks else ("expert" if self.model is None else "model")
+            self.result.contacts.append(contacts.describe(collision, drove, t, self.result.ticks,
+                                                          layout=getattr(self.world, "layout", None)))
         # The expert plans once per sim time: the frame's expert label (the agent's labeler) and
         # this decision read the same plan, so labelling does not change how the expert drives.
         expert_w = float(self.expert.decide(float(getattr(self.world, "sim_time", t))))

@@ -8,6 +8,8 @@
   intervals, the collision-free share of episodes with its Wilson interval) as points with error bars;
 - collisions per 100 m per world kind and driver, with the same intervals;
 - the share of driving time at each steering level, grouped bars per driver;
+- where the collisions touched the chassis: a polar histogram of contact bearings per driver,
+  with the camera's field of view shaded (:mod:`server.closedloop.contacts`);
 - the DAgger curve: collisions per 100 m per iteration with 95 % exact Poisson intervals as
   error bars, the expert's rate and interval as a line and band.
 
@@ -21,6 +23,7 @@ import math
 from typing import Any, Sequence
 
 from robot_agent.sim.presets import make_layout
+from robot_agent.sim.robot import CAMERA_FOV_DEG
 from server.closedloop.episodes import EpisodeResult
 from server.closedloop.metrics import LEVEL_KEYS
 from server.plots import PALETTE, Fig, new_figure, styled
@@ -206,6 +209,45 @@ def worlds_figure(worlds: dict[str, dict[str, dict[str, Any]]]) -> Fig:
                "same episodes.", fig)
 
 
+def contacts_figure(summaries: dict[str, dict[str, Any]], fov_deg: float) -> Fig:
+    """Where the drivers' collisions touched the chassis: a polar histogram of the contact bearings
+    (:data:`server.closedloop.contacts.SECTOR_DEG` sectors, ahead at the top, left on the left),
+    one colour per driver, with the camera's field of view shaded."""
+    import numpy as np
+    from matplotlib.ticker import MaxNLocator
+
+    from server.closedloop.contacts import SECTOR_DEG
+
+    names = [n for n in summaries if summaries[n].get("contacts")]
+    fig, (ax,) = new_figure(size=(4.2, 4.2), subplot_kw={"projection": "polar"})
+    ax.set_theta_zero_location("N")  # ahead at the top; bearings are positive to the left (counter-clockwise)
+    half = math.radians(fov_deg / 2)
+    ax.fill_between(np.linspace(-half, half, 32), 0, 1e9, color="#1f77b4", alpha=0.08, lw=0,
+                    label=f"camera's field of view ({fov_deg:.0f}°)")
+    width = math.radians(SECTOR_DEG) * 0.85 / max(len(names), 1)
+    top = 1
+    for i, name in enumerate(names):
+        sec = summaries[name]["sectors"]
+        angles = [math.radians(float(k)) + (i - (len(names) - 1) / 2) * width for k in sec]
+        counts = [int(v) for v in sec.values()]
+        top = max(top, *counts)
+        s = summaries[name]
+        ax.bar(angles, counts, width=width, color=driver_color(name, i), alpha=0.85,
+               label=f"{name}: {s['unseen']} of {s['contacts'] - s.get('people', 0)} unseen for {s['recent_s']:g} s"
+                     + (f"; {s['people']} with people" if s.get("people") else ""))
+    ax.set_ylim(0, top * 1.1)
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True, nbins=4))  # counts
+    ax.set_xticks([math.radians(a) for a in range(0, 360, 45)],
+                  ["ahead", "45° L", "left", "135° L", "behind", "135° R", "right", "45° R"])
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), fontsize=7)
+    return Fig("contact-bearings", "Where collisions touched the robot",
+               "Collisions each driver drove into (take-overs' own left out), counted by the bearing of the contact point off "
+               f"the robot's heading in {SECTOR_DEG}° sectors (ahead at the top, left on the left). The shaded wedge is the "
+               "camera's field of view. The legend counts the contacts whose point no frame showed in the second before the "
+               "contact (looking back along the episode, from the camera 0.16 m ahead of the centre, walls in the way): "
+               "what a one-frame policy could not see as it closed in.", fig)
+
+
 @styled
 def closedloop_figures(summary: dict[str, Any], episodes: dict[str, list[EpisodeResult]]) -> list[Fig]:
     """The closed-loop report's figures: the rates with their intervals, the steering-level shares,
@@ -217,6 +259,9 @@ def closedloop_figures(summary: dict[str, Any], episodes: dict[str, list[Episode
                                                                        for w in summary["drivers"][n]["by_world"]}) > 1:
         out.append(worlds_figure({n: summary["drivers"][n]["by_world"] for n in names}))
     out += [levels_figure({n: summary["drivers"][n]["aggregate"]["level_share"] for n in names})]
+    touched = {n: summary["drivers"][n]["contacts"] for n in names if (summary["drivers"][n].get("contacts") or {}).get("contacts")}
+    if touched:
+        out.append(contacts_figure(touched, float(summary.get("settings", {}).get("camera_fov_deg", CAMERA_FOV_DEG))))
     count = max((len(episodes.get(n, [])) for n in names), default=0)
     for i in range(count):
         runs = [(n, episodes[n][i], summary["drivers"][n]["episodes"][i]) for n in names if i < len(episodes.get(n, []))]

@@ -100,6 +100,7 @@ operator turns in place until clear, drives {s['takeover_s']:g} s, and hands bac
 <table><tr><th></th>{head}</tr>{''.join(body)}</table>
 {(f"<h2>By world kind</h2><p>Collisions per 100 m [95% CI] (collisions in distance driven); collision-free episodes.</p>"
   f"<table><tr><th>world</th>{head}</tr>{''.join(by_world)}</table>") if len(worlds) > 1 else ""}
+{_contacts_p(summary)}
 <p><a href="{FIGURES_ZIP}" download>Download the figures</a> (SVG, PDF and 300 dpi PNG, {len(figs)} figures).</p>
 {figure_html(others)}
 <h2>Episodes</h2>
@@ -125,6 +126,20 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     methods = summary.get("intervals") or {}
     lines.append(f"intervals: rates {methods.get('rate', '')}; share {methods.get('share', '')}")
     return lines
+
+
+def _contacts_p(summary: dict[str, Any]) -> str:
+    """One sentence: per driver, how many of the collisions it drove into no recent frame showed."""
+    parts = []
+    for n, d in summary["drivers"].items():
+        c = d.get("contacts") or {}
+        if c.get("contacts"):
+            people = f", and {c['people']} with people" if c.get("people") else ""
+            parts.append(f"{html.escape(n)}: {c['unseen']} of {c['contacts'] - c.get('people', 0)} with walls and obstacles{people}")
+    if not parts:
+        return ""
+    return ("<p>Collisions whose contact point no frame showed in the last second before the contact (a corner that had "
+            "left the view, something beside or behind): " + "; ".join(parts) + ". Bearings in the figure below.</p>")
 
 
 def _world_cell(a: dict[str, Any] | None) -> str:

@@ -18,7 +18,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from server.closedloop import episode_store
+from robot_agent.sim.robot import CAMERA_FOV_DEG
+from server.closedloop import contacts, episode_store
 from server.closedloop.episodes import RATE_HZ, TAKEOVER_S, EpisodeResult
 from server.closedloop.metrics import (
     INTERVAL_METHODS,
@@ -164,7 +165,8 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
         "suite": sv.to_dict(),
         "settings": {"episodes": len(sv.pairs), "seconds": sv.seconds, "worlds": sv.worlds, "seed0": min(s for _, s in sv.pairs),
                      "plan": plan, "rate_hz": sv.rate_hz, "delay_ticks": sv.delay_ticks, "takeover_s": sv.takeover_s,
-                     "backend": backend, "noise": sv.noise, "workers": workers, "recorded": record},
+                     "backend": backend, "noise": sv.noise, "workers": workers, "recorded": record,
+                     "camera_fov_deg": CAMERA_FOV_DEG},
         "intervals": dict(INTERVAL_METHODS),
         "wall_s": round(wall, 1),
         "resumed_episodes": len(kept),
@@ -176,7 +178,9 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
         if name in run_dirs:
             card = run_dirs[name] / "export" / "model_card.json"
             info = json.loads(card.read_text()).get("model") if card.exists() else None
-        summary["drivers"][name] = {"model": info, "aggregate": aggregate(per), "by_world": by_world(per), "episodes": per}
+        summary["drivers"][name] = {"model": info, "aggregate": aggregate(per), "by_world": by_world(per),
+                                    "contacts": contacts.summarize([c for e in results[name] for c in e.contacts]),
+                                    "episodes": per}
     summary["differ_from_expert"] = comparisons(summary["drivers"])
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=_nan_safe))
     write_report(out_dir, summary, results)
