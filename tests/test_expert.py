@@ -156,22 +156,25 @@ def test_a_wider_camera_view_sees_beside_the_robot():
 
 
 def test_the_camera_memory_view_keeps_a_wall_that_left_the_frame_for_memory_s():
-    """Facing +x it sees the wall at x = 3; turned to -x, the plain camera view has forgotten it,
-    the remembering one still holds it, until MEMORY_S of sim time has passed."""
+    """At (2, 0) facing +x it sees the wall at x = 3; turned to -x, the plain camera view has
+    forgotten it, the remembering one still holds it, until MEMORY_S of sim time has passed."""
     world = SimWorld("empty_room", 0)
     plain = ExpertDriver(world, view="camera")
     memory = ExpertDriver(world, view="camera-memory")
     assert plain.memory_s == 0.0 and memory.memory_s == MEMORY_S
     none = np.zeros((0, 2))
     for expert in (plain, memory):
-        expert._remember(expert._camera_view(0.0, 0.0, 0.0, none)[0])
+        expert._remember(expert._camera_view(2.0, 0.0, 0.0, none)[0], 2.0, 0.0)
     world.advance(1.0)
-    behind = [e._remember(e._camera_view(0.0, 0.0, math.pi, none)[0]) for e in (plain, memory)]
-    assert np.allclose(behind[0][:, 0], -3.0, atol=0.01)  # only the wall now in view
-    assert np.isclose(behind[1][:, 0], 3.0, atol=0.01).sum() >= 60  # the wall ahead, remembered
+    behind = [e._remember(e._camera_view(2.0, 0.0, math.pi, none)[0], 2.0, 0.0) for e in (plain, memory)]
+    assert (behind[0][:, 0] < 0).all()  # only the far side of the room, now in view
+    assert np.isclose(behind[1][:, 0], 3.0, atol=0.01).sum() >= 50  # the wall ahead, remembered
+    # Out of reach (4 m away at -2, 0), the remembered wall cannot change a plan and is left out.
+    far = memory._remember(memory._camera_view(-2.0, 0.0, math.pi, none)[0], -2.0, 0.0)
+    assert (far[:, 0] < 0).all()
     world.advance(MEMORY_S)
-    later = memory._remember(memory._camera_view(0.0, 0.0, math.pi, none)[0])
-    assert np.allclose(later[:, 0], -3.0, atol=0.01)  # forgotten
+    later = memory._remember(memory._camera_view(2.0, 0.0, math.pi, none)[0], 2.0, 0.0)
+    assert (later[:, 0] < 0).all()  # forgotten
     with pytest.raises(ValueError, match="memory_s"):
         ExpertDriver(world, view="camera", memory_s=-1.0)
 

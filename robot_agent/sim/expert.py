@@ -61,6 +61,15 @@ MEMORY_S = 5.0
 """How long the ``"camera-memory"`` view keeps a seen surface: 0.5 m of driving at 0.1 m/s, more
 than the chassis needs to pass a corner that has just left the frame."""
 
+MEMORY_CELL_M = 0.01
+"""Remembered surface points closer than this (one per grid cell) are one point: a clearance
+changes by at most the cell's diagonal, 1.4 cm, against the planner's 6 cm margin."""
+
+MEMORY_REACH_M = 2.0
+"""Remembered points farther from the robot than this are left out: the arcs run 1 m, the room
+term counts clearance up to 0.6 m and the chassis adds 0.18 m, so they cannot change an arc's
+score; the lead, the one term that looks farther, counts only what is in view now."""
+
 MEMORY_PERIOD_S = 0.25
 """How often the remembered view takes in the current one (sim seconds): the surface moves 2.5 cm
 between samples, so denser samples would only repeat points."""
@@ -146,7 +155,7 @@ class ExpertDriver:
         pts = np.concatenate([np.stack([ax.ravel(), ay.ravel()], 1), np.stack([rx.ravel(), ry.ravel()], 1)])
         if self.view != "full":
             surface, people, known = self._camera_view(x, y, yaw, pts)
-            surface = self._remember(surface)
+            surface = self._remember(surface, x, y)
             clear = _distance_to(pts, surface) - CHASSIS_RADIUS
         else:
             clear, people, known = self.world.layout.sdf(pts) - CHASSIS_RADIUS, None, None
@@ -212,8 +221,9 @@ class ExpertDriver:
         known = (np.abs(angle) <= half) & (np.hypot(rel_q[:, 0], rel_q[:, 1]) <= reach_q)
         return surface, visible, known
 
-    def _remember(self, surface: np.ndarray) -> np.ndarray:
-        """``surface`` with the surfaces seen over the last :attr:`memory_s` (all of it if 0 s).
+    def _remember(self, surface: np.ndarray, x: float, y: float) -> np.ndarray:
+        """``surface`` with the surfaces seen over the last :attr:`memory_s` that lie within
+        :data:`MEMORY_REACH_M` of the robot at (x, y) (``surface`` alone if 0 s).
 
         A sample is taken every :data:`MEMORY_PERIOD_S` of sim time; a clock that went backwards
         (a new run in the same world) forgets everything.
@@ -227,7 +237,13 @@ class ExpertDriver:
             self._memory.append((now, surface))
         while self._memory and self._memory[0][0] < now - self.memory_s - 1e-9:
             self._memory.popleft()
-        return np.concatenate([surface, *(s for _, s in self._memory)])
+        # The same walls come back in every sample: keep the remembered points within reach, one per
+        # MEMORY_CELL_M cell (an original point, not the cell's centre), so the clearance costs
+        # what one or two views do rather than twenty.
+        seen = np.concatenate([s for _, s in self._memory])
+        seen = seen[np.hypot(seen[:, 0] - x, seen[:, 1] - y) <= MEMORY_REACH_M]
+        _, first = np.unique(np.floor(seen / MEMORY_CELL_M).astype(np.int64), axis=0, return_index=True)
+        return np.concatenate([surface, seen[np.sort(first)]])
 
     def _people_clearance(self, ax: np.ndarray, ay: np.ndarray, visible: np.ndarray | None = None) -> np.ndarray:
         """Clearance of arc points to people (only ``visible`` ones if given), moving at constant velocity."""
