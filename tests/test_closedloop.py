@@ -128,3 +128,29 @@ def test_eval_cli_closed_loop(tmp_path: Path) -> None:
     assert missing.exit_code != 0 and "no run 'nope'" in missing.output
     two = CliRunner().invoke(main, ["eval", "a", "b", "--data-dir", str(tmp_path)])
     assert two.exit_code != 0 and "one RUN" in two.output
+
+
+def test_extra_reference_experts_drive_the_same_episodes_seeing_only_their_view(tmp_path: Path) -> None:
+    """``steerlab closedloop --expert-view camera-memory``: the full-view expert and one that sees only
+    the camera's view and its last 5 s drive the same episode; kept episodes tell the two apart."""
+    from click.testing import CliRunner
+
+    from server.cli import main
+
+    args = ["closedloop", "--episodes", "1", "--seconds", "3", "--worlds", "office", "--rate", "10", "--no-record",
+            "--expert-view", "camera-memory", "--json", "--data-dir", str(tmp_path), "--out", str(tmp_path / "cl")]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert list(summary["drivers"]) == ["expert", "expert-camera-memory"]
+    full, memory = (summary["drivers"][n]["episodes"][0] for n in ("expert", "expert-camera-memory"))
+    assert (full["preset"], full["seed"]) == (memory["preset"], memory["seed"]) == ("office", 1000)
+    assert memory["driving_distance_m"] > 0.2
+    assert "expert-camera-memory" in summary["differ_from_expert"]
+    kept = sorted(p.name for p in (tmp_path / "cl" / "episodes").glob("*.json"))
+    assert kept == ["0000-expert-office-1000.json", "0001-expert-camera-memory-office-1000.json"]
+    assert json.loads((tmp_path / "cl" / "episodes" / kept[1]).read_text())["identity"]["expert_view"] == "camera-memory"
+    bad = CliRunner().invoke(main, ["closedloop", "--expert-view", "xray", "--data-dir", str(tmp_path)])
+    assert bad.exit_code != 0 and "xray" in bad.output
+    with pytest.raises(ValueError, match="extra reference experts"):
+        run_closed_loop([], episodes=1, seconds=1.0, data_dir=tmp_path, worlds=["office"], expert_views=("full",))

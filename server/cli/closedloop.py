@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 import click
 
+from robot_agent.sim.views import VIEWS
 from server.cli.figures import copy_figures, figures_options, prepare_figures_dir
 from server.cli.options import data_dir_option
 from server.cli.progress import Progress
@@ -107,6 +108,9 @@ def queue_closed_loop(data_dir: Path, args: dict[str, Any]) -> int:
 @click.option("--rate", "rate_hz", type=click.FloatRange(1, 90), default=RATE_HZ, show_default=True,
               help="agent loop rate in Hz (sim time).")
 @click.option("--no-expert", is_flag=True, help="leave out the expert's reference episodes.")
+@click.option("--expert-view", "expert_views", multiple=True, type=click.Choice([v for v in VIEWS if v != "full"]),
+              help="also drive the episodes with an expert that sees only this view, as driver expert-<view> "
+                   "(repeatable): the teachers of one-frame policies, measured like them.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="output folder [default: <data-dir>/closedloop/<timestamp>].")
 @click.option("--json", "as_json", is_flag=True, help="print the summary as JSON.")
@@ -119,7 +123,7 @@ def queue_closed_loop(data_dir: Path, args: dict[str, Any]) -> int:
 @figures_options(FIGURES_HELP)
 @data_dir_option
 def closedloop(run_ids: tuple[str, ...], episodes: int, seconds: float, worlds: str, seed0: int, backend: str,
-               rate_hz: float, no_expert: bool, out: Path | None, as_json: bool, suite: str | None, workers: int | None,
+               rate_hz: float, no_expert: bool, expert_views: tuple[str, ...], out: Path | None, as_json: bool, suite: str | None, workers: int | None,
                no_record: bool, queue: bool, figures_dir: Path | None, formats: tuple[str, ...], data_dir: Path) -> None:
     """Evaluate exported models closed-loop in held-out sim worlds (summary.json, report.html).
 
@@ -132,9 +136,11 @@ def closedloop(run_ids: tuple[str, ...], episodes: int, seconds: float, worlds: 
             raise click.UsageError("--queue writes to <data-dir>/closedloop/job-<id>/: leave out --out, --json and --figures-dir")
         args = {"run_ids": [r for r in run_ids if r != "expert"], "episodes": episodes, "seconds": seconds,
                 "worlds": [w for w in worlds.split(",") if w], "seed0": seed0, "rate_hz": rate_hz, "suite": suite,
-                "backend": backend, "expert": not no_expert, "workers": workers, "record": not no_record}
+                "backend": backend, "expert": not no_expert, "workers": workers, "record": not no_record,
+                "expert_views": list(expert_views)}
         click.echo(str(queue_closed_loop(data_dir, args)))
         return
     closed_loop_cli([r for r in run_ids if r != "expert"], data_dir, episodes=episodes, seconds=seconds, worlds=worlds,
-                    as_json=as_json, seed0=seed0, backend=backend, rate_hz=rate_hz, expert=not no_expert, out=out,
+                    as_json=as_json, seed0=seed0, backend=backend, rate_hz=rate_hz, expert=not no_expert,
+                    expert_views=expert_views, out=out,
                     suite=suite, workers=workers, record=not no_record, figures_dir=figures_dir, formats=formats)

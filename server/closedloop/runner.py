@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from robot_agent.sim.robot import CAMERA_FOV_DEG
+from robot_agent.sim.views import VIEWS as EXPERT_VIEWS
 from server.closedloop import contacts, episode_store
 from server.closedloop.episodes import RATE_HZ, TAKEOVER_S, EpisodeResult
 from server.closedloop.metrics import (
@@ -86,7 +87,8 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
                     threads: int | None = 1, expert: bool = True, delay_ticks: int = 1, takeover_s: float = TAKEOVER_S,
                     out: str | Path | None = None, noise: bool = True, rate_hz: float = RATE_HZ,
                     progress: Callable[[dict[str, Any]], None] | None = None, suite: str | Suite | None = None,
-                    record: bool = True, workers: int = 1, tags: dict[str, Any] | None = None) -> dict[str, Any]:
+                    record: bool = True, workers: int = 1, tags: dict[str, Any] | None = None,
+                    expert_views: Sequence[str] = ()) -> dict[str, Any]:
     """Evaluate each run's exported model closed-loop; return the summary (also written to ``out``).
 
     With ``suite`` (a name from :data:`server.closedloop.suite.SUITES`, or a :class:`Suite`) the
@@ -95,8 +97,14 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
     the presets of the first run's training sessions, or ``["office"]``). Every model and the
     expert drive the same episodes. ``record`` writes each episode as a session (tagged with
     the suite, driver and episode, plus ``tags``); ``workers`` > 1 drives episodes in that many
-    processes.
+    processes. ``expert_views`` adds a reference expert per view named (``camera``,
+    ``camera-memory``: :mod:`robot_agent.sim.expert`), as drivers ``expert-<view>`` on the same
+    episodes; each such episode's expert sees only that view, take-overs included.
     """
+    unknown = [v for v in expert_views if v not in EXPERT_VIEWS or v == "full"]
+    if unknown:
+        raise ValueError(f"unknown expert view(s) {', '.join(map(repr, unknown))}; extra reference experts are "
+                         f"{', '.join(v for v in EXPERT_VIEWS if v != 'full')} (the full-view expert is `expert`)")
     data = Path(data_dir) if data_dir is not None else default_data_dir()
     run_dirs = {r: data / "runs" / r for r in run_ids}
     for r, d in run_dirs.items():
@@ -128,8 +136,9 @@ def run_closed_loop(run_ids: list[str], episodes: int = 5, seconds: float = 60.0
         from server.settings import DataDir
 
         Catalog(DataDir(data).ensure().catalog).close()
-    names = list(run_dirs) + (["expert"] if expert else [])
-    tasks = [EpisodeTask(driver=name, preset=w, seed=seed, seconds=sv.seconds, episode=i,
+    views = {f"expert-{v}": v for v in dict.fromkeys(expert_views)}
+    names = list(run_dirs) + (["expert"] if expert else []) + list(views)
+    tasks = [EpisodeTask(driver=name, preset=w, seed=seed, seconds=sv.seconds, episode=i, expert_view=views.get(name, "full"),
                          export=str(run_dirs[name] / "export") if name in run_dirs else None, backend=backend, threads=threads,
                          rate_hz=sv.rate_hz, delay_ticks=sv.delay_ticks, takeover_s=sv.takeover_s, noise=sv.noise,
                          data_dir=str(data) if record else None,

@@ -4,7 +4,8 @@
 ``worlds``, ``seed0`` and ``rate_hz``, or ``suite`` (``standard`` | ``quick``, which overrides
 those); optionally ``backend`` (the learned drivers' runtime, default ``onnx``), ``expert``
 (default true: the expert drives the same episodes), ``workers`` (episode processes) and
-``record`` (default true: episodes become sessions).
+``record`` (default true: episodes become sessions) and ``expert_views`` (extra reference
+experts that see only that view, e.g. ``["camera-memory"]``).
 Everything goes to :func:`out_dir` (``<data>/closedloop/job-<N>/``): progress.jsonl while it runs, summary.json and report.html at the end (see
 :func:`server.closedloop.runner.run_closed_loop`). Progress goes to stdout as ``@progress``
 lines: the runner's ``start``, ``episode`` (with ``done`` and ``total``) and ``end`` events.
@@ -48,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
         run_closed_loop(list(a["run_ids"]), int(a.get("episodes", 5)), float(a.get("seconds", 60.0)), data_dir=job.data_dir,
                         worlds=a.get("worlds") or None, out=out_dir(job.data_dir, job.job_id), progress=P.emit,
                         suite=a.get("suite") or None, workers=int(a.get("workers") or default_workers()),
-                        record=bool(a.get("record", True)), **optional)
+                        record=bool(a.get("record", True)), expert_views=tuple(a.get("expert_views") or ()), **optional)
     except Cancelled:
         return P.EXIT_CANCELLED
     return P.EXIT_DONE
