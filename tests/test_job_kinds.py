@@ -135,16 +135,19 @@ def test_a_closed_loop_evaluation_runs_as_a_queue_job(client: TestClient) -> Non
     s = client.app.state.services
     assert client.post("/api/deploy/closedloop", json={"run_ids": ["nope"]}).status_code == 404
     assert client.get("/api/deploy/closedloop/999999").status_code == 404
+    bad = client.post("/api/deploy/closedloop", json={"run_ids": ["exported"], "expert_views": ["xray"]})
+    assert bad.status_code == 422
     r = client.post("/api/deploy/closedloop", json={"run_ids": ["exported"], "episodes": 1, "seconds": 2,
-                                                    "worlds": ["empty_room"]})
+                                                    "worlds": ["empty_room"], "expert_views": ["camera"]})
     assert r.status_code == 202, r.text
     view = r.json()
     assert view["state"] == "queued" and view["request"]["runs"] == ["exported"]
     job = s.jobs.wait(view["id"], timeout=300)
     assert job.status == "done", job.error
     done = client.get(f"/api/deploy/closedloop/{view['id']}").json()
-    assert done["state"] == "done" and done["done"] == done["total"] == 2  # the model and the expert, one episode each
-    assert set(done["summary"]) == {"exported", "expert"}
+    # the model, the expert and the camera-view expert, one episode each
+    assert done["state"] == "done" and done["done"] == done["total"] == 3
+    assert set(done["summary"]) == {"exported", "expert", "expert-camera"}
     assert done["result"] == f"job-{view['id']}"  # its figures, as the Deploy page shows them
     figures = client.get(f"/api/deploy/results/{done['result']}/figures").json()
     assert [f["name"] for f in figures["figures"]][:2] == ["rates", "steering-levels"]

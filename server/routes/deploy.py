@@ -54,6 +54,8 @@ class ClosedLoopRequest(Body):
     suite: Literal["standard", "quick"] | None = None  # a named suite overrides episodes, seconds and worlds
     backend: Literal["onnx", "openvino", "torchscript", "auto"] = "onnx"  # the learned drivers' runtime
     expert: bool = True  # the expert drives the same episodes, as the reference
+    # extra reference experts that see only this view, as drivers expert-<view> (robot_agent.sim.views)
+    expert_views: list[Literal["camera", "camera-memory"]] = Field(default_factory=list, max_length=2)
 
 
 def _runs_with_exports(s: Services, run_ids: list[str]) -> None:
@@ -311,7 +313,8 @@ def start_closed_loop(body: ClosedLoopRequest, s: ServicesDep) -> ClosedLoopView
 
     _runs_with_exports(s, body.run_ids)
     job = s.jobs.submit(KIND, {"run_ids": body.run_ids, "episodes": body.episodes, "seconds": body.seconds,
-                               "worlds": body.worlds, "suite": body.suite, "backend": body.backend, "expert": body.expert})
+                               "worlds": body.worlds, "suite": body.suite, "backend": body.backend, "expert": body.expert,
+                               "expert_views": list(dict.fromkeys(body.expert_views))})
     return _closed_loop_view(s, job)
 
 
