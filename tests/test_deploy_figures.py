@@ -140,6 +140,23 @@ def test_the_deploy_page_shows_the_ticked_runs_closed_loop_figures(data: tuple[D
             with page.expect_download() as dl:
                 links.nth(1).click()
             assert Path(dl.value.path()).read_bytes().startswith(b"%PDF-")
+            # The closed-loop form asks for the camera-view experts when ticked (the request as sent; the
+            # route itself is tested in tests/test_job_kinds.py).
+            sent: list[dict] = []
+
+            def capture(route: Any) -> None:
+                sent.append(json.loads(route.request.post_data or "{}"))
+                route.abort()
+
+            page.route("**/api/deploy/closedloop", lambda route: capture(route) if route.request.method == "POST"
+                       else route.continue_())
+            page.select_option("#closedloop-suite", "quick")
+            page.check("#closedloop-camera-experts")
+            page.click("button:text('Evaluate ticked runs')")
+            page.wait_for_function("document.body.innerText.includes('closed loop:')", timeout=10000)
+            assert sent and sent[-1]["run_ids"] == ["straight"] and sent[-1]["suite"] == "quick"
+            assert sent[-1]["expert_views"] == ["camera", "camera-memory"]
+            page.unroute("**/api/deploy/closedloop")
             page.uncheck("#deploy-runs input[data-run='straight']")  # back to nothing shown
             page.wait_for_selector("#closedloop-figures :text('No closed-loop figures yet')", timeout=10000)
             page.click(f"#deploy-runs button[data-show-result='{name}']")  # or pick the run's result by its button

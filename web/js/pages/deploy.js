@@ -144,6 +144,9 @@ export async function mount(root, ctx) {
     el('label', {}, 'Episodes ', el('input', { name: 'episodes', type: 'number', value: 5, min: 1 })),
     el('label', {}, 'Seconds ', el('input', { name: 'seconds', type: 'number', value: 60, min: 1 })),
     el('label', {}, 'Worlds ', el('input', { name: 'worlds', placeholder: 'default: training worlds' })),
+    // Reference experts that see only the camera's view (and its last 5 s): the teachers of one-frame nets.
+    el('label', { title: 'also drive the episodes with experts that see only the camera view, and it plus its last 5 s' },
+      el('input', { type: 'checkbox', name: 'camera_experts', id: 'closedloop-camera-experts' }), ' camera-view experts too'),
     el('button', { type: 'submit' }, 'Evaluate ticked runs'));
   clForm.addEventListener('submit', async (ev) => {
     ev.preventDefault();
@@ -151,7 +154,8 @@ export async function mount(root, ctx) {
     const worlds = String(f.get('worlds') || '').split(',').map((s) => s.trim()).filter(Boolean);
     try {
       await postJSON('/api/deploy/closedloop', { run_ids: [...picked], episodes: +f.get('episodes'), seconds: +f.get('seconds'),
-        worlds: worlds.length ? worlds : null, suite: f.get('suite') || null });
+        worlds: worlds.length ? worlds : null, suite: f.get('suite') || null,
+        expert_views: f.get('camera_experts') ? ['camera', 'camera-memory'] : [] });
       status.textContent = 'closed-loop evaluation started';
     } catch (e) { status.textContent = `closed loop: ${e.message}`; }
     loadClosedLoop();
