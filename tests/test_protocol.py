@@ -69,6 +69,7 @@ def test_frameset_extensions() -> None:
     assert Frameset.decode(raw).expert_angular == -0.3
     plain = Frameset.decode(Frameset(**{**fs.__dict__, "expert_angular": None}).encode())
     assert plain.expert_angular is None
+    assert Frameset.decode(raw[: len(raw) - 11]) == plain  # cut before the extension: a whole frameset without it
     unknown = raw + struct.pack("<BH", 200, 3) + b"abc"
     assert Frameset.decode(unknown) == fs
     with pytest.raises(TruncatedMessage):
@@ -93,8 +94,14 @@ def test_random_bytes_never_crash_a_decoder(data: bytes) -> None:
 def test_truncated_or_mutated_frameset_raises_typed_error(fs: Frameset, data: st.DataObject) -> None:
     raw = bytearray(fs.encode())
     cut = data.draw(st.integers(0, len(raw) - 1))
-    with pytest.raises(ProtocolError):
-        Frameset.decode(bytes(raw[:cut]))
+    # Extensions are optional and trailing: cut exactly before one, the rest is a whole frameset
+    # without it. Any other cut is an error.
+    bare = Frameset(**{**fs.__dict__, "expert_angular": None})
+    if fs.expert_angular is not None and cut == len(bare.encode()):
+        assert Frameset.decode(bytes(raw[:cut])) == bare
+    else:
+        with pytest.raises(ProtocolError):
+            Frameset.decode(bytes(raw[:cut]))
     i = data.draw(st.integers(0, len(raw) - 1))
     raw[i] ^= data.draw(st.integers(1, 255))
     try:
