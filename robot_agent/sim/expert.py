@@ -68,7 +68,7 @@ changes by at most the cell's diagonal, 1.4 cm, against the planner's 6 cm margi
 MEMORY_REACH_M = 2.0
 """Remembered points farther from the robot than this are left out: the arcs run 1 m, the room
 term counts clearance up to 0.6 m and the chassis adds 0.18 m, so they cannot change an arc's
-score; the lead, the one term that looks farther, counts only what is in view now."""
+score; the one term that looks farther, where an arc leads, counts only what is in view now."""
 
 MEMORY_PERIOD_S = 0.25
 """How often the remembered view takes in the current one (sim seconds): the surface moves 2.5 cm
