@@ -38,7 +38,8 @@ import numpy as np
 from robot_agent.safety import STEERING_LEVELS
 from robot_agent.sim.mjcf import PERSON_RADIUS
 from robot_agent.sim.robot import CAMERA_FOV_DEG, CAMERA_POS, CHASSIS_RADIUS
-from robot_agent.sim.views import VIEWS
+from robot_agent.sim.noise import MAX_DEPTH_M
+from robot_agent.sim.views import MEMORY_S, VIEWS
 from robot_agent.sim.world import SimWorld
 
 LINEAR = 0.1
@@ -52,14 +53,11 @@ MARGIN_M = 0.06
 """Clearance below which an arc point counts as a hit."""
 LOOKAHEAD_M = 3.0
 PEOPLE_PREDICT_S = 2.0
-VIEW_RANGE_M = 10.0
+VIEW_RANGE_M = MAX_DEPTH_M
 """How far the camera view reaches: the simulated depth camera's maximum range."""
 VIEW_RAYS_PER_DEG = 1
 """Rays across the camera's field of view: one per degree, about 5 cm apart at 3 m."""
 
-MEMORY_S = 5.0
-"""How long the ``"camera-memory"`` view keeps a seen surface: 0.5 m of driving at 0.1 m/s, more
-than the chassis needs to pass a corner that has just left the frame."""
 
 MEMORY_CELL_M = 0.01
 """Remembered surface points closer than this (one per grid cell) are one point: a clearance
@@ -240,7 +238,8 @@ class ExpertDriver:
         # The same walls come back in every sample: keep the remembered points within reach, one per
         # MEMORY_CELL_M cell (an original point, not the cell's centre), so the clearance costs
         # what one or two views do rather than twenty.
-        seen = np.concatenate([s for _, s in self._memory])
+        # The newest sample may be ``surface`` itself, which is returned whole anyway.
+        seen = np.concatenate([s for _, s in self._memory if s is not surface] or [np.zeros((0, 2))])
         seen = seen[np.hypot(seen[:, 0] - x, seen[:, 1] - y) <= MEMORY_REACH_M]
         _, first = np.unique(np.floor(seen / MEMORY_CELL_M).astype(np.int64), axis=0, return_index=True)
         return np.concatenate([surface, seen[np.sort(first)]])

@@ -10,6 +10,10 @@ VIEWS = ("full", "camera", "camera-memory")
 """``full``: the whole world; ``camera``: what the camera sees now; ``camera-memory``: that, plus
 what it saw over the last seconds, kept where it was."""
 
+MEMORY_S = 5.0
+"""How long the ``"camera-memory"`` view keeps a seen surface: 0.5 m of driving at 0.1 m/s, more
+than the chassis needs to pass a corner that has just left the frame."""
+
 VIEW_HELP = ("the whole world (full), only what its camera sees now (camera), or that plus what it "
-             "saw in the last 5 s (camera-memory)")
+             f"saw in the last {MEMORY_S:g} s (camera-memory)")
 """One phrase for the command lines' help texts."""

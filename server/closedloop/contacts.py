@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from typing import Any, Sequence
 
+from robot_agent.sim.noise import MAX_DEPTH_M
 from robot_agent.sim.robot import CAMERA_FOV_DEG, CAMERA_POS
 
 SECTOR_DEG = 30
@@ -31,7 +32,7 @@ LOOKBACK_S = 10.0
 RECENT_S = 1.0
 """A point seen this recently was shown by a frame while the robot closed in (10 cm at 0.1 m/s)."""
 
-VIEW_RANGE_M = 10.0
+VIEW_RANGE_M = MAX_DEPTH_M
 """The depth camera's range: a point farther than this is not in view."""
 
 
