@@ -196,8 +196,10 @@ async def _watch_tick(services: Services, lost_since: dict[str, float], now: flo
     s, rec = services.settings, services.recorder
     for robot in services.bridge.list_robots():
         rid = robot.robot_id
-        # A robot just seen (token first, State a moment later) is not lost yet.
-        heard = robot.state_received if robot.state_received is not None else (robot.alive_since or robot.first_seen)
+        # A robot just seen (token first, State a moment later) is not lost yet, and neither is
+        # one whose token just came back: an agent restarted after a crash gets robot_lost_s from
+        # its new token to send its first State, whatever the old process last sent.
+        heard = max(t for t in (robot.state_received, robot.alive_since, robot.first_seen) if t is not None)
         stale = now - heard > s.robot_lost_s
         lost = not robot.alive or stale
         if lost and rid not in lost_since:

@@ -113,6 +113,25 @@ def test_agent_killed_mid_recording_marks_the_gap_and_ends_the_session(fast_serv
     assert 0 < back["lost_s"] < 30
 
 
+def test_a_restarted_agent_gets_the_state_timeout_from_its_new_token(fast_server: Any) -> None:
+    """The old process's last State does not make a restarted agent lost before it could send one."""
+    import asyncio
+
+    from server.services import _watch_tick
+
+    s = fast_server.services
+    lost_s = s.settings.robot_lost_s
+    robot = s.bridge.robot("restart1")
+    token = time.time()
+    robot.first_seen = robot.state_received = token - 5 * lost_s  # the killed process's last State
+    robot.alive, robot.alive_since = True, token  # the new process's token, no State from it yet
+    lost: dict[str, float] = {}
+    asyncio.run(_watch_tick(s, lost, token + 0.5 * lost_s))
+    assert "restart1" not in lost
+    asyncio.run(_watch_tick(s, lost, token + 1.5 * lost_s))  # still no State: now it is lost
+    assert "restart1" in lost
+
+
 class SpyDrive:
     """Wraps the sim drive; records when the agent stops it."""
 
