@@ -99,3 +99,17 @@ def test_a_bf16_run_trains_and_closes_its_memory_context(dataset: Path, tmp_path
     train_loss = [e["train_loss"] for e in ev if e["type"] == "epoch"]
     assert train_loss[-1] < train_loss[0] and min(val) <= val[0]
     assert host_memory._depth == 0  # the run's context is closed: malloc's defaults are back
+
+
+@pytest.mark.parametrize(("flags", "warned"), [({"avx2", "fma"}, True), ({"avx512f", "amx_bf16"}, False)])
+def test_bf16_on_a_cpu_without_bf16_arithmetic_is_warned_about(monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
+                                                               flags: set[str], warned: bool) -> None:
+    """Asked for explicitly, bf16 still runs where it is emulated, but the log says it is the slow choice there."""
+    from server.learn import device
+
+    monkeypatch.setattr(device, "cpu_flags", lambda: flags)  # the CPU's /proc/cpuinfo flags, the lowest layer
+    with caplog.at_level("WARNING", logger="steerlab.learn.device"):
+        choice = device.choose_device("cpu", "bf16")
+    assert choice.amp_dtype == torch.bfloat16
+    assert any("without bf16 arithmetic" in r.getMessage() for r in caplog.records) is warned
+    assert (device.choose_device("cpu", "auto").amp_dtype is None) is warned  # auto: fp32 where bf16 is emulated

@@ -34,7 +34,8 @@ from server.cli.options import data_dir_option
 @click.option("--lr", type=float, default=None, help="learning rate (default: the starting run's).")
 @click.option("--device", default="auto", show_default=True)
 @click.option("--amp", type=click.Choice(["off", "bf16", "fp16", "auto"]), default=None,
-              help="retraining precision (default: the starting run's); bf16 retrains an fp32 run about 2x faster on CPU.")
+              help="retraining precision (default: the starting run's); bf16 retrains an fp32 run about 1.5 to 2x faster "
+                   "on CPUs with AVX-512 BF16 or AMX, and far slower on others (--amp auto picks for the CPU).")
 @click.option("--backend", type=click.Choice(["onnx", "openvino", "torchscript", "auto"]), default="onnx", show_default=True,
               help="runtime the policy drives with in roll-outs and on the suite (openvino: bf16 on AMX).")
 @click.option("--workers", type=click.IntRange(1, 64), default=None, help="episode processes (default: cores, at most 2).")

@@ -75,7 +75,8 @@ class DaggerConfig:
     amp: str | None = None
     """The retraining's precision (``off``, ``bf16``, ``fp16``, ``auto``, as ``steerlab train --amp``);
     None: the starting run's. A chain from an fp32 reproduction run may retrain in bf16, about
-    1.5x the fp32 samples/s for NetGated on a 2-core CPU (docs/benchmarks.md, "Training"): its
+    1.5x the fp32 samples/s for NetGated on a 2-core CPU with AMX, and far slower than fp32 on a
+    CPU without bf16 arithmetic (docs/benchmarks.md, "Training"): its
     numbers are the closed-loop suite's, not the paper's tables."""
     backend: str = "onnx"
     """The runtime the policy drives with, in roll-outs and on the suite (``onnx``: ONNX Runtime

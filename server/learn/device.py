@@ -7,6 +7,7 @@ or AMX); elsewhere oneDNN emulates it and it is slower than fp32. We read the CP
 
 from __future__ import annotations
 
+import logging
 import platform
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -14,6 +15,8 @@ from pathlib import Path
 from typing import Iterator
 
 import torch
+
+log = logging.getLogger("steerlab.learn.device")
 
 
 @dataclass
@@ -76,6 +79,9 @@ def choose_device(requested: str = "auto", amp: str = "auto") -> DeviceChoice:
         name = cpu_name()
         auto_dtype = torch.bfloat16 if cpu_has_native_bf16() else None
     dtype = {"auto": auto_dtype, "bf16": torch.bfloat16, "fp16": torch.float16, "off": None}[amp]
+    if device.type == "cpu" and amp == "bf16" and auto_dtype is None:
+        log.warning("bf16 asked for on a CPU without bf16 arithmetic (%s: no AVX-512 BF16 or AMX): oneDNN emulates it, "
+                    "6 to 9x slower than fp32 on an AVX2 CPU (docs/benchmarks.md); --amp auto picks fp32 here", name)
     return DeviceChoice(device=device, amp_dtype=dtype, channels_last=True, name=name)
 
 
